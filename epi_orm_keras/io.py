@@ -1,0 +1,470 @@
+"""Reading and writing HCI 4D light fields, PFM files and real captures.
+
+Conventions (../shared/DATA.md):
+
+* A scene folder holds ``input_CamNNN.png`` (NNN = 9 * row + column, row-major,
+  centre view Cam040), optionally ``gt_disp_lowres.pfm``, ``parameters.cfg`` and
+  ``mask_*_lowres.png``.
+* A real capture folder (the Lytro sample) holds ``<id>_RR_CC.png`` with RR and
+  CC the 1-based view row and column.
+* PFM rows are stored bottom to top; :func:`read_pfm` and :func:`write_pfm` flip
+  them so that arrays are always top row first.
+
+Views are addressed by ``(row, col)`` with 0-based indices, centre ``(4, 4)``;
+images are ``uint8`` arrays of shape (H, W, 3).
+"""
+
+from __future__ import annotations
+
+import configparser
+import dataclasses
+import os
+import re
+import tempfile
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+
+from .config import CENTRE_VIEW
+
+GRID = 9
+"""Angular resolution of the HCI benchmark (9x9 views)."""
+
+DATA_ENV = "EPI_ORM_DATA"
+"""Environment variable naming the HCI dataset root."""
+
+GT_FILE = "gt_disp_lowres.pfm"
+CFG_FILE = "parameters.cfg"
+_HCI_VIEW = re.compile(r"^input_Cam(\d{3})\.png$")
+_CAPTURE_VIEW = re.compile(r"^(.+)_(\d{2})_(\d{2})\.png$")
+_MASK = re.compile(r"^mask_(.+)_lowres\.png$")
+
+
+class LightFieldError(ValueError):
+    """Bad input: a missing or malformed file, named in the message."""
+
+
+def cross_views(grid: int = GRID) -> list[tuple[int, int]]:
+    """The views one EPI-ORM prediction needs: the centre row and centre column.
+
+    Returns:
+        ``[(c, 0) .. (c, grid-1)]`` (row views, left to right) followed by
+        ``[(0, c) .. (grid-1, c)]`` (column views, top to bottom), c = grid // 2;
+        the centre view appears twice. 18 entries (17 distinct) for grid 9.
+    """
+    centre = grid // 2
+    return [(centre, c) for c in range(grid)] + [(r, centre) for r in range(grid)]
+
+
+def all_views(grid: int = GRID) -> list[tuple[int, int]]:
+    """All ``grid * grid`` views in row-major order."""
+    return [(r, c) for r in range(grid) for c in range(grid)]
+
+
+# --------------------------------------------------------------------------- PFM
+
+
+def read_pfm(path) -> np.ndarray:
+    """Read a PFM file.
+
+    Args:
+        path: file path.
+
+    Returns:
+        float32 array (H, W) for ``Pf`` or (H, W, 3) for ``PF``, top row first
+        (the file stores rows bottom to top), in native byte order.
+
+    Raises:
+        LightFieldError: the file is missing, not a PFM, or truncated.
+    """
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise LightFieldError(f"{path}: PFM file not found") from None
+    # Header: three whitespace-separated tokens, then exactly one whitespace byte.
+    tokens, pos = [], 0
+    while len(tokens) < 4 and pos < len(raw):
+        while pos < len(raw) and raw[pos : pos + 1].isspace():
+            pos += 1
+        start = pos
+        while pos < len(raw) and not raw[pos : pos + 1].isspace():
+            pos += 1
+        if pos > start:
+            tokens.append(raw[start:pos])
+        if len(tokens) == 1 and tokens[0] not in (b"PF", b"Pf"):
+            raise LightFieldError(
+                f"{path}: not a PFM file (header starts with {raw[:8]!r}, expected 'PF' or 'Pf')"
+            )
+    if len(tokens) < 4:
+        raise LightFieldError(f"{path}: truncated PFM header ({len(raw)} bytes)")
+    magic, width, height, scale = tokens
+    try:
+        width, height, scale = int(width), int(height), float(scale)
+    except ValueError:
+        raise LightFieldError(
+            f"{path}: malformed PFM header: width={width!r} height={height!r} scale={scale!r}"
+        ) from None
+    if width <= 0 or height <= 0 or scale == 0:
+        raise LightFieldError(f"{path}: invalid PFM header: {width}x{height}, scale {scale}")
+    pos += 1  # the single whitespace byte that ends the header
+    channels = 3 if magic == b"PF" else 1
+    dtype = np.dtype("<f4" if scale < 0 else ">f4")
+    expected = width * height * channels * 4
+    payload = raw[pos : pos + expected]
+    if len(payload) < expected:
+        raise LightFieldError(
+            f"{path}: truncated PFM: {width}x{height}x{channels} needs {expected} data bytes, "
+            f"found {len(payload)}"
+        )
+    data = np.frombuffer(payload, dtype=dtype).reshape(height, width, channels)
+    data = data[::-1].astype(np.float32)  # bottom-up on disk; native order in memory
+    return data[:, :, 0] if channels == 1 else data
+
+
+def write_pfm(path, data: np.ndarray, little_endian: bool = True) -> None:
+    """Write a PFM file atomically (HCI submission format for a (H, W) map).
+
+    Args:
+        path: destination; written to a temporary file in the same folder and
+            renamed, so a crash never leaves a partial file.
+        data: (H, W) or (H, W, 3) array, top row first; stored as float32.
+        little_endian: byte order on disk (scale -1 for little, +1 for big).
+    """
+    data = np.asarray(data)
+    if data.ndim == 3 and data.shape[2] == 1:
+        data = data[:, :, 0]
+    if data.ndim == 2:
+        magic = b"Pf"
+    elif data.ndim == 3 and data.shape[2] == 3:
+        magic = b"PF"
+    else:
+        raise ValueError(f"write_pfm({path}): expected (H, W) or (H, W, 3), got shape {data.shape}")
+    height, width = data.shape[:2]
+    dtype = "<f4" if little_endian else ">f4"
+    header = magic + b"\n%d %d\n%s\n" % (width, height, b"-1" if little_endian else b"1")
+    body = np.ascontiguousarray(data[::-1], dtype=dtype).tobytes()
+    write_atomic(path, header + body)
+
+
+def write_atomic(path, payload: bytes) -> None:
+    """Write bytes to ``path`` through a temporary file and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(payload)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+# ---------------------------------------------------------------- parameters.cfg
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneParameters:
+    """Typed contents of an HCI ``parameters.cfg`` (all fields optional).
+
+    Lengths in the units the file uses: focal length and sensor size in mm,
+    baseline in mm, focus distance in m; disparities in pixels.
+    """
+
+    scene: str | None = None
+    category: str | None = None
+    focal_length_mm: float | None = None
+    sensor_size_mm: float | None = None
+    fstop: float | None = None
+    image_resolution_x_px: int | None = None
+    image_resolution_y_px: int | None = None
+    num_cams_x: int | None = None
+    num_cams_y: int | None = None
+    baseline_mm: float | None = None
+    focus_distance_m: float | None = None
+    disp_min: float | None = None
+    disp_max: float | None = None
+    frustum_disp_min: float | None = None
+    frustum_disp_max: float | None = None
+    depth_map_scale: float | None = None
+
+
+def read_parameters(path) -> SceneParameters:
+    """Parse an HCI ``parameters.cfg``.
+
+    Raises:
+        LightFieldError: the file cannot be parsed or a value has the wrong type.
+    """
+    path = Path(path)
+    parser = configparser.ConfigParser()
+    try:
+        with open(path, encoding="utf-8") as handle:
+            parser.read_file(handle)
+    except configparser.Error as exc:
+        raise LightFieldError(f"{path}: cannot parse scene parameters: {exc}") from None
+    values = {}
+    for section in parser.sections():
+        for key, text in parser.items(section):
+            values[key] = text.strip()
+    fields = {}
+    for field in dataclasses.fields(SceneParameters):
+        if field.name not in values:
+            continue
+        text = values[field.name]
+        kind = field.type.split(" |")[0]
+        try:
+            fields[field.name] = {"int": int, "float": float, "str": str}[kind](text)
+        except ValueError:
+            raise LightFieldError(
+                f"{path}: {field.name} = {text!r} is not a valid {kind}"
+            ) from None
+    return SceneParameters(**fields)
+
+
+# ------------------------------------------------------------------ light fields
+
+
+@dataclasses.dataclass
+class LightField:
+    """A light field read from disk or generated.
+
+    Attributes:
+        name: scene name (folder name).
+        views: ``{(row, col): uint8 array (H, W, 3)}``, 0-based view indices.
+        gt_disp: float32 (H, W) centre-view disparity, or None.
+        params: parsed ``parameters.cfg`` (empty when the file is missing).
+        masks: ``{name: bool array (H, W)}`` from ``mask_<name>_lowres.png``.
+        path: source folder, or None for generated light fields.
+        grid: angular resolution (9).
+    """
+
+    name: str
+    views: dict
+    gt_disp: np.ndarray | None = None
+    params: SceneParameters = dataclasses.field(default_factory=SceneParameters)
+    masks: dict = dataclasses.field(default_factory=dict)
+    path: Path | None = None
+    grid: int = GRID
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """Spatial size (H, W)."""
+        return next(iter(self.views.values())).shape[:2]
+
+    @property
+    def centre(self) -> np.ndarray:
+        """The centre view (H, W, 3)."""
+        c = self.grid // 2
+        return self.views[(c, c)]
+
+    def row_stack(self) -> np.ndarray:
+        """Centre-row views left to right, (grid, H, W, 3): the horizontal EPIs."""
+        c = self.grid // 2
+        return np.stack([self._view((c, col)) for col in range(self.grid)])
+
+    def col_stack(self) -> np.ndarray:
+        """Centre-column views top to bottom, (grid, H, W, 3): the vertical EPIs."""
+        c = self.grid // 2
+        return np.stack([self._view((row, c)) for row in range(self.grid)])
+
+    def disparity_range(self) -> tuple[float, float]:
+        """(disp_min, disp_max) from parameters.cfg, else from the GT.
+
+        Raises:
+            LightFieldError: neither is available.
+        """
+        if self.params.disp_min is not None and self.params.disp_max is not None:
+            return float(self.params.disp_min), float(self.params.disp_max)
+        if self.gt_disp is not None:
+            finite = self.gt_disp[np.isfinite(self.gt_disp)]
+            return float(finite.min()), float(finite.max())
+        raise LightFieldError(
+            f"{self.path or self.name}: no disparity range (no {CFG_FILE} disp_min/disp_max and no GT)"
+        )
+
+    def _view(self, key):
+        if key not in self.views:
+            raise LightFieldError(
+                f"{self.path or self.name}: view {key} (row, col) was not loaded; "
+                f"loaded: {sorted(self.views)}"
+            )
+        return self.views[key]
+
+
+def _hci_filename(row: int, col: int, grid: int = GRID) -> str:
+    return f"input_Cam{row * grid + col:03d}.png"
+
+
+def _read_png(path: Path) -> np.ndarray:
+    try:
+        image = iio.imread(path)
+    except FileNotFoundError:
+        raise LightFieldError(f"{path}: image not found") from None
+    except Exception as exc:  # imageio raises plugin-specific errors
+        raise LightFieldError(f"{path}: cannot read image: {exc}") from None
+    if image.ndim == 2:
+        image = np.repeat(image[:, :, None], 3, axis=2)
+    if image.ndim != 3 or image.shape[2] not in (3, 4):
+        raise LightFieldError(f"{path}: expected an RGB image, got shape {image.shape}")
+    if image.dtype != np.uint8:
+        raise LightFieldError(f"{path}: expected 8-bit pixels, got {image.dtype}")
+    return np.ascontiguousarray(image[:, :, :3])
+
+
+def read_light_field(path, views="cross", load_gt: bool = True) -> LightField:
+    """Read a light field folder: the HCI layout or a capture like the Lytro sample.
+
+    Args:
+        path: scene folder.
+        views: ``"cross"`` (the 17 views EPI-ORM needs), ``"all"`` (81), or an
+            iterable of ``(row, col)`` pairs.
+        load_gt: read ``gt_disp_lowres.pfm`` and the masks when present.
+
+    Returns:
+        :class:`LightField`.
+
+    Raises:
+        LightFieldError: the folder is missing, a requested view is missing
+            (all missing views are named), or the images differ in size or do
+            not match parameters.cfg.
+    """
+    path = Path(path)
+    if not path.is_dir():
+        raise LightFieldError(f"{path}: light-field folder not found")
+    names = sorted(os.listdir(path))
+    if views == "cross":
+        wanted = list(dict.fromkeys(cross_views()))
+    elif views == "all":
+        wanted = all_views()
+    else:
+        wanted = [tuple(int(i) for i in v) for v in views]
+    files = _locate_views(path, names, wanted)
+
+    params = SceneParameters()
+    if CFG_FILE in names:
+        params = read_parameters(path / CFG_FILE)
+    images = {key: _read_png(file) for key, file in files.items()}
+
+    expected = None
+    if params.image_resolution_x_px and params.image_resolution_y_px:
+        expected = (params.image_resolution_y_px, params.image_resolution_x_px)
+        source = f"{CFG_FILE} (image_resolution_y_px x image_resolution_x_px)"
+    else:
+        expected = images[wanted[0]].shape[:2]
+        source = files[wanted[0]].name
+    for key, image in images.items():
+        if image.shape[:2] != expected:
+            raise LightFieldError(
+                f"{files[key]}: image size {image.shape[1]}x{image.shape[0]} (WxH) differs from "
+                f"{expected[1]}x{expected[0]} given by {source}"
+            )
+
+    gt, masks = None, {}
+    if load_gt:
+        if GT_FILE in names:
+            gt = read_pfm(path / GT_FILE)
+            if gt.shape != expected:
+                raise LightFieldError(
+                    f"{path / GT_FILE}: disparity map is {gt.shape[1]}x{gt.shape[0]}, views are "
+                    f"{expected[1]}x{expected[0]}"
+                )
+        for name in names:
+            match = _MASK.match(name)
+            if match:
+                mask = iio.imread(path / name)
+                mask = mask[..., 0] if mask.ndim == 3 else mask
+                if mask.shape != expected:
+                    raise LightFieldError(f"{path / name}: mask is {mask.shape}, views are {expected}")
+                masks[match.group(1)] = mask > 0
+    return LightField(name=path.name, views=images, gt_disp=gt, params=params, masks=masks,
+                      path=path)
+
+
+def _locate_views(path: Path, names: list[str], wanted) -> dict:
+    """Map each wanted (row, col) to its file in an HCI or capture folder."""
+    hci = {int(m.group(1)): name for name in names if (m := _HCI_VIEW.match(name))}
+    capture = {}
+    for name in names:
+        m = _CAPTURE_VIEW.match(name)
+        if m:
+            capture[(int(m.group(2)) - 1, int(m.group(3)) - 1)] = name
+    if hci:
+        found = {key: path / hci[key[0] * GRID + key[1]] for key in wanted
+                 if key[0] * GRID + key[1] in hci}
+        describe = lambda key: _hci_filename(*key)  # noqa: E731
+    elif capture:
+        found = {key: path / capture[key] for key in wanted if key in capture}
+        prefix = _CAPTURE_VIEW.match(next(iter(capture.values()))).group(1)
+        describe = lambda key: f"{prefix}_{key[0] + 1:02d}_{key[1] + 1:02d}.png"  # noqa: E731
+    else:
+        raise LightFieldError(
+            f"{path}: no light-field views found (expected input_CamNNN.png or <id>_RR_CC.png)"
+        )
+    missing = [key for key in wanted if key not in found]
+    if missing:
+        listed = ", ".join(describe(key) for key in missing)
+        raise LightFieldError(f"{path}: missing {len(missing)} view(s): {listed}")
+    return found
+
+
+# ------------------------------------------------------------------- scene lookup
+
+
+def default_data_dir() -> Path | None:
+    """The HCI dataset root: ``$EPI_ORM_DATA``, else ``./hci_dataset`` or
+    ``../shared/hci_dataset`` when they exist, else None."""
+    env = os.environ.get(DATA_ENV)
+    if env:
+        return Path(env)
+    for candidate in (Path("hci_dataset"), Path("..") / "shared" / "hci_dataset",
+                      Path(__file__).resolve().parents[2] / "shared" / "hci_dataset"):
+        if candidate.is_dir():
+            return candidate
+    return None
+
+
+def list_scenes(data_dir) -> dict:
+    """All scene folders under an HCI root: ``{name: path}``.
+
+    A scene is a folder holding at least one ``input_CamNNN.png``; categories
+    (training, additional, stratified, test) are searched one level deep.
+    """
+    data_dir = Path(data_dir)
+    if not data_dir.is_dir():
+        raise LightFieldError(f"{data_dir}: dataset folder not found")
+    scenes = {}
+    for folder in sorted(data_dir.iterdir()):
+        candidates = [folder] + (sorted(folder.iterdir()) if folder.is_dir() else [])
+        for scene in candidates:
+            if scene.is_dir() and any(_HCI_VIEW.match(n) for n in os.listdir(scene)):
+                scenes.setdefault(scene.name, scene)
+    return scenes
+
+
+def find_scene(name: str, data_dir) -> Path:
+    """Find a scene folder by name (``boxes`` -> ``<root>/training/boxes``).
+
+    ``name`` may also be ``category/scene``.
+
+    Raises:
+        LightFieldError: no such scene; the message lists the scenes found.
+    """
+    data_dir = Path(data_dir)
+    direct = data_dir / name
+    if direct.is_dir() and any(_HCI_VIEW.match(n) for n in os.listdir(direct)):
+        return direct
+    scenes = list_scenes(data_dir)
+    if name in scenes:
+        return scenes[name]
+    listed = ", ".join(sorted(scenes)) or "none"
+    raise LightFieldError(f"unknown scene {name!r} under {data_dir}; scenes found: {listed}")
+
+
+def load_scene(name: str, data_dir, views="cross") -> LightField:
+    """:func:`find_scene` then :func:`read_light_field`."""
+    return read_light_field(find_scene(name, data_dir), views=views)

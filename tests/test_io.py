@@ -1,0 +1,152 @@
+import shutil
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+
+from epi_orm_keras import io
+
+
+# ------------------------------------------------------------------------ PFM
+
+@pytest.mark.parametrize("little_endian", [True, False])
+@pytest.mark.parametrize("shape", [(7, 5), (4, 6, 3)])
+def test_pfm_round_trip_bit_exact(tmp_path, rng, little_endian, shape):
+    data = rng.standard_normal(shape).astype(np.float32)
+    data.flat[0] = np.inf
+    data.flat[1] = np.nan
+    path = tmp_path / "x.pfm"
+    io.write_pfm(path, data, little_endian=little_endian)
+    back = io.read_pfm(path)
+    assert back.dtype == np.float32 and back.shape == shape
+    assert back.tobytes() == data.tobytes()
+
+
+def test_pfm_rows_stored_bottom_up_and_header(tmp_path):
+    data = np.array([[1, 2, 3], [4, 5, 6]], dtype=np.float32)
+    path = tmp_path / "x.pfm"
+    io.write_pfm(path, data)
+    raw = path.read_bytes()
+    assert raw.startswith(b"Pf\n3 2\n-1\n")
+    body = np.frombuffer(raw[len(b"Pf\n3 2\n-1\n"):], dtype="<f4").reshape(2, 3)
+    np.testing.assert_array_equal(body, [[4, 5, 6], [1, 2, 3]])
+
+
+def test_pfm_big_endian_written_by_hand(tmp_path):
+    values = np.array([[1.5, -2.0], [3.25, 4.0]], dtype=np.float32)
+    path = tmp_path / "big.pfm"
+    path.write_bytes(b"Pf\n2 2\n1.0\n" + values[::-1].astype(">f4").tobytes())
+    np.testing.assert_array_equal(io.read_pfm(path), values)
+
+
+def test_real_gt_round_trip(cotton, tmp_path):
+    gt = cotton.gt_disp
+    assert gt.shape == (512, 512) and gt.dtype == np.float32
+    assert -1.7 < gt.min() < -1.4 and 1.3 < gt.max() < 1.6  # parameters.cfg: -1.6..1.5
+    io.write_pfm(tmp_path / "gt.pfm", gt)
+    assert io.read_pfm(tmp_path / "gt.pfm").tobytes() == gt.tobytes()
+
+
+def test_pfm_errors_name_file(tmp_path):
+    bad = tmp_path / "notpfm.pfm"
+    bad.write_bytes(b"P6\n2 2\n255\n" + bytes(12))
+    with pytest.raises(io.LightFieldError, match=r"notpfm\.pfm: not a PFM"):
+        io.read_pfm(bad)
+    good = tmp_path / "t.pfm"
+    io.write_pfm(good, np.ones((8, 8), np.float32))
+    truncated = tmp_path / "trunc.pfm"
+    truncated.write_bytes(good.read_bytes()[:-10])
+    with pytest.raises(io.LightFieldError, match=r"trunc\.pfm: truncated PFM: 8x8x1 needs 256"):
+        io.read_pfm(truncated)
+    with pytest.raises(io.LightFieldError, match="not found"):
+        io.read_pfm(tmp_path / "absent.pfm")
+
+
+# ------------------------------------------------------------ parameters.cfg
+
+def test_parameters_cotton(cotton):
+    p = cotton.params
+    assert (p.disp_min, p.disp_max) == (-1.6, 1.5)
+    assert p.baseline_mm == 25.0 and p.focal_length_mm == 100.0
+    assert p.image_resolution_x_px == 512 and p.num_cams_x == 9
+    assert p.scene == "cotton" and p.category == "training"
+    assert cotton.disparity_range() == (-1.6, 1.5)
+
+
+def test_missing_cfg_falls_back_to_gt(data_dir):
+    lf = io.load_scene("antinous", data_dir)
+    assert lf.params.disp_min is None
+    lo, hi = lf.disparity_range()
+    assert lo == float(lf.gt_disp.min()) and hi == float(lf.gt_disp.max())
+
+
+def test_bad_cfg_value(tmp_path):
+    cfg = tmp_path / "parameters.cfg"
+    cfg.write_text("[meta]\ndisp_min = low\n")
+    with pytest.raises(io.LightFieldError, match=r"parameters\.cfg: disp_min = 'low'"):
+        io.read_parameters(cfg)
+
+
+# ------------------------------------------------------------------- scenes
+
+def test_find_scene_across_categories(data_dir):
+    assert io.find_scene("cotton", data_dir) == data_dir / "training" / "cotton"
+    assert io.find_scene("backgammon", data_dir) == data_dir / "stratified" / "backgammon"
+    assert io.find_scene("training/dino", data_dir) == data_dir / "training" / "dino"
+    scenes = io.list_scenes(data_dir)
+    assert {"antinous", "cotton", "dino", "backgammon", "kitchen"} <= set(scenes)
+
+
+def test_unknown_scene_lists_scenes(data_dir):
+    with pytest.raises(io.LightFieldError, match=r"unknown scene 'boxes'.*antinous.*cotton"):
+        io.find_scene("boxes", data_dir)
+
+
+def test_cross_views_loaded(cotton):
+    assert len(cotton.views) == 17
+    assert cotton.row_stack().shape == (9, 512, 512, 3)
+    np.testing.assert_array_equal(cotton.row_stack()[4], cotton.col_stack()[4])
+    np.testing.assert_array_equal(
+        cotton.views[(4, 0)],
+        iio.imread(io.find_scene("cotton", cotton.path.parents[1]) / "input_Cam036.png")[..., :3])
+    assert set(cotton.masks) == {"discontinuities", "planes", "smooth_surfaces"}
+
+
+def test_view_subset_and_missing_views_named(data_dir, tmp_path):
+    lf = io.read_light_field(data_dir / "training" / "cotton", views=[(4, 4), (0, 4)])
+    assert sorted(lf.views) == [(0, 4), (4, 4)]
+    with pytest.raises(io.LightFieldError, match=r"missing 64 view\(s\): input_Cam000\.png"):
+        io.read_light_field(data_dir / "training" / "cotton", views="all")
+    scene = tmp_path / "broken"
+    shutil.copytree(data_dir / "training" / "cotton", scene)
+    (scene / "input_Cam013.png").unlink()
+    with pytest.raises(io.LightFieldError, match=r"broken: missing 1 view\(s\): input_Cam013\.png"):
+        io.read_light_field(scene)
+
+
+def test_wrong_image_size_named(data_dir, tmp_path):
+    scene = tmp_path / "resized"
+    shutil.copytree(data_dir / "training" / "dino", scene)
+    iio.imwrite(scene / "input_Cam044.png", np.zeros((500, 512, 3), np.uint8))
+    with pytest.raises(io.LightFieldError, match=r"input_Cam044\.png: image size 512x500"):
+        io.read_light_field(scene)
+
+
+def test_lytro_capture(lytro_dir):
+    lf = io.read_light_field(lytro_dir)
+    assert lf.shape == (383, 552) and len(lf.views) == 17 and lf.gt_disp is None
+    np.testing.assert_array_equal(lf.views[(0, 4)], iio.imread(lytro_dir / "2067_01_05.png")[..., :3])
+    np.testing.assert_array_equal(lf.row_stack()[8], iio.imread(lytro_dir / "2067_05_09.png")[..., :3])
+
+
+def test_capture_missing_view_named(tmp_path, lytro_dir):
+    folder = tmp_path / "cap"
+    shutil.copytree(lytro_dir, folder)
+    (folder / "2067_05_01.png").unlink()
+    with pytest.raises(io.LightFieldError, match=r"missing 1 view\(s\): 2067_05_01\.png"):
+        io.read_light_field(folder)
+
+
+def test_cross_view_order():
+    views = io.cross_views()
+    assert views[:9] == [(4, c) for c in range(9)] and views[9:] == [(r, 4) for r in range(9)]
