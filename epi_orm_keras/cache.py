@@ -1,0 +1,358 @@
+"""Offline h5 patch cache: refocused cross-view stacks and labels per scene.
+
+The original did EPIR offline in MATLAB and read PNGs while training; here one
+h5 file holds what the sampler needs, built once:
+
+    /attrs: fingerprint, settings (JSON), format version
+    /train/<source>/<level>/rows   uint8 (H, V, W + 2m, C)   (EPIStacks layout)
+    /train/<source>/<level>/cols   uint8 (W, V, H + 2m, C)
+    /train/<source>/<level>/label  float32 (H, W) = gt - alpha;  attrs: alpha
+    /val/<source>/...              same, alpha = 0
+
+Refocused views are rounded to uint8 grey levels, as the original's MATLAB
+augmentation saved them as images. The fingerprint hashes every input file's
+bytes and the settings; a cache whose fingerprint differs is stale.
+
+Build from the command line:
+    python -m epi_orm_keras.cache build --out cache/hci.h5 [--refocus 8] [--synthetic 8]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import os
+import sys
+import warnings
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from . import epi, io, refocus, synthetic
+from .config import PatchConfig
+from .metrics import TEST_SCENES
+
+FORMAT_VERSION = 1
+
+HCI_ADDITIONAL = ("antinous", "boardgames", "dishes", "greek", "kitchen", "medieval2", "museum",
+                  "pens", "pillows", "platonic", "rosemary", "table", "tomb", "tower", "town",
+                  "vinyl")
+"""The 16 training scenes of the HCI benchmark (paper Sec. 4.1, ORIGINAL.md)."""
+
+
+class CacheError(ValueError):
+    """A missing, stale, truncated or corrupt cache; the message names the file."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CacheSettings:
+    """Everything that decides a cache's contents (part of the fingerprint).
+
+    Attributes:
+        data_dir: HCI root (training scenes: ``additional/*`` with GT).
+        refocus: EPIR levels per scene (0 = off, paper 8).
+        synthetic: number of synthetic training light fields.
+        synthetic_seed: seed of the first synthetic scene (scene i uses seed + i).
+        synthetic_size: (H, W) of synthetic scenes.
+        val_scenes: validation sources: ``synthetic`` (a held-out synthetic
+            scene, the default) or real scene names.
+        texture_scenes: no-GT scenes whose centre views texture synthetic
+            scenes (never test scenes); empty means procedural textures.
+        patch_width, n_views: patch geometry.
+    """
+
+    data_dir: str | None
+    refocus: int = 8
+    synthetic: int = 0
+    synthetic_seed: int = 1000
+    synthetic_size: tuple = (512, 512)
+    val_scenes: tuple = ("synthetic",)
+    texture_scenes: tuple = ("greek", "kitchen", "rosemary", "vinyl")
+    patch_width: int = 29
+    n_views: int = 9
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+    @property
+    def patch(self) -> PatchConfig:
+        return PatchConfig(n_views=self.n_views, width=self.patch_width)
+
+
+VAL_SYNTHETIC_SEED = 999_999
+"""Seed of the held-out synthetic validation scene (never a training seed)."""
+
+
+def training_scene_paths(settings: CacheSettings) -> list:
+    """Real training scenes: ``additional/*`` folders that have a GT.
+
+    Warns naming the benchmark's training scenes that are absent or lack GT.
+    """
+    if not settings.data_dir:
+        return []
+    root = Path(settings.data_dir) / "additional"
+    found = []
+    if root.is_dir():
+        for scene in sorted(root.iterdir()):
+            if (scene / io.GT_FILE).is_file():
+                if scene.name in TEST_SCENES:
+                    raise CacheError(f"{scene}: test scene {scene.name!r} found among training scenes")
+                found.append(scene)
+    missing = [name for name in HCI_ADDITIONAL if name not in {p.name for p in found}]
+    if missing:
+        warnings.warn(f"training scenes without GT or not found under {root}: {', '.join(missing)}",
+                      stacklevel=2)
+    return found
+
+
+def _texture_images(settings: CacheSettings) -> list:
+    textures = []
+    for name in settings.texture_scenes:
+        if name in TEST_SCENES or name in ("cotton", "dino", "backgammon"):
+            raise CacheError(f"texture scene {name!r} is a test scene")
+        if settings.data_dir is None:
+            continue
+        try:
+            lf = io.read_light_field(io.find_scene(name, settings.data_dir), views=[(4, 4)],
+                                     load_gt=False)
+        except io.LightFieldError:
+            continue
+        textures.append(lf.centre)
+    return textures
+
+
+def _file_digest(paths) -> str:
+    digest = hashlib.sha256()
+    for path in sorted(paths):
+        digest.update(str(Path(path).name).encode())
+        digest.update(Path(path).read_bytes())
+    return digest.hexdigest()
+
+
+def fingerprint(settings: CacheSettings) -> str:
+    """SHA-256 of the settings and of every input file's bytes."""
+    digest = hashlib.sha256(f"v{FORMAT_VERSION}".encode())
+    digest.update(settings.to_json().encode())
+    sources = list(training_scene_paths(settings))
+    for name in settings.val_scenes:
+        if name != "synthetic":
+            sources.append(io.find_scene(name, settings.data_dir))
+    for name in settings.texture_scenes:
+        try:
+            sources.append(io.find_scene(name, settings.data_dir))
+        except (io.LightFieldError, TypeError):
+            pass
+    for scene in sources:
+        files = [p for p in Path(scene).iterdir()
+                 if p.name.startswith("input_Cam") or p.name in (io.GT_FILE, io.CFG_FILE)]
+        digest.update(_file_digest(files).encode())
+    return digest.hexdigest()
+
+
+def _write_levels(group: h5py.Group, lf: io.LightField, alphas, margin: int) -> None:
+    for k, alpha in enumerate(alphas):
+        shifted = refocus.refocus_light_field(lf, float(alpha)) if alpha != 0 else lf
+        rows = np.clip(np.rint(shifted.row_stack()), 0, 255).astype(np.uint8)
+        cols = np.clip(np.rint(shifted.col_stack()), 0, 255).astype(np.uint8)
+        stacks = epi.make_stacks(rows, cols, margin)
+        level = group.create_group(f"{k:02d}")
+        level.attrs["alpha"] = float(alpha)
+        level.create_dataset("rows", data=stacks.rows)
+        level.create_dataset("cols", data=stacks.cols)
+        level.create_dataset("label", data=shifted.gt_disp.astype(np.float32))
+
+
+def _synthetic_config(settings: CacheSettings) -> synthetic.SyntheticConfig:
+    height, width = settings.synthetic_size
+    return synthetic.SyntheticConfig(height=height, width=width)
+
+
+def build_cache(path, settings: CacheSettings, log=print) -> Path:
+    """Write the cache atomically (temporary file, then rename).
+
+    Raises:
+        CacheError: no training source at all.
+    """
+    path = Path(path)
+    real = training_scene_paths(settings)
+    if not real and settings.synthetic == 0:
+        raise CacheError(f"no training data: no scene with GT under {settings.data_dir}/additional "
+                         "and --synthetic 0")
+    textures = _texture_images(settings)
+    margin = settings.patch.margin
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with h5py.File(tmp, "w") as f:
+        f.attrs["fingerprint"] = fingerprint(settings)
+        f.attrs["settings"] = settings.to_json()
+        f.attrs["format_version"] = FORMAT_VERSION
+        train = f.create_group("train")
+        for scene in real:
+            lf = io.read_light_field(scene)
+            alphas = refocus.refocus_schedule(*lf.disparity_range(), settings.refocus)
+            log(f"cache: {scene.name}: {len(alphas)} refocus level(s)")
+            _write_levels(train.create_group(scene.name), lf, alphas, margin)
+        for i in range(settings.synthetic):
+            lf = synthetic.generate_light_field(settings.synthetic_seed + i,
+                                                _synthetic_config(settings), textures or None)
+            alphas = refocus.refocus_schedule(*lf.disparity_range(), settings.refocus)
+            log(f"cache: {lf.name}: {len(alphas)} refocus level(s)")
+            _write_levels(train.create_group(lf.name), lf, alphas, margin)
+        val = f.create_group("val")
+        for name in settings.val_scenes:
+            if name == "synthetic":
+                lf = synthetic.generate_light_field(VAL_SYNTHETIC_SEED, _synthetic_config(settings),
+                                                    textures or None, name="synthetic_val")
+            else:
+                if name in TEST_SCENES:
+                    raise CacheError(f"validation scene {name!r} is a reported test scene")
+                lf = io.load_scene(name, settings.data_dir)
+            _write_levels(val.create_group(lf.name), lf, [0.0], margin)
+    os.replace(tmp, path)
+    return path
+
+
+@dataclasses.dataclass
+class CachedSource:
+    """One (scene, refocus level) in memory."""
+
+    name: str
+    alpha: float
+    stacks: epi.EPIStacks
+    label: np.ndarray
+
+
+def load_cache(path, expected_fingerprint: str | None = None) -> tuple[list, list, dict]:
+    """Read the whole cache into memory.
+
+    Returns:
+        (train_sources, val_sources, attrs): lists of :class:`CachedSource`
+        grouped per scene (``train[i]`` is the list of levels of scene i).
+
+    Raises:
+        CacheError: missing, truncated, corrupt, or stale (fingerprint differs).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CacheError(f"{path}: cache file not found")
+    try:
+        with h5py.File(path, "r") as f:
+            attrs = {key: (v.decode() if isinstance(v, bytes) else v) for key, v in f.attrs.items()}
+            if "fingerprint" not in attrs or "train" not in f:
+                raise CacheError(f"{path}: not an EPI-ORM patch cache (no fingerprint / train group)")
+            if expected_fingerprint is not None and attrs["fingerprint"] != expected_fingerprint:
+                raise CacheError(f"{path}: stale cache: fingerprint {attrs['fingerprint'][:12]} "
+                                 f"does not match the current data and settings "
+                                 f"({expected_fingerprint[:12]}); rebuild it")
+            margin = PatchConfig(width=json.loads(attrs["settings"])["patch_width"]).margin
+            groups = []
+            for split in ("train", "val"):
+                scenes = []
+                for scene_name, scene in f[split].items():
+                    scenes.append([CachedSource(scene_name, float(level.attrs["alpha"]),
+                                                epi.EPIStacks(level["rows"][...], level["cols"][...],
+                                                              margin), level["label"][...])
+                                   for _, level in sorted(scene.items())])
+                groups.append(scenes)
+    except CacheError:
+        raise
+    except (OSError, KeyError, ValueError) as exc:
+        raise CacheError(f"{path}: truncated or corrupt cache file ({exc}); delete it to rebuild") from None
+    if not groups[0]:
+        raise CacheError(f"{path}: cache holds no training scene")
+    return groups[0], groups[1], attrs
+
+
+class PatchSampler:
+    """Random training batches exactly as the original (ORIGINAL.md):
+    scene uniform, refocus level uniform, centre (y, x) uniform in
+    [m, H - m) x [m, W - m) with m the patch margin; a fresh batch per call.
+
+    Args:
+        scenes: ``load_cache(...)[0]``.
+        rng: ``np.random.Generator`` (its state is part of a checkpoint).
+    """
+
+    def __init__(self, scenes: list, rng: np.random.Generator):
+        self.scenes = scenes
+        self.rng = rng
+
+    def sample(self, batch_size: int):
+        """Returns (input_x, input_y, labels): (B, 9, 29, 3) x2 float32, (B, 1, 1, 1) float32."""
+        n_views, width = self.scenes[0][0].stacks.n_views, 2 * self.scenes[0][0].stacks.margin + 1
+        channels = self.scenes[0][0].stacks.rows.shape[-1]
+        px = np.empty((batch_size, n_views, width, channels), np.float32)
+        py = np.empty_like(px)
+        labels = np.empty(batch_size, np.float32)
+        scene_ids = self.rng.integers(len(self.scenes), size=batch_size)
+        for scene_id in np.unique(scene_ids):
+            levels = self.scenes[scene_id]
+            sel = np.flatnonzero(scene_ids == scene_id)
+            level_ids = self.rng.integers(len(levels), size=sel.size)
+            for level_id in np.unique(level_ids):
+                source = levels[level_id]
+                idx = sel[level_ids == level_id]
+                margin = source.stacks.margin
+                height, wid = source.stacks.shape
+                ys = self.rng.integers(margin, height - margin, size=idx.size)
+                xs = self.rng.integers(margin, wid - margin, size=idx.size)
+                bx, by = epi.cut_patch_pairs(source.stacks, ys, xs)
+                px[idx], py[idx] = bx, by
+                labels[idx] = source.label[ys, xs]
+        return px, py, labels.reshape(-1, 1, 1, 1)
+
+
+def ensure_cache(path, settings: CacheSettings, log=print) -> Path:
+    """Build the cache if missing; rebuild it if its fingerprint is stale."""
+    path = Path(path)
+    expected = fingerprint(settings)
+    if path.is_file():
+        try:
+            load_attrs = _read_fingerprint(path)
+        except CacheError:
+            raise
+        if load_attrs == expected:
+            return path
+        log(f"cache: {path} is stale (settings or data changed): rebuilding")
+    return build_cache(path, settings, log=log)
+
+
+def _read_fingerprint(path: Path) -> str:
+    try:
+        with h5py.File(path, "r") as f:
+            value = f.attrs.get("fingerprint")
+    except OSError as exc:
+        raise CacheError(f"{path}: truncated or corrupt cache file ({exc}); delete it to rebuild") from None
+    if value is None:
+        raise CacheError(f"{path}: not an EPI-ORM patch cache (no fingerprint)")
+    return value.decode() if isinstance(value, bytes) else str(value)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m epi_orm_keras.cache",
+                                     description="Build the offline patch cache.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    build = sub.add_parser("build", help="build (or rebuild) a cache file")
+    build.add_argument("--out", type=Path, default=Path("cache/hci.h5"))
+    build.add_argument("--data-dir", type=Path, default=None)
+    build.add_argument("--refocus", type=int, default=8)
+    build.add_argument("--synthetic", type=int, default=0)
+    build.add_argument("--val-scenes", nargs="+", default=["synthetic"])
+    args = parser.parse_args(argv)
+    data_dir = args.data_dir or io.default_data_dir()
+    settings = CacheSettings(data_dir=str(data_dir) if data_dir else None, refocus=args.refocus,
+                             synthetic=args.synthetic, val_scenes=tuple(args.val_scenes))
+    try:
+        build_cache(args.out, settings)
+    except (CacheError, io.LightFieldError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

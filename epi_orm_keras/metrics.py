@@ -1,0 +1,83 @@
+"""HCI 4D Light Field Benchmark metrics (DATA.md; paper Eq. 5-6).
+
+BadPix(t) = 100 * share of evaluated pixels with |d - gt| > t (strict);
+MSE*100 = 100 * mean((d - gt)^2). Evaluated pixels: the centre region without a
+15-pixel border (482x482 of 512x512), intersected with an optional mask, minus
+pixels where the estimate or the GT is NaN or infinite.
+
+Also the paper's numbers (Tables 3 and 4) for comparison.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+BADPIX_THRESHOLDS = (0.07, 0.03, 0.01)
+EVAL_BORDER = 15
+
+PAPER_RESULTS = {
+    # scene: {method: (BadPix 0.07, MSE*100)}, paper Tables 3-4.
+    "boxes": {"EPI-ORM": (13.373, 4.189), "EPINET": (14.190, 6.440)},
+    "cotton": {"EPI-ORM": (0.869, 0.313), "EPINET": (0.810, 0.270)},
+    "dino": {"EPI-ORM": (2.814, 0.336), "EPINET": (2.970, 0.940)},
+    "sideboard": {"EPI-ORM": (5.580, 0.733), "EPINET": (6.260, 0.770)},
+    "backgammon": {"EPI-ORM": (2.511, 1.403), "EPINET": (4.130, 4.700)},
+    "dots": {"EPI-ORM": (25.930, 6.754), "EPINET": (9.370, 3.320)},
+    "pyramids": {"EPI-ORM": (0.240, 0.016), "EPINET": (0.540, 0.020)},
+    "stripes": {"EPI-ORM": (5.893, 1.263), "EPINET": (5.310, 1.160)},
+}
+
+TEST_SCENES = tuple(PAPER_RESULTS)
+"""The paper's eight test scenes: never used for training or model selection."""
+
+
+def evaluation_mask(shape, border: int = EVAL_BORDER, mask=None) -> np.ndarray:
+    """Bool (H, W): True inside the border (and inside ``mask`` if given)."""
+    keep = np.zeros(shape, dtype=bool)
+    if border * 2 >= min(shape):
+        raise ValueError(f"border {border} leaves nothing of a {shape[0]}x{shape[1]} map")
+    keep[border:shape[0] - border, border:shape[1] - border] = True
+    if mask is not None:
+        if mask.shape != tuple(shape):
+            raise ValueError(f"mask shape {mask.shape} differs from map shape {tuple(shape)}")
+        keep &= mask.astype(bool)
+    return keep
+
+
+def _errors(disp, gt, border, mask):
+    disp = np.asarray(disp, dtype=np.float64)
+    gt = np.asarray(gt, dtype=np.float64)
+    if disp.shape != gt.shape:
+        raise ValueError(f"estimate shape {disp.shape} differs from GT shape {gt.shape}")
+    keep = evaluation_mask(gt.shape, border, mask) & np.isfinite(disp) & np.isfinite(gt)
+    return (disp - gt)[keep]
+
+
+def badpix(disp, gt, threshold: float = 0.07, border: int = EVAL_BORDER, mask=None) -> float:
+    """Percentage of pixels with |disp - gt| > threshold (NaN if none evaluated)."""
+    err = _errors(disp, gt, border, mask)
+    return float(100.0 * np.mean(np.abs(err) > threshold)) if err.size else float("nan")
+
+
+def mse100(disp, gt, border: int = EVAL_BORDER, mask=None) -> float:
+    """100 * mean squared error (NaN if no pixel is evaluated)."""
+    err = _errors(disp, gt, border, mask)
+    return float(100.0 * np.mean(err ** 2)) if err.size else float("nan")
+
+
+def compute_metrics(disp, gt, border: int = EVAL_BORDER, mask=None) -> dict:
+    """All HCI figures: ``{"badpix_0.07", "badpix_0.03", "badpix_0.01", "mse_x100",
+    "mae", "pixels"}``."""
+    return summarise_errors(_errors(disp, gt, border, mask))
+
+
+def summarise_errors(err: np.ndarray) -> dict:
+    """:func:`compute_metrics` on a 1-D array of finite errors ``d - gt``
+    (e.g. of sampled validation pixels)."""
+    err = np.asarray(err, dtype=np.float64).reshape(-1)
+    result = {f"badpix_{t}": float(100.0 * np.mean(np.abs(err) > t)) if err.size else float("nan")
+              for t in BADPIX_THRESHOLDS}
+    result["mse_x100"] = float(100.0 * np.mean(err ** 2)) if err.size else float("nan")
+    result["mae"] = float(np.mean(np.abs(err))) if err.size else float("nan")
+    result["pixels"] = int(err.size)
+    return result

@@ -1,0 +1,322 @@
+"""The paper's training recipe (ORIGINAL.md "Data and training"; paper Sec. 4.1).
+
+RMSprop (lr 1e-4), MAE loss, batch 128, 5,000 steps per epoch, a fresh random
+batch per step from the offline cache (:mod:`epi_orm_keras.cache`), validation
+after every epoch (BadPix 0.07/0.03/0.01, MSE*100, MAE on a fixed set of
+validation pixels), the best-by-BadPix0.07 weights kept.
+
+A run folder holds: ``config.json`` (the resolved config), ``log.csv`` (one row
+per epoch), ``progress.png``, ``best.weights.h5`` (+ ``best.config.json``),
+``last.weights.h5`` and ``ckpt-<step>/`` (model with optimizer state, data RNG
+state, step counter) from which ``--resume`` continues.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import shutil
+import signal
+import time
+from pathlib import Path
+
+import keras
+import numpy as np
+
+from . import cache as cache_lib
+from . import metrics
+from .config import ModelConfig
+from .io import write_atomic
+from .model import build_model
+from .weights import save_config
+
+CSV_FIELDS = ("epoch", "step", "loss", "val_mae", "val_badpix_0.07", "val_badpix_0.03",
+              "val_badpix_0.01", "val_mse_x100", "seconds")
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """Resolved training settings (saved as ``config.json`` in the run folder).
+
+    Defaults are the paper's: 150 epochs x 5,000 steps = 750k iterations,
+    batch 128, RMSprop lr 1e-4, MAE, EPIR with 8 refocus levels.
+    """
+
+    run_dir: str = "runs/epi_orm"
+    data_dir: str | None = None
+    cache: str | None = None
+    epochs: int = 150
+    steps_per_epoch: int = 5000
+    total_steps: int | None = None
+    batch_size: int = 128
+    lr: float = 1e-4
+    refocus: int = 8
+    synthetic: int = 0
+    synthetic_size: tuple = (512, 512)
+    val_scenes: tuple = ("synthetic",)
+    val_pixels: int = 8192
+    seed: int = 0
+    precision: str = "fp32"
+    backend: str = "tensorflow"
+    distribute: bool = False
+    checkpoint_every: int = 500
+    init_weights: str | None = None
+    model: dict = dataclasses.field(default_factory=lambda: ModelConfig().to_dict())
+
+    @property
+    def steps(self) -> int:
+        return self.total_steps if self.total_steps is not None else self.epochs * self.steps_per_epoch
+
+    def cache_settings(self) -> cache_lib.CacheSettings:
+        cfg = ModelConfig.from_dict(self.model)
+        return cache_lib.CacheSettings(data_dir=self.data_dir, refocus=self.refocus,
+                                       synthetic=self.synthetic,
+                                       synthetic_size=tuple(self.synthetic_size),
+                                       val_scenes=tuple(self.val_scenes),
+                                       patch_width=cfg.patch_width, n_views=cfg.n_views)
+
+
+def _strategy_scope(cfg: TrainConfig):
+    """Context in which to build the model: MirroredStrategy (TensorFlow) or a
+    DataParallel distribution (JAX) with --distribute, else a no-op."""
+    import contextlib
+
+    if not cfg.distribute:
+        return contextlib.nullcontext()
+    backend = keras.backend.backend()
+    if backend == "tensorflow":
+        import tensorflow as tf
+
+        gpus = tf.config.list_logical_devices("GPU")
+        devices = [d.name for d in (gpus or tf.config.list_logical_devices("CPU"))]
+        return tf.distribute.MirroredStrategy(devices=devices).scope()
+    if backend == "jax":
+        keras.distribution.set_distribution(keras.distribution.DataParallel())
+        return contextlib.nullcontext()
+    raise SystemExit(f"--distribute supports the tensorflow and jax backends, not {backend}")
+
+
+def compile_model(model: keras.Model, lr: float) -> None:
+    """RMSprop(lr) with the MAE loss, as the original."""
+    model.compile(optimizer=keras.optimizers.RMSprop(learning_rate=lr), loss="mae")
+
+
+def validation_pixels(val_sources: list, n_pixels: int, border: int, seed: int):
+    """Fixed validation pixels: per validation scene, ``n_pixels`` (or all)
+    centres drawn once from the HCI evaluation region (border excluded)."""
+    rng = np.random.default_rng(seed + 7919)
+    picks = []
+    for levels in val_sources:
+        source = levels[0]
+        height, width = source.stacks.shape
+        ys, xs = np.mgrid[border:height - border, border:width - border]
+        ys, xs = ys.ravel(), xs.ravel()
+        if n_pixels and n_pixels < ys.size:
+            sel = rng.choice(ys.size, n_pixels, replace=False)
+            ys, xs = ys[sel], xs[sel]
+        finite = np.isfinite(source.label[ys, xs])
+        picks.append((source, ys[finite], xs[finite]))
+    return picks
+
+
+def validate(model: keras.Model, picks, batch_size: int = 1024) -> dict:
+    """BadPix / MSE*100 / MAE over the fixed validation pixels (all scenes pooled)."""
+    from .epi import cut_patch_pairs
+
+    errors = []
+    for source, ys, xs in picks:
+        for start in range(0, ys.size, 8 * batch_size):
+            y, x = ys[start:start + 8 * batch_size], xs[start:start + 8 * batch_size]
+            px, py = cut_patch_pairs(source.stacks, y, x)
+            pred = model.predict([px, py], batch_size=batch_size, verbose=0)
+            if isinstance(pred, (list, tuple)):
+                pred = pred[-1]
+            errors.append(np.asarray(pred, np.float32).reshape(-1) - source.label[y, x])
+    return metrics.summarise_errors(np.concatenate(errors))
+
+
+# ------------------------------------------------------------------ run state
+
+def _checkpoints(run_dir: Path) -> list:
+    return sorted(p for p in run_dir.glob("ckpt-*") if (p / "state.json").is_file())
+
+
+def save_checkpoint(run_dir: Path, model: keras.Model, state: dict, keep: int = 1) -> Path:
+    """Model (weights + optimizer state) and run state, atomically (folder rename)."""
+    final = run_dir / f"ckpt-{state['step']:09d}"
+    tmp = run_dir / f".ckpt-{state['step']:09d}.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    model.save(tmp / "model.keras")
+    (tmp / "state.json").write_text(json.dumps(state, indent=2))
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    for old in _checkpoints(run_dir)[:-keep]:
+        shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def _save_weights_atomic(model: keras.Model, path: Path) -> None:
+    tmp = path.with_name(f".tmp-{path.name}")
+    model.save_weights(tmp)
+    os.replace(tmp, path)
+
+
+def _read_log(path: Path) -> list:
+    if not path.is_file():
+        return []
+    with open(path, newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+def _write_log(path: Path, rows: list) -> None:
+    import io as _io
+
+    buffer = _io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=CSV_FIELDS)
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: row[k] for k in CSV_FIELDS})
+    write_atomic(path, buffer.getvalue().encode())
+
+
+def plot_progress(rows: list, path: Path) -> None:
+    """PNG of training loss and validation BadPix 0.07 per epoch."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    epochs = [int(r["epoch"]) for r in rows]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(9, 3.5))
+    ax1.plot(epochs, [float(r["loss"]) for r in rows], "o-", label="train MAE")
+    ax1.plot(epochs, [float(r["val_mae"]) for r in rows], "s-", label="val MAE")
+    ax1.set_xlabel("epoch")
+    ax1.set_ylabel("MAE (px)")
+    ax1.legend()
+    ax2.plot(epochs, [float(r["val_badpix_0.07"]) for r in rows], "o-", color="C3")
+    ax2.set_xlabel("epoch")
+    ax2.set_ylabel("val BadPix 0.07 (%)")
+    fig.tight_layout()
+    tmp = path.with_name(f".tmp-{path.name}")
+    fig.savefig(tmp, format="png", dpi=90)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+class _Stop(Exception):
+    """Raised by the SIGTERM handler to stop like Ctrl-C."""
+
+
+def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
+    """Run (or resume) training.
+
+    Args:
+        cfg: :class:`TrainConfig`.
+        resume: continue from the newest ``ckpt-*`` in ``cfg.run_dir``
+            (same step count, optimizer state and data RNG).
+
+    Returns:
+        ``{"step", "best_badpix", "interrupted", "rows"}``.
+    """
+    run_dir = Path(cfg.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    model_cfg = ModelConfig.from_dict(cfg.model)
+    cache_path = Path(cfg.cache) if cfg.cache else run_dir / "cache.h5"
+    settings = cfg.cache_settings()
+    cache_lib.ensure_cache(cache_path, settings, log=log)
+    train_sources, val_sources, _ = cache_lib.load_cache(cache_path, cache_lib.fingerprint(settings))
+    picks = validation_pixels(val_sources, cfg.val_pixels, metrics.EVAL_BORDER, cfg.seed)
+
+    checkpoints = _checkpoints(run_dir)
+    if resume and checkpoints:
+        state = json.loads((checkpoints[-1] / "state.json").read_text())
+        with _strategy_scope(cfg):
+            model = keras.saving.load_model(checkpoints[-1] / "model.keras", safe_mode=True)
+        rng = np.random.default_rng()
+        rng.bit_generator.state = state["rng"]
+        log(f"resuming from {checkpoints[-1].name} (step {state['step']})")
+    else:
+        if resume:
+            log(f"--resume: no checkpoint in {run_dir}, starting fresh")
+        keras.utils.set_random_seed(cfg.seed)
+        with _strategy_scope(cfg):
+            model = build_model(model_cfg)
+            if cfg.init_weights:
+                model.load_weights(cfg.init_weights)
+            compile_model(model, cfg.lr)
+        rng = np.random.default_rng(cfg.seed)
+        state = {"step": 0, "epochs_done": 0, "epoch_loss_sum": 0.0, "epoch_loss_count": 0,
+                 "best_badpix": None, "elapsed": 0.0}
+    write_atomic(run_dir / "config.json", json.dumps(dataclasses.asdict(cfg), indent=2).encode())
+    save_config(model_cfg, run_dir / "best.weights.h5")
+    save_config(model_cfg, run_dir / "last.weights.h5")
+    # Keep only the epochs the checkpoint has seen: no duplicated rows after a crash.
+    rows = [r for r in _read_log(run_dir / "log.csv") if int(r["epoch"]) <= state["epochs_done"]]
+    sampler = cache_lib.PatchSampler(train_sources, rng)
+
+    def on_term(signum, frame):
+        raise _Stop()
+
+    previous = signal.signal(signal.SIGTERM, on_term)
+    interrupted = False
+    total = cfg.steps
+    start = time.perf_counter() - state["elapsed"]
+    bar = None
+    try:
+        while state["step"] < total:
+            in_epoch = state["step"] - state["epochs_done"] * cfg.steps_per_epoch
+            epoch_len = min(cfg.steps_per_epoch, total - state["epochs_done"] * cfg.steps_per_epoch)
+            if bar is None:
+                log(f"epoch {state['epochs_done'] + 1}/{math.ceil(total / cfg.steps_per_epoch)}")
+                bar = keras.utils.Progbar(epoch_len)
+                if in_epoch:
+                    bar.update(in_epoch)
+            px, py, labels = sampler.sample(cfg.batch_size)
+            loss = float(np.asarray(model.train_on_batch([px, py], labels)).reshape(-1)[0])
+            state["step"] += 1
+            state["epoch_loss_sum"] += loss
+            state["epoch_loss_count"] += 1
+            bar.update(in_epoch + 1, values=[("loss", loss)])
+            if in_epoch + 1 == epoch_len:
+                state["epochs_done"] += 1
+                val = validate(model, picks)
+                state["elapsed"] = time.perf_counter() - start
+                row = {"epoch": state["epochs_done"], "step": state["step"],
+                       "loss": state["epoch_loss_sum"] / max(state["epoch_loss_count"], 1),
+                       "val_mae": val["mae"], "seconds": round(state["elapsed"], 1),
+                       **{f"val_{k}": val[k] for k in ("badpix_0.07", "badpix_0.03",
+                                                       "badpix_0.01", "mse_x100")}}
+                rows.append(row)
+                log(f"epoch {row['epoch']}: loss {row['loss']:.4f}  val MAE {val['mae']:.4f}  "
+                    f"BadPix0.07 {val['badpix_0.07']:.2f}  MSE*100 {val['mse_x100']:.3f}")
+                state["epoch_loss_sum"], state["epoch_loss_count"] = 0.0, 0
+                if state["best_badpix"] is None or val["badpix_0.07"] < state["best_badpix"]:
+                    state["best_badpix"] = val["badpix_0.07"]
+                    _save_weights_atomic(model, run_dir / "best.weights.h5")
+                _save_weights_atomic(model, run_dir / "last.weights.h5")
+                _write_log(run_dir / "log.csv", rows)
+                plot_progress(rows, run_dir / "progress.png")
+                state["rng"] = rng.bit_generator.state
+                save_checkpoint(run_dir, model, state)
+                bar = None
+            elif state["step"] % cfg.checkpoint_every == 0:
+                state["elapsed"] = time.perf_counter() - start
+                state["rng"] = rng.bit_generator.state
+                save_checkpoint(run_dir, model, state)
+    except (KeyboardInterrupt, _Stop):
+        interrupted = True
+        log(f"\ninterrupted at step {state['step']}: saving a checkpoint")
+        state["elapsed"] = time.perf_counter() - start
+        state["rng"] = rng.bit_generator.state
+        save_checkpoint(run_dir, model, state)
+        _save_weights_atomic(model, run_dir / "last.weights.h5")
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    return {"step": state["step"], "best_badpix": state["best_badpix"], "interrupted": interrupted,
+            "rows": rows}
