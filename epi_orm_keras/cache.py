@@ -139,6 +139,8 @@ def fingerprint(settings: CacheSettings) -> str:
     sources = list(training_scene_paths(settings))
     for name in settings.val_scenes:
         if name != "synthetic":
+            if settings.data_dir is None:
+                raise CacheError(f"validation scene {name!r} needs a dataset folder (data_dir)")
             sources.append(io.find_scene(name, settings.data_dir))
     for name in settings.texture_scenes:
         try:
@@ -280,28 +282,33 @@ class PatchSampler:
         self.scenes = scenes
         self.rng = rng
 
+    def draw(self, batch_size: int):
+        """Random (scene, level, y, x) indices of one batch, each int array (B,)."""
+        scene_ids = self.rng.integers(len(self.scenes), size=batch_size)
+        level_ids = np.empty(batch_size, dtype=np.int64)
+        ys = np.empty(batch_size, dtype=np.int64)
+        xs = np.empty(batch_size, dtype=np.int64)
+        for scene_id in np.unique(scene_ids):
+            sel = np.flatnonzero(scene_ids == scene_id)
+            level_ids[sel] = self.rng.integers(len(self.scenes[scene_id]), size=sel.size)
+            stacks = self.scenes[scene_id][0].stacks
+            height, width = stacks.shape
+            ys[sel] = self.rng.integers(stacks.margin, height - stacks.margin, size=sel.size)
+            xs[sel] = self.rng.integers(stacks.margin, width - stacks.margin, size=sel.size)
+        return scene_ids, level_ids, ys, xs
+
     def sample(self, batch_size: int):
         """Returns (input_x, input_y, labels): (B, 9, 29, 3) x2 float32, (B, 1, 1, 1) float32."""
-        n_views, width = self.scenes[0][0].stacks.n_views, 2 * self.scenes[0][0].stacks.margin + 1
-        channels = self.scenes[0][0].stacks.rows.shape[-1]
-        px = np.empty((batch_size, n_views, width, channels), np.float32)
-        py = np.empty_like(px)
+        scene_ids, level_ids, ys, xs = self.draw(batch_size)
+        first = self.scenes[0][0].stacks
+        shape = (batch_size, first.n_views, 2 * first.margin + 1, first.rows.shape[-1])
+        px, py = np.empty(shape, np.float32), np.empty(shape, np.float32)
         labels = np.empty(batch_size, np.float32)
-        scene_ids = self.rng.integers(len(self.scenes), size=batch_size)
-        for scene_id in np.unique(scene_ids):
-            levels = self.scenes[scene_id]
-            sel = np.flatnonzero(scene_ids == scene_id)
-            level_ids = self.rng.integers(len(levels), size=sel.size)
-            for level_id in np.unique(level_ids):
-                source = levels[level_id]
-                idx = sel[level_ids == level_id]
-                margin = source.stacks.margin
-                height, wid = source.stacks.shape
-                ys = self.rng.integers(margin, height - margin, size=idx.size)
-                xs = self.rng.integers(margin, wid - margin, size=idx.size)
-                bx, by = epi.cut_patch_pairs(source.stacks, ys, xs)
-                px[idx], py[idx] = bx, by
-                labels[idx] = source.label[ys, xs]
+        for scene_id, level_id in set(zip(scene_ids.tolist(), level_ids.tolist())):
+            idx = np.flatnonzero((scene_ids == scene_id) & (level_ids == level_id))
+            source = self.scenes[scene_id][level_id]
+            px[idx], py[idx] = epi.cut_patch_pairs(source.stacks, ys[idx], xs[idx])
+            labels[idx] = source.label[ys[idx], xs[idx]]
         return px, py, labels.reshape(-1, 1, 1, 1)
 
 
