@@ -1,0 +1,163 @@
+"""One-run speed benchmark: matmul ceilings, model FLOPs, inference and
+training throughput in fp32 and bf16, patch cutting and sampling rates, peak RSS.
+
+    python benchmarks/speed.py [--pixels 16384] [--train-steps 20] [--filters 128]
+
+Each figure is also printed as a ratio to this machine's matmul ceiling.
+Run it on an otherwise idle machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+
+os.environ.setdefault("KERAS_BACKEND", "tensorflow")
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+import numpy as np  # noqa: E402
+import psutil  # noqa: E402
+
+
+def matmul_ceiling(dtype: str, n: int = 2048, repeats: int = 5) -> float:
+    """GFLOP/s of a square matmul: numpy for fp32, the Keras backend for bf16."""
+    import keras
+
+    if dtype == "fp32":
+        a = np.random.rand(n, n).astype(np.float32)
+        b = np.random.rand(n, n).astype(np.float32)
+        a @ b
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            a @ b
+    else:
+        a = keras.ops.cast(np.random.rand(n, n), "bfloat16")
+        b = keras.ops.cast(np.random.rand(n, n), "bfloat16")
+        keras.ops.convert_to_numpy(keras.ops.matmul(a, b))
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            keras.ops.convert_to_numpy(keras.ops.matmul(a, b)[0, 0])
+    return 2 * n ** 3 * repeats / (time.perf_counter() - t0) / 1e9
+
+
+def model_flops(model) -> float:
+    """FLOPs per pixel (one patch pair), counted from the layers: 2 per MAC of
+    each convolution and of each ORM relation product."""
+    import keras
+
+    from epi_orm_keras.layers import OrientedRelation
+
+    total = 0
+    for layer in model.layers:
+        if isinstance(layer, keras.layers.Conv2D):
+            kh, kw, cin, cout = layer.kernel.shape
+            _, h, w, _ = layer.output.shape
+            total += 2 * kh * kw * cin * cout * h * w
+        elif isinstance(layer, OrientedRelation):
+            _, h, w, f = layer.input[1].shape
+            rows = w if layer.crop_centre_row else h * w
+            total += 2 * rows * h * w * f
+    return float(total)
+
+
+def time_inference(model, px, py, batch: int) -> float:
+    model.predict([px[:batch], py[:batch]], batch_size=batch, verbose=0)
+    t0 = time.perf_counter()
+    model.predict([px, py], batch_size=batch, verbose=0)
+    return px.shape[0] / (time.perf_counter() - t0)
+
+
+def time_training(model, sampler, steps: int, batch: int) -> float:
+    px, py, y = sampler.sample(batch)
+    model.train_on_batch([px, py], y)
+    model.train_on_batch([px, py], y)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        px, py, y = sampler.sample(batch)
+        model.train_on_batch([px, py], y)
+    return steps / (time.perf_counter() - t0)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--pixels", type=int, default=16384, help="pixels per inference timing")
+    parser.add_argument("--batch", type=int, default=2048, help="inference batch size")
+    parser.add_argument("--train-steps", type=int, default=20)
+    parser.add_argument("--train-batch", type=int, default=128)
+    parser.add_argument("--filters", type=int, default=128)
+    args = parser.parse_args(argv)
+
+    import keras
+
+    from epi_orm_keras import cache, epi, synthetic
+    from epi_orm_keras.config import ModelConfig
+    from epi_orm_keras.model import build_model
+    from epi_orm_keras.training import compile_model
+
+    print(f"machine: {platform.machine()}, {psutil.cpu_count()} cores; backend "
+          f"{keras.backend.backend()}; keras {keras.__version__}; date {time.strftime('%Y-%m-%d')}")
+    ceiling = {p: matmul_ceiling(p) for p in ("fp32", "bf16")}
+    print(f"matmul ceiling: fp32 {ceiling['fp32']:.0f} GFLOP/s, bf16 {ceiling['bf16']:.0f} GFLOP/s")
+
+    lf = synthetic.generate_light_field(0)
+    stacks = epi.stacks_from_light_field(lf)
+    rng = np.random.default_rng(0)
+    ys = rng.integers(0, 512, args.pixels)
+    xs = rng.integers(0, 512, args.pixels)
+    t0 = time.perf_counter()
+    px, py = epi.cut_patch_pairs(stacks, ys, xs)
+    cut_rate = args.pixels / (time.perf_counter() - t0)
+    print(f"patch cutting: {cut_rate:,.0f} pairs/s")
+
+    cfg = ModelConfig(filters=args.filters)
+    results = {}
+    for precision in ("fp32", "bf16"):
+        keras.mixed_precision.set_dtype_policy("mixed_bfloat16" if precision == "bf16" else "float32")
+        keras.utils.set_random_seed(0)
+        model = build_model(cfg)
+        flops = model_flops(model)
+        rate = time_inference(model, px, py, args.batch)
+        achieved = rate * flops / 1e9
+        results[precision] = rate
+        print(f"inference {precision}: {rate:,.0f} pixels/s ({flops / 1e9:.3f} GFLOP/pixel -> "
+              f"{achieved:.0f} GFLOP/s = {achieved / ceiling[precision]:.0%} of the {precision} "
+              f"ceiling); 512x512 scene in {512 * 512 / rate:.0f} s")
+    print(f"bf16 / fp32 inference: {results['bf16'] / results['fp32']:.2f}x")
+
+    keras.mixed_precision.set_dtype_policy("float32")
+    source = cache.CachedSource("synthetic_0", 0.0, stacks, lf.gt_disp)
+    sampler = cache.PatchSampler([[source]], np.random.default_rng(0))
+    t0 = time.perf_counter()
+    for _ in range(50):
+        sampler.sample(args.train_batch)
+    sample_rate = 50 / (time.perf_counter() - t0)
+    print(f"sampler: {sample_rate:,.0f} batches/s of {args.train_batch}")
+    train_rates = {}
+    for precision in ("fp32", "bf16"):
+        keras.mixed_precision.set_dtype_policy("mixed_bfloat16" if precision == "bf16" else "float32")
+        keras.utils.set_random_seed(0)
+        model = build_model(cfg)
+        compile_model(model, 1e-4)
+        rate = time_training(model, sampler, args.train_steps, args.train_batch)
+        train_rates[precision] = rate
+        # forward + backward ~ 3x the forward FLOPs
+        achieved = rate * args.train_batch * 3 * model_flops(model) / 1e9
+        print(f"training {precision}: {rate:.2f} steps/s at batch {args.train_batch} "
+              f"(~{achieved:.0f} GFLOP/s = {achieved / ceiling[precision]:.0%} of the ceiling); "
+              f"sampler is {sample_rate / rate:.0f}x faster than a step")
+    keras.mixed_precision.set_dtype_policy("float32")
+    print(f"bf16 / fp32 training: {train_rates['bf16'] / train_rates['fp32']:.2f}x")
+    peak = psutil.Process().memory_info().rss
+    try:
+        import resource
+
+        peak = max(peak, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+    except ImportError:
+        pass
+    print(f"peak RSS: {peak / 2**30:.2f} GiB")
+
+
+if __name__ == "__main__":
+    main()
