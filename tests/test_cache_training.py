@@ -207,3 +207,22 @@ def test_distribute_matches_single_device(tmp_path):
         with open(run / "log.csv") as handle:
             losses[name] = float(next(csv.DictReader(handle))["loss"])
     assert losses["two"] == pytest.approx(losses["one"], rel=0.05), losses
+
+
+def test_ctrl_c_stops_with_checkpoint(tmp_path):
+    run = tmp_path / "run"
+    cmd = _train_cmd(run)
+    cmd[cmd.index("--checkpoint-every") + 1] = "1000"   # only the interrupt writes one mid-epoch
+    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                            text=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and not list(run.glob("ckpt-000000020")):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 130, out[-2000:]
+    assert "interrupted at step" in out
+    steps = sorted(int(p.name.split("-")[1]) for p in run.glob("ckpt-*"))
+    assert steps and 20 <= steps[-1] < 60
+    state = json.loads((run / f"ckpt-{steps[-1]:09d}" / "state.json").read_text())
+    assert state["step"] == steps[-1] and (run / "last.weights.h5").is_file()
