@@ -317,11 +317,7 @@ def ensure_cache(path, settings: CacheSettings, log=print) -> Path:
     path = Path(path)
     expected = fingerprint(settings)
     if path.is_file():
-        try:
-            load_attrs = _read_fingerprint(path)
-        except CacheError:
-            raise
-        if load_attrs == expected:
+        if _read_fingerprint(path) == expected:
             return path
         log(f"cache: {path} is stale (settings or data changed): rebuilding")
     return build_cache(path, settings, log=log)
