@@ -92,9 +92,13 @@ def _strategy_scope(cfg: TrainConfig):
 
         gpus = tf.config.list_logical_devices("GPU")
         devices = [d.name for d in (gpus or tf.config.list_logical_devices("CPU"))]
+        print(f"distribute: MirroredStrategy over {len(devices)} devices")
         return tf.distribute.MirroredStrategy(devices=devices).scope()
     if backend == "jax":
-        keras.distribution.set_distribution(keras.distribution.DataParallel())
+        distribution = keras.distribution.DataParallel()
+        keras.distribution.set_distribution(distribution)
+        print(f"distribute: DataParallel over {len(distribution.device_mesh.devices.reshape(-1))} "
+              "devices")
         return contextlib.nullcontext()
     raise SystemExit(f"--distribute supports the tensorflow and jax backends, not {backend}")
 

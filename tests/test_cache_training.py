@@ -200,10 +200,12 @@ def test_distribute_matches_single_device(tmp_path):
     losses = {}
     for name, extra in (("one", ()), ("two", ("--distribute", "--cpu-devices", "2"))):
         run = tmp_path / name
-        proc = subprocess.run(_train_cmd(run, *extra)[:-2] + ["--batch-size", "16"] +
-                              ["--steps", "20"], env=_env(), capture_output=True, text=True,
-                              timeout=300)
+        cmd = _train_cmd(run, *extra)
+        cmd[cmd.index("--steps") + 1] = "20"
+        proc = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, proc.stderr[-3000:]
+        if extra:
+            assert "distribute: MirroredStrategy over 2 devices" in proc.stdout, proc.stdout[-2000:]
         with open(run / "log.csv") as handle:
             losses[name] = float(next(csv.DictReader(handle))["loss"])
     assert losses["two"] == pytest.approx(losses["one"], rel=0.05), losses
