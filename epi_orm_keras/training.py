@@ -268,6 +268,9 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
         raise _Stop()
 
     previous = signal.signal(signal.SIGTERM, on_term)
+    # A process started in the background inherits SIGINT ignored; Ctrl-C must
+    # still stop with a checkpoint.
+    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     interrupted = False
     total = cfg.steps
     start = time.perf_counter() - state["elapsed"]
@@ -322,5 +325,6 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
         _save_weights_atomic(model, run_dir / "last.weights.h5")
     finally:
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)
     return {"step": state["step"], "best_badpix": state["best_badpix"], "interrupted": interrupted,
             "rows": rows}
