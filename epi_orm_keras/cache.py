@@ -111,7 +111,7 @@ def training_scene_paths(settings: CacheSettings) -> list:
 def _texture_images(settings: CacheSettings) -> list:
     textures = []
     for name in settings.texture_scenes:
-        if name in TEST_SCENES or name in ("cotton", "dino", "backgammon"):
+        if name in TEST_SCENES:
             raise CacheError(f"texture scene {name!r} is a test scene")
         if settings.data_dir is None:
             continue
