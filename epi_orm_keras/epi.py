@@ -85,7 +85,7 @@ def stacks_from_light_field(lf, patch: PatchConfig = PatchConfig()) -> EPIStacks
     return make_stacks(lf.row_stack(), lf.col_stack(), patch.margin)
 
 
-def cut_patch_pairs(stacks: EPIStacks, ys, xs, out=None):
+def cut_patch_pairs(stacks: EPIStacks, ys, xs):
     """Cut horizontal and vertical EPI patches centred on pixels (ys, xs).
 
     Vectorised: one gather per stack, no loop over pixels.
@@ -94,7 +94,6 @@ def cut_patch_pairs(stacks: EPIStacks, ys, xs, out=None):
         stacks: :class:`EPIStacks` of the light field (or of a refocused copy).
         ys, xs: int arrays (N,) of centre-pixel rows and columns,
             0 <= ys < H, 0 <= xs < W (border pixels use the edge padding).
-        out: optional pair of float32 arrays (N, V, 2m+1, C) to write into.
 
     Returns:
         (input_x, input_y): float32 arrays (N, V, 2*margin + 1, C), values in
@@ -115,13 +114,12 @@ def cut_patch_pairs(stacks: EPIStacks, ys, xs, out=None):
     # Padded offset m cancels the -m of the window start: window = x + span.
     px = stacks.rows[ys[:, None, None], views, xs[:, None, None] + span[None, None, :]]
     py = stacks.cols[xs[:, None, None], views, ys[:, None, None] + span[None, None, :]]
-    return _normalise(px, out[0] if out else None), _normalise(py, out[1] if out else None)
+    return _normalise(px), _normalise(py)
 
 
-def _normalise(patch: np.ndarray, out=None) -> np.ndarray:
+def _normalise(patch: np.ndarray) -> np.ndarray:
     """Grey levels -> float32 in [0, 1] (divide by 255, clip)."""
-    if out is None:
-        out = np.empty(patch.shape, dtype=np.float32)
+    out = np.empty(patch.shape, dtype=np.float32)
     np.divide(patch, np.float32(GREY_LEVELS), out=out, casting="unsafe")
     if patch.dtype != np.uint8:  # uint8 / 255 is already inside [0, 1]
         np.clip(out, 0.0, 1.0, out=out)

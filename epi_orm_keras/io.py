@@ -26,7 +26,6 @@ from pathlib import Path
 import imageio.v3 as iio
 import numpy as np
 
-from .config import CENTRE_VIEW
 
 GRID = 9
 """Angular resolution of the HCI benchmark (9x9 views)."""
