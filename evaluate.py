@@ -32,6 +32,9 @@ def parse_args(argv=None):
                         help="model batch (512 keeps a 512x512 scene under 2 GB peak RSS)")
     parser.add_argument("--mixed-precision", choices=("fp32", "bf16"), default="fp32")
     parser.add_argument("--backend", choices=("tensorflow", "jax", "torch"), default=None)
+    parser.add_argument("--keep-batch-norm", action="store_true",
+                        help="predict with the BN layers as trained instead of folded into the "
+                             "convolutions (same numbers to float rounding, slower)")
     parser.add_argument("--synthetic-seed", type=int, default=0,
                         help="seed of the synthetic scene used when no dataset is found")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -81,8 +84,7 @@ def main(argv=None) -> int:
         return 2
     try:
         model, _, report = weights.load_model_file(path)
-        if args.mixed_precision == "bf16":
-            model = evaluation.cast_model(model, "bf16")
+        model = evaluation.inference_model(model, fold=not args.keep_batch_norm)
     except weights.WeightsError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

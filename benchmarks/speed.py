@@ -1,10 +1,13 @@
 """One-run speed benchmark: matmul ceilings, model FLOPs, inference and
 training throughput in fp32 and bf16, patch cutting and sampling rates, peak RSS.
 
-    python benchmarks/speed.py [--pixels 16384] [--train-steps 20] [--filters 128]
+    python benchmarks/speed.py [--pixels 8192] [--train-steps 10] [--repeats 3]
 
 Each figure is also printed as a ratio to this machine's matmul ceiling.
-Run it on an otherwise idle machine.
+Inference is timed the way evaluate.py predicts (BN folded into the
+convolutions, ``predict_on_batch``), and also with the BN layers kept, as
+before/after. Every timing is repeated and the median reported, since this
+class of VM varies by ~15% from run to run. Run it on an otherwise idle machine.
 """
 
 from __future__ import annotations
@@ -62,29 +65,45 @@ def model_flops(model) -> float:
     return float(total)
 
 
-def time_inference(model, px, py, batch: int) -> float:
-    model.predict([px[:batch], py[:batch]], batch_size=batch, verbose=0)
-    t0 = time.perf_counter()
-    model.predict([px, py], batch_size=batch, verbose=0)
-    return px.shape[0] / (time.perf_counter() - t0)
+def median(values) -> float:
+    return float(np.median(values))
 
 
-def time_training(model, sampler, steps: int, batch: int) -> float:
+def time_inference(model, px, py, batch: int, repeats: int) -> float:
+    """Median pixels/s of :func:`evaluation.predict_batches` over ``repeats`` runs."""
+    from epi_orm_keras.evaluation import predict_batches
+
+    predict_batches(model, px[:batch], py[:batch], batch)
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        predict_batches(model, px, py, batch)
+        rates.append(px.shape[0] / (time.perf_counter() - t0))
+    return median(rates)
+
+
+def time_training(model, sampler, steps: int, batch: int, repeats: int) -> float:
+    """Median steps/s of ``train_on_batch`` (fresh sampler batches) over ``repeats`` runs."""
     px, py, y = sampler.sample(batch)
     model.train_on_batch([px, py], y)
     model.train_on_batch([px, py], y)
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        px, py, y = sampler.sample(batch)
-        model.train_on_batch([px, py], y)
-    return steps / (time.perf_counter() - t0)
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            px, py, y = sampler.sample(batch)
+            model.train_on_batch([px, py], y)
+        rates.append(steps / (time.perf_counter() - t0))
+    return median(rates)
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--pixels", type=int, default=16384, help="pixels per inference timing")
-    parser.add_argument("--batch", type=int, default=2048, help="inference batch size")
-    parser.add_argument("--train-steps", type=int, default=20)
+    parser.add_argument("--pixels", type=int, default=8192, help="pixels per inference timing")
+    parser.add_argument("--batch", type=int, default=512,
+                        help="inference batch size (evaluate.py's default)")
+    parser.add_argument("--train-steps", type=int, default=10, help="steps per training timing")
+    parser.add_argument("--repeats", type=int, default=3, help="timings per figure (median)")
     parser.add_argument("--train-batch", type=int, default=128)
     parser.add_argument("--filters", type=int, default=128)
     args = parser.parse_args(argv)
@@ -93,6 +112,7 @@ def main(argv=None):
 
     from epi_orm_keras import cache, epi, synthetic
     from epi_orm_keras.config import ModelConfig
+    from epi_orm_keras.evaluation import inference_model
     from epi_orm_keras.model import build_model
     from epi_orm_keras.training import compile_model
 
@@ -112,19 +132,25 @@ def main(argv=None):
     print(f"patch cutting: {cut_rate:,.0f} pairs/s")
 
     cfg = ModelConfig(filters=args.filters)
+    keras.utils.set_random_seed(0)
+    trained = build_model(cfg)
+    flops = model_flops(trained)
+    print(f"model: {trained.count_params():,} parameters, {flops / 1e9:.3f} GFLOP per pixel")
     results = {}
-    for precision in ("fp32", "bf16"):
-        keras.mixed_precision.set_dtype_policy("mixed_bfloat16" if precision == "bf16" else "float32")
-        keras.utils.set_random_seed(0)
-        model = build_model(cfg)
-        flops = model_flops(model)
-        rate = time_inference(model, px, py, args.batch)
-        achieved = rate * flops / 1e9
-        results[precision] = rate
-        print(f"inference {precision}: {rate:,.0f} pixels/s ({flops / 1e9:.3f} GFLOP/pixel -> "
-              f"{achieved:.0f} GFLOP/s = {achieved / ceiling[precision]:.0%} of the {precision} "
-              f"ceiling); 512x512 scene in {512 * 512 / rate:.0f} s")
-    print(f"bf16 / fp32 inference: {results['bf16'] / results['fp32']:.2f}x")
+    for fold in (False, True):
+        label = "BN folded (evaluate.py)" if fold else "BN kept"
+        for precision in ("fp32", "bf16"):
+            keras.mixed_precision.set_dtype_policy(
+                "mixed_bfloat16" if precision == "bf16" else "float32")
+            model = inference_model(trained, fold=fold)
+            rate = time_inference(model, px, py, args.batch, args.repeats)
+            achieved = rate * flops / 1e9
+            results[fold, precision] = rate
+            print(f"inference {precision}, {label}: {rate:,.0f} pixels/s ({achieved:.0f} GFLOP/s "
+                  f"= {achieved / ceiling[precision]:.0%} of the {precision} ceiling); 512x512 "
+                  f"scene in {512 * 512 / rate:.0f} s")
+        print(f"bf16 / fp32 inference, {label}: "
+              f"{results[fold, 'bf16'] / results[fold, 'fp32']:.2f}x")
 
     keras.mixed_precision.set_dtype_policy("float32")
     source = cache.CachedSource("synthetic_0", 0.0, stacks, lf.gt_disp)
@@ -140,7 +166,7 @@ def main(argv=None):
         keras.utils.set_random_seed(0)
         model = build_model(cfg)
         compile_model(model, 1e-4)
-        rate = time_training(model, sampler, args.train_steps, args.train_batch)
+        rate = time_training(model, sampler, args.train_steps, args.train_batch, args.repeats)
         train_rates[precision] = rate
         # forward + backward ~ 3x the forward FLOPs
         achieved = rate * args.train_batch * 3 * model_flops(model) / 1e9

@@ -17,20 +17,11 @@ import keras
 import numpy as np
 
 from . import epi, metrics
-from .config import ModelConfig
 from .io import LightField, write_atomic, write_pfm
+from .model import (batch_norm_mode, build_model, config_from_model, fold_batch_norm,
+                    has_batch_norm)
 
 DEFAULT_BATCH = 1024
-
-
-def config_from_model(model: keras.Model) -> ModelConfig:
-    """Recover the :class:`ModelConfig` of a model built by :func:`build_model`."""
-    names = {layer.name for layer in model.layers}
-    shape = model.inputs[0].shape
-    return ModelConfig(n_views=int(shape[1]), patch_width=int(shape[2]), channels=int(shape[3]),
-                       filters=int(model.get_layer("S3_c21").filters) // 2,
-                       use_orm="ORM_1x1_1_input_x" in names,
-                       aux_heads=len(model.outputs) == 3)
 
 
 def predict_disparity(model: keras.Model, stacks: epi.EPIStacks, batch_size: int = DEFAULT_BATCH,
@@ -40,6 +31,10 @@ def predict_disparity(model: keras.Model, stacks: epi.EPIStacks, batch_size: int
 
     The next chunk's patches are cut in a worker thread while the model runs
     on the current one, keeping the data pipeline off the critical path.
+    Batches go through ``predict_on_batch`` (``predict`` rebuilds a dataset
+    pipeline per call: ~15% slower here, benchmarks/RESULTS.md); a short last
+    batch is padded to ``batch_size`` so that the model is traced only once.
+    Pass the model through :func:`inference_model` first for speed.
 
     Args:
         model: EPI-ORM model (single or three outputs; the last is used).
@@ -63,12 +58,35 @@ def predict_disparity(model: keras.Model, stacks: epi.EPIStacks, batch_size: int
             px, py = pending.result()
             if i + 1 < len(chunks):
                 pending = pool.submit(epi.cut_patch_pairs, stacks, *chunks[i + 1])
-            pred = model.predict([px, py], batch_size=batch_size, verbose=0)
-            if isinstance(pred, (list, tuple)):
-                pred = pred[-1]
-            out[ys, xs] = np.asarray(pred, dtype=np.float32).reshape(-1)
+            out[ys, xs] = predict_batches(model, px, py, batch_size)
             if bar is not None:
                 bar.add(len(ys))
+    return out
+
+
+def predict_batches(model: keras.Model, px: np.ndarray, py: np.ndarray,
+                    batch_size: int) -> np.ndarray:
+    """Disparities of patch pairs, ``batch_size`` at a time.
+
+    Args:
+        model: EPI-ORM model (single or three outputs; the last is used).
+        px, py: float32 (N, n_views, width, C) horizontal / vertical patches.
+        batch_size: model batch; a shorter last batch is edge-padded to it.
+
+    Returns:
+        float32 (N,) disparities.
+    """
+    out = np.empty(len(px), dtype=np.float32)
+    for start in range(0, len(px), batch_size):
+        bx, by = px[start:start + batch_size], py[start:start + batch_size]
+        n = len(bx)
+        if n < batch_size:
+            pad = ((0, batch_size - n),) + ((0, 0),) * (bx.ndim - 1)
+            bx, by = np.pad(bx, pad, mode="edge"), np.pad(by, pad, mode="edge")
+        pred = model.predict_on_batch([bx, by])
+        if isinstance(pred, (list, tuple)):
+            pred = pred[-1]
+        out[start:start + n] = np.asarray(pred, dtype=np.float32).reshape(-1)[:n]
     return out
 
 
@@ -172,15 +190,23 @@ def format_table(results: list) -> str:
     return "\n".join(lines)
 
 
-def cast_model(model: keras.Model, precision: str) -> keras.Model:
-    """The same network and weights under the current dtype policy (e.g. after
-    :func:`runtime.set_precision` ("bf16")): rebuilt from its config, weights
-    copied. ``precision`` is recorded for error messages only."""
-    from .model import build_model
+def inference_model(model: keras.Model, fold: bool = True) -> keras.Model:
+    """The network to predict with, under the current dtype policy (set by
+    :func:`runtime.set_precision`, e.g. "bf16").
 
-    rebuilt = build_model(config_from_model(model))
-    try:
-        rebuilt.set_weights(model.get_weights())
-    except ValueError as exc:
-        raise ValueError(f"cannot cast model to {precision}: {exc}") from None
+    Args:
+        model: a model from :func:`build_model` (trained weights; any policy).
+        fold: fold BN into the convolution before it
+            (:func:`model.fold_batch_norm`; under bf16 the merge block's BN is
+            kept): the same outputs to float rounding, ~1.1x faster in fp32
+            and ~2x in bf16 on this project's CPU (benchmarks/RESULTS.md).
+            False: the same graph, weights copied.
+
+    Returns:
+        A new model; ``model`` is left as it is.
+    """
+    if fold and has_batch_norm(model):
+        return fold_batch_norm(model)
+    rebuilt = build_model(config_from_model(model), batch_norm=batch_norm_mode(model))
+    rebuilt.set_weights(model.get_weights())
     return rebuilt

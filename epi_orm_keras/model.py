@@ -16,8 +16,10 @@ Keras-2 file layout are written down in ``weights.LEGACY_GROUPS`` and
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 
 import keras
+import numpy as np
 
 from .config import ModelConfig
 from .layers import OrientedRelation
@@ -50,7 +52,22 @@ def _orm_init():
     return keras.initializers.TruncatedNormal(mean=0.0, stddev=ORM_INIT_STDDEV)
 
 
-def apply_conv_block(x, filters: int, kernel, names, initializer="glorot_uniform"):
+BN_EPSILON = 1e-3
+BN_MOMENTUM = 0.99
+"""Keras-2 ``BatchNormalization`` defaults, which the original uses."""
+
+BN_MODES = ("layer", "folded")
+"""How :func:`build_model` builds a block's BN: as a layer, or left out (folded
+into the convolution before it by :func:`fold_batch_norm`)."""
+
+OUTPUT_BN_NAMES = ("S3_BN_last_3", "S_3_BN_last", "S_3_BN_last_")
+"""The BN nearest each output (merge block; auxiliary heads). Under bf16
+:func:`fold_batch_norm` keeps them by default: their folded bias, rounded to
+bf16, would shift every pixel of the output by the same error."""
+
+
+def apply_conv_block(x, filters: int, kernel, names, initializer="glorot_uniform",
+                     batch_norm="layer"):
     """Conv-ReLU-Conv-BN-ReLU (the paper's convolutional block).
 
     Args:
@@ -60,17 +77,26 @@ def apply_conv_block(x, filters: int, kernel, names, initializer="glorot_uniform
         names: (conv1, relu1, conv2, bn, relu2) layer names.
         initializer: kernel and bias initialiser of both convolutions
             (default: Keras' glorot_uniform kernels, zero biases).
+        batch_norm: one of :data:`BN_MODES`, or a mapping from BN layer name
+            to mode (names not in it: "layer"): "layer" (the trained network)
+            or "folded" (no BN layer: an inference graph whose BN is folded
+            into ``conv2`` by :func:`fold_batch_norm`).
 
     Returns:
         (B, h - kh*2 + 2, w - kw*2 + 2, filters).
     """
     conv1, relu1, conv2, bn, relu2 = names
+    mode = batch_norm.get(bn, "layer") if isinstance(batch_norm, Mapping) else batch_norm
     extra = {} if initializer == "glorot_uniform" else {
         "kernel_initializer": initializer(), "bias_initializer": initializer()}
     x = keras.layers.Conv2D(filters, kernel, padding="valid", name=conv1, **extra)(x)
     x = keras.layers.Activation("relu", name=relu1)(x)
     x = keras.layers.Conv2D(filters, kernel, padding="valid", name=conv2, **extra)(x)
-    x = keras.layers.BatchNormalization(axis=-1, momentum=0.99, epsilon=1e-3, name=bn)(x)
+    if mode == "layer":
+        x = keras.layers.BatchNormalization(axis=-1, momentum=BN_MOMENTUM, epsilon=BN_EPSILON,
+                                            name=bn)(x)
+    elif mode != "folded":
+        raise ValueError(f"batch_norm must be one of {BN_MODES}, got {mode!r} for {bn!r}")
     return keras.layers.Activation("relu", name=relu2)(x)
 
 
@@ -93,26 +119,27 @@ def apply_orm(x, filters: int, name: str, crop_centre_row: bool):
     return OrientedRelation(crop_centre_row=crop_centre_row, name=f"ORM_{name}")([x, u, v])
 
 
-def apply_layer2(x, filters: int, blocks: int, prefix: str):
+def apply_layer2(x, filters: int, blocks: int, prefix: str, batch_norm="layer"):
     """``layer2_*``: 2x2 conv blocks (original Sequential ``sequential_1/2``)."""
     for i in range(blocks):
         first = f"{prefix}c1{i}_new" if i == 0 else f"{prefix}c1{i}"
         x = apply_conv_block(x, filters, (2, 2), (first, f"{prefix}relu1{i}", f"{prefix}c2_{i}",
-                                                  f"{prefix}BN{i}", f"{prefix}relu2_{i}"))
+                                                  f"{prefix}BN{i}", f"{prefix}relu2_{i}"),
+                             batch_norm=batch_norm)
     return x
 
 
-def apply_layer_mid(x, filters: int, blocks: int, prefix: str):
+def apply_layer_mid(x, filters: int, blocks: int, prefix: str, batch_norm="layer"):
     """``layer_mid``: 1x2 conv blocks (original Sequential ``sequential_3/4``)."""
     for i in range(1, blocks + 1):
         a, b = 2 * i - 1, 2 * i
         x = apply_conv_block(x, filters, (1, 2), (
             f"{prefix}cov_mid_c{a}", f"{prefix}relu_mid_{a}", f"{prefix}cov_mid_c{b}",
-            f"{prefix}BN_mid_{i}", f"{prefix}relu_mid_{b}"))
+            f"{prefix}BN_mid_{i}", f"{prefix}relu_mid_{b}"), batch_norm=batch_norm)
     return x
 
 
-def apply_residual_module(x, filters: int, blocks: int, prefix: str):
+def apply_residual_module(x, filters: int, blocks: int, prefix: str, batch_norm="layer"):
     """Residual module: 1x1 conv + ReLU, then residual blocks whose skip is
     the input sliced to its centre (Cropping2D ((0, 0), (1, 1)))."""
     x = keras.layers.Conv2D(filters, 1, name=f"{prefix}1x1_new")(x)
@@ -121,17 +148,17 @@ def apply_residual_module(x, filters: int, blocks: int, prefix: str):
         shortcut = keras.layers.Cropping2D(((0, 0), (1, 1)), name=f"{prefix}slice{i}")(x)
         x = apply_conv_block(x, filters, (1, 2), (
             f"{prefix}c{2 * i - 1}", f"{prefix}relu{2 * i - 1}", f"{prefix}c{2 * i}",
-            f"{prefix}BN{i}", f"{prefix}relu{2 * i}"))
+            f"{prefix}BN{i}", f"{prefix}relu{2 * i}"), batch_norm=batch_norm)
         x = keras.layers.Add(name=f"{prefix}add{i}")([x, shortcut])
     return x
 
 
-def apply_aux_head(x, filters: int, names):
+def apply_aux_head(x, filters: int, names, batch_norm="layer"):
     """Auxiliary head of the released three-output model, on the first ORM output:
     two 1x2 conv blocks' worth of layers ending in one channel, (B, h, w-4, 1)."""
     conv1, relu1, conv2, bn, relu2, conv3, relu3, out = names
     x = apply_conv_block(x, filters, (1, 2), (conv1, relu1, conv2, bn, relu2),
-                         initializer=_orm_init)
+                         initializer=_orm_init, batch_norm=batch_norm)
     x = keras.layers.Conv2D(filters, (1, 2), kernel_initializer=_orm_init(),
                             bias_initializer=_orm_init(), name=conv3)(x)
     x = keras.layers.Activation("relu", name=relu3)(x)
@@ -139,7 +166,7 @@ def apply_aux_head(x, filters: int, names):
                                bias_initializer=_orm_init(), name=out, dtype="float32")(x)
 
 
-def apply_branch(x, cfg: ModelConfig, names: BranchNames):
+def apply_branch(x, cfg: ModelConfig, names: BranchNames, batch_norm="layer"):
     """One branch from its input patch to the residual module's output (B, 1, 3, f).
 
     Returns:
@@ -148,19 +175,23 @@ def apply_branch(x, cfg: ModelConfig, names: BranchNames):
     first = None
     if cfg.use_orm:
         x = first = apply_orm(x, cfg.filters, names.input, crop_centre_row=True)
-    x = apply_layer2(x, cfg.filters, cfg.layer2_blocks, names.layer2)
-    x = apply_layer_mid(x, cfg.filters, cfg.mid_blocks, names.input)
+    x = apply_layer2(x, cfg.filters, cfg.layer2_blocks, names.layer2, batch_norm)
+    x = apply_layer_mid(x, cfg.filters, cfg.mid_blocks, names.input, batch_norm)
     if cfg.use_orm:
         x = apply_orm(x, cfg.filters, f"{names.input}_mid", crop_centre_row=False)
-    return apply_residual_module(x, cfg.filters, cfg.res_blocks, names.res), first
+    return apply_residual_module(x, cfg.filters, cfg.res_blocks, names.res, batch_norm), first
 
 
-def build_model(cfg: ModelConfig = ModelConfig()) -> keras.Model:
+def build_model(cfg: ModelConfig = ModelConfig(), batch_norm="layer") -> keras.Model:
     """Build EPI-ORM.
 
     Args:
         cfg: :class:`ModelConfig`; the default is the paper's network
             (2,387,201 parameters).
+        batch_norm: "layer" (default, the trained network), "folded" (an
+            inference-only graph without BN that :func:`fold_batch_norm`
+            fills), or a mapping from BN name to either (see
+            :func:`apply_conv_block`).
 
     Returns:
         ``keras.Model`` named ``epi_orm`` with inputs ``input_x``, ``input_y``
@@ -172,12 +203,13 @@ def build_model(cfg: ModelConfig = ModelConfig()) -> keras.Model:
     inputs = [keras.Input(shape=shape, name=names.input) for names in BRANCHES]
     features, firsts = [], []
     for x, names in zip(inputs, BRANCHES):
-        feat, first = apply_branch(x, cfg, names)
+        feat, first = apply_branch(x, cfg, names, batch_norm)
         features.append(feat)
         firsts.append(first)
     x = keras.layers.Concatenate(name="mid_merged")(features)
     x = apply_conv_block(x, cfg.filters, (1, 2), ("s3_last_c5", "S3_relu1_last_5", "s3_last_c6",
-                                                  "S3_BN_last_3", "S3_relu1_last_6"))
+                                                  "S3_BN_last_3", "S3_relu1_last_6"),
+                         batch_norm=batch_norm)
     x = keras.layers.Conv2D(2 * cfg.filters, 1, name="S3_c21")(x)
     x = keras.layers.Activation("relu", name="S3_relu_1")(x)
     output = keras.layers.Conv2D(1, 1, name="loss_output", dtype="float32")(x)
@@ -186,7 +218,7 @@ def build_model(cfg: ModelConfig = ModelConfig()) -> keras.Model:
         if not cfg.use_orm:
             raise ValueError("ModelConfig(aux_heads=True) needs use_orm=True: the heads sit on "
                              "the first ORM outputs")
-        aux = [apply_aux_head(first, cfg.filters, AUX_HEAD_NAMES[names.input])
+        aux = [apply_aux_head(first, cfg.filters, AUX_HEAD_NAMES[names.input], batch_norm)
                for first, names in zip(firsts, BRANCHES)]
         outputs = [aux[0], aux[1], output]
     return keras.Model(inputs=inputs, outputs=outputs, name="epi_orm")
@@ -202,3 +234,92 @@ def disparity_output(predictions):
     if isinstance(predictions, (list, tuple)):
         predictions = predictions[-1]
     return keras.ops.reshape(predictions, (-1,))
+
+
+def config_from_model(model: keras.Model) -> ModelConfig:
+    """Recover the :class:`ModelConfig` of a model built by :func:`build_model`
+    (with or without BN layers)."""
+    names = {layer.name for layer in model.layers}
+    shape = model.inputs[0].shape
+    return ModelConfig(n_views=int(shape[1]), patch_width=int(shape[2]), channels=int(shape[3]),
+                       filters=int(model.get_layer("S3_c21").filters) // 2,
+                       use_orm="ORM_1x1_1_input_x" in names,
+                       aux_heads=len(model.outputs) == 3)
+
+
+def has_batch_norm(model: keras.Model) -> bool:
+    """True if the model holds BatchNormalization layers (is not fully folded)."""
+    return any(isinstance(layer, keras.layers.BatchNormalization) for layer in model.layers)
+
+
+def bn_layer_names(cfg: ModelConfig) -> list[str]:
+    """Names of the BN layers of the trained network for ``cfg``, in graph order."""
+    return [layer.name for layer in build_model(cfg).layers
+            if isinstance(layer, keras.layers.BatchNormalization)]
+
+
+def batch_norm_mode(model: keras.Model) -> dict:
+    """``{BN name: mode}`` (:data:`BN_MODES`) that :func:`build_model` built ``model`` with."""
+    names = {layer.name for layer in model.layers}
+    return {bn: "layer" if bn in names else "folded"
+            for bn in bn_layer_names(config_from_model(model))}
+
+
+def fold_batch_norm(model: keras.Model, keep=None) -> keras.Model:
+    """An inference-only copy of ``model`` with BN folded into the convolution
+    before it.
+
+    At inference BN is the per-channel affine map
+    ``y = gamma * (z - mean) / sqrt(var + eps) + beta`` of the convolution's
+    output ``z = W * x + b``, so it equals one convolution with
+    ``W' = W * s`` and ``b' = (b - mean) * s + beta``, ``s = gamma / sqrt(var + eps)``
+    (computed in float64). This removes two memory-bound passes per block
+    (and, under ``mixed_bfloat16``, the BN's casts to float32 and back).
+
+    Args:
+        model: a model from :func:`build_model` with BN layers (any dtype policy).
+        keep: names of BN layers to keep as they are. None: none under a
+            float32 policy; :data:`OUTPUT_BN_NAMES` under a 16-bit one (on
+            cotton, folding the merge block's BN too moved bf16 BadPix 0.07
+            by -0.49 points from fp32, keeping it by +0.01; benchmarks/RESULTS.md).
+
+    Returns:
+        A model of the same inputs, outputs and layer names, less the folded
+        BN layers, built under the current dtype policy. Not for training.
+    """
+    if not has_batch_norm(model):
+        raise ValueError(f"model {model.name!r} has no BatchNormalization layers to fold")
+    names = {layer.name for layer in model.layers}
+    if keep is None:
+        sixteen_bit = keras.mixed_precision.dtype_policy().compute_dtype in ("bfloat16", "float16")
+        keep = [name for name in OUTPUT_BN_NAMES if name in names] if sixteen_bit else []
+    keep = set(keep)
+    unknown = keep - names
+    if unknown:
+        raise ValueError(f"keep names BN layers that the model lacks: {sorted(unknown)}")
+    folded_bns = {}
+    for layer in model.layers:
+        if isinstance(layer, keras.layers.BatchNormalization) and layer.name not in keep:
+            conv = layer.input._keras_history.operation
+            if not isinstance(conv, keras.layers.Conv2D):
+                raise ValueError(f"BN layer {layer.name!r} follows {conv.name!r}, not a Conv2D: "
+                                 "cannot fold")
+            folded_bns[conv.name] = layer
+    modes = batch_norm_mode(model)          # BN already folded in ``model`` stays folded
+    modes.update({bn.name: "folded" for bn in folded_bns.values()})
+    folded = build_model(config_from_model(model), batch_norm=modes)
+    for layer in folded.layers:
+        if not layer.weights:
+            continue
+        source = model.get_layer(layer.name)
+        if layer.name not in folded_bns:
+            layer.set_weights(source.get_weights())
+            continue
+        bn = folded_bns[layer.name]
+        kernel, bias = (np.asarray(w, dtype=np.float64) for w in source.get_weights())
+        gamma, beta, mean, var = (keras.ops.convert_to_numpy(w).astype(np.float64) for w in (
+            bn.gamma, bn.beta, bn.moving_mean, bn.moving_variance))
+        scale = gamma / np.sqrt(var + bn.epsilon)
+        layer.set_weights([(kernel * scale).astype(np.float32),
+                           ((bias - mean) * scale + beta).astype(np.float32)])
+    return folded

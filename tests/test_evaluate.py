@@ -56,24 +56,41 @@ def test_prediction_equals_direct_patches(small_weights, synthetic_small, tmp_pa
     assert float((tmp_path / "runtimes" / f"{synthetic_small.name}.txt").read_text()) > 0
 
 
-def test_cast_to_bf16_keeps_weights(small_weights, synthetic_small):
+@pytest.mark.parametrize("fold", [True, False])
+def test_bf16_inference_model_keeps_weights(small_weights, synthetic_small, fold):
     import keras
 
     from epi_orm_keras import evaluation
+    from epi_orm_keras.model import has_batch_norm
     from epi_orm_keras.weights import load_model_file
 
     model, _, _ = load_model_file(small_weights)
     keras.mixed_precision.set_dtype_policy("mixed_bfloat16")
     try:
-        fast = evaluation.cast_model(model, "bf16")
+        fast = evaluation.inference_model(model, fold=fold)
     finally:
         keras.mixed_precision.set_dtype_policy("float32")
+    assert has_batch_norm(fast) is not fold and has_batch_norm(model)
     stacks = epi.stacks_from_light_field(synthetic_small)
     px, py = epi.cut_patch_pairs(stacks, np.arange(40, 60), np.arange(50, 70))
     a = model.predict([px, py], verbose=0)
     b = fast.predict([px, py], verbose=0)
     assert fast.get_layer("S3_c21").compute_dtype == "bfloat16"
     np.testing.assert_allclose(a, b, atol=0.05 * np.abs(a).max() + 1e-3)
+
+
+def test_predict_batches_pads_the_last_batch(small_weights, synthetic_small):
+    from epi_orm_keras import evaluation
+    from epi_orm_keras.weights import load_model_file
+
+    model, _, _ = load_model_file(small_weights)
+    stacks = epi.stacks_from_light_field(synthetic_small)
+    ys, xs = np.arange(7, 30), np.arange(11, 34)          # 23 pixels: batches 8, 8, 7
+    px, py = epi.cut_patch_pairs(stacks, ys, xs)
+    got = evaluation.predict_batches(model, px, py, batch_size=8)
+    want = model.predict([px, py], verbose=0).reshape(-1)
+    assert got.shape == (23,) and got.dtype == np.float32
+    np.testing.assert_allclose(got, want, atol=1e-5)
 
 
 def _run(*args):

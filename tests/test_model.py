@@ -284,3 +284,74 @@ def test_backends_agree(tmp_path):
     for backend, pred in results.items():
         np.testing.assert_allclose(pred, results["tensorflow"], atol=1e-4, err_msg=backend)
     assert np.std(results["tensorflow"]) > 3e-3  # not a degenerate constant output
+
+
+# ------------------------------------------------------------- BN folding
+
+@pytest.mark.parametrize("aux", [False, True])
+def test_fold_batch_norm_same_predictions(aux):
+    from epi_orm_keras.model import fold_batch_norm, has_batch_norm
+
+    keras.utils.set_random_seed(5)
+    cfg = ModelConfig(filters=8, aux_heads=aux)
+    model = build_model(cfg)
+    _randomise_bn(model, seed=1)
+    folded = fold_batch_norm(model)
+    assert has_batch_norm(model) and not has_batch_norm(folded)
+    bn_names = {layer.name for layer in model.layers
+                if isinstance(layer, keras.layers.BatchNormalization)}
+    assert len(bn_names) == 2 * (cfg.layer2_blocks + cfg.mid_blocks + cfg.res_blocks) + 1 + 2 * aux
+    assert weighted_layer_names(folded) == [n for n in weighted_layer_names(model)
+                                            if n not in bn_names]
+    x, y = _random_inputs(16, seed=2)
+    want, got = model.predict([x, y], verbose=0), folded.predict([x, y], verbose=0)
+    for a, b in zip(want if aux else [want], got if aux else [got]):
+        assert np.abs(a).max() > 1e-3
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5)
+
+
+def test_fold_batch_norm_hand_computed():
+    """One conv block: folded kernel and bias equal gamma / sqrt(var + eps) times
+    the conv's, shifted by beta - mean * scale (hand-computed numbers)."""
+    from epi_orm_keras.model import BN_EPSILON, fold_batch_norm
+
+    keras.utils.set_random_seed(0)
+    model = build_model(ModelConfig(filters=8))
+    bn = model.get_layer("S3_BN_last_3")
+    gamma = np.full(8, 2.0, np.float32)
+    beta = np.arange(8, dtype=np.float32)
+    mean = np.full(8, 0.5, np.float32)
+    var = np.full(8, 4.0 - BN_EPSILON, np.float32)          # sqrt(var + eps) = 2
+    bn.set_weights([gamma, beta, mean, var])
+    conv = model.get_layer("s3_last_c6")
+    kernel, bias = conv.get_weights()
+    folded = fold_batch_norm(model).get_layer("s3_last_c6").get_weights()
+    np.testing.assert_allclose(folded[0], kernel * 1.0, rtol=1e-6)  # scale 2 / 2 = 1
+    np.testing.assert_allclose(folded[1], bias - 0.5 + beta, rtol=1e-6, atol=1e-6)
+
+
+def test_fold_batch_norm_bf16_keeps_the_output_bn():
+    from epi_orm_keras.model import OUTPUT_BN_NAMES, fold_batch_norm, has_batch_norm
+
+    keras.utils.set_random_seed(6)
+    model = build_model(ModelConfig(filters=8))
+    _randomise_bn(model, seed=3)
+    keras.mixed_precision.set_dtype_policy("mixed_bfloat16")
+    try:
+        fast = fold_batch_norm(model)
+        full = fold_batch_norm(model, keep=[])
+    finally:
+        keras.mixed_precision.set_dtype_policy("float32")
+    kept = [layer.name for layer in fast.layers
+            if isinstance(layer, keras.layers.BatchNormalization)]
+    assert kept == ["S3_BN_last_3"] and kept[0] in OUTPUT_BN_NAMES and not has_batch_norm(full)
+    np.testing.assert_array_equal(fast.get_layer("S3_BN_last_3").get_weights()[2],
+                                  model.get_layer("S3_BN_last_3").get_weights()[2])
+    x, y = _random_inputs(16, seed=4)
+    want = model.predict([x, y], verbose=0)
+    for folded in (fast, full):
+        assert folded.get_layer("S2_1_c2_0").compute_dtype == "bfloat16"
+        np.testing.assert_allclose(folded.predict([x, y], verbose=0), want,
+                                   atol=0.05 * np.abs(want).max())
+    with pytest.raises(ValueError, match="no_such_bn"):
+        fold_batch_norm(model, keep=["no_such_bn"])
