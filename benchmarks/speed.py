@@ -24,25 +24,32 @@ import numpy as np  # noqa: E402
 import psutil  # noqa: E402
 
 
-def matmul_ceiling(dtype: str, n: int = 2048, repeats: int = 5) -> float:
-    """GFLOP/s of a square matmul: numpy for fp32, the Keras backend for bf16."""
+def matmul_ceiling(dtype: str, sizes=(2048, 4096), repeats: int = 5) -> float:
+    """Best GFLOP/s of square matmuls (numpy for fp32, the Keras backend for
+    bf16): the best single timing over the sizes, as a ceiling is the most the
+    machine reaches, and this VM's speed varies by ~15% between runs."""
     import keras
 
-    if dtype == "fp32":
-        a = np.random.rand(n, n).astype(np.float32)
-        b = np.random.rand(n, n).astype(np.float32)
-        a @ b
-        t0 = time.perf_counter()
+    best = 0.0
+    for n in sizes:
+        if dtype == "fp32":
+            a = np.random.rand(n, n).astype(np.float32)
+            b = np.random.rand(n, n).astype(np.float32)
+
+            def run():
+                a @ b
+        else:
+            a = keras.ops.cast(np.random.rand(n, n), "bfloat16")
+            b = keras.ops.cast(np.random.rand(n, n), "bfloat16")
+
+            def run():
+                keras.ops.convert_to_numpy(keras.ops.matmul(a, b)[0, 0])
+        run()
         for _ in range(repeats):
-            a @ b
-    else:
-        a = keras.ops.cast(np.random.rand(n, n), "bfloat16")
-        b = keras.ops.cast(np.random.rand(n, n), "bfloat16")
-        keras.ops.convert_to_numpy(keras.ops.matmul(a, b))
-        t0 = time.perf_counter()
-        for _ in range(repeats):
-            keras.ops.convert_to_numpy(keras.ops.matmul(a, b)[0, 0])
-    return 2 * n ** 3 * repeats / (time.perf_counter() - t0) / 1e9
+            t0 = time.perf_counter()
+            run()
+            best = max(best, 2 * n ** 3 / (time.perf_counter() - t0) / 1e9)
+    return best
 
 
 def model_flops(model) -> float:
