@@ -61,7 +61,6 @@ def test_bf16_inference_model_keeps_weights(small_weights, synthetic_small, fold
     import keras
 
     from epi_orm_keras import evaluation
-    from epi_orm_keras.model import has_batch_norm
     from epi_orm_keras.weights import load_model_file
 
     model, _, _ = load_model_file(small_weights)
@@ -70,7 +69,10 @@ def test_bf16_inference_model_keeps_weights(small_weights, synthetic_small, fold
         fast = evaluation.inference_model(model, fold=fold)
     finally:
         keras.mixed_precision.set_dtype_policy("float32")
-    assert has_batch_norm(fast) is not fold and has_batch_norm(model)
+    bn = [layer.name for layer in fast.layers if isinstance(layer, keras.layers.BatchNormalization)]
+    assert bn == (["S3_BN_last_3"] if fold else [
+        layer.name for layer in model.layers if isinstance(layer, keras.layers.BatchNormalization)])
+    assert len(bn) == (1 if fold else 27)
     stacks = epi.stacks_from_light_field(synthetic_small)
     px, py = epi.cut_patch_pairs(stacks, np.arange(40, 60), np.arange(50, 70))
     a = model.predict([px, py], verbose=0)
