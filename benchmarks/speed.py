@@ -72,10 +72,6 @@ def model_flops(model) -> float:
     return float(total)
 
 
-def median(values) -> float:
-    return float(np.median(values))
-
-
 def time_inference(model, px, py, batch: int, repeats: int) -> float:
     """Median pixels/s of :func:`evaluation.predict_batches` over ``repeats`` runs."""
     from epi_orm_keras.evaluation import predict_batches
@@ -86,7 +82,7 @@ def time_inference(model, px, py, batch: int, repeats: int) -> float:
         t0 = time.perf_counter()
         predict_batches(model, px, py, batch)
         rates.append(px.shape[0] / (time.perf_counter() - t0))
-    return median(rates)
+    return float(np.median(rates))
 
 
 def time_training(model, sampler, steps: int, batch: int, repeats: int) -> float:
@@ -101,7 +97,7 @@ def time_training(model, sampler, steps: int, batch: int, repeats: int) -> float
             px, py, y = sampler.sample(batch)
             model.train_on_batch([px, py], y)
         rates.append(steps / (time.perf_counter() - t0))
-    return median(rates)
+    return float(np.median(rates))
 
 
 def main(argv=None):

@@ -66,4 +66,3 @@ class OrientedRelation(keras.layers.Layer):
         config = super().get_config()
         config["crop_centre_row"] = self.crop_centre_row
         return config
-

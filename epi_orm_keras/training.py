@@ -129,16 +129,14 @@ def validation_pixels(val_sources: list, n_pixels: int, border: int, seed: int):
 def validate(model: keras.Model, picks, batch_size: int = 1024) -> dict:
     """BadPix / MSE*100 / MAE over the fixed validation pixels (all scenes pooled)."""
     from .epi import cut_patch_pairs
+    from .evaluation import predict_batches
 
     errors = []
     for source, ys, xs in picks:
         for start in range(0, ys.size, 8 * batch_size):
             y, x = ys[start:start + 8 * batch_size], xs[start:start + 8 * batch_size]
             px, py = cut_patch_pairs(source.stacks, y, x)
-            pred = model.predict([px, py], batch_size=batch_size, verbose=0)
-            if isinstance(pred, (list, tuple)):
-                pred = pred[-1]
-            errors.append(np.asarray(pred, np.float32).reshape(-1) - source.label[y, x])
+            errors.append(predict_batches(model, px, py, batch_size) - source.label[y, x])
     return metrics.summarise_errors(np.concatenate(errors))
 
 
