@@ -5,6 +5,7 @@ Examples:
     python train.py                                   # paper defaults, additional/ scenes
     python train.py --synthetic 16 --mixed-precision bf16 --run-dir runs/hci
     python train.py --run-dir runs/hci --resume       # continue an interrupted run
+    python train.py --run-dir runs/hci --resume --lr 1e-5   # continue at a lower rate
     python train.py --filters 16 --steps 300 --steps-per-epoch 100 --synthetic 2
 """
 
@@ -26,7 +27,9 @@ def parse_args(argv=None):
     p.add_argument("--steps-per-epoch", type=int, default=5000)
     p.add_argument("--steps", type=int, default=None, help="total steps (default epochs x steps per epoch)")
     p.add_argument("--batch-size", type=int, default=128)
-    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--lr", type=float, default=None,
+                   help="RMSprop learning rate (default 1e-4; with --resume: the run's own, "
+                        "and a new value takes effect from the resumed step)")
     p.add_argument("--refocus", type=int, default=8, help="EPIR levels per scene (0 = off)")
     p.add_argument("--synthetic", type=int, default=0, help="synthetic training light fields")
     p.add_argument("--synthetic-size", type=int, nargs=2, default=(512, 512), metavar=("H", "W"))
@@ -60,6 +63,21 @@ def _split_cpu(backend: str, count: int) -> None:
             cpu, [tf.config.LogicalDeviceConfiguration() for _ in range(count)])
 
 
+def _saved_lr(run_dir: Path, resume: bool) -> float:
+    """The learning rate a resumed run was last started with, else the paper's."""
+    import json
+
+    from epi_orm_keras.training import TrainConfig
+
+    saved = run_dir / "config.json"
+    if resume and saved.is_file():
+        try:
+            return float(json.loads(saved.read_text())["lr"])
+        except (ValueError, KeyError, TypeError) as exc:
+            raise SystemExit(f"error: {saved}: no readable 'lr' ({exc!r}); pass --lr") from exc
+    return TrainConfig.lr
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     from epi_orm_keras import runtime
@@ -73,10 +91,11 @@ def main(argv=None) -> int:
 
     runtime.set_precision(args.mixed_precision)
     data_dir = args.data_dir or io.default_data_dir()
+    lr = args.lr if args.lr is not None else _saved_lr(Path(args.run_dir), args.resume)
     cfg = TrainConfig(
         run_dir=args.run_dir, data_dir=str(data_dir) if data_dir else None, cache=args.cache,
         epochs=args.epochs, steps_per_epoch=args.steps_per_epoch, total_steps=args.steps,
-        batch_size=args.batch_size, lr=args.lr, refocus=args.refocus, synthetic=args.synthetic,
+        batch_size=args.batch_size, lr=lr, refocus=args.refocus, synthetic=args.synthetic,
         synthetic_size=tuple(args.synthetic_size), val_scenes=tuple(args.val_scenes),
         val_pixels=args.val_pixels, seed=args.seed, precision=args.mixed_precision,
         backend=backend, distribute=args.distribute, checkpoint_every=args.checkpoint_every,

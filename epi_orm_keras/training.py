@@ -34,7 +34,7 @@ from .model import build_model
 from .weights import save_config
 
 CSV_FIELDS = ("epoch", "step", "loss", "val_mae", "val_badpix_0.07", "val_badpix_0.03",
-              "val_badpix_0.01", "val_mse_x100", "seconds")
+              "val_badpix_0.01", "val_mse_x100", "seconds", "lr")
 
 
 @dataclasses.dataclass
@@ -106,6 +106,11 @@ def _strategy_scope(cfg: TrainConfig):
 def compile_model(model: keras.Model, lr: float) -> None:
     """RMSprop(lr) with the MAE loss, as the original."""
     model.compile(optimizer=keras.optimizers.RMSprop(learning_rate=lr), loss="mae")
+
+
+def learning_rate(model: keras.Model) -> float:
+    """The compiled optimizer's current learning rate."""
+    return float(keras.ops.convert_to_numpy(model.optimizer.learning_rate))
 
 
 def validation_pixels(val_sources: list, n_pixels: int, border: int, seed: int):
@@ -221,7 +226,9 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
     Args:
         cfg: :class:`TrainConfig`.
         resume: continue from the newest ``ckpt-*`` in ``cfg.run_dir``
-            (same step count, optimizer state and data RNG).
+            (same step count, optimizer state and data RNG). A ``cfg.lr``
+            other than the checkpoint's replaces the optimizer's rate from
+            that step on (a step decay; log.csv's ``lr`` column records it).
 
     Returns:
         ``{"step", "best_badpix", "interrupted", "rows"}``.
@@ -243,6 +250,11 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
         rng = np.random.default_rng()
         rng.bit_generator.state = state["rng"]
         log(f"resuming from {checkpoints[-1].name} (step {state['step']})")
+        trained_lr = learning_rate(model)
+        if not math.isclose(trained_lr, cfg.lr, rel_tol=1e-6):
+            # A step decay by hand: the optimizer's accumulators are kept.
+            model.optimizer.learning_rate = cfg.lr
+            log(f"learning rate {trained_lr:g} -> {cfg.lr:g} from step {state['step']}")
     else:
         if resume:
             log(f"--resume: no checkpoint in {run_dir}, starting fresh")
@@ -252,6 +264,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
             if cfg.init_weights:
                 model.load_weights(cfg.init_weights)
             compile_model(model, cfg.lr)
+        trained_lr = cfg.lr
         rng = np.random.default_rng(cfg.seed)
         state = {"step": 0, "epochs_done": 0, "epoch_loss_sum": 0.0, "epoch_loss_count": 0,
                  "best_badpix": None, "elapsed": 0.0}
@@ -260,6 +273,10 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
     save_config(model_cfg, run_dir / "last.weights.h5")
     # Keep only the epochs the checkpoint has seen: no duplicated rows after a crash.
     rows = [r for r in _read_log(run_dir / "log.csv") if int(r["epoch"]) <= state["epochs_done"]]
+    for row in rows:
+        # Logs written before the lr column: the rate was then constant.
+        if not row.get("lr"):
+            row["lr"] = trained_lr
     sampler = cache_lib.PatchSampler(train_sources, rng)
 
     def on_term(signum, frame):
@@ -295,6 +312,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
                 row = {"epoch": state["epochs_done"], "step": state["step"],
                        "loss": state["epoch_loss_sum"] / max(state["epoch_loss_count"], 1),
                        "val_mae": val["mae"], "seconds": round(state["elapsed"], 1),
+                       "lr": learning_rate(model),
                        **{f"val_{k}": val[k] for k in ("badpix_0.07", "badpix_0.03",
                                                        "badpix_0.01", "mse_x100")}}
                 rows.append(row)

@@ -228,3 +228,28 @@ def test_ctrl_c_stops_with_checkpoint(tmp_path):
     assert steps and 20 <= steps[-1] < 60
     state = json.loads((run / f"ckpt-{steps[-1]:09d}" / "state.json").read_text())
     assert state["step"] == steps[-1] and (run / "last.weights.h5").is_file()
+
+
+def test_resume_with_new_learning_rate(tmp_path):
+    """--resume --lr: the new rate applies from the resumed step, the log
+    records both, and a plain --resume keeps the run's rate."""
+    import keras
+
+    import train as train_cli
+    from epi_orm_keras.config import ModelConfig
+    from epi_orm_keras.training import TrainConfig, train
+
+    common = dict(run_dir=str(tmp_path / "run"), data_dir=None, steps_per_epoch=5, batch_size=8,
+                  refocus=0, synthetic=1, synthetic_size=SMALL, val_pixels=50, checkpoint_every=5,
+                  model=ModelConfig(filters=4).to_dict())
+    train(TrainConfig(total_steps=10, lr=1e-3, **common), log=lambda *x: None)
+    assert train_cli._saved_lr(tmp_path / "run", resume=True) == 1e-3
+    assert train_cli._saved_lr(tmp_path / "run", resume=False) == 1e-4
+    lines = []
+    train(TrainConfig(total_steps=15, lr=2e-4, **common), resume=True, log=lines.append)
+    assert "learning rate 0.001 -> 0.0002 from step 10" in lines
+    with open(tmp_path / "run" / "log.csv") as handle:
+        lrs = [float(r["lr"]) for r in csv.DictReader(handle)]
+    assert lrs == pytest.approx([1e-3, 1e-3, 2e-4], rel=1e-6)
+    model = keras.saving.load_model(max((tmp_path / "run").glob("ckpt-*")) / "model.keras")
+    assert float(keras.ops.convert_to_numpy(model.optimizer.learning_rate)) == pytest.approx(2e-4)
