@@ -45,6 +45,9 @@ def parse_args(argv=None):
                    help="all local devices: MirroredStrategy (TF) / DataParallel (JAX)")
     p.add_argument("--cpu-devices", type=int, default=0, help=argparse.SUPPRESS)
     p.add_argument("--checkpoint-every", type=int, default=500, help="steps between checkpoints")
+    p.add_argument("--bn-batches", type=int, default=100,
+                   help="training batches over which BN statistics are recomputed before each "
+                        "validation (0 = the original's moving averages)")
     p.add_argument("--init-weights", default=None, help="start from these .weights.h5")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")
     return p.parse_args(argv)
@@ -80,6 +83,9 @@ def _saved_lr(run_dir: Path, resume: bool) -> float:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    if args.bn_batches < 0:
+        print(f"error: --bn-batches must be >= 0, got {args.bn_batches}", file=sys.stderr)
+        return 2
     from epi_orm_keras import runtime
 
     backend = runtime.select_backend(args.backend)
@@ -99,7 +105,7 @@ def main(argv=None) -> int:
         synthetic_size=tuple(args.synthetic_size), val_scenes=tuple(args.val_scenes),
         val_pixels=args.val_pixels, seed=args.seed, precision=args.mixed_precision,
         backend=backend, distribute=args.distribute, checkpoint_every=args.checkpoint_every,
-        init_weights=args.init_weights,
+        init_weights=args.init_weights, bn_batches=args.bn_batches,
         model=ModelConfig(filters=args.filters, use_orm=not args.no_orm).to_dict())
     try:
         result = train(cfg, resume=args.resume)

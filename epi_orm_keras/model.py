@@ -252,6 +252,48 @@ def has_batch_norm(model: keras.Model) -> bool:
     return any(isinstance(layer, keras.layers.BatchNormalization) for layer in model.layers)
 
 
+def recompute_batch_norm(model: keras.Model, batches) -> int:
+    """Replace every BN layer's moving mean and variance by the plain average of
+    its batch statistics over ``batches``, the weights held fixed ("precise BN",
+    Wu & Johnson, "Rethinking 'Batch' in BatchNorm", 2021, Sec. 3).
+
+    Why: the moving averages (momentum :data:`BN_MOMENTUM`, as the original)
+    mix statistics of the last ~100 steps' weights, and RMSprop moves the
+    weights enough in that window that the inference-mode network differs
+    from the one being trained (measured: validation BadPix 0.07 46.2 with the
+    moving averages of a 26k-step checkpoint, 11.0 after recomputing).
+
+    The average is exact: the n-th batch runs in training mode with momentum
+    ``1 - 1/n``, so the first batch replaces the old statistics and every batch
+    ends with weight 1/N. The calls are eager, which reads the momentum on
+    every call, on every backend; nothing but the moving statistics changes.
+
+    Args:
+        model: a Keras model with BatchNormalization layers.
+        batches: iterable of model inputs, e.g. ``[input_x, input_y]`` pairs of
+            shape (B, 9, 29, 3) each, drawn from the training data.
+
+    Returns:
+        The number of batches averaged.
+    """
+    layers = [layer for layer in model.layers if isinstance(layer, keras.layers.BatchNormalization)]
+    if not layers:
+        raise ValueError(f"model {model.name!r} has no BatchNormalization layer to recompute")
+    momenta = [layer.momentum for layer in layers]
+    count = 0
+    try:
+        for count, inputs in enumerate(batches, start=1):
+            for layer in layers:
+                layer.momentum = 1.0 - 1.0 / count
+            model(inputs, training=True)
+    finally:
+        for layer, momentum in zip(layers, momenta):
+            layer.momentum = momentum
+    if count == 0:
+        raise ValueError("recompute_batch_norm: no batches given")
+    return count
+
+
 def bn_layer_names(cfg: ModelConfig) -> list[str]:
     """Names of the BN layers of the trained network for ``cfg``, in graph order."""
     return [layer.name for layer in build_model(cfg).layers

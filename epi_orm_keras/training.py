@@ -3,7 +3,10 @@
 RMSprop (lr 1e-4), MAE loss, batch 128, 5,000 steps per epoch, a fresh random
 batch per step from the offline cache (:mod:`epi_orm_keras.cache`), validation
 after every epoch (BadPix 0.07/0.03/0.01, MSE*100, MAE on a fixed set of
-validation pixels), the best-by-BadPix0.07 weights kept.
+validation pixels), the best-by-BadPix0.07 weights kept. One deviation: before
+each validation the BN statistics are recomputed over ``bn_batches`` training
+batches with the weights fixed (:func:`precise_batch_norm`; 0 keeps the
+original's moving averages), which the saved weights then carry.
 
 A run folder holds: ``config.json`` (the resolved config), ``log.csv`` (one row
 per epoch), ``progress.png``, ``best.weights.h5`` (+ ``best.config.json``),
@@ -30,7 +33,7 @@ from . import cache as cache_lib
 from . import metrics
 from .config import ModelConfig
 from .io import write_atomic
-from .model import build_model
+from .model import build_model, recompute_batch_norm
 from .weights import save_config
 
 CSV_FIELDS = ("epoch", "step", "loss", "val_mae", "val_badpix_0.07", "val_badpix_0.03",
@@ -64,6 +67,7 @@ class TrainConfig:
     distribute: bool = False
     checkpoint_every: int = 500
     init_weights: str | None = None
+    bn_batches: int = 100
     model: dict = dataclasses.field(default_factory=lambda: ModelConfig().to_dict())
 
     @property
@@ -129,6 +133,17 @@ def validation_pixels(val_sources: list, n_pixels: int, border: int, seed: int):
         finite = np.isfinite(source.label[ys, xs])
         picks.append((source, ys[finite], xs[finite]))
     return picks
+
+
+def precise_batch_norm(model: keras.Model, train_sources: list, cfg: TrainConfig, epoch: int) -> int:
+    """Recompute the BN statistics over ``cfg.bn_batches`` fresh training
+    batches (:func:`model.recompute_batch_norm`) before an epoch's validation
+    and saved weights. The batches come from their own generator, seeded by
+    (seed, epoch), so the training batch stream is the same with or without it.
+    """
+    sampler = cache_lib.PatchSampler(train_sources, np.random.default_rng([cfg.seed, epoch]))
+    batches = (list(sampler.sample(cfg.batch_size)[:2]) for _ in range(cfg.bn_batches))
+    return recompute_batch_norm(model, batches)
 
 
 def validate(model: keras.Model, picks, batch_size: int = 1024) -> dict:
@@ -307,6 +322,8 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
             bar.update(in_epoch + 1, values=[("loss", loss)])
             if in_epoch + 1 == epoch_len:
                 state["epochs_done"] += 1
+                if cfg.bn_batches:
+                    precise_batch_norm(model, train_sources, cfg, state["epochs_done"])
                 val = validate(model, picks)
                 state["elapsed"] = time.perf_counter() - start
                 row = {"epoch": state["epochs_done"], "step": state["step"],

@@ -355,3 +355,39 @@ def test_fold_batch_norm_bf16_keeps_the_output_bn():
                                    atol=0.05 * np.abs(want).max())
     with pytest.raises(ValueError, match="no_such_bn"):
         fold_batch_norm(model, keep=["no_such_bn"])
+
+
+def test_recompute_batch_norm_equals_numpy_average():
+    """Two Dense+BN blocks: the recomputed moving statistics are the plain
+    means over batches of each BN input's batch mean and (biased) variance,
+    the second BN's input normalised with batch statistics as in training."""
+    import keras
+
+    from epi_orm_keras.model import recompute_batch_norm
+
+    rng = np.random.default_rng(3)
+    inp = keras.Input((4,))
+    h = keras.layers.BatchNormalization(epsilon=1e-3, name="bn1")(keras.layers.Dense(3, name="d1")(inp))
+    out = keras.layers.BatchNormalization(epsilon=1e-3, name="bn2")(keras.layers.Dense(2, name="d2")(h))
+    model = keras.Model(inp, out)
+    w1, b1 = model.get_layer("d1").get_weights()
+    w2, b2 = model.get_layer("d2").get_weights()
+    batches = [rng.normal(2.0, 3.0, (16, 4)).astype("float32") for _ in range(5)]
+    recompute_batch_norm(model, iter(batches))
+
+    stats1, stats2 = [], []
+    for x in batches:
+        z1 = x @ w1 + b1
+        stats1.append((z1.mean(0), z1.var(0)))
+        z2 = ((z1 - z1.mean(0)) / np.sqrt(z1.var(0) + 1e-3)) @ w2 + b2
+        stats2.append((z2.mean(0), z2.var(0)))
+    for name, stats in (("bn1", stats1), ("bn2", stats2)):
+        layer = model.get_layer(name)
+        np.testing.assert_allclose(keras.ops.convert_to_numpy(layer.moving_mean),
+                                   np.mean([m for m, _ in stats], 0), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(keras.ops.convert_to_numpy(layer.moving_variance),
+                                   np.mean([v for _, v in stats], 0), rtol=1e-4, atol=1e-5)
+        assert layer.momentum == 0.99
+    np.testing.assert_allclose(model.get_layer("d1").get_weights()[0], w1)
+    with pytest.raises(ValueError, match="no batches"):
+        recompute_batch_norm(model, [])
