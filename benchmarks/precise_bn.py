@@ -1,0 +1,79 @@
+"""Validation scores of saved weights with their BN moving averages and after
+recomputing the BN statistics over training batches ("precise BN",
+``model.recompute_batch_norm``; README, deviations).
+
+    python benchmarks/precise_bn.py --weights runs/hci/last.weights.h5 --cache runs/hci/cache.h5
+
+Scores the same validation pixels as train.py (``training.validation_pixels``
+with the run's --val-pixels and --seed) and prints, for each batch count,
+BadPix 0.07 / MSE*100 and the mean signed error (a global offset shows there).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--weights", required=True, help=".weights.h5 with a config sidecar, or .keras")
+    p.add_argument("--cache", required=True, help="the run's patch cache (training + validation sources)")
+    p.add_argument("--batches", type=int, nargs="+", default=[25, 100, 400],
+                   help="BN batch counts to try, each recomputed from the saved weights")
+    p.add_argument("--batch-size", type=int, default=128)
+    p.add_argument("--val-pixels", type=int, default=4096)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--mixed-precision", choices=("fp32", "bf16"), default="bf16")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    os.environ.setdefault("KERAS_BACKEND", "tensorflow")
+    import numpy as np
+
+    from epi_orm_keras import cache, metrics, runtime
+
+    runtime.set_precision(args.mixed_precision)
+    from epi_orm_keras.epi import cut_patch_pairs
+    from epi_orm_keras.evaluation import predict_batches
+    from epi_orm_keras.model import recompute_batch_norm
+    from epi_orm_keras.training import validation_pixels
+    from epi_orm_keras.weights import load_model_file
+
+    train_sources, val_sources, _ = cache.load_cache(args.cache)
+    picks = validation_pixels(val_sources, args.val_pixels, metrics.EVAL_BORDER, args.seed)
+
+    def score(model) -> str:
+        errors = []
+        for source, ys, xs in picks:
+            px, py = cut_patch_pairs(source.stacks, ys, xs)
+            errors.append(predict_batches(model, px, py, 1024) - source.label[ys, xs])
+        err = np.concatenate(errors)
+        r = metrics.summarise_errors(err)
+        return (f"BadPix0.07 {r['badpix_0.07']:6.2f}  MSE*100 {r['mse_x100']:7.3f}  "
+                f"mean error {float(np.mean(err)):+.4f}")
+
+    print(f"machine {platform.machine()}, {os.cpu_count()} CPUs; date {time.strftime('%Y-%m-%d')}; "
+          f"{args.weights}, {args.mixed_precision}")
+    model, _, _ = load_model_file(args.weights)
+    print(f"{'moving averages (as saved)':>28}: {score(model)}")
+    for count in args.batches:
+        model, _, _ = load_model_file(args.weights)
+        sampler = cache.PatchSampler(train_sources, np.random.default_rng([args.seed, count]))
+        start = time.perf_counter()
+        recompute_batch_norm(model, (list(sampler.sample(args.batch_size)[:2]) for _ in range(count)))
+        took = time.perf_counter() - start
+        print(f"{f'recomputed, {count} batches':>28}: {score(model)}  ({took:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
