@@ -119,7 +119,7 @@ def test_small_model_learns_on_synthetic(tmp_path):
     model_cfg = ModelConfig(filters=16)
     cfg = TrainConfig(run_dir=str(tmp_path / "run"), data_dir=None, epochs=2, steps_per_epoch=100,
                       batch_size=64, lr=1e-3, refocus=0, synthetic=3, synthetic_size=(96, 96),
-                      val_pixels=0, checkpoint_every=1000, model=model_cfg.to_dict())
+                      val_pixels=0, checkpoint_every=1000, bn_batches=10, model=model_cfg.to_dict())
     result = train(cfg, log=lambda *a: None)
     # The untrained model of the same seed, on the same validation pixels.
     keras.utils.set_random_seed(cfg.seed)
@@ -140,7 +140,7 @@ def _train_cmd(run_dir, *extra):
     return [sys.executable, str(ROOT / "train.py"), "--run-dir", str(run_dir), "--filters", "4",
             "--synthetic", "1", "--synthetic-size", "64", "64", "--refocus", "2",
             "--steps", "60", "--steps-per-epoch", "20", "--checkpoint-every", "5",
-            "--val-pixels", "200", "--batch-size", "16", *extra]
+            "--val-pixels", "200", "--batch-size", "16", "--bn-batches", "2", *extra]
 
 
 def _env():
@@ -183,7 +183,7 @@ def test_resume_equals_uninterrupted_rng(tmp_path):
     from epi_orm_keras.config import ModelConfig
 
     common = dict(data_dir=None, steps_per_epoch=10, batch_size=8, refocus=0, synthetic=1,
-                  synthetic_size=SMALL, val_pixels=50, checkpoint_every=5,
+                  synthetic_size=SMALL, val_pixels=50, checkpoint_every=5, bn_batches=2,
                   model=ModelConfig(filters=4).to_dict())
     a = tmp_path / "a"
     train(TrainConfig(run_dir=str(a), total_steps=10, **common), log=lambda *x: None)
@@ -241,7 +241,7 @@ def test_resume_with_new_learning_rate(tmp_path):
 
     common = dict(run_dir=str(tmp_path / "run"), data_dir=None, steps_per_epoch=5, batch_size=8,
                   refocus=0, synthetic=1, synthetic_size=SMALL, val_pixels=50, checkpoint_every=5,
-                  model=ModelConfig(filters=4).to_dict())
+                  bn_batches=2, model=ModelConfig(filters=4).to_dict())
     train(TrainConfig(total_steps=10, lr=1e-3, **common), log=lambda *x: None)
     assert train_cli._saved_lr(tmp_path / "run", resume=True) == 1e-3
     assert train_cli._saved_lr(tmp_path / "run", resume=False) == 1e-4
@@ -253,3 +253,13 @@ def test_resume_with_new_learning_rate(tmp_path):
     assert lrs == pytest.approx([1e-3, 1e-3, 2e-4], rel=1e-6)
     model = keras.saving.load_model(max((tmp_path / "run").glob("ckpt-*")) / "model.keras")
     assert float(keras.ops.convert_to_numpy(model.optimizer.learning_rate)) == pytest.approx(2e-4)
+    # The saved statistics are the precise-BN average of epoch 3's own batches.
+    from epi_orm_keras.training import precise_batch_norm
+
+    bn = [layer for layer in model.layers if isinstance(layer, keras.layers.BatchNormalization)]
+    saved = [keras.ops.convert_to_numpy(layer.moving_variance) for layer in bn]
+    train_sources, _, _ = cache.load_cache(tmp_path / "run" / "cache.h5")
+    precise_batch_norm(model, train_sources, TrainConfig(total_steps=15, lr=2e-4, **common), 3)
+    for layer, before in zip(bn, saved):
+        np.testing.assert_allclose(keras.ops.convert_to_numpy(layer.moving_variance), before,
+                                   rtol=1e-5, err_msg=layer.name)
