@@ -42,21 +42,14 @@ def main(argv=None) -> int:
     from epi_orm_keras import cache, metrics, runtime
 
     runtime.set_precision(args.mixed_precision)
-    from epi_orm_keras.epi import cut_patch_pairs
-    from epi_orm_keras.evaluation import predict_batches
-    from epi_orm_keras.model import recompute_batch_norm
-    from epi_orm_keras.training import validation_pixels
+    from epi_orm_keras.training import precise_batch_norm, validation_errors, validation_pixels
     from epi_orm_keras.weights import load_model_file
 
     train_sources, val_sources, _ = cache.load_cache(args.cache)
     picks = validation_pixels(val_sources, args.val_pixels, metrics.EVAL_BORDER, args.seed)
 
     def score(model) -> str:
-        errors = []
-        for source, ys, xs in picks:
-            px, py = cut_patch_pairs(source.stacks, ys, xs)
-            errors.append(predict_batches(model, px, py, 1024) - source.label[ys, xs])
-        err = np.concatenate(errors)
+        err = validation_errors(model, picks)
         r = metrics.summarise_errors(err)
         return (f"BadPix0.07 {r['badpix_0.07']:6.2f}  MSE*100 {r['mse_x100']:7.3f}  "
                 f"mean error {float(np.mean(err)):+.4f}")
@@ -67,9 +60,8 @@ def main(argv=None) -> int:
     print(f"{'moving averages (as saved)':>28}: {score(model)}")
     for count in args.batches:
         model, _, _ = load_model_file(args.weights)
-        sampler = cache.PatchSampler(train_sources, np.random.default_rng([args.seed, count]))
         start = time.perf_counter()
-        recompute_batch_norm(model, (list(sampler.sample(args.batch_size)[:2]) for _ in range(count)))
+        precise_batch_norm(model, train_sources, count, args.batch_size, (args.seed, count))
         took = time.perf_counter() - start
         print(f"{f'recomputed, {count} batches':>28}: {score(model)}  ({took:.0f} s)")
     return 0

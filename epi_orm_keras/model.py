@@ -247,9 +247,14 @@ def config_from_model(model: keras.Model) -> ModelConfig:
                        aux_heads=len(model.outputs) == 3)
 
 
+def batch_norm_layers(model: keras.Model) -> list:
+    """The model's BatchNormalization layers, in graph order."""
+    return [layer for layer in model.layers if isinstance(layer, keras.layers.BatchNormalization)]
+
+
 def has_batch_norm(model: keras.Model) -> bool:
     """True if the model holds BatchNormalization layers (is not fully folded)."""
-    return any(isinstance(layer, keras.layers.BatchNormalization) for layer in model.layers)
+    return bool(batch_norm_layers(model))
 
 
 def recompute_batch_norm(model: keras.Model, batches) -> int:
@@ -276,7 +281,7 @@ def recompute_batch_norm(model: keras.Model, batches) -> int:
     Returns:
         The number of batches averaged.
     """
-    layers = [layer for layer in model.layers if isinstance(layer, keras.layers.BatchNormalization)]
+    layers = batch_norm_layers(model)
     if not layers:
         raise ValueError(f"model {model.name!r} has no BatchNormalization layer to recompute")
     momenta = [layer.momentum for layer in layers]
@@ -296,8 +301,7 @@ def recompute_batch_norm(model: keras.Model, batches) -> int:
 
 def bn_layer_names(cfg: ModelConfig) -> list[str]:
     """Names of the BN layers of the trained network for ``cfg``, in graph order."""
-    return [layer.name for layer in build_model(cfg).layers
-            if isinstance(layer, keras.layers.BatchNormalization)]
+    return [layer.name for layer in batch_norm_layers(build_model(cfg))]
 
 
 def batch_norm_mode(model: keras.Model) -> dict:

@@ -135,19 +135,21 @@ def validation_pixels(val_sources: list, n_pixels: int, border: int, seed: int):
     return picks
 
 
-def precise_batch_norm(model: keras.Model, train_sources: list, cfg: TrainConfig, epoch: int) -> int:
-    """Recompute the BN statistics over ``cfg.bn_batches`` fresh training
-    batches (:func:`model.recompute_batch_norm`) before an epoch's validation
-    and saved weights. The batches come from their own generator, seeded by
-    (seed, epoch), so the training batch stream is the same with or without it.
+def precise_batch_norm(model: keras.Model, train_sources: list, n_batches: int, batch_size: int,
+                       seed) -> int:
+    """Recompute the BN statistics over ``n_batches`` fresh training batches of
+    ``batch_size`` (:func:`model.recompute_batch_norm`). The batches come from
+    their own generator, ``np.random.default_rng(seed)``; training seeds it
+    with (seed, epoch) so its batch stream is the same with or without it.
     """
-    sampler = cache_lib.PatchSampler(train_sources, np.random.default_rng([cfg.seed, epoch]))
-    batches = (list(sampler.sample(cfg.batch_size)[:2]) for _ in range(cfg.bn_batches))
+    sampler = cache_lib.PatchSampler(train_sources, np.random.default_rng(seed))
+    batches = (list(sampler.sample(batch_size)[:2]) for _ in range(n_batches))
     return recompute_batch_norm(model, batches)
 
 
-def validate(model: keras.Model, picks, batch_size: int = 1024) -> dict:
-    """BadPix / MSE*100 / MAE over the fixed validation pixels (all scenes pooled)."""
+def validation_errors(model: keras.Model, picks, batch_size: int = 1024) -> np.ndarray:
+    """Prediction minus label at the fixed validation pixels, all scenes
+    concatenated, shape (pixels,)."""
     from .epi import cut_patch_pairs
     from .evaluation import predict_batches
 
@@ -157,7 +159,12 @@ def validate(model: keras.Model, picks, batch_size: int = 1024) -> dict:
             y, x = ys[start:start + 8 * batch_size], xs[start:start + 8 * batch_size]
             px, py = cut_patch_pairs(source.stacks, y, x)
             errors.append(predict_batches(model, px, py, batch_size) - source.label[y, x])
-    return metrics.summarise_errors(np.concatenate(errors))
+    return np.concatenate(errors)
+
+
+def validate(model: keras.Model, picks, batch_size: int = 1024) -> dict:
+    """BadPix / MSE*100 / MAE over the fixed validation pixels (all scenes pooled)."""
+    return metrics.summarise_errors(validation_errors(model, picks, batch_size))
 
 
 # ------------------------------------------------------------------ run state
@@ -323,7 +330,8 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
             if in_epoch + 1 == epoch_len:
                 state["epochs_done"] += 1
                 if cfg.bn_batches:
-                    precise_batch_norm(model, train_sources, cfg, state["epochs_done"])
+                    precise_batch_norm(model, train_sources, cfg.bn_batches, cfg.batch_size,
+                                       (cfg.seed, state["epochs_done"]))
                 val = validate(model, picks)
                 state["elapsed"] = time.perf_counter() - start
                 row = {"epoch": state["epochs_done"], "step": state["step"],

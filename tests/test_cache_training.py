@@ -254,12 +254,13 @@ def test_resume_with_new_learning_rate(tmp_path):
     model = keras.saving.load_model(max((tmp_path / "run").glob("ckpt-*")) / "model.keras")
     assert float(keras.ops.convert_to_numpy(model.optimizer.learning_rate)) == pytest.approx(2e-4)
     # The saved statistics are the precise-BN average of epoch 3's own batches.
+    from epi_orm_keras.model import batch_norm_layers
     from epi_orm_keras.training import precise_batch_norm
 
-    bn = [layer for layer in model.layers if isinstance(layer, keras.layers.BatchNormalization)]
+    bn = batch_norm_layers(model)
     saved = [keras.ops.convert_to_numpy(layer.moving_variance) for layer in bn]
     train_sources, _, _ = cache.load_cache(tmp_path / "run" / "cache.h5")
-    precise_batch_norm(model, train_sources, TrainConfig(total_steps=15, lr=2e-4, **common), 3)
+    precise_batch_norm(model, train_sources, common["bn_batches"], common["batch_size"], (0, 3))
     for layer, before in zip(bn, saved):
         np.testing.assert_allclose(keras.ops.convert_to_numpy(layer.moving_variance), before,
                                    rtol=1e-5, err_msg=layer.name)
