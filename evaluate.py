@@ -28,6 +28,8 @@ def parse_args(argv=None):
                         help=f".keras, .weights.h5 or the original Keras-2 .hdf5 (default "
                              f"{DEFAULT_WEIGHTS.relative_to(DEFAULT_WEIGHTS.parents[1])})")
     parser.add_argument("--out", type=Path, default=Path("outputs/eval"), help="output folder")
+    # Same value as evaluation.DEFAULT_BATCH, written out because keras may only be imported
+    # after --backend is read.
     parser.add_argument("--batch-size", type=int, default=512,
                         help="model batch (512 keeps a 512x512 scene under 2 GB peak RSS)")
     parser.add_argument("--mixed-precision", choices=("fp32", "bf16"), default="fp32")

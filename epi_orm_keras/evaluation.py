@@ -21,7 +21,9 @@ from .io import LightField, write_atomic, write_pfm
 from .model import (batch_norm_mode, build_model, config_from_model, fold_batch_norm,
                     has_batch_norm)
 
-DEFAULT_BATCH = 1024
+# Model batch for full-map prediction: 512 keeps a 512x512 scene under 2 GB peak RSS in fp32
+# (1024 peaked at 2.22 GiB for the same speed; benchmarks/RESULTS.md).
+DEFAULT_BATCH = 512
 
 
 def predict_disparity(model: keras.Model, stacks: epi.EPIStacks, batch_size: int = DEFAULT_BATCH,

@@ -95,6 +95,17 @@ def test_predict_batches_pads_the_last_batch(small_weights, synthetic_small):
     np.testing.assert_allclose(got, want, atol=1e-5)
 
 
+def test_cli_batch_default_is_the_library_default():
+    import importlib.util
+
+    from epi_orm_keras import evaluation
+
+    spec = importlib.util.spec_from_file_location("evaluate_cli", ROOT / "evaluate.py")
+    cli = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cli)
+    assert cli.parse_args([]).batch_size == evaluation.DEFAULT_BATCH == 512
+
+
 def _run(*args):
     return subprocess.run([sys.executable, str(ROOT / "evaluate.py"), *args], capture_output=True,
                           text=True, timeout=600, cwd=ROOT)
