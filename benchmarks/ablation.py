@@ -69,10 +69,11 @@ def main(argv=None) -> int:
         start = time.perf_counter()
         train(cfg, resume=True, log=lambda *a: None)
         minutes = (time.perf_counter() - start) / 60
+        from epi_orm_keras.evaluation import predict_batches
         from epi_orm_keras.weights import load_model_file
 
         model, _, _ = load_model_file(run_dir / "last.weights.h5")
-        pred = np.asarray(model.predict([px, py], batch_size=1024, verbose=0), np.float32).reshape(-1)
+        pred = predict_batches(model, px, py, batch_size=1024)
         results[name] = {**metrics.summarise_errors(pred - gt), "minutes": minutes, **variant}
         print(name, results[name], flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
