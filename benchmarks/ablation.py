@@ -2,7 +2,7 @@
 light fields on/off, each trained for the same number of steps, scored on
 cotton.
 
-    python benchmarks/ablation.py --steps 2000 --filters 32 --out runs/ablation
+    python benchmarks/ablation.py --steps 1500 --filters 128 --out runs/ablation
 
 Cotton is scored on a fixed random set of ``--pixels`` interior pixels (same
 set for every variant) to keep the budget small; the figures are BadPix
@@ -31,8 +31,10 @@ VARIANTS = {
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=2000)
-    parser.add_argument("--filters", type=int, default=32)
+    parser.add_argument("--steps", type=int, default=1500)
+    parser.add_argument("--filters", type=int, default=128,
+                        help="128 is the paper's network; 16 filters learned too little in 2,000 steps "
+                             "to tell the variants apart")
     parser.add_argument("--pixels", type=int, default=8192)
     parser.add_argument("--precision", choices=("fp32", "bf16"), default="bf16")
     parser.add_argument("--out", type=Path, default=Path("runs/ablation"))
