@@ -46,7 +46,9 @@ def main(argv=None) -> int:
 
     from epi_orm_keras import epi, io, metrics
     from epi_orm_keras.config import ModelConfig
+    from epi_orm_keras.evaluation import predict_batches
     from epi_orm_keras.training import TrainConfig, train
+    from epi_orm_keras.weights import load_model_file
 
     keras.mixed_precision.set_dtype_policy("mixed_bfloat16" if args.precision == "bf16" else "float32")
     data_dir = args.data_dir or io.default_data_dir()
@@ -71,9 +73,6 @@ def main(argv=None) -> int:
         start = time.perf_counter()
         train(cfg, resume=True, log=lambda *a: None)
         minutes = (time.perf_counter() - start) / 60
-        from epi_orm_keras.evaluation import predict_batches
-        from epi_orm_keras.weights import load_model_file
-
         model, _, _ = load_model_file(run_dir / "last.weights.h5")
         pred = predict_batches(model, px, py, batch_size=1024)
         results[name] = {**metrics.summarise_errors(pred - gt), "minutes": minutes, **variant}

@@ -96,14 +96,11 @@ def test_predict_batches_pads_the_last_batch(small_weights, synthetic_small):
 
 
 def test_cli_batch_default_is_the_library_default():
-    import importlib.util
+    import evaluate as evaluate_cli
 
     from epi_orm_keras import evaluation
 
-    spec = importlib.util.spec_from_file_location("evaluate_cli", ROOT / "evaluate.py")
-    cli = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(cli)
-    assert cli.parse_args([]).batch_size == evaluation.DEFAULT_BATCH == 512
+    assert evaluate_cli.parse_args([]).batch_size == evaluation.DEFAULT_BATCH == 512
 
 
 def _run(*args):
