@@ -5,15 +5,30 @@ Examples:
     python evaluate.py --scene all --out outputs/eval
     python evaluate.py --lf-dir ../shared/lytro/2067
     python evaluate.py --weights model.hdf5 --scene cotton   # the authors' Keras-2 file
+    python evaluate.py --weights weights/epi_orm_hci.weights.h5 model.hdf5 --scene cotton
+
+With several --weights files every scene is scored with each: outputs go to
+<out>/<label>/ (label: the file name without its suffix), <out>/metrics.json
+holds them all, <out>/figures/compare_<scene>.png shows them side by side, and
+the table has a row per weights file beside the paper's row.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import tempfile
 from pathlib import Path
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "epi_orm_hci.weights.h5"
+
+# Written out here (not imported) because keras may only be imported after --backend is read;
+# tests check them against config.INPUT_Y_ORDERS and evaluation.DEFAULT_BATCH.
+INPUT_Y_ORDERS = ("top-first", "bottom-first")
+DEFAULT_BATCH = 512
+
+_WEIGHT_SUFFIXES = (".weights.h5", ".keras", ".hdf5", ".h5")
 
 
 def parse_args(argv=None):
@@ -24,47 +39,105 @@ def parse_args(argv=None):
                         help="light-field folders (HCI layout or NNNN_RR_CC.png captures)")
     parser.add_argument("--data-dir", type=Path, help="HCI dataset root (default $EPI_ORM_DATA, "
                         "./hci_dataset or ../shared/hci_dataset)")
-    parser.add_argument("--weights", type=Path, default=None,
-                        help=f".keras, .weights.h5 or the original Keras-2 .hdf5 (default "
+    parser.add_argument("--weights", type=Path, nargs="+", default=None,
+                        help=".keras, .weights.h5 or the original Keras-2 .hdf5; several files "
+                             "are compared on the same scenes (default "
                              f"{DEFAULT_WEIGHTS.relative_to(DEFAULT_WEIGHTS.parents[1])})")
+    parser.add_argument("--input-y-order", choices=INPUT_Y_ORDERS, default=None,
+                        help="view order of the vertical EPI patch, for every weights file "
+                             "(default: each file's own: top-first for this project's weights, "
+                             "the authors' training layout; bottom-first for a Keras-2 file, "
+                             "the layout of the authors' test script)")
     parser.add_argument("--out", type=Path, default=Path("outputs/eval"), help="output folder")
-    # Same value as evaluation.DEFAULT_BATCH, written out because keras may only be imported
-    # after --backend is read.
-    parser.add_argument("--batch-size", type=int, default=512,
+    parser.add_argument("--batch-size", type=int, default=DEFAULT_BATCH,
                         help="model batch (512 keeps a 512x512 scene under 2 GB peak RSS)")
     parser.add_argument("--mixed-precision", choices=("fp32", "bf16"), default="fp32")
     parser.add_argument("--backend", choices=("tensorflow", "jax", "torch"), default=None)
     parser.add_argument("--keep-batch-norm", action="store_true",
                         help="predict with the BN layers as trained instead of folded into the "
                              "convolutions (same numbers to float rounding, slower)")
+    parser.add_argument("--synthetic", action="store_true",
+                        help="evaluate a generated synthetic scene with exact GT (also what runs "
+                             "when no dataset is found and no scene is named)")
     parser.add_argument("--synthetic-seed", type=int, default=0,
-                        help="seed of the synthetic scene used when no dataset is found")
+                        help="seed of the synthetic scene")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    if args.batch_size < 1:
+        parser.error(f"--batch-size must be >= 1, got {args.batch_size}")
+    return args
+
+
+def weights_labels(paths) -> list[str]:
+    """Short distinct labels for weights files: the name without its weights
+    suffix, prefixed by the parent folder's name where names collide."""
+    def stem(path):
+        name = path.name
+        for suffix in _WEIGHT_SUFFIXES:
+            if name.endswith(suffix):
+                return name[: -len(suffix)] or name
+        return name
+
+    labels = [stem(p) for p in paths]
+    labels = [f"{p.parent.name}_{label}" if labels.count(label) > 1 and p.parent.name else label
+              for p, label in zip(paths, labels)]
+    seen = {}
+    unique = []
+    for label in labels:
+        seen[label] = seen.get(label, 0) + 1
+        unique.append(label if seen[label] == 1 else f"{label}_{seen[label]}")
+    return unique
+
+
+def check_out_dir(out: Path) -> None:
+    """Fail before any work when ``out`` cannot hold the outputs."""
+    if out.exists() and not out.is_dir():
+        raise OSError(f"--out {out}: exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-test-"):
+            pass
+    except OSError as exc:
+        raise OSError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
 
 
 def _light_fields(args):
-    """Yield LightFields lazily (one in memory at a time)."""
+    """Yield LightFields lazily (one in memory at a time); every scene name is
+    resolved before the first is read, so a typo fails before any work."""
     from epi_orm_keras import io, synthetic
 
-    data_dir = args.data_dir or io.default_data_dir()
+    explicit = args.data_dir or (Path(os.environ[io.DATA_ENV]) if os.environ.get(io.DATA_ENV)
+                                 else None)
+    if explicit is not None and not explicit.is_dir():
+        source = "--data-dir" if args.data_dir else f"${io.DATA_ENV}"
+        raise io.LightFieldError(f"{source} {explicit}: dataset folder not found")
+    data_dir = explicit or io.default_data_dir()
     scenes = args.scene
-    if scenes is None and not args.lf_dir:
-        if data_dir is None or not Path(data_dir).is_dir():
+    if args.synthetic or (scenes is None and not args.lf_dir and data_dir is None):
+        if not args.synthetic:
             print("no dataset found (set --data-dir or $EPI_ORM_DATA): evaluating a generated "
                   f"synthetic scene (seed {args.synthetic_seed}) with exact GT")
-            yield synthetic.generate_light_field(args.synthetic_seed)
-            return
+        scenes = scenes or []
+        yield synthetic.generate_light_field(args.synthetic_seed)
+    elif scenes is None and not args.lf_dir:
         scenes = ["cotton"]
     if scenes:
         if data_dir is None:
             raise io.LightFieldError("no dataset folder: pass --data-dir or set $EPI_ORM_DATA")
         names = sorted(io.list_scenes(data_dir)) if scenes == ["all"] else scenes
-        paths = [io.find_scene(name, data_dir) for name in names]  # fail before any work
+        paths = [io.find_scene(name, data_dir) for name in names]
         for path in paths:
             yield io.read_light_field(path)
     for path in args.lf_dir:
         yield io.read_light_field(path)
+
+
+def _order_source(args, report) -> str:
+    if args.input_y_order:
+        return "set by --input-y-order"
+    if report is not None:
+        return "default for an original Keras-2 file: the authors' test-script layout"
+    return "recorded with the weights: the layout they were trained on"
 
 
 def main(argv=None) -> int:
@@ -75,34 +148,65 @@ def main(argv=None) -> int:
     from epi_orm_keras import evaluation, io, weights
 
     runtime.set_precision(args.mixed_precision)
-    path = args.weights or DEFAULT_WEIGHTS
-    if not path.is_file():
-        if args.weights is None:
-            print(f"error: no bundled weights at {DEFAULT_WEIGHTS}. Train them with "
-                  "`python train.py` and pass --weights runs/<run>/best.weights.h5, or pass the "
-                  "authors' Keras-2 file with --weights model.hdf5.", file=sys.stderr)
-        else:
-            print(f"error: {path}: weights file not found", file=sys.stderr)
-        return 2
+    paths = args.weights or [DEFAULT_WEIGHTS]
+    for path in paths:
+        if not path.is_file():
+            if args.weights is None:
+                print(f"error: no bundled weights at {DEFAULT_WEIGHTS}. Train them with "
+                      "`python train.py` and pass --weights runs/<run>/best.weights.h5, or pass "
+                      "the authors' Keras-2 file with --weights model.hdf5.", file=sys.stderr)
+            else:
+                print(f"error: {path}: weights file not found", file=sys.stderr)
+            return 2
     try:
-        model, _, report = weights.load_model_file(path)
-        model = evaluation.inference_model(model, fold=not args.keep_batch_norm)
-    except weights.WeightsError as exc:
+        check_out_dir(args.out)
+    except OSError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    if report is not None:
-        print(report.summary())
+    entries = []
+    for label, path in zip(weights_labels(paths), paths):
+        try:
+            model, cfg, report = weights.load_model_file(path, input_y_order=args.input_y_order)
+            model = evaluation.inference_model(model, fold=not args.keep_batch_norm)
+        except weights.WeightsError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        if report is not None:
+            print(report.summary())
+        source = _order_source(args, report)
+        print(f"{label}: input_y view order {cfg.input_y_order} ({source})")
+        out = args.out / label if len(paths) > 1 else args.out
+        entries.append({"label": label, "path": str(path), "model": model, "cfg": cfg,
+                        "out": out, "description": {
+                            "label": label, "path": str(path), "out": str(out),
+                            "input_y_order": cfg.input_y_order, "input_y_order_source": source,
+                            "format": "keras2" if report is not None else "keras3"}})
+    described = [e["description"] for e in entries]
     results = []
     try:
         for lf in _light_fields(args):
             print(f"{lf.name}: {lf.shape[0]}x{lf.shape[1]}, {len(lf.views)} views")
-            result = evaluation.evaluate_light_field(model, lf, args.out, args.batch_size,
-                                                     progress=not args.no_progress)
-            results.append(result)
+            compared = []
+            for entry in entries:
+                result = evaluation.evaluate_light_field(
+                    entry["model"], lf, entry["out"], args.batch_size,
+                    progress=not args.no_progress, patch=entry["cfg"].patch)
+                result["weights"] = entry["label"]
+                results.append(result)
+                compared.append((entry["label"], result["disparity"], result.get("metrics")))
+                if len(entries) > 1:
+                    evaluation.write_metrics([r for r in results if r["weights"] == entry["label"]],
+                                             entry["out"] / "metrics.json",
+                                             weights=[entry["description"]])
+                result.pop("disparity")
+            if len(entries) > 1:
+                evaluation.comparison_figure(lf, compared,
+                                             args.out / "figures" / f"compare_{lf.name}.png")
+            # After every scene, so that an interrupted run keeps the scenes it finished.
+            evaluation.write_metrics(results, args.out / "metrics.json", weights=described)
     except io.LightFieldError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    evaluation.write_metrics(results, args.out / "metrics.json")
     print(evaluation.format_table(results))
     print(f"outputs in {args.out}")
     return 0

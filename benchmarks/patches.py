@@ -25,12 +25,14 @@ from epi_orm_keras.config import PatchConfig
 
 
 def original_loop(rows, cols, ys_range, xs_range, margin):
-    """Per-pixel slicing as the original code: float conversion per patch."""
+    """Per-pixel slicing as the original code: float conversion per patch,
+    ``np.float32((1/255) * patch)``."""
+    scale = np.float32(1 / 255)
     out_x, out_y = [], []
     for y in ys_range:
         for x in xs_range:
-            out_x.append(np.clip(rows[:, y, x - margin:x + margin + 1, :].astype(np.float32) / 255, 0, 1))
-            out_y.append(np.clip(cols[:, y - margin:y + margin + 1, x, :].astype(np.float32) / 255, 0, 1))
+            out_x.append(np.clip(rows[:, y, x - margin:x + margin + 1, :].astype(np.float32) * scale, 0, 1))
+            out_y.append(np.clip(cols[:, y - margin:y + margin + 1, x, :].astype(np.float32) * scale, 0, 1))
     return np.stack(out_x), np.stack(out_y)
 
 

@@ -11,6 +11,32 @@ import dataclasses
 CENTRE_VIEW = 4
 """Index of the centre view along each angular axis of a 9x9 light field."""
 
+INPUT_Y_ORDERS = {
+    "top-first": "the authors' training layout (load_LF.py): input_y[i] from view row i",
+    "bottom-first": "the authors' test-script layout (read_LF.py, np.rot90): input_y[i] from "
+                    "view row V-1-i",
+}
+"""View orders of the vertical EPI ``input_y`` and where each comes from.
+
+The original has both: its training code cuts the column views top view first,
+its test script (the only code that uses the released ``model.hdf5``) cuts a
+(29, 9) slice and rotates it, which reverses the view axis. Weights expect the
+order they were trained with, so the order travels with the weights
+(:attr:`ModelConfig.input_y_order`)."""
+
+TRAINING_ORDER = "top-first"
+"""Order of every patch this project trains on (and of its own weights)."""
+
+KERAS2_DEFAULT_ORDER = "bottom-first"
+"""Default order for an original Keras-2 file: its test script's layout."""
+
+
+def check_input_y_order(value: str, owner: str = "input_y_order") -> str:
+    """Return ``value`` if it is one of :data:`INPUT_Y_ORDERS`, else raise ValueError."""
+    if value not in INPUT_Y_ORDERS:
+        raise ValueError(f"{owner} must be one of {sorted(INPUT_Y_ORDERS)}, got {value!r}")
+    return value
+
 
 @dataclasses.dataclass(frozen=True)
 class PatchConfig:
@@ -21,12 +47,15 @@ class PatchConfig:
         width: patch width in pixels (29); odd so that a centre pixel exists.
         channels: colour channels (3, RGB).
         eval_border: pixels excluded at each edge by the HCI metrics (15).
+        input_y_order: view order of the vertical patch, one of
+            :data:`INPUT_Y_ORDERS` ("top-first", the training layout).
     """
 
     n_views: int = 9
     width: int = 29
     channels: int = 3
     eval_border: int = 15
+    input_y_order: str = TRAINING_ORDER
 
     def __post_init__(self):
         if self.width < 1 or self.width % 2 != 1:
@@ -35,6 +64,7 @@ class PatchConfig:
             raise ValueError(f"PatchConfig.n_views must be a positive odd number, got {self.n_views}")
         if self.channels < 1:
             raise ValueError(f"PatchConfig.channels must be >= 1, got {self.channels}")
+        check_input_y_order(self.input_y_order, "PatchConfig.input_y_order")
 
     @property
     def margin(self) -> int:
@@ -68,6 +98,9 @@ class ModelConfig:
         layer2_blocks: 2x2 convolutional blocks of ``layer2_*`` (4).
         mid_blocks: 1x2 convolutional blocks of ``layer_mid`` (3).
         res_blocks: residual blocks of the residual module (6).
+        input_y_order: the vertical patch's view order these weights expect
+            (:data:`INPUT_Y_ORDERS`); not part of the graph, saved with the
+            weights so that inference cuts patches the way training did.
     """
 
     n_views: int = 9
@@ -79,12 +112,14 @@ class ModelConfig:
     layer2_blocks: int = 4
     mid_blocks: int = 3
     res_blocks: int = 6
+    input_y_order: str = TRAINING_ORDER
 
     def __post_init__(self):
         for field in ("n_views", "patch_width", "channels", "filters"):
             value = getattr(self, field)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"ModelConfig.{field} must be a positive integer, got {value!r}")
+        check_input_y_order(self.input_y_order, "ModelConfig.input_y_order")
         # Each 2x2 block removes 2 rows and 2 columns, each 1x2 block 2 columns,
         # the merge block 1 column: the network must end on exactly 1x1.
         height = self.n_views - 2 * self.layer2_blocks
@@ -103,7 +138,8 @@ class ModelConfig:
     @property
     def patch(self) -> PatchConfig:
         """The matching :class:`PatchConfig`."""
-        return PatchConfig(n_views=self.n_views, width=self.patch_width, channels=self.channels)
+        return PatchConfig(n_views=self.n_views, width=self.patch_width, channels=self.channels,
+                           input_y_order=self.input_y_order)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -1,13 +1,18 @@
-"""EPI patch pairs exactly in the original training layout (ORIGINAL.md).
+"""EPI patch pairs exactly as the original cuts them (paper Sec. 3.1).
 
 For a centre pixel (y, x) of the centre view:
 
 * ``input_x`` = row-views[:, y, x-14:x+15, :]  (9, 29, 3), view axis left view first;
-* ``input_y`` = column-views[:, y-14:y+15, x, :]  (9, 29, 3), view axis top view first;
+* ``input_y`` = column-views[:, y-14:y+15, x, :]  (9, 29, 3), view axis top view
+  first ("top-first", the authors' training code), or reversed, bottom view
+  first ("bottom-first", the authors' test script, which rotates a (29, 9)
+  slice with ``np.rot90``); see :data:`config.INPUT_Y_ORDERS`;
 
-values divided by 255 and clipped to [0, 1]. :func:`cut_patch_pairs` is the one
-function training, validation and inference use. Pixels within ``margin`` of an
-edge are served by edge padding, so full-resolution maps are possible.
+values times float32(1/255), clipped to [0, 1]. :func:`cut_patch_pairs` is the one
+function training, validation and inference use; the order is a property of the
+stacks (from the weights' :class:`~epi_orm_keras.config.PatchConfig`). Pixels
+within ``margin`` of an edge are served by edge padding, so full-resolution maps
+are possible.
 
 Internally the stacks are kept in a gather-friendly layout (:class:`EPIStacks`):
 ``rows`` (H, V, W + 2m, C) and ``cols`` (W, V, H + 2m, C), so that one patch is
@@ -20,9 +25,10 @@ import dataclasses
 
 import numpy as np
 
-from .config import PatchConfig
+from .config import TRAINING_ORDER, PatchConfig, check_input_y_order
 
 GREY_LEVELS = 255.0
+INV_GREY_LEVELS = np.float32(1.0 / GREY_LEVELS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,12 +41,18 @@ class EPIStacks:
         cols: (W, V, H + 2*margin, C) centre-column views (top view first),
             spatially transposed and padded along y.
         margin: padding on each side (14 for 29-pixel patches).
+        input_y_order: view order :func:`cut_patch_pairs` gives ``input_y``
+            ("top-first" or "bottom-first"); ``cols`` is always stored top first.
     Values are grey levels (uint8, or float in [0, 255] for refocused views).
     """
 
     rows: np.ndarray
     cols: np.ndarray
     margin: int
+    input_y_order: str = TRAINING_ORDER
+
+    def __post_init__(self):
+        check_input_y_order(self.input_y_order, "EPIStacks.input_y_order")
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -52,13 +64,15 @@ class EPIStacks:
         return self.rows.shape[1]
 
 
-def make_stacks(row_views: np.ndarray, col_views: np.ndarray, margin: int) -> EPIStacks:
+def make_stacks(row_views: np.ndarray, col_views: np.ndarray, margin: int,
+                input_y_order: str = TRAINING_ORDER) -> EPIStacks:
     """Build :class:`EPIStacks` from (V, H, W, C) row and column view stacks.
 
     Args:
         row_views: (V, H, W, C), centre-row views left to right.
         col_views: (V, H, W, C), centre-column views top to bottom.
         margin: patch half width (``PatchConfig.margin``).
+        input_y_order: view order of the vertical patches cut from the stacks.
 
     Returns:
         :class:`EPIStacks` (same dtype as the input).
@@ -74,15 +88,16 @@ def make_stacks(row_views: np.ndarray, col_views: np.ndarray, margin: int) -> EP
     cols = np.ascontiguousarray(col_views.transpose(2, 0, 1, 3))           # (W, V, H, C)
     pad = ((0, 0), (0, 0), (margin, margin), (0, 0))
     return EPIStacks(rows=np.pad(rows, pad, mode="edge"), cols=np.pad(cols, pad, mode="edge"),
-                     margin=margin)
+                     margin=margin, input_y_order=input_y_order)
 
 
 def stacks_from_light_field(lf, patch: PatchConfig = PatchConfig()) -> EPIStacks:
-    """:func:`make_stacks` for a :class:`~epi_orm_keras.io.LightField`."""
+    """:func:`make_stacks` for a :class:`~epi_orm_keras.io.LightField`, with the
+    patch geometry and ``input_y`` order of ``patch``."""
     if lf.grid != patch.n_views:
         raise ValueError(f"{lf.name}: light field has {lf.grid} views per axis, patch expects "
                          f"{patch.n_views}")
-    return make_stacks(lf.row_stack(), lf.col_stack(), patch.margin)
+    return make_stacks(lf.row_stack(), lf.col_stack(), patch.margin, patch.input_y_order)
 
 
 def cut_patch_pairs(stacks: EPIStacks, ys, xs):
@@ -97,7 +112,8 @@ def cut_patch_pairs(stacks: EPIStacks, ys, xs):
 
     Returns:
         (input_x, input_y): float32 arrays (N, V, 2*margin + 1, C), values in
-        [0, 1], in the original training layout (see module docstring).
+        [0, 1]; ``input_y``'s view axis in ``stacks.input_y_order`` (see the
+        module docstring).
     """
     ys = np.asarray(ys, dtype=np.intp).reshape(-1)
     xs = np.asarray(xs, dtype=np.intp).reshape(-1)
@@ -111,17 +127,21 @@ def cut_patch_pairs(stacks: EPIStacks, ys, xs):
         )
     span = np.arange(2 * stacks.margin + 1, dtype=np.intp)
     views = np.arange(stacks.n_views, dtype=np.intp)[None, :, None]
+    # Reversing the gather index, not the result, keeps bottom-first free of a copy.
+    views_y = views[:, ::-1] if stacks.input_y_order == "bottom-first" else views
     # Padded offset m cancels the -m of the window start: window = x + span.
     px = stacks.rows[ys[:, None, None], views, xs[:, None, None] + span[None, None, :]]
-    py = stacks.cols[xs[:, None, None], views, ys[:, None, None] + span[None, None, :]]
+    py = stacks.cols[xs[:, None, None], views_y, ys[:, None, None] + span[None, None, :]]
     return _normalise(px), _normalise(py)
 
 
 def _normalise(patch: np.ndarray) -> np.ndarray:
-    """Grey levels -> float32 in [0, 1] (divide by 255, clip)."""
+    """Grey levels -> float32 in [0, 1]: times float32(1/255) in float32, as the
+    original computes ``np.float32((1/255) * patch)`` on float32 patches (a
+    division by 255 differs in the last bit for about half the values), then clipped."""
     out = np.empty(patch.shape, dtype=np.float32)
-    np.divide(patch, np.float32(GREY_LEVELS), out=out, casting="unsafe")
-    if patch.dtype != np.uint8:  # uint8 / 255 is already inside [0, 1]
+    np.multiply(patch, INV_GREY_LEVELS, out=out, casting="unsafe", dtype=np.float32)
+    if patch.dtype != np.uint8:  # uint8 * (1/255) is already inside [0, 1]
         np.clip(out, 0.0, 1.0, out=out)
     return out
 

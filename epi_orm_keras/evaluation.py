@@ -17,6 +17,7 @@ import keras
 import numpy as np
 
 from . import epi, metrics
+from .config import PatchConfig
 from .io import LightField, write_atomic, write_pfm
 from .model import (batch_norm_mode, build_model, config_from_model, fold_batch_norm,
                     has_batch_norm)
@@ -122,7 +123,7 @@ def _write_png(path: Path, image: np.ndarray) -> None:
 
 
 def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size: int = DEFAULT_BATCH,
-                         progress: bool = True) -> dict:
+                         progress: bool = True, patch: PatchConfig | None = None) -> dict:
     """Predict one light field and write its outputs under ``out_dir``.
 
     Writes ``disp_maps/<scene>.pfm`` (HCI submission format, full H x W),
@@ -130,23 +131,32 @@ def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size
     GT, ``figures/<scene>_badpix007.png`` and the metrics (with per-mask
     figures for every ``mask_*_lowres.png``).
 
+    Args:
+        model: EPI-ORM model (see :func:`inference_model`).
+        lf: the light field.
+        out_dir: output folder.
+        batch_size: model batch.
+        progress: show a progress bar.
+        patch: patch geometry and ``input_y`` view order the weights expect
+            (``ModelConfig.patch`` from :func:`weights.load_model_file`);
+            default: the model's geometry in the training order.
+
     Returns:
-        ``{"scene", "runtime_s", "shape", and with GT "metrics", "masks"}``.
+        ``{"scene", "runtime_s", "shape", "input_y_order", "disparity", and with
+        GT "metrics", "masks"}``.
     """
     out_dir = Path(out_dir)
-    cfg = config_from_model(model)
+    patch = patch or config_from_model(model).patch
     start = time.perf_counter()
-    stacks = epi.stacks_from_light_field(lf, cfg.patch)
+    stacks = epi.stacks_from_light_field(lf, patch)
     disp = predict_disparity(model, stacks, batch_size=batch_size, progress=progress)
     runtime = time.perf_counter() - start
     write_pfm(out_dir / "disp_maps" / f"{lf.name}.pfm", disp)
     write_atomic(out_dir / "runtimes" / f"{lf.name}.txt", f"{runtime:.6f}\n".encode())
-    if lf.gt_disp is not None:
-        lo, hi = float(np.nanmin(lf.gt_disp)), float(np.nanmax(lf.gt_disp))
-    else:
-        lo, hi = (float(v) for v in np.nanpercentile(disp, [1, 99]))
+    lo, hi = display_range(lf, disp)
     _write_png(out_dir / "figures" / f"{lf.name}_disp.png", colourise(disp, lo, hi))
-    result = {"scene": lf.name, "runtime_s": runtime, "shape": list(disp.shape)}
+    result = {"scene": lf.name, "runtime_s": runtime, "shape": list(disp.shape),
+              "input_y_order": patch.input_y_order}
     if lf.gt_disp is not None:
         result["metrics"] = metrics.compute_metrics(disp, lf.gt_disp)
         result["masks"] = {name: metrics.compute_metrics(disp, lf.gt_disp, mask=mask)
@@ -157,38 +167,123 @@ def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size
     return result
 
 
-def write_metrics(results: list, path) -> None:
-    """All scenes' figures (no arrays) as JSON, atomically."""
+def display_range(lf: LightField, disp: np.ndarray) -> tuple[float, float]:
+    """Colour range of a disparity figure: the GT's range, else the map's 1-99th percentile."""
+    if lf.gt_disp is not None:
+        return float(np.nanmin(lf.gt_disp)), float(np.nanmax(lf.gt_disp))
+    finite = disp[np.isfinite(disp)]
+    if not finite.size:
+        return -1.0, 1.0
+    lo, hi = np.percentile(finite, [1, 99])
+    return float(lo), float(hi)
+
+
+def comparison_figure(lf: LightField, entries: list, path) -> None:
+    """One PNG comparing several weights on one scene, written atomically.
+
+    Row 0: the centre view and, where there is one, the GT disparity. Then one
+    row per weights file: its disparity map (the GT's colour range, so rows
+    compare) and its BadPix 0.07 error map (bad pixels red).
+
+    Args:
+        lf: the scene.
+        entries: ``[(label, disparity (H, W), metrics dict or None), ...]``.
+        path: output PNG.
+    """
+    import io as stdio
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    lo, hi = display_range(lf, entries[0][1])
+    rows = 1 + len(entries)
+    fig = Figure(figsize=(7.0, 3.3 * rows), dpi=100)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(rows, 2, squeeze=False)
+    axes[0, 0].imshow(lf.centre)
+    axes[0, 0].set_title(f"{lf.name}: centre view")
+    if lf.gt_disp is not None:
+        image = axes[0, 1].imshow(lf.gt_disp, cmap="viridis", vmin=lo, vmax=hi)
+        fig.colorbar(image, ax=axes[0, 1], fraction=0.046, pad=0.04)
+        axes[0, 1].set_title("ground truth")
+    for row, (label, disp, scores) in enumerate(entries, start=1):
+        image = axes[row, 0].imshow(disp, cmap="viridis", vmin=lo, vmax=hi)
+        fig.colorbar(image, ax=axes[row, 0], fraction=0.046, pad=0.04)
+        axes[row, 0].set_title(label)
+        if lf.gt_disp is not None:
+            axes[row, 1].imshow(badpix_map(disp, lf.gt_disp, lf.centre))
+            text = f"BadPix 0.07 {scores['badpix_0.07']:.2f}" if scores else "BadPix 0.07"
+            axes[row, 1].set_title(f"{label}: {text}")
+    for ax in axes.ravel():
+        ax.set_axis_off()
+    fig.tight_layout()
+    buffer = stdio.BytesIO()
+    fig.savefig(buffer, format="png")
+    write_atomic(Path(path), buffer.getvalue())
+
+
+SUMMARY_KEYS = ("badpix_0.07", "badpix_0.03", "badpix_0.01", "mse_x100")
+
+
+def write_metrics(results: list, path, weights: list | None = None) -> None:
+    """All scenes' figures (no arrays) as JSON, atomically.
+
+    Args:
+        results: dicts from :func:`evaluate_light_field`, each optionally with
+            a ``"weights"`` label.
+        path: output file.
+        weights: optional descriptions of the weights files
+            (``{"label", "path", "input_y_order", ...}``), stored as is.
+
+    The file holds ``scenes`` (one entry per scene and weights file) and
+    ``mean`` over the scored scenes (per weights label when there are several).
+    """
     clean = [{k: v for k, v in r.items() if k != "disparity"} for r in results]
-    scored = [r["metrics"] for r in clean if "metrics" in r]
-    summary = {"scenes": clean}
-    if scored:
-        summary["mean"] = {key: float(np.mean([m[key] for m in scored]))
-                           for key in ("badpix_0.07", "badpix_0.03", "badpix_0.01", "mse_x100")}
+    summary = {}
+    if weights is not None:
+        summary["weights"] = weights
+    summary["scenes"] = clean
+    labels = list(dict.fromkeys(r.get("weights") for r in clean))
+    means = {}
+    for label in labels:
+        scored = [r["metrics"] for r in clean if "metrics" in r and r.get("weights") == label]
+        if scored:
+            means[label] = {key: float(np.mean([m[key] for m in scored])) for key in SUMMARY_KEYS}
+    if means:
+        summary["mean"] = means[labels[0]] if len(labels) == 1 else means
     write_atomic(Path(path), json.dumps(summary, indent=2).encode())
 
 
 def format_table(results: list) -> str:
-    """Per-scene BadPix 0.07/0.03/0.01 and MSE*100, their mean, and the paper's numbers."""
-    header = (f"{'scene':<14}{'BP0.07':>9}{'BP0.03':>9}{'BP0.01':>9}{'MSE*100':>9}{'time s':>9}"
-              f"   {'paper BP0.07':>12}{'paper MSE':>10}")
+    """Per-scene BadPix 0.07/0.03/0.01 and MSE*100, one row per scene and
+    weights file (``"weights"`` label), the paper's row after each scene, and
+    the mean per weights file over scored scenes."""
+    labels = list(dict.fromkeys(r.get("weights") or "-" for r in results))
+    wide = max([len("weights")] + [len(label) for label in labels])
+    header = (f"{'scene':<14}{'weights':<{wide + 2}}{'input_y':<14}{'BP0.07':>9}{'BP0.03':>9}"
+              f"{'BP0.01':>9}{'MSE*100':>9}{'time s':>9}")
     lines = [header, "-" * len(header)]
-    scored = []
-    for r in results:
-        paper = metrics.PAPER_RESULTS.get(r["scene"], {}).get("EPI-ORM")
-        paper_txt = f"{paper[0]:>12.3f}{paper[1]:>10.3f}" if paper else f"{'-':>12}{'-':>10}"
-        if "metrics" in r:
-            m = r["metrics"]
-            scored.append(m)
-            figures = (f"{m['badpix_0.07']:>9.3f}{m['badpix_0.03']:>9.3f}{m['badpix_0.01']:>9.3f}"
-                       f"{m['mse_x100']:>9.3f}")
-        else:
-            figures = f"{'no GT':>9}{'':>27}"
-        lines.append(f"{r['scene']:<14}{figures}{r['runtime_s']:>9.1f}   {paper_txt}")
-    if len(scored) > 1:
-        means = [np.mean([m[k] for m in scored]) for k in
-                 ("badpix_0.07", "badpix_0.03", "badpix_0.01", "mse_x100")]
-        lines.append(f"{'mean':<14}" + "".join(f"{v:>9.3f}" for v in means))
+    scenes = list(dict.fromkeys(r["scene"] for r in results))
+    for scene in scenes:
+        for r in (r for r in results if r["scene"] == scene):
+            if "metrics" in r:
+                m = r["metrics"]
+                figures = "".join(f"{m[k]:>9.3f}" for k in SUMMARY_KEYS)
+            else:
+                figures = f"{'no GT':>9}{'':>27}"
+            lines.append(f"{scene:<14}{r.get('weights') or '-':<{wide + 2}}"
+                         f"{r.get('input_y_order', '-'):<14}{figures}{r['runtime_s']:>9.1f}")
+        paper = metrics.PAPER_RESULTS.get(scene, {}).get("EPI-ORM")
+        if paper:
+            lines.append(f"{scene:<14}{'paper EPI-ORM':<{wide + 2}}{'':<14}{paper[0]:>9.3f}"
+                         f"{'-':>9}{'-':>9}{paper[1]:>9.3f}")
+    for label in labels:
+        scored = [r["metrics"] for r in results if "metrics" in r
+                  and (r.get("weights") or "-") == label]
+        if len(scored) > 1:
+            means = [np.mean([m[k] for m in scored]) for k in SUMMARY_KEYS]
+            lines.append(f"{'mean':<14}{label:<{wide + 2}}{'':<14}"
+                         + "".join(f"{v:>9.3f}" for v in means))
     return "\n".join(lines)
 
 

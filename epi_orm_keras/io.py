@@ -33,6 +33,20 @@ GRID = 9
 DATA_ENV = "EPI_ORM_DATA"
 """Environment variable naming the HCI dataset root."""
 
+BENCHMARK_SCENES = {
+    "training": ("boxes", "cotton", "dino", "sideboard"),
+    "stratified": ("backgammon", "dots", "pyramids", "stripes"),
+    "test": ("bedroom", "bicycle", "herbs", "origami"),
+    "additional": ("antinous", "boardgames", "dishes", "greek", "kitchen", "medieval2", "museum",
+                   "pens", "pillows", "platonic", "rosemary", "table", "tomb", "tower", "town",
+                   "vinyl"),
+}
+"""The HCI 4D Light Field Benchmark's scenes by category folder (Honauer et al.,
+ACCV 2016)."""
+
+BENCHMARK_URL = "https://lightfield-analysis.uni-konstanz.de/"
+"""Where the benchmark is downloaded (after registration; CC BY-NC-SA 4.0)."""
+
 GT_FILE = "gt_disp_lowres.pfm"
 CFG_FILE = "parameters.cfg"
 _HCI_VIEW = re.compile(r"^input_Cam(\d{3})\.png$")
@@ -454,7 +468,9 @@ def find_scene(name: str, data_dir) -> Path:
     ``name`` may also be ``category/scene``.
 
     Raises:
-        LightFieldError: no such scene; the message lists the scenes found.
+        LightFieldError: no such scene. For a benchmark scene
+            (:data:`BENCHMARK_SCENES`) the message says where it belongs and
+            where to download it; otherwise it lists the scenes found.
     """
     data_dir = Path(data_dir)
     direct = data_dir / name
@@ -464,6 +480,16 @@ def find_scene(name: str, data_dir) -> Path:
     if name in scenes:
         return scenes[name]
     listed = ", ".join(sorted(scenes)) or "none"
+    category = next((cat for cat, names in BENCHMARK_SCENES.items()
+                     if name.split("/")[-1] in names), None)
+    if category is not None:
+        expected = data_dir / category / name.split("/")[-1]
+        state = ("has no input_CamNNN.png views" if expected.is_dir() else "does not exist")
+        raise LightFieldError(
+            f"scene {name!r} is an HCI benchmark {category} scene that this data folder lacks: "
+            f"expected at {expected} ({state}). Download the benchmark from {BENCHMARK_URL} "
+            f"and unpack it so that {data_dir} holds {'/, '.join(BENCHMARK_SCENES)}/; "
+            f"scenes found under {data_dir}: {listed}")
     raise LightFieldError(f"unknown scene {name!r} under {data_dir}; scenes found: {listed}")
 
 

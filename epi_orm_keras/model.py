@@ -8,9 +8,9 @@ disparity, output (1, 1, 1).
 
 Every weighted layer carries its original name, so the authors' Keras-2 weights
 load by name (:mod:`epi_orm_keras.weights`). The original's Sequential groups
-are flattened into the functional graph; the two things that differ from the
-Keras-2 file layout are written down in ``weights.LEGACY_GROUPS`` and
-``weights.LEGACY_BN_ORDER``.
+are flattened into the functional graph; what differs from the Keras-2 file
+layout (group nesting, the residual BN layers' auto-names) is written down once,
+in the docstring of :mod:`epi_orm_keras.weights`.
 """
 
 from __future__ import annotations

@@ -6,13 +6,27 @@ Name mapping between the original Keras-2 file and :func:`model.build_model`
 * Weighted layers keep their original names (``S3_c21``, ``ORM_1x1_1_input_x``,
   ``S2_1_c10_new`` ...), so most weights map by name.
 * The original nests ``layer2_*`` and ``layer_mid`` in Sequential models that
-  Keras 2 auto-names (:data:`LEGACY_GROUPS`); their weights sit one group
-  deeper (``model_weights/sequential_1/S2_1_c10_new/kernel:0``). Our model is
-  flat; the loader reads the inner layer name from the weight name.
-* The residual modules' BatchNormalization layers are unnamed in the original:
-  Keras 2 calls them ``batch_normalization_1..12`` in creation order (branch x's
-  six, then branch y's). We name them ``res1_BN1..6`` / ``res2_BN1..6`` and match
-  them by that order (:func:`legacy_bn_order`).
+  Keras 2 auto-names (:data:`LEGACY_GROUPS`: ``sequential_1..4`` in Keras
+  2.2/2.3, ``sequential``, ``sequential_1..3`` in tf.keras; any other group name
+  works too). Their weights sit one group deeper
+  (``model_weights/sequential_1/S2_1_c10_new/kernel:0``) and carry the inner
+  layer's name, which is what the loader reads. Our model is flat.
+* The residual modules' twelve BatchNormalization layers are unnamed in the
+  original. Keras 2.2/2.3 auto-names them ``batch_normalization_1..12``,
+  tf.keras ``batch_normalization``, ``batch_normalization_1..11`` (both in
+  creation order: branch x's six, then branch y's). We name them
+  ``res1_BN1..6`` / ``res2_BN1..6``; ``resK_BNi`` follows the convolution
+  ``resK_c{2i}``. A full-model file's ``model_config`` names each BN's input
+  layer, so the loader matches them by that convolution; a weights-only file
+  has no graph, so they are matched by the auto-name's number
+  (:func:`legacy_bn_order`).
+* The auxiliary heads of the released three-output file (:data:`model.AUX_HEAD_NAMES`)
+  load into a model built with ``aux_heads=True`` and are reported as unused
+  otherwise.
+
+The released file also implies a patch layout: the authors' test script feeds
+it ``input_y`` bottom view first (:data:`config.KERAS2_DEFAULT_ORDER`), so
+:func:`load_model_file` returns that order for a Keras-2 file.
 """
 
 from __future__ import annotations
@@ -20,30 +34,47 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+import warnings
 from pathlib import Path
 
 import h5py
 import keras
 import numpy as np
 
-from .config import ModelConfig
+from .config import KERAS2_DEFAULT_ORDER, TRAINING_ORDER, ModelConfig, check_input_y_order
 
 LEGACY_GROUPS = {
-    "sequential_1": "layer2 of branch x (S2_1_*)",
-    "sequential_2": "layer2 of branch y (S2_2_*)",
-    "sequential_3": "layer_mid of branch x (input_xcov_mid_*, input_xBN_mid_*)",
-    "sequential_4": "layer_mid of branch y (input_ycov_mid_*, input_yBN_mid_*)",
+    "layer2 of branch x (S2_1_*)": ("sequential_1", "sequential"),
+    "layer2 of branch y (S2_2_*)": ("sequential_2", "sequential_1"),
+    "layer_mid of branch x (input_xcov_mid_*, input_xBN_mid_*)": ("sequential_3", "sequential_2"),
+    "layer_mid of branch y (input_ycov_mid_*, input_yBN_mid_*)": ("sequential_4", "sequential_3"),
 }
-"""Keras-2 auto-named Sequential groups of the original file and what they hold."""
+"""The original's Sequential groups: (Keras 2.2/2.3 name, tf.keras name). For
+the reader; the loader does not depend on group names."""
 
-_AUTO_BN = re.compile(r"^batch_normalization_(\d+)$")
+_AUTO_BN = re.compile(r"^batch_normalization(?:_(\d+))?$")
+
+MAX_LISTED_PROBLEMS = 12
+"""A mismatch message lists this many problems, then a count of the rest."""
+
+
+def _auto_bn_number(name: str) -> int:
+    """0 for ``batch_normalization``, n for ``batch_normalization_n``."""
+    return int(_AUTO_BN.match(name).group(1) or 0)
 
 
 def legacy_bn_order(cfg: ModelConfig = ModelConfig()) -> list[str]:
-    """Our names of the residual BN layers, in Keras-2 auto-name order
-    (``batch_normalization_1`` first)."""
+    """Our names of the residual BN layers in Keras-2 creation order (the order
+    of the auto-names' numbers)."""
     return ([f"res1_BN{i}" for i in range(1, cfg.res_blocks + 1)]
             + [f"res2_BN{i}" for i in range(1, cfg.res_blocks + 1)])
+
+
+def residual_bn_inputs(cfg: ModelConfig = ModelConfig()) -> dict[str, str]:
+    """``{our residual BN name: the convolution it follows}``, e.g.
+    ``res1_BN1 -> res1_c2`` (:func:`model.apply_residual_module`)."""
+    return {name: f"{name.split('_BN')[0]}_c{2 * int(name.split('_BN')[1])}"
+            for name in legacy_bn_order(cfg)}
 
 
 class WeightsError(ValueError):
@@ -60,17 +91,22 @@ class LegacyLoadReport:
         unused: file layers not used by the model (e.g. the auxiliary heads),
             with their group path.
         keras_version: the file's ``keras_version`` attribute, if any.
+        bn_matching: how the auto-named residual BN layers were matched:
+            "graph" (by the convolution before each, from ``model_config``) or
+            "auto-name order" (weights-only files).
     """
 
     path: Path
     loaded: list
     unused: list
     keras_version: str | None = None
+    bn_matching: str = "graph"
 
     def summary(self) -> str:
         text = f"{self.path}: loaded {len(self.loaded)} layers"
         if self.keras_version:
             text += f" (Keras {self.keras_version} file)"
+        text += f"; residual BN matched by {self.bn_matching}"
         if self.unused:
             text += f"; not used: {', '.join(self.unused)}"
         return text
@@ -80,22 +116,68 @@ def _text(value) -> str:
     return value.decode("utf-8") if isinstance(value, bytes) else str(value)
 
 
-def read_legacy_weights(path) -> tuple[dict, dict, str | None]:
+def check_hdf5(path) -> Path:
+    """Raise :class:`WeightsError` unless ``path`` is an existing, non-empty HDF5 file."""
+    path = Path(path)
+    if not path.is_file():
+        raise WeightsError(f"{path}: weights file not found")
+    size = path.stat().st_size
+    if size == 0:
+        raise WeightsError(f"{path}: empty file (0 bytes), not a weights file")
+    if not h5py.is_hdf5(path):
+        with open(path, "rb") as handle:
+            head = handle.read(8)
+        raise WeightsError(f"{path}: not an HDF5 file ({size} bytes, starting {head!r}); "
+                           "expected a Keras .weights.h5 or a Keras-2 .hdf5")
+    return path
+
+
+def _problem_list(path, model_name: str, problems: list) -> str:
+    shown = problems[:MAX_LISTED_PROBLEMS]
+    text = f"{path}: cannot load into {model_name}: {len(problems)} problem(s):\n  "
+    text += "\n  ".join(shown)
+    if len(problems) > len(shown):
+        text += f"\n  ... and {len(problems) - len(shown)} more"
+    return text
+
+
+def _bn_inputs_from_config(handle) -> dict[str, str] | None:
+    """``{file BN name: its input layer}`` for auto-named BN layers, from a
+    full-model file's ``model_config``; None when the file has no usable graph."""
+    raw = handle.attrs.get("model_config")
+    if raw is None:
+        return None
+    try:
+        config = json.loads(_text(raw))
+        layers = config["config"]["layers"]
+    except (ValueError, KeyError, TypeError):
+        return None
+    inputs = {}
+    for layer in layers:
+        if layer.get("class_name") != "BatchNormalization" or not _AUTO_BN.match(layer["name"]):
+            continue
+        try:
+            inputs[layer["name"]] = layer["inbound_nodes"][0][0][0]
+        except (KeyError, IndexError, TypeError):
+            return None
+    return inputs or None
+
+
+def read_legacy_weights(path) -> tuple[dict, dict, str | None, dict | None]:
     """Read every weight of a Keras-2 HDF5 file (full model or weights only).
 
     Returns:
-        (weights, groups, keras_version): ``weights[layer][var] = ndarray`` with
-        ``var`` like ``kernel`` or ``moving_mean``; ``groups[layer]`` the
-        top-level group that held it.
+        (weights, groups, keras_version, bn_inputs): ``weights[layer][var] =
+        ndarray`` with ``var`` like ``kernel`` or ``moving_mean``;
+        ``groups[layer]`` the top-level group that held it; ``bn_inputs`` the
+        input layer of each auto-named BN layer from ``model_config``, or None.
 
     Raises:
-        WeightsError: not an HDF5 file or not in the Keras-2 layout.
+        WeightsError: empty, not HDF5, or not in the Keras-2 layout.
     """
-    path = Path(path)
+    path = check_hdf5(path)
     try:
         handle = h5py.File(path, "r")
-    except FileNotFoundError:
-        raise WeightsError(f"{path}: weights file not found") from None
     except OSError as exc:
         raise WeightsError(f"{path}: not a readable HDF5 file ({exc})") from None
     with handle:
@@ -106,6 +188,9 @@ def read_legacy_weights(path) -> tuple[dict, dict, str | None]:
         version = handle.attrs.get("keras_version")
         weights, groups = {}, {}
         for group_name in (_text(n) for n in root.attrs["layer_names"]):
+            if group_name not in root:
+                raise WeightsError(f"{path}: layer_names lists {group_name!r} but the file has "
+                                   "no such group")
             group = root[group_name]
             for weight_name in (_text(n) for n in group.attrs.get("weight_names", [])):
                 parts = weight_name.split("/")
@@ -116,15 +201,44 @@ def read_legacy_weights(path) -> tuple[dict, dict, str | None]:
                                        "such dataset")
                 weights.setdefault(layer, {})[var] = np.asarray(group[weight_name])
                 groups[layer] = group_name
-    return weights, groups, None if version is None else _text(version)
+        bn_inputs = _bn_inputs_from_config(handle)
+    return weights, groups, None if version is None else _text(version), bn_inputs
+
+
+def _match_residual_bn(weights: dict, bn_inputs: dict | None, cfg: ModelConfig, problems: list):
+    """``({our BN name: file layer name}, method)`` for the residual BN layers."""
+    auto = [name for name in weights if _AUTO_BN.match(name)]
+    if not auto:
+        return {}, "name"
+    wanted = residual_bn_inputs(cfg)
+    if bn_inputs is not None and set(auto) <= set(bn_inputs):
+        by_input = {}
+        for name in auto:
+            by_input.setdefault(bn_inputs[name], []).append(name)
+        renamed = {}
+        for ours, conv in wanted.items():
+            found = by_input.get(conv, [])
+            if len(found) == 1:
+                renamed[ours] = found[0]
+            else:
+                problems.append(f"expected one auto-named BatchNormalization after {conv!r} "
+                                f"(our {ours!r}), found {len(found)}: {found}")
+        return renamed, "graph"
+    auto.sort(key=_auto_bn_number)
+    order = legacy_bn_order(cfg)
+    if len(auto) != len(order):
+        problems.append(f"expected {len(order)} auto-named residual BatchNormalization layers, "
+                        f"found {len(auto)}: {auto}")
+    return dict(zip(order, auto)), "auto-name order"
 
 
 def load_legacy_weights(model: keras.Model, path, cfg: ModelConfig = ModelConfig()) -> LegacyLoadReport:
     """Load the original Keras-2 HDF5 weights into a model from :func:`build_model`.
 
-    Maps by original layer name (nested Sequential groups included), the
-    residual BN layers by Keras-2 auto-name order, checks every shape, and
-    reports the file's layers the model did not use.
+    Maps by original layer name (Sequential groups of any name included), the
+    residual BN layers by the convolution before each (full-model files) or by
+    auto-name number (weights-only files), checks every shape, and reports
+    the file's layers the model did not use.
 
     Args:
         model: the target model (built with ``cfg``).
@@ -135,22 +249,18 @@ def load_legacy_weights(model: keras.Model, path, cfg: ModelConfig = ModelConfig
         :class:`LegacyLoadReport`.
 
     Raises:
-        WeightsError: listing every missing layer or variable and every shape
-            mismatch; nothing is assigned in that case.
+        WeightsError: listing the first :data:`MAX_LISTED_PROBLEMS` missing
+            layers or variables and shape mismatches and a count of the rest;
+            nothing is assigned in that case.
     """
     path = Path(path)
-    weights, groups, version = read_legacy_weights(path)
-    auto = sorted((name for name in weights if _AUTO_BN.match(name)),
-                  key=lambda name: int(_AUTO_BN.match(name).group(1)))
-    order = legacy_bn_order(cfg)
-    renamed = dict(zip(order, auto))
+    weights, groups, version, bn_inputs = read_legacy_weights(path)
     problems = []
-    if auto and len(auto) != len(order):
-        problems.append(f"expected {len(order)} auto-named residual BatchNormalization layers, "
-                        f"found {len(auto)}: {auto}")
+    renamed, method = _match_residual_bn(weights, bn_inputs, cfg, problems)
+    unmatched = set(legacy_bn_order(cfg)) - set(renamed) if method == "graph" else set()
     assignments, used = [], set()
     for layer in model.layers:
-        if not layer.weights:
+        if not layer.weights or layer.name in unmatched:   # already reported
             continue
         source = renamed.get(layer.name, layer.name)
         if source not in weights:
@@ -170,13 +280,13 @@ def load_legacy_weights(model: keras.Model, path, cfg: ModelConfig = ModelConfig
         used.add(source)
         assignments.append((layer, values))
     if problems:
-        raise WeightsError(f"{path}: cannot load into {model.name}:\n  " + "\n  ".join(problems))
+        raise WeightsError(_problem_list(path, model.name, problems))
     for layer, values in assignments:
         layer.set_weights(values)
     unused = [f"{groups[name]}/{name}" if groups[name] != name else name
               for name in weights if name not in used]
     return LegacyLoadReport(path=path, loaded=[layer.name for layer, _ in assignments],
-                            unused=unused, keras_version=version)
+                            unused=unused, keras_version=version, bn_matching=method)
 
 
 def is_legacy_file(path) -> bool:
@@ -208,7 +318,7 @@ def save_config(cfg: ModelConfig, weights_path) -> Path:
     return target
 
 
-def load_model_file(path, cfg: ModelConfig | None = None):
+def load_model_file(path, cfg: ModelConfig | None = None, input_y_order: str | None = None):
     """Build a ready model from any supported weights file.
 
     * ``.keras``: the full native model (``safe_mode=True``).
@@ -216,33 +326,84 @@ def load_model_file(path, cfg: ModelConfig | None = None):
       config in the sidecar ``.config.json`` when ``cfg`` is None.
     * anything else in the Keras-2 layout (``model.hdf5``): the legacy loader.
 
+    Args:
+        path: the weights file.
+        cfg: the architecture (None: from the sidecar, or the paper's).
+        input_y_order: override of the ``input_y`` view order the returned
+            config records (:data:`config.INPUT_Y_ORDERS`). None: the order the
+            weights were made with: the sidecar's (this project trains
+            "top-first"), "bottom-first" for a Keras-2 file (the authors'
+            test script feeds their released file that way).
+
     Returns:
-        (model, cfg, report): ``report`` is a :class:`LegacyLoadReport` or None.
+        (model, cfg, report): ``cfg.input_y_order`` is the order to cut
+        patches in; ``report`` is a :class:`LegacyLoadReport` or None.
 
     Raises:
-        WeightsError: the file is missing or does not fit the architecture.
+        WeightsError: the file is missing, empty, not HDF5 / not a Keras file,
+            or does not fit the architecture.
     """
-    from .model import build_model
+    from .model import build_model, config_from_model
     from . import layers  # noqa: F401  (registers OrientedRelation for .keras files)
 
     path = Path(path)
+    if input_y_order is not None:
+        check_input_y_order(input_y_order, "--input-y-order")
     if not path.is_file():
         raise WeightsError(f"{path}: weights file not found")
+    if path.stat().st_size == 0:
+        raise WeightsError(f"{path}: empty file (0 bytes), not a weights file")
     if path.suffix == ".keras":
         try:
-            model = keras.saving.load_model(path, safe_mode=True, compile=False)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                model = keras.saving.load_model(path, safe_mode=True, compile=False)
         except Exception as exc:
-            raise WeightsError(f"{path}: cannot load Keras model: {exc}") from None
+            raise WeightsError(f"{path}: cannot load Keras model: {_short(exc)}") from None
+        order = input_y_order or (cfg.input_y_order if cfg is not None else TRAINING_ORDER)
+        cfg = dataclasses.replace(cfg or config_from_model(model), input_y_order=order)
         return model, cfg, None
+    check_hdf5(path)
     if cfg is None:
-        sidecar = config_path_for(path)
-        cfg = (ModelConfig.from_dict(json.loads(sidecar.read_text())["model"])
-               if sidecar.is_file() else ModelConfig())
-    model = build_model(cfg)
+        cfg = read_config(path)
     if is_legacy_file(path):
+        cfg = dataclasses.replace(cfg, input_y_order=input_y_order or KERAS2_DEFAULT_ORDER)
+        model = build_model(cfg)
         return model, cfg, load_legacy_weights(model, path, cfg)
-    try:
-        model.load_weights(path)
-    except Exception as exc:
-        raise WeightsError(f"{path}: weights do not fit the model {cfg}: {exc}") from None
+    if input_y_order is not None:
+        cfg = dataclasses.replace(cfg, input_y_order=input_y_order)
+    model = build_model(cfg)
+    # Keras warns once per unmatched variable before it raises: keep only our message.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            model.load_weights(path)
+        except Exception as exc:
+            raise WeightsError(f"{path}: weights do not fit the model {cfg}: "
+                               f"{_short(exc)}") from None
     return model, cfg, None
+
+
+def read_config(weights_path) -> ModelConfig:
+    """The :class:`ModelConfig` in a weights file's sidecar, or the paper's
+    config when there is none.
+
+    Raises:
+        WeightsError: the sidecar exists but is not valid JSON or holds unknown
+            or invalid fields; the message names it.
+    """
+    sidecar = config_path_for(weights_path)
+    if not sidecar.is_file():
+        return ModelConfig()
+    try:
+        values = json.loads(sidecar.read_text())["model"]
+        return ModelConfig.from_dict(values)
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
+        raise WeightsError(f"{sidecar}: not a valid model config sidecar ({_short(exc)})") from None
+
+
+def _short(exc: Exception, limit: int = 600) -> str:
+    """An exception's message cut to ``limit`` characters (Keras' can run to
+    kilobytes: it prints the target variable's values)."""
+    text = str(exc).split("Target variable:")[0].strip()
+    return text if len(text) <= limit else text[:limit] + f" ... [{len(text) - limit} more characters]"

@@ -1,5 +1,11 @@
 """The committed weights reproduce the cotton figures recorded in
-weights/epi_orm_hci.results.json (and RESULTS.md) within 0.05."""
+weights/epi_orm_hci.results.json (and RESULTS.md).
+
+The full 512x512 map takes minutes on a 2-core CPU, so the test predicts every
+4th row and column of the evaluated region (14,641 pixels, each an independent
+prediction) and compares with the figures recorded for exactly those pixels of
+the full map; the full map's figures are checked to lie near them.
+"""
 
 import json
 from pathlib import Path
@@ -10,23 +16,30 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 WEIGHTS = ROOT / "weights" / "epi_orm_hci.weights.h5"
 RECORD = ROOT / "weights" / "epi_orm_hci.results.json"
+KEYS = ("badpix_0.07", "badpix_0.03", "badpix_0.01", "mse_x100")
 
 
-@pytest.mark.slow
 def test_bundled_weights_reproduce_cotton(data_dir):
     if not WEIGHTS.is_file():
         pytest.skip(f"no bundled weights at {WEIGHTS}")
-    from epi_orm_keras import epi, io, metrics
-    from epi_orm_keras.evaluation import predict_disparity
+    from epi_orm_keras import epi, evaluation, io, metrics
     from epi_orm_keras.weights import load_model_file
 
     record = json.loads(RECORD.read_text())
     assert record["validation"] not in metrics.TEST_SCENES
     model, cfg, _ = load_model_file(WEIGHTS)
+    assert cfg.input_y_order == "top-first"              # trained on the training layout
+    model = evaluation.inference_model(model)             # as evaluate.py predicts
     lf = io.load_scene("cotton", data_dir)
-    disp = predict_disparity(model, epi.stacks_from_light_field(lf, cfg.patch), batch_size=2048,
-                             progress=False)
+    stacks = epi.stacks_from_light_field(lf, cfg.patch)
+    grid = np.arange(metrics.EVAL_BORDER, 512 - metrics.EVAL_BORDER, 4)
+    ys, xs = (a.ravel() for a in np.meshgrid(grid, grid, indexing="ij"))
+    px, py = epi.cut_patch_pairs(stacks, ys, xs)
+    disp = np.full(lf.shape, np.nan, dtype=np.float32)
+    disp[ys, xs] = evaluation.predict_batches(model, px, py, batch_size=1024)
     got = metrics.compute_metrics(disp, lf.gt_disp)
-    for key in ("badpix_0.07", "badpix_0.03", "badpix_0.01", "mse_x100"):
-        assert got[key] == pytest.approx(record["cotton"][key], abs=0.05), key
-    assert np.isfinite(disp).all()
+    assert got["pixels"] == 121 * 121
+    for key in KEYS:
+        # One pixel is 0.0068 BadPix points here: the tolerance allows float rounding only.
+        assert got[key] == pytest.approx(record["cotton_every_4th_pixel"][key], abs=0.05), key
+        assert got[key] == pytest.approx(record["cotton"][key], rel=0.05), key

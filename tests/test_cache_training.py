@@ -82,8 +82,9 @@ def test_sampled_patches_equal_refocused_slices(small_cache):
         rows = np.clip(np.rint(shifted.row_stack()), 0, 255).astype(np.uint8)
         cols = np.clip(np.rint(shifted.col_stack()), 0, 255).astype(np.uint8)
         y, x = ys[i], xs[i]
-        np.testing.assert_array_equal(px[i], rows[:, y, x - 14:x + 15] / np.float32(255))
-        np.testing.assert_array_equal(py[i], cols[:, y - 14:y + 15, x] / np.float32(255))
+        scale = np.float32(1 / 255)      # the original's np.float32((1/255) * patch)
+        np.testing.assert_array_equal(px[i], rows[:, y, x - 14:x + 15].astype(np.float32) * scale)
+        np.testing.assert_array_equal(py[i], cols[:, y - 14:y + 15, x].astype(np.float32) * scale)
         assert labels[i, 0, 0, 0] == pytest.approx(lf.gt_disp[y, x] - alphas[level_ids[i]], abs=1e-6)
 
 

@@ -8,12 +8,12 @@ from epi_orm_keras.config import PatchConfig
 def _hand_patch_x(rows, y, x, m=14):
     """Horizontal patch sliced by hand with explicit edge clamping."""
     cols = np.clip(np.arange(x - m, x + m + 1), 0, rows.shape[2] - 1)
-    return rows[:, y, cols, :].astype(np.float32) / 255
+    return rows[:, y, cols, :].astype(np.float32) * np.float32(1 / 255)
 
 
 def _hand_patch_y(cols_views, y, x, m=14):
     rows = np.clip(np.arange(y - m, y + m + 1), 0, cols_views.shape[1] - 1)
-    return cols_views[:, rows, x, :].astype(np.float32) / 255
+    return cols_views[:, rows, x, :].astype(np.float32) * np.float32(1 / 255)
 
 
 def test_patches_equal_hand_slices_on_cotton(cotton):
@@ -23,9 +23,11 @@ def test_patches_equal_hand_slices_on_cotton(cotton):
     xs = np.array([14, 123, 497, 0, 511, 3, 511, 250])
     px, py = epi.cut_patch_pairs(stacks, ys, xs)
     assert px.shape == py.shape == (8, 9, 29, 3) and px.dtype == np.float32
-    # Interior pixels: plain slices exactly as the original training code.
-    np.testing.assert_array_equal(px[1], rows[:, 300, 123 - 14:123 + 15, :] / np.float32(255))
-    np.testing.assert_array_equal(py[1], cols[:, 300 - 14:300 + 15, 123, :] / np.float32(255))
+    # Interior pixels: plain slices exactly as the original training code
+    # (np.float32((1/255) * patch) on float32 patches).
+    scale = np.float32(1 / 255)
+    np.testing.assert_array_equal(px[1], rows[:, 300, 123 - 14:123 + 15, :].astype(np.float32) * scale)
+    np.testing.assert_array_equal(py[1], cols[:, 300 - 14:300 + 15, 123, :].astype(np.float32) * scale)
     for i, (y, x) in enumerate(zip(ys, xs)):
         np.testing.assert_array_equal(px[i], _hand_patch_x(rows, y, x))
         np.testing.assert_array_equal(py[i], _hand_patch_y(cols, y, x))
@@ -55,7 +57,7 @@ def test_patch_layout_axes():
     cols[..., 1] = np.arange(h)[None, :, None]
     stacks = epi.make_stacks(rows, cols, 14)
     px, py = epi.cut_patch_pairs(stacks, [20], [25])
-    np.testing.assert_array_equal(px[0, :, 0, 0] * 255, np.arange(9))
+    np.testing.assert_array_equal(np.rint(px[0, :, 0, 0] * 255), np.arange(9))
     np.testing.assert_array_equal(np.rint(px[0, 0, :, 1] * 255), np.arange(11, 40))
     np.testing.assert_array_equal(np.rint(py[0, :, 0, 0] * 255), 10 * np.arange(9))
     np.testing.assert_array_equal(np.rint(py[0, 0, :, 1] * 255), np.arange(6, 35))

@@ -1,4 +1,5 @@
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -14,24 +15,27 @@ from epi_orm_keras.config import ModelConfig
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def small_weights(tmp_path_factory):
+def _tiny_weights(folder, seed, name="tiny"):
     """A tiny EPI-ORM (4 filters) with random weights, saved with its config sidecar."""
     import keras
 
     from epi_orm_keras.model import build_model
     from epi_orm_keras.weights import save_config
 
-    folder = tmp_path_factory.mktemp("weights")
-    keras.utils.set_random_seed(3)
+    keras.utils.set_random_seed(seed)
     cfg = ModelConfig(filters=4)
     model = build_model(cfg)
     head = model.get_layer("loss_output")
     head.set_weights([head.get_weights()[0] * 20, head.get_weights()[1]])
-    path = folder / "tiny.weights.h5"
+    path = folder / f"{name}.weights.h5"
     model.save_weights(path)
     save_config(cfg, path)
     return path
+
+
+@pytest.fixture(scope="module")
+def small_weights(tmp_path_factory):
+    return _tiny_weights(tmp_path_factory.mktemp("weights"), 3)
 
 
 def test_prediction_equals_direct_patches(small_weights, synthetic_small, tmp_path):
@@ -129,32 +133,163 @@ def test_cli_end_to_end_on_cotton(small_weights, data_dir, tmp_path):
     assert "cotton" in proc.stdout and "0.869" in proc.stdout  # the paper's number beside ours
 
 
-def test_cli_errors(small_weights, data_dir, tmp_path):
-    proc = _run("--scene", "boxes", "--data-dir", str(data_dir), "--weights", str(small_weights),
-                "--out", str(tmp_path / "o"))
-    assert proc.returncode != 0 and "unknown scene 'boxes'" in proc.stderr and "cotton" in proc.stderr
+def _main(capsys, *args):
+    """evaluate.main in this process (no interpreter start): (exit code, stdout, stderr)."""
+    import evaluate as evaluate_cli
+
+    try:
+        code = evaluate_cli.main(list(args))
+    except SystemExit as exc:          # argparse errors
+        code = exc.code
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def test_cli_errors(small_weights, data_dir, tmp_path, capsys):
+    code, _, err = _main(capsys, "--scene", "boxes", "--data-dir", str(data_dir), "--weights",
+                         str(small_weights), "--out", str(tmp_path / "o"))
+    assert code == 2
+    assert (f"scene 'boxes' is an HCI benchmark training scene that this data folder lacks: "
+            f"expected at {data_dir / 'training' / 'boxes'} (does not exist)") in err
+    assert io.BENCHMARK_URL in err and "cotton" in err
+    code, _, err = _main(capsys, "--scene", "cottn", "--data-dir", str(data_dir), "--weights",
+                         str(small_weights), "--out", str(tmp_path / "o"))
+    assert code == 2 and "unknown scene 'cottn'" in err
+    code, _, err = _main(capsys, "--scene", "cotton", "--data-dir", str(tmp_path / "typo"),
+                         "--weights", str(small_weights), "--out", str(tmp_path / "o"))
+    assert code == 2 and f"--data-dir {tmp_path / 'typo'}: dataset folder not found" in err
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    code, _, err = _main(capsys, "--scene", "cotton", "--data-dir", str(data_dir), "--weights",
+                         str(small_weights), "--out", str(blocker))
+    assert code == 2 and f"--out {blocker}: exists and is not a folder" in err
+    code, _, err = _main(capsys, "--batch-size", "0", "--weights", str(small_weights))
+    assert code == 2 and "--batch-size must be >= 1, got 0" in err
     broken = tmp_path / "broken"
     shutil.copytree(data_dir / "training" / "dino", broken)
     (broken / "input_Cam040.png").unlink()
-    proc = _run("--lf-dir", str(broken), "--weights", str(small_weights), "--out", str(tmp_path / "o"))
-    assert proc.returncode != 0 and "missing 1 view(s): input_Cam040.png" in proc.stderr
+    code, _, err = _main(capsys, "--lf-dir", str(broken), "--weights", str(small_weights),
+                         "--out", str(tmp_path / "o"))
+    assert code == 2 and "missing 1 view(s): input_Cam040.png" in err
     wrong = tmp_path / "wrong.weights.h5"
     shutil.copy(small_weights, wrong)   # no sidecar: default 128-filter architecture
-    proc = _run("--scene", "cotton", "--data-dir", str(data_dir), "--weights", str(wrong),
-                "--out", str(tmp_path / "o"))
-    assert proc.returncode != 0 and "wrong.weights.h5: weights do not fit" in proc.stderr
+    code, _, err = _main(capsys, "--scene", "cotton", "--data-dir", str(data_dir), "--weights",
+                         str(wrong), "--out", str(tmp_path / "o"))
+    assert code == 2 and "wrong.weights.h5: weights do not fit" in err
+    assert len(err) < 2000                       # Keras' variable dump is cut
 
 
-def test_cli_without_dataset_runs_synthetic(small_weights, tmp_path):
+def test_cli_synthetic_scene(small_weights, tmp_path):
     import os
 
     env = {k: v for k, v in os.environ.items() if k != io.DATA_ENV}
     proc = subprocess.run([sys.executable, str(ROOT / "evaluate.py"), "--weights",
                            str(small_weights), "--out", str(tmp_path / "o"), "--no-progress",
-                           "--data-dir", str(tmp_path / "nowhere")],
+                           "--synthetic"],
                           capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "synthetic scene" in proc.stdout
     summary = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert summary["scenes"][0]["scene"] == "synthetic_0"
     assert summary["scenes"][0]["metrics"]["pixels"] == 482 * 482
+
+
+def test_cli_input_y_order_default_is_the_library_default():
+    import evaluate as evaluate_cli
+
+    from epi_orm_keras.config import INPUT_Y_ORDERS
+
+    assert evaluate_cli.INPUT_Y_ORDERS == tuple(INPUT_Y_ORDERS)
+    assert evaluate_cli.parse_args([]).input_y_order is None        # each file's own order
+
+
+def test_weights_labels():
+    import evaluate as evaluate_cli
+
+    paths = [Path("weights/epi_orm_hci.weights.h5"), Path("EPI_test/model.hdf5"),
+             Path("runs/a/best.weights.h5"), Path("runs/b/best.weights.h5"), Path("x/m.keras"),
+             Path("y/m.keras"), Path("y/m.keras")]
+    assert evaluate_cli.weights_labels(paths) == ["epi_orm_hci", "model", "a_best", "b_best",
+                                                  "x_m", "y_m", "y_m_2"]
+
+
+def test_cli_boxes_stand_in_compares_two_weights(small_weights, data_dir, tmp_path):
+    """`--scene boxes` on a folder laid out like the benchmark (cotton's files copied
+    in as training/boxes), scored with two weights files side by side."""
+    root = tmp_path / "hci"
+    shutil.copytree(data_dir / "training" / "cotton", root / "training" / "boxes")
+    other = _tiny_weights(tmp_path, 11, name="other")
+    out = tmp_path / "out"
+    proc = _run("--scene", "boxes", "--data-dir", str(root), "--weights", str(small_weights),
+                str(other), "--out", str(out), "--batch-size", "2048", "--no-progress")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    from epi_orm_keras import metrics
+
+    gt = io.read_pfm(root / "training" / "boxes" / "gt_disp_lowres.pfm")
+    summary = json.loads((out / "metrics.json").read_text())
+    assert [w["label"] for w in summary["weights"]] == ["tiny", "other"]
+    assert {w["input_y_order"] for w in summary["weights"]} == {"top-first"}
+    assert [(s["scene"], s["weights"]) for s in summary["scenes"]] == [("boxes", "tiny"),
+                                                                       ("boxes", "other")]
+    maps = {}
+    for label, scene in zip(("tiny", "other"), summary["scenes"]):
+        maps[label] = io.read_pfm(out / label / "disp_maps" / "boxes.pfm")
+        assert maps[label].shape == (512, 512)
+        assert scene["metrics"]["badpix_0.07"] == pytest.approx(metrics.badpix(maps[label], gt, 0.07))
+        own = json.loads((out / label / "metrics.json").read_text())
+        assert own["scenes"][0]["metrics"] == scene["metrics"]
+        assert summary["mean"][label]["mse_x100"] == pytest.approx(metrics.mse100(maps[label], gt))
+    assert np.abs(maps["tiny"] - maps["other"]).mean() > 1e-3      # two different networks
+    figure = iio.imread(out / "figures" / "compare_boxes.png")
+    assert figure.ndim == 3 and figure.shape[0] > figure.shape[1]   # three rows of two panels
+    table = [line for line in proc.stdout.splitlines() if line.split()[:1] == ["boxes"]]
+    assert [line.split()[1] for line in table] == ["tiny", "other", "paper"]
+    assert "13.373" in table[2] and "4.189" in table[2]          # the paper's boxes row
+
+
+def _crop_scene(src, dst, y0, x0, size):
+    """A size x size crop of an HCI scene folder (views, GT, cfg) in the same layout."""
+    dst.mkdir(parents=True)
+    for view in src.glob("input_Cam*.png"):
+        iio.imwrite(dst / view.name, iio.imread(view)[y0:y0 + size, x0:x0 + size])
+    io.write_pfm(dst / "gt_disp_lowres.pfm",
+                 io.read_pfm(src / "gt_disp_lowres.pfm")[y0:y0 + size, x0:x0 + size])
+    cfg = (src / "parameters.cfg").read_text()
+    cfg = re.sub(r"(image_resolution_[xy]_px\s*=\s*)\d+", rf"\g<1>{size}", cfg)
+    (dst / "parameters.cfg").write_text(cfg)
+
+
+def test_cli_keras2_file_uses_the_test_script_layout(data_dir, tmp_path):
+    """evaluate.py with the Keras-2 reference file on a crop of cotton: by default
+    the map equals the original network's outputs on the test-script patches
+    (input_y bottom first), with --input-y-order top-first those on the
+    training-layout patches."""
+    reference = data_dir.parent / "keras2_reference"
+    if not (reference / "original_define_epi_3out.hdf5").is_file():
+        pytest.skip(f"needs the Keras-2 reference file in {reference}")
+    with np.load(reference / "original_define_epi_3out_cotton.npz") as stored:
+        pixels = stored["pixels"]
+        want = {order: stored[f"pred_{layout}_layout_2"].reshape(-1)
+                for order, layout in (("bottom-first", "test"), ("top-first", "train"))}
+    size, margin = 80, 14
+    best = max(((y0, x0) for y0 in range(0, 512 - size + 1, 8)
+                for x0 in range(0, 512 - size + 1, 8)),
+               key=lambda o: np.sum((pixels[:, 0] >= o[0] + margin) & (pixels[:, 0] < o[0] + size - margin)
+                                    & (pixels[:, 1] >= o[1] + margin) & (pixels[:, 1] < o[1] + size - margin)))
+    inside = ((pixels[:, 0] >= best[0] + margin) & (pixels[:, 0] < best[0] + size - margin)
+              & (pixels[:, 1] >= best[1] + margin) & (pixels[:, 1] < best[1] + size - margin))
+    assert inside.sum() >= 5
+    scene = tmp_path / "cotton_crop"
+    _crop_scene(data_dir / "training" / "cotton", scene, best[0], best[1], size)
+    for order, flags in (("bottom-first", []), ("top-first", ["--input-y-order", "top-first"])):
+        out = tmp_path / order
+        proc = _run("--lf-dir", str(scene), "--weights", str(reference / "original_define_epi_3out.hdf5"),
+                    "--out", str(out), "--no-progress", *flags)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        assert f"original_define_epi_3out: input_y view order {order}" in proc.stdout
+        assert "not used: S3_c_1_last" in proc.stdout
+        disp = io.read_pfm(out / "disp_maps" / "cotton_crop.pfm")
+        got = disp[pixels[inside, 0] - best[0], pixels[inside, 1] - best[1]]
+        np.testing.assert_allclose(got, want[order][inside], atol=5e-4, rtol=0)
+        summary = json.loads((out / "metrics.json").read_text())
+        assert summary["weights"][0]["input_y_order"] == order
+        assert summary["scenes"][0]["input_y_order"] == order

@@ -73,11 +73,21 @@ def test_parameters_cotton(cotton):
     assert cotton.disparity_range() == (-1.6, 1.5)
 
 
-def test_missing_cfg_falls_back_to_gt(data_dir):
-    lf = io.load_scene("antinous", data_dir)
+def test_missing_cfg_falls_back_to_gt(data_dir, tmp_path):
+    """A scene without parameters.cfg (a user's own capture) takes its range from
+    the GT: a cfg-less copy of antinous."""
+    import shutil
+
+    source = data_dir / "additional" / "antinous"
+    copy = tmp_path / "antinous"
+    shutil.copytree(source, copy, ignore=shutil.ignore_patterns(io.CFG_FILE))
+    assert not (copy / io.CFG_FILE).exists()
+    lf = io.read_light_field(copy)
     assert lf.params.disp_min is None
     lo, hi = lf.disparity_range()
     assert lo == float(lf.gt_disp.min()) and hi == float(lf.gt_disp.max())
+    with_cfg = io.read_light_field(source).disparity_range()
+    assert with_cfg != (lo, hi) and with_cfg == (-3.3, 2.8)     # parameters.cfg wins
 
 
 def test_bad_cfg_value(tmp_path):
@@ -98,8 +108,28 @@ def test_find_scene_across_categories(data_dir):
 
 
 def test_unknown_scene_lists_scenes(data_dir):
-    with pytest.raises(io.LightFieldError, match=r"unknown scene 'boxes'.*antinous.*cotton"):
+    with pytest.raises(io.LightFieldError, match=r"unknown scene 'boxs'.*antinous.*cotton"):
+        io.find_scene("boxs", data_dir)
+
+
+def test_missing_benchmark_scene_says_where_and_how(data_dir, tmp_path):
+    with pytest.raises(io.LightFieldError) as info:
         io.find_scene("boxes", data_dir)
+    message = str(info.value)
+    assert message.startswith(f"scene 'boxes' is an HCI benchmark training scene that this data "
+                              f"folder lacks: expected at {data_dir / 'training' / 'boxes'} "
+                              "(does not exist)")
+    assert io.BENCHMARK_URL in message and "antinous, backgammon, cotton" in message
+    # A folder in the right place but without views says so.
+    (tmp_path / "stratified" / "dots").mkdir(parents=True)
+    with pytest.raises(io.LightFieldError, match=r"stratified/dots \(has no input_CamNNN\.png"):
+        io.find_scene("dots", tmp_path)
+    # Once laid out like the benchmark, the same name resolves.
+    standin = tmp_path / "training" / "boxes"
+    standin.mkdir(parents=True)
+    (standin / "input_Cam040.png").write_bytes(b"")
+    assert io.find_scene("boxes", tmp_path) == standin
+    assert sum(len(v) for v in io.BENCHMARK_SCENES.values()) == 28
 
 
 def test_cross_views_loaded(cotton):

@@ -242,7 +242,8 @@ def test_load_model_file_dispatch(tmp_path, source_model):
     legacy = tmp_path / "model.hdf5"
     write_keras2_file(legacy, source_model)
     model, cfg, report = load_model_file(legacy)
-    assert report is not None and cfg == ModelConfig()
+    assert report is not None and cfg == ModelConfig(input_y_order="bottom-first")
+    assert report.bn_matching == "auto-name order"      # the helper's file has no graph
     small = build_model(ModelConfig(filters=8))
     small.save_weights(tmp_path / "small.weights.h5")
     with pytest.raises(WeightsError, match=r"small\.weights\.h5: weights do not fit"):
