@@ -204,6 +204,8 @@ def main(argv=None) -> int:
                                              args.out / "figures" / f"compare_{lf.name}.png")
             # After every scene, so that an interrupted run keeps the scenes it finished.
             evaluation.write_metrics(results, args.out / "metrics.json", weights=described)
+            io.write_atomic(args.out / "table.txt",
+                            (evaluation.format_table(results) + "\n").encode())
     except io.LightFieldError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -6,6 +6,7 @@ Examples:
     python train.py --synthetic 16 --mixed-precision bf16 --run-dir runs/hci
     python train.py --run-dir runs/hci --resume       # continue an interrupted run
     python train.py --run-dir runs/hci --resume --lr 1e-5   # continue at a lower rate
+    python train.py --run-dir runs/hci --overwrite    # delete the run there, start again
     python train.py --filters 16 --steps 300 --steps-per-epoch 100 --synthetic 2
 """
 
@@ -49,8 +50,52 @@ def parse_args(argv=None):
                    help="training batches over which BN statistics are recomputed before each "
                         "validation (0 = the original's moving averages)")
     p.add_argument("--init-weights", default=None, help="start from these .weights.h5")
-    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")
-    return p.parse_args(argv)
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --run-dir from its newest complete checkpoint")
+    p.add_argument("--overwrite", action="store_true",
+                   help="delete the run in --run-dir (not its cache) and start a new one")
+    args = p.parse_args(argv)
+    for flag, minimum in (("epochs", 1), ("steps_per_epoch", 1), ("steps", 1), ("batch_size", 1),
+                          ("checkpoint_every", 1), ("filters", 1), ("refocus", 0),
+                          ("synthetic", 0), ("val_pixels", 0), ("bn_batches", 0),
+                          ("cpu_devices", 0)):
+        value = getattr(args, flag)
+        if value is not None and value < minimum:
+            p.error(f"--{flag.replace('_', '-')} must be >= {minimum}, got {value}")
+    if args.lr is not None and not args.lr > 0:
+        p.error(f"--lr must be > 0, got {args.lr}")
+    if min(args.synthetic_size) < 2 * 15 + 1:
+        p.error(f"--synthetic-size must be at least 31x31 (patch and evaluation border), got "
+                f"{args.synthetic_size[0]}x{args.synthetic_size[1]}")
+    if args.resume and args.overwrite:
+        p.error("--resume and --overwrite exclude each other")
+    return args
+
+
+def _check_paths(args) -> str | None:
+    """An error message for a path that cannot work, before any heavy work."""
+    from epi_orm_keras import io
+
+    given = args.data_dir or (Path(os.environ[io.DATA_ENV]) if os.environ.get(io.DATA_ENV)
+                              else None)
+    if given is not None and not given.is_dir():
+        source = "--data-dir" if args.data_dir else f"${io.DATA_ENV}"
+        return f"{source} {given}: dataset folder not found"
+    run_dir = Path(args.run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        return f"--run-dir {run_dir}: exists and is not a folder"
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        probe = run_dir / ".write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        return f"--run-dir {run_dir}: cannot write there ({exc.strerror or exc})"
+    if args.init_weights and not Path(args.init_weights).is_file():
+        return f"--init-weights {args.init_weights}: file not found"
+    if args.cache and Path(args.cache).is_dir():
+        return f"--cache {args.cache}: is a folder, expected a file path"
+    return None
 
 
 def _split_cpu(backend: str, count: int) -> None:
@@ -83,8 +128,9 @@ def _saved_lr(run_dir: Path, resume: bool) -> float:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    if args.bn_batches < 0:
-        print(f"error: --bn-batches must be >= 0, got {args.bn_batches}", file=sys.stderr)
+    problem = _check_paths(args)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
         return 2
     from epi_orm_keras import runtime
 
@@ -93,7 +139,7 @@ def main(argv=None) -> int:
         _split_cpu(backend, args.cpu_devices)
     from epi_orm_keras import cache, io
     from epi_orm_keras.config import ModelConfig
-    from epi_orm_keras.training import TrainConfig, train
+    from epi_orm_keras.training import RunFolderError, TrainConfig, train
 
     runtime.set_precision(args.mixed_precision)
     data_dir = args.data_dir or io.default_data_dir()
@@ -108,8 +154,8 @@ def main(argv=None) -> int:
         init_weights=args.init_weights, bn_batches=args.bn_batches,
         model=ModelConfig(filters=args.filters, use_orm=not args.no_orm).to_dict())
     try:
-        result = train(cfg, resume=args.resume)
-    except (cache.CacheError, io.LightFieldError) as exc:
+        result = train(cfg, resume=args.resume, overwrite=args.overwrite)
+    except (cache.CacheError, io.LightFieldError, RunFolderError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"step {result['step']}, best val BadPix0.07 {result['best_badpix']}; run in {cfg.run_dir}")

@@ -11,7 +11,10 @@ h5 file holds what the sampler needs, built once:
 
 Refocused views are rounded to uint8 grey levels, as the original's MATLAB
 augmentation saved them as images. The fingerprint hashes every input file's
-bytes and the settings; a cache whose fingerprint differs is stale.
+bytes and the settings; a cache whose fingerprint differs is stale. Every
+dataset is stored with HDF5's Fletcher-32 checksum per chunk and the file with
+checksummed metadata (``libver="latest"``), so damage anywhere in the file is
+found when the cache is loaded, not trained on.
 
 Build from the command line:
     python -m epi_orm_keras.cache build --out cache/hci.h5 [--refocus 8] [--synthetic 8]
@@ -35,7 +38,8 @@ from . import epi, io, refocus, synthetic
 from .config import PatchConfig
 from .metrics import TEST_SCENES
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""2: Fletcher-32 checksums on every dataset (1: none; such caches are stale)."""
 
 HCI_ADDITIONAL = ("antinous", "boardgames", "dishes", "greek", "kitchen", "medieval2", "museum",
                   "pens", "pillows", "platonic", "rosemary", "table", "tomb", "tower", "town",
@@ -162,9 +166,14 @@ def _write_levels(group: h5py.Group, lf: io.LightField, alphas, margin: int) -> 
         stacks = epi.make_stacks(rows, cols, margin)
         level = group.create_group(f"{k:02d}")
         level.attrs["alpha"] = float(alpha)
-        level.create_dataset("rows", data=stacks.rows)
-        level.create_dataset("cols", data=stacks.cols)
-        level.create_dataset("label", data=shifted.gt_disp.astype(np.float32))
+        level.create_dataset("rows", data=stacks.rows, **CHECKSUMMED)
+        level.create_dataset("cols", data=stacks.cols, **CHECKSUMMED)
+        level.create_dataset("label", data=shifted.gt_disp.astype(np.float32), **CHECKSUMMED)
+
+
+CHECKSUMMED = {"chunks": True, "fletcher32": True}
+"""h5py dataset options: chunked storage with a Fletcher-32 checksum per chunk,
+verified by HDF5 on every read."""
 
 
 def _synthetic_config(settings: CacheSettings) -> synthetic.SyntheticConfig:
@@ -187,7 +196,7 @@ def build_cache(path, settings: CacheSettings, log=print) -> Path:
     margin = settings.patch.margin
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
-    with h5py.File(tmp, "w") as f:
+    with h5py.File(tmp, "w", libver="latest") as f:
         f.attrs["fingerprint"] = fingerprint(settings)
         f.attrs["settings"] = settings.to_json()
         f.attrs["format_version"] = FORMAT_VERSION
@@ -255,17 +264,35 @@ def load_cache(path, expected_fingerprint: str | None = None) -> tuple[list, lis
                 scenes = []
                 for scene_name, scene in f[split].items():
                     scenes.append([CachedSource(scene_name, float(level.attrs["alpha"]),
-                                                epi.EPIStacks(level["rows"][...], level["cols"][...],
-                                                              margin), level["label"][...])
+                                                epi.EPIStacks(_verified(level, "rows"),
+                                                              _verified(level, "cols"), margin),
+                                                _verified(level, "label"))
                                    for _, level in sorted(scene.items())])
                 groups.append(scenes)
     except CacheError:
         raise
-    except (OSError, KeyError, ValueError) as exc:
+    except (OSError, KeyError, ValueError, TypeError) as exc:
         raise CacheError(f"{path}: truncated or corrupt cache file ({exc}); delete it to rebuild") from None
     if not groups[0]:
         raise CacheError(f"{path}: cache holds no training scene")
     return groups[0], groups[1], attrs
+
+
+def _verified(group: h5py.Group, name: str) -> np.ndarray:
+    """Read a dataset whose chunks HDF5 checks against their Fletcher-32 sums.
+
+    Raises:
+        CacheError: the dataset has no checksum, or a chunk fails its check.
+    """
+    dataset = group[name]
+    if not dataset.fletcher32:
+        raise CacheError(f"{group.file.filename}: {dataset.name} carries no checksum (written "
+                         "by an older version); delete the cache to rebuild it")
+    try:
+        return dataset[...]
+    except OSError as exc:
+        raise CacheError(f"{group.file.filename}: {dataset.name} fails its checksum, the file is "
+                         f"damaged ({exc}); delete it to rebuild") from None
 
 
 class PatchSampler:

@@ -217,10 +217,16 @@ def read_parameters(path) -> SceneParameters:
         LightFieldError: the file cannot be parsed or a value has the wrong type.
     """
     path = Path(path)
-    parser = configparser.ConfigParser()
+    # No interpolation: a '%' in a value is text, not a reference to another key.
+    parser = configparser.ConfigParser(interpolation=None)
     try:
         with open(path, encoding="utf-8") as handle:
             parser.read_file(handle)
+    except FileNotFoundError:
+        raise LightFieldError(f"{path}: parameters file not found") from None
+    except UnicodeDecodeError as exc:
+        raise LightFieldError(f"{path}: not a text file (byte {exc.start} is not UTF-8); "
+                              "expected an HCI parameters.cfg") from None
     except configparser.Error as exc:
         raise LightFieldError(f"{path}: cannot parse scene parameters: {exc}") from None
     values = {}
@@ -323,13 +329,32 @@ def _read_png(path: Path) -> np.ndarray:
         raise LightFieldError(f"{path}: image not found") from None
     except Exception as exc:  # imageio raises plugin-specific errors
         raise LightFieldError(f"{path}: cannot read image: {exc}") from None
-    if image.ndim == 2:
-        image = np.repeat(image[:, :, None], 3, axis=2)
+    if image.ndim == 2 or (image.ndim == 3 and image.shape[2] in (1, 2)):
+        kind = "grayscale" if image.ndim == 2 or image.shape[2] == 1 else "grayscale + alpha"
+        raise LightFieldError(f"{path}: a {kind} image ({_channels(image)}); EPI-ORM needs RGB "
+                              "views (3 channels, or RGBA whose alpha is dropped)")
     if image.ndim != 3 or image.shape[2] not in (3, 4):
         raise LightFieldError(f"{path}: expected an RGB image, got shape {image.shape}")
     if image.dtype != np.uint8:
         raise LightFieldError(f"{path}: expected 8-bit pixels, got {image.dtype}")
     return np.ascontiguousarray(image[:, :, :3])
+
+
+def _channels(image: np.ndarray) -> str:
+    count = 1 if image.ndim == 2 else image.shape[2]
+    return f"{count} channel{'s' if count != 1 else ''}, shape {image.shape}"
+
+
+def _read_mask(path: Path, expected) -> np.ndarray:
+    """An evaluation mask PNG as bool (H, W) (any channel layout; nonzero = inside)."""
+    try:
+        mask = iio.imread(path)
+    except Exception as exc:  # imageio raises plugin-specific errors
+        raise LightFieldError(f"{path}: cannot read mask image: {exc}") from None
+    mask = mask[..., 0] if mask.ndim == 3 else mask
+    if mask.shape != tuple(expected):
+        raise LightFieldError(f"{path}: mask is {mask.shape}, views are {tuple(expected)}")
+    return mask > 0
 
 
 def read_light_field(path, views="cross", load_gt: bool = True) -> LightField:
@@ -392,11 +417,7 @@ def read_light_field(path, views="cross", load_gt: bool = True) -> LightField:
         for name in names:
             match = _MASK.match(name)
             if match:
-                mask = iio.imread(path / name)
-                mask = mask[..., 0] if mask.ndim == 3 else mask
-                if mask.shape != expected:
-                    raise LightFieldError(f"{path / name}: mask is {mask.shape}, views are {expected}")
-                masks[match.group(1)] = mask > 0
+                masks[match.group(1)] = _read_mask(path / name, expected)
     return LightField(name=path.name, views=images, gt_disp=gt, params=params, masks=masks,
                       path=path)
 

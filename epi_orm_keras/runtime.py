@@ -1,13 +1,32 @@
 """Execution settings shared by the CLIs: backend and precision.
 
 ``KERAS_BACKEND`` must be set before Keras is first imported, so the CLIs
-call :func:`select_backend` right after parsing their arguments.
+call :func:`select_backend` right after parsing their arguments. It also
+imports Keras there, quietly (:func:`quiet_import`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
+import re
 import sys
+import tempfile
+
+NOISE = re.compile(
+    r"WARNING: All log messages before absl::InitializeLog\(\) is called"
+    r"|oneDNN custom operations are on"
+    r"|failed call to cuInit"
+    r"|Unable to register cu(DNN|FFT|BLAS) factory"
+    r"|computation placer already registered"
+    r"|TF-TRT Warning"
+    r"|This TensorFlow binary is optimized to use available CPU instructions"
+    r"|To enable the following instructions"
+    r"|=== Source Location Trace: ==="
+    r"|^\S+/cuda_status\.cc:\d+"
+    r"|^\s*$")
+"""Start-up lines TensorFlow's C++ runtime prints on every CPU-only start
+(the CUDA probe, the oneDNN notice): not errors, and they bury real ones."""
 
 BACKENDS = ("tensorflow", "jax", "torch")
 PRECISIONS = ("fp32", "bf16")
@@ -30,7 +49,42 @@ def select_backend(name: str | None) -> str:
                              f"cannot switch to {name!r} in this process")
     os.environ["KERAS_BACKEND"] = name
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    if "keras" not in sys.modules:
+        quiet_import(name)
     return name
+
+
+@contextlib.contextmanager
+def _filtered_stderr():
+    """Collect what C++ code writes to file descriptor 2 meanwhile, then write
+    back every line that is not :data:`NOISE`."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as sink:
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            kept = [line for line in sink.read().decode("utf-8", "replace").splitlines()
+                    if not NOISE.search(line)]
+            if kept:
+                print("\n".join(kept), file=sys.stderr)
+
+
+def quiet_import(backend: str) -> None:
+    """Import Keras (and, for TensorFlow, probe its devices) with the C++
+    start-up noise filtered out; anything else TensorFlow prints is shown."""
+    with _filtered_stderr():
+        import keras  # noqa: F401
+
+        if backend == "tensorflow":
+            import tensorflow as tf
+
+            tf.config.list_physical_devices()
 
 
 def set_precision(precision: str) -> None:

@@ -8,10 +8,16 @@ each validation the BN statistics are recomputed over ``bn_batches`` training
 batches with the weights fixed (:func:`precise_batch_norm`; 0 keeps the
 original's moving averages), which the saved weights then carry.
 
-A run folder holds: ``config.json`` (the resolved config), ``log.csv`` (one row
-per epoch), ``progress.png``, ``best.weights.h5`` (+ ``best.config.json``),
-``last.weights.h5`` and ``ckpt-<step>/`` (model with optimizer state, data RNG
-state, step counter) from which ``--resume`` continues.
+A run folder holds: ``config.json`` (the resolved config and the run's id),
+``log.csv`` (one row per epoch), ``progress.png``, ``best.weights.h5`` (+
+``best.config.json``), ``last.weights.h5`` and ``ckpt-<step>/`` (model with
+optimizer state, data RNG state, step counter, run id) from which ``--resume``
+continues.
+
+A run folder is never clobbered: starting in a folder that holds a run needs
+``resume=True`` (continue it) or ``overwrite=True`` (delete it first);
+resuming takes the newest complete checkpoint of the folder's run, falling
+back to older ones; only that run's checkpoints are pruned, by step number.
 """
 
 from __future__ import annotations
@@ -23,7 +29,9 @@ import math
 import os
 import shutil
 import signal
+import re
 import time
+import uuid
 from pathlib import Path
 
 import keras
@@ -35,6 +43,20 @@ from .config import ModelConfig
 from .io import write_atomic
 from .model import build_model, recompute_batch_norm
 from .weights import save_config
+
+RUN_FILES = ("config.json", "log.csv", "progress.png", "best.weights.h5", "best.config.json",
+             "last.weights.h5", "last.config.json")
+"""The files of a run folder besides its checkpoints (the cache is not part of a run)."""
+
+KEEP_CHECKPOINTS = 2
+"""Checkpoints kept per run: the newest and one to fall back on if it is damaged."""
+
+_CKPT = re.compile(r"^ckpt-(\d+)$")
+
+
+class RunFolderError(ValueError):
+    """A run folder that cannot be started or resumed as asked; names the folder."""
+
 
 CSV_FIELDS = ("epoch", "step", "loss", "val_mae", "val_badpix_0.07", "val_badpix_0.03",
               "val_badpix_0.01", "val_mse_x100", "seconds", "lr")
@@ -169,12 +191,72 @@ def validate(model: keras.Model, picks, batch_size: int = 1024) -> dict:
 
 # ------------------------------------------------------------------ run state
 
-def _checkpoints(run_dir: Path) -> list:
-    return sorted(p for p in run_dir.glob("ckpt-*") if (p / "state.json").is_file())
+def checkpoints_by_step(run_dir: Path) -> list:
+    """``ckpt-<step>`` folders of a run folder, sorted by step number (oldest first)."""
+    found = [(int(m.group(1)), p) for p in Path(run_dir).glob("ckpt-*")
+             if p.is_dir() and (m := _CKPT.match(p.name))]
+    return [p for _, p in sorted(found)]
 
 
-def save_checkpoint(run_dir: Path, model: keras.Model, state: dict, keep: int = 1) -> Path:
-    """Model (weights + optimizer state) and run state, atomically (folder rename)."""
+def read_checkpoint_state(ckpt: Path) -> dict:
+    """The run state of a checkpoint folder.
+
+    Raises:
+        RunFolderError: ``state.json`` or ``model.keras`` missing, or the state
+            unreadable; the message says which.
+    """
+    state_file, model_file = ckpt / "state.json", ckpt / "model.keras"
+    if not state_file.is_file():
+        raise RunFolderError(f"{ckpt.name}: no state.json")
+    if not model_file.is_file():
+        raise RunFolderError(f"{ckpt.name}: no model.keras")
+    try:
+        state = json.loads(state_file.read_text())
+        int(state["step"])
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
+        raise RunFolderError(f"{ckpt.name}: unreadable state.json ({exc})") from None
+    return state
+
+
+def run_contents(run_dir: Path) -> list:
+    """Names of the run artefacts (:data:`RUN_FILES`, checkpoints) in a folder."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        return []
+    names = [name for name in RUN_FILES if (run_dir / name).exists()]
+    return names + [p.name for p in checkpoints_by_step(run_dir)]
+
+
+def clear_run(run_dir: Path) -> list:
+    """Delete a run's artefacts (not the patch cache); returns what was removed."""
+    removed = run_contents(run_dir)
+    for name in removed:
+        target = Path(run_dir) / name
+        if target.is_dir():
+            shutil.rmtree(target)
+        else:
+            target.unlink()
+    for tmp in Path(run_dir).glob(".ckpt-*.tmp"):
+        shutil.rmtree(tmp, ignore_errors=True)
+    return removed
+
+
+def _run_id_of_folder(run_dir: Path) -> str | None:
+    saved = run_dir / "config.json"
+    if not saved.is_file():
+        return None
+    try:
+        return json.loads(saved.read_text()).get("run_id")
+    except (ValueError, AttributeError, UnicodeDecodeError) as exc:
+        raise RunFolderError(f"{saved}: unreadable run config ({exc}); pass --overwrite to "
+                             "start a new run in this folder") from None
+
+
+def save_checkpoint(run_dir: Path, model: keras.Model, state: dict,
+                    keep: int = KEEP_CHECKPOINTS) -> Path:
+    """Model (weights + optimizer state) and run state, atomically (folder
+    rename); then prune this run's older checkpoints to the newest ``keep``
+    by step number. Checkpoints of another run id are never touched."""
     final = run_dir / f"ckpt-{state['step']:09d}"
     tmp = run_dir / f".ckpt-{state['step']:09d}.tmp"
     if tmp.exists():
@@ -185,9 +267,48 @@ def save_checkpoint(run_dir: Path, model: keras.Model, state: dict, keep: int = 
     if final.exists():
         shutil.rmtree(final)
     os.replace(tmp, final)
-    for old in _checkpoints(run_dir)[:-keep]:
+    own = []
+    for ckpt in checkpoints_by_step(run_dir):
+        try:
+            other = read_checkpoint_state(ckpt)
+        except RunFolderError:
+            continue                     # damaged: kept for the user to inspect
+        if other.get("run_id") == state.get("run_id") and other["step"] <= state["step"]:
+            own.append(ckpt)
+    for old in own[:-keep]:
         shutil.rmtree(old, ignore_errors=True)
     return final
+
+
+def _resume_point(run_dir: Path, log):
+    """The newest complete checkpoint of the folder's run: (path, state, model)
+    or None when the folder holds no run at all.
+
+    Raises:
+        RunFolderError: the folder holds a run but no checkpoint of it loads.
+    """
+    run_id = _run_id_of_folder(run_dir)
+    problems = []
+    for ckpt in reversed(checkpoints_by_step(run_dir)):
+        try:
+            state = read_checkpoint_state(ckpt)
+            if run_id is not None and state.get("run_id", run_id) != run_id:
+                raise RunFolderError(f"{ckpt.name}: belongs to run {state.get('run_id')}, "
+                                     f"not this folder's run {run_id}")
+            model = keras.saving.load_model(ckpt / "model.keras", safe_mode=True)
+        except Exception as exc:  # a damaged .keras raises zipfile, JSON or Keras errors alike
+            reason = (str(exc) or type(exc).__name__).splitlines()[0][:300]
+            problems.append(reason if reason.startswith(ckpt.name) else f"{ckpt.name}: {reason}")
+            log(f"--resume: skipping {problems[-1]}")
+            continue
+        if problems:
+            log(f"--resume: falling back to {ckpt.name} (step {state['step']})")
+        return ckpt, state, model
+    if run_contents(run_dir):
+        listed = "; ".join(problems) or "no checkpoint"
+        raise RunFolderError(f"{run_dir}: --resume found no complete checkpoint ({listed}); "
+                             "pass --overwrite to delete this run and start again")
+    return None
 
 
 def _save_weights_atomic(model: keras.Model, path: Path) -> None:
@@ -242,21 +363,44 @@ class _Stop(Exception):
     """Raised by the SIGTERM handler to stop like Ctrl-C."""
 
 
-def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
+def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = False) -> dict:
     """Run (or resume) training.
 
     Args:
         cfg: :class:`TrainConfig`.
-        resume: continue from the newest ``ckpt-*`` in ``cfg.run_dir``
-            (same step count, optimizer state and data RNG). A ``cfg.lr``
-            other than the checkpoint's replaces the optimizer's rate from
-            that step on (a step decay; log.csv's ``lr`` column records it).
+        resume: continue from the newest complete ``ckpt-*`` of the run in
+            ``cfg.run_dir`` (same step count, optimizer state and data RNG),
+            falling back to older ones. A ``cfg.lr`` other than the
+            checkpoint's replaces the optimizer's rate from that step on (a
+            step decay; log.csv's ``lr`` column records it).
+        log: where progress lines go.
+        overwrite: delete the run already in ``cfg.run_dir`` (not its cache)
+            and start a new one.
 
     Returns:
-        ``{"step", "best_badpix", "interrupted", "rows"}``.
+        ``{"step", "best_badpix", "interrupted", "rows", "run_id"}``.
+
+    Raises:
+        RunFolderError: the folder holds a run and neither ``resume`` nor
+            ``overwrite`` is set, both are set, or nothing of the run resumes.
     """
     run_dir = Path(cfg.run_dir)
+    if resume and overwrite:
+        raise RunFolderError(f"{run_dir}: --resume and --overwrite exclude each other")
+    existing = run_contents(run_dir)
+    if existing and not (resume or overwrite):
+        raise RunFolderError(
+            f"{run_dir} already holds a run ({', '.join(existing[:6])}"
+            f"{', ...' if len(existing) > 6 else ''}); pass --resume to continue it or "
+            "--overwrite to delete it and start again")
+    if overwrite and existing:
+        clear_run(run_dir)
+        log(f"--overwrite: removed {len(existing)} item(s) of the previous run in {run_dir}")
     run_dir.mkdir(parents=True, exist_ok=True)
+    point = None
+    if resume:
+        with _strategy_scope(cfg):
+            point = _resume_point(run_dir, log)
     model_cfg = ModelConfig.from_dict(cfg.model)
     cache_path = Path(cfg.cache) if cfg.cache else run_dir / "cache.h5"
     settings = cfg.cache_settings()
@@ -264,14 +408,13 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
     train_sources, val_sources, _ = cache_lib.load_cache(cache_path, cache_lib.fingerprint(settings))
     picks = validation_pixels(val_sources, cfg.val_pixels, metrics.EVAL_BORDER, cfg.seed)
 
-    checkpoints = _checkpoints(run_dir)
-    if resume and checkpoints:
-        state = json.loads((checkpoints[-1] / "state.json").read_text())
-        with _strategy_scope(cfg):
-            model = keras.saving.load_model(checkpoints[-1] / "model.keras", safe_mode=True)
+    if point is not None:
+        ckpt, state, model = point
+        # Checkpoints written before run ids: adopt the folder's run as this one.
+        state.setdefault("run_id", _run_id_of_folder(run_dir) or uuid.uuid4().hex[:12])
         rng = np.random.default_rng()
         rng.bit_generator.state = state["rng"]
-        log(f"resuming from {checkpoints[-1].name} (step {state['step']})")
+        log(f"resuming from {ckpt.name} (step {state['step']})")
         trained_lr = learning_rate(model)
         if not math.isclose(trained_lr, cfg.lr, rel_tol=1e-6):
             # A step decay by hand: the optimizer's accumulators are kept.
@@ -279,7 +422,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
             log(f"learning rate {trained_lr:g} -> {cfg.lr:g} from step {state['step']}")
     else:
         if resume:
-            log(f"--resume: no checkpoint in {run_dir}, starting fresh")
+            log(f"--resume: {run_dir} holds no run yet, starting fresh")
         keras.utils.set_random_seed(cfg.seed)
         with _strategy_scope(cfg):
             model = build_model(model_cfg)
@@ -289,8 +432,9 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
         trained_lr = cfg.lr
         rng = np.random.default_rng(cfg.seed)
         state = {"step": 0, "epochs_done": 0, "epoch_loss_sum": 0.0, "epoch_loss_count": 0,
-                 "best_badpix": None, "elapsed": 0.0}
-    write_atomic(run_dir / "config.json", json.dumps(dataclasses.asdict(cfg), indent=2).encode())
+                 "best_badpix": None, "elapsed": 0.0, "run_id": uuid.uuid4().hex[:12]}
+    write_atomic(run_dir / "config.json", json.dumps(
+        {"run_id": state["run_id"], **dataclasses.asdict(cfg)}, indent=2).encode())
     save_config(model_cfg, run_dir / "best.weights.h5")
     save_config(model_cfg, run_dir / "last.weights.h5")
     # Keep only the epochs the checkpoint has seen: no duplicated rows after a crash.
@@ -368,4 +512,4 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
         signal.signal(signal.SIGTERM, previous)
         signal.signal(signal.SIGINT, previous_int)
     return {"step": state["step"], "best_badpix": state["best_badpix"], "interrupted": interrupted,
-            "rows": rows}
+            "rows": rows, "run_id": state["run_id"]}

@@ -40,7 +40,8 @@ def test_fingerprint_changes_with_settings():
 
 def test_fingerprint_covers_real_files(data_dir):
     s = _settings(data_dir=str(data_dir), synthetic=0)
-    assert cache.fingerprint(s) != cache.fingerprint(_settings(synthetic=0))
+    with pytest.warns(UserWarning, match="training scenes without GT or not found"):
+        assert cache.fingerprint(s) != cache.fingerprint(_settings(synthetic=0))
 
 
 def test_cache_contents_and_stale_detection(small_cache):
@@ -102,7 +103,8 @@ def test_no_training_data_is_an_error(tmp_path):
 
 
 def test_validation_on_test_scene_refused(tmp_path, data_dir):
-    with pytest.raises(cache.CacheError, match="'cotton' is a reported test scene"):
+    with pytest.raises(cache.CacheError, match="'cotton' is a reported test scene"), \
+            pytest.warns(UserWarning, match="training scenes without GT or not found"):
         cache.build_cache(tmp_path / "x.h5", _settings(data_dir=str(data_dir), synthetic=0,
                                                        refocus=0, val_scenes=("cotton",)),
                           log=lambda *a: None)
@@ -202,7 +204,8 @@ def test_distribute_matches_single_device(tmp_path):
     for name, extra in (("one", ()), ("two", ("--distribute", "--cpu-devices", "2"))):
         run = tmp_path / name
         cmd = _train_cmd(run, *extra)
-        cmd[cmd.index("--steps") + 1] = "20"
+        cmd[cmd.index("--steps") + 1] = "10"
+        cmd[cmd.index("--steps-per-epoch") + 1] = "10"
         proc = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, proc.stderr[-3000:]
         if extra:

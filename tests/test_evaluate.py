@@ -1,8 +1,6 @@
 import json
 import re
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import imageio.v3 as iio
@@ -107,32 +105,6 @@ def test_cli_batch_default_is_the_library_default():
     assert evaluate_cli.parse_args([]).batch_size == evaluation.DEFAULT_BATCH == 512
 
 
-def _run(*args):
-    return subprocess.run([sys.executable, str(ROOT / "evaluate.py"), *args], capture_output=True,
-                          text=True, timeout=600, cwd=ROOT)
-
-
-def test_cli_end_to_end_on_cotton(small_weights, data_dir, tmp_path):
-    out = tmp_path / "out"
-    proc = _run("--scene", "cotton", "--data-dir", str(data_dir), "--weights", str(small_weights),
-                "--out", str(out), "--batch-size", "2048", "--no-progress")
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    disp = io.read_pfm(out / "disp_maps" / "cotton.pfm")
-    assert disp.shape == (512, 512) and np.isfinite(disp).all()
-    assert float((out / "runtimes" / "cotton.txt").read_text()) > 0
-    assert iio.imread(out / "figures" / "cotton_disp.png").shape == (512, 512, 3)
-    assert iio.imread(out / "figures" / "cotton_badpix007.png").shape == (512, 512, 3)
-    summary = json.loads((out / "metrics.json").read_text())
-    scene = summary["scenes"][0]
-    from epi_orm_keras import metrics
-
-    gt = io.read_pfm(data_dir / "training" / "cotton" / "gt_disp_lowres.pfm")
-    assert scene["metrics"]["badpix_0.07"] == pytest.approx(metrics.badpix(disp, gt, 0.07))
-    assert scene["metrics"]["mse_x100"] == pytest.approx(metrics.mse100(disp, gt))
-    assert set(scene["masks"]) == {"discontinuities", "planes", "smooth_surfaces"}
-    assert "cotton" in proc.stdout and "0.869" in proc.stdout  # the paper's number beside ours
-
-
 def _main(capsys, *args):
     """evaluate.main in this process (no interpreter start): (exit code, stdout, stderr)."""
     import evaluate as evaluate_cli
@@ -165,6 +137,9 @@ def test_cli_errors(small_weights, data_dir, tmp_path, capsys):
     assert code == 2 and f"--out {blocker}: exists and is not a folder" in err
     code, _, err = _main(capsys, "--batch-size", "0", "--weights", str(small_weights))
     assert code == 2 and "--batch-size must be >= 1, got 0" in err
+    code, _, err = _main(capsys, "--scene", "cotton", "--data-dir", str(data_dir), "--weights",
+                         str(small_weights), "--out", str(blocker / "sub"))
+    assert code == 2 and f"--out {blocker / 'sub'}: cannot write there" in err
     broken = tmp_path / "broken"
     shutil.copytree(data_dir / "training" / "dino", broken)
     (broken / "input_Cam040.png").unlink()
@@ -179,18 +154,19 @@ def test_cli_errors(small_weights, data_dir, tmp_path, capsys):
     assert len(err) < 2000                       # Keras' variable dump is cut
 
 
-def test_cli_synthetic_scene(small_weights, tmp_path):
-    import os
+def test_cli_synthetic_flag_and_fallback(tmp_path, monkeypatch):
+    """--synthetic yields the generated scene (with exact GT) before any named
+    one; with nothing named and no dataset anywhere it is the fallback."""
+    import evaluate as evaluate_cli
 
-    env = {k: v for k, v in os.environ.items() if k != io.DATA_ENV}
-    proc = subprocess.run([sys.executable, str(ROOT / "evaluate.py"), "--weights",
-                           str(small_weights), "--out", str(tmp_path / "o"), "--no-progress",
-                           "--synthetic"],
-                          capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    summary = json.loads((tmp_path / "o" / "metrics.json").read_text())
-    assert summary["scenes"][0]["scene"] == "synthetic_0"
-    assert summary["scenes"][0]["metrics"]["pixels"] == 482 * 482
+    lfs = evaluate_cli._light_fields(evaluate_cli.parse_args(["--synthetic", "--synthetic-seed",
+                                                              "4"]))
+    lf = next(lfs)
+    assert lf.name == "synthetic_4" and lf.gt_disp.shape == (512, 512)
+    assert next(lfs, None) is None
+    monkeypatch.delenv(io.DATA_ENV, raising=False)
+    monkeypatch.setattr(io, "default_data_dir", lambda: None)
+    assert next(evaluate_cli._light_fields(evaluate_cli.parse_args([]))).name == "synthetic_0"
 
 
 def test_cli_input_y_order_default_is_the_library_default():
@@ -212,16 +188,19 @@ def test_weights_labels():
                                                   "x_m", "y_m", "y_m_2"]
 
 
-def test_cli_boxes_stand_in_compares_two_weights(small_weights, data_dir, tmp_path):
+def test_cli_boxes_stand_in_compares_two_weights(small_weights, data_dir, tmp_path, capsys):
     """`--scene boxes` on a folder laid out like the benchmark (cotton's files copied
-    in as training/boxes), scored with two weights files side by side."""
+    in as training/boxes), scored with two weights files side by side: full
+    512x512 submission files, figures, per-mask metrics, the paper's row."""
     root = tmp_path / "hci"
     shutil.copytree(data_dir / "training" / "cotton", root / "training" / "boxes")
     other = _tiny_weights(tmp_path, 11, name="other")
     out = tmp_path / "out"
-    proc = _run("--scene", "boxes", "--data-dir", str(root), "--weights", str(small_weights),
-                str(other), "--out", str(out), "--batch-size", "2048", "--no-progress")
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    code, stdout, err = _main(capsys, "--scene", "boxes", "--data-dir", str(root), "--weights",
+                              str(small_weights), str(other), "--out", str(out), "--batch-size",
+                              "2048", "--no-progress")
+    assert code == 0, err[-3000:]
+    assert "input_y view order top-first (recorded with the weights" in stdout
     from epi_orm_keras import metrics
 
     gt = io.read_pfm(root / "training" / "boxes" / "gt_disp_lowres.pfm")
@@ -233,7 +212,12 @@ def test_cli_boxes_stand_in_compares_two_weights(small_weights, data_dir, tmp_pa
     maps = {}
     for label, scene in zip(("tiny", "other"), summary["scenes"]):
         maps[label] = io.read_pfm(out / label / "disp_maps" / "boxes.pfm")
-        assert maps[label].shape == (512, 512)
+        assert maps[label].shape == (512, 512) and np.isfinite(maps[label]).all()
+        assert float((out / label / "runtimes" / "boxes.txt").read_text()) > 0
+        for figure in ("boxes_disp.png", "boxes_badpix007.png"):
+            assert iio.imread(out / label / "figures" / figure).shape == (512, 512, 3)
+        assert set(scene["masks"]) == {"discontinuities", "planes", "smooth_surfaces"}
+        assert scene["metrics"]["mse_x100"] == pytest.approx(metrics.mse100(maps[label], gt))
         assert scene["metrics"]["badpix_0.07"] == pytest.approx(metrics.badpix(maps[label], gt, 0.07))
         own = json.loads((out / label / "metrics.json").read_text())
         assert own["scenes"][0]["metrics"] == scene["metrics"]
@@ -241,9 +225,30 @@ def test_cli_boxes_stand_in_compares_two_weights(small_weights, data_dir, tmp_pa
     assert np.abs(maps["tiny"] - maps["other"]).mean() > 1e-3      # two different networks
     figure = iio.imread(out / "figures" / "compare_boxes.png")
     assert figure.ndim == 3 and figure.shape[0] > figure.shape[1]   # three rows of two panels
-    table = [line for line in proc.stdout.splitlines() if line.split()[:1] == ["boxes"]]
+    table = [line for line in stdout.splitlines() if line.split()[:1] == ["boxes"]]
     assert [line.split()[1] for line in table] == ["tiny", "other", "paper"]
     assert "13.373" in table[2] and "4.189" in table[2]          # the paper's boxes row
+    table_file = (out / "table.txt").read_text()
+    assert all(line in table_file for line in table)
+
+
+def test_cli_keeps_finished_scenes_when_a_later_one_fails(small_weights, data_dir, tmp_path,
+                                                          capsys):
+    """A damaged view in the second scene stops the run with the file named;
+    metrics.json and table.txt already hold the first scene."""
+    good = tmp_path / "good"
+    _crop_scene(data_dir / "training" / "cotton", good, 200, 200, 48)
+    broken = tmp_path / "broken"
+    shutil.copytree(good, broken)
+    (broken / "input_Cam044.png").write_bytes(b"\x89PNG\r\n\x1a\n damaged")
+    out = tmp_path / "o"
+    code, _, err = _main(capsys, "--weights", str(small_weights), "--out", str(out),
+                         "--no-progress", "--lf-dir", str(good), str(broken))
+    assert code == 2 and "input_Cam044.png: cannot read image" in err
+    summary = json.loads((out / "metrics.json").read_text())
+    assert [s["scene"] for s in summary["scenes"]] == ["good"]
+    assert summary["mean"]["badpix_0.07"] == summary["scenes"][0]["metrics"]["badpix_0.07"]
+    assert (out / "table.txt").read_text().splitlines()[2].split()[:2] == ["good", "tiny"]
 
 
 def _crop_scene(src, dst, y0, x0, size):
@@ -258,7 +263,7 @@ def _crop_scene(src, dst, y0, x0, size):
     (dst / "parameters.cfg").write_text(cfg)
 
 
-def test_cli_keras2_file_uses_the_test_script_layout(data_dir, tmp_path):
+def test_cli_keras2_file_uses_the_test_script_layout(data_dir, tmp_path, capsys):
     """evaluate.py with the Keras-2 reference file on a crop of cotton: by default
     the map equals the original network's outputs on the test-script patches
     (input_y bottom first), with --input-y-order top-first those on the
@@ -282,11 +287,12 @@ def test_cli_keras2_file_uses_the_test_script_layout(data_dir, tmp_path):
     _crop_scene(data_dir / "training" / "cotton", scene, best[0], best[1], size)
     for order, flags in (("bottom-first", []), ("top-first", ["--input-y-order", "top-first"])):
         out = tmp_path / order
-        proc = _run("--lf-dir", str(scene), "--weights", str(reference / "original_define_epi_3out.hdf5"),
-                    "--out", str(out), "--no-progress", *flags)
-        assert proc.returncode == 0, proc.stderr[-3000:]
-        assert f"original_define_epi_3out: input_y view order {order}" in proc.stdout
-        assert "not used: S3_c_1_last" in proc.stdout
+        code, stdout, err = _main(capsys, "--lf-dir", str(scene), "--weights",
+                                  str(reference / "original_define_epi_3out.hdf5"), "--out",
+                                  str(out), "--no-progress", *flags)
+        assert code == 0, err[-3000:]
+        assert f"original_define_epi_3out: input_y view order {order}" in stdout
+        assert "not used: S3_c_1_last" in stdout
         disp = io.read_pfm(out / "disp_maps" / "cotton_crop.pfm")
         got = disp[pixels[inside, 0] - best[0], pixels[inside, 1] - best[1]]
         np.testing.assert_allclose(got, want[order][inside], atol=5e-4, rtol=0)

@@ -1,0 +1,261 @@
+"""Bad input is refused before work starts, and no run or output is lost.
+
+One block per kind of failure: run folders, the patch cache, CLI flags and
+paths, view images, decoding errors, and start-up noise.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import h5py
+import imageio.v3 as iio
+import numpy as np
+import pytest
+
+from epi_orm_keras import cache, io
+from epi_orm_keras.config import ModelConfig
+
+SMALL = (64, 64)
+
+
+# ------------------------------------------------------------ run folders
+
+def _cfg(run_dir, steps, **kw):
+    from epi_orm_keras.training import TrainConfig
+
+    base = dict(run_dir=str(run_dir), data_dir=None, total_steps=steps, steps_per_epoch=5,
+                batch_size=8, refocus=0, synthetic=1, synthetic_size=SMALL, val_pixels=50,
+                checkpoint_every=5, bn_batches=1, model=ModelConfig(filters=4).to_dict())
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _snapshot(run_dir):
+    return {p.relative_to(run_dir).as_posix(): p.read_bytes() for p in sorted(run_dir.rglob("*"))
+            if p.is_file() and p.name != "cache.h5"}
+
+
+@pytest.fixture(scope="module")
+def _trained_once(tmp_path_factory):
+    from epi_orm_keras.training import train
+
+    run = tmp_path_factory.mktemp("trained") / "run"
+    result = train(_cfg(run, 10), log=lambda *a: None)
+    assert sorted(p.name for p in run.glob("ckpt-*")) == ["ckpt-000000005", "ckpt-000000010"]
+    return run, result
+
+
+@pytest.fixture
+def finished_run(_trained_once, tmp_path):
+    """A copy of a 10-step run: epochs 1-2, checkpoints at steps 5 and 10."""
+    source, result = _trained_once
+    run = tmp_path / "run"
+    shutil.copytree(source, run)
+    return run, result
+
+
+def test_fresh_start_in_a_run_folder_is_refused(finished_run):
+    from epi_orm_keras.training import RunFolderError, train
+
+    run, _ = finished_run
+    before = _snapshot(run)
+    with pytest.raises(RunFolderError, match=r"already holds a run \(config\.json, log\.csv.*"
+                                             r"pass --resume to continue it or --overwrite"):
+        train(_cfg(run, 20), log=lambda *a: None)
+    assert _snapshot(run) == before                      # nothing touched
+
+
+def test_resume_falls_back_to_an_older_checkpoint(finished_run):
+    from epi_orm_keras.training import train
+
+    run, first = finished_run
+    (run / "ckpt-000000010" / "state.json").unlink()
+    lines = []
+    result = train(_cfg(run, 15), resume=True, log=lines.append)
+    assert "--resume: skipping ckpt-000000010: no state.json" in lines
+    assert "--resume: falling back to ckpt-000000005 (step 5)" in lines
+    assert "resuming from ckpt-000000005 (step 5)" in lines
+    assert result["step"] == 15 and result["run_id"] == first["run_id"]
+    assert [int(r["epoch"]) for r in result["rows"]] == [1, 2, 3]
+
+
+def test_resume_without_a_complete_checkpoint_is_refused(finished_run):
+    from epi_orm_keras.training import RunFolderError, train
+
+    run, _ = finished_run
+    for ckpt in run.glob("ckpt-*"):
+        (ckpt / "state.json").unlink()
+    before = _snapshot(run)
+    with pytest.raises(RunFolderError, match=r"--resume found no complete checkpoint "
+                                             r"\(ckpt-000000010: no state.json; ckpt-000000005: "
+                                             r"no state.json\); pass --overwrite"):
+        train(_cfg(run, 20), resume=True, log=lambda *a: None)
+    assert _snapshot(run) == before                      # log.csv and best.weights.h5 kept
+
+
+def test_overwrite_starts_a_new_run_and_keeps_the_cache(finished_run):
+    from epi_orm_keras.training import train
+
+    run, first = finished_run
+    cache_bytes = (run / "cache.h5").read_bytes()
+    lines = []
+    # Zero steps: the new run starts (config, empty log) without training.
+    result = train(_cfg(run, 0), overwrite=True, log=lines.append)
+    assert result["run_id"] != first["run_id"] and result["step"] == 0
+    assert "--overwrite: removed 9 item(s) of the previous run in " + str(run) in lines
+    assert list(run.glob("ckpt-*")) == [] and not (run / "best.weights.h5").exists()
+    assert json.loads((run / "config.json").read_text())["run_id"] == result["run_id"]
+    assert (run / "cache.h5").read_bytes() == cache_bytes
+
+
+def test_pruning_by_step_number_and_only_this_run(finished_run):
+    from epi_orm_keras.training import train
+
+    run, first = finished_run
+    foreign = run / "ckpt-000000300"
+    shutil.copytree(run / "ckpt-000000010", foreign)
+    state = json.loads((foreign / "state.json").read_text())
+    state.update(step=300, run_id="another-run")
+    (foreign / "state.json").write_text(json.dumps(state))
+    big = run / "ckpt-1000000000"           # 10 digits: sorts before ckpt-000000005 by name
+    shutil.copytree(run / "ckpt-000000010", big)
+    state.update(step=1_000_000_000)
+    (big / "state.json").write_text(json.dumps(state))
+    # This run's newest checkpoint has a damaged model file: fall back past it too.
+    (run / "ckpt-000000010" / "model.keras").write_bytes(b"not a zip")
+    lines = []
+    result = train(_cfg(run, 20), resume=True, log=lines.append)
+    assert any("ckpt-1000000000: belongs to run another-run" in line for line in lines)
+    assert any("ckpt-000000300: belongs to run another-run" in line for line in lines)
+    assert any(line.startswith("--resume: skipping ckpt-000000010: ") for line in lines)
+    assert "resuming from ckpt-000000005 (step 5)" in lines
+    assert result["step"] == 20 and result["run_id"] == first["run_id"]
+    names = sorted(p.name for p in run.glob("ckpt-*"))
+    assert names == ["ckpt-000000015", "ckpt-000000020", "ckpt-000000300", "ckpt-1000000000"]
+
+
+def test_train_cli_checks_flags_and_paths(tmp_path, capsys):
+    import train as train_cli
+
+    def run(*args):
+        try:
+            code = train_cli.main(list(args))
+        except SystemExit as exc:
+            code = exc.code
+        return code, capsys.readouterr().err
+
+    for flag, value, text in (("--batch-size", "0", "--batch-size must be >= 1, got 0"),
+                              ("--steps-per-epoch", "-5", "--steps-per-epoch must be >= 1, got -5"),
+                              ("--lr", "0", "--lr must be > 0, got 0.0"),
+                              ("--synthetic", "-1", "--synthetic must be >= 0, got -1")):
+        code, err = run("--run-dir", str(tmp_path / "r"), flag, value)
+        assert code == 2 and text in err, err
+    code, err = run("--run-dir", str(tmp_path / "r"), "--data-dir", str(tmp_path / "typo"))
+    assert code == 2 and f"--data-dir {tmp_path / 'typo'}: dataset folder not found" in err
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    code, err = run("--run-dir", str(blocker))
+    assert code == 2 and f"--run-dir {blocker}: exists and is not a folder" in err
+    code, err = run("--run-dir", str(tmp_path / "r"), "--resume", "--overwrite")
+    assert code == 2 and "--resume and --overwrite exclude each other" in err
+
+
+# ------------------------------------------------------------------ cache
+
+def test_damaged_cache_is_refused(tmp_path):
+    settings = cache.CacheSettings(data_dir=None, refocus=2, synthetic=1, synthetic_size=SMALL,
+                                   texture_scenes=())
+    path = tmp_path / "c.h5"
+    cache.build_cache(path, settings, log=lambda *a: None)
+    with h5py.File(path, "r") as f:
+        rows = f["train/synthetic_1000/01/rows"]
+        assert rows.fletcher32 and rows.chunks
+        offset = rows.id.get_chunk_info(0).byte_offset
+    cache.load_cache(path, cache.fingerprint(settings))       # intact: loads
+    for where in (offset + 100, path.stat().st_size // 2):
+        damaged = tmp_path / f"damaged{where}.h5"
+        raw = bytearray(path.read_bytes())
+        raw[where:where + 16] = bytes(255 - b for b in raw[where:where + 16])
+        damaged.write_bytes(bytes(raw))
+        with pytest.raises(cache.CacheError, match=rf"damaged{where}\.h5: .*delete it to rebuild"):
+            cache.load_cache(damaged)
+    with h5py.File(tmp_path / "old.h5", "w") as f:                # a cache without checksums
+        f.attrs["fingerprint"] = "x"
+        f.attrs["settings"] = json.dumps({"patch_width": 29})
+        f.create_dataset("train/s/00/rows", data=np.zeros((4, 9, 4, 3), np.uint8))
+        f["train/s/00"].attrs["alpha"] = 0.0
+    with pytest.raises(cache.CacheError, match=r"carries no checksum.*delete the cache"):
+        cache.load_cache(tmp_path / "old.h5")
+
+
+# ----------------------------------------------------------------- images
+
+def _tiny_scene(folder, size=40):
+    """17 random cross views of ``size`` x ``size`` in the HCI layout."""
+    rng = np.random.default_rng(0)
+    folder.mkdir(parents=True)
+    for row, col in dict.fromkeys(io.cross_views()):
+        iio.imwrite(folder / f"input_Cam{9 * row + col:03d}.png",
+                    rng.integers(0, 256, (size, size, 3), dtype=np.uint8))
+    return folder
+
+
+def test_grayscale_or_grey_alpha_view_refused(tmp_path):
+    scene = _tiny_scene(tmp_path / "s")
+    assert io.read_light_field(scene).centre.shape == (40, 40, 3)
+    iio.imwrite(scene / "input_Cam013.png", np.zeros((40, 40), np.uint8))
+    with pytest.raises(io.LightFieldError, match=r"input_Cam013\.png: a grayscale image "
+                                                 r"\(1 channel, shape \(40, 40\)\); EPI-ORM needs RGB"):
+        io.read_light_field(scene)
+    iio.imwrite(scene / "input_Cam013.png", np.zeros((40, 40, 2), np.uint8))
+    with pytest.raises(io.LightFieldError, match=r"grayscale \+ alpha image \(2 channels"):
+        io.read_light_field(scene)
+
+
+def test_decoding_errors_name_the_file(tmp_path):
+    cfg = tmp_path / "parameters.cfg"
+    cfg.write_bytes(bytes(range(128, 256)) * 4)
+    with pytest.raises(io.LightFieldError, match=r"parameters\.cfg: not a text file \(byte 0"):
+        io.read_parameters(cfg)
+    cfg.write_text("[meta]\ndisp_min = 50%\n")      # '%' is text, not interpolation
+    with pytest.raises(io.LightFieldError, match=r"disp_min = '50%' is not a valid float"):
+        io.read_parameters(cfg)
+    scene = _tiny_scene(tmp_path / "s")
+    (scene / "mask_planes_lowres.png").write_bytes(b"\x89PNG garbage")
+    with pytest.raises(io.LightFieldError, match=r"mask_planes_lowres\.png: cannot read mask"):
+        io.read_light_field(scene)
+
+
+# ----------------------------------------------------------------- noise
+
+def test_start_up_noise_is_filtered_and_the_rest_kept(capfd):
+    from epi_orm_keras import runtime
+
+    with runtime._filtered_stderr():
+        os.write(2, b"WARNING: All log messages before absl::InitializeLog() is called are "
+                    b"written to STDERR\n")
+        os.write(2, b"E0000 00:00:1.0 1 cuda_platform.cc:57] failed call to cuInit: INTERNAL\n"
+                    b"=== Source Location Trace: === \n"
+                    b"external/xla/xla/stream_executor/cuda/cuda_status.cc:50\n\n")
+        os.write(2, b"I0000 port.cc:153] oneDNN custom operations are on. You may see\n")
+        os.write(2, b"a real problem\n")
+    err = capfd.readouterr().err
+    assert err == "a real problem\n"
+
+
+def test_cli_start_is_quiet(tmp_path):
+    """No CUDA probe or oneDNN lines on a plain start of the evaluate CLI."""
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    env = {k: v for k, v in os.environ.items() if k != "TF_CPP_MIN_LOG_LEVEL"}
+    proc = subprocess.run([sys.executable, str(root / "evaluate.py"), "--weights",
+                           str(tmp_path / "none.weights.h5")], capture_output=True, text=True,
+                          timeout=300, env=env, cwd=tmp_path)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == f"error: {tmp_path / 'none.weights.h5'}: weights file not found"
