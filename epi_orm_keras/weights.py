@@ -405,5 +405,5 @@ def read_config(weights_path) -> ModelConfig:
 def _short(exc: Exception, limit: int = 600) -> str:
     """An exception's message cut to ``limit`` characters (Keras' can run to
     kilobytes: it prints the target variable's values)."""
-    text = str(exc).split("Target variable:")[0].strip()
+    text = " ".join(str(exc).split("Target variable:")[0].split())   # one paragraph
     return text if len(text) <= limit else text[:limit] + f" ... [{len(text) - limit} more characters]"
