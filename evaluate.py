@@ -106,6 +106,9 @@ def _light_fields(args):
     resolved before the first is read, so a typo fails before any work."""
     from epi_orm_keras import io, synthetic
 
+    for folder in args.lf_dir:
+        if not folder.is_dir():
+            raise io.LightFieldError(f"--lf-dir {folder}: light-field folder not found")
     explicit = args.data_dir or (Path(os.environ[io.DATA_ENV]) if os.environ.get(io.DATA_ENV)
                                  else None)
     if explicit is not None and not explicit.is_dir():

@@ -49,6 +49,9 @@ def parse_args(argv=None):
     p.add_argument("--bn-batches", type=int, default=100,
                    help="training batches over which BN statistics are recomputed before each "
                         "validation (0 = the original's moving averages)")
+    p.add_argument("--fused-bn", action="store_true",
+                   help="BN through TensorFlow's fused kernel (faster; same weights files; its "
+                        "bf16 training is not yet shown to match Keras' BN, benchmarks/RESULTS.md)")
     p.add_argument("--init-weights", default=None, help="start from these .weights.h5")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --run-dir from its newest complete checkpoint")
@@ -151,7 +154,7 @@ def main(argv=None) -> int:
         synthetic_size=tuple(args.synthetic_size), val_scenes=tuple(args.val_scenes),
         val_pixels=args.val_pixels, seed=args.seed, precision=args.mixed_precision,
         backend=backend, distribute=args.distribute, checkpoint_every=args.checkpoint_every,
-        init_weights=args.init_weights, bn_batches=args.bn_batches,
+        init_weights=args.init_weights, bn_batches=args.bn_batches, fused_bn=args.fused_bn,
         model=ModelConfig(filters=args.filters, use_orm=not args.no_orm).to_dict())
     try:
         result = train(cfg, resume=args.resume, overwrite=args.overwrite)

@@ -66,3 +66,64 @@ class OrientedRelation(keras.layers.Layer):
         config = super().get_config()
         config["crop_centre_row"] = self.crop_centre_row
         return config
+
+
+@keras.saving.register_keras_serializable(package="epi_orm")
+class BatchNormalization(keras.layers.BatchNormalization):
+    """``keras.layers.BatchNormalization`` with TensorFlow's fused kernel.
+
+    Named like Keras' class on purpose: a ``.weights.h5`` file keys each
+    layer's variables by its class name, so the same name keeps the files of
+    the two layers interchangeable (the bundled weights were saved with Keras'
+    layer). It is registered as ``epi_orm>BatchNormalization`` for ``.keras``
+    files.
+
+    The same layer as Keras' (same variables ``gamma``, ``beta``,
+    ``moving_mean``, ``moving_variance``, same config and saved weights, so
+    files move between the two both ways); only the computation differs. Under
+    the TensorFlow backend, for 4-D channels-last inputs without a mask or
+    renormalisation, it calls ``FusedBatchNormV3``: one pass for the batch
+    statistics and the normalisation, one for the gradient, where Keras' op
+    graph runs several elementwise and reduction passes (benchmarks/RESULTS.md).
+    Inputs stay in the compute dtype (bf16 under ``mixed_bfloat16``), the
+    statistics, ``gamma`` and ``beta`` in float32, as Keras computes them.
+    Training mode updates the moving statistics exactly as Keras does
+    (``moving = moving * momentum + batch * (1 - momentum)``, batch variance
+    biased). Every other case, and the JAX and PyTorch backends, run the
+    parent's keras.ops code. Opt-in (``build_model(..., batch_norm="fused")``,
+    ``train.py --fused-bn``); README "deviations" says why it is not the default.
+    """
+
+    def _fused(self, inputs, mask) -> bool:
+        return (keras.backend.backend() == "tensorflow" and mask is None and not self.renorm
+                and self.center and self.scale and len(inputs.shape) == 4
+                and self.axis in (-1, 3) and not self.synchronized)
+
+    def call(self, inputs, training=None, mask=None):
+        if not self._fused(inputs, mask):
+            return super().call(inputs, training=training, mask=mask)
+        import tensorflow as tf
+
+        x = inputs if inputs.dtype in (tf.float32, tf.bfloat16, tf.float16) else tf.cast(
+            inputs, tf.float32)
+        gamma = tf.cast(self.gamma, tf.float32)
+        beta = tf.cast(self.beta, tf.float32)
+        if training and self.trainable:
+            y, mean, variance, _, _, _ = tf.raw_ops.FusedBatchNormV3(
+                x=x, scale=gamma, offset=beta, mean=tf.constant([], tf.float32),
+                variance=tf.constant([], tf.float32), epsilon=self.epsilon,
+                exponential_avg_factor=1.0, data_format="NHWC", is_training=True)
+            # The kernel returns the unbiased (n - 1) batch variance; Keras keeps the biased one.
+            count = tf.cast(tf.size(x) // tf.shape(x)[-1], tf.float32)
+            variance = variance * (count - 1.0) / count
+            mean, variance = tf.stop_gradient(mean), tf.stop_gradient(variance)
+            self.moving_mean.assign(self.moving_mean * self.momentum
+                                    + mean * (1.0 - self.momentum))
+            self.moving_variance.assign(self.moving_variance * self.momentum
+                                        + variance * (1.0 - self.momentum))
+        else:
+            y, _, _, _, _, _ = tf.raw_ops.FusedBatchNormV3(
+                x=x, scale=gamma, offset=beta, mean=tf.cast(self.moving_mean, tf.float32),
+                variance=tf.cast(self.moving_variance, tf.float32), epsilon=self.epsilon,
+                exponential_avg_factor=1.0, data_format="NHWC", is_training=False)
+        return tf.cast(y, self.compute_dtype)

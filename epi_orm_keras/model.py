@@ -22,6 +22,7 @@ import keras
 import numpy as np
 
 from .config import ModelConfig
+from .layers import BatchNormalization as FusedBatchNormalization
 from .layers import OrientedRelation
 
 ORM_INIT_STDDEV = 0.05
@@ -56,9 +57,13 @@ BN_EPSILON = 1e-3
 BN_MOMENTUM = 0.99
 """Keras-2 ``BatchNormalization`` defaults, which the original uses."""
 
-BN_MODES = ("layer", "folded")
-"""How :func:`build_model` builds a block's BN: as a layer, or left out (folded
-into the convolution before it by :func:`fold_batch_norm`)."""
+BN_MODES = ("layer", "fused", "folded")
+"""How :func:`build_model` builds a block's BN: "layer", Keras'
+``BatchNormalization`` (the default); "fused", ``epi_orm_keras.layers.BatchNormalization``
+(the same variables and files, TensorFlow's fused kernel: faster training, not
+the default because its bf16 training has not been shown to reach the same
+loss, benchmarks/RESULTS.md); or "folded", left out (folded into the
+convolution before it by :func:`fold_batch_norm`)."""
 
 OUTPUT_BN_NAMES = ("S3_BN_last_3", "S_3_BN_last", "S_3_BN_last_")
 """The BN nearest each output (merge block; auxiliary heads). Under bf16
@@ -78,9 +83,10 @@ def apply_conv_block(x, filters: int, kernel, names, initializer="glorot_uniform
         initializer: kernel and bias initialiser of both convolutions
             (default: Keras' glorot_uniform kernels, zero biases).
         batch_norm: one of :data:`BN_MODES`, or a mapping from BN layer name
-            to mode (names not in it: "layer"): "layer" (the trained network)
-            or "folded" (no BN layer: an inference graph whose BN is folded
-            into ``conv2`` by :func:`fold_batch_norm`).
+            to mode (names not in it: "layer"): "layer" (the trained network,
+            Keras' BN layer), "fused" (the same with the fused BN layer) or
+            "folded" (no BN layer: an inference graph whose BN is folded into
+            ``conv2`` by :func:`fold_batch_norm`).
 
     Returns:
         (B, h - kh*2 + 2, w - kw*2 + 2, filters).
@@ -92,9 +98,9 @@ def apply_conv_block(x, filters: int, kernel, names, initializer="glorot_uniform
     x = keras.layers.Conv2D(filters, kernel, padding="valid", name=conv1, **extra)(x)
     x = keras.layers.Activation("relu", name=relu1)(x)
     x = keras.layers.Conv2D(filters, kernel, padding="valid", name=conv2, **extra)(x)
-    if mode == "layer":
-        x = keras.layers.BatchNormalization(axis=-1, momentum=BN_MOMENTUM, epsilon=BN_EPSILON,
-                                            name=bn)(x)
+    if mode in ("layer", "fused"):
+        layer = FusedBatchNormalization if mode == "fused" else keras.layers.BatchNormalization
+        x = layer(axis=-1, momentum=BN_MOMENTUM, epsilon=BN_EPSILON, name=bn)(x)
     elif mode != "folded":
         raise ValueError(f"batch_norm must be one of {BN_MODES}, got {mode!r} for {bn!r}")
     return keras.layers.Activation("relu", name=relu2)(x)
@@ -188,9 +194,10 @@ def build_model(cfg: ModelConfig = ModelConfig(), batch_norm="layer") -> keras.M
     Args:
         cfg: :class:`ModelConfig`; the default is the paper's network
             (2,387,201 parameters).
-        batch_norm: "layer" (default, the trained network), "folded" (an
+        batch_norm: "layer" (default, the trained network), "fused" (the
+            same with the fused BN layer), "folded" (an
             inference-only graph without BN that :func:`fold_batch_norm`
-            fills), or a mapping from BN name to either (see
+            fills), or a mapping from BN name to one of them (see
             :func:`apply_conv_block`).
 
     Returns:

@@ -67,7 +67,9 @@ class TrainConfig:
     """Resolved training settings (saved as ``config.json`` in the run folder).
 
     Defaults are the paper's: 150 epochs x 5,000 steps = 750k iterations,
-    batch 128, RMSprop lr 1e-4, MAE, EPIR with 8 refocus levels.
+    batch 128, RMSprop lr 1e-4, MAE, EPIR with 8 refocus levels. ``fused_bn``
+    trains with :class:`layers.BatchNormalization` (TensorFlow's fused BN
+    kernel; same weights files) instead of Keras' layer.
     """
 
     run_dir: str = "runs/epi_orm"
@@ -90,6 +92,7 @@ class TrainConfig:
     checkpoint_every: int = 500
     init_weights: str | None = None
     bn_batches: int = 100
+    fused_bn: bool = False
     model: dict = dataclasses.field(default_factory=lambda: ModelConfig().to_dict())
 
     @property
@@ -425,7 +428,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
             log(f"--resume: {run_dir} holds no run yet, starting fresh")
         keras.utils.set_random_seed(cfg.seed)
         with _strategy_scope(cfg):
-            model = build_model(model_cfg)
+            model = build_model(model_cfg, batch_norm="fused" if cfg.fused_bn else "layer")
             if cfg.init_weights:
                 model.load_weights(cfg.init_weights)
             compile_model(model, cfg.lr)

@@ -1,6 +1,10 @@
-"""Run in a subprocess with KERAS_BACKEND set: load weights, predict, save.
+"""Run in a subprocess with KERAS_BACKEND set: load weights, predict, train one step.
 
-usage: python backend_predict.py WEIGHTS INPUTS.npz OUT.npy FILTERS
+usage: python backend_predict.py WEIGHTS INPUTS.npz OUT.npz FILTERS
+
+OUT.npz holds ``pred`` (inference outputs), ``loss`` (the MAE of one
+``train_on_batch`` against the inputs' ``labels``, BN in training mode) and
+``pred_after`` (inference after that step).
 """
 
 import sys
@@ -12,13 +16,19 @@ def main(argv):
     weights, inputs, out, filters = argv
     from epi_orm_keras.config import ModelConfig
     from epi_orm_keras.model import build_model
+    from epi_orm_keras.training import compile_model
     import keras
 
-    model = build_model(ModelConfig(filters=int(filters)))
+    # The fused BN layer: TensorFlow's kernel there, Keras' ops on JAX and PyTorch.
+    model = build_model(ModelConfig(filters=int(filters)), batch_norm="fused")
     model.load_weights(weights)
     data = np.load(inputs)
     pred = model.predict([data["x"], data["y"]], verbose=0)
-    np.save(out, np.asarray(pred, dtype=np.float32))
+    compile_model(model, 1e-4)
+    loss = model.train_on_batch([data["x"], data["y"]], data["labels"])
+    after = model.predict([data["x"], data["y"]], verbose=0)
+    np.savez(out, pred=np.asarray(pred, np.float32), loss=np.float32(np.asarray(loss).reshape(-1)[0]),
+             pred_after=np.asarray(after, np.float32))
     print(keras.backend.backend())
 
 

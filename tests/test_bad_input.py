@@ -69,20 +69,6 @@ def test_fresh_start_in_a_run_folder_is_refused(finished_run):
     assert _snapshot(run) == before                      # nothing touched
 
 
-def test_resume_falls_back_to_an_older_checkpoint(finished_run):
-    from epi_orm_keras.training import train
-
-    run, first = finished_run
-    (run / "ckpt-000000010" / "state.json").unlink()
-    lines = []
-    result = train(_cfg(run, 15), resume=True, log=lines.append)
-    assert "--resume: skipping ckpt-000000010: no state.json" in lines
-    assert "--resume: falling back to ckpt-000000005 (step 5)" in lines
-    assert "resuming from ckpt-000000005 (step 5)" in lines
-    assert result["step"] == 15 and result["run_id"] == first["run_id"]
-    assert [int(r["epoch"]) for r in result["rows"]] == [1, 2, 3]
-
-
 def test_resume_without_a_complete_checkpoint_is_refused(finished_run):
     from epi_orm_keras.training import RunFolderError, train
 
@@ -95,6 +81,18 @@ def test_resume_without_a_complete_checkpoint_is_refused(finished_run):
                                              r"no state.json\); pass --overwrite"):
         train(_cfg(run, 20), resume=True, log=lambda *a: None)
     assert _snapshot(run) == before                      # log.csv and best.weights.h5 kept
+
+
+def test_missing_state_file_is_skipped(finished_run):
+    from epi_orm_keras.training import _resume_point
+
+    run, _ = finished_run
+    (run / "ckpt-000000010" / "state.json").unlink()
+    lines = []
+    ckpt, state, _ = _resume_point(run, lines.append)
+    assert ckpt.name == "ckpt-000000005" and state["step"] == 5
+    assert lines == ["--resume: skipping ckpt-000000010: no state.json",
+                     "--resume: falling back to ckpt-000000005 (step 5)"]
 
 
 def test_overwrite_starts_a_new_run_and_keeps_the_cache(finished_run):
@@ -112,7 +110,11 @@ def test_overwrite_starts_a_new_run_and_keeps_the_cache(finished_run):
     assert (run / "cache.h5").read_bytes() == cache_bytes
 
 
-def test_pruning_by_step_number_and_only_this_run(finished_run):
+def test_resume_falls_back_and_prunes_only_this_run(finished_run):
+    """Newest checkpoints that cannot serve (another run's, a damaged model
+    file) are skipped, saying why; the run continues from the newest complete
+    one of its own (same run id, epochs recomputed from there); pruning keeps
+    this run's two newest by step number and never touches another run's."""
     from epi_orm_keras.training import train
 
     run, first = finished_run
@@ -132,8 +134,10 @@ def test_pruning_by_step_number_and_only_this_run(finished_run):
     assert any("ckpt-1000000000: belongs to run another-run" in line for line in lines)
     assert any("ckpt-000000300: belongs to run another-run" in line for line in lines)
     assert any(line.startswith("--resume: skipping ckpt-000000010: ") for line in lines)
+    assert "--resume: falling back to ckpt-000000005 (step 5)" in lines
     assert "resuming from ckpt-000000005 (step 5)" in lines
     assert result["step"] == 20 and result["run_id"] == first["run_id"]
+    assert [int(r["epoch"]) for r in result["rows"]] == [1, 2, 3, 4]
     names = sorted(p.name for p in run.glob("ckpt-*"))
     assert names == ["ckpt-000000015", "ckpt-000000020", "ckpt-000000300", "ckpt-1000000000"]
 

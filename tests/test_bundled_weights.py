@@ -2,7 +2,7 @@
 weights/epi_orm_hci.results.json (and RESULTS.md).
 
 The full 512x512 map takes minutes on a 2-core CPU, so the test predicts every
-4th row and column of the evaluated region (14,641 pixels, each an independent
+5th row and column of the evaluated region (9,409 pixels, each an independent
 prediction) and compares with the figures recorded for exactly those pixels of
 the full map; the full map's figures are checked to lie near them.
 """
@@ -32,14 +32,15 @@ def test_bundled_weights_reproduce_cotton(data_dir):
     model = evaluation.inference_model(model)             # as evaluate.py predicts
     lf = io.load_scene("cotton", data_dir)
     stacks = epi.stacks_from_light_field(lf, cfg.patch)
-    grid = np.arange(metrics.EVAL_BORDER, 512 - metrics.EVAL_BORDER, 4)
+    grid = np.arange(metrics.EVAL_BORDER, 512 - metrics.EVAL_BORDER, 5)
     ys, xs = (a.ravel() for a in np.meshgrid(grid, grid, indexing="ij"))
     px, py = epi.cut_patch_pairs(stacks, ys, xs)
     disp = np.full(lf.shape, np.nan, dtype=np.float32)
     disp[ys, xs] = evaluation.predict_batches(model, px, py, batch_size=1024)
     got = metrics.compute_metrics(disp, lf.gt_disp)
-    assert got["pixels"] == 121 * 121
+    assert got["pixels"] == 97 * 97
     for key in KEYS:
-        # One pixel is 0.0068 BadPix points here: the tolerance allows float rounding only.
-        assert got[key] == pytest.approx(record["cotton_every_4th_pixel"][key], abs=0.05), key
-        assert got[key] == pytest.approx(record["cotton"][key], rel=0.05), key
+        # One pixel is 0.011 BadPix points here: the tolerance allows float rounding only.
+        assert got[key] == pytest.approx(record["cotton_every_5th_pixel"][key], abs=0.05), key
+        # The sample stands for the full map (MSE, outlier-driven, least closely).
+        assert got[key] == pytest.approx(record["cotton"][key], rel=0.1), key

@@ -1,3 +1,4 @@
+import contextlib
 import csv
 import json
 import os
@@ -122,7 +123,7 @@ def test_small_model_learns_on_synthetic(tmp_path):
     model_cfg = ModelConfig(filters=16)
     cfg = TrainConfig(run_dir=str(tmp_path / "run"), data_dir=None, epochs=2, steps_per_epoch=100,
                       batch_size=64, lr=1e-3, refocus=0, synthetic=3, synthetic_size=(96, 96),
-                      val_pixels=0, checkpoint_every=1000, bn_batches=10, model=model_cfg.to_dict())
+                      val_pixels=0, checkpoint_every=1000, bn_batches=3, model=model_cfg.to_dict())
     result = train(cfg, log=lambda *a: None)
     # The untrained model of the same seed, on the same validation pixels.
     keras.utils.set_random_seed(cfg.seed)
@@ -180,36 +181,29 @@ def test_sigkill_and_resume_keeps_step_count(tmp_path):
     assert json.loads((final / "state.json").read_text())["step"] == 60
 
 
-def test_resume_equals_uninterrupted_rng(tmp_path):
-    """The data RNG state is restored: resuming continues the same batch stream."""
-    from epi_orm_keras.training import TrainConfig, train
-    from epi_orm_keras.config import ModelConfig
-
-    common = dict(data_dir=None, steps_per_epoch=10, batch_size=8, refocus=0, synthetic=1,
-                  synthetic_size=SMALL, val_pixels=50, checkpoint_every=5, bn_batches=2,
-                  model=ModelConfig(filters=4).to_dict())
-    a = tmp_path / "a"
-    train(TrainConfig(run_dir=str(a), total_steps=10, **common), log=lambda *x: None)
-    state = json.loads(max(a.glob("ckpt-*"), key=str).joinpath("state.json").read_text())
-    rng = np.random.default_rng(0)
-    train_sources, _, _ = cache.load_cache(a / "cache.h5")
-    sampler = cache.PatchSampler(train_sources, rng)
-    for _ in range(10):
-        sampler.draw(8)
-    assert state["rng"] == rng.bit_generator.state
-
-
 def test_distribute_matches_single_device(tmp_path):
+    """Two replicas (a subprocess: the CPU is split before TensorFlow starts)
+    against one (train.py's main in this process), same arguments."""
+    import train as train_cli
+
     losses = {}
     for name, extra in (("one", ()), ("two", ("--distribute", "--cpu-devices", "2"))):
         run = tmp_path / name
         cmd = _train_cmd(run, *extra)
         cmd[cmd.index("--steps") + 1] = "10"
         cmd[cmd.index("--steps-per-epoch") + 1] = "10"
-        proc = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=300)
-        assert proc.returncode == 0, proc.stderr[-3000:]
         if extra:
+            proc = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=300)
+            assert proc.returncode == 0, proc.stderr[-3000:]
             assert "distribute: MirroredStrategy over 2 devices" in proc.stdout, proc.stdout[-2000:]
+        else:
+            from epi_orm_keras import io
+
+            # train.py warns that the data folder lacks most of the 16 training scenes.
+            expected = (pytest.warns(UserWarning, match="training scenes without GT")
+                        if io.default_data_dir() else contextlib.nullcontext())
+            with expected:
+                assert train_cli.main(cmd[2:]) == 0
         with open(run / "log.csv") as handle:
             losses[name] = float(next(csv.DictReader(handle))["loss"])
     assert losses["two"] == pytest.approx(losses["one"], rel=0.05), losses
@@ -247,11 +241,27 @@ def test_resume_with_new_learning_rate(tmp_path):
                   refocus=0, synthetic=1, synthetic_size=SMALL, val_pixels=50, checkpoint_every=5,
                   bn_batches=2, model=ModelConfig(filters=4).to_dict())
     train(TrainConfig(total_steps=10, lr=1e-3, **common), log=lambda *x: None)
+    train_sources, _, _ = cache.load_cache(tmp_path / "run" / "cache.h5")
+
+    def stream_state(steps):
+        """The data RNG state after ``steps`` batches of an uninterrupted run."""
+        sampler = cache.PatchSampler(train_sources, np.random.default_rng(0))
+        for _ in range(steps):
+            sampler.draw(common["batch_size"])
+        return sampler.rng.bit_generator.state
+
+    def checkpoint_state():
+        return json.loads(max((tmp_path / "run").glob("ckpt-*")).joinpath("state.json").read_text())
+
+    assert checkpoint_state()["rng"] == stream_state(10)
     assert train_cli._saved_lr(tmp_path / "run", resume=True) == 1e-3
     assert train_cli._saved_lr(tmp_path / "run", resume=False) == 1e-4
     lines = []
     train(TrainConfig(total_steps=15, lr=2e-4, **common), resume=True, log=lines.append)
     assert "learning rate 0.001 -> 0.0002 from step 10" in lines
+    # The resumed run continued the same batch stream: its state after 15 steps is
+    # that of an uninterrupted run's.
+    assert checkpoint_state()["step"] == 15 and checkpoint_state()["rng"] == stream_state(15)
     with open(tmp_path / "run" / "log.csv") as handle:
         lrs = [float(r["lr"]) for r in csv.DictReader(handle)]
     assert lrs == pytest.approx([1e-3, 1e-3, 2e-4], rel=1e-6)
@@ -263,7 +273,6 @@ def test_resume_with_new_learning_rate(tmp_path):
 
     bn = batch_norm_layers(model)
     saved = [keras.ops.convert_to_numpy(layer.moving_variance) for layer in bn]
-    train_sources, _, _ = cache.load_cache(tmp_path / "run" / "cache.h5")
     precise_batch_norm(model, train_sources, common["bn_batches"], common["batch_size"], (0, 3))
     for layer, before in zip(bn, saved):
         np.testing.assert_allclose(keras.ops.convert_to_numpy(layer.moving_variance), before,

@@ -135,6 +135,11 @@ def test_cli_errors(small_weights, data_dir, tmp_path, capsys):
     code, _, err = _main(capsys, "--scene", "cotton", "--data-dir", str(data_dir), "--weights",
                          str(small_weights), "--out", str(blocker))
     assert code == 2 and f"--out {blocker}: exists and is not a folder" in err
+    code, _, err = _main(capsys, "--scene", "cotton", "--lf-dir", str(tmp_path / "nolf"),
+                         "--data-dir", str(data_dir), "--weights", str(small_weights),
+                         "--out", str(tmp_path / "o"))
+    assert code == 2 and f"--lf-dir {tmp_path / 'nolf'}: light-field folder not found" in err
+    assert not (tmp_path / "o" / "disp_maps").exists()          # refused before cotton ran
     code, _, err = _main(capsys, "--batch-size", "0", "--weights", str(small_weights))
     assert code == 2 and "--batch-size must be >= 1, got 0" in err
     code, _, err = _main(capsys, "--scene", "cotton", "--data-dir", str(data_dir), "--weights",
@@ -264,7 +269,7 @@ def _crop_scene(src, dst, y0, x0, size):
 
 
 def test_cli_keras2_file_uses_the_test_script_layout(data_dir, tmp_path, capsys):
-    """evaluate.py with the Keras-2 reference file on a crop of cotton: by default
+    """evaluate.py with the Keras-2 reference file on a 64x64 crop of cotton: by default
     the map equals the original network's outputs on the test-script patches
     (input_y bottom first), with --input-y-order top-first those on the
     training-layout patches."""
@@ -275,7 +280,7 @@ def test_cli_keras2_file_uses_the_test_script_layout(data_dir, tmp_path, capsys)
         pixels = stored["pixels"]
         want = {order: stored[f"pred_{layout}_layout_2"].reshape(-1)
                 for order, layout in (("bottom-first", "test"), ("top-first", "train"))}
-    size, margin = 80, 14
+    size, margin = 64, 14
     best = max(((y0, x0) for y0 in range(0, 512 - size + 1, 8)
                 for x0 in range(0, 512 - size + 1, 8)),
                key=lambda o: np.sum((pixels[:, 0] >= o[0] + margin) & (pixels[:, 0] < o[0] + size - margin)

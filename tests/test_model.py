@@ -260,6 +260,8 @@ def _backend_available(name):
 
 
 def test_backends_agree(tmp_path):
+    """Inference, one training step (BN in training mode: TensorFlow's fused
+    kernel against keras.ops on JAX and PyTorch) and inference after it."""
     model = build_model(ModelConfig(filters=32))
     _randomise_bn(model, seed=5)
     # Widen the output spread so that atol 1e-4 compares input-dependent values.
@@ -267,24 +269,41 @@ def test_backends_agree(tmp_path):
     head.set_weights([head.get_weights()[0] * 30, head.get_weights()[1]])
     model.save_weights(tmp_path / "w.weights.h5")
     x, y = _random_inputs(16, seed=9)
-    np.savez(tmp_path / "in.npz", x=x, y=y)
+    labels = np.random.default_rng(9).normal(size=(16, 1, 1, 1)).astype(np.float32)
+    np.savez(tmp_path / "in.npz", x=x, y=y, labels=labels)
     results = {}
     for backend in ("tensorflow", "jax", "torch"):
         if not _backend_available(backend):
             continue
-        env = dict(os.environ, KERAS_BACKEND=backend, JAX_PLATFORMS="cpu",
-                   PYTHONPATH=str(HERE.parent) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-        out = tmp_path / f"{backend}.npy"
-        proc = subprocess.run([sys.executable, str(HERE / "backend_predict.py"),
-                               str(tmp_path / "w.weights.h5"), str(tmp_path / "in.npz"), str(out),
-                               "32"], env=env, capture_output=True, text=True, timeout=300)
-        assert proc.returncode == 0, proc.stderr[-3000:]
-        assert proc.stdout.strip().splitlines()[-1] == backend
-        results[backend] = np.load(out)
+        out = tmp_path / f"{backend}.npz"
+        args = [str(tmp_path / "w.weights.h5"), str(tmp_path / "in.npz"), str(out), "32"]
+        if backend == keras.backend.backend():
+            # This process's own backend: no interpreter start needed.
+            sys.path.insert(0, str(HERE))
+            try:
+                import backend_predict
+            finally:
+                sys.path.remove(str(HERE))
+            backend_predict.main(args)
+        else:
+            env = dict(os.environ, KERAS_BACKEND=backend, JAX_PLATFORMS="cpu",
+                       PYTHONPATH=str(HERE.parent) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+            proc = subprocess.run([sys.executable, str(HERE / "backend_predict.py"), *args],
+                                  env=env, capture_output=True, text=True, timeout=300)
+            assert proc.returncode == 0, proc.stderr[-3000:]
+            assert proc.stdout.strip().splitlines()[-1] == backend
+        results[backend] = dict(np.load(out))
     assert {"tensorflow", "jax"} <= set(results), f"backends run: {sorted(results)}"
-    for backend, pred in results.items():
-        np.testing.assert_allclose(pred, results["tensorflow"], atol=1e-4, err_msg=backend)
-    assert np.std(results["tensorflow"]) > 3e-3  # not a degenerate constant output
+    reference = results["tensorflow"]
+    for backend, got in results.items():
+        np.testing.assert_allclose(got["pred"], reference["pred"], atol=1e-4, err_msg=backend)
+        assert got["loss"] == pytest.approx(float(reference["loss"]), rel=1e-4), backend
+        # After an RMSprop step (sign-like at first): rounding may move a weight's update.
+        np.testing.assert_allclose(got["pred_after"], reference["pred_after"],
+                                   atol=5e-4 * np.abs(reference["pred_after"]).max(),
+                                   err_msg=backend)
+    assert np.std(reference["pred"]) > 3e-3  # not a degenerate constant output
+    assert np.abs(reference["pred_after"] - reference["pred"]).max() > 1e-2   # the step moved it
 
 
 # ------------------------------------------------------------- BN folding
