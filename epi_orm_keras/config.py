@@ -84,7 +84,7 @@ class PatchConfig:
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
-    """Hyper-parameters of the EPI-ORM network (ORIGINAL.md, paper Sec. 3.2-3.3).
+    """Hyper-parameters of the EPI-ORM network (the authors' ``define_epi``, paper Sec. 3.2-3.3).
 
     Attributes:
         n_views: EPI patch height (9).

@@ -1,4 +1,4 @@
-"""HCI 4D Light Field Benchmark metrics (DATA.md; paper Eq. 5-6).
+"""HCI 4D Light Field Benchmark metrics (the benchmark's evaluation toolkit; paper Eq. 5-6).
 
 BadPix(t) = 100 * share of evaluated pixels with |d - gt| > t (strict);
 MSE*100 = 100 * mean((d - gt)^2). Evaluated pixels: the centre region without a

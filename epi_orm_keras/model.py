@@ -1,4 +1,4 @@
-"""The EPI-ORM network (ORIGINAL.md ``define_epi``; paper Sec. 3.2, Fig. 2).
+"""The EPI-ORM network (the authors' ``define_epi``; paper Sec. 3.2, Fig. 2).
 
 Two branches (horizontal EPI ``input_x``, vertical EPI ``input_y``), each:
 ORM -> four 2x2 conv blocks (``layer2``) -> three 1x2 conv blocks

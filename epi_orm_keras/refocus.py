@@ -1,7 +1,7 @@
 """EPI refocusing (EPIR, paper Sec. 3.4, Eq. 3-4) and disparity warping.
 
-Measured convention (DATA.md): with d the centre-view disparity at (y, x),
-``view[r, c](y - d*(r-4), x - d*(c-4)) == centre(y, x)``. Refocusing by alpha,
+Convention, measured on cotton's GT (README "Conventions"): with d the
+centre-view disparity at (y, x), ``view[r, c](y - d*(r-4), x - d*(c-4)) == centre(y, x)``. Refocusing by alpha,
 ``L'[r, c](y, x) = L[r, c](y - alpha*(r-4), x - alpha*(c-4))``, turns every
 disparity d into d - alpha. Sampling is bilinear with clamped edges, as in the
 original's MATLAB/C augmentation.

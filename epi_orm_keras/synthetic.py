@@ -3,7 +3,7 @@
 A scene is a stack of textured planes in *disparity space*: plane k has
 centre-view disparity ``d_k(y0, x0) = a_k + b_k*y0 + c_k*x0`` over a support
 region (ellipse or rotated rectangle) of the centre view; a background plane
-covers everything. Larger disparity is nearer (HCI convention, DATA.md), so each
+covers everything. Larger disparity is nearer (the HCI convention, README "Conventions"), so each
 view pixel shows the plane of largest disparity that covers it.
 
 Views are rendered by exact backward ray casting with the HCI convention

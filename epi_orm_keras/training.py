@@ -1,4 +1,4 @@
-"""The paper's training recipe (ORIGINAL.md "Data and training"; paper Sec. 4.1).
+"""The paper's training recipe (the authors' training script; paper Sec. 4.1).
 
 RMSprop (lr 1e-4), MAE loss, batch 128, 5,000 steps per epoch, a fresh random
 batch per step from the offline cache (:mod:`epi_orm_keras.cache`), validation

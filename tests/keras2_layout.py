@@ -1,6 +1,6 @@
 """Write a Keras-2.2.4-layout HDF5 file with h5py (test helper).
 
-Independent of the project's loader: the layout is taken from ORIGINAL.md.
+Independent of the project's loader: the layout is Keras 2's own, written out here.
 ``model_weights`` group with ``layer_names``; one group per top-level layer
 with ``weight_names``; the layer2 / layer_mid Sequential models as groups
 ``sequential_1..4`` holding their inner layers; the residual BN layers under

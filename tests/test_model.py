@@ -17,7 +17,7 @@ from keras2_layout import write_keras2_file
 
 HERE = Path(__file__).parent
 
-# The complete list of weighted layers of the original define_epi (ORIGINAL.md),
+# The complete list of weighted layers of the authors' define_epi,
 # our residual BN names standing for Keras-2's batch_normalization_1..12.
 def _original_weighted_names():
     names = []
