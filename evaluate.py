@@ -16,9 +16,7 @@ the table has a row per weights file beside the paper's row.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "epi_orm_hci.weights.h5"
@@ -89,18 +87,6 @@ def weights_labels(paths) -> list[str]:
     return unique
 
 
-def check_out_dir(out: Path) -> None:
-    """Fail before any work when ``out`` cannot hold the outputs."""
-    if out.exists() and not out.is_dir():
-        raise OSError(f"--out {out}: exists and is not a folder")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-test-"):
-            pass
-    except OSError as exc:
-        raise OSError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
-
-
 def _light_fields(args):
     """Yield LightFields lazily (one in memory at a time); every scene name is
     resolved before the first is read, so a typo fails before any work."""
@@ -109,12 +95,7 @@ def _light_fields(args):
     for folder in args.lf_dir:
         if not folder.is_dir():
             raise io.LightFieldError(f"--lf-dir {folder}: light-field folder not found")
-    explicit = args.data_dir or (Path(os.environ[io.DATA_ENV]) if os.environ.get(io.DATA_ENV)
-                                 else None)
-    if explicit is not None and not explicit.is_dir():
-        source = "--data-dir" if args.data_dir else f"${io.DATA_ENV}"
-        raise io.LightFieldError(f"{source} {explicit}: dataset folder not found")
-    data_dir = explicit or io.default_data_dir()
+    data_dir = io.given_data_dir(args.data_dir) or io.default_data_dir()
     scenes = args.scene
     if args.synthetic or (scenes is None and not args.lf_dir and data_dir is None):
         if not args.synthetic:
@@ -162,7 +143,7 @@ def main(argv=None) -> int:
                 print(f"error: {path}: weights file not found", file=sys.stderr)
             return 2
     try:
-        check_out_dir(args.out)
+        io.check_output_dir(args.out, "--out")
     except OSError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -179,13 +160,14 @@ def main(argv=None) -> int:
         source = _order_source(args, report)
         print(f"{label}: input_y view order {cfg.input_y_order} ({source})")
         out = args.out / label if len(paths) > 1 else args.out
-        entries.append({"label": label, "path": str(path), "model": model, "cfg": cfg,
+        entries.append({"label": label, "model": model, "cfg": cfg,
                         "out": out, "description": {
                             "label": label, "path": str(path), "out": str(out),
                             "input_y_order": cfg.input_y_order, "input_y_order_source": source,
                             "format": "keras2" if report is not None else "keras3"}})
     described = [e["description"] for e in entries]
     results = []
+    table = evaluation.format_table(results)
     try:
         for lf in _light_fields(args):
             print(f"{lf.name}: {lf.shape[0]}x{lf.shape[1]}, {len(lf.views)} views")
@@ -207,12 +189,12 @@ def main(argv=None) -> int:
                                              args.out / "figures" / f"compare_{lf.name}.png")
             # After every scene, so that an interrupted run keeps the scenes it finished.
             evaluation.write_metrics(results, args.out / "metrics.json", weights=described)
-            io.write_atomic(args.out / "table.txt",
-                            (evaluation.format_table(results) + "\n").encode())
+            table = evaluation.format_table(results)
+            io.write_atomic(args.out / "table.txt", (table + "\n").encode())
     except io.LightFieldError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(evaluation.format_table(results))
+    print(table)
     print(f"outputs in {args.out}")
     return 0
 

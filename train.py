@@ -79,21 +79,11 @@ def _check_paths(args) -> str | None:
     """An error message for a path that cannot work, before any heavy work."""
     from epi_orm_keras import io
 
-    given = args.data_dir or (Path(os.environ[io.DATA_ENV]) if os.environ.get(io.DATA_ENV)
-                              else None)
-    if given is not None and not given.is_dir():
-        source = "--data-dir" if args.data_dir else f"${io.DATA_ENV}"
-        return f"{source} {given}: dataset folder not found"
-    run_dir = Path(args.run_dir)
-    if run_dir.exists() and not run_dir.is_dir():
-        return f"--run-dir {run_dir}: exists and is not a folder"
     try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        probe = run_dir / ".write-test"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as exc:
-        return f"--run-dir {run_dir}: cannot write there ({exc.strerror or exc})"
+        io.given_data_dir(args.data_dir)
+        io.check_output_dir(args.run_dir, "--run-dir")
+    except (io.LightFieldError, OSError) as exc:
+        return str(exc)
     if args.init_weights and not Path(args.init_weights).is_file():
         return f"--init-weights {args.init_weights}: file not found"
     if args.cache and Path(args.cache).is_dir():

@@ -41,10 +41,8 @@ from .metrics import TEST_SCENES
 FORMAT_VERSION = 2
 """2: Fletcher-32 checksums on every dataset (1: none; such caches are stale)."""
 
-HCI_ADDITIONAL = ("antinous", "boardgames", "dishes", "greek", "kitchen", "medieval2", "museum",
-                  "pens", "pillows", "platonic", "rosemary", "table", "tomb", "tower", "town",
-                  "vinyl")
-"""The 16 training scenes of the HCI benchmark (paper Sec. 4.1, ORIGINAL.md)."""
+HCI_ADDITIONAL = io.BENCHMARK_SCENES["additional"]
+"""The 16 training scenes of the HCI benchmark (paper Sec. 4.1)."""
 
 
 class CacheError(ValueError):
@@ -296,7 +294,7 @@ def _verified(group: h5py.Group, name: str) -> np.ndarray:
 
 
 class PatchSampler:
-    """Random training batches exactly as the original (ORIGINAL.md):
+    """Random training batches exactly as the original's training generator:
     scene uniform, refocus level uniform, centre (y, x) uniform in
     [m, H - m) x [m, W - m) with m the patch margin; a fresh batch per call.
 

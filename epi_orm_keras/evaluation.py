@@ -1,6 +1,6 @@
 """Full-resolution disparity maps, HCI submission files, metrics and figures.
 
-One patch pair per pixel (ORIGINAL.md "Test"), cut by
+One patch pair per pixel and no post-processing, as the original's test, cut by
 :func:`epi.cut_patch_pairs` in chunks, so memory stays bounded; border pixels
 use edge padding, so the map is the full H x W (the original left the 14-pixel
 border out).
@@ -225,6 +225,18 @@ def comparison_figure(lf: LightField, entries: list, path) -> None:
 SUMMARY_KEYS = ("badpix_0.07", "badpix_0.03", "badpix_0.01", "mse_x100")
 
 
+def _means_by_weights(results: list) -> dict:
+    """``{weights label (None if unlabelled): (scored scenes, {key: mean})}`` over
+    the results that have metrics, labels in order of appearance."""
+    means = {}
+    for label in dict.fromkeys(r.get("weights") for r in results):
+        scored = [r["metrics"] for r in results if "metrics" in r and r.get("weights") == label]
+        if scored:
+            means[label] = (len(scored), {key: float(np.mean([m[key] for m in scored]))
+                                          for key in SUMMARY_KEYS})
+    return means
+
+
 def write_metrics(results: list, path, weights: list | None = None) -> None:
     """All scenes' figures (no arrays) as JSON, atomically.
 
@@ -244,11 +256,7 @@ def write_metrics(results: list, path, weights: list | None = None) -> None:
         summary["weights"] = weights
     summary["scenes"] = clean
     labels = list(dict.fromkeys(r.get("weights") for r in clean))
-    means = {}
-    for label in labels:
-        scored = [r["metrics"] for r in clean if "metrics" in r and r.get("weights") == label]
-        if scored:
-            means[label] = {key: float(np.mean([m[key] for m in scored])) for key in SUMMARY_KEYS}
+    means = {label: values for label, (_, values) in _means_by_weights(clean).items()}
     if means:
         summary["mean"] = means[labels[0]] if len(labels) == 1 else means
     write_atomic(Path(path), json.dumps(summary, indent=2).encode())
@@ -277,13 +285,10 @@ def format_table(results: list) -> str:
         if paper:
             lines.append(f"{scene:<14}{'paper EPI-ORM':<{wide + 2}}{'':<14}{paper[0]:>9.3f}"
                          f"{'-':>9}{'-':>9}{paper[1]:>9.3f}")
-    for label in labels:
-        scored = [r["metrics"] for r in results if "metrics" in r
-                  and (r.get("weights") or "-") == label]
-        if len(scored) > 1:
-            means = [np.mean([m[k] for m in scored]) for k in SUMMARY_KEYS]
-            lines.append(f"{'mean':<14}{label:<{wide + 2}}{'':<14}"
-                         + "".join(f"{v:>9.3f}" for v in means))
+    for label, (count, means) in _means_by_weights(results).items():
+        if count > 1:
+            lines.append(f"{'mean':<14}{label or '-':<{wide + 2}}{'':<14}"
+                         + "".join(f"{means[k]:>9.3f}" for k in SUMMARY_KEYS))
     return "\n".join(lines)
 
 

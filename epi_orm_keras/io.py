@@ -1,6 +1,6 @@
 """Reading and writing HCI 4D light fields, PFM files and real captures.
 
-Conventions (../shared/DATA.md):
+Conventions (the HCI benchmark's; README "Conventions"):
 
 * A scene folder holds ``input_CamNNN.png`` (NNN = 9 * row + column, row-major,
   centre view Cam040), optionally ``gt_disp_lowres.pfm``, ``parameters.cfg`` and
@@ -159,6 +159,24 @@ def write_pfm(path, data: np.ndarray, little_endian: bool = True) -> None:
     header = magic + b"\n%d %d\n%s\n" % (width, height, b"-1" if little_endian else b"1")
     body = np.ascontiguousarray(data[::-1], dtype=dtype).tobytes()
     write_atomic(path, header + body)
+
+
+def check_output_dir(path, flag: str) -> None:
+    """Create ``path`` and check that files can be written there, before any work.
+
+    Raises:
+        OSError: ``path`` is a file, or cannot be created or written; the
+            message starts with ``flag`` and the path.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OSError(f"{flag} {path}: exists and is not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".write-test-"):
+            pass
+    except OSError as exc:
+        raise OSError(f"{flag} {path}: cannot write there ({exc.strerror or exc})") from None
 
 
 def write_atomic(path, payload: bytes) -> None:
@@ -322,13 +340,18 @@ def _hci_filename(row: int, col: int, grid: int = GRID) -> str:
     return f"input_Cam{row * grid + col:03d}.png"
 
 
-def _read_png(path: Path) -> np.ndarray:
+def _imread(path: Path, what: str = "image") -> np.ndarray:
+    """``imageio.imread`` with its errors as :class:`LightFieldError` naming the file."""
     try:
-        image = iio.imread(path)
+        return iio.imread(path)
     except FileNotFoundError:
-        raise LightFieldError(f"{path}: image not found") from None
+        raise LightFieldError(f"{path}: {what} not found") from None
     except Exception as exc:  # imageio raises plugin-specific errors
-        raise LightFieldError(f"{path}: cannot read image: {exc}") from None
+        raise LightFieldError(f"{path}: cannot read {what}: {exc}") from None
+
+
+def _read_png(path: Path) -> np.ndarray:
+    image = _imread(path)
     if image.ndim == 2 or (image.ndim == 3 and image.shape[2] in (1, 2)):
         kind = "grayscale" if image.ndim == 2 or image.shape[2] == 1 else "grayscale + alpha"
         raise LightFieldError(f"{path}: a {kind} image ({_channels(image)}); EPI-ORM needs RGB "
@@ -347,10 +370,7 @@ def _channels(image: np.ndarray) -> str:
 
 def _read_mask(path: Path, expected) -> np.ndarray:
     """An evaluation mask PNG as bool (H, W) (any channel layout; nonzero = inside)."""
-    try:
-        mask = iio.imread(path)
-    except Exception as exc:  # imageio raises plugin-specific errors
-        raise LightFieldError(f"{path}: cannot read mask image: {exc}") from None
+    mask = _imread(path, "mask image")
     mask = mask[..., 0] if mask.ndim == 3 else mask
     if mask.shape != tuple(expected):
         raise LightFieldError(f"{path}: mask is {mask.shape}, views are {tuple(expected)}")
@@ -453,8 +473,8 @@ def _locate_views(path: Path, names: list[str], wanted) -> dict:
 
 
 def default_data_dir() -> Path | None:
-    """The HCI dataset root: ``$EPI_ORM_DATA``, else ``./hci_dataset`` or
-    ``../shared/hci_dataset`` when they exist, else None."""
+    """The HCI dataset root: ``$EPI_ORM_DATA``, else ``./hci_dataset`` or a
+    ``shared/hci_dataset`` folder beside the checkout when they exist, else None."""
     env = os.environ.get(DATA_ENV)
     if env:
         return Path(env)
@@ -463,6 +483,22 @@ def default_data_dir() -> Path | None:
         if candidate.is_dir():
             return candidate
     return None
+
+
+def given_data_dir(data_dir=None) -> Path | None:
+    """The dataset root a user named: ``data_dir`` (a ``--data-dir`` flag),
+    else ``$EPI_ORM_DATA``; None when neither is set (then
+    :func:`default_data_dir` may still find one).
+
+    Raises:
+        LightFieldError: the named folder does not exist; says which setting named it.
+    """
+    env = os.environ.get(DATA_ENV)
+    given = Path(data_dir) if data_dir else (Path(env) if env else None)
+    if given is not None and not given.is_dir():
+        source = "--data-dir" if data_dir else f"${DATA_ENV}"
+        raise LightFieldError(f"{source} {given}: dataset folder not found")
+    return given
 
 
 def list_scenes(data_dir) -> dict:

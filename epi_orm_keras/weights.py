@@ -116,14 +116,21 @@ def _text(value) -> str:
     return value.decode("utf-8") if isinstance(value, bytes) else str(value)
 
 
-def check_hdf5(path) -> Path:
-    """Raise :class:`WeightsError` unless ``path`` is an existing, non-empty HDF5 file."""
+def _check_file(path) -> int:
+    """The size of ``path``; :class:`WeightsError` unless it is an existing, non-empty file."""
     path = Path(path)
     if not path.is_file():
         raise WeightsError(f"{path}: weights file not found")
     size = path.stat().st_size
     if size == 0:
         raise WeightsError(f"{path}: empty file (0 bytes), not a weights file")
+    return size
+
+
+def check_hdf5(path) -> Path:
+    """Raise :class:`WeightsError` unless ``path`` is an existing, non-empty HDF5 file."""
+    path = Path(path)
+    size = _check_file(path)
     if not h5py.is_hdf5(path):
         with open(path, "rb") as handle:
             head = handle.read(8)
@@ -344,16 +351,13 @@ def load_model_file(path, cfg: ModelConfig | None = None, input_y_order: str | N
             or does not fit the architecture.
     """
     from .model import build_model, config_from_model
-    from . import layers  # noqa: F401  (registers OrientedRelation for .keras files)
+    from . import layers  # noqa: F401  (registers the project's layers for .keras files)
 
     path = Path(path)
     if input_y_order is not None:
         check_input_y_order(input_y_order, "--input-y-order")
-    if not path.is_file():
-        raise WeightsError(f"{path}: weights file not found")
-    if path.stat().st_size == 0:
-        raise WeightsError(f"{path}: empty file (0 bytes), not a weights file")
     if path.suffix == ".keras":
+        _check_file(path)
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
