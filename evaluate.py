@@ -5,7 +5,7 @@ Examples:
     python evaluate.py --scene all --out outputs/eval
     python evaluate.py --lf-dir ../shared/lytro/2067
     python evaluate.py --weights model.hdf5 --scene cotton   # the authors' Keras-2 file
-    python evaluate.py --weights weights/epi_orm_hci.weights.h5 model.hdf5 --scene cotton
+    python evaluate.py --weights weights/epi_orm_hci.keras model.hdf5 --scene cotton
 
 With several --weights files every scene is scored with each: outputs go to
 <out>/<label>/ (label: the file name without its suffix), <out>/metrics.json
@@ -19,14 +19,14 @@ import argparse
 import sys
 from pathlib import Path
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "epi_orm_hci.weights.h5"
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "epi_orm_hci.keras"
 
 # Written out here (not imported) because keras may only be imported after --backend is read;
 # tests check them against config.INPUT_Y_ORDERS and evaluation.DEFAULT_BATCH.
 INPUT_Y_ORDERS = ("top-first", "bottom-first")
 DEFAULT_BATCH = 512
 
-_WEIGHT_SUFFIXES = (".weights.h5", ".keras", ".hdf5", ".h5")
+_WEIGHT_SUFFIXES = (".keras", ".hdf5", ".h5")
 
 
 def parse_args(argv=None):
@@ -38,7 +38,7 @@ def parse_args(argv=None):
     parser.add_argument("--data-dir", type=Path, help="HCI dataset root (default $EPI_ORM_DATA, "
                         "./hci_dataset or ../shared/hci_dataset)")
     parser.add_argument("--weights", type=Path, nargs="+", default=None,
-                        help=".keras, .weights.h5 or the original Keras-2 .hdf5; several files "
+                        help="a .keras model or the original Keras-2 .hdf5; several files "
                              "are compared on the same scenes (default "
                              f"{DEFAULT_WEIGHTS.relative_to(DEFAULT_WEIGHTS.parents[1])})")
     parser.add_argument("--input-y-order", choices=INPUT_Y_ORDERS, default=None,
@@ -90,12 +90,12 @@ def weights_labels(paths) -> list[str]:
 def _light_fields(args):
     """Yield LightFields lazily (one in memory at a time); every scene name is
     resolved before the first is read, so a typo fails before any work."""
-    from epi_orm_keras import io, synthetic
+    from epi_orm_keras import lightfield, synthetic
 
     for folder in args.lf_dir:
         if not folder.is_dir():
-            raise io.LightFieldError(f"--lf-dir {folder}: light-field folder not found")
-    data_dir = io.given_data_dir(args.data_dir) or io.default_data_dir()
+            raise lightfield.LightFieldError(f"--lf-dir {folder}: light-field folder not found")
+    data_dir = lightfield.given_data_dir(args.data_dir) or lightfield.default_data_dir()
     scenes = args.scene
     if args.synthetic or (scenes is None and not args.lf_dir and data_dir is None):
         if not args.synthetic:
@@ -107,13 +107,13 @@ def _light_fields(args):
         scenes = ["cotton"]
     if scenes:
         if data_dir is None:
-            raise io.LightFieldError("no dataset folder: pass --data-dir or set $EPI_ORM_DATA")
-        names = sorted(io.list_scenes(data_dir)) if scenes == ["all"] else scenes
-        paths = [io.find_scene(name, data_dir) for name in names]
+            raise lightfield.LightFieldError("no dataset folder: pass --data-dir or set $EPI_ORM_DATA")
+        names = sorted(lightfield.list_scenes(data_dir)) if scenes == ["all"] else scenes
+        paths = [lightfield.find_scene(name, data_dir) for name in names]
         for path in paths:
-            yield io.read_light_field(path)
+            yield lightfield.read_light_field(path)
     for path in args.lf_dir:
-        yield io.read_light_field(path)
+        yield lightfield.read_light_field(path)
 
 
 def _order_source(args, report) -> str:
@@ -129,7 +129,7 @@ def main(argv=None) -> int:
     from epi_orm_keras import runtime
 
     runtime.select_backend(args.backend)
-    from epi_orm_keras import evaluation, io, weights
+    from epi_orm_keras import evaluation, lightfield, weights
 
     runtime.set_precision(args.mixed_precision)
     paths = args.weights or [DEFAULT_WEIGHTS]
@@ -137,13 +137,13 @@ def main(argv=None) -> int:
         if not path.is_file():
             if args.weights is None:
                 print(f"error: no bundled weights at {DEFAULT_WEIGHTS}. Train them with "
-                      "`python train.py` and pass --weights runs/<run>/best.weights.h5, or pass "
+                      "`python train.py` and pass --weights runs/<run>/best.keras, or pass "
                       "the authors' Keras-2 file with --weights model.hdf5.", file=sys.stderr)
             else:
                 print(f"error: {path}: weights file not found", file=sys.stderr)
             return 2
     try:
-        io.check_output_dir(args.out, "--out")
+        lightfield.check_output_dir(args.out, "--out")
     except OSError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -190,8 +190,8 @@ def main(argv=None) -> int:
             # After every scene, so that an interrupted run keeps the scenes it finished.
             evaluation.write_metrics(results, args.out / "metrics.json", weights=described)
             table = evaluation.format_table(results)
-            io.write_atomic(args.out / "table.txt", (table + "\n").encode())
-    except io.LightFieldError as exc:
+            lightfield.write_atomic(args.out / "table.txt", (table + "\n").encode())
+    except lightfield.LightFieldError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(table)

@@ -3,11 +3,16 @@
 
 Examples:
     python train.py                                   # paper defaults, additional/ scenes
-    python train.py --synthetic 16 --mixed-precision bf16 --run-dir runs/hci
+    python train.py --synthetic 16 --precision bf16 --run-dir runs/hci
     python train.py --run-dir runs/hci --resume       # continue an interrupted run
     python train.py --run-dir runs/hci --resume --lr 1e-5   # continue at a lower rate
     python train.py --run-dir runs/hci --overwrite    # delete the run there, start again
     python train.py --filters 16 --steps 300 --steps-per-epoch 100 --synthetic 2
+
+The flags are the fields of TrainConfig, CacheSettings and ModelConfig
+(epi_orm_keras.training / .cache / .config), whose defaults they show. With
+--resume the run's saved config.json is the starting point and only the flags
+given here change it.
 """
 
 from __future__ import annotations
@@ -17,77 +22,97 @@ import os
 import sys
 from pathlib import Path
 
+MODEL_FLAGS = {"filters": ("--filters", "filters of every convolution"),
+               "use_orm": ("--no-orm", "the paper's Baseline (no Oriented Relation Module)")}
+"""The ModelConfig fields train.py exposes (the others are the paper's network)."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from epi_orm_keras import cli
+    from epi_orm_keras.cache import CacheSettings
+    from epi_orm_keras.training import TrainConfig
+
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    cli.add_config_arguments(parser, TrainConfig, "training")
+    cli.add_config_arguments(parser, CacheSettings, "training data (the patch cache)")
+    model = parser.add_argument_group("model")
+    model.add_argument("--filters", dest="filters", type=int, default=argparse.SUPPRESS,
+                       help=f"{MODEL_FLAGS['filters'][1]} (default: 128)")
+    model.add_argument("--no-orm", dest="use_orm", action="store_false",
+                       default=argparse.SUPPRESS, help=MODEL_FLAGS["use_orm"][1])
+    run = parser.add_argument_group("run folder")
+    run.add_argument("--resume", action="store_true",
+                     help="continue the run in --run-dir from its newest complete checkpoint")
+    run.add_argument("--overwrite", action="store_true",
+                     help="delete the run in --run-dir (not its cache) and start a new one")
+    run.add_argument("--cpu-devices", type=int, default=0, help=argparse.SUPPRESS)
+    return parser
+
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--run-dir", default="runs/epi_orm", help="output folder of this run")
-    p.add_argument("--data-dir", type=Path, default=None,
-                   help="HCI root; training uses additional/* with GT (default $EPI_ORM_DATA)")
-    p.add_argument("--cache", default=None, help="patch cache file (default <run-dir>/cache.h5)")
-    p.add_argument("--epochs", type=int, default=150)
-    p.add_argument("--steps-per-epoch", type=int, default=5000)
-    p.add_argument("--steps", type=int, default=None, help="total steps (default epochs x steps per epoch)")
-    p.add_argument("--batch-size", type=int, default=128)
-    p.add_argument("--lr", type=float, default=None,
-                   help="RMSprop learning rate (default 1e-4; with --resume: the run's own, "
-                        "and a new value takes effect from the resumed step)")
-    p.add_argument("--refocus", type=int, default=8, help="EPIR levels per scene (0 = off)")
-    p.add_argument("--synthetic", type=int, default=0, help="synthetic training light fields")
-    p.add_argument("--synthetic-size", type=int, nargs=2, default=(512, 512), metavar=("H", "W"))
-    p.add_argument("--val-scenes", nargs="+", default=["synthetic"],
-                   help="validation sources: 'synthetic' (held-out synthetic scene) or scene names")
-    p.add_argument("--val-pixels", type=int, default=8192, help="validation pixels per scene (0 = all)")
-    p.add_argument("--filters", type=int, default=128)
-    p.add_argument("--no-orm", action="store_true", help="the paper's Baseline (no ORM)")
-    p.add_argument("--mixed-precision", choices=("fp32", "bf16"), default="fp32")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--backend", choices=("tensorflow", "jax", "torch"), default=None)
-    p.add_argument("--distribute", action="store_true",
-                   help="all local devices: MirroredStrategy (TF) / DataParallel (JAX)")
-    p.add_argument("--cpu-devices", type=int, default=0, help=argparse.SUPPRESS)
-    p.add_argument("--checkpoint-every", type=int, default=500, help="steps between checkpoints")
-    p.add_argument("--bn-batches", type=int, default=100,
-                   help="training batches over which BN statistics are recomputed before each "
-                        "validation (0 = the original's moving averages)")
-    p.add_argument("--fused-bn", action="store_true",
-                   help="BN through TensorFlow's fused kernel (faster; same weights files; its "
-                        "bf16 training is not yet shown to match Keras' BN, benchmarks/RESULTS.md)")
-    p.add_argument("--init-weights", default=None, help="start from these .weights.h5")
-    p.add_argument("--resume", action="store_true",
-                   help="continue the run in --run-dir from its newest complete checkpoint")
-    p.add_argument("--overwrite", action="store_true",
-                   help="delete the run in --run-dir (not its cache) and start a new one")
-    args = p.parse_args(argv)
-    for flag, minimum in (("epochs", 1), ("steps_per_epoch", 1), ("steps", 1), ("batch_size", 1),
-                          ("checkpoint_every", 1), ("filters", 1), ("refocus", 0),
-                          ("synthetic", 0), ("val_pixels", 0), ("bn_batches", 0),
-                          ("cpu_devices", 0)):
-        value = getattr(args, flag)
-        if value is not None and value < minimum:
-            p.error(f"--{flag.replace('_', '-')} must be >= {minimum}, got {value}")
-    if args.lr is not None and not args.lr > 0:
-        p.error(f"--lr must be > 0, got {args.lr}")
-    if min(args.synthetic_size) < 2 * 15 + 1:
-        p.error(f"--synthetic-size must be at least 31x31 (patch and evaluation border), got "
-                f"{args.synthetic_size[0]}x{args.synthetic_size[1]}")
+    from epi_orm_keras import cli
+    from epi_orm_keras.cache import CacheSettings
+    from epi_orm_keras.training import TrainConfig
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    cli.check_config_arguments(parser, args, TrainConfig)
+    cli.check_config_arguments(parser, args, CacheSettings)
+    if getattr(args, "filters", 1) < 1:
+        parser.error(f"--filters must be >= 1, got {args.filters}")
+    if args.cpu_devices < 0:
+        parser.error(f"--cpu-devices must be >= 0, got {args.cpu_devices}")
     if args.resume and args.overwrite:
-        p.error("--resume and --overwrite exclude each other")
+        parser.error("--resume and --overwrite exclude each other")
     return args
+
+
+def resolve_config(args):
+    """The TrainConfig to run: the saved one of the run folder with --resume
+    (flags given override it), else the defaults with the flags given.
+
+    Raises:
+        RunFolderError: the run folder's config.json cannot be read.
+    """
+    import dataclasses
+
+    from epi_orm_keras import cli, lightfield
+    from epi_orm_keras.cache import CacheSettings
+    from epi_orm_keras.training import TrainConfig, read_run_config
+
+    given = cli.given_values(args, TrainConfig)
+    data = cli.given_values(args, CacheSettings)
+    model = {k: getattr(args, k) for k in MODEL_FLAGS if k in vars(args)}
+    run_dir = given.get("run_dir", TrainConfig.run_dir)
+    base = read_run_config(run_dir) if args.resume else None
+    if base is None:
+        data_dir = lightfield.given_data_dir(data.pop("data_dir", None)) or \
+            lightfield.default_data_dir()
+        base = TrainConfig(data=CacheSettings(data_dir=str(data_dir) if data_dir else None))
+    elif "data_dir" in data:
+        data["data_dir"] = str(lightfield.given_data_dir(data["data_dir"]))
+    given.setdefault("backend", None)          # the running one, whatever the run used before
+    return dataclasses.replace(base, **given,
+                               data=dataclasses.replace(base.data, **data),
+                               model=dataclasses.replace(base.model, **model))
 
 
 def _check_paths(args) -> str | None:
     """An error message for a path that cannot work, before any heavy work."""
-    from epi_orm_keras import io
+    from epi_orm_keras import lightfield
 
     try:
-        io.given_data_dir(args.data_dir)
-        io.check_output_dir(args.run_dir, "--run-dir")
-    except (io.LightFieldError, OSError) as exc:
+        lightfield.given_data_dir(getattr(args, "data_dir", None))
+        lightfield.check_output_dir(getattr(args, "run_dir", "runs/epi_orm"), "--run-dir")
+    except (lightfield.LightFieldError, OSError) as exc:
         return str(exc)
-    if args.init_weights and not Path(args.init_weights).is_file():
-        return f"--init-weights {args.init_weights}: file not found"
-    if args.cache and Path(args.cache).is_dir():
-        return f"--cache {args.cache}: is a folder, expected a file path"
+    init = getattr(args, "init_weights", None)
+    if init and not Path(init).is_file():
+        return f"--init-weights {init}: file not found"
+    cache = getattr(args, "cache", None)
+    if cache and Path(cache).is_dir():
+        return f"--cache {cache}: is a folder, expected a file path"
     return None
 
 
@@ -104,55 +129,39 @@ def _split_cpu(backend: str, count: int) -> None:
             cpu, [tf.config.LogicalDeviceConfiguration() for _ in range(count)])
 
 
-def _saved_lr(run_dir: Path, resume: bool) -> float:
-    """The learning rate a resumed run was last started with, else the paper's."""
-    import json
-
-    from epi_orm_keras.training import TrainConfig
-
-    saved = run_dir / "config.json"
-    if resume and saved.is_file():
-        try:
-            return float(json.loads(saved.read_text())["lr"])
-        except (ValueError, KeyError, TypeError) as exc:
-            raise SystemExit(f"error: {saved}: no readable 'lr' ({exc!r}); pass --lr") from exc
-    return TrainConfig.lr
-
-
 def main(argv=None) -> int:
+    from epi_orm_keras import runtime
+
+    # The backend is chosen before Keras is imported (the flags' classes import it).
+    backend = runtime.select_backend(_backend_flag(argv))
     args = parse_args(argv)
     problem = _check_paths(args)
     if problem:
         print(f"error: {problem}", file=sys.stderr)
         return 2
-    from epi_orm_keras import runtime
-
-    backend = runtime.select_backend(args.backend)
     if args.cpu_devices:
         _split_cpu(backend, args.cpu_devices)
-    from epi_orm_keras import cache, io
-    from epi_orm_keras.config import ModelConfig
-    from epi_orm_keras.training import RunFolderError, TrainConfig, train
+    from epi_orm_keras import cache, lightfield
+    from epi_orm_keras.training import RunFolderError, train
+    from epi_orm_keras.weights import WeightsError
 
-    runtime.set_precision(args.mixed_precision)
-    data_dir = args.data_dir or io.default_data_dir()
-    lr = args.lr if args.lr is not None else _saved_lr(Path(args.run_dir), args.resume)
-    cfg = TrainConfig(
-        run_dir=args.run_dir, data_dir=str(data_dir) if data_dir else None, cache=args.cache,
-        epochs=args.epochs, steps_per_epoch=args.steps_per_epoch, total_steps=args.steps,
-        batch_size=args.batch_size, lr=lr, refocus=args.refocus, synthetic=args.synthetic,
-        synthetic_size=tuple(args.synthetic_size), val_scenes=tuple(args.val_scenes),
-        val_pixels=args.val_pixels, seed=args.seed, precision=args.mixed_precision,
-        backend=backend, distribute=args.distribute, checkpoint_every=args.checkpoint_every,
-        init_weights=args.init_weights, bn_batches=args.bn_batches, fused_bn=args.fused_bn,
-        model=ModelConfig(filters=args.filters, use_orm=not args.no_orm).to_dict())
     try:
+        cfg = resolve_config(args)
         result = train(cfg, resume=args.resume, overwrite=args.overwrite)
-    except (cache.CacheError, io.LightFieldError, RunFolderError) as exc:
+    except (cache.CacheError, lightfield.LightFieldError, RunFolderError, WeightsError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"step {result['step']}, best val BadPix0.07 {result['best_badpix']}; run in {cfg.run_dir}")
     return 130 if result["interrupted"] else 0
+
+
+def _backend_flag(argv) -> str | None:
+    """The value of --backend in ``argv`` (None when absent), read before the
+    full parser exists."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--backend", default=None)
+    known, _ = pre.parse_known_args(argv)
+    return known.backend
 
 
 if __name__ == "__main__":

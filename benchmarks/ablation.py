@@ -44,18 +44,18 @@ def main(argv=None) -> int:
     import keras
     import numpy as np
 
-    from epi_orm_keras import epi, io, metrics
+    from epi_orm_keras import epi, hci, lightfield, metrics
     from epi_orm_keras.config import ModelConfig
     from epi_orm_keras.evaluation import predict_batches
     from epi_orm_keras.training import TrainConfig, train
     from epi_orm_keras.weights import load_model_file
 
     keras.mixed_precision.set_dtype_policy("mixed_bfloat16" if args.precision == "bf16" else "float32")
-    data_dir = args.data_dir or io.default_data_dir()
-    cotton = io.load_scene("cotton", data_dir)
+    data_dir = args.data_dir or lightfield.default_data_dir()
+    cotton = lightfield.load_scene("cotton", data_dir)
     stacks = epi.stacks_from_light_field(cotton)
     rng = np.random.default_rng(2020)
-    border = metrics.EVAL_BORDER
+    border = hci.EVAL_BORDER
     ys = rng.integers(border, 512 - border, args.pixels)
     xs = rng.integers(border, 512 - border, args.pixels)
     px, py = epi.cut_patch_pairs(stacks, ys, xs)

@@ -20,7 +20,7 @@ import tracemalloc
 import numpy as np
 import psutil
 
-from epi_orm_keras import epi, io
+from epi_orm_keras import epi, hci, lightfield
 from epi_orm_keras.config import PatchConfig
 
 
@@ -44,11 +44,11 @@ def main(argv=None):
     parser.add_argument("--loop-rows", type=int, default=8)
     args = parser.parse_args(argv)
     patch = PatchConfig()
-    lf = io.load_scene(args.scene, args.data_dir or io.default_data_dir())
+    lf = lightfield.load_scene(args.scene, args.data_dir or lightfield.default_data_dir())
     rows, cols = lf.row_stack(), lf.col_stack()
     height, width = lf.shape
     m = patch.margin
-    b = patch.eval_border  # the HCI evaluation region: 482x482 of 512x512
+    b = hci.EVAL_BORDER  # the HCI evaluation region: 482x482 of 512x512
     region = (b, height - b, b, width - b)
     n_pixels = (height - 2 * b) * (width - 2 * b)
     process = psutil.Process()

@@ -39,14 +39,14 @@ def main(argv=None) -> int:
     os.environ.setdefault("KERAS_BACKEND", "tensorflow")
     import numpy as np
 
-    from epi_orm_keras import cache, metrics, runtime
+    from epi_orm_keras import cache, hci, metrics, runtime
 
     runtime.set_precision(args.mixed_precision)
     from epi_orm_keras.training import precise_batch_norm, validation_errors, validation_pixels
     from epi_orm_keras.weights import load_model_file
 
     train_sources, val_sources, _ = cache.load_cache(args.cache)
-    picks = validation_pixels(val_sources, args.val_pixels, metrics.EVAL_BORDER, args.seed)
+    picks = validation_pixels(val_sources, args.val_pixels, hci.EVAL_BORDER, args.seed)
 
     def score(model) -> str:
         err = validation_errors(model, picks)

@@ -18,6 +18,8 @@ found when the cache is loaded, not trained on.
 
 Build from the command line:
     python -m epi_orm_keras.cache build --out cache/hci.h5 [--refocus 8] [--synthetic 8]
+
+(its flags are :class:`CacheSettings`' fields, the same as train.py's).
 """
 
 from __future__ import annotations
@@ -34,15 +36,12 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from . import epi, io, refocus, synthetic
+from . import epi, lightfield, refocus, synthetic
 from .config import PatchConfig
-from .metrics import TEST_SCENES
+from .hci import CFG_FILE, EVAL_BORDER, GT_FILE, TEST_SCENES, TRAINING_SCENES
 
 FORMAT_VERSION = 2
 """2: Fletcher-32 checksums on every dataset (1: none; such caches are stale)."""
-
-HCI_ADDITIONAL = io.BENCHMARK_SCENES["additional"]
-"""The 16 training scenes of the HCI benchmark (paper Sec. 4.1)."""
 
 
 class CacheError(ValueError):
@@ -55,7 +54,7 @@ class CacheSettings:
 
     Attributes:
         data_dir: HCI root (training scenes: ``additional/*`` with GT).
-        refocus: EPIR levels per scene (0 = off, paper 8).
+        refocus: EPIR levels per scene (0 = off; the paper's best, 8).
         synthetic: number of synthetic training light fields.
         synthetic_seed: seed of the first synthetic scene (scene i uses seed + i).
         synthetic_size: (H, W) of synthetic scenes.
@@ -63,25 +62,44 @@ class CacheSettings:
             scene, the default) or real scene names.
         texture_scenes: no-GT scenes whose centre views texture synthetic
             scenes (never test scenes); empty means procedural textures.
-        patch_width, n_views: patch geometry.
+        patch: patch geometry (:class:`PatchConfig`).
     """
 
-    data_dir: str | None
-    refocus: int = 8
-    synthetic: int = 0
-    synthetic_seed: int = 1000
-    synthetic_size: tuple = (512, 512)
-    val_scenes: tuple = ("synthetic",)
-    texture_scenes: tuple = ("greek", "kitchen", "rosemary", "vinyl")
-    patch_width: int = 29
-    n_views: int = 9
+    data_dir: str | None = dataclasses.field(default=None, metadata={
+        "help": "HCI root; training uses additional/* with GT ($EPI_ORM_DATA when not given)"})
+    refocus: int = dataclasses.field(default=8, metadata={
+        "help": "EPIR levels per scene (0 = off)", "min": 0})
+    synthetic: int = dataclasses.field(default=0, metadata={
+        "help": "synthetic training light fields", "min": 0})
+    synthetic_seed: int = dataclasses.field(default=1000, metadata={
+        "help": "seed of the first synthetic training scene", "min": 0})
+    synthetic_size: tuple = dataclasses.field(default=(512, 512), metadata={
+        "help": "H W of the synthetic scenes", "nargs": 2, "min": 2 * EVAL_BORDER + 1})
+    val_scenes: tuple = dataclasses.field(default=("synthetic",), metadata={
+        "help": "validation sources: 'synthetic' (a held-out synthetic scene) or scene names"})
+    texture_scenes: tuple = dataclasses.field(default=("greek", "kitchen", "rosemary", "vinyl"),
+                                              metadata={"help": "no-GT scenes whose centre "
+                                                        "views texture the synthetic scenes "
+                                                        "(none given: procedural textures)",
+                                                        "nargs": "*"})
+    patch: PatchConfig = PatchConfig()
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
 
-    @property
-    def patch(self) -> PatchConfig:
-        return PatchConfig(n_views=self.n_views, width=self.patch_width)
+    @classmethod
+    def from_dict(cls, values: dict) -> "CacheSettings":
+        """Inverse of ``dataclasses.asdict`` (JSON lists back to tuples)."""
+        values = dict(values)
+        unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ValueError(f"unknown CacheSettings fields {unknown}")
+        if "patch" in values:
+            values["patch"] = PatchConfig(**values["patch"])
+        for name in ("synthetic_size", "val_scenes", "texture_scenes"):
+            if name in values:
+                values[name] = tuple(values[name])
+        return cls(**values)
 
 
 VAL_SYNTHETIC_SEED = 999_999
@@ -99,11 +117,11 @@ def training_scene_paths(settings: CacheSettings) -> list:
     found = []
     if root.is_dir():
         for scene in sorted(root.iterdir()):
-            if (scene / io.GT_FILE).is_file():
+            if (scene / GT_FILE).is_file():
                 if scene.name in TEST_SCENES:
                     raise CacheError(f"{scene}: test scene {scene.name!r} found among training scenes")
                 found.append(scene)
-    missing = [name for name in HCI_ADDITIONAL if name not in {p.name for p in found}]
+    missing = [name for name in TRAINING_SCENES if name not in {p.name for p in found}]
     if missing:
         warnings.warn(f"training scenes without GT or not found under {root}: {', '.join(missing)}",
                       stacklevel=2)
@@ -118,9 +136,9 @@ def _texture_images(settings: CacheSettings) -> list:
         if settings.data_dir is None:
             continue
         try:
-            lf = io.read_light_field(io.find_scene(name, settings.data_dir), views=[(4, 4)],
+            lf = lightfield.read_light_field(lightfield.find_scene(name, settings.data_dir), views=[(4, 4)],
                                      load_gt=False)
-        except io.LightFieldError:
+        except lightfield.LightFieldError:
             continue
         textures.append(lf.centre)
     return textures
@@ -143,20 +161,20 @@ def fingerprint(settings: CacheSettings) -> str:
         if name != "synthetic":
             if settings.data_dir is None:
                 raise CacheError(f"validation scene {name!r} needs a dataset folder (data_dir)")
-            sources.append(io.find_scene(name, settings.data_dir))
+            sources.append(lightfield.find_scene(name, settings.data_dir))
     for name in settings.texture_scenes:
         try:
-            sources.append(io.find_scene(name, settings.data_dir))
-        except (io.LightFieldError, TypeError):
+            sources.append(lightfield.find_scene(name, settings.data_dir))
+        except (lightfield.LightFieldError, TypeError):
             pass
     for scene in sources:
         files = [p for p in Path(scene).iterdir()
-                 if p.name.startswith("input_Cam") or p.name in (io.GT_FILE, io.CFG_FILE)]
+                 if p.name.startswith("input_Cam") or p.name in (GT_FILE, CFG_FILE)]
         digest.update(_file_digest(files).encode())
     return digest.hexdigest()
 
 
-def _write_levels(group: h5py.Group, lf: io.LightField, alphas, margin: int) -> None:
+def _write_levels(group: h5py.Group, lf: lightfield.LightField, alphas, margin: int) -> None:
     for k, alpha in enumerate(alphas):
         shifted = refocus.refocus_light_field(lf, float(alpha)) if alpha != 0 else lf
         rows = np.clip(np.rint(shifted.row_stack()), 0, 255).astype(np.uint8)
@@ -200,7 +218,7 @@ def build_cache(path, settings: CacheSettings, log=print) -> Path:
         f.attrs["format_version"] = FORMAT_VERSION
         train = f.create_group("train")
         for scene in real:
-            lf = io.read_light_field(scene)
+            lf = lightfield.read_light_field(scene)
             alphas = refocus.refocus_schedule(*lf.disparity_range(), settings.refocus)
             log(f"cache: {scene.name}: {len(alphas)} refocus level(s)")
             _write_levels(train.create_group(scene.name), lf, alphas, margin)
@@ -218,7 +236,7 @@ def build_cache(path, settings: CacheSettings, log=print) -> Path:
             else:
                 if name in TEST_SCENES:
                     raise CacheError(f"validation scene {name!r} is a reported test scene")
-                lf = io.load_scene(name, settings.data_dir)
+                lf = lightfield.load_scene(name, settings.data_dir)
             _write_levels(val.create_group(lf.name), lf, [0.0], margin)
     os.replace(tmp, path)
     return path
@@ -256,7 +274,7 @@ def load_cache(path, expected_fingerprint: str | None = None) -> tuple[list, lis
                 raise CacheError(f"{path}: stale cache: fingerprint {attrs['fingerprint'][:12]} "
                                  f"does not match the current data and settings "
                                  f"({expected_fingerprint[:12]}); rebuild it")
-            margin = PatchConfig(width=json.loads(attrs["settings"])["patch_width"]).margin
+            margin = PatchConfig(**json.loads(attrs["settings"])["patch"]).margin
             groups = []
             for split in ("train", "val"):
                 scenes = []
@@ -293,50 +311,6 @@ def _verified(group: h5py.Group, name: str) -> np.ndarray:
                          f"damaged ({exc}); delete it to rebuild") from None
 
 
-class PatchSampler:
-    """Random training batches exactly as the original's training generator:
-    scene uniform, refocus level uniform, centre (y, x) uniform in
-    [m, H - m) x [m, W - m) with m the patch margin; a fresh batch per call.
-
-    Args:
-        scenes: ``load_cache(...)[0]``.
-        rng: ``np.random.Generator`` (its state is part of a checkpoint).
-    """
-
-    def __init__(self, scenes: list, rng: np.random.Generator):
-        self.scenes = scenes
-        self.rng = rng
-
-    def draw(self, batch_size: int):
-        """Random (scene, level, y, x) indices of one batch, each int array (B,)."""
-        scene_ids = self.rng.integers(len(self.scenes), size=batch_size)
-        level_ids = np.empty(batch_size, dtype=np.int64)
-        ys = np.empty(batch_size, dtype=np.int64)
-        xs = np.empty(batch_size, dtype=np.int64)
-        for scene_id in np.unique(scene_ids):
-            sel = np.flatnonzero(scene_ids == scene_id)
-            level_ids[sel] = self.rng.integers(len(self.scenes[scene_id]), size=sel.size)
-            stacks = self.scenes[scene_id][0].stacks
-            height, width = stacks.shape
-            ys[sel] = self.rng.integers(stacks.margin, height - stacks.margin, size=sel.size)
-            xs[sel] = self.rng.integers(stacks.margin, width - stacks.margin, size=sel.size)
-        return scene_ids, level_ids, ys, xs
-
-    def sample(self, batch_size: int):
-        """Returns (input_x, input_y, labels): (B, 9, 29, 3) x2 float32, (B, 1, 1, 1) float32."""
-        scene_ids, level_ids, ys, xs = self.draw(batch_size)
-        first = self.scenes[0][0].stacks
-        shape = (batch_size, first.n_views, 2 * first.margin + 1, first.rows.shape[-1])
-        px, py = np.empty(shape, np.float32), np.empty(shape, np.float32)
-        labels = np.empty(batch_size, np.float32)
-        for scene_id, level_id in set(zip(scene_ids.tolist(), level_ids.tolist())):
-            idx = np.flatnonzero((scene_ids == scene_id) & (level_ids == level_id))
-            source = self.scenes[scene_id][level_id]
-            px[idx], py[idx] = epi.cut_patch_pairs(source.stacks, ys[idx], xs[idx])
-            labels[idx] = source.label[ys[idx], xs[idx]]
-        return px, py, labels.reshape(-1, 1, 1, 1)
-
-
 def ensure_cache(path, settings: CacheSettings, log=print) -> Path:
     """Build the cache if missing; rebuild it if its fingerprint is stale."""
     path = Path(path)
@@ -360,22 +334,24 @@ def _read_fingerprint(path: Path) -> str:
 
 
 def main(argv=None) -> int:
+    from . import cli
+
     parser = argparse.ArgumentParser(prog="python -m epi_orm_keras.cache",
                                      description="Build the offline patch cache.")
     sub = parser.add_subparsers(dest="command", required=True)
     build = sub.add_parser("build", help="build (or rebuild) a cache file")
-    build.add_argument("--out", type=Path, default=Path("cache/hci.h5"))
-    build.add_argument("--data-dir", type=Path, default=None)
-    build.add_argument("--refocus", type=int, default=8)
-    build.add_argument("--synthetic", type=int, default=0)
-    build.add_argument("--val-scenes", nargs="+", default=["synthetic"])
+    build.add_argument("--out", type=Path, default=Path("cache/hci.h5"),
+                       help="cache file to write (default: cache/hci.h5)")
+    cli.add_config_arguments(build, CacheSettings, "cache settings")
     args = parser.parse_args(argv)
-    data_dir = args.data_dir or io.default_data_dir()
-    settings = CacheSettings(data_dir=str(data_dir) if data_dir else None, refocus=args.refocus,
-                             synthetic=args.synthetic, val_scenes=tuple(args.val_scenes))
+    cli.check_config_arguments(build, args, CacheSettings)
+    given = cli.given_values(args, CacheSettings)
     try:
+        data_dir = lightfield.given_data_dir(given.pop("data_dir", None)) or \
+            lightfield.default_data_dir()
+        settings = CacheSettings(data_dir=str(data_dir) if data_dir else None, **given)
         build_cache(args.out, settings)
-    except (CacheError, io.LightFieldError) as exc:
+    except (CacheError, lightfield.LightFieldError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"wrote {args.out}")

@@ -8,9 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 
-CENTRE_VIEW = 4
-"""Index of the centre view along each angular axis of a 9x9 light field."""
-
 INPUT_Y_ORDERS = {
     "top-first": "the authors' training layout (load_LF.py): input_y[i] from view row i",
     "bottom-first": "the authors' test-script layout (read_LF.py, np.rot90): input_y[i] from "
@@ -46,7 +43,6 @@ class PatchConfig:
         n_views: views per EPI (the patch height), 9 on the HCI benchmark.
         width: patch width in pixels (29); odd so that a centre pixel exists.
         channels: colour channels (3, RGB).
-        eval_border: pixels excluded at each edge by the HCI metrics (15).
         input_y_order: view order of the vertical patch, one of
             :data:`INPUT_Y_ORDERS` ("top-first", the training layout).
     """
@@ -54,7 +50,6 @@ class PatchConfig:
     n_views: int = 9
     width: int = 29
     channels: int = 3
-    eval_border: int = 15
     input_y_order: str = TRAINING_ORDER
 
     def __post_init__(self):
@@ -70,11 +65,6 @@ class PatchConfig:
     def margin(self) -> int:
         """Pixels on each side of the centre inside a patch (14 for width 29)."""
         return self.width // 2
-
-    @property
-    def centre_view(self) -> int:
-        """Index of the centre view inside an EPI (4 for 9 views)."""
-        return self.n_views // 2
 
     @property
     def shape(self) -> tuple[int, int, int]:

@@ -92,7 +92,7 @@ def make_stacks(row_views: np.ndarray, col_views: np.ndarray, margin: int,
 
 
 def stacks_from_light_field(lf, patch: PatchConfig = PatchConfig()) -> EPIStacks:
-    """:func:`make_stacks` for a :class:`~epi_orm_keras.io.LightField`, with the
+    """:func:`make_stacks` for a :class:`~epi_orm_keras.lightfield.LightField`, with the
     patch geometry and ``input_y`` order of ``patch``."""
     if lf.grid != patch.n_views:
         raise ValueError(f"{lf.name}: light field has {lf.grid} views per axis, patch expects "

@@ -16,9 +16,9 @@ from pathlib import Path
 import keras
 import numpy as np
 
-from . import epi, metrics
+from . import epi, hci, metrics
 from .config import PatchConfig
-from .io import LightField, write_atomic, write_pfm
+from .lightfield import LightField, write_atomic, write_pfm
 from .model import (batch_norm_mode, build_model, config_from_model, fold_batch_norm,
                     has_batch_norm)
 
@@ -104,7 +104,7 @@ def colourise(disp: np.ndarray, vmin: float, vmax: float, cmap: str = "viridis")
 
 
 def badpix_map(disp: np.ndarray, gt: np.ndarray, centre: np.ndarray,
-               threshold: float = 0.07, border: int = metrics.EVAL_BORDER) -> np.ndarray:
+               threshold: float = 0.07, border: int = hci.EVAL_BORDER) -> np.ndarray:
     """uint8 (H, W, 3) error map: the dimmed centre view, bad pixels red
     (|d - gt| > threshold), the excluded border dark grey."""
     grey = centre.astype(np.float32).mean(axis=2, keepdims=True) * 0.6
@@ -281,7 +281,7 @@ def format_table(results: list) -> str:
                 figures = f"{'no GT':>9}{'':>27}"
             lines.append(f"{scene:<14}{r.get('weights') or '-':<{wide + 2}}"
                          f"{r.get('input_y_order', '-'):<14}{figures}{r['runtime_s']:>9.1f}")
-        paper = metrics.PAPER_RESULTS.get(scene, {}).get("EPI-ORM")
+        paper = hci.PAPER_RESULTS.get(scene, {}).get("EPI-ORM")
         if paper:
             lines.append(f"{scene:<14}{'paper EPI-ORM':<{wide + 2}}{'':<14}{paper[0]:>9.3f}"
                          f"{'-':>9}{'-':>9}{paper[1]:>9.3f}")

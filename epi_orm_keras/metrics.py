@@ -5,31 +5,16 @@ MSE*100 = 100 * mean((d - gt)^2). Evaluated pixels: the centre region without a
 15-pixel border (482x482 of 512x512), intersected with an optional mask, minus
 pixels where the estimate or the GT is NaN or infinite.
 
-Also the paper's numbers (Tables 3 and 4) for comparison.
+The paper's numbers for comparison are in :mod:`epi_orm_keras.hci`.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from .hci import EVAL_BORDER
+
 BADPIX_THRESHOLDS = (0.07, 0.03, 0.01)
-EVAL_BORDER = 15
-
-PAPER_RESULTS = {
-    # scene: {method: (BadPix 0.07, MSE*100)}, paper Tables 3-4.
-    "boxes": {"EPI-ORM": (13.373, 4.189), "EPINET": (14.190, 6.440)},
-    "cotton": {"EPI-ORM": (0.869, 0.313), "EPINET": (0.810, 0.270)},
-    "dino": {"EPI-ORM": (2.814, 0.336), "EPINET": (2.970, 0.940)},
-    "sideboard": {"EPI-ORM": (5.580, 0.733), "EPINET": (6.260, 0.770)},
-    "backgammon": {"EPI-ORM": (2.511, 1.403), "EPINET": (4.130, 4.700)},
-    "dots": {"EPI-ORM": (25.930, 6.754), "EPINET": (9.370, 3.320)},
-    "pyramids": {"EPI-ORM": (0.240, 0.016), "EPINET": (0.540, 0.020)},
-    "stripes": {"EPI-ORM": (5.893, 1.263), "EPINET": (5.310, 1.160)},
-}
-
-TEST_SCENES = tuple(PAPER_RESULTS)
-"""The paper's eight test scenes: never used for training or model selection."""
-
 
 def evaluation_mask(shape, border: int = EVAL_BORDER, mask=None) -> np.ndarray:
     """Bool (H, W): True inside the border (and inside ``mask`` if given)."""

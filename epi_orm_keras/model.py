@@ -1,16 +1,45 @@
-"""The EPI-ORM network (the authors' ``define_epi``; paper Sec. 3.2, Fig. 2).
+"""The EPI-ORM network (paper Sec. 3.2-3.3, Fig. 2) as a registered Keras model.
 
-Two branches (horizontal EPI ``input_x``, vertical EPI ``input_y``), each:
-ORM -> four 2x2 conv blocks (``layer2``) -> three 1x2 conv blocks
-(``layer_mid``) -> ORM -> residual module (1x1 conv, six 1x2 residual blocks with
-centre-sliced skips); then the merge block predicts the centre pixel's
-disparity, output (1, 1, 1).
+:class:`EPIORM` is a functional ``keras.Model`` whose constructor arguments are
+every hyper-parameter (:class:`~epi_orm_keras.config.ModelConfig`'s fields plus
+how BN is built) and whose ``get_config`` returns them, so a ``.keras`` file
+rebuilds the same network under ``safe_mode``. Two branches (horizontal EPI
+``input_x``, vertical EPI ``input_y``, each (B, 9, 29, 3)) meet in a merge
+block that predicts the centre pixel's disparity, (B, 1, 1, 1).
 
-Every weighted layer carries its original name, so the authors' Keras-2 weights
-load by name (:mod:`epi_orm_keras.weights`). The original's Sequential groups
-are flattened into the functional graph; what differs from the Keras-2 file
-layout (group nesting, the residual BN layers' auto-names) is written down once,
-in the docstring of :mod:`epi_orm_keras.weights`.
+The authors' Keras-2 code, function by function, and where it lives here:
+
+================================  ==============================================
+original (define_epi and helpers)  this module
+================================  ==============================================
+``define_epi(9, 29, 128)``        :class:`EPIORM` (defaults = the paper's network)
+ORM ``(x, f, h, w, name, crop)``  :func:`apply_orm`: two 1x1 ``Conv2D``
+                                  ``ORM_1x1_1_<name>``/``ORM_1x1_2_<name>`` and
+                                  :class:`~epi_orm_keras.layers.OrientedRelation`
+                                  (the relation product, ReLU, concatenation;
+                                  the original's Lambda layers)
+Sequential ``layer2_1``/``_2``    :func:`apply_layer2`: four 2x2 conv blocks
+                                  ``S2_1_*``/``S2_2_*`` (9x29 -> 1x21)
+Sequential ``layer_mid``          :func:`apply_layer_mid`: three 1x2 conv blocks
+                                  ``input_xcov_mid_*`` (1x21 -> 1x15)
+second ORM (``input_x_mid``)      :func:`apply_orm` with ``crop_centre_row=False``
+``res_block_1``/``_2``            :func:`apply_residual_module`: 1x1 conv
+                                  ``res1_1x1_new``, six 1x2 residual blocks whose
+                                  skip is the input cropped to its centre
+                                  (1x15 -> 1x3)
+merge (``mid_merged`` ...)        end of :meth:`EPIORM.__init__`: concatenation,
+                                  1x2 conv block ``s3_last_c5``/``c6``, 1x1
+                                  ``S3_c21`` (2 x filters), 1x1 ``loss_output``
+commented-out auxiliary heads     :func:`apply_aux_head` (``aux_heads=True``, the
+                                  released three-output file)
+================================  ==============================================
+
+Every conv block is Conv-ReLU-Conv-BN-ReLU (:func:`apply_conv_block`). Every
+weighted layer carries its original name, so the authors' weights load by name
+(:mod:`epi_orm_keras.weights`). The original's Sequential groups are flattened
+into one functional graph; what differs from the Keras-2 file layout (group
+nesting, the residual BN layers' auto-names) is written down once, in the
+docstring of :mod:`epi_orm_keras.weights`.
 """
 
 from __future__ import annotations
@@ -188,47 +217,101 @@ def apply_branch(x, cfg: ModelConfig, names: BranchNames, batch_norm="layer"):
     return apply_residual_module(x, cfg.filters, cfg.res_blocks, names.res, batch_norm), first
 
 
-def build_model(cfg: ModelConfig = ModelConfig(), batch_norm="layer") -> keras.Model:
-    """Build EPI-ORM.
+def _normalise_batch_norm(batch_norm):
+    """``batch_norm`` as a JSON-able value: a mode string, or a plain dict."""
+    if isinstance(batch_norm, Mapping):
+        bad = {name: mode for name, mode in batch_norm.items() if mode not in BN_MODES}
+        if bad:
+            raise ValueError(f"batch_norm modes must be in {BN_MODES}, got {bad}")
+        return {str(name): str(mode) for name, mode in batch_norm.items()}
+    if batch_norm not in BN_MODES:
+        raise ValueError(f"batch_norm must be one of {BN_MODES} or a mapping, got {batch_norm!r}")
+    return str(batch_norm)
+
+
+@keras.saving.register_keras_serializable(package="epi_orm")
+class EPIORM(keras.Model):
+    """EPI-ORM (the authors' ``define_epi``), a functional model configured by its arguments.
 
     Args:
-        cfg: :class:`ModelConfig`; the default is the paper's network
-            (2,387,201 parameters).
-        batch_norm: "layer" (default, the trained network), "fused" (the
-            same with the fused BN layer), "folded" (an
-            inference-only graph without BN that :func:`fold_batch_norm`
-            fills), or a mapping from BN name to one of them (see
-            :func:`apply_conv_block`).
+        n_views, patch_width, channels, filters, use_orm, aux_heads,
+        layer2_blocks, mid_blocks, res_blocks, input_y_order: the fields of
+            :class:`~epi_orm_keras.config.ModelConfig` (validated there); the
+            defaults are the paper's network (2,387,201 parameters).
+        batch_norm: how each block's BN is built, one of :data:`BN_MODES` or a
+            mapping from BN layer name to mode (names not in it: "layer"):
+            "layer" (Keras' BN, the trained network), "fused" (the fused BN
+            layer, same variables) or "folded" (no BN layer: an inference graph
+            that :func:`fold_batch_norm` fills).
+        **kwargs: ``name`` (default "epi_orm"), ``trainable``.
 
-    Returns:
-        ``keras.Model`` named ``epi_orm`` with inputs ``input_x``, ``input_y``
-        (B, 9, 29, 3) and output ``loss_output`` (B, 1, 1, 1) (float32 under
-        any dtype policy); with ``cfg.aux_heads`` the outputs are
-        [aux_x (B, 9, 25, 1), aux_y (B, 9, 25, 1), disparity (B, 1, 1, 1)].
+    Inputs ``input_x``, ``input_y``: (B, n_views, patch_width, channels).
+    Output ``loss_output``: (B, 1, 1, 1), float32 under any dtype policy; with
+    ``aux_heads`` the outputs are [aux_x (B, 9, 25, 1), aux_y (B, 9, 25, 1),
+    disparity (B, 1, 1, 1)].
+
+    ``get_config()`` holds every argument, so ``keras.saving.load_model``
+    rebuilds the same graph; :attr:`model_config` is the same as a
+    :class:`ModelConfig`.
     """
-    shape = (cfg.n_views, cfg.patch_width, cfg.channels)
-    inputs = [keras.Input(shape=shape, name=names.input) for names in BRANCHES]
-    features, firsts = [], []
-    for x, names in zip(inputs, BRANCHES):
-        feat, first = apply_branch(x, cfg, names, batch_norm)
-        features.append(feat)
-        firsts.append(first)
-    x = keras.layers.Concatenate(name="mid_merged")(features)
-    x = apply_conv_block(x, cfg.filters, (1, 2), ("s3_last_c5", "S3_relu1_last_5", "s3_last_c6",
-                                                  "S3_BN_last_3", "S3_relu1_last_6"),
-                         batch_norm=batch_norm)
-    x = keras.layers.Conv2D(2 * cfg.filters, 1, name="S3_c21")(x)
-    x = keras.layers.Activation("relu", name="S3_relu_1")(x)
-    output = keras.layers.Conv2D(1, 1, name="loss_output", dtype="float32")(x)
-    outputs = output
-    if cfg.aux_heads:
-        if not cfg.use_orm:
+
+    def __init__(self, n_views=9, patch_width=29, channels=3, filters=128, use_orm=True,
+                 aux_heads=False, layer2_blocks=4, mid_blocks=3, res_blocks=6,
+                 input_y_order=ModelConfig.input_y_order, batch_norm="layer", **kwargs):
+        cfg = ModelConfig(n_views=n_views, patch_width=patch_width, channels=channels,
+                          filters=filters, use_orm=use_orm, aux_heads=aux_heads,
+                          layer2_blocks=layer2_blocks, mid_blocks=mid_blocks,
+                          res_blocks=res_blocks, input_y_order=input_y_order)
+        if cfg.aux_heads and not cfg.use_orm:
             raise ValueError("ModelConfig(aux_heads=True) needs use_orm=True: the heads sit on "
                              "the first ORM outputs")
-        aux = [apply_aux_head(first, cfg.filters, AUX_HEAD_NAMES[names.input], batch_norm)
-               for first, names in zip(firsts, BRANCHES)]
-        outputs = [aux[0], aux[1], output]
-    return keras.Model(inputs=inputs, outputs=outputs, name="epi_orm")
+        batch_norm = _normalise_batch_norm(batch_norm)
+        shape = (cfg.n_views, cfg.patch_width, cfg.channels)
+        inputs = [keras.Input(shape=shape, name=names.input) for names in BRANCHES]
+        features, firsts = [], []
+        for x, names in zip(inputs, BRANCHES):
+            feat, first = apply_branch(x, cfg, names, batch_norm)
+            features.append(feat)
+            firsts.append(first)
+        x = keras.layers.Concatenate(name="mid_merged")(features)
+        x = apply_conv_block(x, cfg.filters, (1, 2), ("s3_last_c5", "S3_relu1_last_5",
+                                                      "s3_last_c6", "S3_BN_last_3",
+                                                      "S3_relu1_last_6"), batch_norm=batch_norm)
+        x = keras.layers.Conv2D(2 * cfg.filters, 1, name="S3_c21")(x)
+        x = keras.layers.Activation("relu", name="S3_relu_1")(x)
+        outputs = keras.layers.Conv2D(1, 1, name="loss_output", dtype="float32")(x)
+        if cfg.aux_heads:
+            aux = [apply_aux_head(first, cfg.filters, AUX_HEAD_NAMES[names.input], batch_norm)
+                   for first, names in zip(firsts, BRANCHES)]
+            outputs = [aux[0], aux[1], outputs]
+        kwargs.setdefault("name", "epi_orm")
+        super().__init__(inputs=inputs, outputs=outputs, **kwargs)
+        self._model_config = cfg
+        self._batch_norm = batch_norm
+
+    @property
+    def model_config(self) -> ModelConfig:
+        """The architecture as a :class:`ModelConfig`."""
+        return self._model_config
+
+    @property
+    def batch_norm(self):
+        """The ``batch_norm`` argument: a mode string or ``{BN name: mode}``."""
+        return self._batch_norm
+
+    def get_config(self) -> dict:
+        batch_norm = self._batch_norm
+        return {"name": self.name, "trainable": self.trainable, **self._model_config.to_dict(),
+                "batch_norm": dict(batch_norm) if isinstance(batch_norm, Mapping) else batch_norm}
+
+    @classmethod
+    def from_config(cls, config):
+        return cls(**config)
+
+
+def build_model(cfg: ModelConfig = ModelConfig(), batch_norm="layer") -> EPIORM:
+    """:class:`EPIORM` for a :class:`ModelConfig` (see there for ``batch_norm``)."""
+    return EPIORM(**cfg.to_dict(), batch_norm=batch_norm)
 
 
 def weighted_layer_names(model: keras.Model) -> list[str]:
@@ -236,22 +319,17 @@ def weighted_layer_names(model: keras.Model) -> list[str]:
     return [layer.name for layer in model.layers if layer.weights]
 
 
-def disparity_output(predictions):
-    """The disparity from a model's output(s): the last output, squeezed to (B,)."""
-    if isinstance(predictions, (list, tuple)):
-        predictions = predictions[-1]
-    return keras.ops.reshape(predictions, (-1,))
-
-
 def config_from_model(model: keras.Model) -> ModelConfig:
-    """Recover the :class:`ModelConfig` of a model built by :func:`build_model`
-    (with or without BN layers)."""
-    names = {layer.name for layer in model.layers}
-    shape = model.inputs[0].shape
-    return ModelConfig(n_views=int(shape[1]), patch_width=int(shape[2]), channels=int(shape[3]),
-                       filters=int(model.get_layer("S3_c21").filters) // 2,
-                       use_orm="ORM_1x1_1_input_x" in names,
-                       aux_heads=len(model.outputs) == 3)
+    """The :class:`ModelConfig` of an :class:`EPIORM` model.
+
+    Raises:
+        TypeError: ``model`` is not an :class:`EPIORM` (e.g. a plain functional
+            model); the message names its class.
+    """
+    if not isinstance(model, EPIORM):
+        raise TypeError(f"model {model.name!r} is a {type(model).__name__}, not an EPIORM; "
+                        "build it with epi_orm_keras.model.EPIORM / build_model")
+    return model.model_config
 
 
 def batch_norm_layers(model: keras.Model) -> list:
@@ -311,11 +389,13 @@ def bn_layer_names(cfg: ModelConfig) -> list[str]:
     return [layer.name for layer in batch_norm_layers(build_model(cfg))]
 
 
-def batch_norm_mode(model: keras.Model) -> dict:
-    """``{BN name: mode}`` (:data:`BN_MODES`) that :func:`build_model` built ``model`` with."""
-    names = {layer.name for layer in model.layers}
-    return {bn: "layer" if bn in names else "folded"
-            for bn in bn_layer_names(config_from_model(model))}
+def batch_norm_mode(model: EPIORM) -> dict:
+    """``{BN name: mode}`` (:data:`BN_MODES`) that ``model`` was built with."""
+    modes = model.batch_norm
+    names = bn_layer_names(config_from_model(model))
+    if isinstance(modes, Mapping):
+        return {bn: modes.get(bn, "layer") for bn in names}
+    return {bn: modes for bn in names}
 
 
 def fold_batch_norm(model: keras.Model, keep=None) -> keras.Model:
@@ -360,7 +440,7 @@ def fold_batch_norm(model: keras.Model, keep=None) -> keras.Model:
             folded_bns[conv.name] = layer
     modes = batch_norm_mode(model)          # BN already folded in ``model`` stays folded
     modes.update({bn.name: "folded" for bn in folded_bns.values()})
-    folded = build_model(config_from_model(model), batch_norm=modes)
+    folded = EPIORM(**config_from_model(model).to_dict(), batch_norm=modes)
     for layer in folded.layers:
         if not layer.weights:
             continue

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .config import CENTRE_VIEW
-from .io import LightField
+from .hci import CENTRE_VIEW
+from .lightfield import LightField
 
 
 def sample_bilinear(image: np.ndarray, ys: np.ndarray, xs: np.ndarray) -> np.ndarray:

@@ -22,7 +22,8 @@ import dataclasses
 
 import numpy as np
 
-from .io import GRID, LightField, SceneParameters, all_views, cross_views
+from .hci import GRID
+from .lightfield import LightField, SceneParameters, all_views, cross_views
 from .refocus import sample_bilinear
 
 
@@ -218,7 +219,7 @@ def generate_light_field(seed=0, cfg: SyntheticConfig = SyntheticConfig(), textu
         name: scene name (default ``synthetic_<seed>``).
 
     Returns:
-        :class:`~epi_orm_keras.io.LightField` with the 17 cross views (or 81),
+        :class:`~epi_orm_keras.lightfield.LightField` with the 17 cross views (or 81),
         ``gt_disp`` float32 (H, W), ``masks["occlusion"]`` bool (H, W) and
         ``params.disp_min/disp_max`` set to the GT's range.
     """

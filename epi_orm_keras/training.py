@@ -1,23 +1,33 @@
-"""The paper's training recipe (the authors' training script; paper Sec. 4.1).
+"""The paper's training recipe through ``model.fit`` (the authors' training
+script; paper Sec. 4.1).
 
 RMSprop (lr 1e-4), MAE loss, batch 128, 5,000 steps per epoch, a fresh random
-batch per step from the offline cache (:mod:`epi_orm_keras.cache`), validation
-after every epoch (BadPix 0.07/0.03/0.01, MSE*100, MAE on a fixed set of
-validation pixels), the best-by-BadPix0.07 weights kept. One deviation: before
-each validation the BN statistics are recomputed over ``bn_batches`` training
-batches with the weights fixed (:func:`precise_batch_norm`; 0 keeps the
-original's moving averages), which the saved weights then carry.
+batch per step from the offline cache (:mod:`epi_orm_keras.cache`,
+:class:`sampling.PatchDataset`), validation after every epoch (BadPix
+0.07/0.03/0.01, MSE*100, MAE on a fixed set of validation pixels), the
+best-by-BadPix-0.07 model kept. One deviation: before each validation the BN
+statistics are recomputed over ``bn_batches`` training batches with the weights
+fixed (:class:`PreciseBatchNorm`; 0 keeps the original's moving averages).
 
-A run folder holds: ``config.json`` (the resolved config and the run's id),
-``log.csv`` (one row per epoch), ``progress.png``, ``best.weights.h5`` (+
-``best.config.json``), ``last.weights.h5`` and ``ckpt-<step>/`` (model with
-optimizer state, data RNG state, step counter, run id) from which ``--resume``
-continues.
+The loop is Keras' own: :func:`train` builds the callbacks below and calls
+``model.fit``; a caller adds its own ``keras.callbacks.Callback`` objects
+(TensorBoard, ...) through ``train(..., callbacks=[...])``. They see the
+validation figures as ``val_*`` in the epoch logs.
+
+A run folder holds: ``config.json`` (the resolved :class:`TrainConfig` and the
+run's id), ``log.csv`` (``keras.callbacks.CSVLogger``: one row per epoch,
+Keras' 0-based epoch index), ``progress.png``, ``best.keras`` (best validation
+BadPix 0.07), ``last.keras`` and ``ckpt-<step>/`` (``model.keras`` with the
+optimizer state, ``state.json`` with step, epoch, best score, run id and the
+running loss of a partial epoch), written every ``checkpoint_every`` steps,
+at every epoch end and when SIGTERM/SIGINT stops the run.
 
 A run folder is never clobbered: starting in a folder that holds a run needs
 ``resume=True`` (continue it) or ``overwrite=True`` (delete it first);
 resuming takes the newest complete checkpoint of the folder's run, falling
 back to older ones; only that run's checkpoints are pruned, by step number.
+Every file is written to a temporary name and renamed into place, except
+log.csv, which Keras appends to and a resume truncates to the checkpoint.
 """
 
 from __future__ import annotations
@@ -27,9 +37,9 @@ import dataclasses
 import json
 import math
 import os
+import re
 import shutil
 import signal
-import re
 import time
 import uuid
 from pathlib import Path
@@ -38,18 +48,24 @@ import keras
 import numpy as np
 
 from . import cache as cache_lib
-from . import metrics
+from . import hci, metrics, runtime
+from .cache import CacheSettings
 from .config import ModelConfig
-from .io import write_atomic
+from .lightfield import write_atomic
 from .model import build_model, recompute_batch_norm
-from .weights import save_config
+from .sampling import BN_STREAM, TRAIN_STREAM, PatchDataset
 
-RUN_FILES = ("config.json", "log.csv", "progress.png", "best.weights.h5", "best.config.json",
-             "last.weights.h5", "last.config.json")
+RUN_FILES = ("config.json", "log.csv", "progress.png", "best.keras", "last.keras")
 """The files of a run folder besides its checkpoints (the cache is not part of a run)."""
 
 KEEP_CHECKPOINTS = 2
 """Checkpoints kept per run: the newest and one to fall back on if it is damaged."""
+
+VAL_KEYS = ("val_mae", "val_badpix_0.07", "val_badpix_0.03", "val_badpix_0.01", "val_mse_x100")
+"""What :class:`HCIValidation` adds to the epoch logs (and so to log.csv)."""
+
+MONITOR = "val_badpix_0.07"
+"""The score that picks ``best.keras`` (lower is better), as the original."""
 
 _CKPT = re.compile(r"^ckpt-(\d+)$")
 
@@ -58,8 +74,12 @@ class RunFolderError(ValueError):
     """A run folder that cannot be started or resumed as asked; names the folder."""
 
 
-CSV_FIELDS = ("epoch", "step", "loss", "val_mae", "val_badpix_0.07", "val_badpix_0.03",
-              "val_badpix_0.01", "val_mse_x100", "seconds", "lr")
+class TrainingInterrupted(Exception):
+    """Raised from a callback after SIGTERM/SIGINT, once the checkpoint is written."""
+
+
+def _flag(default, help, **meta):
+    return dataclasses.field(default=default, metadata={"help": help, **meta})
 
 
 @dataclasses.dataclass
@@ -67,45 +87,84 @@ class TrainConfig:
     """Resolved training settings (saved as ``config.json`` in the run folder).
 
     Defaults are the paper's: 150 epochs x 5,000 steps = 750k iterations,
-    batch 128, RMSprop lr 1e-4, MAE, EPIR with 8 refocus levels. ``fused_bn``
-    trains with :class:`layers.BatchNormalization` (TensorFlow's fused BN
-    kernel; same weights files) instead of Keras' layer.
+    batch 128, RMSprop lr 1e-4, MAE, EPIR with 8 refocus levels. Fields with
+    help text are train.py's flags (:mod:`epi_orm_keras.cli`); ``data`` and
+    ``model`` contribute theirs (:class:`CacheSettings`; ``filters`` and
+    ``use_orm`` of :class:`ModelConfig`).
     """
 
-    run_dir: str = "runs/epi_orm"
-    data_dir: str | None = None
-    cache: str | None = None
-    epochs: int = 150
-    steps_per_epoch: int = 5000
-    total_steps: int | None = None
-    batch_size: int = 128
-    lr: float = 1e-4
-    refocus: int = 8
-    synthetic: int = 0
-    synthetic_size: tuple = (512, 512)
-    val_scenes: tuple = ("synthetic",)
-    val_pixels: int = 8192
-    seed: int = 0
-    precision: str = "fp32"
-    backend: str = "tensorflow"
-    distribute: bool = False
-    checkpoint_every: int = 500
-    init_weights: str | None = None
-    bn_batches: int = 100
-    fused_bn: bool = False
-    model: dict = dataclasses.field(default_factory=lambda: ModelConfig().to_dict())
+    run_dir: str = _flag("runs/epi_orm", "output folder of this run")
+    cache: str | None = _flag(None, "patch cache file (None: <run-dir>/cache.h5)")
+    epochs: int = _flag(150, "epochs", min=1)
+    steps_per_epoch: int = _flag(5000, "training steps per epoch", min=1)
+    total_steps: int | None = _flag(None, "total steps (None: epochs x steps per epoch)",
+                                    flags=("--steps",), type=int, min=1)
+    batch_size: int = _flag(128, "training batch", min=1)
+    lr: float = _flag(1e-4, "RMSprop learning rate; with --resume a new value takes effect from "
+                            "the resumed step", positive=True)
+    val_pixels: int = _flag(8192, "validation pixels per scene (0 = all)", min=0)
+    seed: int = _flag(0, "seed of the weights and of the batch stream")
+    precision: str = _flag("fp32", "compute precision", choices=runtime.PRECISIONS,
+                           flags=("--precision", "--mixed-precision"))
+    backend: str | None = _flag(None, "Keras backend (None: KERAS_BACKEND, else tensorflow)",
+                                choices=runtime.BACKENDS, type=str)
+    distribute: bool = _flag(False, "all local devices: MirroredStrategy (TF) / DataParallel (JAX)")
+    checkpoint_every: int = _flag(500, "steps between checkpoints", min=1)
+    init_weights: str | None = _flag(None, "start from the weights of this .keras or Keras-2 "
+                                           ".hdf5 file", type=str)
+    bn_batches: int = _flag(100, "training batches over which BN statistics are recomputed "
+                                 "before each validation (0 = the original's moving averages)",
+                            min=0)
+    fused_bn: bool = _flag(False, "BN through TensorFlow's fused kernel (same weights; README "
+                                  "'Deviations' says why it is not the default)")
+    data: CacheSettings = dataclasses.field(default_factory=CacheSettings)
+    model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
+
+    def __post_init__(self):
+        if isinstance(self.data, dict):
+            self.data = CacheSettings.from_dict(self.data)
+        if isinstance(self.model, dict):
+            self.model = ModelConfig.from_dict(self.model)
+        if self.data.patch != dataclasses.replace(self.model.patch,
+                                                  input_y_order=self.data.patch.input_y_order):
+            self.data = dataclasses.replace(self.data, patch=dataclasses.replace(
+                self.model.patch, input_y_order=self.data.patch.input_y_order))
 
     @property
     def steps(self) -> int:
         return self.total_steps if self.total_steps is not None else self.epochs * self.steps_per_epoch
 
-    def cache_settings(self) -> cache_lib.CacheSettings:
-        cfg = ModelConfig.from_dict(self.model)
-        return cache_lib.CacheSettings(data_dir=self.data_dir, refocus=self.refocus,
-                                       synthetic=self.synthetic,
-                                       synthetic_size=tuple(self.synthetic_size),
-                                       val_scenes=tuple(self.val_scenes),
-                                       patch_width=cfg.patch_width, n_views=cfg.n_views)
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "TrainConfig":
+        """Inverse of :meth:`to_dict` (a run's ``config.json`` less its ``run_id``).
+
+        Raises:
+            ValueError: unknown or invalid fields.
+        """
+        values = {k: v for k, v in values.items() if k != "run_id"}
+        unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ValueError(f"unknown TrainConfig fields {unknown}")
+        return cls(**values)
+
+
+def read_run_config(run_dir) -> TrainConfig | None:
+    """The :class:`TrainConfig` a run folder was last started with (None: no config.json).
+
+    Raises:
+        RunFolderError: config.json unreadable or from an incompatible version.
+    """
+    saved = Path(run_dir) / "config.json"
+    if not saved.is_file():
+        return None
+    try:
+        return TrainConfig.from_dict(json.loads(saved.read_text()))
+    except (ValueError, TypeError, AttributeError, UnicodeDecodeError) as exc:
+        raise RunFolderError(f"{saved}: not a run config of this version ({exc}); pass "
+                             "--overwrite to start a new run in this folder") from None
 
 
 def _strategy_scope(cfg: TrainConfig):
@@ -141,7 +200,6 @@ def learning_rate(model: keras.Model) -> float:
     """The compiled optimizer's current learning rate."""
     return float(keras.ops.convert_to_numpy(model.optimizer.learning_rate))
 
-
 def validation_pixels(val_sources: list, n_pixels: int, border: int, seed: int):
     """Fixed validation pixels: per validation scene, ``n_pixels`` (or all)
     centres drawn once from the HCI evaluation region (border excluded)."""
@@ -161,15 +219,14 @@ def validation_pixels(val_sources: list, n_pixels: int, border: int, seed: int):
 
 
 def precise_batch_norm(model: keras.Model, train_sources: list, n_batches: int, batch_size: int,
-                       seed) -> int:
-    """Recompute the BN statistics over ``n_batches`` fresh training batches of
-    ``batch_size`` (:func:`model.recompute_batch_norm`). The batches come from
-    their own generator, ``np.random.default_rng(seed)``; training seeds it
-    with (seed, epoch) so its batch stream is the same with or without it.
+                       seed: int, first_step: int = 0) -> int:
+    """Recompute the BN statistics over ``n_batches`` training batches of
+    ``batch_size`` (:func:`model.recompute_batch_norm`): batches ``first_step``
+    .. ``first_step + n_batches - 1`` of the BN stream (:data:`sampling.BN_STREAM`),
+    apart from the training stream, which is the same with or without them.
     """
-    sampler = cache_lib.PatchSampler(train_sources, np.random.default_rng(seed))
-    batches = (list(sampler.sample(batch_size)[:2]) for _ in range(n_batches))
-    return recompute_batch_norm(model, batches)
+    batches = PatchDataset(train_sources, batch_size, n_batches, seed, first_step, BN_STREAM)
+    return recompute_batch_norm(model, (batches[i][0] for i in range(n_batches)))
 
 
 def validation_errors(model: keras.Model, picks, batch_size: int = 1024) -> np.ndarray:
@@ -190,9 +247,6 @@ def validation_errors(model: keras.Model, picks, batch_size: int = 1024) -> np.n
 def validate(model: keras.Model, picks, batch_size: int = 1024) -> dict:
     """BadPix / MSE*100 / MAE over the fixed validation pixels (all scenes pooled)."""
     return metrics.summarise_errors(validation_errors(model, picks, batch_size))
-
-
-# ------------------------------------------------------------------ run state
 
 def checkpoints_by_step(run_dir: Path) -> list:
     """``ckpt-<step>`` folders of a run folder, sorted by step number (oldest first)."""
@@ -313,39 +367,14 @@ def _resume_point(run_dir: Path, log):
                              "pass --overwrite to delete this run and start again")
     return None
 
-
-def _save_weights_atomic(model: keras.Model, path: Path) -> None:
-    tmp = path.with_name(f".tmp-{path.name}")
-    model.save_weights(tmp)
-    os.replace(tmp, path)
-
-
-def _read_log(path: Path) -> list:
-    if not path.is_file():
-        return []
-    with open(path, newline="") as handle:
-        return list(csv.DictReader(handle))
-
-
-def _write_log(path: Path, rows: list) -> None:
-    import io as _io
-
-    buffer = _io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=CSV_FIELDS)
-    writer.writeheader()
-    for row in rows:
-        writer.writerow({k: row[k] for k in CSV_FIELDS})
-    write_atomic(path, buffer.getvalue().encode())
-
-
 def plot_progress(rows: list, path: Path) -> None:
-    """PNG of training loss and validation BadPix 0.07 per epoch."""
+    """PNG of training loss and validation BadPix 0.07 per epoch (rows of log.csv)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    epochs = [int(r["epoch"]) for r in rows]
+    epochs = [int(r["epoch"]) + 1 for r in rows]
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(9, 3.5))
     ax1.plot(epochs, [float(r["loss"]) for r in rows], "o-", label="train MAE")
     ax1.plot(epochs, [float(r["val_mae"]) for r in rows], "s-", label="val MAE")
@@ -362,32 +391,284 @@ def plot_progress(rows: list, path: Path) -> None:
     os.replace(tmp, path)
 
 
-class _Stop(Exception):
-    """Raised by the SIGTERM handler to stop like Ctrl-C."""
+def compile_model(model: keras.Model, lr: float) -> None:
+    """RMSprop(lr) with the MAE loss, as the original."""
+    model.compile(optimizer=keras.optimizers.RMSprop(learning_rate=lr), loss="mae")
 
 
-def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = False) -> dict:
-    """Run (or resume) training.
+def learning_rate(model: keras.Model) -> float:
+    """The compiled optimizer's current learning rate."""
+    return float(keras.ops.convert_to_numpy(model.optimizer.learning_rate))
+
+
+# ------------------------------------------------------------------ callbacks
+
+class PreciseBatchNorm(keras.callbacks.Callback):
+    """At each epoch end, before validation: recompute the BN statistics over
+    ``n_batches`` training batches (:func:`precise_batch_norm`), so that the
+    validated and saved network is the one being trained (the rationale is at
+    :func:`model.recompute_batch_norm`). Batch ``epoch * n_batches + i`` of the
+    BN stream: the same statistics after a resume."""
+
+    def __init__(self, train_sources: list, n_batches: int, batch_size: int, seed: int):
+        super().__init__()
+        self.train_sources, self.n_batches = train_sources, n_batches
+        self.batch_size, self.seed = batch_size, seed
+
+    def on_epoch_end(self, epoch, logs=None):
+        if logs is not None and not _finite(logs.get("loss")):
+            return
+        precise_batch_norm(self.model, self.train_sources, self.n_batches, self.batch_size,
+                           self.seed, first_step=epoch * self.n_batches)
+
+
+class HCIValidation(keras.callbacks.Callback):
+    """At each epoch end: BadPix 0.07/0.03/0.01, MSE*100 and MAE on the fixed
+    validation pixels (:func:`validation_pixels`), written into the epoch logs
+    as :data:`VAL_KEYS`, so that later callbacks (CSVLogger, a user's) see them."""
+
+    def __init__(self, picks, log=print):
+        super().__init__()
+        self.picks, self.log = picks, log
+
+    def on_epoch_end(self, epoch, logs=None):
+        if logs is None or not _finite(logs.get("loss")):
+            return
+        val = validate(self.model, self.picks)
+        logs.update({f"val_{key}": float(val[key]) for key in
+                     ("mae", "badpix_0.07", "badpix_0.03", "badpix_0.01", "mse_x100")})
+        self.log(f"epoch {epoch + 1}: loss {logs['loss']:.4f}  val MAE {val['mae']:.4f}  "
+                 f"BadPix0.07 {val['badpix_0.07']:.2f}  MSE*100 {val['mse_x100']:.3f}")
+
+
+def _finite(value) -> bool:
+    return value is not None and math.isfinite(float(value))
+
+
+class RunCheckpoint(keras.callbacks.Callback):
+    """The run folder's state: step counting, a checkpoint every
+    ``checkpoint_every`` steps and at each epoch end, ``best.keras`` (by
+    :data:`MONITOR`) and ``last.keras``; adds ``step``, ``seconds`` and ``lr``
+    to the epoch logs and makes ``loss`` the mean over the whole epoch when the
+    epoch began before a resume. Must come after :class:`HCIValidation`.
 
     Args:
-        cfg: :class:`TrainConfig`.
+        run_dir: the run folder.
+        state: the run state (``step``, ``epochs_done``, ``best``, ``elapsed``,
+            ``run_id``, ``epoch_loss_sum``, ``epoch_loss_count``), updated in place.
+        checkpoint_every: steps between mid-epoch checkpoints.
+    """
+
+    def __init__(self, run_dir: Path, state: dict, checkpoint_every: int, log=print):
+        super().__init__()
+        self.run_dir, self.state, self.every, self.log = Path(run_dir), state, checkpoint_every, log
+        self._segment_start = self._started = None
+        self.saved_step = None
+
+    def on_train_begin(self, logs=None):
+        self._started = time.perf_counter() - self.state["elapsed"]
+
+    def on_epoch_begin(self, epoch, logs=None):
+        self._segment_start = self.state["step"]
+
+    def _running_loss(self, logs) -> tuple[float, int]:
+        """(sum, count) of the batch losses of the current epoch so far."""
+        seen = self.state["step"] - self._segment_start
+        mean = float(logs.get("loss", 0.0)) if logs else 0.0
+        return (self.state["epoch_loss_sum"] + mean * seen,
+                self.state["epoch_loss_count"] + seen)
+
+    def on_train_batch_end(self, batch, logs=None):
+        self.state["step"] += 1
+        if not _finite((logs or {}).get("loss")):
+            return
+        last_of_epoch = batch + 1 == self.params.get("steps")
+        if not last_of_epoch and self.state["step"] % self.every == 0:
+            self.save(logs)
+
+    def save(self, logs=None) -> None:
+        """Checkpoint now (mid-epoch: with the epoch's running loss)."""
+        if self.saved_step == self.state["step"]:
+            return
+        total, count = self._running_loss(logs)
+        state = dict(self.state, epoch_loss_sum=total, epoch_loss_count=count,
+                     elapsed=time.perf_counter() - self._started)
+        save_checkpoint(self.run_dir, self.model, state)
+        self.saved_step = self.state["step"]
+
+    def on_epoch_end(self, epoch, logs=None):
+        logs = logs if logs is not None else {}
+        if not _finite(logs.get("loss")):
+            self.log(f"epoch {epoch + 1}: loss {logs.get('loss')}: not saved")
+            return
+        total, count = self._running_loss(logs)
+        self.state.update(epochs_done=epoch + 1, epoch_loss_sum=0.0, epoch_loss_count=0,
+                          elapsed=time.perf_counter() - self._started)
+        logs.update(loss=total / max(count, 1), step=self.state["step"],
+                    seconds=round(self.state["elapsed"], 1), lr=learning_rate(self.model))
+        score = logs.get(MONITOR)
+        if score is not None and (self.state["best"] is None or score < self.state["best"]):
+            self.state["best"] = float(score)
+            save_model_atomic(self.model, self.run_dir / "best.keras")
+        save_model_atomic(self.model, self.run_dir / "last.keras")
+        save_checkpoint(self.run_dir, self.model, self.state)
+        self.saved_step = self.state["step"]
+
+
+class StopOnSignal(keras.callbacks.Callback):
+    """SIGTERM or SIGINT (Ctrl-C) stops the run at the end of the current step,
+    after ``checkpoint.save()``, by raising :class:`TrainingInterrupted`. A
+    second SIGINT raises KeyboardInterrupt at once. Installed for the duration
+    of ``fit`` (a process started in the background inherits SIGINT ignored;
+    this handler takes it anyway)."""
+
+    def __init__(self, checkpoint: RunCheckpoint, log=print):
+        super().__init__()
+        self.checkpoint, self.log = checkpoint, log
+        self.received = None
+        self._previous = {}
+
+    def _handle(self, signum, frame):
+        if self.received is not None and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.received = signum
+
+    def on_train_begin(self, logs=None):
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            self._previous[signum] = signal.signal(signum, self._handle)
+
+    def on_train_end(self, logs=None):
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous = {}
+
+    def on_train_batch_end(self, batch, logs=None):
+        if self.received is not None:
+            self.log(f"\n{signal.Signals(self.received).name} at step "
+                     f"{self.checkpoint.state['step']}: saving a checkpoint")
+            self.checkpoint.save(logs)
+            save_model_atomic(self.model, self.checkpoint.run_dir / "last.keras")
+            self.on_train_end()
+            raise TrainingInterrupted(self.checkpoint.state["step"])
+
+
+class ProgressPlot(keras.callbacks.Callback):
+    """After each epoch, ``progress.png`` from log.csv (after CSVLogger)."""
+
+    def __init__(self, log_path: Path, png_path: Path):
+        super().__init__()
+        self.log_path, self.png_path = Path(log_path), Path(png_path)
+
+    def on_epoch_end(self, epoch, logs=None):
+        rows = [r for r in read_log(self.log_path) if r.get("val_mae") not in (None, "", "NA")]
+        if rows:
+            plot_progress(rows, self.png_path)
+
+
+def save_model_atomic(model: keras.Model, path: Path) -> None:
+    """``model.save(path)`` to a temporary name, then renamed into place."""
+    tmp = path.with_name(f".tmp-{path.name}")
+    model.save(tmp)
+    os.replace(tmp, path)
+
+
+def read_log(path: Path) -> list:
+    """Rows of a log.csv (dicts of strings); a truncated last line is dropped."""
+    if not Path(path).is_file():
+        return []
+    with open(path, newline="") as handle:
+        reader = csv.DictReader(handle)
+        return [row for row in reader
+                if None not in row.values() and None not in row and row.get("epoch")]
+
+
+def _truncate_log(path: Path, epochs_done: int) -> None:
+    """Keep the rows of the epochs a checkpoint has seen (no duplicates after a crash)."""
+    path = Path(path)
+    if not path.is_file():
+        return
+    with open(path, newline="") as handle:
+        header = next(csv.reader(handle), None)
+    rows = [r for r in read_log(path) if int(r["epoch"]) < epochs_done]
+    if header is None:
+        path.unlink()
+        return
+    lines = [",".join(header)] + [",".join(r[k] for k in header) for r in rows]
+    write_atomic(path, ("\n".join(lines) + "\n").encode())
+
+
+def epoch_segments(step: int, total: int, steps_per_epoch: int) -> list:
+    """The ``model.fit`` calls that take a run from ``step`` to ``total``.
+
+    ``fit`` runs whole epochs of one length, so a run resumed mid-epoch, and a
+    total that is not a multiple of the epoch, need more than one call.
+
+    Returns:
+        [(first_epoch, epochs, steps_per_epoch)]: each a fit over epochs
+        ``first_epoch .. first_epoch + epochs - 1`` of ``steps_per_epoch`` steps.
+    """
+    segments = []
+    while step < total:
+        epoch, into = divmod(step, steps_per_epoch)
+        length = min(steps_per_epoch - into, total - step)
+        if into == 0 and length == steps_per_epoch:
+            whole = (total - step) // steps_per_epoch
+            segments.append((epoch, whole, steps_per_epoch))
+            step += whole * steps_per_epoch
+        else:
+            segments.append((epoch, 1, length))
+            step += length
+    return segments
+
+
+def _copy_weights(model: keras.Model, path) -> None:
+    """Weights of the model in ``path`` (.keras or Keras-2) into ``model``, by layer name."""
+    from .weights import WeightsError, load_model_file
+
+    source, _, _ = load_model_file(path)
+    for layer in model.layers:
+        if layer.weights:
+            try:
+                layer.set_weights(source.get_layer(layer.name).get_weights())
+            except ValueError as exc:
+                raise WeightsError(f"{path}: layer {layer.name} does not fit: {exc}") from None
+
+
+def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = False,
+          callbacks=(), verbose="auto") -> dict:
+    """Run (or resume) training with ``model.fit``.
+
+    Args:
+        cfg: :class:`TrainConfig`; its precision is applied here (the global
+            dtype policy); its backend must be the one Keras runs on.
         resume: continue from the newest complete ``ckpt-*`` of the run in
-            ``cfg.run_dir`` (same step count, optimizer state and data RNG),
+            ``cfg.run_dir`` (same step, optimizer state and batch stream),
             falling back to older ones. A ``cfg.lr`` other than the
             checkpoint's replaces the optimizer's rate from that step on (a
             step decay; log.csv's ``lr`` column records it).
         log: where progress lines go.
         overwrite: delete the run already in ``cfg.run_dir`` (not its cache)
             and start a new one.
+        callbacks: more ``keras.callbacks.Callback`` objects, run after this
+            module's (they see ``val_*``, ``step``, ``seconds``, ``lr``).
+        verbose: ``model.fit``'s progress bar setting.
 
     Returns:
-        ``{"step", "best_badpix", "interrupted", "rows", "run_id"}``.
+        ``{"step", "best_badpix", "interrupted", "run_id", "history"}``
+        (``history``: the epoch logs of this call, oldest first).
 
     Raises:
         RunFolderError: the folder holds a run and neither ``resume`` nor
             ``overwrite`` is set, both are set, or nothing of the run resumes.
+        ValueError: ``cfg.backend`` is not the backend Keras runs on.
     """
     run_dir = Path(cfg.run_dir)
+    running = keras.backend.backend()
+    if cfg.backend is not None and cfg.backend != running:
+        raise ValueError(f"TrainConfig.backend is {cfg.backend!r} but Keras runs on {running!r}; "
+                         "the backend is chosen before Keras is imported (KERAS_BACKEND, or "
+                         "train.py --backend)")
+    cfg = dataclasses.replace(cfg, backend=running)
     if resume and overwrite:
         raise RunFolderError(f"{run_dir}: --resume and --overwrite exclude each other")
     existing = run_contents(run_dir)
@@ -400,23 +681,19 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
         clear_run(run_dir)
         log(f"--overwrite: removed {len(existing)} item(s) of the previous run in {run_dir}")
     run_dir.mkdir(parents=True, exist_ok=True)
+    runtime.set_precision(cfg.precision)
     point = None
     if resume:
         with _strategy_scope(cfg):
             point = _resume_point(run_dir, log)
-    model_cfg = ModelConfig.from_dict(cfg.model)
     cache_path = Path(cfg.cache) if cfg.cache else run_dir / "cache.h5"
-    settings = cfg.cache_settings()
-    cache_lib.ensure_cache(cache_path, settings, log=log)
-    train_sources, val_sources, _ = cache_lib.load_cache(cache_path, cache_lib.fingerprint(settings))
-    picks = validation_pixels(val_sources, cfg.val_pixels, metrics.EVAL_BORDER, cfg.seed)
+    cache_lib.ensure_cache(cache_path, cfg.data, log=log)
+    train_sources, val_sources, _ = cache_lib.load_cache(cache_path, cache_lib.fingerprint(cfg.data))
+    picks = validation_pixels(val_sources, cfg.val_pixels, hci.EVAL_BORDER, cfg.seed)
 
     if point is not None:
         ckpt, state, model = point
-        # Checkpoints written before run ids: adopt the folder's run as this one.
         state.setdefault("run_id", _run_id_of_folder(run_dir) or uuid.uuid4().hex[:12])
-        rng = np.random.default_rng()
-        rng.bit_generator.state = state["rng"]
         log(f"resuming from {ckpt.name} (step {state['step']})")
         trained_lr = learning_rate(model)
         if not math.isclose(trained_lr, cfg.lr, rel_tol=1e-6):
@@ -428,91 +705,40 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
             log(f"--resume: {run_dir} holds no run yet, starting fresh")
         keras.utils.set_random_seed(cfg.seed)
         with _strategy_scope(cfg):
-            model = build_model(model_cfg, batch_norm="fused" if cfg.fused_bn else "layer")
+            model = build_model(cfg.model, batch_norm="fused" if cfg.fused_bn else "layer")
             if cfg.init_weights:
-                model.load_weights(cfg.init_weights)
+                _copy_weights(model, cfg.init_weights)
             compile_model(model, cfg.lr)
-        trained_lr = cfg.lr
-        rng = np.random.default_rng(cfg.seed)
         state = {"step": 0, "epochs_done": 0, "epoch_loss_sum": 0.0, "epoch_loss_count": 0,
-                 "best_badpix": None, "elapsed": 0.0, "run_id": uuid.uuid4().hex[:12]}
+                 "best": None, "elapsed": 0.0, "run_id": uuid.uuid4().hex[:12]}
+    state.setdefault("best", state.pop("best_badpix", None))
     write_atomic(run_dir / "config.json", json.dumps(
-        {"run_id": state["run_id"], **dataclasses.asdict(cfg)}, indent=2).encode())
-    save_config(model_cfg, run_dir / "best.weights.h5")
-    save_config(model_cfg, run_dir / "last.weights.h5")
-    # Keep only the epochs the checkpoint has seen: no duplicated rows after a crash.
-    rows = [r for r in _read_log(run_dir / "log.csv") if int(r["epoch"]) <= state["epochs_done"]]
-    for row in rows:
-        # Logs written before the lr column: the rate was then constant.
-        if not row.get("lr"):
-            row["lr"] = trained_lr
-    sampler = cache_lib.PatchSampler(train_sources, rng)
+        {"run_id": state["run_id"], **cfg.to_dict()}, indent=2).encode())
+    _truncate_log(run_dir / "log.csv", state["epochs_done"])
 
-    def on_term(signum, frame):
-        raise _Stop()
-
-    previous = signal.signal(signal.SIGTERM, on_term)
-    # A process started in the background inherits SIGINT ignored; Ctrl-C must
-    # still stop with a checkpoint.
-    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
+    checkpoint = RunCheckpoint(run_dir, state, cfg.checkpoint_every, log)
+    ours = []
+    if cfg.bn_batches:
+        ours.append(PreciseBatchNorm(train_sources, cfg.bn_batches, cfg.batch_size, cfg.seed))
+    ours += [HCIValidation(picks, log), checkpoint,
+             keras.callbacks.CSVLogger(str(run_dir / "log.csv"), append=True),
+             ProgressPlot(run_dir / "log.csv", run_dir / "progress.png"),
+             keras.callbacks.TerminateOnNaN(), StopOnSignal(checkpoint, log)]
+    history = []
     interrupted = False
-    total = cfg.steps
-    start = time.perf_counter() - state["elapsed"]
-    bar = None
     try:
-        while state["step"] < total:
-            in_epoch = state["step"] - state["epochs_done"] * cfg.steps_per_epoch
-            epoch_len = min(cfg.steps_per_epoch, total - state["epochs_done"] * cfg.steps_per_epoch)
-            if bar is None:
-                log(f"epoch {state['epochs_done'] + 1}/{math.ceil(total / cfg.steps_per_epoch)}")
-                bar = keras.utils.Progbar(epoch_len)
-                if in_epoch:
-                    bar.update(in_epoch)
-            px, py, labels = sampler.sample(cfg.batch_size)
-            loss = float(np.asarray(model.train_on_batch([px, py], labels)).reshape(-1)[0])
-            state["step"] += 1
-            state["epoch_loss_sum"] += loss
-            state["epoch_loss_count"] += 1
-            bar.update(in_epoch + 1, values=[("loss", loss)])
-            if in_epoch + 1 == epoch_len:
-                state["epochs_done"] += 1
-                if cfg.bn_batches:
-                    precise_batch_norm(model, train_sources, cfg.bn_batches, cfg.batch_size,
-                                       (cfg.seed, state["epochs_done"]))
-                val = validate(model, picks)
-                state["elapsed"] = time.perf_counter() - start
-                row = {"epoch": state["epochs_done"], "step": state["step"],
-                       "loss": state["epoch_loss_sum"] / max(state["epoch_loss_count"], 1),
-                       "val_mae": val["mae"], "seconds": round(state["elapsed"], 1),
-                       "lr": learning_rate(model),
-                       **{f"val_{k}": val[k] for k in ("badpix_0.07", "badpix_0.03",
-                                                       "badpix_0.01", "mse_x100")}}
-                rows.append(row)
-                log(f"epoch {row['epoch']}: loss {row['loss']:.4f}  val MAE {val['mae']:.4f}  "
-                    f"BadPix0.07 {val['badpix_0.07']:.2f}  MSE*100 {val['mse_x100']:.3f}")
-                state["epoch_loss_sum"], state["epoch_loss_count"] = 0.0, 0
-                if state["best_badpix"] is None or val["badpix_0.07"] < state["best_badpix"]:
-                    state["best_badpix"] = val["badpix_0.07"]
-                    _save_weights_atomic(model, run_dir / "best.weights.h5")
-                _save_weights_atomic(model, run_dir / "last.weights.h5")
-                _write_log(run_dir / "log.csv", rows)
-                plot_progress(rows, run_dir / "progress.png")
-                state["rng"] = rng.bit_generator.state
-                save_checkpoint(run_dir, model, state)
-                bar = None
-            elif state["step"] % cfg.checkpoint_every == 0:
-                state["elapsed"] = time.perf_counter() - start
-                state["rng"] = rng.bit_generator.state
-                save_checkpoint(run_dir, model, state)
-    except (KeyboardInterrupt, _Stop):
+        for first_epoch, epochs, steps in epoch_segments(state["step"], cfg.steps,
+                                                         cfg.steps_per_epoch):
+            data = PatchDataset(train_sources, cfg.batch_size, epochs * steps, cfg.seed,
+                                state["step"], TRAIN_STREAM)
+            fitted = model.fit(data, epochs=first_epoch + epochs, initial_epoch=first_epoch,
+                               steps_per_epoch=steps, shuffle=False, verbose=verbose,
+                               callbacks=ours + list(callbacks))
+            history += [{k: v[i] for k, v in fitted.history.items()}
+                        for i in range(len(fitted.epoch))]
+            if model.stop_training:          # TerminateOnNaN (or a user's callback)
+                break
+    except TrainingInterrupted:
         interrupted = True
-        log(f"\ninterrupted at step {state['step']}: saving a checkpoint")
-        state["elapsed"] = time.perf_counter() - start
-        state["rng"] = rng.bit_generator.state
-        save_checkpoint(run_dir, model, state)
-        _save_weights_atomic(model, run_dir / "last.weights.h5")
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-        signal.signal(signal.SIGINT, previous_int)
-    return {"step": state["step"], "best_badpix": state["best_badpix"], "interrupted": interrupted,
-            "rows": rows, "run_id": state["run_id"]}
+    return {"step": state["step"], "best_badpix": state["best"], "interrupted": interrupted,
+            "run_id": state["run_id"], "history": history}

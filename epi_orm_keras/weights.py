@@ -1,4 +1,4 @@
-"""Loading weights: this project's Keras 3 files and the original's Keras-2 HDF5.
+"""Loading models: this project's ``.keras`` files and the original's Keras-2 HDF5.
 
 Name mapping between the original Keras-2 file and :func:`model.build_model`
 (the one place it is written down):
@@ -41,7 +41,7 @@ import h5py
 import keras
 import numpy as np
 
-from .config import KERAS2_DEFAULT_ORDER, TRAINING_ORDER, ModelConfig, check_input_y_order
+from .config import KERAS2_DEFAULT_ORDER, ModelConfig, check_input_y_order
 
 LEGACY_GROUPS = {
     "layer2 of branch x (S2_1_*)": ("sequential_1", "sequential"),
@@ -135,7 +135,7 @@ def check_hdf5(path) -> Path:
         with open(path, "rb") as handle:
             head = handle.read(8)
         raise WeightsError(f"{path}: not an HDF5 file ({size} bytes, starting {head!r}); "
-                           "expected a Keras .weights.h5 or a Keras-2 .hdf5")
+                           "expected a Keras-2 .hdf5 (or a .keras file)")
     return path
 
 
@@ -306,52 +306,35 @@ def is_legacy_file(path) -> bool:
         return False
 
 
-CONFIG_SUFFIX = ".config.json"
+def load_model_file(path, input_y_order: str | None = None, aux_heads: bool = False):
+    """A ready :class:`~epi_orm_keras.model.EPIORM` from a model file.
 
-
-def config_path_for(weights_path) -> Path:
-    """Sidecar JSON of a ``.weights.h5`` file (``x.weights.h5`` -> ``x.config.json``)."""
-    weights_path = Path(weights_path)
-    stem = weights_path.name.removesuffix(".weights.h5").removesuffix(".keras")
-    return weights_path.with_name(stem + CONFIG_SUFFIX)
-
-
-def save_config(cfg: ModelConfig, weights_path) -> Path:
-    """Write the model config next to a weights file (atomically)."""
-    from .io import write_atomic
-
-    target = config_path_for(weights_path)
-    write_atomic(target, json.dumps({"model": cfg.to_dict()}, indent=2).encode())
-    return target
-
-
-def load_model_file(path, cfg: ModelConfig | None = None, input_y_order: str | None = None):
-    """Build a ready model from any supported weights file.
-
-    * ``.keras``: the full native model (``safe_mode=True``).
-    * ``.weights.h5``: weights for :func:`build_model` with ``cfg``, or the
-      config in the sidecar ``.config.json`` when ``cfg`` is None.
-    * anything else in the Keras-2 layout (``model.hdf5``): the legacy loader.
+    * ``.keras``: this project's models (training checkpoints, ``best.keras``,
+      the bundled weights), loaded with ``safe_mode=True``; the file's config
+      holds the architecture and the ``input_y`` order.
+    * an HDF5 file in the Keras-2 layout (the authors' ``model.hdf5``, full
+      model or weights only): the paper's architecture with their weights
+      (:func:`load_legacy_weights`).
 
     Args:
-        path: the weights file.
-        cfg: the architecture (None: from the sidecar, or the paper's).
-        input_y_order: override of the ``input_y`` view order the returned
-            config records (:data:`config.INPUT_Y_ORDERS`). None: the order the
-            weights were made with: the sidecar's (this project trains
-            "top-first"), "bottom-first" for a Keras-2 file (the authors'
-            test script feeds their released file that way).
+        path: the model file.
+        input_y_order: override of the ``input_y`` view order
+            (:data:`config.INPUT_Y_ORDERS`). None: the file's own; "bottom-first"
+            for a Keras-2 file, the way the authors' test script feeds it.
+        aux_heads: Keras-2 files only: build the released three-output model
+            (else its auxiliary heads are reported as unused).
 
     Returns:
-        (model, cfg, report): ``cfg.input_y_order`` is the order to cut
-        patches in; ``report`` is a :class:`LegacyLoadReport` or None.
+        (model, cfg, report): ``cfg`` is the model's :class:`ModelConfig`,
+        ``cfg.input_y_order`` the order to cut patches in; ``report`` is a
+        :class:`LegacyLoadReport` for a Keras-2 file, else None.
 
     Raises:
-        WeightsError: the file is missing, empty, not HDF5 / not a Keras file,
-            or does not fit the architecture.
+        WeightsError: the file is missing, empty, not a ``.keras`` / Keras-2
+            file, not an EPI-ORM model, or does not fit the architecture.
     """
-    from .model import build_model, config_from_model
     from . import layers  # noqa: F401  (registers the project's layers for .keras files)
+    from .model import EPIORM, build_model
 
     path = Path(path)
     if input_y_order is not None:
@@ -364,46 +347,23 @@ def load_model_file(path, cfg: ModelConfig | None = None, input_y_order: str | N
                 model = keras.saving.load_model(path, safe_mode=True, compile=False)
         except Exception as exc:
             raise WeightsError(f"{path}: cannot load Keras model: {_short(exc)}") from None
-        order = input_y_order or (cfg.input_y_order if cfg is not None else TRAINING_ORDER)
-        cfg = dataclasses.replace(cfg or config_from_model(model), input_y_order=order)
+        if not isinstance(model, EPIORM):
+            raise WeightsError(f"{path}: holds a {type(model).__name__} named {model.name!r}, "
+                               "not an EPI-ORM model (epi_orm>EPIORM)")
+        cfg = model.model_config
+        if input_y_order is not None and input_y_order != cfg.input_y_order:
+            config = {**model.get_config(), "input_y_order": input_y_order}
+            relabelled = EPIORM.from_config(config)
+            relabelled.set_weights(model.get_weights())
+            model, cfg = relabelled, relabelled.model_config
         return model, cfg, None
     check_hdf5(path)
-    if cfg is None:
-        cfg = read_config(path)
-    if is_legacy_file(path):
-        cfg = dataclasses.replace(cfg, input_y_order=input_y_order or KERAS2_DEFAULT_ORDER)
-        model = build_model(cfg)
-        return model, cfg, load_legacy_weights(model, path, cfg)
-    if input_y_order is not None:
-        cfg = dataclasses.replace(cfg, input_y_order=input_y_order)
+    if not is_legacy_file(path):
+        raise WeightsError(f"{path}: an HDF5 file without the Keras-2 layout (no layer_names): "
+                           "EPI-ORM models are .keras files or the authors' Keras-2 .hdf5")
+    cfg = ModelConfig(aux_heads=aux_heads, input_y_order=input_y_order or KERAS2_DEFAULT_ORDER)
     model = build_model(cfg)
-    # Keras warns once per unmatched variable before it raises: keep only our message.
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        try:
-            model.load_weights(path)
-        except Exception as exc:
-            raise WeightsError(f"{path}: weights do not fit the model {cfg}: "
-                               f"{_short(exc)}") from None
-    return model, cfg, None
-
-
-def read_config(weights_path) -> ModelConfig:
-    """The :class:`ModelConfig` in a weights file's sidecar, or the paper's
-    config when there is none.
-
-    Raises:
-        WeightsError: the sidecar exists but is not valid JSON or holds unknown
-            or invalid fields; the message names it.
-    """
-    sidecar = config_path_for(weights_path)
-    if not sidecar.is_file():
-        return ModelConfig()
-    try:
-        values = json.loads(sidecar.read_text())["model"]
-        return ModelConfig.from_dict(values)
-    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
-        raise WeightsError(f"{sidecar}: not a valid model config sidecar ({_short(exc)})") from None
+    return model, cfg, load_legacy_weights(model, path, cfg)
 
 
 def _short(exc: Exception, limit: int = 600) -> str:

@@ -13,11 +13,11 @@ import pytest
 os.environ.setdefault("KERAS_BACKEND", "tensorflow")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
-from epi_orm_keras import io  # noqa: E402
+from epi_orm_keras import lightfield  # noqa: E402
 
 
 def _data_root() -> Path | None:
-    env = os.environ.get(io.DATA_ENV)
+    env = os.environ.get(lightfield.DATA_ENV)
     if env:
         return Path(env) if Path(env).is_dir() else None
     candidate = Path(__file__).resolve().parents[2] / "shared" / "hci_dataset"
@@ -28,7 +28,7 @@ def _data_root() -> Path | None:
 def data_dir() -> Path:
     root = _data_root()
     if root is None:
-        pytest.skip(f"needs the HCI dataset: set {io.DATA_ENV} to the hci_dataset folder "
+        pytest.skip(f"needs the HCI dataset: set {lightfield.DATA_ENV} to the hci_dataset folder "
                     "(../shared/hci_dataset)")
     return root
 
@@ -43,7 +43,7 @@ def lytro_dir(data_dir) -> Path:
 
 @pytest.fixture(scope="session")
 def cotton(data_dir):
-    return io.load_scene("cotton", data_dir)
+    return lightfield.load_scene("cotton", data_dir)
 
 
 @pytest.fixture(scope="session")

@@ -16,7 +16,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from epi_orm_keras import cache, io
+from epi_orm_keras import cache, lightfield
 from epi_orm_keras.config import ModelConfig
 
 SMALL = (64, 64)
@@ -27,9 +27,12 @@ SMALL = (64, 64)
 def _cfg(run_dir, steps, **kw):
     from epi_orm_keras.training import TrainConfig
 
-    base = dict(run_dir=str(run_dir), data_dir=None, total_steps=steps, steps_per_epoch=5,
-                batch_size=8, refocus=0, synthetic=1, synthetic_size=SMALL, val_pixels=50,
-                checkpoint_every=5, bn_batches=1, model=ModelConfig(filters=4).to_dict())
+    from epi_orm_keras.cache import CacheSettings
+
+    base = dict(run_dir=str(run_dir), total_steps=steps, steps_per_epoch=5, batch_size=8,
+                val_pixels=50, checkpoint_every=5, bn_batches=1, model=ModelConfig(filters=4),
+                data=CacheSettings(data_dir=None, refocus=0, synthetic=1, synthetic_size=SMALL,
+                                   texture_scenes=()))
     base.update(kw)
     return TrainConfig(**base)
 
@@ -80,7 +83,7 @@ def test_resume_without_a_complete_checkpoint_is_refused(finished_run):
                                              r"\(ckpt-000000010: no state.json; ckpt-000000005: "
                                              r"no state.json\); pass --overwrite"):
         train(_cfg(run, 20), resume=True, log=lambda *a: None)
-    assert _snapshot(run) == before                      # log.csv and best.weights.h5 kept
+    assert _snapshot(run) == before                      # log.csv and best.keras kept
 
 
 def test_missing_state_file_is_skipped(finished_run):
@@ -104,8 +107,8 @@ def test_overwrite_starts_a_new_run_and_keeps_the_cache(finished_run):
     # Zero steps: the new run starts (config, empty log) without training.
     result = train(_cfg(run, 0), overwrite=True, log=lines.append)
     assert result["run_id"] != first["run_id"] and result["step"] == 0
-    assert "--overwrite: removed 9 item(s) of the previous run in " + str(run) in lines
-    assert list(run.glob("ckpt-*")) == [] and not (run / "best.weights.h5").exists()
+    assert "--overwrite: removed 7 item(s) of the previous run in " + str(run) in lines
+    assert list(run.glob("ckpt-*")) == [] and not (run / "best.keras").exists()
     assert json.loads((run / "config.json").read_text())["run_id"] == result["run_id"]
     assert (run / "cache.h5").read_bytes() == cache_bytes
 
@@ -115,7 +118,7 @@ def test_resume_falls_back_and_prunes_only_this_run(finished_run):
     file) are skipped, saying why; the run continues from the newest complete
     one of its own (same run id, epochs recomputed from there); pruning keeps
     this run's two newest by step number and never touches another run's."""
-    from epi_orm_keras.training import train
+    from epi_orm_keras.training import read_log, train
 
     run, first = finished_run
     foreign = run / "ckpt-000000300"
@@ -137,7 +140,8 @@ def test_resume_falls_back_and_prunes_only_this_run(finished_run):
     assert "--resume: falling back to ckpt-000000005 (step 5)" in lines
     assert "resuming from ckpt-000000005 (step 5)" in lines
     assert result["step"] == 20 and result["run_id"] == first["run_id"]
-    assert [int(r["epoch"]) for r in result["rows"]] == [1, 2, 3, 4]
+    assert [int(r["epoch"]) for r in read_log(run / "log.csv")] == [0, 1, 2, 3]
+    assert [int(r["step"]) for r in read_log(run / "log.csv")] == [5, 10, 15, 20]
     names = sorted(p.name for p in run.glob("ckpt-*"))
     assert names == ["ckpt-000000015", "ckpt-000000020", "ckpt-000000300", "ckpt-1000000000"]
 
@@ -202,7 +206,7 @@ def _tiny_scene(folder, size=40):
     """17 random cross views of ``size`` x ``size`` in the HCI layout."""
     rng = np.random.default_rng(0)
     folder.mkdir(parents=True)
-    for row, col in dict.fromkeys(io.cross_views()):
+    for row, col in dict.fromkeys(lightfield.cross_views()):
         iio.imwrite(folder / f"input_Cam{9 * row + col:03d}.png",
                     rng.integers(0, 256, (size, size, 3), dtype=np.uint8))
     return folder
@@ -210,28 +214,28 @@ def _tiny_scene(folder, size=40):
 
 def test_grayscale_or_grey_alpha_view_refused(tmp_path):
     scene = _tiny_scene(tmp_path / "s")
-    assert io.read_light_field(scene).centre.shape == (40, 40, 3)
+    assert lightfield.read_light_field(scene).centre.shape == (40, 40, 3)
     iio.imwrite(scene / "input_Cam013.png", np.zeros((40, 40), np.uint8))
-    with pytest.raises(io.LightFieldError, match=r"input_Cam013\.png: a grayscale image "
+    with pytest.raises(lightfield.LightFieldError, match=r"input_Cam013\.png: a grayscale image "
                                                  r"\(1 channel, shape \(40, 40\)\); EPI-ORM needs RGB"):
-        io.read_light_field(scene)
+        lightfield.read_light_field(scene)
     iio.imwrite(scene / "input_Cam013.png", np.zeros((40, 40, 2), np.uint8))
-    with pytest.raises(io.LightFieldError, match=r"grayscale \+ alpha image \(2 channels"):
-        io.read_light_field(scene)
+    with pytest.raises(lightfield.LightFieldError, match=r"grayscale \+ alpha image \(2 channels"):
+        lightfield.read_light_field(scene)
 
 
 def test_decoding_errors_name_the_file(tmp_path):
     cfg = tmp_path / "parameters.cfg"
     cfg.write_bytes(bytes(range(128, 256)) * 4)
-    with pytest.raises(io.LightFieldError, match=r"parameters\.cfg: not a text file \(byte 0"):
-        io.read_parameters(cfg)
+    with pytest.raises(lightfield.LightFieldError, match=r"parameters\.cfg: not a text file \(byte 0"):
+        lightfield.read_parameters(cfg)
     cfg.write_text("[meta]\ndisp_min = 50%\n")      # '%' is text, not interpolation
-    with pytest.raises(io.LightFieldError, match=r"disp_min = '50%' is not a valid float"):
-        io.read_parameters(cfg)
+    with pytest.raises(lightfield.LightFieldError, match=r"disp_min = '50%' is not a valid float"):
+        lightfield.read_parameters(cfg)
     scene = _tiny_scene(tmp_path / "s")
     (scene / "mask_planes_lowres.png").write_bytes(b"\x89PNG garbage")
-    with pytest.raises(io.LightFieldError, match=r"mask_planes_lowres\.png: cannot read mask"):
-        io.read_light_field(scene)
+    with pytest.raises(lightfield.LightFieldError, match=r"mask_planes_lowres\.png: cannot read mask"):
+        lightfield.read_light_field(scene)
 
 
 # ----------------------------------------------------------------- noise

@@ -22,17 +22,17 @@ KEYS = ("badpix_0.07", "badpix_0.03", "badpix_0.01", "mse_x100")
 def test_bundled_weights_reproduce_cotton(data_dir):
     if not WEIGHTS.is_file():
         pytest.skip(f"no bundled weights at {WEIGHTS}")
-    from epi_orm_keras import epi, evaluation, io, metrics
+    from epi_orm_keras import epi, evaluation, hci, lightfield, metrics
     from epi_orm_keras.weights import load_model_file
 
     record = json.loads(RECORD.read_text())
-    assert record["validation"] not in metrics.TEST_SCENES
+    assert record["validation"] not in hci.TEST_SCENES
     model, cfg, _ = load_model_file(WEIGHTS)
     assert cfg.input_y_order == "top-first"              # trained on the training layout
     model = evaluation.inference_model(model)             # as evaluate.py predicts
-    lf = io.load_scene("cotton", data_dir)
+    lf = lightfield.load_scene("cotton", data_dir)
     stacks = epi.stacks_from_light_field(lf, cfg.patch)
-    grid = np.arange(metrics.EVAL_BORDER, 512 - metrics.EVAL_BORDER, 5)
+    grid = np.arange(hci.EVAL_BORDER, 512 - hci.EVAL_BORDER, 5)
     ys, xs = (a.ravel() for a in np.meshgrid(grid, grid, indexing="ij"))
     px, py = epi.cut_patch_pairs(stacks, ys, xs)
     disp = np.full(lf.shape, np.nan, dtype=np.float32)

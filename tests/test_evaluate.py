@@ -7,7 +7,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from epi_orm_keras import epi, io
+from epi_orm_keras import epi, hci, lightfield
 from epi_orm_keras.config import ModelConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -53,7 +53,7 @@ def test_prediction_equals_direct_patches(small_weights, synthetic_small, tmp_pa
     direct = model.predict([px, py], verbose=0).reshape(-1)
     np.testing.assert_allclose(disp[ys, xs], direct, atol=1e-5)
     assert len(np.unique(disp)) > 1000  # pixel-dependent, not a constant
-    back = io.read_pfm(tmp_path / "disp_maps" / f"{synthetic_small.name}.pfm")
+    back = lightfield.read_pfm(tmp_path / "disp_maps" / f"{synthetic_small.name}.pfm")
     np.testing.assert_array_equal(back, disp)
     assert float((tmp_path / "runtimes" / f"{synthetic_small.name}.txt").read_text()) > 0
 
@@ -123,7 +123,7 @@ def test_cli_errors(small_weights, data_dir, tmp_path, capsys):
     assert code == 2
     assert (f"scene 'boxes' is an HCI benchmark training scene that this data folder lacks: "
             f"expected at {data_dir / 'training' / 'boxes'} (does not exist)") in err
-    assert io.BENCHMARK_URL in err and "cotton" in err
+    assert hci.BENCHMARK_URL in err and "cotton" in err
     code, _, err = _main(capsys, "--scene", "cottn", "--data-dir", str(data_dir), "--weights",
                          str(small_weights), "--out", str(tmp_path / "o"))
     assert code == 2 and "unknown scene 'cottn'" in err
@@ -169,8 +169,8 @@ def test_cli_synthetic_flag_and_fallback(tmp_path, monkeypatch):
     lf = next(lfs)
     assert lf.name == "synthetic_4" and lf.gt_disp.shape == (512, 512)
     assert next(lfs, None) is None
-    monkeypatch.delenv(io.DATA_ENV, raising=False)
-    monkeypatch.setattr(io, "default_data_dir", lambda: None)
+    monkeypatch.delenv(lightfield.DATA_ENV, raising=False)
+    monkeypatch.setattr(lightfield, "default_data_dir", lambda: None)
     assert next(evaluate_cli._light_fields(evaluate_cli.parse_args([]))).name == "synthetic_0"
 
 
@@ -208,7 +208,7 @@ def test_cli_boxes_stand_in_compares_two_weights(small_weights, data_dir, tmp_pa
     assert "input_y view order top-first (recorded with the weights" in stdout
     from epi_orm_keras import metrics
 
-    gt = io.read_pfm(root / "training" / "boxes" / "gt_disp_lowres.pfm")
+    gt = lightfield.read_pfm(root / "training" / "boxes" / "gt_disp_lowres.pfm")
     summary = json.loads((out / "metrics.json").read_text())
     assert [w["label"] for w in summary["weights"]] == ["tiny", "other"]
     assert {w["input_y_order"] for w in summary["weights"]} == {"top-first"}
@@ -216,7 +216,7 @@ def test_cli_boxes_stand_in_compares_two_weights(small_weights, data_dir, tmp_pa
                                                                        ("boxes", "other")]
     maps = {}
     for label, scene in zip(("tiny", "other"), summary["scenes"]):
-        maps[label] = io.read_pfm(out / label / "disp_maps" / "boxes.pfm")
+        maps[label] = lightfield.read_pfm(out / label / "disp_maps" / "boxes.pfm")
         assert maps[label].shape == (512, 512) and np.isfinite(maps[label]).all()
         assert float((out / label / "runtimes" / "boxes.txt").read_text()) > 0
         for figure in ("boxes_disp.png", "boxes_badpix007.png"):
@@ -261,8 +261,8 @@ def _crop_scene(src, dst, y0, x0, size):
     dst.mkdir(parents=True)
     for view in src.glob("input_Cam*.png"):
         iio.imwrite(dst / view.name, iio.imread(view)[y0:y0 + size, x0:x0 + size])
-    io.write_pfm(dst / "gt_disp_lowres.pfm",
-                 io.read_pfm(src / "gt_disp_lowres.pfm")[y0:y0 + size, x0:x0 + size])
+    lightfield.write_pfm(dst / "gt_disp_lowres.pfm",
+                 lightfield.read_pfm(src / "gt_disp_lowres.pfm")[y0:y0 + size, x0:x0 + size])
     cfg = (src / "parameters.cfg").read_text()
     cfg = re.sub(r"(image_resolution_[xy]_px\s*=\s*)\d+", rf"\g<1>{size}", cfg)
     (dst / "parameters.cfg").write_text(cfg)
@@ -298,7 +298,7 @@ def test_cli_keras2_file_uses_the_test_script_layout(data_dir, tmp_path, capsys)
         assert code == 0, err[-3000:]
         assert f"original_define_epi_3out: input_y view order {order}" in stdout
         assert "not used: S3_c_1_last" in stdout
-        disp = io.read_pfm(out / "disp_maps" / "cotton_crop.pfm")
+        disp = lightfield.read_pfm(out / "disp_maps" / "cotton_crop.pfm")
         got = disp[pixels[inside, 0] - best[0], pixels[inside, 1] - best[1]]
         np.testing.assert_allclose(got, want[order][inside], atol=5e-4, rtol=0)
         summary = json.loads((out / "metrics.json").read_text())

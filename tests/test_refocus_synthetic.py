@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from epi_orm_keras import refocus, synthetic
-from epi_orm_keras.io import cross_views
+from epi_orm_keras.lightfield import cross_views
 
 
 def _side_views(lf):

@@ -26,29 +26,11 @@ from pathlib import Path
 import imageio.v3 as iio
 import numpy as np
 
-
-GRID = 9
-"""Angular resolution of the HCI benchmark (9x9 views)."""
+from .hci import BENCHMARK_SCENES, BENCHMARK_URL, CFG_FILE, GRID, GT_FILE
 
 DATA_ENV = "EPI_ORM_DATA"
 """Environment variable naming the HCI dataset root."""
 
-BENCHMARK_SCENES = {
-    "training": ("boxes", "cotton", "dino", "sideboard"),
-    "stratified": ("backgammon", "dots", "pyramids", "stripes"),
-    "test": ("bedroom", "bicycle", "herbs", "origami"),
-    "additional": ("antinous", "boardgames", "dishes", "greek", "kitchen", "medieval2", "museum",
-                   "pens", "pillows", "platonic", "rosemary", "table", "tomb", "tower", "town",
-                   "vinyl"),
-}
-"""The HCI 4D Light Field Benchmark's scenes by category folder (Honauer et al.,
-ACCV 2016)."""
-
-BENCHMARK_URL = "https://lightfield-analysis.uni-konstanz.de/"
-"""Where the benchmark is downloaded (after registration; CC BY-NC-SA 4.0)."""
-
-GT_FILE = "gt_disp_lowres.pfm"
-CFG_FILE = "parameters.cfg"
 _HCI_VIEW = re.compile(r"^input_Cam(\d{3})\.png$")
 _CAPTURE_VIEW = re.compile(r"^(.+)_(\d{2})_(\d{2})\.png$")
 _MASK = re.compile(r"^mask_(.+)_lowres\.png$")

@@ -1,0 +1,86 @@
+"""Command-line flags generated from the configuration dataclasses.
+
+A dataclass field becomes a flag when its metadata has ``help``; the default,
+type and choices come from the field itself, so each default is written once
+(in the dataclass) and ``--help`` shows it. Metadata keys:
+
+* ``help``: the flag's help text (required for a flag).
+* ``flags``: the option strings (default ``--<field-name>``, underscores as
+  dashes); a True-by-default bool is switched off by its flag (``--no-orm``).
+* ``type``: the element type where the default cannot tell (a None default).
+* ``nargs``: for tuple fields (default ``+``).
+* ``choices``: allowed values.
+* ``min``: the smallest allowed value (numbers; for tuples, every element);
+  ``positive``: True for "> 0" (floats).
+
+Flags default to ``argparse.SUPPRESS``: the parsed namespace holds only what
+was given, so a caller can tell an explicit value from a default (a resumed run
+keeps its saved settings unless a flag overrides them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+
+def _default(field: dataclasses.Field):
+    if field.default is not dataclasses.MISSING:
+        return field.default
+    if field.default_factory is not dataclasses.MISSING:
+        return field.default_factory()
+    return None
+
+
+def flag_fields(cls) -> list:
+    """The fields of dataclass ``cls`` that are command-line flags."""
+    return [f for f in dataclasses.fields(cls) if "help" in f.metadata]
+
+
+def add_config_arguments(parser: argparse.ArgumentParser, cls, title: str | None = None) -> None:
+    """Add a flag for every flag field of dataclass ``cls`` (see the module docstring)."""
+    group = parser.add_argument_group(title or cls.__name__)
+    for field in flag_fields(cls):
+        meta = field.metadata
+        default = _default(field)
+        flags = meta.get("flags", (f"--{field.name.replace('_', '-')}",))
+        kwargs = {"dest": field.name, "default": argparse.SUPPRESS}
+        shown = " ".join(map(str, default)) if isinstance(default, tuple) else default
+        help_text = f"{meta['help']} (default: {shown})"
+        if isinstance(default, bool):
+            kwargs["action"] = "store_false" if default else "store_true"
+            help_text = meta["help"]
+        elif isinstance(default, tuple):
+            kwargs["nargs"] = meta.get("nargs", "+")
+            kwargs["type"] = meta.get("type", type(default[0]) if default else str)
+        else:
+            kwargs["type"] = meta.get("type", type(default) if default is not None else str)
+        if "choices" in meta:
+            kwargs["choices"] = meta["choices"]
+        group.add_argument(*flags, help=help_text, **kwargs)
+
+
+def check_config_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace, cls) -> None:
+    """``parser.error`` for a given flag of ``cls`` below its ``min`` or not ``positive``."""
+    for field in flag_fields(cls):
+        if field.name not in vars(args):
+            continue
+        value = getattr(args, field.name)
+        flag = field.metadata.get("flags", (f"--{field.name.replace('_', '-')}",))[0]
+        values = value if isinstance(value, (list, tuple)) else [value]
+        minimum = field.metadata.get("min")
+        if minimum is not None and any(v < minimum for v in values):
+            parser.error(f"{flag} must be >= {minimum}, got {' '.join(map(str, values))}")
+        if field.metadata.get("positive") and not all(v > 0 for v in values):
+            parser.error(f"{flag} must be > 0, got {' '.join(map(str, values))}")
+
+
+def given_values(args: argparse.Namespace, cls) -> dict:
+    """``{field: value}`` of the flags of ``cls`` given on the command line
+    (lists turned into tuples, as the dataclasses hold them)."""
+    given = {}
+    for field in flag_fields(cls):
+        if field.name in vars(args):
+            value = getattr(args, field.name)
+            given[field.name] = tuple(value) if isinstance(value, list) else value
+    return given

@@ -1,0 +1,132 @@
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+
+from epi_orm_keras import cache, refocus, sampling, synthetic
+from epi_orm_keras.config import PatchConfig
+
+SMALL = (64, 64)
+
+
+def _settings(**kw):
+    base = dict(data_dir=None, refocus=2, synthetic=1, synthetic_size=SMALL, texture_scenes=())
+    base.update(kw)
+    return cache.CacheSettings(**base)
+
+
+@pytest.fixture(scope="module")
+def small_cache(tmp_path_factory):
+    path = tmp_path_factory.mktemp("cache") / "c.h5"
+    cache.build_cache(path, _settings(), log=lambda *a: None)
+    return path
+
+
+def test_fingerprint_changes_with_settings():
+    base = cache.fingerprint(_settings())
+    assert cache.fingerprint(_settings()) == base
+    for change in (dict(refocus=3), dict(synthetic=2), dict(synthetic_seed=5),
+                   dict(patch=PatchConfig(width=31)), dict(texture_scenes=("greek",))):
+        assert cache.fingerprint(_settings(**change)) != base, change
+
+
+def test_fingerprint_hashes_every_input_file(data_dir, tmp_path):
+    """One changed byte in any input file of a scene (a view PNG, the GT, the
+    cfg) changes the fingerprint; restoring it restores the fingerprint."""
+    root = tmp_path / "hci"
+    shutil.copytree(data_dir / "additional" / "antinous", root / "additional" / "antinous")
+    settings = _settings(data_dir=str(root), synthetic=0)
+    with pytest.warns(UserWarning, match="training scenes without GT or not found"):
+        original = cache.fingerprint(settings)
+        for name in ("input_Cam040.png", "input_Cam076.png", "gt_disp_lowres.pfm",
+                     "parameters.cfg"):
+            path = root / "additional" / "antinous" / name
+            data = bytearray(path.read_bytes())
+            middle = len(data) // 2
+            data[middle] ^= 0x01
+            path.write_bytes(bytes(data))
+            assert cache.fingerprint(settings) != original, name
+            data[middle] ^= 0x01
+            path.write_bytes(bytes(data))
+            assert cache.fingerprint(settings) == original, name
+
+
+def test_cache_contents_and_stale_detection(small_cache):
+    train, val, attrs = cache.load_cache(small_cache, cache.fingerprint(_settings()))
+    assert [len(levels) for levels in train] == [2] and len(val) == 1
+    lf = synthetic.generate_light_field(1000, synthetic.SyntheticConfig(height=64, width=64))
+    alphas = refocus.refocus_schedule(*lf.disparity_range(), 2)
+    np.testing.assert_allclose([s.alpha for s in train[0]], alphas)
+    np.testing.assert_allclose(train[0][1].label, lf.gt_disp - np.float32(alphas[1]), atol=1e-6)
+    with pytest.raises(cache.CacheError, match=r"c\.h5: stale cache"):
+        cache.load_cache(small_cache, cache.fingerprint(_settings(refocus=3)))
+
+
+def test_truncated_and_foreign_cache(small_cache, tmp_path):
+    truncated = tmp_path / "trunc.h5"
+    truncated.write_bytes(small_cache.read_bytes()[:5000])
+    with pytest.raises(cache.CacheError, match=r"trunc\.h5: truncated or corrupt"):
+        cache.load_cache(truncated)
+    with pytest.raises(cache.CacheError, match=r"trunc\.h5: truncated or corrupt"):
+        cache.ensure_cache(truncated, _settings())
+    foreign = tmp_path / "foreign.h5"
+    with h5py.File(foreign, "w") as f:
+        f["x"] = 1
+    with pytest.raises(cache.CacheError, match=r"foreign\.h5: not an EPI-ORM patch cache"):
+        cache.load_cache(foreign)
+
+
+def test_sampled_patches_equal_refocused_slices(small_cache):
+    train, _, _ = cache.load_cache(small_cache)
+    lf = synthetic.generate_light_field(1000, synthetic.SyntheticConfig(height=64, width=64))
+    alphas = [s.alpha for s in train[0]]
+    px, py, labels = sampling.sample_batch(train, np.random.default_rng(5), 32)
+    _, level_ids, ys, xs = sampling.draw_indices(train, np.random.default_rng(5), 32)
+    assert ys.min() >= 14 and ys.max() < 50 and xs.min() >= 14 and xs.max() < 50
+    assert set(level_ids.tolist()) == {0, 1}
+    for i in range(32):
+        shifted = refocus.refocus_light_field(lf, alphas[level_ids[i]])
+        rows = np.clip(np.rint(shifted.row_stack()), 0, 255).astype(np.uint8)
+        cols = np.clip(np.rint(shifted.col_stack()), 0, 255).astype(np.uint8)
+        y, x = ys[i], xs[i]
+        scale = np.float32(1 / 255)      # the original's np.float32((1/255) * patch)
+        np.testing.assert_array_equal(px[i], rows[:, y, x - 14:x + 15].astype(np.float32) * scale)
+        np.testing.assert_array_equal(py[i], cols[:, y - 14:y + 15, x].astype(np.float32) * scale)
+        assert labels[i, 0, 0, 0] == pytest.approx(lf.gt_disp[y, x] - alphas[level_ids[i]], abs=1e-6)
+
+
+def test_patch_dataset_is_a_function_of_seed_and_step(small_cache):
+    """Item i of a dataset starting at step k is batch k + i of the stream, in
+    any order of access; another seed or stream gives other batches."""
+    train, _, _ = cache.load_cache(small_cache)
+    whole = sampling.PatchDataset(train, batch_size=8, steps=6, seed=3)
+    tail = sampling.PatchDataset(train, batch_size=8, steps=2, seed=3, first_step=4)
+    later = [tail[1], tail[0]]
+    for i, batch in ((5, later[0]), (4, later[1])):
+        (inputs, labels), (inputs2, labels2) = whole[i], batch
+        np.testing.assert_array_equal(inputs["input_x"], inputs2["input_x"])
+        np.testing.assert_array_equal(inputs["input_y"], inputs2["input_y"])
+        np.testing.assert_array_equal(labels, labels2)
+    px, py, labels = sampling.sample_batch(train, np.random.default_rng([0, 3, 5]), 8)
+    np.testing.assert_array_equal(whole[5][0]["input_x"], px)
+    other_seed = sampling.PatchDataset(train, batch_size=8, steps=6, seed=4)
+    other_stream = sampling.PatchDataset(train, 8, 6, seed=3, stream=sampling.BN_STREAM)
+    assert not np.array_equal(other_seed[5][1], whole[5][1])
+    assert not np.array_equal(other_stream[5][1], whole[5][1])
+    assert len(whole) == 6
+    with pytest.raises(IndexError, match="index 6 outside"):
+        whole[6]
+
+
+def test_no_training_data_is_an_error(tmp_path):
+    with pytest.raises(cache.CacheError, match="no training data"):
+        cache.build_cache(tmp_path / "x.h5", _settings(synthetic=0))
+
+
+def test_validation_on_test_scene_refused(tmp_path, data_dir):
+    with pytest.raises(cache.CacheError, match="'cotton' is a reported test scene"), \
+            pytest.warns(UserWarning, match="training scenes without GT or not found"):
+        cache.build_cache(tmp_path / "x.h5", _settings(data_dir=str(data_dir), synthetic=0,
+                                                       refocus=0, val_scenes=("cotton",)),
+                          log=lambda *a: None)

@@ -1,0 +1,274 @@
+"""Training through model.fit: learning, callbacks, checkpoints, resume, signals."""
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from epi_orm_keras import cache
+from epi_orm_keras.cache import CacheSettings
+from epi_orm_keras.config import ModelConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = (64, 64)
+
+
+def _data(**kw):
+    base = dict(data_dir=None, refocus=0, synthetic=1, synthetic_size=SMALL, texture_scenes=())
+    base.update(kw)
+    return CacheSettings(**base)
+
+
+def test_epoch_segments():
+    from epi_orm_keras.training import epoch_segments
+
+    assert epoch_segments(0, 60, 20) == [(0, 3, 20)]
+    assert epoch_segments(25, 60, 20) == [(1, 1, 15), (2, 1, 20)]
+    assert epoch_segments(25, 100, 20) == [(1, 1, 15), (2, 3, 20)]
+    assert epoch_segments(0, 50, 20) == [(0, 2, 20), (2, 1, 10)]
+    assert epoch_segments(60, 60, 20) == []
+
+
+def test_train_config_round_trip_and_flags():
+    """config.json -> TrainConfig -> config.json; train.py's flags and their
+    defaults come from the dataclass fields."""
+    import train as train_cli
+    from epi_orm_keras.training import TrainConfig
+
+    cfg = TrainConfig(lr=3e-4, data=_data(val_scenes=("synthetic", "antinous")),
+                      model=ModelConfig(filters=8, use_orm=False))
+    again = TrainConfig.from_dict(json.loads(json.dumps({"run_id": "x", **cfg.to_dict()})))
+    assert again == cfg
+    help_text = train_cli.build_parser().format_help()
+    for flag, default in (("--steps-per-epoch", "5000"), ("--lr", "0.0001"), ("--refocus", "8"),
+                          ("--batch-size", "128"), ("--bn-batches", "100"),
+                          ("--synthetic-size", "512 512"), ("--checkpoint-every", "500")):
+        assert flag in help_text and f"(default: {default})" in help_text, flag
+    args = train_cli.parse_args(["--lr", "2e-4", "--synthetic", "3", "--no-orm", "--filters", "8"])
+    resolved = train_cli.resolve_config(args)
+    assert resolved.lr == 2e-4 and resolved.data.synthetic == 3 and resolved.epochs == 150
+    assert resolved.model == ModelConfig(filters=8, use_orm=False)
+
+
+def test_small_model_learns_and_user_callbacks_see_validation(tmp_path):
+    import keras
+
+    from epi_orm_keras.model import build_model
+    from epi_orm_keras.training import (TrainConfig, read_log, train, validate,
+                                        validation_pixels)
+
+    class Record(keras.callbacks.Callback):
+        def __init__(self):
+            super().__init__()
+            self.epochs = []
+
+        def on_epoch_end(self, epoch, logs=None):
+            self.epochs.append((epoch, dict(logs)))
+
+    model_cfg = ModelConfig(filters=16)
+    cfg = TrainConfig(run_dir=str(tmp_path / "run"), epochs=2, steps_per_epoch=100,
+                      batch_size=64, lr=1e-3, val_pixels=0, checkpoint_every=1000, bn_batches=3,
+                      model=model_cfg, data=_data(synthetic=3, synthetic_size=(96, 96)))
+    record = Record()
+    result = train(cfg, log=lambda *a: None, callbacks=[record], verbose=0)
+    # The untrained model of the same seed, on the same validation pixels.
+    keras.utils.set_random_seed(cfg.seed)
+    initial = build_model(model_cfg)
+    _, val, _ = cache.load_cache(tmp_path / "run" / "cache.h5")
+    picks = validation_pixels(val, 0, 15, cfg.seed)
+    before = validate(initial, picks)["mae"]
+    after = result["history"][-1]["val_mae"]
+    assert after <= 0.7 * before, (before, after)
+    assert [e for e, _ in record.epochs] == [0, 1]
+    assert record.epochs[-1][1]["val_mae"] == after and record.epochs[-1][1]["step"] == 200
+    run = tmp_path / "run"
+    for name in ("best.keras", "last.keras", "config.json", "log.csv", "progress.png"):
+        assert (run / name).is_file(), name
+    rows = read_log(run / "log.csv")
+    assert [int(r["epoch"]) for r in rows] == [0, 1] and [int(r["step"]) for r in rows] == [100, 200]
+    assert float(rows[-1]["val_mae"]) == pytest.approx(after)
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["lr"] == 1e-3 and saved["model"]["filters"] == 16
+    assert saved["backend"] == keras.backend.backend()
+    best = keras.saving.load_model(run / "best.keras")
+    assert type(best).__name__ == "EPIORM" and best.model_config == model_cfg
+    assert validate(best, picks)["badpix_0.07"] == pytest.approx(result["best_badpix"])
+
+
+def test_precision_is_applied_by_train(tmp_path):
+    """A library caller asking for bf16 trains in bf16 (the policy is set by train())."""
+    import keras
+
+    from epi_orm_keras.training import TrainConfig, train
+
+    cfg = TrainConfig(run_dir=str(tmp_path / "run"), total_steps=2, steps_per_epoch=2,
+                      batch_size=8, val_pixels=20, bn_batches=0, precision="bf16",
+                      model=ModelConfig(filters=4), data=_data())
+    try:
+        train(cfg, log=lambda *a: None, verbose=0)
+        model = keras.saving.load_model(tmp_path / "run" / "last.keras")
+        assert keras.mixed_precision.dtype_policy().name == "mixed_bfloat16"
+        assert model.get_layer("S3_c21").compute_dtype == "bfloat16"
+    finally:
+        keras.mixed_precision.set_dtype_policy("float32")
+    with pytest.raises(ValueError, match="TrainConfig.backend is 'not-this-one' but Keras runs"):
+        train(TrainConfig(run_dir=str(tmp_path / "r2"), backend="not-this-one"))
+
+
+def _train_cmd(run_dir, *extra):
+    return [sys.executable, str(ROOT / "train.py"), "--run-dir", str(run_dir), "--filters", "4",
+            "--synthetic", "1", "--synthetic-size", "64", "64", "--refocus", "2",
+            "--data-dir", str(_empty_data_dir(run_dir)),
+            "--steps", "60", "--steps-per-epoch", "20", "--checkpoint-every", "5",
+            "--val-pixels", "200", "--batch-size", "16", "--bn-batches", "2", *extra]
+
+
+def _empty_data_dir(run_dir) -> Path:
+    """A dataset folder without scenes: synthetic training only, no warnings."""
+    folder = Path(run_dir).parent / "no_scenes"
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
+
+
+def _env():
+    return dict(os.environ, KERAS_BACKEND="tensorflow", TF_CPP_MIN_LOG_LEVEL="2",
+                PYTHONPATH=str(ROOT))
+
+
+def _weights(path):
+    import keras
+
+    return [np.asarray(w) for w in keras.saving.load_model(path).weights]
+
+
+def test_sigkill_mid_epoch_and_resume_equals_an_uninterrupted_run(tmp_path):
+    """kill -9 in epoch 2, --resume: the run continues from the newest
+    checkpoint (at most --checkpoint-every steps lost), with the same batch
+    stream, and ends with the weights of a run that was never interrupted."""
+    from epi_orm_keras.training import read_log
+
+    run, whole = tmp_path / "killed" / "run", tmp_path / "whole" / "run"
+    reference = subprocess.Popen(_train_cmd(whole), env=_env(), stdout=subprocess.DEVNULL,
+                                 stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(_train_cmd(run), env=_env(), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    try:
+        while time.time() < deadline:
+            steps = [int(p.name.split("-")[1]) for p in run.glob("ckpt-*")
+                     if (p / "state.json").exists()]
+            if steps and max(steps) > 25:
+                break
+            time.sleep(0.02)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait()
+    killed_at = max(int(p.name.split("-")[1]) for p in run.glob("ckpt-*"))
+    assert 25 < killed_at < 40 and killed_at % 5 == 0
+    done = subprocess.run(_train_cmd(run, "--resume"), env=_env(), capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert f"resuming from ckpt-{killed_at:09d}" in done.stdout
+    rows = read_log(run / "log.csv")
+    assert [int(r["epoch"]) for r in rows] == [0, 1, 2]
+    assert [int(r["step"]) for r in rows] == [20, 40, 60]
+    state = json.loads((max(run.glob("ckpt-*")) / "state.json").read_text())
+    assert state["step"] == 60 and state["epochs_done"] == 3
+
+    _, err = reference.communicate(timeout=300)
+    assert reference.returncode == 0, err[-2000:]
+    resumed, uninterrupted = _weights(run / "last.keras"), _weights(whole / "last.keras")
+    for a, b in zip(resumed, uninterrupted):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    # The epoch-2 row of the resumed run averages all 20 of its steps, as the
+    # uninterrupted run's does.
+    ref_rows = read_log(whole / "log.csv")
+    assert float(rows[1]["loss"]) == pytest.approx(float(ref_rows[1]["loss"]), rel=1e-4)
+
+
+def test_sigint_stops_with_a_checkpoint_at_that_step(tmp_path):
+    run = tmp_path / "run"
+    cmd = _train_cmd(run)
+    cmd[cmd.index("--checkpoint-every") + 1] = "1000"   # only the interrupt writes one mid-epoch
+    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                            text=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and not list(run.glob("ckpt-000000020")):
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 130, out[-2000:]
+    assert "SIGINT at step" in out
+    steps = sorted(int(p.name.split("-")[1]) for p in run.glob("ckpt-*"))
+    assert steps and 20 < steps[-1] < 60
+    state = json.loads((run / f"ckpt-{steps[-1]:09d}" / "state.json").read_text())
+    assert state["step"] == steps[-1] and state["epochs_done"] == 1
+    assert 0 < state["epoch_loss_count"] == steps[-1] - 20
+    assert (run / "last.keras").is_file()
+
+
+def test_distribute_matches_single_device(tmp_path):
+    """Two replicas (a subprocess: the CPU is split before TensorFlow starts)
+    against one (train.py's main in this process), same arguments."""
+    import train as train_cli
+    from epi_orm_keras.training import read_log
+
+    losses = {}
+    for name, extra in (("one", ()), ("two", ("--distribute", "--cpu-devices", "2"))):
+        run = tmp_path / name / "run"
+        cmd = _train_cmd(run, *extra)
+        cmd[cmd.index("--steps") + 1] = "10"
+        cmd[cmd.index("--steps-per-epoch") + 1] = "10"
+        if extra:
+            proc = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=300)
+            assert proc.returncode == 0, proc.stderr[-3000:]
+            assert "distribute: MirroredStrategy over 2 devices" in proc.stdout, proc.stdout[-2000:]
+        else:
+            with contextlib.redirect_stdout(open(os.devnull, "w")):
+                assert train_cli.main(cmd[2:]) == 0
+        losses[name] = float(read_log(run / "log.csv")[0]["loss"])
+    assert losses["two"] == pytest.approx(losses["one"], rel=0.05), losses
+
+
+def test_resume_with_new_learning_rate_and_precise_bn(tmp_path):
+    """--resume --lr: the new rate applies from the resumed step, the log
+    records both; the resumed run's saved config is its starting point; the
+    saved BN statistics are the precise-BN average of the epoch's own batches."""
+    import keras
+
+    import train as train_cli
+    from epi_orm_keras.model import batch_norm_layers
+    from epi_orm_keras.training import (TrainConfig, precise_batch_norm, read_log,
+                                        read_run_config, train)
+
+    run = tmp_path / "run"
+    cfg = TrainConfig(run_dir=str(run), total_steps=10, steps_per_epoch=5, batch_size=8,
+                      lr=1e-3, val_pixels=50, checkpoint_every=5, bn_batches=2,
+                      model=ModelConfig(filters=4), data=_data())
+    train(cfg, log=lambda *x: None, verbose=0)
+    resumed = train_cli.resolve_config(train_cli.parse_args(
+        ["--run-dir", str(run), "--resume", "--steps", "15", "--lr", "2e-4"]))
+    assert resumed.data == cfg.data and resumed.model == cfg.model and resumed.batch_size == 8
+    assert resumed.lr == 2e-4 and resumed.total_steps == 15
+    lines = []
+    train(resumed, resume=True, log=lines.append, verbose=0)
+    assert "learning rate 0.001 -> 0.0002 from step 10" in lines
+    assert read_run_config(run).lr == 2e-4
+    lrs = [float(r["lr"]) for r in read_log(run / "log.csv")]
+    assert lrs == pytest.approx([1e-3, 1e-3, 2e-4], rel=1e-6)
+    model = keras.saving.load_model(max(run.glob("ckpt-*")) / "model.keras")
+    assert float(keras.ops.convert_to_numpy(model.optimizer.learning_rate)) == pytest.approx(2e-4)
+    train_sources, _, _ = cache.load_cache(run / "cache.h5")
+    bn = batch_norm_layers(model)
+    saved = [keras.ops.convert_to_numpy(layer.moving_variance) for layer in bn]
+    precise_batch_norm(model, train_sources, 2, 8, seed=0, first_step=2 * 2)   # epoch index 2
+    for layer, before in zip(bn, saved):
+        np.testing.assert_allclose(keras.ops.convert_to_numpy(layer.moving_variance), before,
+                                   rtol=1e-5, err_msg=layer.name)
