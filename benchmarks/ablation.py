@@ -45,6 +45,7 @@ def main(argv=None) -> int:
     import numpy as np
 
     from epi_orm_keras import epi, hci, lightfield, metrics
+    from epi_orm_keras.cache import CacheSettings
     from epi_orm_keras.config import ModelConfig
     from epi_orm_keras.evaluation import predict_batches
     from epi_orm_keras.training import TrainConfig, train
@@ -64,16 +65,16 @@ def main(argv=None) -> int:
     for name, variant in VARIANTS.items():
         run_dir = args.out / name.split(" (")[0].replace(" ", "_")
         model_cfg = ModelConfig(filters=args.filters, use_orm=variant["use_orm"])
-        cfg = TrainConfig(run_dir=str(run_dir), data_dir=str(data_dir), epochs=1,
-                          steps_per_epoch=args.steps, refocus=variant["refocus"],
-                          synthetic=variant["synthetic"], val_pixels=2048,
-                          checkpoint_every=args.steps, precision=args.precision,
+        data = CacheSettings(data_dir=str(data_dir), refocus=variant["refocus"],
+                             synthetic=variant["synthetic"])
+        cfg = TrainConfig(run_dir=str(run_dir), epochs=1, steps_per_epoch=args.steps,
+                          val_pixels=2048, checkpoint_every=args.steps, precision=args.precision,
                           cache=str(args.out / f"cache_r{variant['refocus']}_s{variant['synthetic']}.h5"),
-                          model=model_cfg.to_dict())
+                          data=data, model=model_cfg)
         start = time.perf_counter()
         train(cfg, resume=True, log=lambda *a: None)
         minutes = (time.perf_counter() - start) / 60
-        model, _, _ = load_model_file(run_dir / "last.weights.h5")
+        model, _, _ = load_model_file(run_dir / "last.keras")
         pred = predict_batches(model, px, py, batch_size=1024)
         results[name] = {**metrics.summarise_errors(pred - gt), "minutes": minutes, **variant}
         print(name, results[name], flush=True)

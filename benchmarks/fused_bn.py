@@ -37,7 +37,7 @@ def main(argv=None):
     runtime.set_precision(args.mixed_precision)
     import keras
 
-    from epi_orm_keras import cache, epi, synthetic
+    from epi_orm_keras import cache, epi, sampling, synthetic
     from epi_orm_keras.config import ModelConfig
     from epi_orm_keras.model import build_model
     from epi_orm_keras.training import (compile_model, precise_batch_norm, validate,
@@ -63,11 +63,11 @@ def main(argv=None):
         model = build_model(cfg, batch_norm=bn)
         model.set_weights(initial)
         compile_model(model, 1e-4)
-        sampler = cache.PatchSampler(sources, np.random.default_rng(seed))
+        rng = np.random.default_rng(seed)
         losses = []
         start = time.perf_counter()
         for _ in range(args.steps):
-            px, py, labels = sampler.sample(args.batch)
+            px, py, labels = sampling.sample_batch(sources, rng, args.batch)
             losses.append(float(np.asarray(model.train_on_batch([px, py], labels)).reshape(-1)[0]))
         seconds = time.perf_counter() - start
         precise_batch_norm(model, sources, 20, args.batch, 1)

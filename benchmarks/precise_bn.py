@@ -2,7 +2,7 @@
 recomputing the BN statistics over training batches ("precise BN",
 ``model.recompute_batch_norm``; README, deviations).
 
-    python benchmarks/precise_bn.py --weights runs/hci/last.weights.h5 --cache runs/hci/cache.h5
+    python benchmarks/precise_bn.py --weights runs/hci/last.keras --cache runs/hci/cache.h5
 
 Scores the same validation pixels as train.py (``training.validation_pixels``
 with the run's --val-pixels and --seed) and prints, for each batch count,
@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--weights", required=True, help=".weights.h5 with a config sidecar, or .keras")
+    p.add_argument("--weights", required=True, help="a .keras model (or a Keras-2 .hdf5)")
     p.add_argument("--cache", required=True, help="the run's patch cache (training + validation sources)")
     p.add_argument("--batches", type=int, nargs="+", default=[25, 100, 400],
                    help="BN batch counts to try, each recomputed from the saved weights")
@@ -61,7 +61,7 @@ def main(argv=None) -> int:
     for count in args.batches:
         model, _, _ = load_model_file(args.weights)
         start = time.perf_counter()
-        precise_batch_norm(model, train_sources, count, args.batch_size, (args.seed, count))
+        precise_batch_norm(model, train_sources, count, args.batch_size, args.seed)
         took = time.perf_counter() - start
         print(f"{f'recomputed, {count} batches':>28}: {score(model)}  ({took:.0f} s)")
     return 0

@@ -90,16 +90,17 @@ def time_inference(model, px, py, batch: int, repeats: int) -> float:
     return float(np.median(rates))
 
 
-def time_training(model, sampler, steps: int, batch: int, repeats: int) -> float:
-    """Median steps/s of ``train_on_batch`` (fresh sampler batches) over ``repeats`` runs."""
-    px, py, y = sampler.sample(batch)
+def time_training(model, sample, steps: int, batch: int, repeats: int) -> float:
+    """Median steps/s of ``train_on_batch`` (fresh batches from ``sample(batch)``) over
+    ``repeats`` runs."""
+    px, py, y = sample(batch)
     model.train_on_batch([px, py], y)
     model.train_on_batch([px, py], y)
     rates = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         for _ in range(steps):
-            px, py, y = sampler.sample(batch)
+            px, py, y = sample(batch)
             model.train_on_batch([px, py], y)
         rates.append(steps / (time.perf_counter() - t0))
     return float(np.median(rates))
@@ -121,7 +122,7 @@ def main(argv=None):
     runtime.select_backend(None)
     import keras
 
-    from epi_orm_keras import cache, epi, synthetic
+    from epi_orm_keras import cache, epi, sampling, synthetic
     from epi_orm_keras.config import ModelConfig
     from epi_orm_keras.evaluation import inference_model
     from epi_orm_keras.model import build_model
@@ -165,10 +166,10 @@ def main(argv=None):
 
     keras.mixed_precision.set_dtype_policy("float32")
     source = cache.CachedSource("synthetic_0", 0.0, stacks, lf.gt_disp)
-    sampler = cache.PatchSampler([[source]], np.random.default_rng(0))
+    rng = np.random.default_rng(0)
     t0 = time.perf_counter()
     for _ in range(50):
-        sampler.sample(args.train_batch)
+        sampling.sample_batch([[source]], rng, args.train_batch)
     sample_rate = 50 / (time.perf_counter() - t0)
     print(f"sampler: {sample_rate:,.0f} batches/s of {args.train_batch}")
     train_rates = {}
@@ -180,7 +181,8 @@ def main(argv=None):
             keras.utils.set_random_seed(0)
             model = build_model(cfg, batch_norm=bn)
             compile_model(model, 1e-4)
-            rate = time_training(model, sampler, args.train_steps, args.train_batch, args.repeats)
+            rate = time_training(model, lambda b: sampling.sample_batch([[source]], rng, b),
+                                 args.train_steps, args.train_batch, args.repeats)
             train_rates[precision, bn] = rate
             # forward + backward ~ 3x the forward FLOPs
             achieved = rate * args.train_batch * 3 * model_flops(model) / 1e9

@@ -391,16 +391,6 @@ def plot_progress(rows: list, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def compile_model(model: keras.Model, lr: float) -> None:
-    """RMSprop(lr) with the MAE loss, as the original."""
-    model.compile(optimizer=keras.optimizers.RMSprop(learning_rate=lr), loss="mae")
-
-
-def learning_rate(model: keras.Model) -> float:
-    """The compiled optimizer's current learning rate."""
-    return float(keras.ops.convert_to_numpy(model.optimizer.learning_rate))
-
-
 # ------------------------------------------------------------------ callbacks
 
 class PreciseBatchNorm(keras.callbacks.Callback):

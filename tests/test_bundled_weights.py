@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-WEIGHTS = ROOT / "weights" / "epi_orm_hci.weights.h5"
+WEIGHTS = ROOT / "weights" / "epi_orm_hci.keras"
 RECORD = ROOT / "weights" / "epi_orm_hci.results.json"
 KEYS = ("badpix_0.07", "badpix_0.03", "badpix_0.01", "mse_x100")
 

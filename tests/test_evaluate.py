@@ -14,20 +14,18 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _tiny_weights(folder, seed, name="tiny"):
-    """A tiny EPI-ORM (4 filters) with random weights, saved with its config sidecar."""
+    """A tiny EPI-ORM (4 filters) with random weights, saved as a .keras file."""
     import keras
 
     from epi_orm_keras.model import build_model
-    from epi_orm_keras.weights import save_config
 
     keras.utils.set_random_seed(seed)
     cfg = ModelConfig(filters=4)
     model = build_model(cfg)
     head = model.get_layer("loss_output")
     head.set_weights([head.get_weights()[0] * 20, head.get_weights()[1]])
-    path = folder / f"{name}.weights.h5"
-    model.save_weights(path)
-    save_config(cfg, path)
+    path = folder / f"{name}.keras"
+    model.save(path)
     return path
 
 
@@ -151,12 +149,18 @@ def test_cli_errors(small_weights, data_dir, tmp_path, capsys):
     code, _, err = _main(capsys, "--lf-dir", str(broken), "--weights", str(small_weights),
                          "--out", str(tmp_path / "o"))
     assert code == 2 and "missing 1 view(s): input_Cam040.png" in err
-    wrong = tmp_path / "wrong.weights.h5"
-    shutil.copy(small_weights, wrong)   # no sidecar: default 128-filter architecture
+    import keras
+
+    wrong = tmp_path / "wrong.keras"
+    keras.Sequential([keras.Input((3,)), keras.layers.Dense(1)]).save(wrong)
     code, _, err = _main(capsys, "--scene", "cotton", "--data-dir", str(data_dir), "--weights",
                          str(wrong), "--out", str(tmp_path / "o"))
-    assert code == 2 and "wrong.weights.h5: weights do not fit" in err
-    assert len(err) < 2000                       # Keras' variable dump is cut
+    assert code == 2 and "wrong.keras: holds a Sequential" in err and "not an EPI-ORM model" in err
+    damaged = tmp_path / "damaged.keras"
+    damaged.write_bytes(small_weights.read_bytes()[:3000])
+    code, _, err = _main(capsys, "--scene", "cotton", "--data-dir", str(data_dir), "--weights",
+                         str(damaged), "--out", str(tmp_path / "o"))
+    assert code == 2 and "damaged.keras: cannot load Keras model" in err and len(err) < 2000
 
 
 def test_cli_synthetic_flag_and_fallback(tmp_path, monkeypatch):
@@ -186,8 +190,8 @@ def test_cli_input_y_order_default_is_the_library_default():
 def test_weights_labels():
     import evaluate as evaluate_cli
 
-    paths = [Path("weights/epi_orm_hci.weights.h5"), Path("EPI_test/model.hdf5"),
-             Path("runs/a/best.weights.h5"), Path("runs/b/best.weights.h5"), Path("x/m.keras"),
+    paths = [Path("weights/epi_orm_hci.keras"), Path("EPI_test/model.hdf5"),
+             Path("runs/a/best.keras"), Path("runs/b/best.keras"), Path("x/m.keras"),
              Path("y/m.keras"), Path("y/m.keras")]
     assert evaluate_cli.weights_labels(paths) == ["epi_orm_hci", "model", "a_best", "b_best",
                                                   "x_m", "y_m", "y_m_2"]

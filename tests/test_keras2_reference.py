@@ -12,7 +12,6 @@ model's three outputs on each).
 from __future__ import annotations
 
 import dataclasses
-import json
 import re
 import shutil
 
@@ -209,8 +208,11 @@ def test_strict_missing_bn_and_nothing_assigned(reference, tmp_path):
 
 
 def test_wrong_architecture_message_is_short(reference):
+    from epi_orm_keras.weights import load_legacy_weights
+
+    cfg = ModelConfig(filters=64)
     with pytest.raises(WeightsError) as info:
-        load_model_file(reference / FILE, cfg=ModelConfig(filters=64))
+        load_legacy_weights(build_model(cfg), reference / FILE, cfg)
     message = str(info.value)
     count = int(re.search(r"(\d+) problem\(s\)", message).group(1))
     assert count > 80                                    # nearly every layer mismatches
@@ -234,31 +236,25 @@ def test_empty_and_non_hdf5_files(tmp_path):
         load_model_file(renamed)
 
 
-def test_override_order_and_sidecar_order(reference, tmp_path, small_config_weights):
+def test_override_order_and_saved_order(reference, tmp_path, small_keras_model):
     _, cfg, _ = load_model_file(reference / FILE, input_y_order="top-first")
     assert cfg.input_y_order == "top-first"
     with pytest.raises(ValueError, match=r"--input-y-order must be one of .*'sideways'"):
         load_model_file(reference / FILE, input_y_order="sideways")
-    # This project's weights: the order recorded in the sidecar, top-first by default.
-    _, cfg, _ = load_model_file(small_config_weights)
-    assert cfg.input_y_order == "top-first"
-    sidecar = small_config_weights.with_name("tiny.config.json")
-    values = json.loads(sidecar.read_text())
-    values["model"]["input_y_order"] = "bottom-first"
-    sidecar.write_text(json.dumps(values))
-    _, cfg, _ = load_model_file(small_config_weights)
+    # This project's models: the order in the .keras file's config, top-first by default.
+    model, cfg, _ = load_model_file(small_keras_model)
+    assert cfg.input_y_order == "top-first" == model.get_config()["input_y_order"]
+    bottom, cfg, _ = load_model_file(small_keras_model, input_y_order="bottom-first")
+    assert cfg.input_y_order == "bottom-first" == bottom.model_config.input_y_order
+    for a, b in zip(model.weights, bottom.weights):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    build_model(ModelConfig(filters=4, input_y_order="bottom-first")).save(tmp_path / "b.keras")
+    _, cfg, _ = load_model_file(tmp_path / "b.keras")
     assert cfg.input_y_order == "bottom-first"
-    sidecar.write_text("{not json")
-    with pytest.raises(WeightsError, match=r"tiny\.config\.json: not a valid model config"):
-        load_model_file(small_config_weights)
 
 
 @pytest.fixture
-def small_config_weights(tmp_path):
-    from epi_orm_keras.weights import save_config
-
-    cfg = ModelConfig(filters=4)
-    path = tmp_path / "tiny.weights.h5"
-    build_model(cfg).save_weights(path)
-    save_config(cfg, path)
+def small_keras_model(tmp_path):
+    path = tmp_path / "tiny.keras"
+    build_model(ModelConfig(filters=4)).save(path)
     return path

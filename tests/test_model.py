@@ -157,12 +157,31 @@ def test_config_dict_round_trip():
 
 # ------------------------------------------------------------------ saving
 
-def test_model_get_config_round_trip():
-    model = build_model(ModelConfig(filters=8))
-    clone = keras.Model.from_config(model.get_config())
-    clone.set_weights(model.get_weights())
+def test_model_get_config_round_trip(tmp_path):
+    """get_config holds every hyper-parameter: a non-default architecture
+    (ModelConfig(mid_blocks=4, res_blocks=5) used to come back as 3/6) survives
+    get_config, serialisation and a .keras file, and folds for inference."""
+    from epi_orm_keras.evaluation import inference_model
+    from epi_orm_keras.model import EPIORM
+
+    cfg = ModelConfig(filters=8, mid_blocks=4, res_blocks=5, use_orm=False)
+    model = build_model(cfg, batch_norm={"S3_BN_last_3": "fused"})
+    assert model.get_config() == {"name": "epi_orm", "trainable": True, **cfg.to_dict(),
+                                  "batch_norm": {"S3_BN_last_3": "fused"}}
+    clone = EPIORM.from_config(model.get_config())
+    revived = keras.saving.deserialize_keras_object(keras.saving.serialize_keras_object(model))
+    model.save(tmp_path / "m.keras")
+    loaded = keras.saving.load_model(tmp_path / "m.keras", safe_mode=True)
     x, y = _random_inputs()
-    np.testing.assert_array_equal(clone.predict([x, y], verbose=0), model.predict([x, y], verbose=0))
+    ref = model.predict([x, y], verbose=0)
+    for other in (clone, revived, loaded):
+        assert isinstance(other, EPIORM) and other.model_config == cfg
+        assert [layer.name for layer in other.layers] == [layer.name for layer in model.layers]
+        other.set_weights(model.get_weights())
+        np.testing.assert_array_equal(other.predict([x, y], verbose=0), ref)
+    folded = inference_model(loaded)
+    assert folded.model_config == cfg
+    np.testing.assert_allclose(folded.predict([x, y], verbose=0), ref, atol=1e-5)
 
 
 def test_keras_and_weights_h5_round_trip(tmp_path):
@@ -246,8 +265,13 @@ def test_load_model_file_dispatch(tmp_path, source_model):
     assert report.bn_matching == "auto-name order"      # the helper's file has no graph
     small = build_model(ModelConfig(filters=8))
     small.save_weights(tmp_path / "small.weights.h5")
-    with pytest.raises(WeightsError, match=r"small\.weights\.h5: weights do not fit"):
+    with pytest.raises(WeightsError, match=r"small\.weights\.h5: an HDF5 file without the "
+                                           r"Keras-2 layout"):
         load_model_file(tmp_path / "small.weights.h5")
+    small.save(tmp_path / "small.keras")
+    model, cfg, report = load_model_file(tmp_path / "small.keras")
+    assert report is None and cfg == ModelConfig(filters=8) and model.count_params() == \
+        small.count_params()
     with pytest.raises(WeightsError, match="not found"):
         load_model_file(tmp_path / "none.hdf5")
 

@@ -1,0 +1,51 @@
+"""The package's import graph points one way: no module imports one above it."""
+
+import ast
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parents[1] / "epi_orm_keras"
+
+LAYERS = (
+    ("hci", "config", "runtime", "cli", "layers"),   # facts, settings, process set-up
+    ("lightfield", "metrics"),                        # files and scores
+    ("epi", "refocus"),                               # patches, EPIR
+    ("synthetic",),
+    ("cache",),
+    ("sampling", "model"),
+    ("weights",),
+    ("evaluation",),
+    ("training",),
+)
+"""Modules from the bottom up; a module may import those of lower layers only."""
+
+
+def _package_imports(path: Path) -> set:
+    """Names of the package modules that ``path`` imports (anywhere in the file)."""
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.level == 1:
+            if node.module:
+                names.add(node.module.split(".")[0])
+            else:
+                names.update(alias.name for alias in node.names)
+        if isinstance(node, ast.ImportFrom) and node.module and \
+                node.module.startswith("epi_orm_keras."):
+            names.add(node.module.split(".")[1])
+    return names
+
+
+def test_imports_point_down_only():
+    rank = {name: i for i, layer in enumerate(LAYERS) for name in layer}
+    modules = sorted(p.stem for p in PACKAGE.glob("*.py") if p.stem != "__init__")
+    assert sorted(rank) == modules, "LAYERS must list every module"
+    upward = [(module, imported) for module in modules
+              for imported in _package_imports(PACKAGE / f"{module}.py")
+              if rank[imported] >= rank[module]]
+    assert upward == []
+
+
+def test_no_module_shadows_the_standard_library():
+    import sys
+
+    shadowing = [p.stem for p in PACKAGE.glob("*.py") if p.stem in sys.stdlib_module_names]
+    assert shadowing == []
