@@ -46,7 +46,11 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls, title: str | None
         flags = meta.get("flags", (f"--{field.name.replace('_', '-')}",))
         kwargs = {"dest": field.name, "default": argparse.SUPPRESS}
         shown = " ".join(map(str, default)) if isinstance(default, tuple) else default
-        help_text = f"{meta['help']} (default: {shown})"
+        help_text = meta["help"] if default is None else f"{meta['help']} (default: {shown})"
+        if not isinstance(default, bool) and "choices" not in meta:
+            kwargs["metavar"] = flags[0].lstrip("-").upper().replace("-", "_")
+            if isinstance(default, tuple) and meta.get("nargs") not in (None, "+", "*"):
+                kwargs["metavar"] = tuple(kwargs["metavar"] for _ in range(meta["nargs"]))
         if isinstance(default, bool):
             kwargs["action"] = "store_false" if default else "store_true"
             help_text = meta["help"]

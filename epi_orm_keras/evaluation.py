@@ -22,8 +22,8 @@ from .lightfield import LightField, write_atomic, write_pfm
 from .model import (batch_norm_mode, build_model, config_from_model, fold_batch_norm,
                     has_batch_norm)
 
-# Model batch for full-map prediction: 512 keeps a 512x512 scene under 2 GB peak RSS in fp32
-# (1024 peaked at 2.22 GiB for the same speed; benchmarks/RESULTS.md).
+# Model batch for full-map prediction: the largest that keeps a 512x512 scene under 2 GB
+# peak RSS in fp32 at the same speed (benchmarks/RESULTS.md).
 DEFAULT_BATCH = 512
 
 
@@ -35,7 +35,7 @@ def predict_disparity(model: keras.Model, stacks: epi.EPIStacks, batch_size: int
     The next chunk's patches are cut in a worker thread while the model runs
     on the current one, keeping the data pipeline off the critical path.
     Batches go through ``predict_on_batch`` (``predict`` rebuilds a dataset
-    pipeline per call: ~15% slower here, benchmarks/RESULTS.md); a short last
+    pipeline per call, slower: benchmarks/RESULTS.md); a short last
     batch is padded to ``batch_size`` so that the model is traced only once.
     Pass the model through :func:`inference_model` first for speed.
 
@@ -297,11 +297,11 @@ def inference_model(model: keras.Model, fold: bool = True) -> keras.Model:
     :func:`runtime.set_precision`, e.g. "bf16").
 
     Args:
-        model: a model from :func:`build_model` (trained weights; any policy).
+        model: an :class:`~epi_orm_keras.model.EPIORM` (trained weights; any policy).
         fold: fold BN into the convolution before it
             (:func:`model.fold_batch_norm`; under bf16 the merge block's BN is
-            kept): the same outputs to float rounding, ~1.1x faster in fp32
-            and ~2x in bf16 on this project's CPU (benchmarks/RESULTS.md).
+            kept): the same outputs to float rounding, faster, most of all
+            in bf16 (benchmarks/RESULTS.md).
             False: the same graph, weights copied.
 
     Returns:

@@ -347,11 +347,11 @@ def recompute_batch_norm(model: keras.Model, batches) -> int:
     its batch statistics over ``batches``, the weights held fixed ("precise BN",
     Wu & Johnson, "Rethinking 'Batch' in BatchNorm", 2021, Sec. 3).
 
-    Why: the moving averages (momentum :data:`BN_MOMENTUM`, as the original)
-    mix statistics of the last ~100 steps' weights, and RMSprop moves the
-    weights enough in that window that the inference-mode network differs
-    from the one being trained (measured: validation BadPix 0.07 46.2 with the
-    moving averages of a 26k-step checkpoint, 11.0 after recomputing).
+    Why (the one place this is written): the moving averages (momentum
+    :data:`BN_MOMENTUM`, as the original) mix statistics of the last hundred or
+    so steps' weights, and RMSprop moves the weights enough in that window that
+    the inference-mode network differs from the one being trained; the
+    validation figures with and without it are in benchmarks/RESULTS.md.
 
     The average is exact: the n-th batch runs in training mode with momentum
     ``1 - 1/n``, so the first batch replaces the old statistics and every batch
@@ -412,9 +412,8 @@ def fold_batch_norm(model: keras.Model, keep=None) -> keras.Model:
     Args:
         model: a model from :func:`build_model` with BN layers (any dtype policy).
         keep: names of BN layers to keep as they are. None: none under a
-            float32 policy; :data:`OUTPUT_BN_NAMES` under a 16-bit one (on
-            cotton, folding the merge block's BN too moved bf16 BadPix 0.07
-            by -0.49 points from fp32, keeping it by +0.01; benchmarks/RESULTS.md).
+            float32 policy; :data:`OUTPUT_BN_NAMES` under a 16-bit one (why:
+            :data:`OUTPUT_BN_NAMES`; the cotton figures are in benchmarks/RESULTS.md).
 
     Returns:
         A model of the same inputs, outputs and layer names, less the folded

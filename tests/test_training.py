@@ -272,3 +272,41 @@ def test_resume_with_new_learning_rate_and_precise_bn(tmp_path):
     for layer, before in zip(bn, saved):
         np.testing.assert_allclose(keras.ops.convert_to_numpy(layer.moving_variance), before,
                                    rtol=1e-5, err_msg=layer.name)
+
+
+def test_init_weights_and_a_nan_loss_stop(tmp_path):
+    """--init-weights copies a .keras model's weights in before the first step;
+    a NaN loss stops the run (TerminateOnNaN) and no NaN model is saved."""
+    import keras
+
+    from epi_orm_keras.model import build_model
+    from epi_orm_keras.training import TrainConfig, checkpoints_by_step, train
+
+    keras.utils.set_random_seed(5)
+    start = build_model(ModelConfig(filters=4))
+    start.save(tmp_path / "start.keras")
+
+    class Probe(keras.callbacks.Callback):
+        def on_train_begin(self, logs=None):
+            self.initial = [np.asarray(w) for w in self.model.weights]
+
+        def on_train_batch_end(self, batch, logs=None):
+            if batch == 1:                     # after step 2: poison the output layer
+                layer = self.model.get_layer("loss_output")
+                layer.kernel.assign(np.full(layer.kernel.shape, np.nan, np.float32))
+
+    probe = Probe()
+    cfg = TrainConfig(run_dir=str(tmp_path / "run"), total_steps=10, steps_per_epoch=10,
+                      batch_size=8, val_pixels=20, bn_batches=1, checkpoint_every=2,
+                      init_weights=str(tmp_path / "start.keras"), model=ModelConfig(filters=4),
+                      data=_data())
+    lines = []
+    result = train(cfg, log=lines.append, callbacks=[probe], verbose=0)
+    for got, want in zip(probe.initial, start.weights):
+        np.testing.assert_array_equal(got, np.asarray(want))
+    assert result["step"] == 3 and not result["interrupted"] and result["best_badpix"] is None
+    assert [p.name for p in checkpoints_by_step(tmp_path / "run")] == ["ckpt-000000002"]
+    assert any(line.startswith("epoch 1: loss nan: not saved") for line in lines), lines
+    saved = keras.saving.load_model(tmp_path / "run" / "ckpt-000000002" / "model.keras")
+    assert all(np.isfinite(np.asarray(w)).all() for w in saved.weights)
+    assert not (tmp_path / "run" / "last.keras").exists()
