@@ -4,7 +4,10 @@ usage: python backend_predict.py WEIGHTS INPUTS.npz OUT.npz FILTERS
 
 OUT.npz holds ``pred`` (inference outputs), ``loss`` (the MAE of one
 ``train_on_batch`` against the inputs' ``labels``, BN in training mode) and
-``pred_after`` (inference after that step).
+``pred_after`` (inference after that step). The step is plain SGD: RMSprop's
+first step is sign-like, so gradients that are zero up to rounding (the
+biases of convolutions followed by BN) would get full-size updates of random
+sign and the comparison would measure rounding, not the backends.
 """
 
 import sys
@@ -16,7 +19,6 @@ def main(argv):
     weights, inputs, out, filters = argv
     from epi_orm_keras.config import ModelConfig
     from epi_orm_keras.model import build_model
-    from epi_orm_keras.training import compile_model
     import keras
 
     # The fused BN layer: TensorFlow's kernel there, Keras' ops on JAX and PyTorch.
@@ -24,7 +26,7 @@ def main(argv):
     model.load_weights(weights)
     data = np.load(inputs)
     pred = model.predict([data["x"], data["y"]], verbose=0)
-    compile_model(model, 1e-4)
+    model.compile(optimizer=keras.optimizers.SGD(learning_rate=1e-6), loss="mae")
     loss = model.train_on_batch([data["x"], data["y"]], data["labels"])
     after = model.predict([data["x"], data["y"]], verbose=0)
     np.savez(out, pred=np.asarray(pred, np.float32), loss=np.float32(np.asarray(loss).reshape(-1)[0]),

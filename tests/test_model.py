@@ -322,9 +322,8 @@ def test_backends_agree(tmp_path):
     for backend, got in results.items():
         np.testing.assert_allclose(got["pred"], reference["pred"], atol=1e-4, err_msg=backend)
         assert got["loss"] == pytest.approx(float(reference["loss"]), rel=1e-4), backend
-        # After an RMSprop step (sign-like at first): rounding may move a weight's update.
         np.testing.assert_allclose(got["pred_after"], reference["pred_after"],
-                                   atol=5e-4 * np.abs(reference["pred_after"]).max(),
+                                   atol=1e-4 * np.abs(reference["pred_after"]).max(),
                                    err_msg=backend)
     assert np.std(reference["pred"]) > 3e-3  # not a degenerate constant output
     assert np.abs(reference["pred_after"] - reference["pred"]).max() > 1e-2   # the step moved it
