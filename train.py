@@ -142,13 +142,14 @@ def main(argv=None) -> int:
     if args.cpu_devices:
         _split_cpu(backend, args.cpu_devices)
     from epi_orm_keras import cache, lightfield
-    from epi_orm_keras.training import RunFolderError, train
+    from epi_orm_keras.training import RunFolderError, TrainConfigError, train
     from epi_orm_keras.weights import WeightsError
 
     try:
         cfg = resolve_config(args)
         result = train(cfg, resume=args.resume, overwrite=args.overwrite)
-    except (cache.CacheError, lightfield.LightFieldError, RunFolderError, WeightsError) as exc:
+    except (cache.CacheError, lightfield.LightFieldError, RunFolderError, TrainConfigError,
+            WeightsError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"step {result['step']}, best val BadPix0.07 {result['best_badpix']}; run in {cfg.run_dir}")

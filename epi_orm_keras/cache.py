@@ -62,6 +62,14 @@ class CacheSettings:
             scene, the default) or real scene names.
         texture_scenes: no-GT scenes whose centre views texture synthetic
             scenes (never test scenes); empty means procedural textures.
+        holdout_scenes: real training scenes whose bottom ``holdout_rows``
+            rows are kept out of training and validated on as
+            ``<scene>_holdout`` (training and validation patches never share
+            a pixel).
+        holdout_rows: image rows of each held-out region.
+        selfsup_scenes: scenes without GT (e.g. greek, kitchen, rosemary,
+            vinyl) trained on with the photometric loss
+            (:mod:`epi_orm_keras.losses`); their labels are NaN. Never test scenes.
         patch: patch geometry (:class:`PatchConfig`).
     """
 
@@ -82,6 +90,14 @@ class CacheSettings:
                                                         "views texture the synthetic scenes "
                                                         "(none given: procedural textures)",
                                                         "nargs": "*"})
+    holdout_scenes: tuple = dataclasses.field(default=(), metadata={
+        "help": "training scenes whose bottom --holdout-rows rows are validated on instead "
+                "(<scene>_holdout)", "nargs": "*"})
+    holdout_rows: int = dataclasses.field(default=128, metadata={
+        "help": "rows of each held-out region", "min": 1})
+    selfsup_scenes: tuple = dataclasses.field(default=(), metadata={
+        "help": "scenes without GT trained on with the self-supervised photometric loss",
+        "nargs": "*"})
     patch: PatchConfig = PatchConfig()
 
     def to_json(self) -> str:
@@ -96,7 +112,8 @@ class CacheSettings:
             raise ValueError(f"unknown CacheSettings fields {unknown}")
         if "patch" in values:
             values["patch"] = PatchConfig(**values["patch"])
-        for name in ("synthetic_size", "val_scenes", "texture_scenes"):
+        for name in ("synthetic_size", "val_scenes", "texture_scenes", "holdout_scenes",
+                     "selfsup_scenes"):
             if name in values:
                 values[name] = tuple(values[name])
         return cls(**values)
@@ -167,6 +184,8 @@ def fingerprint(settings: CacheSettings) -> str:
             sources.append(lightfield.find_scene(name, settings.data_dir))
         except (lightfield.LightFieldError, TypeError):
             pass
+    for name in settings.selfsup_scenes:
+        sources.append(_selfsup_scene(name, settings))
     for scene in sources:
         files = [p for p in Path(scene).iterdir()
                  if p.name.startswith("input_Cam") or p.name in (GT_FILE, CFG_FILE)]
@@ -174,7 +193,21 @@ def fingerprint(settings: CacheSettings) -> str:
     return digest.hexdigest()
 
 
-def _write_levels(group: h5py.Group, lf: lightfield.LightField, alphas, margin: int) -> None:
+def _selfsup_scene(name: str, settings: CacheSettings) -> Path:
+    """The folder of a self-supervised source; test scenes are refused."""
+    if name in TEST_SCENES:
+        raise CacheError(f"self-supervised scene {name!r} is a reported test scene")
+    if settings.data_dir is None:
+        raise CacheError(f"self-supervised scene {name!r} needs a dataset folder (data_dir)")
+    return lightfield.find_scene(name, settings.data_dir)
+
+
+def _write_levels(group: h5py.Group, lf: lightfield.LightField, alphas, margin: int,
+                  centre_rows=None) -> None:
+    """One h5 group per refocus level; ``centre_rows`` (lo, hi): the rows the
+    sampler may centre patches on (default: all rows a patch fits around)."""
+    if centre_rows is not None:
+        group.attrs["centre_rows"] = np.asarray(centre_rows, np.int64)
     for k, alpha in enumerate(alphas):
         shifted = refocus.refocus_light_field(lf, float(alpha)) if alpha != 0 else lf
         rows = np.clip(np.rint(shifted.row_stack()), 0, 255).astype(np.uint8)
@@ -184,7 +217,9 @@ def _write_levels(group: h5py.Group, lf: lightfield.LightField, alphas, margin: 
         level.attrs["alpha"] = float(alpha)
         level.create_dataset("rows", data=stacks.rows, **CHECKSUMMED)
         level.create_dataset("cols", data=stacks.cols, **CHECKSUMMED)
-        level.create_dataset("label", data=shifted.gt_disp.astype(np.float32), **CHECKSUMMED)
+        label = (np.full(shifted.shape, np.nan, np.float32) if shifted.gt_disp is None
+                 else shifted.gt_disp.astype(np.float32))
+        level.create_dataset("label", data=label, **CHECKSUMMED)
 
 
 CHECKSUMMED = {"chunks": True, "fletcher32": True}
@@ -217,18 +252,31 @@ def build_cache(path, settings: CacheSettings, log=print) -> Path:
         f.attrs["settings"] = settings.to_json()
         f.attrs["format_version"] = FORMAT_VERSION
         train = f.create_group("train")
+        val = f.create_group("val")
+        unknown = sorted(set(settings.holdout_scenes) - {p.name for p in real})
+        if unknown:
+            raise CacheError(f"holdout scenes {unknown} are not training scenes with GT under "
+                             f"{settings.data_dir}/additional")
         for scene in real:
             lf = lightfield.read_light_field(scene)
             alphas = refocus.refocus_schedule(*lf.disparity_range(), settings.refocus)
             log(f"cache: {scene.name}: {len(alphas)} refocus level(s)")
-            _write_levels(train.create_group(scene.name), lf, alphas, margin)
+            rows = None
+            if scene.name in settings.holdout_scenes:
+                rows, held = holdout_split(lf.shape[0], settings.holdout_rows, margin, scene)
+                _write_levels(val.create_group(f"{scene.name}_holdout"), lf, [0.0], margin, held)
+            _write_levels(train.create_group(scene.name), lf, alphas, margin, rows)
+        for name in settings.selfsup_scenes:
+            lf = lightfield.read_light_field(_selfsup_scene(name, settings), load_gt=False)
+            alphas = refocus.refocus_schedule(*lf.disparity_range(), settings.refocus)
+            log(f"cache: {name}: {len(alphas)} refocus level(s), no GT (photometric loss)")
+            _write_levels(train.create_group(name), lf, alphas, margin)
         for i in range(settings.synthetic):
             lf = synthetic.generate_light_field(settings.synthetic_seed + i,
                                                 _synthetic_config(settings), textures or None)
             alphas = refocus.refocus_schedule(*lf.disparity_range(), settings.refocus)
             log(f"cache: {lf.name}: {len(alphas)} refocus level(s)")
             _write_levels(train.create_group(lf.name), lf, alphas, margin)
-        val = f.create_group("val")
         for name in settings.val_scenes:
             if name == "synthetic":
                 lf = synthetic.generate_light_field(VAL_SYNTHETIC_SEED, _synthetic_config(settings),
@@ -242,14 +290,41 @@ def build_cache(path, settings: CacheSettings, log=print) -> Path:
     return path
 
 
+def holdout_split(height: int, holdout_rows: int, margin: int, scene="scene"):
+    """Centre rows of the training part and of the held-out bottom part of a
+    scene, so that no patch of one touches a row of the other.
+
+    A patch centred on row y reads rows y - margin .. y + margin (the vertical
+    EPI), so training centres stop ``margin`` rows above the split and
+    held-out centres start ``margin`` rows below it.
+
+    Returns:
+        ((lo, hi) training centre rows, (lo, hi) held-out centre rows), half-open.
+
+    Raises:
+        CacheError: either part would hold no patch centre.
+    """
+    split = height - holdout_rows
+    train_rows, held_rows = (margin, split - margin), (split + margin, height - margin)
+    if train_rows[1] <= train_rows[0] or held_rows[1] <= held_rows[0]:
+        raise CacheError(f"{scene}: holdout_rows {holdout_rows} of {height} rows leaves no patch "
+                         f"centre in the training or the held-out part (margin {margin})")
+    return train_rows, held_rows
+
+
 @dataclasses.dataclass
 class CachedSource:
-    """One (scene, refocus level) in memory."""
+    """One (scene, refocus level) in memory.
+
+    ``centre_rows``: (lo, hi), the rows patches may be centred on (a scene
+    with a held-out region), or None for every row a patch fits around.
+    ``label`` is NaN everywhere for a scene without GT (self-supervised)."""
 
     name: str
     alpha: float
     stacks: epi.EPIStacks
     label: np.ndarray
+    centre_rows: tuple | None = None
 
 
 def load_cache(path, expected_fingerprint: str | None = None) -> tuple[list, list, dict]:
@@ -279,10 +354,12 @@ def load_cache(path, expected_fingerprint: str | None = None) -> tuple[list, lis
             for split in ("train", "val"):
                 scenes = []
                 for scene_name, scene in f[split].items():
+                    rows = scene.attrs.get("centre_rows")
+                    rows = None if rows is None else tuple(int(r) for r in rows)
                     scenes.append([CachedSource(scene_name, float(level.attrs["alpha"]),
                                                 epi.EPIStacks(_verified(level, "rows"),
                                                               _verified(level, "cols"), margin),
-                                                _verified(level, "label"))
+                                                _verified(level, "label"), rows)
                                    for _, level in sorted(scene.items())])
                 groups.append(scenes)
     except CacheError:

@@ -4,7 +4,8 @@ feeds ``model.fit``.
 
 One batch: for each sample a scene uniformly at random, a refocus level
 uniformly, and a centre (y, x) uniform in [m, H - m) x [m, W - m) with m the
-patch margin (14); the patch pair is cut by :func:`epi.cut_patch_pairs` (the
+patch margin (14), or within the scene's ``centre_rows`` when part of it is
+held out for validation; the patch pair is cut by :func:`epi.cut_patch_pairs` (the
 one cutter of training, validation and inference) and labelled with the
 level's ``gt - alpha``.
 
@@ -20,6 +21,7 @@ import keras
 import numpy as np
 
 from . import epi
+from .losses import pack_targets
 
 TRAIN_STREAM = 0
 """Stream id of the training batches."""
@@ -49,7 +51,8 @@ def draw_indices(scenes: list, rng: np.random.Generator, batch_size: int):
         level_ids[sel] = rng.integers(len(scenes[scene_id]), size=sel.size)
         stacks = scenes[scene_id][0].stacks
         height, width = stacks.shape
-        ys[sel] = rng.integers(stacks.margin, height - stacks.margin, size=sel.size)
+        low, high = scenes[scene_id][0].centre_rows or (stacks.margin, height - stacks.margin)
+        ys[sel] = rng.integers(low, high, size=sel.size)
         xs[sel] = rng.integers(stacks.margin, width - stacks.margin, size=sel.size)
     return scene_ids, level_ids, ys, xs
 
@@ -92,13 +95,18 @@ class PatchDataset(keras.utils.PyDataset):
         seed: the run's seed.
         first_step: global step of item 0 (a resumed run's step).
         stream: :data:`TRAIN_STREAM` or :data:`BN_STREAM`.
+        packed: targets for :class:`~epi_orm_keras.losses.SupervisedAndPhotometric`
+            (label, has-label flag and the patches, :func:`losses.pack_targets`)
+            instead of the labels.
         **kwargs: ``keras.utils.PyDataset`` options (workers, ...).
 
-    Items: ``({"input_x": (B, 9, 29, 3), "input_y": (B, 9, 29, 3)}, labels (B, 1, 1, 1))``.
+    Items: ``({"input_x": (B, 9, 29, 3), "input_y": (B, 9, 29, 3)}, labels (B, 1, 1, 1))``,
+    or packed targets (B, 1, 1, 2 + 2 * 9 * 29 * 3).
     """
 
     def __init__(self, scenes: list, batch_size: int, steps: int, seed: int = 0,
-                 first_step: int = 0, stream: int = TRAIN_STREAM, **kwargs):
+                 first_step: int = 0, stream: int = TRAIN_STREAM, packed: bool = False,
+                 **kwargs):
         super().__init__(**kwargs)
         if not scenes:
             raise ValueError("PatchDataset needs at least one training scene")
@@ -111,6 +119,7 @@ class PatchDataset(keras.utils.PyDataset):
         self.seed = seed
         self.first_step = first_step
         self.stream = stream
+        self.packed = packed
 
     def __len__(self) -> int:
         return self.steps
@@ -124,4 +133,6 @@ class PatchDataset(keras.utils.PyDataset):
         if not 0 <= index < self.steps:
             raise IndexError(f"PatchDataset index {index} outside [0, {self.steps})")
         px, py, labels = self.batch_at(self.first_step + index)
+        if self.packed:
+            labels = pack_targets(labels, np.isfinite(labels).reshape(-1), px, py)
         return {"input_x": px, "input_y": py}, labels

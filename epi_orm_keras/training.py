@@ -52,7 +52,8 @@ from . import hci, metrics, runtime
 from .cache import CacheSettings
 from .config import ModelConfig
 from .lightfield import write_atomic
-from .model import build_model, recompute_batch_norm
+from .losses import SupervisedAndPhotometric
+from .model import build_model, config_from_model, recompute_batch_norm
 from .sampling import BN_STREAM, TRAIN_STREAM, PatchDataset
 
 RUN_FILES = ("config.json", "log.csv", "progress.png", "best.keras", "last.keras")
@@ -64,14 +65,16 @@ KEEP_CHECKPOINTS = 2
 VAL_KEYS = ("val_mae", "val_badpix_0.07", "val_badpix_0.03", "val_badpix_0.01", "val_mse_x100")
 """What :class:`HCIValidation` adds to the epoch logs (and so to log.csv)."""
 
-MONITOR = "val_badpix_0.07"
-"""The score that picks ``best.keras`` (lower is better), as the original."""
 
 _CKPT = re.compile(r"^ckpt-(\d+)$")
 
 
 class RunFolderError(ValueError):
     """A run folder that cannot be started or resumed as asked; names the folder."""
+
+
+class TrainConfigError(ValueError):
+    """A :class:`TrainConfig` that cannot run here (backend, monitor); names the field."""
 
 
 class TrainingInterrupted(Exception):
@@ -115,6 +118,12 @@ class TrainConfig:
     bn_batches: int = _flag(100, "training batches over which BN statistics are recomputed "
                                  "before each validation (0 = the original's moving averages)",
                             min=0)
+    monitor: str = _flag("val_badpix_0.07", "the validation score that picks best.keras: "
+                                            "val_badpix_0.07 (all validation scenes pooled) "
+                                            "or val_<scene>_badpix_0.07")
+    photometric_weight: float = _flag(1.0, "weight of the photometric loss on the scenes "
+                                           "without GT (--selfsup-scenes), beside the MAE",
+                                      min=0.0)
     fused_bn: bool = _flag(False, "BN through TensorFlow's fused kernel (same weights; README "
                                   "'Deviations' says why it is not the default)")
     data: CacheSettings = dataclasses.field(default_factory=CacheSettings)
@@ -191,9 +200,16 @@ def _strategy_scope(cfg: TrainConfig):
     raise SystemExit(f"--distribute supports the tensorflow and jax backends, not {backend}")
 
 
-def compile_model(model: keras.Model, lr: float) -> None:
-    """RMSprop(lr) with the MAE loss, as the original."""
-    model.compile(optimizer=keras.optimizers.RMSprop(learning_rate=lr), loss="mae")
+def compile_model(model: keras.Model, lr: float, photometric_weight: float | None = None) -> None:
+    """RMSprop(lr) with the MAE loss, as the original; with ``photometric_weight``
+    the MAE where there is GT plus that weight times the photometric loss where
+    there is none (:class:`losses.SupervisedAndPhotometric`)."""
+    loss = "mae"
+    if photometric_weight is not None:
+        cfg = config_from_model(model)
+        loss = SupervisedAndPhotometric((cfg.n_views, cfg.patch_width, cfg.channels),
+                                        photometric_weight)
+    model.compile(optimizer=keras.optimizers.RMSprop(learning_rate=lr), loss=loss)
 
 
 def learning_rate(model: keras.Model) -> float:
@@ -202,19 +218,26 @@ def learning_rate(model: keras.Model) -> float:
 
 def validation_pixels(val_sources: list, n_pixels: int, border: int, seed: int):
     """Fixed validation pixels: per validation scene, ``n_pixels`` (or all)
-    centres drawn once from the HCI evaluation region (border excluded)."""
+    centres drawn once from the HCI evaluation region (border excluded), within
+    the source's ``centre_rows`` (a held-out region) and where the label is finite.
+
+    Returns:
+        [(source, ys, xs)] with int arrays (pixels,), one entry per scene.
+    """
     rng = np.random.default_rng(seed + 7919)
     picks = []
     for levels in val_sources:
         source = levels[0]
         height, width = source.stacks.shape
-        ys, xs = np.mgrid[border:height - border, border:width - border]
+        low, high = source.centre_rows or (0, height)
+        ys, xs = np.mgrid[max(border, low):min(height - border, high), border:width - border]
         ys, xs = ys.ravel(), xs.ravel()
+        finite = np.isfinite(source.label[ys, xs])
+        ys, xs = ys[finite], xs[finite]
         if n_pixels and n_pixels < ys.size:
             sel = rng.choice(ys.size, n_pixels, replace=False)
             ys, xs = ys[sel], xs[sel]
-        finite = np.isfinite(source.label[ys, xs])
-        picks.append((source, ys[finite], xs[finite]))
+        picks.append((source, ys, xs))
     return picks
 
 
@@ -229,24 +252,54 @@ def precise_batch_norm(model: keras.Model, train_sources: list, n_batches: int, 
     return recompute_batch_norm(model, (batches[i][0] for i in range(n_batches)))
 
 
-def validation_errors(model: keras.Model, picks, batch_size: int = 1024) -> np.ndarray:
-    """Prediction minus label at the fixed validation pixels, all scenes
-    concatenated, shape (pixels,)."""
+def source_errors(model: keras.Model, picks, batch_size: int = 1024) -> dict:
+    """``{scene name: prediction minus label at its validation pixels, (pixels,)}``."""
     from .epi import cut_patch_pairs
     from .evaluation import predict_batches
 
-    errors = []
+    errors = {}
     for source, ys, xs in picks:
+        parts = []
         for start in range(0, ys.size, 8 * batch_size):
             y, x = ys[start:start + 8 * batch_size], xs[start:start + 8 * batch_size]
             px, py = cut_patch_pairs(source.stacks, y, x)
-            errors.append(predict_batches(model, px, py, batch_size) - source.label[y, x])
-    return np.concatenate(errors)
+            parts.append(predict_batches(model, px, py, batch_size) - source.label[y, x])
+        errors[source.name] = np.concatenate(parts) if parts else np.zeros(0, np.float32)
+    return errors
+
+
+def validation_errors(model: keras.Model, picks, batch_size: int = 1024) -> np.ndarray:
+    """Prediction minus label at the fixed validation pixels, all scenes
+    concatenated, shape (pixels,)."""
+    return np.concatenate(list(source_errors(model, picks, batch_size).values()))
 
 
 def validate(model: keras.Model, picks, batch_size: int = 1024) -> dict:
     """BadPix / MSE*100 / MAE over the fixed validation pixels (all scenes pooled)."""
     return metrics.summarise_errors(validation_errors(model, picks, batch_size))
+
+
+METRIC_KEYS = ("mae", "badpix_0.07", "badpix_0.03", "badpix_0.01", "mse_x100")
+
+
+def validation_logs(model: keras.Model, picks, batch_size: int = 1024) -> dict:
+    """Epoch-log entries: ``val_<metric>`` over all validation pixels pooled
+    and, with several validation scenes, ``val_<scene>_<metric>`` for each."""
+    per_source = source_errors(model, picks, batch_size)
+    logs = {f"val_{key}": float(value) for key, value in metrics.summarise_errors(
+        np.concatenate(list(per_source.values()))).items() if key in METRIC_KEYS}
+    if len(per_source) > 1:
+        for name, errors in per_source.items():
+            logs.update({f"val_{name}_{key}": float(value) for key, value in
+                         metrics.summarise_errors(errors).items() if key in METRIC_KEYS})
+    return logs
+
+
+def monitor_choices(picks) -> list:
+    """The epoch-log keys that can pick ``best.keras`` (BadPix 0.07, pooled or per scene)."""
+    names = [source.name for source, _, _ in picks]
+    return ["val_badpix_0.07"] + ([f"val_{name}_badpix_0.07" for name in names]
+                                  if len(names) > 1 else [])
 
 def checkpoints_by_step(run_dir: Path) -> list:
     """``ckpt-<step>`` folders of a run folder, sorted by step number (oldest first)."""
@@ -415,7 +468,8 @@ class PreciseBatchNorm(keras.callbacks.Callback):
 class HCIValidation(keras.callbacks.Callback):
     """At each epoch end: BadPix 0.07/0.03/0.01, MSE*100 and MAE on the fixed
     validation pixels (:func:`validation_pixels`), written into the epoch logs
-    as :data:`VAL_KEYS`, so that later callbacks (CSVLogger, a user's) see them."""
+    (:func:`validation_logs`: :data:`VAL_KEYS` pooled, and per scene when there
+    are several), so that later callbacks (CSVLogger, a user's) see them."""
 
     def __init__(self, picks, log=print):
         super().__init__()
@@ -424,11 +478,13 @@ class HCIValidation(keras.callbacks.Callback):
     def on_epoch_end(self, epoch, logs=None):
         if logs is None or not _finite(logs.get("loss")):
             return
-        val = validate(self.model, self.picks)
-        logs.update({f"val_{key}": float(val[key]) for key in
-                     ("mae", "badpix_0.07", "badpix_0.03", "badpix_0.01", "mse_x100")})
-        self.log(f"epoch {epoch + 1}: loss {logs['loss']:.4f}  val MAE {val['mae']:.4f}  "
-                 f"BadPix0.07 {val['badpix_0.07']:.2f}  MSE*100 {val['mse_x100']:.3f}")
+        logs.update(validation_logs(self.model, self.picks))
+        line = (f"epoch {epoch + 1}: loss {logs['loss']:.4f}  val MAE {logs['val_mae']:.4f}  "
+                f"BadPix0.07 {logs['val_badpix_0.07']:.2f}  MSE*100 {logs['val_mse_x100']:.3f}")
+        if len(self.picks) > 1:
+            line += "  (" + ", ".join(f"{s.name} {logs[f'val_{s.name}_badpix_0.07']:.2f}"
+                                      for s, _, _ in self.picks) + ")"
+        self.log(line)
 
 
 def _finite(value) -> bool:
@@ -437,8 +493,8 @@ def _finite(value) -> bool:
 
 class RunCheckpoint(keras.callbacks.Callback):
     """The run folder's state: step counting, a checkpoint every
-    ``checkpoint_every`` steps and at each epoch end, ``best.keras`` (by
-    :data:`MONITOR`) and ``last.keras``; adds ``step``, ``seconds`` and ``lr``
+    ``checkpoint_every`` steps and at each epoch end, ``best.keras`` (lowest
+    ``monitor``) and ``last.keras``; adds ``step``, ``seconds`` and ``lr``
     to the epoch logs and makes ``loss`` the mean over the whole epoch when the
     epoch began before a resume. Must come after :class:`HCIValidation`.
 
@@ -449,9 +505,11 @@ class RunCheckpoint(keras.callbacks.Callback):
         checkpoint_every: steps between mid-epoch checkpoints.
     """
 
-    def __init__(self, run_dir: Path, state: dict, checkpoint_every: int, log=print):
+    def __init__(self, run_dir: Path, state: dict, checkpoint_every: int, log=print,
+                 monitor: str = "val_badpix_0.07"):
         super().__init__()
         self.run_dir, self.state, self.every, self.log = Path(run_dir), state, checkpoint_every, log
+        self.monitor = monitor
         self._segment_start = self._started = None
         self.saved_step = None
 
@@ -496,7 +554,7 @@ class RunCheckpoint(keras.callbacks.Callback):
                           elapsed=time.perf_counter() - self._started)
         logs.update(loss=total / max(count, 1), step=self.state["step"],
                     seconds=round(self.state["elapsed"], 1), lr=learning_rate(self.model))
-        score = logs.get(MONITOR)
+        score = logs.get(self.monitor)
         if score is not None and (self.state["best"] is None or score < self.state["best"]):
             self.state["best"] = float(score)
             save_model_atomic(self.model, self.run_dir / "best.keras")
@@ -650,12 +708,13 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
     Raises:
         RunFolderError: the folder holds a run and neither ``resume`` nor
             ``overwrite`` is set, both are set, or nothing of the run resumes.
-        ValueError: ``cfg.backend`` is not the backend Keras runs on.
+        TrainConfigError: ``cfg.backend`` is not the backend Keras runs on, or
+            ``cfg.monitor`` is not a validation score of this run.
     """
     run_dir = Path(cfg.run_dir)
     running = keras.backend.backend()
     if cfg.backend is not None and cfg.backend != running:
-        raise ValueError(f"TrainConfig.backend is {cfg.backend!r} but Keras runs on {running!r}; "
+        raise TrainConfigError(f"TrainConfig.backend is {cfg.backend!r} but Keras runs on {running!r}; "
                          "the backend is chosen before Keras is imported (KERAS_BACKEND, or "
                          "train.py --backend)")
     cfg = dataclasses.replace(cfg, backend=running)
@@ -680,6 +739,10 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
     cache_lib.ensure_cache(cache_path, cfg.data, log=log)
     train_sources, val_sources, _ = cache_lib.load_cache(cache_path, cache_lib.fingerprint(cfg.data))
     picks = validation_pixels(val_sources, cfg.val_pixels, hci.EVAL_BORDER, cfg.seed)
+    selfsup = any(not np.isfinite(levels[0].label).any() for levels in train_sources)
+    if cfg.monitor not in monitor_choices(picks):
+        raise TrainConfigError(f"TrainConfig.monitor {cfg.monitor!r} is not a validation score of "
+                         f"this run; choose from {monitor_choices(picks)}")
 
     if point is not None:
         ckpt, state, model = point
@@ -698,7 +761,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
             model = build_model(cfg.model, batch_norm="fused" if cfg.fused_bn else "layer")
             if cfg.init_weights:
                 _copy_weights(model, cfg.init_weights)
-            compile_model(model, cfg.lr)
+            compile_model(model, cfg.lr, cfg.photometric_weight if selfsup else None)
         state = {"step": 0, "epochs_done": 0, "epoch_loss_sum": 0.0, "epoch_loss_count": 0,
                  "best": None, "elapsed": 0.0, "run_id": uuid.uuid4().hex[:12]}
     state.setdefault("best", state.pop("best_badpix", None))
@@ -706,7 +769,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
         {"run_id": state["run_id"], **cfg.to_dict()}, indent=2).encode())
     _truncate_log(run_dir / "log.csv", state["epochs_done"])
 
-    checkpoint = RunCheckpoint(run_dir, state, cfg.checkpoint_every, log)
+    checkpoint = RunCheckpoint(run_dir, state, cfg.checkpoint_every, log, cfg.monitor)
     ours = []
     if cfg.bn_batches:
         ours.append(PreciseBatchNorm(train_sources, cfg.bn_batches, cfg.batch_size, cfg.seed))
@@ -720,7 +783,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
         for first_epoch, epochs, steps in epoch_segments(state["step"], cfg.steps,
                                                          cfg.steps_per_epoch):
             data = PatchDataset(train_sources, cfg.batch_size, epochs * steps, cfg.seed,
-                                state["step"], TRAIN_STREAM)
+                                state["step"], TRAIN_STREAM, packed=selfsup)
             fitted = model.fit(data, epochs=first_epoch + epochs, initial_epoch=first_epoch,
                                steps_per_epoch=steps, shuffle=False, verbose=verbose,
                                callbacks=ours + list(callbacks))

@@ -1,3 +1,4 @@
+import dataclasses
 import shutil
 
 import h5py
@@ -130,3 +131,42 @@ def test_validation_on_test_scene_refused(tmp_path, data_dir):
         cache.build_cache(tmp_path / "x.h5", _settings(data_dir=str(data_dir), synthetic=0,
                                                        refocus=0, val_scenes=("cotton",)),
                           log=lambda *a: None)
+
+
+def test_holdout_region_never_shares_a_pixel_with_training(data_dir, tmp_path):
+    """antinous held out: training patches come from its top rows only, the
+    `antinous_holdout` validation pixels from its bottom rows, and no patch of
+    one reads a row of the other; validation is scored per scene."""
+    import keras
+
+    from epi_orm_keras.config import ModelConfig
+    from epi_orm_keras.model import build_model
+    from epi_orm_keras.training import monitor_choices, validation_logs, validation_pixels
+
+    settings = cache.CacheSettings(data_dir=str(data_dir), refocus=2, synthetic=0,
+                                   val_scenes=("synthetic",), synthetic_size=SMALL,
+                                   texture_scenes=(), holdout_scenes=("antinous",),
+                                   holdout_rows=128)
+    path = tmp_path / "h.h5"
+    with pytest.warns(UserWarning, match="training scenes without GT or not found"):
+        cache.build_cache(path, settings, log=lambda *a: None)
+    train, val, _ = cache.load_cache(path)
+    assert [levels[0].name for levels in train] == ["antinous"]
+    assert [levels[0].name for levels in val] == ["antinous_holdout", "synthetic_val"]
+    assert train[0][0].centre_rows == (14, 370) and len(train[0]) == 2
+    assert val[0][0].centre_rows == (398, 498)
+    _, _, ys, _ = sampling.draw_indices(train, np.random.default_rng(0), 20000)
+    picks = validation_pixels(val, 0, 15, 0)
+    val_ys = picks[0][1]
+    assert ys.min() >= 14 and ys.max() == 369 and val_ys.min() == 398 and val_ys.max() == 496
+    assert ys.max() + 14 < val_ys.min() - 14          # patch rows 0..383 vs 384..510
+    assert picks[0][1].size == (497 - 398) * 482
+    keras.utils.set_random_seed(0)
+    logs = validation_logs(build_model(ModelConfig(filters=4)), validation_pixels(val, 300, 15, 0))
+    assert {"val_badpix_0.07", "val_antinous_holdout_badpix_0.07",
+            "val_synthetic_val_mse_x100"} <= set(logs)
+    assert monitor_choices(picks) == ["val_badpix_0.07", "val_antinous_holdout_badpix_0.07",
+                                      "val_synthetic_val_badpix_0.07"]
+    with pytest.raises(cache.CacheError, match=r"holdout scenes \['greek'\] are not training"):
+        cache.build_cache(tmp_path / "g.h5", dataclasses.replace(settings, holdout_scenes=(
+            "greek",)), log=lambda *a: None)

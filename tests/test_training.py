@@ -310,3 +310,36 @@ def test_init_weights_and_a_nan_loss_stop(tmp_path):
     saved = keras.saving.load_model(tmp_path / "run" / "ckpt-000000002" / "model.keras")
     assert all(np.isfinite(np.asarray(w)).all() for w in saved.weights)
     assert not (tmp_path / "run" / "last.keras").exists()
+
+
+def test_scene_without_gt_trains_with_the_photometric_loss(data_dir, tmp_path):
+    """greek (no GT) as a self-supervised source beside a synthetic scene with
+    GT: its samples carry no label, the loss is MAE + weight x photometric, and
+    a test scene is refused as such a source."""
+    import shutil
+
+    import keras
+
+    from epi_orm_keras import losses, sampling
+    from epi_orm_keras.training import TrainConfig, read_log, train
+
+    root = tmp_path / "hci"
+    shutil.copytree(data_dir / "additional" / "greek", root / "additional" / "greek")
+    data = _data(data_dir=str(root), selfsup_scenes=("greek",))
+    cfg = TrainConfig(run_dir=str(tmp_path / "run"), total_steps=4, steps_per_epoch=4,
+                      batch_size=16, val_pixels=50, bn_batches=1, photometric_weight=0.5,
+                      model=ModelConfig(filters=4), data=data)
+    with pytest.warns(UserWarning, match="training scenes without GT or not found"):
+        result = train(cfg, log=lambda *a: None, verbose=0)
+    assert result["step"] == 4 and np.isfinite(float(read_log(tmp_path / "run" / "log.csv")[0]["loss"]))
+    model = keras.saving.load_model(tmp_path / "run" / "last.keras")
+    assert isinstance(model.loss, losses.SupervisedAndPhotometric) and model.loss.weight == 0.5
+    train_sources, _, _ = cache.load_cache(tmp_path / "run" / "cache.h5")
+    assert [levels[0].name for levels in train_sources] == ["greek", "synthetic_1000"]
+    assert np.isnan(train_sources[0][0].label).all()
+    batch = sampling.PatchDataset(train_sources, 64, 1, seed=0, packed=True)[0][1]
+    has_label = batch[:, 0, 0, 1]
+    assert 0 < has_label.sum() < 64 and np.isfinite(batch).all()
+    with pytest.raises(cache.CacheError, match="self-supervised scene 'cotton' is a reported test"), \
+            pytest.warns(UserWarning, match="training scenes without GT"):
+        cache.fingerprint(_data(data_dir=str(data_dir), selfsup_scenes=("cotton",)))
