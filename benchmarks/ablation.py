@@ -1,5 +1,6 @@
 """Reduced-budget ablation (paper Table 1): ORM on/off, EPIR 0 vs 8, synthetic
-light fields on/off, the photometric loss on the no-GT scenes on/off, each
+light fields on/off, the photometric loss on the no-GT scenes on/off,
+disparity-preserving augmentations on/off, each
 trained for the same number of steps, scored on the held-out bottom rows of
 antinous (the real validation; `--holdout-scenes antinous` in every variant)
 and on cotton.
@@ -33,6 +34,8 @@ VARIANTS = {
     "no-synthetic": ("no synthetic (antinous only)", dict(use_orm=True, refocus=8, synthetic=0)),
     "photometric": ("full + photometric loss on greek, kitchen, rosemary, vinyl",
                     dict(use_orm=True, refocus=8, synthetic=8, selfsup=True)),
+    "augment": ("full + augmentations (mirror, flip, transpose, gamma, gain, noise)",
+                dict(use_orm=True, refocus=8, synthetic=8, augment=True)),
 }
 
 
@@ -88,7 +91,8 @@ def main(argv=None) -> int:
                           val_pixels=4096, checkpoint_every=args.steps, precision=args.precision,
                           cache=str(args.out / f"cache_r{variant['refocus']}_s{variant['synthetic']}"
                                     f"{'_selfsup' if selfsup else ''}.h5"),
-                          photometric_weight=weight, data=data, model=model_cfg)
+                          photometric_weight=weight, augment=variant.get("augment", False),
+                          data=data, model=model_cfg)
         start = time.perf_counter()
         train(cfg, resume=True, log=lambda *a: None)
         minutes = (time.perf_counter() - start) / 60

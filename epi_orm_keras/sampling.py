@@ -21,6 +21,7 @@ import keras
 import numpy as np
 
 from . import epi
+from .augment import AugmentSettings, augment_batch
 from .losses import pack_targets
 
 TRAIN_STREAM = 0
@@ -95,6 +96,8 @@ class PatchDataset(keras.utils.PyDataset):
         seed: the run's seed.
         first_step: global step of item 0 (a resumed run's step).
         stream: :data:`TRAIN_STREAM` or :data:`BN_STREAM`.
+        augment: :class:`~epi_orm_keras.augment.AugmentSettings` to augment
+            each batch with (drawn from the batch's own generator), or None.
         packed: targets for :class:`~epi_orm_keras.losses.SupervisedAndPhotometric`
             (label, has-label flag and the patches, :func:`losses.pack_targets`)
             instead of the labels.
@@ -106,7 +109,7 @@ class PatchDataset(keras.utils.PyDataset):
 
     def __init__(self, scenes: list, batch_size: int, steps: int, seed: int = 0,
                  first_step: int = 0, stream: int = TRAIN_STREAM, packed: bool = False,
-                 **kwargs):
+                 augment: AugmentSettings | None = None, **kwargs):
         super().__init__(**kwargs)
         if not scenes:
             raise ValueError("PatchDataset needs at least one training scene")
@@ -120,14 +123,18 @@ class PatchDataset(keras.utils.PyDataset):
         self.first_step = first_step
         self.stream = stream
         self.packed = packed
+        self.augment = augment
 
     def __len__(self) -> int:
         return self.steps
 
     def batch_at(self, step: int):
         """(input_x, input_y, labels) of global step ``step`` (see :func:`sample_batch`)."""
-        return sample_batch(self.scenes, batch_generator(self.stream, self.seed, step),
-                            self.batch_size)
+        rng = batch_generator(self.stream, self.seed, step)
+        px, py, labels = sample_batch(self.scenes, rng, self.batch_size)
+        if self.augment is not None:
+            px, py = augment_batch(px, py, rng, self.augment)
+        return px, py, labels
 
     def __getitem__(self, index: int):
         if not 0 <= index < self.steps:

@@ -49,6 +49,7 @@ import numpy as np
 
 from . import cache as cache_lib
 from . import hci, metrics, runtime
+from .augment import AugmentSettings
 from .cache import CacheSettings
 from .config import ModelConfig
 from .lightfield import write_atomic
@@ -124,6 +125,9 @@ class TrainConfig:
     photometric_weight: float = _flag(1.0, "weight of the photometric loss on the scenes "
                                            "without GT (--selfsup-scenes), beside the MAE",
                                       min=0.0)
+    augment: bool = _flag(False, "disparity-preserving augmentations of the training patches "
+                                 "(mirror, flip, transpose, gamma, gain, noise; "
+                                 "epi_orm_keras.augment)")
     fused_bn: bool = _flag(False, "BN through TensorFlow's fused kernel (same weights; README "
                                   "'Deviations' says why it is not the default)")
     data: CacheSettings = dataclasses.field(default_factory=CacheSettings)
@@ -783,7 +787,8 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
         for first_epoch, epochs, steps in epoch_segments(state["step"], cfg.steps,
                                                          cfg.steps_per_epoch):
             data = PatchDataset(train_sources, cfg.batch_size, epochs * steps, cfg.seed,
-                                state["step"], TRAIN_STREAM, packed=selfsup)
+                                state["step"], TRAIN_STREAM, packed=selfsup,
+                                augment=AugmentSettings() if cfg.augment else None)
             fitted = model.fit(data, epochs=first_epoch + epochs, initial_epoch=first_epoch,
                                steps_per_epoch=steps, shuffle=False, verbose=verbose,
                                callbacks=ours + list(callbacks))

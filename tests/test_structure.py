@@ -8,7 +8,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "epi_orm_keras"
 LAYERS = (
     ("hci", "config", "runtime", "cli", "layers"),   # facts, settings, process set-up
     ("lightfield", "metrics"),                        # files and scores
-    ("epi", "refocus", "losses"),                     # patches, EPIR, the photometric loss
+    ("epi", "refocus", "losses", "augment"),          # patches, EPIR, loss, augmentations
     ("synthetic",),
     ("cache",),
     ("sampling", "model"),

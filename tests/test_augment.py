@@ -1,0 +1,73 @@
+"""Augmentations keep the disparity convention (the warp test with the
+transformed label) and equal the patches of the transformed light field."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from epi_orm_keras import augment, epi, refocus
+
+
+@pytest.mark.parametrize("name", ["mirror", "flip", "transpose"])
+def test_geometric_augmentations_keep_the_warp_convention(cotton, name):
+    """cotton transformed with its GT transformed alike: the warp error stays
+    low with the right sign and high with the wrong one, as on cotton itself."""
+    lf = getattr(augment, name)(cotton)
+    assert refocus.warp_error(lf, lf.gt_disp) < 1.0
+    assert refocus.warp_error(lf, -lf.gt_disp) > 4.0
+    assert refocus.warp_error(lf, cotton.gt_disp) > 1.5      # the label must move with it
+
+
+def test_patch_augmentations_equal_the_transformed_light_field(synthetic_small):
+    lf = synthetic_small
+    height, width = lf.shape
+    ys, xs = np.mgrid[20:height - 20:7, 20:width - 20:5]
+    ys, xs = ys.ravel(), xs.ravel()
+    px, py = epi.cut_patch_pairs(epi.stacks_from_light_field(lf), ys, xs)
+    cases = {"mirror": (augment.mirror_patches, ys, width - 1 - xs),
+             "flip": (augment.flip_patches, height - 1 - ys, xs),
+             "transpose": (augment.transpose_patches, xs, ys)}
+    for name, (on_patches, ty, tx) in cases.items():
+        moved = getattr(augment, name)(lf)
+        want_x, want_y = epi.cut_patch_pairs(epi.stacks_from_light_field(moved), ty, tx)
+        got_x, got_y = on_patches(px, py)
+        np.testing.assert_array_equal(got_x, want_x, err_msg=name)
+        np.testing.assert_array_equal(got_y, want_y, err_msg=name)
+        np.testing.assert_array_equal(moved.gt_disp[ty, tx], lf.gt_disp[ys, xs], err_msg=name)
+
+
+def test_augment_batch_is_seeded_and_photometric_changes_stay_in_range(synthetic_small):
+    lf = synthetic_small
+    ys, xs = np.mgrid[20:40:4, 20:40:4]
+    px, py = epi.cut_patch_pairs(epi.stacks_from_light_field(lf), ys.ravel(), xs.ravel())
+    a = augment.augment_batch(px, py, np.random.default_rng(1))
+    b = augment.augment_batch(px, py, np.random.default_rng(1))
+    np.testing.assert_array_equal(a[0], b[0])
+    assert a[0].dtype == np.float32 and a[0].min() >= 0 and a[0].max() <= 1
+    assert not np.array_equal(a[0], px)
+    # Without geometric or photometric changes the batch comes back unchanged.
+    still = augment.AugmentSettings(mirror=0, flip=0, transpose=0, gamma=(1, 1), gain=(1, 1),
+                                    noise=0)
+    same = augment.augment_batch(px, py, np.random.default_rng(1), still)
+    np.testing.assert_allclose(same[0], px, atol=1e-7)
+    # Always transpose, nothing else: the branches swap.
+    swap = augment.augment_batch(px, py, np.random.default_rng(1),
+                                 dataclasses.replace(still, transpose=1.0))
+    np.testing.assert_allclose(swap[0], py, atol=1e-7)
+    np.testing.assert_allclose(swap[1], px, atol=1e-7)
+
+
+
+def test_patch_dataset_augments_as_a_function_of_the_step(synthetic_small):
+    from epi_orm_keras import cache, sampling
+
+    stacks = epi.stacks_from_light_field(synthetic_small)
+    scenes = [[cache.CachedSource("s", 0.0, stacks, synthetic_small.gt_disp)]]
+    plain = sampling.PatchDataset(scenes, 16, 4, seed=2)
+    augmented = sampling.PatchDataset(scenes, 16, 4, seed=2, augment=augment.AugmentSettings())
+    late = sampling.PatchDataset(scenes, 16, 1, seed=2, first_step=3,
+                                 augment=augment.AugmentSettings())
+    np.testing.assert_array_equal(augmented[3][0]["input_x"], late[0][0]["input_x"])
+    np.testing.assert_array_equal(augmented[3][1], plain[3][1])        # labels unchanged
+    assert not np.array_equal(augmented[3][0]["input_x"], plain[3][0]["input_x"])
