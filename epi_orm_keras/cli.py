@@ -45,7 +45,7 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls, title: str | None
         default = _default(field)
         flags = meta.get("flags", (f"--{field.name.replace('_', '-')}",))
         kwargs = {"dest": field.name, "default": argparse.SUPPRESS}
-        shown = " ".join(map(str, default)) if isinstance(default, tuple) else default
+        shown = (" ".join(map(str, default)) or "none") if isinstance(default, tuple) else default
         help_text = meta["help"] if default is None else f"{meta['help']} (default: {shown})"
         if not isinstance(default, bool) and "choices" not in meta:
             kwargs["metavar"] = flags[0].lstrip("-").upper().replace("-", "_")
