@@ -197,12 +197,30 @@ def test_weights_labels():
                                                   "x_m", "y_m", "y_m_2"]
 
 
+SIDE = 160
+
+
+def _cropped_copy(source, target, side):
+    """A scene folder's views, GT, masks and cfg cut to its top-left side x side."""
+    target.mkdir(parents=True)
+    for path in source.iterdir():
+        if path.name.startswith("input_Cam") or path.name.endswith("_lowres.png"):
+            iio.imwrite(target / path.name, iio.imread(path)[:side, :side])
+        elif path.name == "gt_disp_lowres.pfm":
+            lightfield.write_pfm(target / path.name, lightfield.read_pfm(path)[:side, :side])
+        elif path.name == "parameters.cfg":
+            text = path.read_text().replace("image_resolution_x_px = 512",
+                                            f"image_resolution_x_px = {side}")
+            (target / path.name).write_text(text.replace("image_resolution_y_px = 512",
+                                                         f"image_resolution_y_px = {side}"))
+
+
 def test_cli_boxes_stand_in_compares_two_weights(small_weights, data_dir, tmp_path, capsys):
-    """`--scene boxes` on a folder laid out like the benchmark (cotton's files copied
-    in as training/boxes), scored with two weights files side by side: full
-    512x512 submission files, figures, per-mask metrics, the paper's row."""
+    """`--scene boxes` on a folder laid out like the benchmark (cotton's files,
+    cropped to 160x160, as training/boxes), scored with two weights files side
+    by side: full-size submission files, figures, per-mask metrics, the paper's row."""
     root = tmp_path / "hci"
-    shutil.copytree(data_dir / "training" / "cotton", root / "training" / "boxes")
+    _cropped_copy(data_dir / "training" / "cotton", root / "training" / "boxes", SIDE)
     other = _tiny_weights(tmp_path, 11, name="other")
     out = tmp_path / "out"
     code, stdout, err = _main(capsys, "--scene", "boxes", "--data-dir", str(root), "--weights",
@@ -221,10 +239,10 @@ def test_cli_boxes_stand_in_compares_two_weights(small_weights, data_dir, tmp_pa
     maps = {}
     for label, scene in zip(("tiny", "other"), summary["scenes"]):
         maps[label] = lightfield.read_pfm(out / label / "disp_maps" / "boxes.pfm")
-        assert maps[label].shape == (512, 512) and np.isfinite(maps[label]).all()
+        assert maps[label].shape == (SIDE, SIDE) and np.isfinite(maps[label]).all()
         assert float((out / label / "runtimes" / "boxes.txt").read_text()) > 0
         for figure in ("boxes_disp.png", "boxes_badpix007.png"):
-            assert iio.imread(out / label / "figures" / figure).shape == (512, 512, 3)
+            assert iio.imread(out / label / "figures" / figure).shape == (SIDE, SIDE, 3)
         assert set(scene["masks"]) == {"discontinuities", "planes", "smooth_surfaces"}
         assert scene["metrics"]["mse_x100"] == pytest.approx(metrics.mse100(maps[label], gt))
         assert scene["metrics"]["badpix_0.07"] == pytest.approx(metrics.badpix(maps[label], gt, 0.07))

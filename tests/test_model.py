@@ -295,28 +295,33 @@ def test_backends_agree(tmp_path):
     x, y = _random_inputs(16, seed=9)
     labels = np.random.default_rng(9).normal(size=(16, 1, 1, 1)).astype(np.float32)
     np.savez(tmp_path / "in.npz", x=x, y=y, labels=labels)
-    results = {}
-    for backend in ("tensorflow", "jax", "torch"):
+    results, running = {}, {}
+    # The other backends in subprocesses, started first so that they run beside this one.
+    for backend in ("jax", "torch", "tensorflow"):
         if not _backend_available(backend):
             continue
         out = tmp_path / f"{backend}.npz"
         args = [str(tmp_path / "w.weights.h5"), str(tmp_path / "in.npz"), str(out), "32"]
-        if backend == keras.backend.backend():
-            # This process's own backend: no interpreter start needed.
-            sys.path.insert(0, str(HERE))
-            try:
-                import backend_predict
-            finally:
-                sys.path.remove(str(HERE))
-            backend_predict.main(args)
-        else:
+        if backend != keras.backend.backend():
             env = dict(os.environ, KERAS_BACKEND=backend, JAX_PLATFORMS="cpu",
                        PYTHONPATH=str(HERE.parent) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-            proc = subprocess.run([sys.executable, str(HERE / "backend_predict.py"), *args],
-                                  env=env, capture_output=True, text=True, timeout=300)
-            assert proc.returncode == 0, proc.stderr[-3000:]
-            assert proc.stdout.strip().splitlines()[-1] == backend
+            running[backend] = subprocess.Popen(
+                [sys.executable, str(HERE / "backend_predict.py"), *args], env=env,
+                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            continue
+        # This process's own backend: no interpreter start needed.
+        sys.path.insert(0, str(HERE))
+        try:
+            import backend_predict
+        finally:
+            sys.path.remove(str(HERE))
+        backend_predict.main(args)
         results[backend] = dict(np.load(out))
+    for backend, proc in running.items():
+        stdout, stderr = proc.communicate(timeout=300)
+        assert proc.returncode == 0, stderr[-3000:]
+        assert stdout.strip().splitlines()[-1] == backend
+        results[backend] = dict(np.load(tmp_path / f"{backend}.npz"))
     assert {"tensorflow", "jax"} <= set(results), f"backends run: {sorted(results)}"
     reference = results["tensorflow"]
     for backend, got in results.items():

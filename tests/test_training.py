@@ -73,7 +73,7 @@ def test_small_model_learns_and_user_callbacks_see_validation(tmp_path):
             self.epochs.append((epoch, dict(logs)))
 
     model_cfg = ModelConfig(filters=16)
-    cfg = TrainConfig(run_dir=str(tmp_path / "run"), epochs=2, steps_per_epoch=100,
+    cfg = TrainConfig(run_dir=str(tmp_path / "run"), epochs=2, steps_per_epoch=50,
                       batch_size=64, lr=1e-3, val_pixels=0, checkpoint_every=1000, bn_batches=3,
                       model=model_cfg, data=_data(synthetic=3, synthetic_size=(96, 96)))
     record = Record()
@@ -87,12 +87,12 @@ def test_small_model_learns_and_user_callbacks_see_validation(tmp_path):
     after = result["history"][-1]["val_mae"]
     assert after <= 0.7 * before, (before, after)
     assert [e for e, _ in record.epochs] == [0, 1]
-    assert record.epochs[-1][1]["val_mae"] == after and record.epochs[-1][1]["step"] == 200
+    assert record.epochs[-1][1]["val_mae"] == after and record.epochs[-1][1]["step"] == 100
     run = tmp_path / "run"
     for name in ("best.keras", "last.keras", "config.json", "log.csv", "progress.png"):
         assert (run / name).is_file(), name
     rows = read_log(run / "log.csv")
-    assert [int(r["epoch"]) for r in rows] == [0, 1] and [int(r["step"]) for r in rows] == [100, 200]
+    assert [int(r["epoch"]) for r in rows] == [0, 1] and [int(r["step"]) for r in rows] == [50, 100]
     assert float(rows[-1]["val_mae"]) == pytest.approx(after)
     saved = json.loads((run / "config.json").read_text())
     assert saved["lr"] == 1e-3 and saved["model"]["filters"] == 16
@@ -100,26 +100,6 @@ def test_small_model_learns_and_user_callbacks_see_validation(tmp_path):
     best = keras.saving.load_model(run / "best.keras")
     assert type(best).__name__ == "EPIORM" and best.model_config == model_cfg
     assert validate(best, picks)["badpix_0.07"] == pytest.approx(result["best_badpix"])
-
-
-def test_precision_is_applied_by_train(tmp_path):
-    """A library caller asking for bf16 trains in bf16 (the policy is set by train())."""
-    import keras
-
-    from epi_orm_keras.training import TrainConfig, train
-
-    cfg = TrainConfig(run_dir=str(tmp_path / "run"), total_steps=2, steps_per_epoch=2,
-                      batch_size=8, val_pixels=20, bn_batches=0, precision="bf16",
-                      model=ModelConfig(filters=4), data=_data())
-    try:
-        train(cfg, log=lambda *a: None, verbose=0)
-        model = keras.saving.load_model(tmp_path / "run" / "last.keras")
-        assert keras.mixed_precision.dtype_policy().name == "mixed_bfloat16"
-        assert model.get_layer("S3_c21").compute_dtype == "bfloat16"
-    finally:
-        keras.mixed_precision.set_dtype_policy("float32")
-    with pytest.raises(ValueError, match="TrainConfig.backend is 'not-this-one' but Keras runs"):
-        train(TrainConfig(run_dir=str(tmp_path / "r2"), backend="not-this-one"))
 
 
 def _train_cmd(run_dir, *extra):
@@ -220,20 +200,21 @@ def test_distribute_matches_single_device(tmp_path):
     import train as train_cli
     from epi_orm_keras.training import read_log
 
-    losses = {}
-    for name, extra in (("one", ()), ("two", ("--distribute", "--cpu-devices", "2"))):
-        run = tmp_path / name / "run"
-        cmd = _train_cmd(run, *extra)
+    runs = {name: tmp_path / name / "run" for name in ("one", "two")}
+    cmds = {name: _train_cmd(run, *extra) for (name, run), extra in
+            zip(runs.items(), ((), ("--distribute", "--cpu-devices", "2")))}
+    for cmd in cmds.values():
         cmd[cmd.index("--steps") + 1] = "10"
         cmd[cmd.index("--steps-per-epoch") + 1] = "10"
-        if extra:
-            proc = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=300)
-            assert proc.returncode == 0, proc.stderr[-3000:]
-            assert "distribute: MirroredStrategy over 2 devices" in proc.stdout, proc.stdout[-2000:]
-        else:
-            with contextlib.redirect_stdout(open(os.devnull, "w")):
-                assert train_cli.main(cmd[2:]) == 0
-        losses[name] = float(read_log(run / "log.csv")[0]["loss"])
+    # The two-replica run in a subprocess, beside the single-device one in this process.
+    two = subprocess.Popen(cmds["two"], env=_env(), stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True)
+    with contextlib.redirect_stdout(open(os.devnull, "w")):
+        assert train_cli.main(cmds["one"][2:]) == 0
+    stdout, stderr = two.communicate(timeout=300)
+    assert two.returncode == 0, stderr[-3000:]
+    assert "distribute: MirroredStrategy over 2 devices" in stdout, stdout[-2000:]
+    losses = {name: float(read_log(run / "log.csv")[0]["loss"]) for name, run in runs.items()}
     assert losses["two"] == pytest.approx(losses["one"], rel=0.05), losses
 
 
@@ -274,13 +255,15 @@ def test_resume_with_new_learning_rate_and_precise_bn(tmp_path):
                                    rtol=1e-5, err_msg=layer.name)
 
 
-def test_init_weights_and_a_nan_loss_stop(tmp_path):
+def test_init_weights_bf16_and_a_nan_loss_stop(tmp_path):
     """--init-weights copies a .keras model's weights in before the first step;
-    a NaN loss stops the run (TerminateOnNaN) and no NaN model is saved."""
+    a library caller asking for bf16 trains in bf16 (train() sets the policy);
+    a NaN loss stops the run (TerminateOnNaN) and no NaN model is saved; a
+    backend other than the running one is refused."""
     import keras
 
     from epi_orm_keras.model import build_model
-    from epi_orm_keras.training import TrainConfig, checkpoints_by_step, train
+    from epi_orm_keras.training import TrainConfig, TrainConfigError, checkpoints_by_step, train
 
     keras.utils.set_random_seed(5)
     start = build_model(ModelConfig(filters=4))
@@ -299,17 +282,24 @@ def test_init_weights_and_a_nan_loss_stop(tmp_path):
     cfg = TrainConfig(run_dir=str(tmp_path / "run"), total_steps=10, steps_per_epoch=10,
                       batch_size=8, val_pixels=20, bn_batches=1, checkpoint_every=2,
                       init_weights=str(tmp_path / "start.keras"), model=ModelConfig(filters=4),
-                      data=_data())
+                      precision="bf16", data=_data())
     lines = []
-    result = train(cfg, log=lines.append, callbacks=[probe], verbose=0)
+    try:
+        result = train(cfg, log=lines.append, callbacks=[probe], verbose=0)
+        assert keras.mixed_precision.dtype_policy().name == "mixed_bfloat16"
+        saved = keras.saving.load_model(tmp_path / "run" / "ckpt-000000002" / "model.keras")
+        assert saved.get_layer("S3_c21").compute_dtype == "bfloat16"
+    finally:
+        keras.mixed_precision.set_dtype_policy("float32")
     for got, want in zip(probe.initial, start.weights):
         np.testing.assert_array_equal(got, np.asarray(want))
     assert result["step"] == 3 and not result["interrupted"] and result["best_badpix"] is None
     assert [p.name for p in checkpoints_by_step(tmp_path / "run")] == ["ckpt-000000002"]
     assert any(line.startswith("epoch 1: loss nan: not saved") for line in lines), lines
-    saved = keras.saving.load_model(tmp_path / "run" / "ckpt-000000002" / "model.keras")
     assert all(np.isfinite(np.asarray(w)).all() for w in saved.weights)
     assert not (tmp_path / "run" / "last.keras").exists()
+    with pytest.raises(TrainConfigError, match="TrainConfig.backend is 'not-this-one' but Keras"):
+        train(TrainConfig(run_dir=str(tmp_path / "r2"), backend="not-this-one"))
 
 
 def test_scene_without_gt_trains_with_the_photometric_loss(data_dir, tmp_path):
