@@ -95,7 +95,7 @@ def _light_fields(args):
     for folder in args.lf_dir:
         if not folder.is_dir():
             raise lightfield.LightFieldError(f"--lf-dir {folder}: light-field folder not found")
-    data_dir = lightfield.given_data_dir(args.data_dir) or lightfield.default_data_dir()
+    data_dir = lightfield.resolve_data_dir(args.data_dir)
     scenes = args.scene
     if args.synthetic or (scenes is None and not args.lf_dir and data_dir is None):
         if not args.synthetic:

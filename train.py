@@ -22,25 +22,17 @@ import os
 import sys
 from pathlib import Path
 
-MODEL_FLAGS = {"filters": ("--filters", "filters of every convolution"),
-               "use_orm": ("--no-orm", "the paper's Baseline (no Oriented Relation Module)")}
-"""The ModelConfig fields train.py exposes (the others are the paper's network)."""
-
-
 def build_parser() -> argparse.ArgumentParser:
     from epi_orm_keras import cli
     from epi_orm_keras.cache import CacheSettings
+    from epi_orm_keras.config import ModelConfig
     from epi_orm_keras.training import TrainConfig
 
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     cli.add_config_arguments(parser, TrainConfig, "training")
     cli.add_config_arguments(parser, CacheSettings, "training data (the patch cache)")
-    model = parser.add_argument_group("model")
-    model.add_argument("--filters", dest="filters", type=int, default=argparse.SUPPRESS,
-                       help=f"{MODEL_FLAGS['filters'][1]} (default: 128)")
-    model.add_argument("--no-orm", dest="use_orm", action="store_false",
-                       default=argparse.SUPPRESS, help=MODEL_FLAGS["use_orm"][1])
+    cli.add_config_arguments(parser, ModelConfig, "model (the other fields are the paper's network)")
     run = parser.add_argument_group("run folder")
     run.add_argument("--resume", action="store_true",
                      help="continue the run in --run-dir from its newest complete checkpoint")
@@ -53,14 +45,14 @@ def build_parser() -> argparse.ArgumentParser:
 def parse_args(argv=None):
     from epi_orm_keras import cli
     from epi_orm_keras.cache import CacheSettings
+    from epi_orm_keras.config import ModelConfig
     from epi_orm_keras.training import TrainConfig
 
     parser = build_parser()
     args = parser.parse_args(argv)
     cli.check_config_arguments(parser, args, TrainConfig)
     cli.check_config_arguments(parser, args, CacheSettings)
-    if getattr(args, "filters", 1) < 1:
-        parser.error(f"--filters must be >= 1, got {args.filters}")
+    cli.check_config_arguments(parser, args, ModelConfig)
     if args.cpu_devices < 0:
         parser.error(f"--cpu-devices must be >= 0, got {args.cpu_devices}")
     if args.resume and args.overwrite:
@@ -79,16 +71,16 @@ def resolve_config(args):
 
     from epi_orm_keras import cli, lightfield
     from epi_orm_keras.cache import CacheSettings
+    from epi_orm_keras.config import ModelConfig
     from epi_orm_keras.training import TrainConfig, read_run_config
 
     given = cli.given_values(args, TrainConfig)
     data = cli.given_values(args, CacheSettings)
-    model = {k: getattr(args, k) for k in MODEL_FLAGS if k in vars(args)}
+    model = cli.given_values(args, ModelConfig)
     run_dir = given.get("run_dir", TrainConfig.run_dir)
     base = read_run_config(run_dir) if args.resume else None
     if base is None:
-        data_dir = lightfield.given_data_dir(data.pop("data_dir", None)) or \
-            lightfield.default_data_dir()
+        data_dir = lightfield.resolve_data_dir(data.pop("data_dir", None))
         base = TrainConfig(data=CacheSettings(data_dir=str(data_dir) if data_dir else None))
     elif "data_dir" in data:
         data["data_dir"] = str(lightfield.given_data_dir(data["data_dir"]))

@@ -424,8 +424,7 @@ def main(argv=None) -> int:
     cli.check_config_arguments(build, args, CacheSettings)
     given = cli.given_values(args, CacheSettings)
     try:
-        data_dir = lightfield.given_data_dir(given.pop("data_dir", None)) or \
-            lightfield.default_data_dir()
+        data_dir = lightfield.resolve_data_dir(given.pop("data_dir", None))
         settings = CacheSettings(data_dir=str(data_dir) if data_dir else None, **given)
         build_cache(args.out, settings)
     except (CacheError, lightfield.LightFieldError) as exc:

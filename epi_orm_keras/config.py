@@ -96,8 +96,10 @@ class ModelConfig:
     n_views: int = 9
     patch_width: int = 29
     channels: int = 3
-    filters: int = 128
-    use_orm: bool = True
+    filters: int = dataclasses.field(default=128, metadata={
+        "help": "filters of every convolution", "min": 1})
+    use_orm: bool = dataclasses.field(default=True, metadata={
+        "help": "the paper's Baseline (no Oriented Relation Module)", "flags": ("--no-orm",)})
     aux_heads: bool = False
     layer2_blocks: int = 4
     mid_blocks: int = 3

@@ -19,8 +19,7 @@ import numpy as np
 from . import epi, hci, metrics
 from .config import PatchConfig
 from .lightfield import LightField, write_atomic, write_pfm
-from .model import (batch_norm_mode, build_model, config_from_model, fold_batch_norm,
-                    has_batch_norm)
+from .model import config_from_model, fold_batch_norm, has_batch_norm
 
 # Model batch for full-map prediction: the largest that keeps a 512x512 scene under 2 GB
 # peak RSS in fp32 at the same speed (benchmarks/RESULTS.md).
@@ -309,6 +308,6 @@ def inference_model(model: keras.Model, fold: bool = True) -> keras.Model:
     """
     if fold and has_batch_norm(model):
         return fold_batch_norm(model)
-    rebuilt = build_model(config_from_model(model), batch_norm=batch_norm_mode(model))
+    rebuilt = type(model).from_config(model.get_config())
     rebuilt.set_weights(model.get_weights())
     return rebuilt

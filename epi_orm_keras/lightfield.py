@@ -467,6 +467,12 @@ def default_data_dir() -> Path | None:
     return None
 
 
+def resolve_data_dir(data_dir=None) -> Path | None:
+    """The dataset root to use: the one named (:func:`given_data_dir`, checked),
+    else the one found (:func:`default_data_dir`), else None."""
+    return given_data_dir(data_dir) or default_data_dir()
+
+
 def given_data_dir(data_dir=None) -> Path | None:
     """The dataset root a user named: ``data_dir`` (a ``--data-dir`` flag),
     else ``$EPI_ORM_DATA``; None when neither is set (then

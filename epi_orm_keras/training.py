@@ -63,7 +63,10 @@ RUN_FILES = ("config.json", "log.csv", "progress.png", "best.keras", "last.keras
 KEEP_CHECKPOINTS = 2
 """Checkpoints kept per run: the newest and one to fall back on if it is damaged."""
 
-VAL_KEYS = ("val_mae", "val_badpix_0.07", "val_badpix_0.03", "val_badpix_0.01", "val_mse_x100")
+METRIC_KEYS = ("mae", "badpix_0.07", "badpix_0.03", "badpix_0.01", "mse_x100")
+"""The validation metrics of the epoch logs."""
+
+VAL_KEYS = tuple(f"val_{key}" for key in METRIC_KEYS)
 """What :class:`HCIValidation` adds to the epoch logs (and so to log.csv)."""
 
 
@@ -138,10 +141,8 @@ class TrainConfig:
             self.data = CacheSettings.from_dict(self.data)
         if isinstance(self.model, dict):
             self.model = ModelConfig.from_dict(self.model)
-        if self.data.patch != dataclasses.replace(self.model.patch,
-                                                  input_y_order=self.data.patch.input_y_order):
-            self.data = dataclasses.replace(self.data, patch=dataclasses.replace(
-                self.model.patch, input_y_order=self.data.patch.input_y_order))
+        if self.data.patch != self.model.patch:      # the cache cuts what the model reads
+            self.data = dataclasses.replace(self.data, patch=self.model.patch)
 
     @property
     def steps(self) -> int:
@@ -281,9 +282,6 @@ def validation_errors(model: keras.Model, picks, batch_size: int = 1024) -> np.n
 def validate(model: keras.Model, picks, batch_size: int = 1024) -> dict:
     """BadPix / MSE*100 / MAE over the fixed validation pixels (all scenes pooled)."""
     return metrics.summarise_errors(validation_errors(model, picks, batch_size))
-
-
-METRIC_KEYS = ("mae", "badpix_0.07", "badpix_0.03", "badpix_0.01", "mse_x100")
 
 
 def validation_logs(model: keras.Model, picks, batch_size: int = 1024) -> dict:
