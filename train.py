@@ -139,7 +139,10 @@ def main(argv=None) -> int:
 
     try:
         cfg = resolve_config(args)
-        result = train(cfg, resume=args.resume, overwrite=args.overwrite)
+        # Keras' progress bar redraws a line per step: fine on a terminal,
+        # megabytes in a log file; one line per epoch there.
+        result = train(cfg, resume=args.resume, overwrite=args.overwrite,
+                       verbose="auto" if sys.stdout.isatty() else 2)
     except (cache.CacheError, lightfield.LightFieldError, RunFolderError, TrainConfigError,
             WeightsError) as exc:
         print(f"error: {exc}", file=sys.stderr)

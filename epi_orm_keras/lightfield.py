@@ -318,7 +318,8 @@ class LightField:
         return self.views[key]
 
 
-def _hci_filename(row: int, col: int, grid: int = GRID) -> str:
+def view_file_name(row: int, col: int, grid: int = GRID) -> str:
+    """The HCI file name of view (row, col): ``input_CamNNN.png``, N = row x grid + col."""
     return f"input_Cam{row * grid + col:03d}.png"
 
 
@@ -435,7 +436,7 @@ def _locate_views(path: Path, names: list[str], wanted) -> dict:
     if hci:
         found = {key: path / hci[key[0] * GRID + key[1]] for key in wanted
                  if key[0] * GRID + key[1] in hci}
-        describe = lambda key: _hci_filename(*key)  # noqa: E731
+        describe = lambda key: view_file_name(*key)  # noqa: E731
     elif capture:
         found = {key: path / capture[key] for key in wanted if key in capture}
         prefix = _CAPTURE_VIEW.match(next(iter(capture.values()))).group(1)

@@ -107,8 +107,14 @@ class TrainConfig:
     total_steps: int | None = _flag(None, "total steps (None: epochs x steps per epoch)",
                                     flags=("--steps",), type=int, min=1)
     batch_size: int = _flag(128, "training batch", min=1)
-    lr: float = _flag(1e-4, "RMSprop learning rate; with --resume a new value takes effect from "
-                            "the resumed step", positive=True)
+    lr: float = _flag(1e-4, "RMSprop learning rate (the cosine schedule's peak); with --resume "
+                            "a new value takes effect from the resumed step", positive=True)
+    lr_schedule: str = _flag("constant", "learning rate over the steps: constant (the original) "
+                                         "or cosine (linear warm-up to --lr over --lr-warmup "
+                                         "steps, then a cosine decay to --lr-final at the last "
+                                         "step)", choices=("constant", "cosine"))
+    lr_warmup: int = _flag(0, "warm-up steps of the cosine schedule", min=0)
+    lr_final: float = _flag(1e-6, "the cosine schedule's rate at the last step", min=0.0)
     val_pixels: int = _flag(8192, "validation pixels per scene (0 = all)", min=0)
     seed: int = _flag(0, "seed of the weights and of the batch stream")
     precision: str = _flag("fp32", "compute precision", choices=runtime.PRECISIONS,
@@ -205,10 +211,58 @@ def _strategy_scope(cfg: TrainConfig):
     raise SystemExit(f"--distribute supports the tensorflow and jax backends, not {backend}")
 
 
-def compile_model(model: keras.Model, lr: float, photometric_weight: float | None = None) -> None:
+@keras.saving.register_keras_serializable(package="epi_orm")
+class WarmupCosine(keras.optimizers.schedules.LearningRateSchedule):
+    """Linear warm-up from 0 to ``peak`` over ``warmup`` steps, then a cosine
+    decay from ``peak`` to ``final`` at step ``total``, constant after it.
+
+    A deviation from the paper's constant rate (Sec. 4.1), for fine-tuning:
+    the warm-up keeps a fresh RMSprop (whose first updates are ~3x the rate
+    in size, its accumulator starting at zero) from jolting trained weights,
+    and the decay anneals at the end of a run of known length.
+
+    Args:
+        peak, final: learning rates (float).
+        warmup, total: step counts (int), ``0 <= warmup < total``; the step is
+            the optimizer's iteration count, which a resumed run restores.
+    """
+
+    def __init__(self, peak: float, final: float, warmup: int, total: int):
+        if not 0 <= warmup < total:
+            raise ValueError(f"WarmupCosine needs 0 <= warmup < total, got warmup={warmup}, "
+                             f"total={total}")
+        self.peak, self.final, self.warmup, self.total = float(peak), float(final), int(warmup), int(total)
+
+    def __call__(self, step):
+        step = keras.ops.cast(step, "float32")
+        warm = self.peak * (step + 1.0) / max(self.warmup, 1)
+        t = keras.ops.clip((step - self.warmup) / (self.total - self.warmup), 0.0, 1.0)
+        decay = self.final + 0.5 * (self.peak - self.final) * (1.0 + keras.ops.cos(math.pi * t))
+        return keras.ops.where(step < self.warmup, warm, decay)
+
+    def get_config(self) -> dict:
+        return {"peak": self.peak, "final": self.final, "warmup": self.warmup, "total": self.total}
+
+
+def learning_rate_of(cfg: "TrainConfig"):
+    """The optimizer's ``learning_rate`` for ``cfg``: a float (constant) or a
+    :class:`WarmupCosine` over the run's ``cfg.steps``."""
+    if cfg.lr_schedule == "constant":
+        return cfg.lr
+    if cfg.lr_warmup >= cfg.steps:
+        raise TrainConfigError(f"TrainConfig.lr_warmup ({cfg.lr_warmup}) must be below the run's "
+                               f"steps ({cfg.steps})")
+    return WarmupCosine(cfg.lr, cfg.lr_final, cfg.lr_warmup, cfg.steps)
+
+
+def compile_model(model: keras.Model, lr, photometric_weight: float | None = None) -> None:
     """RMSprop(lr) with the MAE loss, as the original; with ``photometric_weight``
     the MAE where there is GT plus that weight times the photometric loss where
-    there is none (:class:`losses.SupervisedAndPhotometric`)."""
+    there is none (:class:`losses.SupervisedAndPhotometric`).
+
+    Args:
+        lr: a float or a ``keras.optimizers.schedules.LearningRateSchedule``.
+    """
     loss = "mae"
     if photometric_weight is not None:
         cfg = config_from_model(model)
@@ -751,7 +805,19 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
         state.setdefault("run_id", _run_id_of_folder(run_dir) or uuid.uuid4().hex[:12])
         log(f"resuming from {ckpt.name} (step {state['step']})")
         trained_lr = learning_rate(model)
-        if not math.isclose(trained_lr, cfg.lr, rel_tol=1e-6):
+        scheduled = isinstance(model.optimizer._learning_rate,
+                               keras.optimizers.schedules.LearningRateSchedule)
+        if cfg.lr_schedule == "cosine":
+            # Rebuilt from cfg, so a changed --steps/--lr/--lr-final takes
+            # effect; the optimizer's iteration count carries the position.
+            model.optimizer.learning_rate = learning_rate_of(cfg)
+            if not math.isclose(trained_lr, learning_rate(model), rel_tol=1e-6):
+                log(f"learning rate {trained_lr:g} -> {learning_rate(model):g} (cosine schedule) "
+                    f"from step {state['step']}")
+        elif scheduled:
+            raise TrainConfigError(f"{run_dir}: the run was made with a learning-rate schedule; "
+                                   "it resumes with --lr-schedule cosine")
+        elif not math.isclose(trained_lr, cfg.lr, rel_tol=1e-6):
             # A step decay by hand: the optimizer's accumulators are kept.
             model.optimizer.learning_rate = cfg.lr
             log(f"learning rate {trained_lr:g} -> {cfg.lr:g} from step {state['step']}")
@@ -763,7 +829,8 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
             model = build_model(cfg.model, batch_norm="fused" if cfg.fused_bn else "layer")
             if cfg.init_weights:
                 _copy_weights(model, cfg.init_weights)
-            compile_model(model, cfg.lr, cfg.photometric_weight if selfsup else None)
+            compile_model(model, learning_rate_of(cfg),
+                          cfg.photometric_weight if selfsup else None)
         state = {"step": 0, "epochs_done": 0, "epoch_loss_sum": 0.0, "epoch_loss_count": 0,
                  "best": None, "elapsed": 0.0, "run_id": uuid.uuid4().hex[:12]}
     state.setdefault("best", state.pop("best_badpix", None))

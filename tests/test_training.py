@@ -255,6 +255,56 @@ def test_resume_with_new_learning_rate_and_precise_bn(tmp_path):
                                    rtol=1e-5, err_msg=layer.name)
 
 
+def test_warmup_cosine_schedule_values_and_resume(tmp_path):
+    """WarmupCosine against hand-computed rates; a cosine run's log.csv holds
+    the scheduled rate at each epoch end, a resume continues the schedule from
+    the optimizer's restored step (and --steps stretches it), and a constant
+    --lr cannot silently replace a schedule."""
+    import math
+
+    import keras
+
+    import train as train_cli
+    from epi_orm_keras.training import (TrainConfig, TrainConfigError, WarmupCosine, read_log,
+                                        train)
+
+    schedule = WarmupCosine(1e-3, 1e-5, 4, 20)
+    expected = {0: 1e-3 / 4, 3: 1e-3, 4: 1e-3, 12: 1e-5 + 0.5 * (1e-3 - 1e-5),
+                20: 1e-5, 25: 1e-5}
+    for step, value in expected.items():
+        assert float(keras.ops.convert_to_numpy(schedule(step))) == pytest.approx(value, rel=1e-5)
+    assert WarmupCosine(**schedule.get_config()).get_config() == schedule.get_config()
+    with pytest.raises(ValueError, match="warmup=20, total=20"):
+        WarmupCosine(1e-3, 1e-5, 20, 20)
+
+    run = tmp_path / "run"
+    cfg = TrainConfig(run_dir=str(run), total_steps=10, steps_per_epoch=5, batch_size=8,
+                      lr=1e-3, lr_schedule="cosine", lr_warmup=2, lr_final=1e-5, val_pixels=50,
+                      checkpoint_every=5, bn_batches=0, model=ModelConfig(filters=4),
+                      data=_data())
+    train(cfg, log=lambda *x: None, verbose=0)
+
+    def cosine(step, total):      # the rate after `step` optimizer updates
+        return 1e-5 + 0.5 * (1e-3 - 1e-5) * (1 + math.cos(math.pi * (step - 2) / (total - 2)))
+
+    lrs = [float(r["lr"]) for r in read_log(run / "log.csv")]
+    assert lrs == pytest.approx([cosine(5, 10), 1e-5], rel=1e-4)
+    resumed = train_cli.resolve_config(train_cli.parse_args(
+        ["--run-dir", str(run), "--resume", "--steps", "15"]))
+    assert resumed.lr_schedule == "cosine" and resumed.lr_warmup == 2
+    lines = []
+    train(resumed, resume=True, log=lines.append, verbose=0)
+    assert any("(cosine schedule) from step 10" in line for line in lines), lines
+    lrs = [float(r["lr"]) for r in read_log(run / "log.csv")]
+    assert lrs == pytest.approx([cosine(5, 10), 1e-5, 1e-5], rel=1e-4)
+    model = keras.saving.load_model(max(run.glob("ckpt-*")) / "model.keras")
+    assert int(keras.ops.convert_to_numpy(model.optimizer.iterations)) == 15
+    assert isinstance(model.optimizer._learning_rate, WarmupCosine)
+    with pytest.raises(TrainConfigError, match="resumes with --lr-schedule cosine"):
+        train(TrainConfig(**{**resumed.__dict__, "lr_schedule": "constant", "total_steps": 20}),
+              resume=True, log=lambda *x: None, verbose=0)
+
+
 def test_init_weights_bf16_and_a_nan_loss_stop(tmp_path):
     """--init-weights copies a .keras model's weights in before the first step;
     a library caller asking for bf16 trains in bf16 (train() sets the policy);

@@ -1,0 +1,294 @@
+"""Time-bounded EPI-ORM training on a GPU machine with the JAX backend.
+
+The GPU machine this is meant for has JAX (with CUDA) but neither TensorFlow
+nor Keras nor a network. So the work is split in two:
+
+    # here: a machine with the dataset and pip (writes a git-ignored folder)
+    python benchmarks/gpu_train.py pack --bundle gpu_bundle
+    # there: from the repository root, the bundle beside the code
+    python3 benchmarks/gpu_train.py run --bundle gpu_bundle --out $OUT --minutes 9
+
+``pack`` copies what the cache needs (the training scenes with GT: their 17
+cross views, GT and parameters.cfg; the centre views of the texture scenes;
+never a test scene) and downloads the wheels of Keras and of the two
+packages Keras needs that such a machine lacks (namex, optree; for the target
+Python, default 3.12). ``run`` installs those wheels into a private folder if
+Keras is not importable, re-starts itself with the JAX backend, builds the
+patch cache in a scratch folder, times a few training steps to size the run
+(``steps/s x`` the time left, minus a reserve for validation), and trains with
+:func:`epi_orm_keras.training.train`: the committed weights as the start,
+the antinous held-out region as the real validation (best.keras picked by
+it), bf16, the warm-up + cosine learning-rate schedule. A callback stops the
+run at the deadline in any case (the epoch-end checkpoint and validation
+still run). Into ``--out`` go, flat: best.keras, log.csv, config.json,
+progress.png, summary.json (device, steps, steps/s, timings, best scores)
+and train.log.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+WHEELS = ("keras", "namex", "optree")
+"""Distributions Keras 3 needs that a JAX-only GPU machine lacks (its other
+requirements, numpy, h5py, absl-py, rich, ml-dtypes, packaging, are there)."""
+SITE = Path("/tmp/epi_orm_site")
+"""Where ``run`` installs the bundle's wheels when Keras is not importable."""
+
+
+def copy_scenes(data_dir: Path, bundle: Path) -> list:
+    """Copy into ``bundle/hci/additional`` what the cache reads: each training
+    scene with GT (17 cross views, GT, parameters.cfg) and the centre view (and
+    cfg) of each texture scene of :class:`CacheSettings`; other scenes are
+    skipped, a test scene under ``additional/`` is refused.
+
+    Returns:
+        the copied source paths.
+    """
+    sys.path.insert(0, str(ROOT))
+    from epi_orm_keras import hci, lightfield
+    from epi_orm_keras.cache import CacheSettings
+
+    textures = CacheSettings().texture_scenes
+    scenes_out = bundle / "hci" / "additional"
+    if scenes_out.exists():
+        shutil.rmtree(scenes_out)
+    copied = []
+    for scene in sorted((data_dir / "additional").iterdir()):
+        if scene.name in hci.TEST_SCENES:
+            raise SystemExit(f"error: {scene}: test scene {scene.name!r} under additional/")
+        if (scene / hci.GT_FILE).is_file():
+            files = [scene / hci.GT_FILE] + [scene / lightfield.view_file_name(r, c)
+                                              for r, c in dict.fromkeys(lightfield.cross_views())]
+        elif scene.name in textures:
+            files = [scene / lightfield.view_file_name(hci.CENTRE_VIEW, hci.CENTRE_VIEW)]
+        else:
+            continue
+        files += [scene / hci.CFG_FILE] if (scene / hci.CFG_FILE).is_file() else []
+        (scenes_out / scene.name).mkdir(parents=True)
+        for file in files:
+            shutil.copy2(file, scenes_out / scene.name / file.name)
+            copied.append(file)
+    return copied
+
+
+def _pack(args) -> int:
+    sys.path.insert(0, str(ROOT))
+    from epi_orm_keras import lightfield
+
+    bundle = args.bundle
+    copied = copy_scenes(Path(lightfield.resolve_data_dir(args.data_dir)), bundle)
+    scenes_out = bundle / "hci" / "additional"
+    wheels = bundle / "wheels"
+    if wheels.exists():
+        shutil.rmtree(wheels)
+    from importlib import metadata
+
+    pins = [f"{name}=={metadata.version(name)}" for name in WHEELS]
+    platforms = [f"--platform=manylinux_2_{n}_x86_64" for n in (17, 27, 28)] + [
+        "--platform=manylinux2014_x86_64"]
+    subprocess.run([sys.executable, "-m", "pip", "download", "--quiet", "--no-deps",
+                    "--only-binary=:all:", f"--python-version={args.python_version}",
+                    "--implementation=cp", *platforms, "-d", str(wheels), *pins], check=True)
+    size = sum(p.stat().st_size for p in bundle.rglob("*") if p.is_file())
+    (bundle / "MANIFEST.json").write_text(json.dumps({
+        "scenes": sorted(p.name for p in scenes_out.iterdir()), "files": len(copied),
+        "wheels": sorted(p.name for p in wheels.iterdir()), "bytes": size}, indent=2))
+    print(f"{bundle}: {len(copied)} scene files, {len(pins)} wheels ({', '.join(pins)}), "
+          f"{size / 2**20:.1f} MiB")
+    return 0
+
+
+def _ensure_keras(args) -> None:
+    """Re-exec with the bundle's wheels on the path when Keras is missing, and
+    with KERAS_BACKEND set, so both hold before Keras is first imported."""
+    env = dict(os.environ)
+    restart = env.get("KERAS_BACKEND") != args.backend
+    env["KERAS_BACKEND"] = args.backend
+    try:
+        import keras  # noqa: F401
+    except ImportError:
+        wheels = sorted((args.bundle / "wheels").glob("*.whl"))
+        if not wheels or env.get("EPI_ORM_SITE_INSTALLED"):
+            raise SystemExit(f"error: Keras is not installed and {args.bundle / 'wheels'} holds "
+                             "no usable wheels; run `gpu_train.py pack` on a machine with pip")
+        installed = subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-index",
+                                    "--no-deps", "--no-compile", "--upgrade", "--target", str(SITE),
+                                    *map(str, wheels)])
+        if installed.returncode:
+            raise SystemExit(f"error: pip could not install {args.bundle / 'wheels'} for this Python "
+                             f"{sys.version_info.major}.{sys.version_info.minor} (see above); pack "
+                             "again with --python-version set to it")
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(SITE), env.get("PYTHONPATH")]))
+        env["EPI_ORM_SITE_INSTALLED"] = "1"
+        restart = True
+    if restart:
+        sys.stdout.flush()
+        os.execve(sys.executable, [sys.executable, *sys.argv], env)
+
+
+def _run(args) -> int:
+    started = time.monotonic()
+    deadline = started + args.minutes * 60
+    _ensure_keras(args)
+    sys.path.insert(0, str(ROOT))
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    import keras
+    import numpy as np
+
+    from epi_orm_keras import cache as cache_lib
+    from epi_orm_keras import runtime
+    from epi_orm_keras.cache import CacheSettings
+    from epi_orm_keras.config import ModelConfig
+    from epi_orm_keras.model import build_model
+    from epi_orm_keras.sampling import TRAIN_STREAM, PatchDataset
+    from epi_orm_keras.training import TrainConfig, compile_model, read_log, train
+
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    scratch = args.scratch
+    scratch.mkdir(parents=True, exist_ok=True)
+    log_file = open(out / "train.log", "a")
+
+    def log(*parts):
+        line = " ".join(str(p) for p in parts)
+        print(line, flush=True)
+        log_file.write(line + "\n")
+        log_file.flush()
+
+    import jax
+
+    devices = [f"{d.platform}:{d.device_kind}" for d in jax.devices()]
+    log(f"backend {keras.backend.backend()}, keras {keras.__version__}, jax {jax.__version__}, "
+        f"devices {devices}")
+    data = CacheSettings(data_dir=str(args.bundle / "hci"), refocus=args.refocus,
+                         synthetic=args.synthetic, synthetic_size=tuple(args.synthetic_size),
+                         holdout_scenes=("antinous",), val_scenes=("synthetic",))
+    model_cfg = ModelConfig(filters=args.filters)
+    cache_path = scratch / "cache.h5"
+    t0 = time.monotonic()
+    cache_lib.ensure_cache(cache_path, data, log=log)
+    cache_s = time.monotonic() - t0
+    log(f"cache ready in {cache_s:.0f} s")
+
+    # Size the run: time training steps of the same network on real batches.
+    runtime.set_precision(args.precision)
+    train_sources, _, _ = cache_lib.load_cache(cache_path, cache_lib.fingerprint(data))
+    probe = build_model(model_cfg)
+    compile_model(probe, args.lr)
+    batches = PatchDataset(train_sources, args.batch_size, args.probe_steps + 3, args.seed + 1, 0,
+                           TRAIN_STREAM)
+    t0 = time.monotonic()
+    probe.train_on_batch(*batches[0])
+    compile_s = time.monotonic() - t0
+    for k in (1, 2):
+        probe.train_on_batch(*batches[k])
+    t0 = time.monotonic()
+    for k in range(3, args.probe_steps + 3):
+        loss = probe.train_on_batch(*batches[k])
+    float(np.asarray(loss))
+    probe_rate = args.probe_steps / (time.monotonic() - t0)
+    del probe
+    keras.backend.clear_session()
+    left = deadline - time.monotonic()
+    steps = args.steps or max(2 * args.epochs, int(probe_rate * left * (1 - args.reserve)))
+    steps_per_epoch = max(1, steps // args.epochs)
+    steps = steps_per_epoch * args.epochs
+    log(f"first step (compile) {compile_s:.1f} s, {probe_rate:.2f} steps/s; {left:.0f} s left: "
+        f"{steps} steps = {args.epochs} x {steps_per_epoch}")
+
+    run_dir = scratch / "run"
+    cfg = TrainConfig(run_dir=str(run_dir), cache=str(cache_path), total_steps=steps,
+                      steps_per_epoch=steps_per_epoch, batch_size=args.batch_size, lr=args.lr,
+                      lr_schedule="cosine", lr_warmup=min(args.warmup, steps // 4),
+                      lr_final=args.lr_final, val_pixels=args.val_pixels, seed=args.seed,
+                      precision=args.precision, checkpoint_every=max(steps_per_epoch, 1),
+                      init_weights=str(args.init_weights) if args.init_weights else None,
+                      monitor="val_antinous_holdout_badpix_0.07", data=data, model=model_cfg)
+
+    class Deadline(keras.callbacks.Callback):
+        """Stops at the deadline; fit still ends the epoch (checkpoint, validation)."""
+
+        def on_train_batch_end(self, batch, logs=None):
+            if time.monotonic() > deadline - args.finish_s:
+                self.model.stop_training = True
+
+    t0 = time.monotonic()
+    result = train(cfg, overwrite=True, log=log, callbacks=[Deadline()], verbose=2)
+    train_s = time.monotonic() - t0
+    rows = read_log(run_dir / "log.csv")
+    for name in ("best.keras", "log.csv", "config.json", "progress.png"):
+        if (run_dir / name).is_file():
+            shutil.copy2(run_dir / name, out / name)
+    best = min(rows, key=lambda r: float(r[cfg.monitor])) if rows else {}
+    summary = {
+        "devices": devices, "backend": keras.backend.backend(), "precision": args.precision,
+        "keras": keras.__version__, "jax": jax.__version__, "filters": args.filters,
+        "batch_size": args.batch_size, "cache_seconds": round(cache_s, 1),
+        "first_step_seconds": round(compile_s, 1), "probe_steps_per_s": round(probe_rate, 2),
+        "planned_steps": steps, "steps_done": result["step"],
+        "train_seconds": round(train_s, 1),
+        "fit_steps_per_s": round(result["step"] / float(rows[-1]["seconds"]), 2) if rows else None,
+        "best_epoch": best.get("epoch"), "best": {k: float(v) for k, v in best.items()
+                                                  if k.startswith("val_")},
+        "total_seconds": round(time.monotonic() - started, 1),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    log(json.dumps(summary, indent=2))
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    pack = sub.add_parser("pack", help="copy the scenes and download the wheels into a bundle")
+    pack.add_argument("--bundle", type=Path, default=ROOT / "gpu_bundle")
+    pack.add_argument("--data-dir", default=None, help="HCI root ($EPI_ORM_DATA when not given)")
+    pack.add_argument("--python-version", default="3.12", help="the GPU machine's Python")
+    run = sub.add_parser("run", help="install from the bundle if needed, build the cache, train")
+    run.add_argument("--bundle", type=Path, default=ROOT / "gpu_bundle")
+    run.add_argument("--out", type=Path, required=True, help="output folder (flat)")
+    run.add_argument("--scratch", type=Path, default=Path("/tmp/epi_orm_gpu"),
+                     help="cache and run folder (large; not copied to --out)")
+    run.add_argument("--minutes", type=float, default=9.0, help="wall-clock bound of the whole run")
+    run.add_argument("--finish-s", type=float, default=45.0,
+                     help="seconds before the bound at which training stops (final validation, "
+                          "checkpoint and copies take the rest)")
+    run.add_argument("--reserve", type=float, default=0.25,
+                     help="share of the time left kept for validation, BN recomputation and checkpoints")
+    run.add_argument("--steps", type=int, default=None, help="planned steps (default: sized by timing)")
+    run.add_argument("--epochs", type=int, default=8, help="validations (the planned steps are split in these)")
+    run.add_argument("--probe-steps", type=int, default=20)
+    run.add_argument("--backend", default="jax", choices=("jax", "tensorflow", "torch"))
+    run.add_argument("--precision", default="bf16", choices=("fp32", "bf16"))
+    run.add_argument("--filters", type=int, default=128)
+    run.add_argument("--batch-size", type=int, default=128)
+    run.add_argument("--lr", type=float, default=1e-4)
+    run.add_argument("--lr-final", type=float, default=1e-6)
+    run.add_argument("--warmup", type=int, default=500)
+    run.add_argument("--seed", type=int, default=17)
+    run.add_argument("--val-pixels", type=int, default=8192)
+    run.add_argument("--synthetic", type=int, default=8)
+    run.add_argument("--synthetic-size", type=int, nargs=2, default=(512, 512))
+    run.add_argument("--refocus", type=int, default=8)
+    run.add_argument("--init-weights", default=str(ROOT / "weights" / "epi_orm_hci.keras"),
+                     help="start from these weights (must fit --filters); 'none': from scratch")
+    args = parser.parse_args(argv)
+    if args.command == "pack":
+        return _pack(args)
+    if args.init_weights == "none":
+        args.init_weights = None
+    return _run(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,80 @@
+"""benchmarks/gpu_train.py: what its bundle holds, and the package on a machine
+without TensorFlow (the GPU machine it is written for has JAX only)."""
+
+import importlib.util
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("gpu_train", ROOT / "benchmarks" / "gpu_train.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_bundle_holds_the_cross_views_gt_and_texture_centres_only(data_dir, tmp_path):
+    from epi_orm_keras import cache, lightfield
+
+    source = tmp_path / "data" / "additional"
+    source.mkdir(parents=True)
+    shutil.copytree(data_dir / "additional" / "antinous", source / "antinous")
+    shutil.copytree(data_dir / "additional" / "greek", source / "greek")
+    (source / "antinous" / "notes.txt").write_text("not read by the cache")
+    copied = _script().copy_scenes(tmp_path / "data", tmp_path / "bundle")
+    held = tmp_path / "bundle" / "hci" / "additional"
+    antinous = sorted(p.name for p in (held / "antinous").iterdir())
+    assert len(antinous) == 17 + 2 and "gt_disp_lowres.pfm" in antinous
+    assert "parameters.cfg" in antinous and "notes.txt" not in antinous
+    assert sorted(p.name for p in (held / "greek").iterdir()) == ["input_Cam040.png",
+                                                                  "parameters.cfg"]
+    assert len(copied) == 21
+    lf = lightfield.read_light_field(held / "antinous")
+    assert lf.gt_disp is not None and lf.shape == (512, 512)
+    # The bundle is a dataset root the cache takes like the original.
+    settings = cache.CacheSettings(data_dir=str(tmp_path / "bundle" / "hci"), synthetic=0)
+    assert [p.name for p in cache.training_scene_paths(settings)] == ["antinous"]
+
+    shutil.copytree(data_dir / "training" / "cotton", source / "cotton")
+    with pytest.raises(SystemExit, match="test scene 'cotton'"):
+        _script().copy_scenes(tmp_path / "data", tmp_path / "bundle")
+
+
+def test_training_runs_under_jax_without_tensorflow(tmp_path):
+    """Two training steps and a prediction under the JAX backend with
+    TensorFlow made unimportable, as on the GPU machine."""
+    block = tmp_path / "site" / "sitecustomize.py"
+    block.parent.mkdir()
+    block.write_text(
+        "import importlib.abc, sys\n"
+        "class Block(importlib.abc.MetaPathFinder):\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name.split('.')[0] == 'tensorflow':\n"
+        "            raise ImportError('tensorflow blocked')\n"
+        "sys.meta_path.insert(0, Block())\n")
+    code = (
+        "import numpy as np, keras\n"
+        "from epi_orm_keras.config import ModelConfig\n"
+        "from epi_orm_keras.model import build_model\n"
+        "from epi_orm_keras.training import WarmupCosine, compile_model\n"
+        "m = build_model(ModelConfig(filters=4))\n"
+        "compile_model(m, WarmupCosine(1e-3, 1e-5, 1, 10))\n"
+        "x = np.random.default_rng(0).random((2, 9, 29, 3), np.float32)\n"
+        "y = np.zeros((2, 1, 1, 1), np.float32)\n"
+        "for _ in range(2): m.train_on_batch([x, x], y)\n"
+        "p = m.predict_on_batch([x, x])\n"
+        "import sys; assert 'tensorflow' not in sys.modules\n"
+        "print('ok', keras.backend.backend(), p.shape, int(m.optimizer.iterations))\n")
+    env = dict(os.environ, KERAS_BACKEND="jax", JAX_PLATFORMS="cpu",
+               PYTHONPATH=os.pathsep.join([str(block.parent), str(ROOT)]))
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "ok jax (2, 1, 1, 1) 2" in done.stdout
