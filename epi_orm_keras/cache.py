@@ -70,6 +70,9 @@ class CacheSettings:
         selfsup_scenes: scenes without GT (e.g. greek, kitchen, rosemary,
             vinyl) trained on with the photometric loss
             (:mod:`epi_orm_keras.losses`); their labels are NaN. Never test scenes.
+        render_dirs: folders whose scene folders (HCI layout, with GT; e.g.
+            written by ``render/render_lightfields.py``) are training scenes
+            like ``additional/*``.
         patch: patch geometry (:class:`PatchConfig`).
     """
 
@@ -98,10 +101,16 @@ class CacheSettings:
     selfsup_scenes: tuple = dataclasses.field(default=(), metadata={
         "help": "scenes without GT trained on with the self-supervised photometric loss",
         "nargs": "*"})
+    render_dirs: tuple = dataclasses.field(default=(), metadata={
+        "help": "folders of rendered scenes with GT (render/render_lightfields.py), trained on "
+                "like additional/* scenes", "nargs": "*"})
     patch: PatchConfig = PatchConfig()
 
     def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+        values = dataclasses.asdict(self)
+        if not values["render_dirs"]:
+            del values["render_dirs"]     # caches built before the field keep their fingerprint
+        return json.dumps(values, sort_keys=True)
 
     @classmethod
     def from_dict(cls, values: dict) -> "CacheSettings":
@@ -113,7 +122,7 @@ class CacheSettings:
         if "patch" in values:
             values["patch"] = PatchConfig(**values["patch"])
         for name in ("synthetic_size", "val_scenes", "texture_scenes", "holdout_scenes",
-                     "selfsup_scenes"):
+                     "selfsup_scenes", "render_dirs"):
             if name in values:
                 values[name] = tuple(values[name])
         return cls(**values)
@@ -124,10 +133,35 @@ VAL_SYNTHETIC_SEED = 999_999
 
 
 def training_scene_paths(settings: CacheSettings) -> list:
-    """Real training scenes: ``additional/*`` folders that have a GT.
+    """Training scenes with GT: ``additional/*`` folders that have one, then
+    the scene folders of each of ``settings.render_dirs``.
 
     Warns naming the benchmark's training scenes that are absent or lack GT.
+
+    Raises:
+        CacheError: a test scene among them; a render folder missing or
+            holding no scene with GT.
     """
+    return _additional_scenes(settings) + _rendered_scenes(settings)
+
+
+def _rendered_scenes(settings: CacheSettings) -> list:
+    found = []
+    for folder in map(Path, settings.render_dirs):
+        if not folder.is_dir():
+            raise CacheError(f"--render-dirs {folder}: folder not found")
+        scenes = [p for p in sorted(folder.iterdir())
+                  if p.is_dir() and not p.name.startswith(".") and (p / GT_FILE).is_file()]
+        if not scenes:
+            raise CacheError(f"--render-dirs {folder}: no scene folder with {GT_FILE} in it")
+        for scene in scenes:
+            if scene.name in TEST_SCENES:
+                raise CacheError(f"{scene}: test scene {scene.name!r} found among rendered scenes")
+        found += scenes
+    return found
+
+
+def _additional_scenes(settings: CacheSettings) -> list:
     if not settings.data_dir:
         return []
     root = Path(settings.data_dir) / "additional"
@@ -141,7 +175,7 @@ def training_scene_paths(settings: CacheSettings) -> list:
     missing = [name for name in TRAINING_SCENES if name not in {p.name for p in found}]
     if missing:
         warnings.warn(f"training scenes without GT or not found under {root}: {', '.join(missing)}",
-                      stacklevel=2)
+                      stacklevel=3)
     return found
 
 

@@ -248,6 +248,43 @@ def read_parameters(path) -> SceneParameters:
     return SceneParameters(**fields)
 
 
+def _rig_scale(params: SceneParameters, where: str) -> tuple[float, float]:
+    needed = ("baseline_mm", "focal_length_mm", "sensor_size_mm", "image_resolution_x_px",
+              "focus_distance_m")
+    missing = [name for name in needed if getattr(params, name) is None]
+    if missing:
+        raise LightFieldError(f"{where}: parameters lack {', '.join(missing)}")
+    scale = (params.baseline_mm * params.focal_length_mm * params.image_resolution_x_px
+             / (params.sensor_size_mm * 1000.0))
+    return scale, 1.0 / params.focus_distance_m
+
+
+def disparity_from_depth(depth_m: np.ndarray, params: SceneParameters) -> np.ndarray:
+    """The benchmark's disparity (pixels between adjacent views) of a depth
+    along the optical axis: ``d = b f R / s (1/Z - 1/Z_focus)`` (baseline b,
+    focal length f, sensor size s in mm, R pixels across, Z in mm), positive
+    in front of the focus plane.
+
+    Args:
+        depth_m: depth in metres, any shape.
+        params: the rig (baseline, focal length, sensor, resolution, focus distance).
+
+    Returns:
+        disparity, same shape (float64 for float64 input).
+
+    Raises:
+        LightFieldError: a rig value is missing.
+    """
+    scale, inv_focus = _rig_scale(params, "disparity_from_depth")
+    return scale * (1.0 / np.asarray(depth_m) - inv_focus)
+
+
+def depth_from_disparity(disparity: np.ndarray, params: SceneParameters) -> np.ndarray:
+    """Inverse of :func:`disparity_from_depth`: depth in metres."""
+    scale, inv_focus = _rig_scale(params, "depth_from_disparity")
+    return 1.0 / (np.asarray(disparity) / scale + inv_focus)
+
+
 # ------------------------------------------------------------------ light fields
 
 
