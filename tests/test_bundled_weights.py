@@ -7,6 +7,7 @@ prediction) and compares with the figures recorded for exactly those pixels of
 the full map; the full map's figures are checked to lie near them.
 """
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -26,6 +27,9 @@ def test_bundled_weights_reproduce_cotton(data_dir):
     from epi_orm_keras.weights import load_model_file
 
     record = json.loads(RECORD.read_text())
+    # The record describes this very file.
+    assert record["weights"] == WEIGHTS.relative_to(ROOT).as_posix()
+    assert hashlib.sha256(WEIGHTS.read_bytes()).hexdigest() == record["sha256"]
     assert record["validation"] not in hci.TEST_SCENES
     model, cfg, _ = load_model_file(WEIGHTS)
     assert cfg.input_y_order == "top-first"              # trained on the training layout
