@@ -770,9 +770,9 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
     run_dir = Path(cfg.run_dir)
     running = keras.backend.backend()
     if cfg.backend is not None and cfg.backend != running:
-        raise TrainConfigError(f"TrainConfig.backend is {cfg.backend!r} but Keras runs on {running!r}; "
-                         "the backend is chosen before Keras is imported (KERAS_BACKEND, or "
-                         "train.py --backend)")
+        raise TrainConfigError(f"TrainConfig.backend is {cfg.backend!r} but Keras runs on "
+                               f"{running!r}; the backend is chosen before Keras is imported "
+                               "(KERAS_BACKEND, or train.py --backend)")
     cfg = dataclasses.replace(cfg, backend=running)
     if resume and overwrite:
         raise RunFolderError(f"{run_dir}: --resume and --overwrite exclude each other")
@@ -798,7 +798,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
     selfsup = any(not np.isfinite(levels[0].label).any() for levels in train_sources)
     if cfg.monitor not in monitor_choices(picks):
         raise TrainConfigError(f"TrainConfig.monitor {cfg.monitor!r} is not a validation score of "
-                         f"this run; choose from {monitor_choices(picks)}")
+                               f"this run; choose from {monitor_choices(picks)}")
 
     if point is not None:
         ckpt, state, model = point

@@ -444,10 +444,8 @@ def render_scene(seed: int, out: Path, rig: RigConfig, textures: list, samples: 
         log(f"{name}: view {k + 1}/{len(views)} ({time.monotonic() - start:.0f} s)")
     disp_min = math.floor(float(disparity.min()) * 10) / 10
     disp_max = math.ceil(float(disparity.max()) * 10) / 10
-    import bpy
-
     write_cfg(tmp / hci.CFG_FILE, rig.params(disp_min, disp_max),
-              dict(scene=name, seed=seed, renderer=f"Blender {bpy.app.version_string} Cycles",
+              dict(scene=name, seed=seed, renderer=f"Blender {_bpy().app.version_string} Cycles",
                    samples=samples, denoise=denoise, objects=len(objects)))
     lightfield.write_atomic(tmp / "scene.json", json.dumps(spec, indent=1).encode())
     np.save(tmp / "object_index.npy", hit.astype(np.int16))
