@@ -1,12 +1,22 @@
 """Reduced-budget ablation (paper Table 1): ORM on/off, EPIR 0 vs 8, synthetic
 light fields on/off, the photometric loss on the no-GT scenes on/off,
-disparity-preserving augmentations on/off, each
-trained for the same number of steps, scored on the held-out bottom rows of
+disparity-preserving augmentations on/off, rendered light fields in place of
+and beside the synthetic planes, each trained for the same number of steps, scored on the held-out bottom rows of
 antinous (the real validation; `--holdout-scenes antinous` in every variant)
 and on cotton.
 
     python benchmarks/ablation.py --steps 1500 --filters 128 --out runs/ablation
     python benchmarks/ablation.py --variants full photometric --steps 1200 --filters 64
+    python benchmarks/ablation.py --variants rendered-8 rendered rendered+synthetic \
+        --render-dir renders --steps 1500 --out runs/ablation18
+
+The rendered variants take the scene folders of ``--render-dir`` (written by
+``render/render_lightfields.py``): ``rendered-8`` the first 8 (as many as the
+synthetic planes, so antinous keeps its share of the batches), ``rendered``
+all of them, both in place of the planes; ``rendered+synthetic`` all of them
+beside the 8 planes, and ``rendered+synthetic-share`` the same with antinous
+drawn as often as beside the 8 planes alone (1/9 of the patches; the other
+variants draw every scene equally often, so added scenes thin antinous out).
 
 Cotton is scored on a fixed random set of ``--pixels`` interior pixels (same
 set for every variant) to keep the budget small; the figures are BadPix
@@ -36,7 +46,50 @@ VARIANTS = {
                     dict(use_orm=True, refocus=8, synthetic=8, selfsup=True)),
     "augment": ("full + augmentations (mirror, flip, transpose, gamma, gain, noise)",
                 dict(use_orm=True, refocus=8, synthetic=8, augment=True)),
+    "rendered-8": ("8 rendered light fields in place of the synthetic planes",
+                   dict(use_orm=True, refocus=8, synthetic=0, rendered=8)),
+    "rendered": ("all rendered light fields in place of the synthetic planes",
+                 dict(use_orm=True, refocus=8, synthetic=0, rendered="all")),
+    "rendered+synthetic": ("all rendered light fields beside the 8 synthetic planes",
+                           dict(use_orm=True, refocus=8, synthetic=8, rendered="all")),
+    "rendered+synthetic-share": ("all rendered light fields beside the 8 synthetic planes, "
+                                 "antinous keeping 1/9 of the draws",
+                                 dict(use_orm=True, refocus=8, synthetic=8, rendered="all",
+                                      scene_share=(f"antinous={1 / 9:.6f}",))),
 }
+
+
+def rendered_subset(render_dir: Path, count, out: Path) -> Path:
+    """A folder of the rendered scenes one variant trains on.
+
+    Args:
+        render_dir: folder of rendered scene folders (those with GT count).
+        count: ``"all"`` or how many of them, in name order.
+        out: the ablation's output folder; a subset lives in
+            ``out/renders_<count>`` as symbolic links.
+
+    Returns:
+        (folder, n): ``render_dir`` itself for ``"all"``, else the subset
+        folder; n, the number of scenes in it.
+
+    Raises:
+        SystemExit: fewer scenes than ``count``.
+    """
+    from epi_orm_keras.hci import GT_FILE
+
+    scenes = sorted(p for p in render_dir.iterdir()
+                    if p.is_dir() and not p.name.startswith(".") and (p / GT_FILE).is_file())
+    if count == "all":
+        return render_dir, len(scenes)
+    if len(scenes) < count:
+        raise SystemExit(f"--render-dir {render_dir}: {len(scenes)} rendered scenes, the variant needs {count}")
+    subset = out / f"renders_{count}"
+    subset.mkdir(parents=True, exist_ok=True)
+    for scene in scenes[:count]:
+        link = subset / scene.name
+        if not link.exists():
+            link.symlink_to(scene.resolve(), target_is_directory=True)
+    return subset, count
 
 
 def main(argv=None) -> int:
@@ -50,9 +103,14 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=Path("runs/ablation"))
     parser.add_argument("--data-dir", default=None)
     parser.add_argument("--variants", nargs="+", choices=sorted(VARIANTS), default=list(VARIANTS))
+    parser.add_argument("--render-dir", type=Path, default=None,
+                        help="rendered scene folders for the rendered variants")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the weights and the batch stream")
     parser.add_argument("--photometric-weight", type=float, nargs="+", default=[1.0],
                         help="one photometric run per weight")
     args = parser.parse_args(argv)
+    if args.render_dir is None and any("rendered" in VARIANTS[k][1] for k in args.variants):
+        parser.error("the rendered variants need --render-dir")
 
     import keras
     import numpy as np
@@ -74,7 +132,9 @@ def main(argv=None) -> int:
     xs = rng.integers(border, 512 - border, args.pixels)
     px, py = epi.cut_patch_pairs(stacks, ys, xs)
     gt = cotton.gt_disp[ys, xs]
-    results = {}
+    summary_file = args.out / "ablation.json"
+    # Variants run by earlier calls into the same folder stay in the table.
+    results = json.loads(summary_file.read_text())["results"] if summary_file.is_file() else {}
     runs = [(key, weight) for key in args.variants
             for weight in (args.photometric_weight if VARIANTS[key][1].get("selfsup") else [0.0])]
     for key, weight in runs:
@@ -83,15 +143,26 @@ def main(argv=None) -> int:
             name, key = f"{name}, weight {weight:g}", f"{key}_w{weight:g}"
         run_dir = args.out / key
         model_cfg = ModelConfig(filters=args.filters, use_orm=variant["use_orm"])
+        if args.seed:
+            key = f"{key}_seed{args.seed}"
+            run_dir = args.out / key
         selfsup = SELFSUP_SCENES if variant.get("selfsup") else ()
+        rendered = variant.get("rendered")
+        render_dirs, n_rendered = (), 0
+        if rendered:
+            folder, n_rendered = rendered_subset(args.render_dir, rendered, args.out)
+            render_dirs = (str(folder),)
         data = CacheSettings(data_dir=str(data_dir), refocus=variant["refocus"],
                              synthetic=variant["synthetic"], holdout_scenes=("antinous",),
-                             selfsup_scenes=selfsup)
+                             selfsup_scenes=selfsup, render_dirs=render_dirs)
         cfg = TrainConfig(run_dir=str(run_dir), epochs=1, steps_per_epoch=args.steps,
                           val_pixels=4096, checkpoint_every=args.steps, precision=args.precision,
+                          seed=args.seed,
                           cache=str(args.out / f"cache_r{variant['refocus']}_s{variant['synthetic']}"
-                                    f"{'_selfsup' if selfsup else ''}.h5"),
+                                    f"{'_selfsup' if selfsup else ''}"
+                                    f"{f'_rendered{n_rendered}' if rendered else ''}.h5"),
                           photometric_weight=weight, augment=variant.get("augment", False),
+                          scene_share=variant.get("scene_share", ()),
                           data=data, model=model_cfg)
         start = time.perf_counter()
         train(cfg, resume=True, log=lambda *a: None)
@@ -101,13 +172,19 @@ def main(argv=None) -> int:
         last = read_log(run_dir / "log.csv")[-1]
         holdout = {k: float(last[f"val_antinous_holdout_{k}"])
                    for k in ("badpix_0.07", "mse_x100")}
+        if args.seed:
+            name = f"{name}, seed {args.seed}"
         results[name] = {**metrics.summarise_errors(pred - gt), "holdout": holdout,
-                         "minutes": minutes, **variant}
+                         "minutes": minutes, "steps": args.steps, "seed": args.seed, **variant}
+        if rendered:
+            results[name]["rendered_scenes"] = n_rendered
         print(name, results[name], flush=True)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "ablation.json").write_text(json.dumps(
-        {"date": time.strftime("%Y-%m-%d"), "steps": args.steps, "filters": args.filters, "pixels": args.pixels,
-         "precision": args.precision, "results": results}, indent=2))
+        args.out.mkdir(parents=True, exist_ok=True)
+        # Written after every variant, so an interrupted ablation keeps the finished ones.
+        summary_file.write_text(json.dumps(
+            {"date": time.strftime("%Y-%m-%d"), "filters": args.filters, "pixels": args.pixels,
+             "render_dir": str(args.render_dir) if args.render_dir else None,
+             "precision": args.precision, "results": results}, indent=2))
     print(f"\n| variant ({args.steps} steps, {args.filters} filters) | antinous_holdout BadPix "
           "0.07 | MSE*100 | cotton BadPix 0.07 | 0.03 | 0.01 | MSE*100 |")
     print("| --- | --- | --- | --- | --- | --- | --- |")

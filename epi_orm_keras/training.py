@@ -55,7 +55,8 @@ from .config import ModelConfig
 from .lightfield import write_atomic
 from .losses import SupervisedAndPhotometric
 from .model import build_model, config_from_model, recompute_batch_norm
-from .sampling import BN_STREAM, TRAIN_STREAM, PatchDataset
+from .sampling import (BN_STREAM, TRAIN_STREAM, PatchDataset, parse_scene_shares,
+                       scene_probabilities)
 
 RUN_FILES = ("config.json", "log.csv", "progress.png", "best.keras", "last.keras")
 """The files of a run folder besides its checkpoints (the cache is not part of a run)."""
@@ -137,6 +138,9 @@ class TrainConfig:
     augment: bool = _flag(False, "disparity-preserving augmentations of the training patches "
                                  "(mirror, flip, transpose, gamma, gain, noise; "
                                  "epi_orm_keras.augment)")
+    scene_share: tuple = _flag((), "NAME=FRACTION ...: these training scenes' shares of the "
+                                    "patch draws, the other scenes splitting the rest equally "
+                                    "(none: every scene equally likely, the original's sampling)")
     fused_bn: bool = _flag(False, "BN through TensorFlow's fused kernel (same weights; README "
                                   "'Deviations' says why it is not the default)")
     data: CacheSettings = dataclasses.field(default_factory=CacheSettings)
@@ -147,6 +151,7 @@ class TrainConfig:
             self.data = CacheSettings.from_dict(self.data)
         if isinstance(self.model, dict):
             self.model = ModelConfig.from_dict(self.model)
+        self.scene_share = tuple(self.scene_share)      # a list after a JSON round trip
         if self.data.patch != self.model.patch:      # the cache cuts what the model reads
             self.data = dataclasses.replace(self.data, patch=self.model.patch)
 
@@ -301,13 +306,16 @@ def validation_pixels(val_sources: list, n_pixels: int, border: int, seed: int):
 
 
 def precise_batch_norm(model: keras.Model, train_sources: list, n_batches: int, batch_size: int,
-                       seed: int, first_step: int = 0) -> int:
+                       seed: int, first_step: int = 0, probabilities=None) -> int:
     """Recompute the BN statistics over ``n_batches`` training batches of
     ``batch_size`` (:func:`model.recompute_batch_norm`): batches ``first_step``
     .. ``first_step + n_batches - 1`` of the BN stream (:data:`sampling.BN_STREAM`),
-    apart from the training stream, which is the same with or without them.
+    apart from the training stream, which is the same with or without them;
+    ``probabilities``: the training stream's scene probabilities, so that the
+    statistics are those of the batches trained on.
     """
-    batches = PatchDataset(train_sources, batch_size, n_batches, seed, first_step, BN_STREAM)
+    batches = PatchDataset(train_sources, batch_size, n_batches, seed, first_step, BN_STREAM,
+                           scene_probabilities=probabilities)
     return recompute_batch_norm(model, (batches[i][0] for i in range(n_batches)))
 
 
@@ -509,16 +517,19 @@ class PreciseBatchNorm(keras.callbacks.Callback):
     :func:`model.recompute_batch_norm`). Batch ``epoch * n_batches + i`` of the
     BN stream: the same statistics after a resume."""
 
-    def __init__(self, train_sources: list, n_batches: int, batch_size: int, seed: int):
+    def __init__(self, train_sources: list, n_batches: int, batch_size: int, seed: int,
+                 probabilities=None):
         super().__init__()
         self.train_sources, self.n_batches = train_sources, n_batches
         self.batch_size, self.seed = batch_size, seed
+        self.probabilities = probabilities
 
     def on_epoch_end(self, epoch, logs=None):
         if logs is not None and not _finite(logs.get("loss")):
             return
         precise_batch_norm(self.model, self.train_sources, self.n_batches, self.batch_size,
-                           self.seed, first_step=epoch * self.n_batches)
+                           self.seed, first_step=epoch * self.n_batches,
+                           probabilities=self.probabilities)
 
 
 class HCIValidation(keras.callbacks.Callback):
@@ -799,6 +810,10 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
     if cfg.monitor not in monitor_choices(picks):
         raise TrainConfigError(f"TrainConfig.monitor {cfg.monitor!r} is not a validation score of "
                                f"this run; choose from {monitor_choices(picks)}")
+    try:
+        probabilities = scene_probabilities(train_sources, parse_scene_shares(cfg.scene_share))
+    except ValueError as exc:
+        raise TrainConfigError(f"TrainConfig.scene_share {list(cfg.scene_share)}: {exc}") from None
 
     if point is not None:
         ckpt, state, model = point
@@ -841,7 +856,8 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
     checkpoint = RunCheckpoint(run_dir, state, cfg.checkpoint_every, log, cfg.monitor)
     ours = []
     if cfg.bn_batches:
-        ours.append(PreciseBatchNorm(train_sources, cfg.bn_batches, cfg.batch_size, cfg.seed))
+        ours.append(PreciseBatchNorm(train_sources, cfg.bn_batches, cfg.batch_size, cfg.seed,
+                                     probabilities))
     ours += [HCIValidation(picks, log), checkpoint,
              keras.callbacks.CSVLogger(str(run_dir / "log.csv"), append=True),
              ProgressPlot(run_dir / "log.csv", run_dir / "progress.png"),
@@ -853,7 +869,8 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
                                                          cfg.steps_per_epoch):
             data = PatchDataset(train_sources, cfg.batch_size, epochs * steps, cfg.seed,
                                 state["step"], TRAIN_STREAM, packed=selfsup,
-                                augment=AugmentSettings() if cfg.augment else None)
+                                augment=AugmentSettings() if cfg.augment else None,
+                                scene_probabilities=probabilities)
             fitted = model.fit(data, epochs=first_epoch + epochs, initial_epoch=first_epoch,
                                steps_per_epoch=steps, shuffle=False, verbose=verbose,
                                callbacks=ours + list(callbacks))

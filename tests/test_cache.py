@@ -170,3 +170,41 @@ def test_holdout_region_never_shares_a_pixel_with_training(data_dir, tmp_path):
     with pytest.raises(cache.CacheError, match=r"holdout scenes \['greek'\] are not training"):
         cache.build_cache(tmp_path / "g.h5", dataclasses.replace(settings, holdout_scenes=(
             "greek",)), log=lambda *a: None)
+
+
+def test_scene_shares_set_the_draw_probabilities(small_cache):
+    """Named scenes get their shares of the draws, the others split the rest;
+    no shares keeps the original's equal draws (the same stream as before)."""
+    train, _, _ = cache.load_cache(small_cache)
+    scenes = [[dataclasses.replace(level, name=name) for level in train[0]]
+              for name in ("antinous", "s1", "s2", "s3")]
+    assert sampling.parse_scene_shares(("antinous=0.4",)) == {"antinous": 0.4}
+    probabilities = sampling.scene_probabilities(scenes, {"antinous": 0.4})
+    np.testing.assert_allclose(probabilities, [0.4, 0.2, 0.2, 0.2])
+    np.testing.assert_allclose(sampling.scene_probabilities(scenes, {"s1": 0.1, "s3": 0.5}),
+                               [0.2, 0.1, 0.2, 0.5])
+    ids = sampling.draw_indices(scenes, np.random.default_rng(1), 40000, probabilities)[0]
+    # 4 standard deviations of a 40,000-draw frequency at p = 0.4 and 0.2: 0.0098, 0.0080.
+    assert abs(np.mean(ids == 0) - 0.4) < 0.0098
+    assert all(abs(np.mean(ids == k) - 0.2) < 0.008 for k in (1, 2, 3))
+    assert sampling.scene_probabilities(scenes, {}) is None
+    np.testing.assert_array_equal(sampling.draw_indices(scenes, np.random.default_rng(3), 100)[0],
+                                  np.random.default_rng(3).integers(4, size=100))
+    shared = sampling.PatchDataset(scenes, 8, 2, seed=3, scene_probabilities=probabilities)
+    px, _, labels = shared.batch_at(1)
+    ids, levels, ys, xs = sampling.draw_indices(scenes, sampling.batch_generator(0, 3, 1), 8,
+                                                probabilities)
+    want = np.array([scenes[i][k].label[y, x] for i, k, y, x in zip(ids, levels, ys, xs)])
+    np.testing.assert_array_equal(labels.reshape(-1), want)
+    for bad in ("antinous", "antinous=1", "antinous=0", "antinous=x", "=0.2"):
+        with pytest.raises(ValueError, match="expected NAME=FRACTION"):
+            sampling.parse_scene_shares((bad,))
+    with pytest.raises(ValueError, match="'s1' given twice"):
+        sampling.parse_scene_shares(("s1=0.1", "s1=0.2"))
+    with pytest.raises(ValueError, match=r"name \['greek'\], which are not training scenes of the "
+                                         r"cache \(antinous, s1, s2, s3\)"):
+        sampling.scene_probabilities(scenes, {"greek": 0.5})
+    with pytest.raises(ValueError, match="sum to 1.1 over 2 of 4 scenes"):
+        sampling.scene_probabilities(scenes, {"s1": 0.6, "s2": 0.5})
+    with pytest.raises(ValueError, match="sum to 0.8 over 4 of 4 scenes"):
+        sampling.scene_probabilities(scenes, dict(antinous=0.2, s1=0.2, s2=0.2, s3=0.2))

@@ -350,6 +350,11 @@ def test_init_weights_bf16_and_a_nan_loss_stop(tmp_path):
     assert not (tmp_path / "run" / "last.keras").exists()
     with pytest.raises(TrainConfigError, match="TrainConfig.backend is 'not-this-one' but Keras"):
         train(TrainConfig(run_dir=str(tmp_path / "r2"), backend="not-this-one"))
+    with pytest.raises(TrainConfigError, match=r"TrainConfig.scene_share \['antinous=0.5'\]: "
+                                               r"scene shares name \['antinous'\]"):
+        train(TrainConfig(run_dir=str(tmp_path / "r3"), scene_share=("antinous=0.5",),
+                          cache=str(tmp_path / "run" / "cache.h5"), data=_data()),
+              log=lambda *a: None)
 
 
 def test_scene_without_gt_trains_with_the_photometric_loss(data_dir, tmp_path):
