@@ -18,6 +18,10 @@ beside the 8 planes, and ``rendered+synthetic-share`` the same with antinous
 drawn as often as beside the 8 planes alone (1/9 of the patches; the other
 variants draw every scene equally often, so added scenes thin antinous out).
 
+``--init-weights weights/epi_orm_hci.keras --lr 1e-5`` fine-tunes trained
+weights instead of training from scratch; the table then starts with a row
+for those weights themselves, scored on the same pixels.
+
 Cotton is scored on a fixed random set of ``--pixels`` interior pixels (same
 set for every variant) to keep the budget small; the figures are BadPix
 0.07/0.03/0.01 and MSE*100 over those pixels. Results: ``<out>/ablation.json``
@@ -92,6 +96,24 @@ def rendered_subset(render_dir: Path, count, out: Path) -> Path:
     return subset, count
 
 
+def score_weights(weights: Path, cfg, px, py, gt) -> dict:
+    """The starting weights' own row: cotton's pixels and the held-out rows of
+    antinous (the pixels every run of ``cfg``'s cache validates on), with their
+    BN statistics as saved."""
+    from epi_orm_keras import cache, hci, metrics
+    from epi_orm_keras.evaluation import predict_batches
+    from epi_orm_keras.training import validation_logs, validation_pixels
+    from epi_orm_keras.weights import load_model_file
+
+    model, _, _ = load_model_file(weights)
+    _, val_sources, _ = cache.load_cache(cfg.cache)
+    logs = validation_logs(model, validation_pixels(val_sources, cfg.val_pixels, hci.EVAL_BORDER,
+                                                    cfg.seed))
+    holdout = {k: logs[f"val_antinous_holdout_{k}"] for k in ("badpix_0.07", "mse_x100")}
+    pred = predict_batches(model, px, py, batch_size=1024)
+    return {**metrics.summarise_errors(pred - gt), "holdout": holdout, "steps": 0}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=1500)
@@ -106,6 +128,9 @@ def main(argv=None) -> int:
     parser.add_argument("--render-dir", type=Path, default=None,
                         help="rendered scene folders for the rendered variants")
     parser.add_argument("--seed", type=int, default=0, help="seed of the weights and the batch stream")
+    parser.add_argument("--init-weights", type=Path, default=None,
+                        help="start every variant from these weights (.keras) instead of from scratch")
+    parser.add_argument("--lr", type=float, default=1e-4, help="RMSprop learning rate")
     parser.add_argument("--photometric-weight", type=float, nargs="+", default=[1.0],
                         help="one photometric run per weight")
     args = parser.parse_args(argv)
@@ -141,11 +166,12 @@ def main(argv=None) -> int:
         name, variant = VARIANTS[key]
         if variant.get("selfsup"):
             name, key = f"{name}, weight {weight:g}", f"{key}_w{weight:g}"
-        run_dir = args.out / key
         model_cfg = ModelConfig(filters=args.filters, use_orm=variant["use_orm"])
         if args.seed:
             key = f"{key}_seed{args.seed}"
-            run_dir = args.out / key
+        if args.init_weights:
+            key = f"{key}_from_{args.init_weights.stem}_lr{args.lr:g}"
+        run_dir = args.out / key
         selfsup = SELFSUP_SCENES if variant.get("selfsup") else ()
         rendered = variant.get("rendered")
         render_dirs, n_rendered = (), 0
@@ -157,7 +183,8 @@ def main(argv=None) -> int:
                              selfsup_scenes=selfsup, render_dirs=render_dirs)
         cfg = TrainConfig(run_dir=str(run_dir), epochs=1, steps_per_epoch=args.steps,
                           val_pixels=4096, checkpoint_every=args.steps, precision=args.precision,
-                          seed=args.seed,
+                          seed=args.seed, lr=args.lr,
+                          init_weights=str(args.init_weights) if args.init_weights else None,
                           cache=str(args.out / f"cache_r{variant['refocus']}_s{variant['synthetic']}"
                                     f"{'_selfsup' if selfsup else ''}"
                                     f"{f'_rendered{n_rendered}' if rendered else ''}.h5"),
@@ -174,8 +201,14 @@ def main(argv=None) -> int:
                    for k in ("badpix_0.07", "mse_x100")}
         if args.seed:
             name = f"{name}, seed {args.seed}"
+        if args.init_weights:
+            name = f"{name}, from {args.init_weights.name} at lr {args.lr:g}"
+            if args.init_weights.name not in results:
+                results[args.init_weights.name] = score_weights(args.init_weights, cfg, px, py, gt)
         results[name] = {**metrics.summarise_errors(pred - gt), "holdout": holdout,
-                         "minutes": minutes, "steps": args.steps, "seed": args.seed, **variant}
+                         "minutes": minutes, "steps": args.steps, "seed": args.seed, "lr": args.lr,
+                         "init_weights": str(args.init_weights) if args.init_weights else None,
+                         **variant}
         if rendered:
             results[name]["rendered_scenes"] = n_rendered
         print(name, results[name], flush=True)
