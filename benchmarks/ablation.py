@@ -1,9 +1,9 @@
 """Reduced-budget ablation (paper Table 1): ORM on/off, EPIR 0 vs 8, synthetic
 light fields on/off, the photometric loss on the no-GT scenes on/off,
 disparity-preserving augmentations on/off, rendered light fields in place of
-and beside the synthetic planes, each trained for the same number of steps, scored on the held-out bottom rows of
-antinous (the real validation; `--holdout-scenes antinous` in every variant)
-and on cotton.
+and beside the synthetic planes, each trained for the same number of steps,
+scored on the held-out bottom rows of antinous (the real validation;
+`--holdout-scenes antinous` in every variant) and on cotton.
 
     python benchmarks/ablation.py --steps 1500 --filters 128 --out runs/ablation
     python benchmarks/ablation.py --variants full photometric --steps 1200 --filters 64
@@ -41,6 +41,9 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 SELFSUP_SCENES = ("greek", "kitchen", "rosemary", "vinyl")
 
+HOLDOUT_KEYS = ("badpix_0.07", "mse_x100")
+"""The held-out antinous scores of the table."""
+
 VARIANTS = {
     "full": ("full (ORM, EPIR x8, synthetic)", dict(use_orm=True, refocus=8, synthetic=8)),
     "no-orm": ("no ORM (Baseline module)", dict(use_orm=False, refocus=8, synthetic=8)),
@@ -63,11 +66,12 @@ VARIANTS = {
 }
 
 
-def rendered_subset(render_dir: Path, count, out: Path) -> Path:
+def rendered_subset(render_dir: Path, count, out: Path) -> tuple[Path, int]:
     """A folder of the rendered scenes one variant trains on.
 
     Args:
-        render_dir: folder of rendered scene folders (those with GT count).
+        render_dir: folder of rendered scene folders (those with GT count,
+            found as the cache finds them).
         count: ``"all"`` or how many of them, in name order.
         out: the ablation's output folder; a subset lives in
             ``out/renders_<count>`` as symbolic links.
@@ -79,10 +83,9 @@ def rendered_subset(render_dir: Path, count, out: Path) -> Path:
     Raises:
         SystemExit: fewer scenes than ``count``.
     """
-    from epi_orm_keras.hci import GT_FILE
+    from epi_orm_keras.cache import CacheSettings, training_scene_paths
 
-    scenes = sorted(p for p in render_dir.iterdir()
-                    if p.is_dir() and not p.name.startswith(".") and (p / GT_FILE).is_file())
+    scenes = training_scene_paths(CacheSettings(data_dir=None, render_dirs=(str(render_dir),)))
     if count == "all":
         return render_dir, len(scenes)
     if len(scenes) < count:
@@ -109,7 +112,7 @@ def score_weights(weights: Path, cfg, px, py, gt) -> dict:
     _, val_sources, _ = cache.load_cache(cfg.cache)
     logs = validation_logs(model, validation_pixels(val_sources, cfg.val_pixels, hci.EVAL_BORDER,
                                                     cfg.seed))
-    holdout = {k: logs[f"val_antinous_holdout_{k}"] for k in ("badpix_0.07", "mse_x100")}
+    holdout = {k: logs[f"val_antinous_holdout_{k}"] for k in HOLDOUT_KEYS}
     pred = predict_batches(model, px, py, batch_size=1024)
     return {**metrics.summarise_errors(pred - gt), "holdout": holdout, "steps": 0}
 
@@ -197,8 +200,7 @@ def main(argv=None) -> int:
         model, _, _ = load_model_file(run_dir / "last.keras")
         pred = predict_batches(model, px, py, batch_size=1024)
         last = read_log(run_dir / "log.csv")[-1]
-        holdout = {k: float(last[f"val_antinous_holdout_{k}"])
-                   for k in ("badpix_0.07", "mse_x100")}
+        holdout = {k: float(last[f"val_antinous_holdout_{k}"]) for k in HOLDOUT_KEYS}
         if args.seed:
             name = f"{name}, seed {args.seed}"
         if args.init_weights:

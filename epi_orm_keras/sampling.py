@@ -3,11 +3,12 @@ draws them (paper Sec. 4.1), and the seeded ``keras.utils.PyDataset`` that
 feeds ``model.fit``.
 
 One batch: for each sample a scene uniformly at random (or with the shares
-of :func:`scene_probabilities`, an option), a refocus level uniformly, and a centre (y, x) uniform in [m, H - m) x [m, W - m) with m the
-patch margin (14), or within the scene's ``centre_rows`` when part of it is
-held out for validation; the patch pair is cut by :func:`epi.cut_patch_pairs` (the
-one cutter of training, validation and inference) and labelled with the
-level's ``gt - alpha``.
+of :func:`scene_probabilities`, an option), a refocus level uniformly, and a
+centre (y, x) uniform in [m, H - m) x [m, W - m) with m the patch margin (14),
+or within the scene's ``centre_rows`` when part of it is held out for
+validation; the patch pair is cut by :func:`epi.cut_patch_pairs` (the one
+cutter of training, validation and inference) and labelled with the level's
+``gt - alpha``.
 
 Batch ``k`` of a run is a pure function of ``(stream, seed, k)``: its generator
 is ``np.random.default_rng([stream, seed, k])``. So a resumed run continues
