@@ -6,6 +6,7 @@ Examples:
     python evaluate.py --lf-dir ../shared/lytro/2067
     python evaluate.py --weights model.hdf5 --scene cotton   # the authors' Keras-2 file
     python evaluate.py --weights weights/epi_orm_hci.keras model.hdf5 --scene cotton
+    python evaluate.py --scene cotton --tta        # median over the 8 light-field symmetries
 
 With several --weights files every scene is scored with each: outputs go to
 <out>/<label>/ (label: the file name without its suffix), <out>/metrics.json
@@ -51,6 +52,11 @@ def parse_args(argv=None):
                         help="model batch (512 keeps a 512x512 scene under 2 GB peak RSS)")
     parser.add_argument("--mixed-precision", choices=("fp32", "bf16"), default="fp32")
     parser.add_argument("--backend", choices=("tensorflow", "jax", "torch"), default=None)
+    parser.add_argument("--tta", action="store_true",
+                        help="test-time augmentation: the median of the predictions for the 8 "
+                             "disparity-preserving symmetries of the light field (mirror, flip, "
+                             "transpose and their products); 8x the time. Off: the original's "
+                             "single prediction")
     parser.add_argument("--keep-batch-norm", action="store_true",
                         help="predict with the BN layers as trained instead of folded into the "
                              "convolutions (same numbers to float rounding, slower)")
@@ -129,7 +135,7 @@ def main(argv=None) -> int:
     from epi_orm_keras import runtime
 
     runtime.select_backend(args.backend)
-    from epi_orm_keras import evaluation, lightfield, weights
+    from epi_orm_keras import augment, evaluation, lightfield, weights
 
     runtime.set_precision(args.mixed_precision)
     paths = args.weights or [DEFAULT_WEIGHTS]
@@ -165,6 +171,9 @@ def main(argv=None) -> int:
                             "label": label, "path": str(path), "out": str(out),
                             "input_y_order": cfg.input_y_order, "input_y_order_source": source,
                             "format": "keras2" if report is not None else "keras3"}})
+    symmetries = augment.SYMMETRIES if args.tta else None
+    if symmetries:
+        print(f"--tta: each pixel the median over {len(symmetries)} symmetric copies of its patches")
     described = [e["description"] for e in entries]
     results = []
     table = evaluation.format_table(results)
@@ -175,7 +184,8 @@ def main(argv=None) -> int:
             for entry in entries:
                 result = evaluation.evaluate_light_field(
                     entry["model"], lf, entry["out"], args.batch_size,
-                    progress=not args.no_progress, patch=entry["cfg"].patch)
+                    progress=not args.no_progress, patch=entry["cfg"].patch,
+                    symmetries=symmetries)
                 result["weights"] = entry["label"]
                 results.append(result)
                 compared.append((entry["label"], result["disparity"], result.get("metrics")))

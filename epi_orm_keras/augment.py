@@ -13,6 +13,9 @@ On patch pairs (``input_x`` left view first, ``input_y`` top view first) each
 is a re-indexing, so training applies them to sampled patches
 (:func:`mirror_patches` ...) at no cost: the patch pair of the transformed
 light field at the transformed pixel equals the transformed patch pair.
+Their products are the 8 symmetries of :data:`SYMMETRIES`
+(:func:`apply_symmetry`), over which inference can take the median
+(``evaluate.py --tta``).
 Photometric ones (gamma, per-channel gain, Gaussian noise) act on intensities
 only. :func:`augment_batch` applies them at random to a training batch.
 """
@@ -65,6 +68,40 @@ def transpose_patches(px, py):
     return py, px
 
 
+SYMMETRIES = tuple((m, f, t) for t in (False, True) for f in (False, True) for m in (False, True))
+"""The 8 disparity-preserving symmetries of a light field: (mirror, flip,
+transpose) flags, applied in that order; together the dihedral group of the
+square (identity first)."""
+
+
+def symmetry_name(symmetry) -> str:
+    """``"identity"``, ``"mirror"``, ``"mirror+flip+transpose"``, ..."""
+    names = [name for name, on in zip(("mirror", "flip", "transpose"), symmetry) if on]
+    return "+".join(names) or "identity"
+
+
+def apply_symmetry(px, py, symmetry):
+    """The patch pair of a symmetric copy of the light field at the image of
+    the pixel (:func:`mirror_patches`, :func:`flip_patches`,
+    :func:`transpose_patches`): it has the same disparity as (px, py).
+
+    Args:
+        px, py: (B, V, W, C) patches, ``input_y`` top view first.
+        symmetry: (mirror, flip, transpose) flags, one of :data:`SYMMETRIES`.
+
+    Returns:
+        (px, py) of the transformed light field, views of the inputs.
+    """
+    do_mirror, do_flip, do_transpose = symmetry
+    if do_mirror:
+        px, py = mirror_patches(px, py)
+    if do_flip:
+        px, py = flip_patches(px, py)
+    if do_transpose:
+        px, py = transpose_patches(px, py)
+    return px, py
+
+
 @dataclasses.dataclass(frozen=True)
 class AugmentSettings:
     """Probabilities and ranges of :func:`augment_batch`.
@@ -100,14 +137,9 @@ def augment_batch(px, py, rng: np.random.Generator, settings: AugmentSettings = 
     px, py = np.array(px, np.float32), np.array(py, np.float32)
     batch, channels = len(px), px.shape[-1]
     draws = rng.random((3, batch))
+    chosen = draws < np.array([[settings.mirror], [settings.flip], [settings.transpose]])
     for i in range(batch):
-        a, b = px[i:i + 1], py[i:i + 1]
-        if draws[0, i] < settings.mirror:
-            a, b = mirror_patches(a, b)
-        if draws[1, i] < settings.flip:
-            a, b = flip_patches(a, b)
-        if draws[2, i] < settings.transpose:
-            a, b = transpose_patches(a, b)
+        a, b = apply_symmetry(px[i:i + 1], py[i:i + 1], tuple(chosen[:, i]))
         px[i], py[i] = a[0].copy(), b[0].copy()     # a, b may view each other's rows
     gamma = np.exp(rng.uniform(np.log(settings.gamma[0]), np.log(settings.gamma[1]), batch))
     gain = rng.uniform(settings.gain[0], settings.gain[1], (batch, channels))

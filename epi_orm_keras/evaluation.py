@@ -16,8 +16,8 @@ from pathlib import Path
 import keras
 import numpy as np
 
-from . import epi, hci, metrics
-from .config import PatchConfig
+from . import augment, epi, hci, metrics
+from .config import TRAINING_ORDER, PatchConfig, check_input_y_order
 from .lightfield import LightField, write_atomic, write_pfm
 from .model import config_from_model, fold_batch_norm, has_batch_norm
 
@@ -28,7 +28,7 @@ DEFAULT_BATCH = 512
 
 def predict_disparity(model: keras.Model, stacks: epi.EPIStacks, batch_size: int = DEFAULT_BATCH,
                       chunk_size: int | None = None, progress: bool = True,
-                      region=None) -> np.ndarray:
+                      region=None, symmetries=None) -> np.ndarray:
     """Predict the disparity of every pixel.
 
     The next chunk's patches are cut in a worker thread while the model runs
@@ -45,6 +45,7 @@ def predict_disparity(model: keras.Model, stacks: epi.EPIStacks, batch_size: int
         chunk_size: pixels per chunk (default ``8 * batch_size``).
         progress: show a Keras progress bar.
         region: optional (y0, y1, x0, x1); pixels outside stay NaN.
+        symmetries: test-time augmentation (:func:`predict_batches`); None: off.
 
     Returns:
         float32 (H, W) disparity map.
@@ -60,24 +61,56 @@ def predict_disparity(model: keras.Model, stacks: epi.EPIStacks, batch_size: int
             px, py = pending.result()
             if i + 1 < len(chunks):
                 pending = pool.submit(epi.cut_patch_pairs, stacks, *chunks[i + 1])
-            out[ys, xs] = predict_batches(model, px, py, batch_size)
+            out[ys, xs] = predict_batches(model, px, py, batch_size, symmetries,
+                                          stacks.input_y_order)
             if bar is not None:
                 bar.add(len(ys))
     return out
 
 
-def predict_batches(model: keras.Model, px: np.ndarray, py: np.ndarray,
-                    batch_size: int) -> np.ndarray:
+def predict_batches(model: keras.Model, px: np.ndarray, py: np.ndarray, batch_size: int,
+                    symmetries=None, input_y_order: str = TRAINING_ORDER) -> np.ndarray:
     """Disparities of patch pairs, ``batch_size`` at a time.
 
     Args:
         model: EPI-ORM model (single or three outputs; the last is used).
         px, py: float32 (N, n_views, width, C) horizontal / vertical patches.
         batch_size: model batch; a shorter last batch is edge-padded to it.
+        symmetries: None for the patches as given (the original's test); else
+            test-time augmentation: the median of the predictions for these
+            symmetric copies of every pair (a sequence of
+            :data:`augment.SYMMETRIES` entries), each with the pixel's
+            disparity (the median: better than the mean on both validation
+            scenes, RESULTS.md).
+        input_y_order: ``py``'s view order (the symmetries act on the
+            training order; only used with ``symmetries``).
 
     Returns:
         float32 (N,) disparities.
     """
+    if symmetries is None:
+        return _predict_padded(model, px, py, batch_size)
+    symmetries = [tuple(bool(flag) for flag in s) for s in symmetries]
+    unknown = [s for s in symmetries if s not in augment.SYMMETRIES]
+    if not symmetries or unknown:
+        raise ValueError(f"symmetries must be a non-empty sequence of augment.SYMMETRIES "
+                         f"entries (mirror, flip, transpose), got {symmetries}")
+    check_input_y_order(input_y_order)
+    # Reversing the view axis converts between the two input_y orders both ways.
+    reverse = input_y_order != TRAINING_ORDER
+    py = py[:, ::-1] if reverse else py
+    preds = np.empty((len(symmetries), len(px)), np.float32)
+    for k, symmetry in enumerate(symmetries):
+        sx, sy = augment.apply_symmetry(px, py, symmetry)
+        sy = sy[:, ::-1] if reverse else sy
+        preds[k] = _predict_padded(model, np.ascontiguousarray(sx), np.ascontiguousarray(sy),
+                                   batch_size)
+    return np.median(preds, axis=0).astype(np.float32)
+
+
+def _predict_padded(model: keras.Model, px: np.ndarray, py: np.ndarray,
+                    batch_size: int) -> np.ndarray:
+    """:func:`predict_batches` of the pairs as given."""
     out = np.empty(len(px), dtype=np.float32)
     for start in range(0, len(px), batch_size):
         bx, by = px[start:start + batch_size], py[start:start + batch_size]
@@ -122,7 +155,8 @@ def _write_png(path: Path, image: np.ndarray) -> None:
 
 
 def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size: int = DEFAULT_BATCH,
-                         progress: bool = True, patch: PatchConfig | None = None) -> dict:
+                         progress: bool = True, patch: PatchConfig | None = None,
+                         symmetries=None) -> dict:
     """Predict one light field and write its outputs under ``out_dir``.
 
     Writes ``disp_maps/<scene>.pfm`` (HCI submission format, full H x W),
@@ -139,23 +173,26 @@ def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size
         patch: patch geometry and ``input_y`` view order the weights expect
             (``ModelConfig.patch`` from :func:`weights.load_model_file`);
             default: the model's geometry in the training order.
+        symmetries: test-time augmentation (:func:`predict_batches`); None: off.
 
     Returns:
-        ``{"scene", "runtime_s", "shape", "input_y_order", "disparity", and with
-        GT "metrics", "masks"}``.
+        ``{"scene", "runtime_s", "shape", "input_y_order", "tta" (the symmetries'
+        names or None), "disparity", and with GT "metrics", "masks"}``.
     """
     out_dir = Path(out_dir)
     patch = patch or config_from_model(model).patch
     start = time.perf_counter()
     stacks = epi.stacks_from_light_field(lf, patch)
-    disp = predict_disparity(model, stacks, batch_size=batch_size, progress=progress)
+    disp = predict_disparity(model, stacks, batch_size=batch_size, progress=progress,
+                             symmetries=symmetries)
     runtime = time.perf_counter() - start
     write_pfm(out_dir / "disp_maps" / f"{lf.name}.pfm", disp)
     write_atomic(out_dir / "runtimes" / f"{lf.name}.txt", f"{runtime:.6f}\n".encode())
     lo, hi = display_range(lf, disp)
     _write_png(out_dir / "figures" / f"{lf.name}_disp.png", colourise(disp, lo, hi))
     result = {"scene": lf.name, "runtime_s": runtime, "shape": list(disp.shape),
-              "input_y_order": patch.input_y_order}
+              "input_y_order": patch.input_y_order,
+              "tta": None if symmetries is None else [augment.symmetry_name(s) for s in symmetries]}
     if lf.gt_disp is not None:
         result["metrics"] = metrics.compute_metrics(disp, lf.gt_disp)
         result["masks"] = {name: metrics.compute_metrics(disp, lf.gt_disp, mask=mask)

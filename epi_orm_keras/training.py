@@ -274,6 +274,9 @@ def compile_model(model: keras.Model, lr, photometric_weight: float | None = Non
         loss = SupervisedAndPhotometric((cfg.n_views, cfg.patch_width, cfg.channels),
                                         photometric_weight)
     model.compile(optimizer=keras.optimizers.RMSprop(learning_rate=lr), loss=loss)
+    # Create RMSprop's accumulators now: created inside the first traced step,
+    # they make TensorFlow trace the training step a second time (seconds per run).
+    model.optimizer.build(model.trainable_variables)
 
 
 def learning_rate(model: keras.Model) -> float:
@@ -427,16 +430,24 @@ def _run_id_of_folder(run_dir: Path) -> str | None:
 
 
 def save_checkpoint(run_dir: Path, model: keras.Model, state: dict,
-                    keep: int = KEEP_CHECKPOINTS) -> Path:
+                    keep: int = KEEP_CHECKPOINTS, model_file: Path | None = None) -> Path:
     """Model (weights + optimizer state) and run state, atomically (folder
     rename); then prune this run's older checkpoints to the newest ``keep``
-    by step number. Checkpoints of another run id are never touched."""
+    by step number. Checkpoints of another run id are never touched.
+
+    Args:
+        model_file: a ``.keras`` file of ``model`` saved just now, moved into
+            the checkpoint instead of saving the model again.
+    """
     final = run_dir / f"ckpt-{state['step']:09d}"
     tmp = run_dir / f".ckpt-{state['step']:09d}.tmp"
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
-    model.save(tmp / "model.keras")
+    if model_file is None:
+        model.save(tmp / "model.keras")
+    else:
+        os.replace(model_file, tmp / "model.keras")
     (tmp / "state.json").write_text(json.dumps(state, indent=2))
     if final.exists():
         shutil.rmtree(final)
@@ -622,11 +633,16 @@ class RunCheckpoint(keras.callbacks.Callback):
         logs.update(loss=total / max(count, 1), step=self.state["step"],
                     seconds=round(self.state["elapsed"], 1), lr=learning_rate(self.model))
         score = logs.get(self.monitor)
+        # One serialisation serves best.keras, last.keras and the checkpoint (each
+        # save walks every layer: most of an epoch end's time on small models).
+        # best.keras is written before the checkpoint that records its score.
+        saved = self.run_dir / ".tmp-epoch-end.keras"
+        self.model.save(saved)
         if score is not None and (self.state["best"] is None or score < self.state["best"]):
             self.state["best"] = float(score)
-            save_model_atomic(self.model, self.run_dir / "best.keras")
-        save_model_atomic(self.model, self.run_dir / "last.keras")
-        save_checkpoint(self.run_dir, self.model, self.state)
+            copy_atomic(saved, self.run_dir / "best.keras")
+        copy_atomic(saved, self.run_dir / "last.keras")
+        save_checkpoint(self.run_dir, self.model, self.state, model_file=saved)
         self.saved_step = self.state["step"]
 
 
@@ -684,6 +700,13 @@ def save_model_atomic(model: keras.Model, path: Path) -> None:
     """``model.save(path)`` to a temporary name, then renamed into place."""
     tmp = path.with_name(f".tmp-{path.name}")
     model.save(tmp)
+    os.replace(tmp, path)
+
+
+def copy_atomic(source: Path, path: Path) -> None:
+    """Copy ``source`` to a temporary name beside ``path``, then rename it into place."""
+    tmp = path.with_name(f".tmp-{path.name}")
+    shutil.copyfile(source, tmp)
     os.replace(tmp, path)
 
 

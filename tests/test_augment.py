@@ -37,6 +37,36 @@ def test_patch_augmentations_equal_the_transformed_light_field(synthetic_small):
         np.testing.assert_array_equal(moved.gt_disp[ty, tx], lf.gt_disp[ys, xs], err_msg=name)
 
 
+
+def test_symmetries_equal_the_transformed_light_fields(synthetic_small):
+    """Each of the 8 symmetries (mirror, then flip, then transpose) on patch
+    pairs equals the pair of the light field transformed alike at the image of
+    the pixel, with the same GT there; all 8 differ; the identity is first."""
+    lf = synthetic_small
+    height, width = lf.shape
+    ys, xs = np.mgrid[20:height - 20:9, 20:width - 20:6]
+    ys, xs = ys.ravel(), xs.ravel()
+    px, py = epi.cut_patch_pairs(epi.stacks_from_light_field(lf), ys, xs)
+    assert len(set(augment.SYMMETRIES)) == 8 and augment.SYMMETRIES[0] == (False,) * 3
+    assert augment.symmetry_name((True, False, True)) == "mirror+transpose"
+    seen = []
+    for symmetry in augment.SYMMETRIES:
+        moved, ty, tx = lf, ys, xs
+        if symmetry[0]:
+            moved, tx = augment.mirror(moved), width - 1 - tx
+        if symmetry[1]:
+            moved, ty = augment.flip(moved), height - 1 - ty
+        if symmetry[2]:
+            moved, ty, tx = augment.transpose(moved), tx, ty
+        want_x, want_y = epi.cut_patch_pairs(epi.stacks_from_light_field(moved), ty, tx)
+        got_x, got_y = augment.apply_symmetry(px, py, symmetry)
+        name = augment.symmetry_name(symmetry)
+        np.testing.assert_array_equal(got_x, want_x, err_msg=name)
+        np.testing.assert_array_equal(got_y, want_y, err_msg=name)
+        np.testing.assert_array_equal(moved.gt_disp[ty, tx], lf.gt_disp[ys, xs], err_msg=name)
+        assert not any(np.array_equal(got_x, x) and np.array_equal(got_y, y) for x, y in seen)
+        seen.append((got_x, got_y))
+
 def test_augment_batch_is_seeded_and_photometric_changes_stay_in_range(synthetic_small):
     lf = synthetic_small
     ys, xs = np.mgrid[20:40:4, 20:40:4]

@@ -25,16 +25,9 @@ SMALL = (64, 64)
 # ------------------------------------------------------------ run folders
 
 def _cfg(run_dir, steps, **kw):
-    from epi_orm_keras.training import TrainConfig
+    from conftest import tiny_train_config
 
-    from epi_orm_keras.cache import CacheSettings
-
-    base = dict(run_dir=str(run_dir), total_steps=steps, steps_per_epoch=5, batch_size=8,
-                val_pixels=50, checkpoint_every=5, bn_batches=1, model=ModelConfig(filters=4),
-                data=CacheSettings(data_dir=None, refocus=0, synthetic=1, synthetic_size=SMALL,
-                                   texture_scenes=()))
-    base.update(kw)
-    return TrainConfig(**base)
+    return tiny_train_config(run_dir, steps, **kw)
 
 
 def _snapshot(run_dir):
@@ -42,20 +35,10 @@ def _snapshot(run_dir):
             if p.is_file() and p.name != "cache.h5"}
 
 
-@pytest.fixture(scope="module")
-def _trained_once(tmp_path_factory):
-    from epi_orm_keras.training import train
-
-    run = tmp_path_factory.mktemp("trained") / "run"
-    result = train(_cfg(run, 10), log=lambda *a: None)
-    assert sorted(p.name for p in run.glob("ckpt-*")) == ["ckpt-000000005", "ckpt-000000010"]
-    return run, result
-
-
 @pytest.fixture
-def finished_run(_trained_once, tmp_path):
+def finished_run(tiny_run, tmp_path):
     """A copy of a 10-step run: epochs 1-2, checkpoints at steps 5 and 10."""
-    source, result = _trained_once
+    source, result = tiny_run
     run = tmp_path / "run"
     shutil.copytree(source, run)
     return run, result

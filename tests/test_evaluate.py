@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import re
 import shutil
@@ -13,8 +14,9 @@ from epi_orm_keras.config import ModelConfig
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _tiny_weights(folder, seed, name="tiny"):
-    """A tiny EPI-ORM (4 filters) with random weights, saved as a .keras file."""
+def _tiny_weights(folder, seed, name="tiny", gain=20):
+    """A tiny EPI-ORM (4 filters) with random weights, saved as a .keras file;
+    ``gain`` scales the output layer's kernel (the spread of its outputs)."""
     import keras
 
     from epi_orm_keras.model import build_model
@@ -23,7 +25,7 @@ def _tiny_weights(folder, seed, name="tiny"):
     cfg = ModelConfig(filters=4)
     model = build_model(cfg)
     head = model.get_layer("loss_output")
-    head.set_weights([head.get_weights()[0] * 20, head.get_weights()[1]])
+    head.set_weights([head.get_weights()[0] * gain, head.get_weights()[1]])
     path = folder / f"{name}.keras"
     model.save(path)
     return path
@@ -32,6 +34,13 @@ def _tiny_weights(folder, seed, name="tiny"):
 @pytest.fixture(scope="module")
 def small_weights(tmp_path_factory):
     return _tiny_weights(tmp_path_factory.mktemp("weights"), 3)
+
+
+@pytest.fixture(scope="module")
+def spread_weights(tmp_path_factory):
+    """Outputs 250x as spread as small_weights', so that the symmetric copies
+    of a patch get predictions far apart compared with float rounding."""
+    return _tiny_weights(tmp_path_factory.mktemp("spread"), 3, name="spread", gain=5000)
 
 
 def test_prediction_equals_direct_patches(small_weights, synthetic_small, tmp_path):
@@ -94,6 +103,42 @@ def test_predict_batches_pads_the_last_batch(small_weights, synthetic_small):
     assert got.shape == (23,) and got.dtype == np.float32
     np.testing.assert_allclose(got, want, atol=1e-5)
 
+
+
+def test_tta_is_the_median_over_the_symmetries_in_either_view_order(spread_weights, synthetic_small):
+    """predict_batches(symmetries=...) against a numpy median of the model's
+    predictions on each symmetric pair; a bottom-first input_y is turned to
+    the training order for the symmetries and back for the model."""
+    from epi_orm_keras import augment, evaluation
+    from epi_orm_keras.weights import load_model_file
+
+    model, _, _ = load_model_file(spread_weights)
+    stacks = epi.stacks_from_light_field(synthetic_small)
+    ys, xs = np.arange(5, 28), np.arange(40, 63)          # 23 pixels: batches 16, 7
+    px, py = epi.cut_patch_pairs(stacks, ys, xs)
+
+    def plain(x, y):
+        return model.predict([x, y], verbose=0).reshape(-1).astype(np.float64)
+
+    singles = [plain(*augment.apply_symmetry(px, py, s)) for s in augment.SYMMETRIES]
+    got = evaluation.predict_batches(model, px, py, 16, augment.SYMMETRIES)
+    np.testing.assert_allclose(got, np.median(singles, axis=0), atol=1e-5)
+    assert np.abs(got - np.mean(singles, axis=0)).max() > 1e-4         # not the mean
+    assert np.abs(np.subtract(singles[1:], singles[0])).mean() > 1e-3  # 100x the tolerance
+    only = evaluation.predict_batches(model, px, py, 16, augment.SYMMETRIES[:1])
+    np.testing.assert_allclose(only, evaluation.predict_batches(model, px, py, 16), atol=1e-6)
+
+    bottom = dataclasses.replace(stacks, input_y_order="bottom-first")
+    bx, by = epi.cut_patch_pairs(bottom, ys, xs)
+    np.testing.assert_array_equal(by, py[:, ::-1])
+    want = np.median([plain(a, b[:, ::-1]) for a, b in
+                    (augment.apply_symmetry(px, py, s) for s in augment.SYMMETRIES)], axis=0)
+    got = evaluation.predict_batches(model, bx, by, 16, augment.SYMMETRIES, "bottom-first")
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    with pytest.raises(ValueError, match=r"got \[\(True, True\)\]"):
+        evaluation.predict_batches(model, px, py, 16, [(True, True)])
+    with pytest.raises(ValueError, match="got \\[\\]"):
+        evaluation.predict_batches(model, px, py, 16, [])
 
 def test_cli_batch_default_is_the_library_default():
     import evaluate as evaluate_cli
@@ -258,6 +303,31 @@ def test_cli_boxes_stand_in_compares_two_weights(small_weights, data_dir, tmp_pa
     table_file = (out / "table.txt").read_text()
     assert all(line in table_file for line in table)
 
+
+
+def test_cli_tta_writes_the_symmetry_median(spread_weights, data_dir, tmp_path, capsys):
+    """--tta: the map is predict_disparity over the 8 symmetries (each pixel the
+    median of its 8 symmetric copies' predictions); metrics.json names them."""
+    from epi_orm_keras import augment, evaluation
+    from epi_orm_keras.weights import load_model_file
+
+    scene = tmp_path / "cotton48"
+    _cropped_copy(data_dir / "training" / "cotton", scene, 48)
+    out = tmp_path / "out"
+    code, stdout, err = _main(capsys, "--lf-dir", str(scene), "--weights", str(spread_weights),
+                              "--out", str(out), "--tta", "--no-progress")
+    assert code == 0, err[-3000:]
+    assert "--tta: each pixel the median over 8 symmetric copies" in stdout
+    got = lightfield.read_pfm(out / "disp_maps" / "cotton48.pfm")
+    model, _, _ = load_model_file(spread_weights)
+    stacks = epi.stacks_from_light_field(lightfield.read_light_field(scene))
+    want = evaluation.predict_disparity(model, stacks, progress=False,
+                                        symmetries=augment.SYMMETRIES)
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    plain = evaluation.predict_disparity(model, stacks, progress=False)
+    assert np.abs(got - plain).mean() > 1e-3                 # 100x the tolerance
+    summary = json.loads((out / "metrics.json").read_text())
+    assert summary["scenes"][0]["tta"] == [augment.symmetry_name(s) for s in augment.SYMMETRIES]
 
 def test_cli_keeps_finished_scenes_when_a_later_one_fails(small_weights, data_dir, tmp_path,
                                                           capsys):

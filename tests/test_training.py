@@ -3,6 +3,7 @@
 import contextlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -218,22 +219,20 @@ def test_distribute_matches_single_device(tmp_path):
     assert losses["two"] == pytest.approx(losses["one"], rel=0.05), losses
 
 
-def test_resume_with_new_learning_rate_and_precise_bn(tmp_path):
+def test_resume_with_new_learning_rate_and_precise_bn(tiny_run, tmp_path):
     """--resume --lr: the new rate applies from the resumed step, the log
     records both; the resumed run's saved config is its starting point; the
     saved BN statistics are the precise-BN average of the epoch's own batches."""
     import keras
 
     import train as train_cli
+    from conftest import tiny_train_config
     from epi_orm_keras.model import batch_norm_layers
-    from epi_orm_keras.training import (TrainConfig, precise_batch_norm, read_log,
-                                        read_run_config, train)
+    from epi_orm_keras.training import precise_batch_norm, read_log, read_run_config, train
 
     run = tmp_path / "run"
-    cfg = TrainConfig(run_dir=str(run), total_steps=10, steps_per_epoch=5, batch_size=8,
-                      lr=1e-3, val_pixels=50, checkpoint_every=5, bn_batches=2,
-                      model=ModelConfig(filters=4), data=_data())
-    train(cfg, log=lambda *x: None, verbose=0)
+    shutil.copytree(tiny_run[0], run)                  # 10 steps at lr 1e-3, epochs of 5
+    cfg = tiny_train_config(run, 10)
     resumed = train_cli.resolve_config(train_cli.parse_args(
         ["--run-dir", str(run), "--resume", "--steps", "15", "--lr", "2e-4"]))
     assert resumed.data == cfg.data and resumed.model == cfg.model and resumed.batch_size == 8
