@@ -80,8 +80,8 @@ def predict_batches(model: keras.Model, px: np.ndarray, py: np.ndarray, batch_si
             test-time augmentation: the median of the predictions for these
             symmetric copies of every pair (a sequence of
             :data:`augment.SYMMETRIES` entries), each with the pixel's
-            disparity (the median: better than the mean on both validation
-            scenes, RESULTS.md).
+            disparity (the median: the lower BadPix 0.07 of the two on the
+            validation scenes, RESULTS.md).
         input_y_order: ``py``'s view order (the symmetries act on the
             training order; only used with ``symmetries``).
 
