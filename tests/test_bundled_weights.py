@@ -4,7 +4,9 @@ weights/epi_orm_hci.results.json (and RESULTS.md).
 The full 512x512 map takes minutes on a 2-core CPU, so the test predicts every
 5th row and column of the evaluated region (9,409 pixels, each an independent
 prediction) and compares with the figures recorded for exactly those pixels of
-the full map; the full map's figures are checked to lie near them.
+the full map; the full map's figures are checked to lie near them. The
+test-time symmetries (``evaluate.py --tta``, 8 predictions a pixel) are checked
+on every 15th row and column (1,089 pixels).
 """
 
 import hashlib
@@ -23,7 +25,7 @@ KEYS = ("badpix_0.07", "badpix_0.03", "badpix_0.01", "mse_x100")
 def test_bundled_weights_reproduce_cotton(data_dir):
     if not WEIGHTS.is_file():
         pytest.skip(f"no bundled weights at {WEIGHTS}")
-    from epi_orm_keras import epi, evaluation, hci, lightfield, metrics
+    from epi_orm_keras import augment, epi, evaluation, hci, lightfield, metrics
     from epi_orm_keras.weights import load_model_file
 
     record = json.loads(RECORD.read_text())
@@ -48,3 +50,18 @@ def test_bundled_weights_reproduce_cotton(data_dir):
         assert got[key] == pytest.approx(record["cotton_every_5th_pixel"][key], abs=0.05), key
         # The sample stands for the full map (MSE, outlier-driven, least closely).
         assert got[key] == pytest.approx(record["cotton"][key], rel=0.1), key
+
+    # --tta on the 15th rows and columns (a subset of the pixels above).
+    sub = ((ys - hci.EVAL_BORDER) % 15 == 0) & ((xs - hci.EVAL_BORDER) % 15 == 0)
+    tta = np.full(lf.shape, np.nan, dtype=np.float32)
+    tta[ys[sub], xs[sub]] = evaluation.predict_batches(model, px[sub], py[sub], 1024,
+                                                       augment.SYMMETRIES)
+    got_tta = metrics.compute_metrics(tta, lf.gt_disp)
+    single = np.where(np.isfinite(tta), disp, np.nan)
+    got_single = metrics.compute_metrics(single, lf.gt_disp)
+    assert got_tta["pixels"] == got_single["pixels"] == 33 * 33
+    for key in KEYS:
+        # One pixel is 0.092 BadPix points here: float rounding only.
+        assert got_tta[key] == pytest.approx(record["cotton_every_15th_pixel_tta"][key],
+                                             abs=0.05), key
+        assert got_tta[key] < got_single[key], key             # better on every figure
