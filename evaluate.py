@@ -173,7 +173,8 @@ def main(argv=None) -> int:
                             "format": "keras2" if report is not None else "keras3"}})
     symmetries = augment.SYMMETRIES if args.tta else None
     if symmetries:
-        print(f"--tta: each pixel the median over {len(symmetries)} symmetric copies of its patches")
+        print(f"--tta: each pixel the median over {len(symmetries)} symmetric copies of its "
+              "patches")
     described = [e["description"] for e in entries]
     results = []
     table = evaluation.format_table(results)

@@ -190,9 +190,9 @@ def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size
     write_atomic(out_dir / "runtimes" / f"{lf.name}.txt", f"{runtime:.6f}\n".encode())
     lo, hi = display_range(lf, disp)
     _write_png(out_dir / "figures" / f"{lf.name}_disp.png", colourise(disp, lo, hi))
+    names = None if symmetries is None else [augment.symmetry_name(s) for s in symmetries]
     result = {"scene": lf.name, "runtime_s": runtime, "shape": list(disp.shape),
-              "input_y_order": patch.input_y_order,
-              "tta": None if symmetries is None else [augment.symmetry_name(s) for s in symmetries]}
+              "input_y_order": patch.input_y_order, "tta": names}
     if lf.gt_disp is not None:
         result["metrics"] = metrics.compute_metrics(disp, lf.gt_disp)
         result["masks"] = {name: metrics.compute_metrics(disp, lf.gt_disp, mask=mask)

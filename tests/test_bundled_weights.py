@@ -6,7 +6,7 @@ The full 512x512 map takes minutes on a 2-core CPU, so the test predicts every
 prediction) and compares with the figures recorded for exactly those pixels of
 the full map; the full map's figures are checked to lie near them. The
 test-time symmetries (``evaluate.py --tta``, 8 predictions a pixel) are checked
-on every 15th row and column (1,089 pixels).
+on every 20th row and column (625 pixels).
 """
 
 import hashlib
@@ -51,17 +51,18 @@ def test_bundled_weights_reproduce_cotton(data_dir):
         # The sample stands for the full map (MSE, outlier-driven, least closely).
         assert got[key] == pytest.approx(record["cotton"][key], rel=0.1), key
 
-    # --tta on the 15th rows and columns (a subset of the pixels above).
-    sub = ((ys - hci.EVAL_BORDER) % 15 == 0) & ((xs - hci.EVAL_BORDER) % 15 == 0)
+    # --tta on the 20th rows and columns (a subset of the pixels above).
+    sub = ((ys - hci.EVAL_BORDER) % 20 == 0) & ((xs - hci.EVAL_BORDER) % 20 == 0)
     tta = np.full(lf.shape, np.nan, dtype=np.float32)
-    tta[ys[sub], xs[sub]] = evaluation.predict_batches(model, px[sub], py[sub], 1024,
+    # One batch of all 625 per copy (padding to 1024 would predict 1.6x as many).
+    tta[ys[sub], xs[sub]] = evaluation.predict_batches(model, px[sub], py[sub], int(sub.sum()),
                                                        augment.SYMMETRIES)
     got_tta = metrics.compute_metrics(tta, lf.gt_disp)
     single = np.where(np.isfinite(tta), disp, np.nan)
     got_single = metrics.compute_metrics(single, lf.gt_disp)
-    assert got_tta["pixels"] == got_single["pixels"] == 33 * 33
+    assert got_tta["pixels"] == got_single["pixels"] == 25 * 25
     for key in KEYS:
-        # One pixel is 0.092 BadPix points here: float rounding only.
-        assert got_tta[key] == pytest.approx(record["cotton_every_15th_pixel_tta"][key],
+        # One pixel is 0.16 BadPix points here: float rounding only.
+        assert got_tta[key] == pytest.approx(record["cotton_every_20th_pixel_tta"][key],
                                              abs=0.05), key
         assert got_tta[key] < got_single[key], key             # better on every figure

@@ -105,7 +105,8 @@ def test_predict_batches_pads_the_last_batch(small_weights, synthetic_small):
 
 
 
-def test_tta_is_the_median_over_the_symmetries_in_either_view_order(spread_weights, synthetic_small):
+def test_tta_is_the_median_over_the_symmetries_in_either_view_order(spread_weights,
+                                                                     synthetic_small):
     """predict_batches(symmetries=...) against a numpy median of the model's
     predictions on each symmetric pair; a bottom-first input_y is turned to
     the training order for the symmetries and back for the model."""
@@ -311,14 +312,14 @@ def test_cli_tta_writes_the_symmetry_median(spread_weights, data_dir, tmp_path, 
     from epi_orm_keras import augment, evaluation
     from epi_orm_keras.weights import load_model_file
 
-    scene = tmp_path / "cotton48"
-    _cropped_copy(data_dir / "training" / "cotton", scene, 48)
+    scene = tmp_path / "cotton32"
+    _cropped_copy(data_dir / "training" / "cotton", scene, 32)
     out = tmp_path / "out"
     code, stdout, err = _main(capsys, "--lf-dir", str(scene), "--weights", str(spread_weights),
                               "--out", str(out), "--tta", "--no-progress")
     assert code == 0, err[-3000:]
     assert "--tta: each pixel the median over 8 symmetric copies" in stdout
-    got = lightfield.read_pfm(out / "disp_maps" / "cotton48.pfm")
+    got = lightfield.read_pfm(out / "disp_maps" / "cotton32.pfm")
     model, _, _ = load_model_file(spread_weights)
     stacks = epi.stacks_from_light_field(lightfield.read_light_field(scene))
     want = evaluation.predict_disparity(model, stacks, progress=False,

@@ -75,7 +75,7 @@ def test_small_model_learns_and_user_callbacks_see_validation(tmp_path):
 
     model_cfg = ModelConfig(filters=16)
     cfg = TrainConfig(run_dir=str(tmp_path / "run"), epochs=2, steps_per_epoch=50,
-                      batch_size=64, lr=1e-3, val_pixels=0, checkpoint_every=1000, bn_batches=3,
+                      batch_size=64, lr=1e-3, val_pixels=1024, checkpoint_every=1000, bn_batches=3,
                       model=model_cfg, data=_data(synthetic=3, synthetic_size=(96, 96)))
     record = Record()
     result = train(cfg, log=lambda *a: None, callbacks=[record], verbose=0)
@@ -83,7 +83,7 @@ def test_small_model_learns_and_user_callbacks_see_validation(tmp_path):
     keras.utils.set_random_seed(cfg.seed)
     initial = build_model(model_cfg)
     _, val, _ = cache.load_cache(tmp_path / "run" / "cache.h5")
-    picks = validation_pixels(val, 0, 15, cfg.seed)
+    picks = validation_pixels(val, cfg.val_pixels, 15, cfg.seed)
     before = validate(initial, picks)["mae"]
     after = result["history"][-1]["val_mae"]
     assert after <= 0.7 * before, (before, after)
