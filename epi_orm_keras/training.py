@@ -638,10 +638,11 @@ class RunCheckpoint(keras.callbacks.Callback):
         # best.keras is written before the checkpoint that records its score.
         saved = self.run_dir / ".tmp-epoch-end.keras"
         self.model.save(saved)
+        payload = saved.read_bytes()
         if score is not None and (self.state["best"] is None or score < self.state["best"]):
             self.state["best"] = float(score)
-            copy_atomic(saved, self.run_dir / "best.keras")
-        copy_atomic(saved, self.run_dir / "last.keras")
+            write_atomic(self.run_dir / "best.keras", payload)
+        write_atomic(self.run_dir / "last.keras", payload)
         save_checkpoint(self.run_dir, self.model, self.state, model_file=saved)
         self.saved_step = self.state["step"]
 
@@ -700,13 +701,6 @@ def save_model_atomic(model: keras.Model, path: Path) -> None:
     """``model.save(path)`` to a temporary name, then renamed into place."""
     tmp = path.with_name(f".tmp-{path.name}")
     model.save(tmp)
-    os.replace(tmp, path)
-
-
-def copy_atomic(source: Path, path: Path) -> None:
-    """Copy ``source`` to a temporary name beside ``path``, then rename it into place."""
-    tmp = path.with_name(f".tmp-{path.name}")
-    shutil.copyfile(source, tmp)
     os.replace(tmp, path)
 
 
