@@ -383,7 +383,9 @@ def load_cache(path, expected_fingerprint: str | None = None) -> tuple[list, lis
                 raise CacheError(f"{path}: stale cache: fingerprint {attrs['fingerprint'][:12]} "
                                  f"does not match the current data and settings "
                                  f"({expected_fingerprint[:12]}); rebuild it")
-            margin = PatchConfig(**json.loads(attrs["settings"])["patch"]).margin
+            # The settings' patch is the trained model's (TrainConfig keeps them
+            # equal), so the stacks cut input_y in the order that model reads.
+            patch = PatchConfig(**json.loads(attrs["settings"])["patch"])
             groups = []
             for split in ("train", "val"):
                 scenes = []
@@ -392,7 +394,9 @@ def load_cache(path, expected_fingerprint: str | None = None) -> tuple[list, lis
                     rows = None if rows is None else tuple(int(r) for r in rows)
                     scenes.append([CachedSource(scene_name, float(level.attrs["alpha"]),
                                                 epi.EPIStacks(_verified(level, "rows"),
-                                                              _verified(level, "cols"), margin),
+                                                              _verified(level, "cols"),
+                                                              patch.margin,
+                                                              patch.input_y_order),
                                                 _verified(level, "label"), rows)
                                    for _, level in sorted(scene.items())])
                 groups.append(scenes)

@@ -104,7 +104,9 @@ class ModelConfig:
     layer2_blocks: int = 4
     mid_blocks: int = 3
     res_blocks: int = 6
-    input_y_order: str = TRAINING_ORDER
+    input_y_order: str = dataclasses.field(default=TRAINING_ORDER, metadata={
+        "help": "view order of the vertical EPI patch input_y; with --init-weights "
+                "the default yields to the file's own order", "choices": tuple(INPUT_Y_ORDERS)})
 
     def __post_init__(self):
         for field in ("n_views", "patch_width", "channels", "filters"):

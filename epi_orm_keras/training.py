@@ -753,11 +753,43 @@ def epoch_segments(step: int, total: int, steps_per_epoch: int) -> list:
     return segments
 
 
-def _copy_weights(model: keras.Model, path) -> None:
-    """Weights of the model in ``path`` (.keras or Keras-2) into ``model``, by layer name."""
-    from .weights import WeightsError, load_model_file
+def initial_weights(cfg: TrainConfig, log=print):
+    """The model file of ``cfg.init_weights`` and ``cfg`` with its view order.
 
-    source, _, _ = load_model_file(path)
+    Weights expect ``input_y`` in the order they were trained with, so a run
+    from them trains on patches cut that way: the default order (top-first)
+    yields to the file's own (bottom-first for the authors' Keras-2 file);
+    any other order in ``cfg`` that differs from the file's is refused.
+
+    Returns:
+        (cfg, source): ``cfg`` with ``model.input_y_order`` (and so the
+        cache's patch order) set to the file's; ``source`` the loaded model.
+
+    Raises:
+        TrainConfigError: a non-default ``cfg.model.input_y_order`` that
+            differs from the file's.
+        WeightsError: the file cannot be loaded.
+    """
+    from .config import TRAINING_ORDER
+    from .weights import load_model_file
+
+    source, source_cfg, _ = load_model_file(cfg.init_weights)
+    order = source_cfg.input_y_order
+    if cfg.model.input_y_order != order:
+        if cfg.model.input_y_order != TRAINING_ORDER:
+            raise TrainConfigError(
+                f"--init-weights {cfg.init_weights} expects input_y {order}, but the run asks "
+                f"for {cfg.model.input_y_order}; drop --input-y-order to train in the file's order")
+        log(f"--init-weights {cfg.init_weights}: input_y {order}, the file's order, for the "
+            "patches of this run and the models it saves")
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, input_y_order=order))
+    return cfg, source
+
+
+def _copy_weights(model: keras.Model, source: keras.Model, path) -> None:
+    """Weights of ``source`` (loaded from ``path``) into ``model``, by layer name."""
+    from .weights import WeightsError
+
     for layer in model.layers:
         if layer.weights:
             try:
@@ -815,10 +847,12 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
         log(f"--overwrite: removed {len(existing)} item(s) of the previous run in {run_dir}")
     run_dir.mkdir(parents=True, exist_ok=True)
     runtime.set_precision(cfg.precision)
-    point = None
+    point = source = None
     if resume:
         with _strategy_scope(cfg):
             point = _resume_point(run_dir, log)
+    if point is None and cfg.init_weights:
+        cfg, source = initial_weights(cfg, log)
     cache_path = Path(cfg.cache) if cfg.cache else run_dir / "cache.h5"
     cache_lib.ensure_cache(cache_path, cfg.data, log=log)
     train_sources, val_sources, _ = cache_lib.load_cache(cache_path, cache_lib.fingerprint(cfg.data))
@@ -859,8 +893,8 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
         keras.utils.set_random_seed(cfg.seed)
         with _strategy_scope(cfg):
             model = build_model(cfg.model, batch_norm="fused" if cfg.fused_bn else "layer")
-            if cfg.init_weights:
-                _copy_weights(model, cfg.init_weights)
+            if source is not None:
+                _copy_weights(model, source, cfg.init_weights)
             compile_model(model, learning_rate_of(cfg),
                           cfg.photometric_weight if selfsup else None)
         state = {"step": 0, "epochs_done": 0, "epoch_loss_sum": 0.0, "epoch_loss_count": 0,
