@@ -36,7 +36,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from . import epi, lightfield, refocus, synthetic
+from . import epi, lightfield, pseudo_labels, refocus, synthetic
 from .config import PatchConfig
 from .hci import CFG_FILE, EVAL_BORDER, GT_FILE, TEST_SCENES, TRAINING_SCENES
 
@@ -73,6 +73,9 @@ class CacheSettings:
         render_dirs: folders whose scene folders (HCI layout, with GT; e.g.
             written by ``render/render_lightfields.py``) are training scenes
             like ``additional/*``.
+        pseudo_label_dirs: output folders of :mod:`epi_orm_keras.pseudo_labels`:
+            each scene's views with its pseudo GT (NaN where unlabelled) as
+            the label; the sampler centres patches on labelled pixels only.
         patch: patch geometry (:class:`PatchConfig`).
     """
 
@@ -104,12 +107,17 @@ class CacheSettings:
     render_dirs: tuple = dataclasses.field(default=(), metadata={
         "help": "folders of rendered scenes with GT (render/render_lightfields.py), trained on "
                 "like additional/* scenes", "nargs": "*"})
+    pseudo_label_dirs: tuple = dataclasses.field(default=(), metadata={
+        "help": "folders written by python -m epi_orm_keras.pseudo_labels: their scenes are "
+                "trained on with the pseudo GT as labels, centres drawn only where labelled",
+        "nargs": "*"})
     patch: PatchConfig = PatchConfig()
 
     def to_json(self) -> str:
         values = dataclasses.asdict(self)
-        if not values["render_dirs"]:
-            del values["render_dirs"]     # caches built before the field keep their fingerprint
+        for name in ("render_dirs", "pseudo_label_dirs"):
+            if not values[name]:
+                del values[name]     # caches built before the field keep their fingerprint
         return json.dumps(values, sort_keys=True)
 
     @classmethod
@@ -122,7 +130,7 @@ class CacheSettings:
         if "patch" in values:
             values["patch"] = PatchConfig(**values["patch"])
         for name in ("synthetic_size", "val_scenes", "texture_scenes", "holdout_scenes",
-                     "selfsup_scenes", "render_dirs"):
+                     "selfsup_scenes", "render_dirs", "pseudo_label_dirs"):
             if name in values:
                 values[name] = tuple(values[name])
         return cls(**values)
@@ -220,11 +228,42 @@ def fingerprint(settings: CacheSettings) -> str:
             pass
     for name in settings.selfsup_scenes:
         sources.append(_selfsup_scene(name, settings))
+    for folder in pseudo_label_scenes(settings):
+        digest.update(_file_digest([folder / pseudo_labels.PSEUDO_GT_FILE]).encode())
+        sources.append(Path(pseudo_labels.read_record(folder)["source"]))
     for scene in sources:
         files = [p for p in Path(scene).iterdir()
                  if p.name.startswith("input_Cam") or p.name in (GT_FILE, CFG_FILE)]
         digest.update(_file_digest(files).encode())
     return digest.hexdigest()
+
+
+def pseudo_label_scenes(settings: CacheSettings) -> list:
+    """The pseudo-labelled scene folders of ``settings.pseudo_label_dirs``.
+
+    Raises:
+        CacheError: a folder missing or without scenes, a record that cannot
+            be read, a test scene as the source, or a scene name that is also
+            another training scene's (both folders named).
+    """
+    found = []
+    try:
+        for root in settings.pseudo_label_dirs:
+            for folder in pseudo_labels.pseudo_scene_folders(root):
+                record = pseudo_labels.read_record(folder)
+                pseudo_labels.check_source(Path(record["source"]).name, record["source"])
+                found.append(folder)
+    except pseudo_labels.PseudoLabelError as exc:
+        raise CacheError(f"--pseudo-label-dirs: {exc}") from None
+    if found:
+        taken = {p.name: p for p in training_scene_paths(settings)}
+        for folder in found:
+            other = taken.get(folder.name)
+            if other is not None:
+                raise CacheError(f"training scene name {folder.name!r} is taken twice: {other} "
+                                 f"and the pseudo-labelled {folder}")
+            taken[folder.name] = folder
+    return found
 
 
 def _selfsup_scene(name: str, settings: CacheSettings) -> Path:
@@ -274,9 +313,10 @@ def build_cache(path, settings: CacheSettings, log=print) -> Path:
     """
     path = Path(path)
     real = training_scene_paths(settings)
-    if not real and settings.synthetic == 0:
-        raise CacheError(f"no training data: no scene with GT under {settings.data_dir}/additional "
-                         "and --synthetic 0")
+    pseudo = pseudo_label_scenes(settings)
+    if not real and not pseudo and settings.synthetic == 0:
+        raise CacheError(f"no training data: no scene with GT under {settings.data_dir}/additional, "
+                         "no --pseudo-label-dirs and --synthetic 0")
     textures = _texture_images(settings)
     margin = settings.patch.margin
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -300,6 +340,13 @@ def build_cache(path, settings: CacheSettings, log=print) -> Path:
                 rows, held = holdout_split(lf.shape[0], settings.holdout_rows, margin, scene)
                 _write_levels(val.create_group(f"{scene.name}_holdout"), lf, [0.0], margin, held)
             _write_levels(train.create_group(scene.name), lf, alphas, margin, rows)
+        for folder in pseudo:
+            lf = pseudo_labels.load_pseudo_light_field(folder)
+            alphas = refocus.refocus_schedule(*lf.disparity_range(), settings.refocus)
+            share = 100 * float(np.isfinite(lf.gt_disp).mean())
+            log(f"cache: {lf.name}: {len(alphas)} refocus level(s), pseudo GT on {share:.1f}% "
+                "of the pixels")
+            _write_levels(train.create_group(lf.name), lf, alphas, margin)
         for name in settings.selfsup_scenes:
             lf = lightfield.read_light_field(_selfsup_scene(name, settings), load_gt=False)
             alphas = refocus.refocus_schedule(*lf.disparity_range(), settings.refocus)
@@ -352,13 +399,42 @@ class CachedSource:
 
     ``centre_rows``: (lo, hi), the rows patches may be centred on (a scene
     with a held-out region), or None for every row a patch fits around.
-    ``label`` is NaN everywhere for a scene without GT (self-supervised)."""
+    ``label`` is NaN everywhere for a scene without GT (self-supervised).
+    ``centres``: for a label that is finite at only part of the pixels (a
+    pseudo GT), the flat indices (y * W + x) of the labelled pixels a patch
+    may be centred on; None when every pixel or none is labelled."""
 
     name: str
     alpha: float
     stacks: epi.EPIStacks
     label: np.ndarray
     centre_rows: tuple | None = None
+    centres: np.ndarray | None = None
+
+
+def labelled_centres(label: np.ndarray, margin: int, centre_rows=None) -> np.ndarray | None:
+    """Flat indices of the pixels the sampler may centre a patch on: inside
+    ``margin`` of every edge, within ``centre_rows``, and labelled (finite).
+
+    Returns:
+        int64 (n,) sorted, or None when the label is finite everywhere or
+        nowhere (then every centre counts: :func:`sampling.draw_indices`).
+
+    Raises:
+        CacheError: a partial label with no usable centre.
+    """
+    finite = np.isfinite(label)
+    if finite.all() or not finite.any():
+        return None
+    height, width = label.shape
+    low, high = centre_rows or (margin, height - margin)
+    allowed = np.zeros_like(finite)
+    allowed[max(low, margin):min(high, height - margin), margin:width - margin] = True
+    centres = np.flatnonzero(finite & allowed)
+    if centres.size == 0:
+        raise CacheError(f"a partially labelled source has no labelled pixel a patch fits "
+                         f"around (margin {margin}, centre rows {centre_rows})")
+    return centres
 
 
 def load_cache(path, expected_fingerprint: str | None = None) -> tuple[list, list, dict]:
@@ -392,13 +468,16 @@ def load_cache(path, expected_fingerprint: str | None = None) -> tuple[list, lis
                 for scene_name, scene in f[split].items():
                     rows = scene.attrs.get("centre_rows")
                     rows = None if rows is None else tuple(int(r) for r in rows)
-                    scenes.append([CachedSource(scene_name, float(level.attrs["alpha"]),
-                                                epi.EPIStacks(_verified(level, "rows"),
-                                                              _verified(level, "cols"),
-                                                              patch.margin,
-                                                              patch.input_y_order),
-                                                _verified(level, "label"), rows)
-                                   for _, level in sorted(scene.items())])
+                    levels = [CachedSource(scene_name, float(level.attrs["alpha"]),
+                                           epi.EPIStacks(_verified(level, "rows"),
+                                                         _verified(level, "cols"), patch.margin,
+                                                         patch.input_y_order),
+                                           _verified(level, "label"), rows)
+                              for _, level in sorted(scene.items())]
+                    # Every level's label is gt - alpha: labelled at the same pixels.
+                    centres = labelled_centres(levels[0].label, patch.margin, rows)
+                    scenes.append([dataclasses.replace(level, centres=centres)
+                                   for level in levels])
                 groups.append(scenes)
     except CacheError:
         raise

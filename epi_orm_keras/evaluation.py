@@ -90,6 +90,22 @@ def predict_batches(model: keras.Model, px: np.ndarray, py: np.ndarray, batch_si
     """
     if symmetries is None:
         return _predict_padded(model, px, py, batch_size)
+    preds = symmetric_predictions(model, px, py, batch_size, symmetries, input_y_order)
+    return np.median(preds, axis=0).astype(np.float32)
+
+
+def symmetric_predictions(model: keras.Model, px: np.ndarray, py: np.ndarray, batch_size: int,
+                          symmetries, input_y_order: str = TRAINING_ORDER) -> np.ndarray:
+    """The model's disparity for each symmetric copy of each patch pair.
+
+    Args:
+        model, px, py, batch_size: as :func:`predict_batches`.
+        symmetries: a non-empty sequence of :data:`augment.SYMMETRIES` entries.
+        input_y_order: ``py``'s view order (the symmetries act on the training order).
+
+    Returns:
+        float32 (len(symmetries), N): row k the predictions for symmetry k.
+    """
     symmetries = [tuple(bool(flag) for flag in s) for s in symmetries]
     unknown = [s for s in symmetries if s not in augment.SYMMETRIES]
     if not symmetries or unknown:
@@ -105,7 +121,7 @@ def predict_batches(model: keras.Model, px: np.ndarray, py: np.ndarray, batch_si
         sy = sy[:, ::-1] if reverse else sy
         preds[k] = _predict_padded(model, np.ascontiguousarray(sx), np.ascontiguousarray(sy),
                                    batch_size)
-    return np.median(preds, axis=0).astype(np.float32)
+    return preds
 
 
 def _predict_padded(model: keras.Model, px: np.ndarray, py: np.ndarray,

@@ -9,6 +9,8 @@ evaluation border, the paper's test scenes and their published numbers
 
 from __future__ import annotations
 
+from pathlib import Path
+
 GRID = 9
 """Angular resolution: 9x9 views per scene."""
 
@@ -54,3 +56,38 @@ PAPER_RESULTS = {
 
 TEST_SCENES = tuple(PAPER_RESULTS)
 """The paper's eight test scenes: never used for training or model selection."""
+
+HELD_OUT_CATEGORIES = ("training", "stratified", "test")
+"""Benchmark category folders whose scenes are never a source of training,
+pseudo-labelling, textures or model selection: the paper's reported scenes
+and the benchmark's hidden-GT test scenes. The guard goes by scene name and by
+category folder; a copy of such a scene under another name in another folder
+is not recognised (there is no content check)."""
+
+
+class HeldOutSceneError(ValueError):
+    """A benchmark test or reported scene offered as a training-side source."""
+
+
+def check_source_scene(name: str, role: str, path=None) -> None:
+    """Refuse a held-out benchmark scene as a ``role`` source.
+
+    Args:
+        name: the scene's name (its folder name).
+        role: what it was offered as ("training scene", "pseudo-label source", ...).
+        path: its folder, when known: a folder inside one of
+            :data:`HELD_OUT_CATEGORIES` is refused whatever its name.
+
+    Raises:
+        HeldOutSceneError: naming the scene, the role and why.
+    """
+    category = next((c for c in HELD_OUT_CATEGORIES if name in BENCHMARK_SCENES[c]), None)
+    if category is None and path is not None and Path(path).parent.name in HELD_OUT_CATEGORIES:
+        category = Path(path).parent.name
+    if category is not None or name in TEST_SCENES:
+        where = f"{path}: " if path is not None else ""
+        what = "one of the paper's reported scenes" if name in TEST_SCENES else "a benchmark scene"
+        folder = f" (benchmark folder {category}/)" if category else ""
+        raise HeldOutSceneError(
+            f"{where}{name!r} is {what}{folder}, held out from every training, pseudo-labelling "
+            f"and validation source; it cannot be a {role}")

@@ -6,7 +6,8 @@ One batch: for each sample a scene uniformly at random (or with the shares
 of :func:`scene_probabilities`, an option), a refocus level uniformly, and a
 centre (y, x) uniform in [m, H - m) x [m, W - m) with m the patch margin (14),
 or within the scene's ``centre_rows`` when part of it is held out for
-validation; the patch pair is cut by :func:`epi.cut_patch_pairs` (the one
+validation, or uniform over the labelled pixels of a pseudo GT (so that no
+NaN label reaches the loss); the patch pair is cut by :func:`epi.cut_patch_pairs` (the one
 cutter of training, validation and inference) and labelled with the level's
 ``gt - alpha``.
 
@@ -118,11 +119,16 @@ def draw_indices(scenes: list, rng: np.random.Generator, batch_size: int,
     for scene_id in np.unique(scene_ids):
         sel = np.flatnonzero(scene_ids == scene_id)
         level_ids[sel] = rng.integers(len(scenes[scene_id]), size=sel.size)
-        stacks = scenes[scene_id][0].stacks
-        height, width = stacks.shape
-        low, high = scenes[scene_id][0].centre_rows or (stacks.margin, height - stacks.margin)
+        first = scenes[scene_id][0]
+        height, width = first.stacks.shape
+        if first.centres is not None:         # a partial (pseudo) GT: labelled centres only
+            ys[sel], xs[sel] = np.divmod(first.centres[rng.integers(first.centres.size,
+                                                                    size=sel.size)], width)
+            continue
+        margin = first.stacks.margin
+        low, high = first.centre_rows or (margin, height - margin)
         ys[sel] = rng.integers(low, high, size=sel.size)
-        xs[sel] = rng.integers(stacks.margin, width - stacks.margin, size=sel.size)
+        xs[sel] = rng.integers(margin, width - margin, size=sel.size)
     return scene_ids, level_ids, ys, xs
 
 

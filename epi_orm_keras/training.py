@@ -141,6 +141,10 @@ class TrainConfig:
     scene_share: tuple = _flag((), "NAME=FRACTION ...: these training scenes' shares of the "
                                     "patch draws, the other scenes splitting the rest equally "
                                     "(none: every scene equally likely, the original's sampling)")
+    ema_momentum: float = _flag(0.0, "weight averaging: the optimizer's exponential moving "
+                                     "average of the weights with this momentum (e.g. 0.999), "
+                                     "validated and saved in place of the raw weights (0 = "
+                                     "off, the original)", min=0.0)
     fused_bn: bool = _flag(False, "BN through TensorFlow's fused kernel (same weights; README "
                                   "'Deviations' says why it is not the default)")
     data: CacheSettings = dataclasses.field(default_factory=CacheSettings)
@@ -152,6 +156,9 @@ class TrainConfig:
         if isinstance(self.model, dict):
             self.model = ModelConfig.from_dict(self.model)
         self.scene_share = tuple(self.scene_share)      # a list after a JSON round trip
+        if not 0.0 <= self.ema_momentum < 1.0:
+            raise TrainConfigError(f"TrainConfig.ema_momentum must be in [0, 1), got "
+                                   f"{self.ema_momentum}")
         if self.data.patch != self.model.patch:      # the cache cuts what the model reads
             self.data = dataclasses.replace(self.data, patch=self.model.patch)
 
@@ -260,20 +267,26 @@ def learning_rate_of(cfg: "TrainConfig"):
     return WarmupCosine(cfg.lr, cfg.lr_final, cfg.lr_warmup, cfg.steps)
 
 
-def compile_model(model: keras.Model, lr, photometric_weight: float | None = None) -> None:
+def compile_model(model: keras.Model, lr, photometric_weight: float | None = None,
+                  ema_momentum: float = 0.0) -> None:
     """RMSprop(lr) with the MAE loss, as the original; with ``photometric_weight``
     the MAE where there is GT plus that weight times the photometric loss where
     there is none (:class:`losses.SupervisedAndPhotometric`).
 
     Args:
         lr: a float or a ``keras.optimizers.schedules.LearningRateSchedule``.
+        ema_momentum: > 0: the optimizer keeps an exponential moving average
+            of the weights (Keras' ``use_ema``), which
+            ``keras.callbacks.SwapEMAWeights`` puts in the model for
+            validation and saving.
     """
     loss = "mae"
     if photometric_weight is not None:
         cfg = config_from_model(model)
         loss = SupervisedAndPhotometric((cfg.n_views, cfg.patch_width, cfg.channels),
                                         photometric_weight)
-    model.compile(optimizer=keras.optimizers.RMSprop(learning_rate=lr), loss=loss)
+    ema = {"use_ema": True, "ema_momentum": ema_momentum} if ema_momentum else {}
+    model.compile(optimizer=keras.optimizers.RMSprop(learning_rate=lr, **ema), loss=loss)
     # Create RMSprop's accumulators now: created inside the first traced step,
     # they make TensorFlow trace the training step a second time (seconds per run).
     model.optimizer.build(model.trainable_variables)
@@ -584,10 +597,10 @@ class RunCheckpoint(keras.callbacks.Callback):
     """
 
     def __init__(self, run_dir: Path, state: dict, checkpoint_every: int, log=print,
-                 monitor: str = "val_badpix_0.07"):
+                 monitor: str = "val_badpix_0.07", ema: bool = False):
         super().__init__()
         self.run_dir, self.state, self.every, self.log = Path(run_dir), state, checkpoint_every, log
-        self.monitor = monitor
+        self.monitor, self.ema = monitor, ema
         self._segment_start = self._started = None
         self.saved_step = None
 
@@ -618,7 +631,7 @@ class RunCheckpoint(keras.callbacks.Callback):
             return
         total, count = self._running_loss(logs)
         state = dict(self.state, epoch_loss_sum=total, epoch_loss_count=count,
-                     elapsed=time.perf_counter() - self._started)
+                     elapsed=time.perf_counter() - self._started, ema_in_model=False)
         save_checkpoint(self.run_dir, self.model, state)
         self.saved_step = self.state["step"]
 
@@ -643,7 +656,9 @@ class RunCheckpoint(keras.callbacks.Callback):
             self.state["best"] = float(score)
             write_atomic(self.run_dir / "best.keras", payload)
         write_atomic(self.run_dir / "last.keras", payload)
-        save_checkpoint(self.run_dir, self.model, self.state, model_file=saved)
+        # SwapEMAWeights runs first: at an epoch end the model holds the average.
+        save_checkpoint(self.run_dir, self.model, dict(self.state, ema_in_model=self.ema),
+                        model_file=saved)
         self.saved_step = self.state["step"]
 
 
@@ -695,6 +710,14 @@ class ProgressPlot(keras.callbacks.Callback):
         rows = [r for r in read_log(self.log_path) if r.get("val_mae") not in (None, "", "NA")]
         if rows:
             plot_progress(rows, self.png_path)
+
+
+def swap_ema_weights(model: keras.Model) -> None:
+    """Exchange the model's weights with its optimizer's moving average
+    (through ``keras.callbacks.SwapEMAWeights``, which does it at test begin)."""
+    swap = keras.callbacks.SwapEMAWeights()
+    swap.set_model(model)
+    swap.on_test_begin()
 
 
 def save_model_atomic(model: keras.Model, path: Path) -> None:
@@ -870,6 +893,13 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
         ckpt, state, model = point
         state.setdefault("run_id", _run_id_of_folder(run_dir) or uuid.uuid4().hex[:12])
         log(f"resuming from {ckpt.name} (step {state['step']})")
+        trained_ema = model.optimizer.ema_momentum if model.optimizer.use_ema else 0.0
+        if not math.isclose(trained_ema, cfg.ema_momentum):
+            raise TrainConfigError(f"{run_dir}: the run was made with ema_momentum "
+                                   f"{trained_ema:g}; it resumes with the same --ema-momentum, "
+                                   f"not {cfg.ema_momentum:g}")
+        if state.get("ema_in_model"):
+            swap_ema_weights(model)   # an epoch-end checkpoint holds the average in the model
         trained_lr = learning_rate(model)
         scheduled = isinstance(model.optimizer._learning_rate,
                                keras.optimizers.schedules.LearningRateSchedule)
@@ -896,7 +926,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
             if source is not None:
                 _copy_weights(model, source, cfg.init_weights)
             compile_model(model, learning_rate_of(cfg),
-                          cfg.photometric_weight if selfsup else None)
+                          cfg.photometric_weight if selfsup else None, cfg.ema_momentum)
         state = {"step": 0, "epochs_done": 0, "epoch_loss_sum": 0.0, "epoch_loss_count": 0,
                  "best": None, "elapsed": 0.0, "run_id": uuid.uuid4().hex[:12]}
     state.setdefault("best", state.pop("best_badpix", None))
@@ -904,8 +934,10 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
         {"run_id": state["run_id"], **cfg.to_dict()}, indent=2).encode())
     _truncate_log(run_dir / "log.csv", state["epochs_done"])
 
-    checkpoint = RunCheckpoint(run_dir, state, cfg.checkpoint_every, log, cfg.monitor)
-    ours = []
+    checkpoint = RunCheckpoint(run_dir, state, cfg.checkpoint_every, log, cfg.monitor,
+                               ema=bool(cfg.ema_momentum))
+    # First, so that BN statistics, validation and the saved files see the average.
+    ours = [keras.callbacks.SwapEMAWeights(swap_on_epoch=True)] if cfg.ema_momentum else []
     if cfg.bn_batches:
         ours.append(PreciseBatchNorm(train_sources, cfg.bn_batches, cfg.batch_size, cfg.seed,
                                      probabilities))

@@ -387,3 +387,51 @@ def test_scene_without_gt_trains_with_the_photometric_loss(data_dir, tmp_path):
     with pytest.raises(cache.CacheError, match="self-supervised scene 'cotton' is a reported test"), \
             pytest.warns(UserWarning, match="training scenes without GT"):
         cache.fingerprint(_data(data_dir=str(data_dir), selfsup_scenes=("cotton",)))
+
+
+def test_weight_averaging_saves_the_average_and_resumes_exactly(tmp_path):
+    """--ema-momentum: best.keras/last.keras and the validation see the
+    exponential moving average of the raw weights (numpy reference over the
+    weights after every step), and a run resumed from an epoch-end checkpoint
+    (the average in the model) ends with the same weights as the run itself."""
+    import keras
+
+    from conftest import tiny_train_config
+    from epi_orm_keras.training import TrainConfigError, train
+
+    momentum = 0.8
+
+    class Raw(keras.callbacks.Callback):
+        steps = []
+
+        def on_train_batch_end(self, batch, logs=None):
+            Raw.steps.append([np.array(v) for v in self.model.trainable_weights])
+
+    run = tmp_path / "run"
+    cfg = tiny_train_config(run, 10, ema_momentum=momentum, bn_batches=0)
+    train(cfg, log=lambda *a: None, verbose=0, callbacks=[Raw()])
+    average = [w.copy() for w in Raw.steps[0]]
+    for step in Raw.steps[1:5]:
+        average = [momentum * a + (1 - momentum) * w for a, w in zip(average, step)]
+    epoch1 = keras.saving.load_model(run / "ckpt-000000005" / "model.keras")
+    for got, want in zip(epoch1.trainable_weights, average):
+        np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-6)
+    # The average is not the raw weights (RMSprop at 1e-3 moves each by ~3e-3 a step).
+    assert max(float(np.abs(a - w).max()) for a, w in zip(average, Raw.steps[4])) > 1e-3
+    state = json.loads((run / "ckpt-000000005" / "state.json").read_text())
+    assert state["ema_in_model"] is True
+
+    resumed = tmp_path / "resumed"
+    shutil.copytree(run, resumed)
+    shutil.rmtree(resumed / "ckpt-000000010")
+    cfg2 = tiny_train_config(resumed, 10, ema_momentum=momentum, bn_batches=0)
+    train(cfg2, resume=True, log=lambda *a: None, verbose=0)
+    for a, b in zip(keras.saving.load_model(run / "last.keras").weights,
+                    keras.saving.load_model(resumed / "last.keras").weights):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    with pytest.raises(TrainConfigError, match="made with ema_momentum 0.8; it resumes with the "
+                                               "same --ema-momentum, not 0"):
+        train(tiny_train_config(resumed, 15, bn_batches=0), resume=True, log=lambda *a: None,
+              verbose=0)
+    with pytest.raises(TrainConfigError, match=r"ema_momentum must be in \[0, 1\), got 1.0"):
+        tiny_train_config(run, 10, ema_momentum=1.0)
