@@ -134,6 +134,7 @@ def main(argv=None) -> int:
     if args.cpu_devices:
         _split_cpu(backend, args.cpu_devices)
     from epi_orm_keras import cache, lightfield
+    from epi_orm_keras.locks import LockError
     from epi_orm_keras.training import RunFolderError, TrainConfigError, train
     from epi_orm_keras.weights import WeightsError
 
@@ -143,8 +144,8 @@ def main(argv=None) -> int:
         # megabytes in a log file; one line per epoch there.
         result = train(cfg, resume=args.resume, overwrite=args.overwrite,
                        verbose="auto" if sys.stdout.isatty() else 2)
-    except (cache.CacheError, lightfield.LightFieldError, RunFolderError, TrainConfigError,
-            WeightsError) as exc:
+    except (cache.CacheError, lightfield.LightFieldError, LockError, RunFolderError,
+            TrainConfigError, WeightsError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"step {result['step']}, best val BadPix0.07 {result['best_badpix']}; run in {cfg.run_dir}")

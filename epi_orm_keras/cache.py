@@ -30,14 +30,16 @@ import hashlib
 import json
 import os
 import sys
+import tempfile
 import warnings
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from . import epi, lightfield, pseudo_labels, refocus, synthetic
+from . import epi, lightfield, locks, pseudo_gt, refocus, synthetic
 from .config import PatchConfig
+from . import hci
 from .hci import CFG_FILE, EVAL_BORDER, GT_FILE, TEST_SCENES, TRAINING_SCENES
 
 FORMAT_VERSION = 2
@@ -140,17 +142,18 @@ VAL_SYNTHETIC_SEED = 999_999
 """Seed of the held-out synthetic validation scene (never a training seed)."""
 
 
-def training_scene_paths(settings: CacheSettings) -> list:
+def training_scene_paths(settings: CacheSettings, warn: bool = False) -> list:
     """Training scenes with GT: ``additional/*`` folders that have one, then
     the scene folders of each of ``settings.render_dirs``.
 
-    Warns naming the benchmark's training scenes that are absent or lack GT.
+    With ``warn`` (the cache build: once per build, and only when a cache is
+    built), warns how many of the benchmark's training scenes are absent or lack GT.
 
     Raises:
         CacheError: a test scene among them; a render folder missing or
             holding no scene with GT.
     """
-    return _additional_scenes(settings) + _rendered_scenes(settings)
+    return _additional_scenes(settings, warn) + _rendered_scenes(settings)
 
 
 def _rendered_scenes(settings: CacheSettings) -> list:
@@ -169,7 +172,7 @@ def _rendered_scenes(settings: CacheSettings) -> list:
     return found
 
 
-def _additional_scenes(settings: CacheSettings) -> list:
+def _additional_scenes(settings: CacheSettings, warn: bool = False) -> list:
     if not settings.data_dir:
         return []
     root = Path(settings.data_dir) / "additional"
@@ -181,9 +184,10 @@ def _additional_scenes(settings: CacheSettings) -> list:
                     raise CacheError(f"{scene}: test scene {scene.name!r} found among training scenes")
                 found.append(scene)
     missing = [name for name in TRAINING_SCENES if name not in {p.name for p in found}]
-    if missing:
-        warnings.warn(f"training scenes without GT or not found under {root}: {', '.join(missing)}",
-                      stacklevel=3)
+    if missing and warn:
+        have = ", ".join(p.name for p in found) or "none"
+        warnings.warn(f"training scenes without GT or not found under {root}: {len(missing)} of "
+                      f"the paper's {len(TRAINING_SCENES)} (with GT: {have})", stacklevel=3)
     return found
 
 
@@ -229,13 +233,47 @@ def fingerprint(settings: CacheSettings) -> str:
     for name in settings.selfsup_scenes:
         sources.append(_selfsup_scene(name, settings))
     for folder in pseudo_label_scenes(settings):
-        digest.update(_file_digest([folder / pseudo_labels.PSEUDO_GT_FILE]).encode())
-        sources.append(Path(pseudo_labels.read_record(folder)["source"]))
+        digest.update(_file_digest([folder / pseudo_gt.PSEUDO_GT_FILE]).encode())
+        sources.append(Path(pseudo_gt.read_record(folder)["source"]))
     for scene in sources:
         files = [p for p in Path(scene).iterdir()
                  if p.name.startswith("input_Cam") or p.name in (GT_FILE, CFG_FILE)]
         digest.update(_file_digest(files).encode())
     return digest.hexdigest()
+
+
+def source_names(settings: CacheSettings) -> tuple[list, list]:
+    """The training and validation source names a cache of ``settings`` holds,
+    in its order, found without building it (so that flags naming them are
+    checked before the build); also refuses a test scene as a validation
+    source.
+
+    Returns:
+        (training names, validation names), each sorted as the cache stores them.
+
+    Raises:
+        CacheError: a validation scene that is a test scene or is not found.
+    """
+    train = [p.name for p in training_scene_paths(settings)]
+    train += [p.name for p in pseudo_label_scenes(settings)]
+    train += list(settings.selfsup_scenes)
+    train += [f"synthetic_{settings.synthetic_seed + i}" for i in range(settings.synthetic)]
+    val = [f"{name}_holdout" for name in settings.holdout_scenes]
+    for name in settings.val_scenes:
+        if name == "synthetic":
+            val.append("synthetic_val")
+            continue
+        try:
+            hci.check_source_scene(name.split("/")[-1], "validation scene")
+        except hci.HeldOutSceneError as exc:
+            raise CacheError(str(exc)) from None
+        if settings.data_dir is None:
+            raise CacheError(f"validation scene {name!r} needs a dataset folder (data_dir)")
+        try:
+            val.append(lightfield.find_scene(name, settings.data_dir).name)
+        except lightfield.LightFieldError as exc:
+            raise CacheError(f"validation scene: {exc}") from None
+    return sorted(train), sorted(val)
 
 
 def pseudo_label_scenes(settings: CacheSettings) -> list:
@@ -249,11 +287,11 @@ def pseudo_label_scenes(settings: CacheSettings) -> list:
     found = []
     try:
         for root in settings.pseudo_label_dirs:
-            for folder in pseudo_labels.pseudo_scene_folders(root):
-                record = pseudo_labels.read_record(folder)
-                pseudo_labels.check_source(Path(record["source"]).name, record["source"])
+            for folder in pseudo_gt.pseudo_scene_folders(root):
+                record = pseudo_gt.read_record(folder)
+                pseudo_gt.check_source(Path(record["source"]).name, record["source"])
                 found.append(folder)
-    except pseudo_labels.PseudoLabelError as exc:
+    except pseudo_gt.PseudoLabelError as exc:
         raise CacheError(f"--pseudo-label-dirs: {exc}") from None
     if found:
         taken = {p.name: p for p in training_scene_paths(settings)}
@@ -306,22 +344,62 @@ def _synthetic_config(settings: CacheSettings) -> synthetic.SyntheticConfig:
 
 
 def build_cache(path, settings: CacheSettings, log=print) -> Path:
-    """Write the cache atomically (temporary file, then rename).
+    """Write the cache atomically: under a temporary name of its own, renamed
+    into place only when complete and checked, while holding the cache's lock
+    (:mod:`epi_orm_keras.locks`), so that two builders never share a file.
 
     Raises:
-        CacheError: no training source at all.
+        CacheError: no training source at all; ``path`` is a folder; the
+            file cannot be written (full disk, read-only, no permission: the
+            temporary file is removed and an existing cache is left as it was).
+        LockError: another process is building this cache.
     """
     path = Path(path)
-    real = training_scene_paths(settings)
+    if path.is_dir():
+        raise CacheError(f"{path}: is a folder; the cache is a file path (e.g. {path / 'cache.h5'})")
+    real = training_scene_paths(settings, warn=True)
     pseudo = pseudo_label_scenes(settings)
     if not real and not pseudo and settings.synthetic == 0:
         raise CacheError(f"no training data: no scene with GT under {settings.data_dir}/additional, "
                          "no --pseudo-label-dirs and --synthetic 0")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CacheError(f"{path}: cannot create its folder ({exc.strerror or exc})") from None
+    with locks.exclusive(path.with_name(f".{path.name}.lock"), f"cache {path}", log):
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        os.close(fd)
+        try:
+            _write_cache(Path(tmp), settings, real, pseudo, log)
+            _check_written(Path(tmp))
+            os.replace(tmp, path)
+        except OSError as exc:
+            raise CacheError(f"{path}: cannot write the cache ({exc.strerror or exc}); nothing "
+                             "was replaced") from None
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    return path
+
+
+def _check_written(path: Path) -> None:
+    """A finished cache file opens and holds a training scene with all three arrays.
+
+    Raises:
+        CacheError: it does not.
+    """
+    with h5py.File(path, "r") as f:
+        scenes = list(f["train"].values())
+        if not scenes or any({"rows", "cols", "label"} - set(level) for scene in scenes
+                             for level in scene.values()):
+            raise CacheError(f"{path}: incomplete after writing")
+
+
+def _write_cache(tmp: Path, settings: CacheSettings, real: list, pseudo: list, log) -> None:
+    """Every group of the cache into the (empty, own) file ``tmp``."""
     textures = _texture_images(settings)
     margin = settings.patch.margin
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with h5py.File(tmp, "w", libver="latest") as f:
+    with h5py.File(tmp, "w", libver="latest") as f:      # a file of our own (mkstemp)
         f.attrs["fingerprint"] = fingerprint(settings)
         f.attrs["settings"] = settings.to_json()
         f.attrs["format_version"] = FORMAT_VERSION
@@ -341,7 +419,7 @@ def build_cache(path, settings: CacheSettings, log=print) -> Path:
                 _write_levels(val.create_group(f"{scene.name}_holdout"), lf, [0.0], margin, held)
             _write_levels(train.create_group(scene.name), lf, alphas, margin, rows)
         for folder in pseudo:
-            lf = pseudo_labels.load_pseudo_light_field(folder)
+            lf = pseudo_gt.load_pseudo_light_field(folder)
             alphas = refocus.refocus_schedule(*lf.disparity_range(), settings.refocus)
             share = 100 * float(np.isfinite(lf.gt_disp).mean())
             log(f"cache: {lf.name}: {len(alphas)} refocus level(s), pseudo GT on {share:.1f}% "
@@ -367,8 +445,6 @@ def build_cache(path, settings: CacheSettings, log=print) -> Path:
                     raise CacheError(f"validation scene {name!r} is a reported test scene")
                 lf = lightfield.load_scene(name, settings.data_dir)
             _write_levels(val.create_group(lf.name), lf, [0.0], margin)
-    os.replace(tmp, path)
-    return path
 
 
 def holdout_split(height: int, holdout_rows: int, margin: int, scene="scene"):
@@ -474,6 +550,7 @@ def load_cache(path, expected_fingerprint: str | None = None) -> tuple[list, lis
                                                          patch.input_y_order),
                                            _verified(level, "label"), rows)
                               for _, level in sorted(scene.items())]
+                    _refuse_degenerate(path, split, scene_name, levels, settings_of(attrs))
                     # Every level's label is gt - alpha: labelled at the same pixels.
                     centres = labelled_centres(levels[0].label, patch.margin, rows)
                     scenes.append([dataclasses.replace(level, centres=centres)
@@ -486,6 +563,32 @@ def load_cache(path, expected_fingerprint: str | None = None) -> tuple[list, lis
     if not groups[0]:
         raise CacheError(f"{path}: cache holds no training scene")
     return groups[0], groups[1], attrs
+
+
+def settings_of(attrs: dict) -> dict:
+    """The settings (a dict) a cache was built with, from its attributes."""
+    return json.loads(attrs["settings"])
+
+
+def _refuse_degenerate(path: Path, split: str, scene: str, levels: list, settings: dict) -> None:
+    """Refuse arrays that no build writes, whatever their checksums say (all
+    zeros checksum to zero): constant views, or no label at all in a scene
+    that is not a self-supervised one.
+
+    Raises:
+        CacheError: naming the file, the scene and what is wrong.
+    """
+    for level in levels:
+        for name in ("rows", "cols"):
+            array = getattr(level.stacks, name)
+            if array.size and array.min() == array.max():
+                raise CacheError(f"{path}: {split}/{scene}: every value of {name} is "
+                                 f"{array.flat[0]} (a damaged or unfinished build); delete it "
+                                 "to rebuild")
+        finite = np.isfinite(level.label)
+        if not finite.any() and scene not in settings.get("selfsup_scenes", ()):
+            raise CacheError(f"{path}: {split}/{scene}: no finite label in a scene with GT; "
+                             "delete it to rebuild")
 
 
 def _verified(group: h5py.Group, name: str) -> np.ndarray:

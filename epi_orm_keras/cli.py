@@ -88,3 +88,55 @@ def given_values(args: argparse.Namespace, cls) -> dict:
             value = getattr(args, field.name)
             given[field.name] = tuple(value) if isinstance(value, list) else value
     return given
+
+
+def config_problems(instance) -> list[str]:
+    """What is wrong with a config dataclass instance's flag fields, checked
+    as the flags are (type, ``min``, ``positive``, ``choices``), so that a
+    config read from a file (a run's config.json) is held to the CLI's rules.
+
+    Returns:
+        Messages such as ``"TrainConfig.lr must be > 0, got -1.0"``; empty when valid.
+    """
+    owner = type(instance).__name__
+    problems = []
+    for field in flag_fields(type(instance)):
+        meta = field.metadata
+        value, default = getattr(instance, field.name), _default(field)
+        where = f"{owner}.{field.name}"
+        if value is None and default is None:
+            continue
+        if isinstance(default, tuple):
+            if not isinstance(value, (tuple, list)):
+                problems.append(f"{where} must be a list, got {value!r}")
+                continue
+            kind = meta.get("type", type(default[0]) if default else None)
+            values = list(value)
+        else:
+            kind = meta.get("type", type(default) if default is not None else None)
+            values = [value]
+        for item in values:
+            if kind is not None and not _is_a(item, kind):
+                problems.append(f"{where} must be {kind.__name__}, got {item!r}")
+                break
+            if "choices" in meta and item not in meta["choices"]:
+                problems.append(f"{where} must be one of {list(meta['choices'])}, got {item!r}")
+                break
+            if meta.get("min") is not None and item < meta["min"]:
+                problems.append(f"{where} must be >= {meta['min']}, got {item!r}")
+                break
+            if meta.get("positive") and not item > 0:
+                problems.append(f"{where} must be > 0, got {item!r}")
+                break
+    return problems
+
+
+def _is_a(value, kind) -> bool:
+    """``isinstance`` as JSON values need it: bools are not numbers, ints are floats."""
+    if kind is bool:
+        return isinstance(value, bool)
+    if isinstance(value, bool):
+        return False
+    if kind is float:
+        return isinstance(value, (int, float))
+    return isinstance(value, kind)

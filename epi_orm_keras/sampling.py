@@ -64,7 +64,8 @@ def scene_probabilities(scenes: list, shares: dict) -> np.ndarray | None:
     rendered ones, and each added scene would otherwise thin the real one out.
 
     Args:
-        scenes: ``cache.load_cache(...)[0]`` (scene names from their levels).
+        scenes: training scene names, or ``cache.load_cache(...)[0]`` (names
+            from their levels), in the cache's order.
         shares: ``{scene name: fraction}`` (:func:`parse_scene_shares`); empty:
             None, every scene equally likely (the original's sampling).
 
@@ -77,7 +78,7 @@ def scene_probabilities(scenes: list, shares: dict) -> np.ndarray | None:
     """
     if not shares:
         return None
-    names = [levels[0].name for levels in scenes]
+    names = [levels if isinstance(levels, str) else levels[0].name for levels in scenes]
     unknown = sorted(set(shares) - set(names))
     if unknown:
         raise ValueError(f"scene shares name {unknown}, which are not training scenes of the "

@@ -32,6 +32,7 @@ log.csv, which Keras appends to and a resume truncates to the checkpoint.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
@@ -48,11 +49,12 @@ import keras
 import numpy as np
 
 from . import cache as cache_lib
-from . import hci, metrics, runtime
+from . import cli, hci, locks, metrics, runtime
 from .augment import AugmentSettings
 from .cache import CacheSettings
 from .config import ModelConfig
 from .lightfield import write_atomic
+from .locks import LockError
 from .losses import SupervisedAndPhotometric
 from .model import build_model, config_from_model, recompute_batch_norm
 from .sampling import (BN_STREAM, TRAIN_STREAM, PatchDataset, parse_scene_shares,
@@ -60,6 +62,13 @@ from .sampling import (BN_STREAM, TRAIN_STREAM, PatchDataset, parse_scene_shares
 
 RUN_FILES = ("config.json", "log.csv", "progress.png", "best.keras", "last.keras")
 """The files of a run folder besides its checkpoints (the cache is not part of a run)."""
+
+LOCK_FILE = ".lock"
+"""The run folder's lock file (:mod:`epi_orm_keras.locks`): one train() per folder."""
+
+DIVERGENCE_FACTOR = 10.0
+"""A running epoch loss above this multiple of the run's lowest epoch loss is
+divergence: the run stops without saving, so the last good checkpoints stay."""
 
 KEEP_CHECKPOINTS = 2
 """Checkpoints kept per run: the newest and one to fall back on if it is damaged."""
@@ -156,9 +165,14 @@ class TrainConfig:
         if isinstance(self.model, dict):
             self.model = ModelConfig.from_dict(self.model)
         self.scene_share = tuple(self.scene_share)      # a list after a JSON round trip
-        if not 0.0 <= self.ema_momentum < 1.0:
-            raise TrainConfigError(f"TrainConfig.ema_momentum must be in [0, 1), got "
-                                   f"{self.ema_momentum}")
+        problems = cli.config_problems(self) + cli.config_problems(self.data)
+        if not problems and not 0.0 <= self.ema_momentum < 1.0:
+            problems.append(f"TrainConfig.ema_momentum must be in [0, 1), got {self.ema_momentum}")
+        if not problems and self.lr_schedule == "cosine" and self.lr_final > self.lr:
+            problems.append(f"TrainConfig.lr_final ({self.lr_final:g}) must not exceed lr "
+                            f"({self.lr:g}): the cosine schedule decays from lr to lr_final")
+        if problems:
+            raise TrainConfigError("; ".join(problems))
         if self.data.patch != self.model.patch:      # the cache cuts what the model reads
             self.data = dataclasses.replace(self.data, patch=self.model.patch)
 
@@ -194,6 +208,8 @@ def read_run_config(run_dir) -> TrainConfig | None:
         return None
     try:
         return TrainConfig.from_dict(json.loads(saved.read_text()))
+    except TrainConfigError as exc:
+        raise TrainConfigError(f"{saved}: {exc}") from None
     except (ValueError, TypeError, AttributeError, UnicodeDecodeError) as exc:
         raise RunFolderError(f"{saved}: not a run config of this version ({exc}); pass "
                              "--overwrite to start a new run in this folder") from None
@@ -375,9 +391,10 @@ def validation_logs(model: keras.Model, picks, batch_size: int = 1024) -> dict:
     return logs
 
 
-def monitor_choices(picks) -> list:
-    """The epoch-log keys that can pick ``best.keras`` (BadPix 0.07, pooled or per scene)."""
-    names = [source.name for source, _, _ in picks]
+def monitor_choices(names) -> list:
+    """The epoch-log keys that can pick ``best.keras`` (BadPix 0.07, pooled or per
+    scene) for validation sources ``names``."""
+    names = list(names)
     return ["val_badpix_0.07"] + ([f"val_{name}_badpix_0.07" for name in names]
                                   if len(names) > 1 else [])
 
@@ -617,13 +634,25 @@ class RunCheckpoint(keras.callbacks.Callback):
         return (self.state["epoch_loss_sum"] + mean * seen,
                 self.state["epoch_loss_count"] + seen)
 
+    def _diverged(self, loss) -> bool:
+        """Stop the run (no save) when ``loss`` is far above the run's lowest epoch loss."""
+        lowest = self.state.get("lowest_loss")
+        if lowest is None or loss <= DIVERGENCE_FACTOR * lowest:
+            return False
+        self.log(f"step {self.state['step']}: loss {loss:.4g} is over {DIVERGENCE_FACTOR:g}x the "
+                 f"run's lowest epoch loss ({lowest:.4g}): diverged; stopping without saving "
+                 "(lower --lr and --resume from the last checkpoint)")
+        self.model.stop_training = True
+        return True
+
     def on_train_batch_end(self, batch, logs=None):
         self.state["step"] += 1
         if not _finite((logs or {}).get("loss")):
             return
         last_of_epoch = batch + 1 == self.params.get("steps")
         if not last_of_epoch and self.state["step"] % self.every == 0:
-            self.save(logs)
+            if not self._diverged(float(logs["loss"])):
+                self.save(logs)
 
     def save(self, logs=None) -> None:
         """Checkpoint now (mid-epoch: with the epoch's running loss)."""
@@ -641,8 +670,11 @@ class RunCheckpoint(keras.callbacks.Callback):
             self.log(f"epoch {epoch + 1}: loss {logs.get('loss')}: not saved")
             return
         total, count = self._running_loss(logs)
+        if self._diverged(total / max(count, 1)):
+            return
+        lowest = min(total / max(count, 1), self.state.get("lowest_loss") or math.inf)
         self.state.update(epochs_done=epoch + 1, epoch_loss_sum=0.0, epoch_loss_count=0,
-                          elapsed=time.perf_counter() - self._started)
+                          elapsed=time.perf_counter() - self._started, lowest_loss=lowest)
         logs.update(loss=total / max(count, 1), step=self.state["step"],
                     seconds=round(self.state["elapsed"], 1), lr=learning_rate(self.model))
         score = logs.get(self.monitor)
@@ -846,9 +878,15 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
 
     Raises:
         RunFolderError: the folder holds a run and neither ``resume`` nor
-            ``overwrite`` is set, both are set, or nothing of the run resumes.
-        TrainConfigError: ``cfg.backend`` is not the backend Keras runs on, or
-            ``cfg.monitor`` is not a validation score of this run.
+            ``overwrite`` is set, both are set, nothing of the run resumes, or
+            it holds checkpoints but no config.json.
+        TrainConfigError: ``cfg.backend`` is not the backend Keras runs on,
+            ``cfg.monitor`` or ``cfg.scene_share`` names no source of this
+            run, or a resume that changes the architecture or the data, or
+            asks for fewer steps than its checkpoint has done.
+        LockError: another process is training in ``cfg.run_dir``.
+        CacheError: see :func:`cache.ensure_cache` (checked before the build:
+            a test scene as a validation source).
     """
     run_dir = Path(cfg.run_dir)
     running = keras.backend.backend()
@@ -859,6 +897,56 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
     cfg = dataclasses.replace(cfg, backend=running)
     if resume and overwrite:
         raise RunFolderError(f"{run_dir}: --resume and --overwrite exclude each other")
+    # Every check that needs no model and no cache, before anything is written.
+    train_names, val_names = cache_lib.source_names(cfg.data)
+    if cfg.monitor not in monitor_choices(val_names):
+        raise TrainConfigError(f"TrainConfig.monitor {cfg.monitor!r} is not a validation score of "
+                               f"this run; choose from {monitor_choices(val_names)}")
+    try:
+        probabilities = scene_probabilities(train_names, parse_scene_shares(cfg.scene_share))
+    except ValueError as exc:
+        raise TrainConfigError(f"TrainConfig.scene_share {list(cfg.scene_share)}: {exc}") from None
+    with contextlib.ExitStack() as held:
+        try:
+            held.enter_context(locks.exclusive(run_dir / LOCK_FILE, f"run folder {run_dir}", log))
+        except LockError:
+            raise
+        except OSError as exc:
+            raise RunFolderError(f"{run_dir}: cannot write there ({exc.strerror or exc})") from None
+        return _train_locked(cfg, resume, overwrite, log, callbacks, verbose, probabilities)
+
+
+def _check_resume(run_dir: Path, cfg: TrainConfig) -> None:
+    """Refuse a resume whose folder lacks its config, or that changes what a
+    resumed run cannot change (the architecture, the training data).
+
+    Raises:
+        RunFolderError: checkpoints without config.json.
+        TrainConfigError: the model or data settings differ from config.json's.
+    """
+    saved = read_run_config(run_dir)
+    if saved is None:
+        if checkpoints_by_step(run_dir):
+            raise RunFolderError(f"{run_dir}: holds checkpoints but no config.json, so the run's "
+                                 "settings are unknown; restore config.json, or pass --overwrite "
+                                 "to delete the run and start again")
+        return
+    changed = [f"model.{f.name}" for f in dataclasses.fields(ModelConfig)
+               if getattr(saved.model, f.name) != getattr(cfg.model, f.name)]
+    changed += [f"data.{f.name}" for f in dataclasses.fields(CacheSettings)
+                if f.name != "data_dir" and getattr(saved.data, f.name) != getattr(cfg.data, f.name)]
+    if changed:
+        raise TrainConfigError(f"{run_dir}: a resumed run keeps its architecture and training "
+                               f"data; these differ from its config.json: {', '.join(changed)} "
+                               "(start a new run with --run-dir, or --overwrite)")
+
+
+def _train_locked(cfg: TrainConfig, resume: bool, overwrite: bool, log, callbacks, verbose,
+                  probabilities) -> dict:
+    """:func:`train` once the run folder's lock is held."""
+    run_dir = Path(cfg.run_dir)
+    if resume:
+        _check_resume(run_dir, cfg)
     existing = run_contents(run_dir)
     if existing and not (resume or overwrite):
         raise RunFolderError(
@@ -874,6 +962,14 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
     if resume:
         with _strategy_scope(cfg):
             point = _resume_point(run_dir, log)
+    if point is not None:
+        state, model = point[1], point[2]
+        if cfg.steps < state["step"]:
+            raise TrainConfigError(f"{run_dir}: the run's checkpoint is at step {state['step']}; "
+                                   f"--steps {cfg.steps} would train nothing (give more steps)")
+        if config_from_model(model) != cfg.model:
+            raise TrainConfigError(f"{run_dir}: the checkpoint's model ({config_from_model(model)}) "
+                                   f"is not the one config.json describes ({cfg.model})")
     if point is None and cfg.init_weights:
         cfg, source = initial_weights(cfg, log)
     cache_path = Path(cfg.cache) if cfg.cache else run_dir / "cache.h5"
@@ -881,13 +977,6 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
     train_sources, val_sources, _ = cache_lib.load_cache(cache_path, cache_lib.fingerprint(cfg.data))
     picks = validation_pixels(val_sources, cfg.val_pixels, hci.EVAL_BORDER, cfg.seed)
     selfsup = any(not np.isfinite(levels[0].label).any() for levels in train_sources)
-    if cfg.monitor not in monitor_choices(picks):
-        raise TrainConfigError(f"TrainConfig.monitor {cfg.monitor!r} is not a validation score of "
-                               f"this run; choose from {monitor_choices(picks)}")
-    try:
-        probabilities = scene_probabilities(train_sources, parse_scene_shares(cfg.scene_share))
-    except ValueError as exc:
-        raise TrainConfigError(f"TrainConfig.scene_share {list(cfg.scene_share)}: {exc}") from None
 
     if point is not None:
         ckpt, state, model = point

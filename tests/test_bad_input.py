@@ -17,7 +17,6 @@ import numpy as np
 import pytest
 
 from epi_orm_keras import cache, lightfield
-from epi_orm_keras.config import ModelConfig
 
 SMALL = (64, 64)
 

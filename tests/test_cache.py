@@ -165,8 +165,8 @@ def test_holdout_region_never_shares_a_pixel_with_training(data_dir, tmp_path):
     logs = validation_logs(build_model(ModelConfig(filters=4)), validation_pixels(val, 300, 15, 0))
     assert {"val_badpix_0.07", "val_antinous_holdout_badpix_0.07",
             "val_synthetic_val_mse_x100"} <= set(logs)
-    assert monitor_choices(picks) == ["val_badpix_0.07", "val_antinous_holdout_badpix_0.07",
-                                      "val_synthetic_val_badpix_0.07"]
+    assert monitor_choices([s.name for s, _, _ in picks]) == [
+        "val_badpix_0.07", "val_antinous_holdout_badpix_0.07", "val_synthetic_val_badpix_0.07"]
     with pytest.raises(cache.CacheError, match=r"holdout scenes \['greek'\] are not training"):
         cache.build_cache(tmp_path / "g.h5", dataclasses.replace(settings, holdout_scenes=(
             "greek",)), log=lambda *a: None)

@@ -7,7 +7,7 @@ import shutil
 import numpy as np
 import pytest
 
-from epi_orm_keras import cache, lightfield, pseudo_labels
+from epi_orm_keras import cache, lightfield, pseudo_gt, pseudo_labels
 from epi_orm_keras.cache import CacheSettings
 from epi_orm_keras.config import ModelConfig
 
@@ -33,7 +33,7 @@ def labelled(data_dir, tmp_path_factory):
     cfg = pseudo_labels.PseudoLabelConfig(out=str(root / "labels"), weights=str(root / "teacher.keras"),
                                           scenes=(), lf_dirs=(str(crop),), stride=2, threshold=10.0)
     pseudo_labels.label_scenes(cfg, log=lambda *a: None)
-    spread = lightfield.read_pfm(root / "labels" / "greekcrop" / pseudo_labels.SPREAD_FILE)
+    spread = lightfield.read_pfm(root / "labels" / "greekcrop" / pseudo_gt.SPREAD_FILE)
     threshold = float(np.nanmedian(spread))
     lines = []
     cfg = pseudo_labels.PseudoLabelConfig(**{**cfg.__dict__, "threshold": threshold})
@@ -53,9 +53,9 @@ def test_pseudo_gt_is_the_median_where_the_copies_agree(labelled):
 
     root, crop, threshold, record = labelled
     scene = root / "labels" / "greekcrop"
-    median = lightfield.read_pfm(scene / pseudo_labels.MEDIAN_FILE)
-    spread = lightfield.read_pfm(scene / pseudo_labels.SPREAD_FILE)
-    label = lightfield.read_pfm(scene / pseudo_labels.PSEUDO_GT_FILE)
+    median = lightfield.read_pfm(scene / pseudo_gt.MEDIAN_FILE)
+    spread = lightfield.read_pfm(scene / pseudo_gt.SPREAD_FILE)
+    label = lightfield.read_pfm(scene / pseudo_gt.PSEUDO_GT_FILE)
     model = keras.saving.load_model(root / "teacher.keras")
     lf = lightfield.read_light_field(crop)
     ys, xs = np.mgrid[1:SIZE:2, 1:SIZE:2]
@@ -73,9 +73,9 @@ def test_pseudo_gt_is_the_median_where_the_copies_agree(labelled):
     np.testing.assert_array_equal(label[ys, xs][keep], median[ys, xs][keep])
     assert np.isnan(label[ys, xs][~keep]).all() and 0.3 < keep.mean() < 0.7
     assert record["coverage"] == pytest.approx(keep.mean())
-    assert record["teacher_sha256"] == pseudo_labels.file_sha256(root / "teacher.keras")
+    assert record["teacher_sha256"] == pseudo_gt.file_sha256(root / "teacher.keras")
     assert record["symmetries"][0] == [False, False, False] and len(record["symmetries"]) == 8
-    assert json.loads((scene / pseudo_labels.RECORD_FILE).read_text()) == record
+    assert json.loads((scene / pseudo_gt.RECORD_FILE).read_text()) == record
 
 
 def test_epir_of_a_pseudo_gt_equals_it_as_gt_and_no_nan_reaches_the_loss(labelled, tmp_path):
@@ -95,7 +95,7 @@ def test_epir_of_a_pseudo_gt_equals_it_as_gt_and_no_nan_reaches_the_loss(labelle
         data_dir=None, pseudo_label_dirs=(str(root / "labels"),), **common), log=lambda *a: None)
     as_gt = tmp_path / "hci" / "additional" / "greekcrop"
     shutil.copytree(crop, as_gt)
-    shutil.copy(root / "labels" / "greekcrop" / pseudo_labels.PSEUDO_GT_FILE,
+    shutil.copy(root / "labels" / "greekcrop" / pseudo_gt.PSEUDO_GT_FILE,
                 as_gt / "gt_disp_lowres.pfm")
     with pytest.warns(UserWarning, match="training scenes without GT"):
         plain = cache.build_cache(tmp_path / "gt.h5", CacheSettings(
@@ -137,22 +137,22 @@ def test_held_out_scenes_are_refused_as_sources(labelled, data_dir, tmp_path):
     ]:
         cfg = pseudo_labels.PseudoLabelConfig(out=str(tmp_path / "x"),
                                               weights=str(root / "teacher.keras"), **kwargs)
-        with pytest.raises(pseudo_labels.PseudoLabelError, match=match):
+        with pytest.raises(pseudo_gt.PseudoLabelError, match=match):
             pseudo_labels.label_scenes(cfg, log=lambda *a: None)
     renamed = tmp_path / "stratified" / "mine"
     shutil.copytree(crop, renamed)
     cfg = pseudo_labels.PseudoLabelConfig(out=str(tmp_path / "x"), scenes=(),
                                           weights=str(root / "teacher.keras"),
                                           lf_dirs=(str(renamed),))
-    with pytest.raises(pseudo_labels.PseudoLabelError, match=r"mine.*benchmark folder stratified/"):
+    with pytest.raises(pseudo_gt.PseudoLabelError, match=r"mine.*benchmark folder stratified/"):
         pseudo_labels.label_scenes(cfg, log=lambda *a: None)
     assert not (tmp_path / "x").exists()
     # A record whose source is a test scene is refused by the cache too.
     forged = tmp_path / "forged" / "cotton"
     shutil.copytree(root / "labels" / "greekcrop", forged)
-    record = json.loads((forged / pseudo_labels.RECORD_FILE).read_text())
+    record = json.loads((forged / pseudo_gt.RECORD_FILE).read_text())
     record["source"] = str(data_dir / "training" / "cotton")
-    (forged / pseudo_labels.RECORD_FILE).write_text(json.dumps(record))
+    (forged / pseudo_gt.RECORD_FILE).write_text(json.dumps(record))
     with pytest.raises(cache.CacheError, match="--pseudo-label-dirs: .*'cotton' is one of the "
                                                "paper's reported scenes"):
         cache.pseudo_label_scenes(CacheSettings(data_dir=None,

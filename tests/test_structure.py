@@ -9,12 +9,12 @@ LAYERS = (
     ("hci", "config", "runtime", "cli", "layers"),   # facts, settings, process set-up
     ("lightfield", "metrics"),                        # files and scores
     ("epi", "refocus", "losses", "augment"),          # patches, EPIR, loss, augmentations
-    ("synthetic",),
+    ("synthetic", "pseudo_gt"),
     ("cache",),
     ("sampling", "model"),
     ("weights",),
     ("evaluation",),
-    ("training",),
+    ("training", "pseudo_labels"),
 )
 """Modules from the bottom up; a module may import those of lower layers only."""
 

@@ -347,8 +347,12 @@ def test_init_weights_bf16_and_a_nan_loss_stop(tmp_path):
     assert any(line.startswith("epoch 1: loss nan: not saved") for line in lines), lines
     assert all(np.isfinite(np.asarray(w)).all() for w in saved.weights)
     assert not (tmp_path / "run" / "last.keras").exists()
-    with pytest.raises(TrainConfigError, match="TrainConfig.backend is 'not-this-one' but Keras"):
-        train(TrainConfig(run_dir=str(tmp_path / "r2"), backend="not-this-one"))
+    with pytest.raises(TrainConfigError, match=r"TrainConfig.backend must be one of \['tensorflow', "
+                                               r"'jax', 'torch'\], got 'not-this-one'"):
+        TrainConfig(run_dir=str(tmp_path / "r2"), backend="not-this-one")
+    other = "jax" if keras.backend.backend() != "jax" else "tensorflow"
+    with pytest.raises(TrainConfigError, match=f"TrainConfig.backend is '{other}' but Keras"):
+        train(TrainConfig(run_dir=str(tmp_path / "r2"), backend=other))
     with pytest.raises(TrainConfigError, match=r"TrainConfig.scene_share \['antinous=0.5'\]: "
                                                r"scene shares name \['antinous'\]"):
         train(TrainConfig(run_dir=str(tmp_path / "r3"), scene_share=("antinous=0.5",),
@@ -384,8 +388,7 @@ def test_scene_without_gt_trains_with_the_photometric_loss(data_dir, tmp_path):
     batch = sampling.PatchDataset(train_sources, 64, 1, seed=0, packed=True)[0][1]
     has_label = batch[:, 0, 0, 1]
     assert 0 < has_label.sum() < 64 and np.isfinite(batch).all()
-    with pytest.raises(cache.CacheError, match="self-supervised scene 'cotton' is a reported test"), \
-            pytest.warns(UserWarning, match="training scenes without GT"):
+    with pytest.raises(cache.CacheError, match="self-supervised scene 'cotton' is a reported test"):
         cache.fingerprint(_data(data_dir=str(data_dir), selfsup_scenes=("cotton",)))
 
 
