@@ -111,14 +111,24 @@ def _light_fields(args):
         yield synthetic.generate_light_field(args.synthetic_seed)
     elif scenes is None and not args.lf_dir:
         scenes = ["cotton"]
+        print("no --scene or --lf-dir given: evaluating cotton, a reported scene of the paper "
+              "whose GT is in the benchmark's training/ folder")
+    paths = []
     if scenes:
         if data_dir is None:
             raise lightfield.LightFieldError("no dataset folder: pass --data-dir or set $EPI_ORM_DATA")
         names = sorted(lightfield.list_scenes(data_dir)) if scenes == ["all"] else scenes
         paths = [lightfield.find_scene(name, data_dir) for name in names]
-        for path in paths:
-            yield lightfield.read_light_field(path)
-    for path in args.lf_dir:
+    paths += list(args.lf_dir)
+    # Outputs are named by the folder's name: two folders of one name would overwrite each other.
+    by_name = {}
+    for path in paths:
+        if path.name in by_name and by_name[path.name].resolve() != path.resolve():
+            raise lightfield.LightFieldError(
+                f"two scenes named {path.name!r}: {by_name[path.name]} and {path}; their outputs "
+                f"(disp_maps/{path.name}.pfm, ...) would overwrite each other: rename one folder")
+        by_name[path.name] = path
+    for path in by_name.values():
         yield lightfield.read_light_field(path)
 
 

@@ -153,7 +153,14 @@ def training_scene_paths(settings: CacheSettings, warn: bool = False) -> list:
         CacheError: a test scene among them; a render folder missing or
             holding no scene with GT.
     """
-    return _additional_scenes(settings, warn) + _rendered_scenes(settings)
+    scenes = _additional_scenes(settings, warn) + _rendered_scenes(settings)
+    seen = {}
+    for scene in scenes:
+        if scene.name in seen:
+            raise CacheError(f"training scene name {scene.name!r} is taken twice: {seen[scene.name]} "
+                             f"and {scene}; each scene is stored under its name, rename one")
+        seen[scene.name] = scene
+    return scenes
 
 
 def _rendered_scenes(settings: CacheSettings) -> list:

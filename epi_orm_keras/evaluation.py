@@ -301,6 +301,7 @@ def write_metrics(results: list, path, weights: list | None = None) -> None:
 
     The file holds ``scenes`` (one entry per scene and weights file) and
     ``mean`` over the scored scenes (per weights label when there are several).
+    Strict JSON: a figure that is not a number (an empty mask) is ``null``.
     """
     clean = [{k: v for k, v in r.items() if k != "disparity"} for r in results]
     summary = {}
@@ -311,7 +312,18 @@ def write_metrics(results: list, path, weights: list | None = None) -> None:
     means = {label: values for label, (_, values) in _means_by_weights(clean).items()}
     if means:
         summary["mean"] = means[labels[0]] if len(labels) == 1 else means
-    write_atomic(Path(path), json.dumps(summary, indent=2).encode())
+    write_atomic(Path(path), json.dumps(_strict(summary), indent=2, allow_nan=False).encode())
+
+
+def _strict(value):
+    """``value`` with NaN/inf floats (a metric of an empty mask) as None: strict JSON."""
+    if isinstance(value, dict):
+        return {k: _strict(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_strict(v) for v in value]
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
 
 
 def format_table(results: list) -> str:
