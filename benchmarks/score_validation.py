@@ -1,0 +1,98 @@
+"""Score weights files on the validation pixels of the self-training rule
+(RESULTS.md, "Self-training"): 8,192 pixels each of ``synthetic_val`` and
+``antinous_holdout`` as training's ``--seed 0`` draws them, single prediction
+and median of the 8 symmetries (``--tta``), with each BadPix figure's binomial
+spread; cotton's every-5th-pixel sample is scored and reported only.
+
+    python benchmarks/score_validation.py --weights weights/epi_orm_hci.keras \
+        runs/r1_plain/best.keras --out results/self_training_scores.json
+
+Results are merged into ``--out`` per weights file (an interrupted scoring
+keeps the files it finished) and printed as a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("KERAS_BACKEND", "tensorflow")
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+SETS = ("synthetic_val", "antinous_holdout")
+COTTON = "cotton (every 5th pixel; reported only)"
+
+
+def binomial_spread(percent: float, n: int) -> float:
+    """Standard deviation (points) of a BadPix percentage measured on n pixels."""
+    p = percent / 100
+    return 100 * math.sqrt(max(p * (1 - p), 0.0) / max(n, 1))
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--weights", type=Path, nargs="+", required=True)
+    parser.add_argument("--labels", nargs="+", default=None, help="row labels (default: paths)")
+    parser.add_argument("--data-dir", type=Path, default=None)
+    parser.add_argument("--out", type=Path, default=Path("results/self_training_scores.json"))
+    parser.add_argument("--cache-dir", type=Path, default=Path("runs/pseudo_threshold"))
+    parser.add_argument("--precision", choices=("fp32", "bf16"), default="bf16")
+    parser.add_argument("--no-cotton", action="store_true", help="skip the reported cotton sample")
+    parser.add_argument("--batch-size", type=int, default=1024)
+    args = parser.parse_args(argv)
+    labels = args.labels or [str(p) for p in args.weights]
+    if len(labels) != len(args.weights):
+        parser.error("--labels needs one label per --weights file")
+
+    import numpy as np
+    from tta import pixel_sets
+
+    from epi_orm_keras import augment, epi, lightfield, metrics, runtime, weights
+    from epi_orm_keras.evaluation import inference_model, symmetric_predictions
+    from epi_orm_keras.pseudo_gt import file_sha256
+
+    data_dir = lightfield.resolve_data_dir(args.data_dir)
+    if data_dir is None:
+        parser.error("no dataset: pass --data-dir or set $EPI_ORM_DATA")
+    args.cache_dir.mkdir(parents=True, exist_ok=True)
+    runtime.set_precision(args.precision)
+    sets = pixel_sets(data_dir, args.cache_dir, 8192, 0)
+    names = list(SETS) + ([] if args.no_cotton else [COTTON])
+    results = json.loads(args.out.read_text()) if args.out.is_file() else {}
+    for label, path in zip(labels, args.weights):
+        model, cfg, _ = weights.load_model_file(path)
+        model = inference_model(model)
+        entry = {"path": str(path), "sha256": file_sha256(path), "precision": args.precision}
+        for name in names:
+            stacks, truth, ys, xs = sets[name]
+            stacks = epi.EPIStacks(stacks.rows, stacks.cols, stacks.margin, cfg.input_y_order)
+            px, py = epi.cut_patch_pairs(stacks, ys, xs)
+            preds = symmetric_predictions(model, px, py, args.batch_size, augment.SYMMETRIES,
+                                          cfg.input_y_order)
+            for kind, pred in (("single", preds[0]), ("tta", np.median(preds, axis=0))):
+                figures = metrics.summarise_errors(pred - truth)
+                figures["badpix_0.07_spread"] = binomial_spread(figures["badpix_0.07"], truth.size)
+                figures["pixels"] = int(truth.size)
+                entry[f"{name}/{kind}"] = figures
+        results[label] = entry
+        lightfield.write_atomic(args.out, json.dumps(results, indent=2).encode())
+    print("| weights | " + " | ".join(f"{n} single | {n} --tta" for n in names) + " |")
+    for label, entry in results.items():
+        cells = []
+        for name in names:
+            for kind in ("single", "tta"):
+                m = entry.get(f"{name}/{kind}")
+                cells.append("-" if m is None else f"{m['badpix_0.07']:.2f} ± "
+                             f"{m['badpix_0.07_spread']:.2f} / {m['mse_x100']:.3f}")
+        print(f"| {label} | " + " | ".join(cells) + " |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
