@@ -22,54 +22,21 @@ from pathlib import Path
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "epi_orm_hci.keras"
 
-# Written out here (not imported) because keras may only be imported after --backend is read;
-# tests check them against config.INPUT_Y_ORDERS and evaluation.DEFAULT_BATCH.
-INPUT_Y_ORDERS = ("top-first", "bottom-first")
-DEFAULT_BATCH = 512
-
 _WEIGHT_SUFFIXES = (".keras", ".hdf5", ".h5")
 
 
 def parse_args(argv=None):
+    """The :class:`~epi_orm_keras.config.EvaluateConfig` of the command line
+    (its flags are the dataclass's fields; the module imports no Keras)."""
+    from epi_orm_keras import cli
+    from epi_orm_keras.config import EvaluateConfig
+
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scene", nargs="+", help="scene names under --data-dir, or 'all'")
-    parser.add_argument("--lf-dir", nargs="+", type=Path, default=[],
-                        help="light-field folders (HCI layout or NNNN_RR_CC.png captures)")
-    parser.add_argument("--data-dir", type=Path, help="HCI dataset root (default $EPI_ORM_DATA, "
-                        "./hci_dataset or ../shared/hci_dataset)")
-    parser.add_argument("--weights", type=Path, nargs="+", default=None,
-                        help="a .keras model or the original Keras-2 .hdf5; several files "
-                             "are compared on the same scenes (default "
-                             f"{DEFAULT_WEIGHTS.relative_to(DEFAULT_WEIGHTS.parents[1])})")
-    parser.add_argument("--input-y-order", choices=INPUT_Y_ORDERS, default=None,
-                        help="view order of the vertical EPI patch, for every weights file "
-                             "(default: each file's own: top-first for this project's weights, "
-                             "the authors' training layout; bottom-first for a Keras-2 file, "
-                             "the layout of the authors' test script)")
-    parser.add_argument("--out", type=Path, default=Path("outputs/eval"), help="output folder")
-    parser.add_argument("--batch-size", type=int, default=DEFAULT_BATCH,
-                        help="model batch (512 keeps a 512x512 scene under 2 GB peak RSS)")
-    parser.add_argument("--mixed-precision", choices=("fp32", "bf16"), default="fp32")
-    parser.add_argument("--backend", choices=("tensorflow", "jax", "torch"), default=None)
-    parser.add_argument("--tta", action="store_true",
-                        help="test-time augmentation: the median of the predictions for the 8 "
-                             "disparity-preserving symmetries of the light field (mirror, flip, "
-                             "transpose and their products); 8x the time. Off: the original's "
-                             "single prediction")
-    parser.add_argument("--keep-batch-norm", action="store_true",
-                        help="predict with the BN layers as trained instead of folded into the "
-                             "convolutions (same numbers to float rounding, slower)")
-    parser.add_argument("--synthetic", action="store_true",
-                        help="evaluate a generated synthetic scene with exact GT (also what runs "
-                             "when no dataset is found and no scene is named)")
-    parser.add_argument("--synthetic-seed", type=int, default=0,
-                        help="seed of the synthetic scene")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    cli.add_config_arguments(parser, EvaluateConfig, "evaluation")
     args = parser.parse_args(argv)
-    if args.batch_size < 1:
-        parser.error(f"--batch-size must be >= 1, got {args.batch_size}")
-    return args
+    cli.check_config_arguments(parser, args, EvaluateConfig)
+    return EvaluateConfig(**cli.given_values(args, EvaluateConfig))
 
 
 def weights_labels(paths) -> list[str]:
@@ -103,21 +70,20 @@ def _light_fields(args):
             raise lightfield.LightFieldError(f"--lf-dir {folder}: light-field folder not found")
     data_dir = lightfield.resolve_data_dir(args.data_dir)
     scenes = args.scene
-    if args.synthetic or (scenes is None and not args.lf_dir and data_dir is None):
+    if args.synthetic or (not scenes and not args.lf_dir and data_dir is None):
         if not args.synthetic:
             print("no dataset found (set --data-dir or $EPI_ORM_DATA): evaluating a generated "
                   f"synthetic scene (seed {args.synthetic_seed}) with exact GT")
-        scenes = scenes or []
         yield synthetic.generate_light_field(args.synthetic_seed)
-    elif scenes is None and not args.lf_dir:
-        scenes = ["cotton"]
+    elif not scenes and not args.lf_dir:
+        scenes = ("cotton",)
         print("no --scene or --lf-dir given: evaluating cotton, a reported scene of the paper "
               "whose GT is in the benchmark's training/ folder")
     paths = []
     if scenes:
         if data_dir is None:
             raise lightfield.LightFieldError("no dataset folder: pass --data-dir or set $EPI_ORM_DATA")
-        names = sorted(lightfield.list_scenes(data_dir)) if scenes == ["all"] else scenes
+        names = sorted(lightfield.list_scenes(data_dir)) if tuple(scenes) == ("all",) else scenes
         paths = [lightfield.find_scene(name, data_dir) for name in names]
     paths += list(args.lf_dir)
     # Outputs are named by the folder's name: two folders of one name would overwrite each other.
@@ -148,10 +114,10 @@ def main(argv=None) -> int:
     from epi_orm_keras import augment, evaluation, lightfield, weights
 
     runtime.set_precision(args.mixed_precision)
-    paths = args.weights or [DEFAULT_WEIGHTS]
+    paths = list(args.weights) or [DEFAULT_WEIGHTS]
     for path in paths:
         if not path.is_file():
-            if args.weights is None:
+            if not args.weights:
                 print(f"error: no bundled weights at {DEFAULT_WEIGHTS}. Train them with "
                       "`python train.py` and pass --weights runs/<run>/best.keras, or pass "
                       "the authors' Keras-2 file with --weights model.hdf5.", file=sys.stderr)

@@ -24,9 +24,7 @@ from pathlib import Path
 
 def build_parser() -> argparse.ArgumentParser:
     from epi_orm_keras import cli
-    from epi_orm_keras.cache import CacheSettings
-    from epi_orm_keras.config import ModelConfig
-    from epi_orm_keras.training import TrainConfig
+    from epi_orm_keras.config import CacheSettings, ModelConfig, TrainConfig
 
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -44,9 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def parse_args(argv=None):
     from epi_orm_keras import cli
-    from epi_orm_keras.cache import CacheSettings
-    from epi_orm_keras.config import ModelConfig
-    from epi_orm_keras.training import TrainConfig
+    from epi_orm_keras.config import CacheSettings, ModelConfig, TrainConfig
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -70,9 +66,8 @@ def resolve_config(args):
     import dataclasses
 
     from epi_orm_keras import cli, lightfield
-    from epi_orm_keras.cache import CacheSettings
-    from epi_orm_keras.config import ModelConfig
-    from epi_orm_keras.training import TrainConfig, read_run_config
+    from epi_orm_keras.config import CacheSettings, ModelConfig, TrainConfig
+    from epi_orm_keras.training import read_run_config
 
     given = cli.given_values(args, TrainConfig)
     data = cli.given_values(args, CacheSettings)
@@ -93,10 +88,11 @@ def resolve_config(args):
 def _check_paths(args) -> str | None:
     """An error message for a path that cannot work, before any heavy work."""
     from epi_orm_keras import lightfield
+    from epi_orm_keras.config import TrainConfig
 
     try:
         lightfield.given_data_dir(getattr(args, "data_dir", None))
-        lightfield.check_output_dir(getattr(args, "run_dir", "runs/epi_orm"), "--run-dir")
+        lightfield.check_output_dir(getattr(args, "run_dir", TrainConfig.run_dir), "--run-dir")
     except (lightfield.LightFieldError, OSError) as exc:
         return str(exc)
     init = getattr(args, "init_weights", None)
@@ -124,9 +120,8 @@ def _split_cpu(backend: str, count: int) -> None:
 def main(argv=None) -> int:
     from epi_orm_keras import runtime
 
-    # The backend is chosen before Keras is imported (the flags' classes import it).
-    backend = runtime.select_backend(_backend_flag(argv))
-    args = parse_args(argv)
+    args = parse_args(argv)           # the config classes import no Keras
+    backend = runtime.select_backend(getattr(args, "backend", None))
     problem = _check_paths(args)
     if problem:
         print(f"error: {problem}", file=sys.stderr)
@@ -150,15 +145,6 @@ def main(argv=None) -> int:
         return 2
     print(f"step {result['step']}, best val BadPix0.07 {result['best_badpix']}; run in {cfg.run_dir}")
     return 130 if result["interrupted"] else 0
-
-
-def _backend_flag(argv) -> str | None:
-    """The value of --backend in ``argv`` (None when absent), read before the
-    full parser exists."""
-    pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--backend", default=None)
-    known, _ = pre.parse_known_args(argv)
-    return known.backend
 
 
 if __name__ == "__main__":

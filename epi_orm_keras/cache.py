@@ -37,10 +37,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from . import epi, lightfield, locks, pseudo_gt, refocus, synthetic
-from .config import PatchConfig
-from . import hci
-from .hci import CFG_FILE, EVAL_BORDER, GT_FILE, TEST_SCENES, TRAINING_SCENES
+from . import epi, hci, lightfield, locks, pseudo_gt, refocus, synthetic
+from .config import CacheSettings, PatchConfig
+from .hci import CFG_FILE, GT_FILE, TEST_SCENES, TRAINING_SCENES
 
 FORMAT_VERSION = 2
 """2: Fletcher-32 checksums on every dataset (1: none; such caches are stale)."""
@@ -48,94 +47,6 @@ FORMAT_VERSION = 2
 
 class CacheError(ValueError):
     """A missing, stale, truncated or corrupt cache; the message names the file."""
-
-
-@dataclasses.dataclass(frozen=True)
-class CacheSettings:
-    """Everything that decides a cache's contents (part of the fingerprint).
-
-    Attributes:
-        data_dir: HCI root (training scenes: ``additional/*`` with GT).
-        refocus: EPIR levels per scene (0 = off; the paper's best, 8).
-        synthetic: number of synthetic training light fields.
-        synthetic_seed: seed of the first synthetic scene (scene i uses seed + i).
-        synthetic_size: (H, W) of synthetic scenes.
-        val_scenes: validation sources: ``synthetic`` (a held-out synthetic
-            scene, the default) or real scene names.
-        texture_scenes: no-GT scenes whose centre views texture synthetic
-            scenes (never test scenes); empty means procedural textures.
-        holdout_scenes: real training scenes whose bottom ``holdout_rows``
-            rows are kept out of training and validated on as
-            ``<scene>_holdout`` (training and validation patches never share
-            a pixel).
-        holdout_rows: image rows of each held-out region.
-        selfsup_scenes: scenes without GT (e.g. greek, kitchen, rosemary,
-            vinyl) trained on with the photometric loss
-            (:mod:`epi_orm_keras.losses`); their labels are NaN. Never test scenes.
-        render_dirs: folders whose scene folders (HCI layout, with GT; e.g.
-            written by ``render/render_lightfields.py``) are training scenes
-            like ``additional/*``.
-        pseudo_label_dirs: output folders of :mod:`epi_orm_keras.pseudo_labels`:
-            each scene's views with its pseudo GT (NaN where unlabelled) as
-            the label; the sampler centres patches on labelled pixels only.
-        patch: patch geometry (:class:`PatchConfig`).
-    """
-
-    data_dir: str | None = dataclasses.field(default=None, metadata={
-        "help": "HCI root; training uses additional/* with GT ($EPI_ORM_DATA when not given)"})
-    refocus: int = dataclasses.field(default=8, metadata={
-        "help": "EPIR levels per scene (0 = off)", "min": 0})
-    synthetic: int = dataclasses.field(default=0, metadata={
-        "help": "synthetic training light fields", "min": 0})
-    synthetic_seed: int = dataclasses.field(default=1000, metadata={
-        "help": "seed of the first synthetic training scene", "min": 0})
-    synthetic_size: tuple = dataclasses.field(default=(512, 512), metadata={
-        "help": "H W of the synthetic scenes", "nargs": 2, "min": 2 * EVAL_BORDER + 1})
-    val_scenes: tuple = dataclasses.field(default=("synthetic",), metadata={
-        "help": "validation sources: 'synthetic' (a held-out synthetic scene) or scene names"})
-    texture_scenes: tuple = dataclasses.field(default=("greek", "kitchen", "rosemary", "vinyl"),
-                                              metadata={"help": "no-GT scenes whose centre "
-                                                        "views texture the synthetic scenes "
-                                                        "(none given: procedural textures)",
-                                                        "nargs": "*"})
-    holdout_scenes: tuple = dataclasses.field(default=(), metadata={
-        "help": "training scenes whose bottom --holdout-rows rows are validated on instead "
-                "(<scene>_holdout)", "nargs": "*"})
-    holdout_rows: int = dataclasses.field(default=128, metadata={
-        "help": "rows of each held-out region", "min": 1})
-    selfsup_scenes: tuple = dataclasses.field(default=(), metadata={
-        "help": "scenes without GT trained on with the self-supervised photometric loss",
-        "nargs": "*"})
-    render_dirs: tuple = dataclasses.field(default=(), metadata={
-        "help": "folders of rendered scenes with GT (render/render_lightfields.py), trained on "
-                "like additional/* scenes", "nargs": "*"})
-    pseudo_label_dirs: tuple = dataclasses.field(default=(), metadata={
-        "help": "folders written by python -m epi_orm_keras.pseudo_labels: their scenes are "
-                "trained on with the pseudo GT as labels, centres drawn only where labelled",
-        "nargs": "*"})
-    patch: PatchConfig = PatchConfig()
-
-    def to_json(self) -> str:
-        values = dataclasses.asdict(self)
-        for name in ("render_dirs", "pseudo_label_dirs"):
-            if not values[name]:
-                del values[name]     # caches built before the field keep their fingerprint
-        return json.dumps(values, sort_keys=True)
-
-    @classmethod
-    def from_dict(cls, values: dict) -> "CacheSettings":
-        """Inverse of ``dataclasses.asdict`` (JSON lists back to tuples)."""
-        values = dict(values)
-        unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise ValueError(f"unknown CacheSettings fields {unknown}")
-        if "patch" in values:
-            values["patch"] = PatchConfig(**values["patch"])
-        for name in ("synthetic_size", "val_scenes", "texture_scenes", "holdout_scenes",
-                     "selfsup_scenes", "render_dirs", "pseudo_label_dirs"):
-            if name in values:
-                values[name] = tuple(values[name])
-        return cls(**values)
 
 
 VAL_SYNTHETIC_SEED = 999_999

@@ -1,12 +1,21 @@
-"""Configuration dataclasses: every size the original hard-codes lives here.
+"""Configuration dataclasses: every setting and every CLI default, in one
+Keras-free module, so that the CLIs parse their flags before the backend is
+chosen and nothing is copied.
 
 The defaults reproduce the original EPI-ORM (``define_epi(9, 29, 128)``,
-paper Sec. 3 and 4.1): 9 views per EPI, 29-pixel wide patches, 128 filters.
+paper Sec. 3 and 4.1): 9 views per EPI, 29-pixel wide patches, 128 filters;
+the paper's training recipe (:class:`TrainConfig`) and patch cache
+(:class:`CacheSettings`); ``evaluate.py``'s settings (:class:`EvaluateConfig`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
+from pathlib import Path
+
+from . import cli, runtime
+from .hci import EVAL_BORDER
 
 INPUT_Y_ORDERS = {
     "top-first": "the authors' training layout (load_LF.py): input_y[i] from view row i",
@@ -145,3 +154,259 @@ class ModelConfig:
         if unknown:
             raise ValueError(f"unknown ModelConfig fields {unknown}; known: {sorted(known)}")
         return cls(**values)
+
+
+@dataclasses.dataclass(frozen=True)
+class CacheSettings:
+    """Everything that decides a cache's contents (part of the fingerprint).
+
+    Attributes:
+        data_dir: HCI root (training scenes: ``additional/*`` with GT).
+        refocus: EPIR levels per scene (0 = off; the paper's best, 8).
+        synthetic: number of synthetic training light fields.
+        synthetic_seed: seed of the first synthetic scene (scene i uses seed + i).
+        synthetic_size: (H, W) of synthetic scenes.
+        val_scenes: validation sources: ``synthetic`` (a held-out synthetic
+            scene, the default) or real scene names.
+        texture_scenes: no-GT scenes whose centre views texture synthetic
+            scenes (never test scenes); empty means procedural textures.
+        holdout_scenes: real training scenes whose bottom ``holdout_rows``
+            rows are kept out of training and validated on as
+            ``<scene>_holdout`` (training and validation patches never share
+            a pixel).
+        holdout_rows: image rows of each held-out region.
+        selfsup_scenes: scenes without GT (e.g. greek, kitchen, rosemary,
+            vinyl) trained on with the photometric loss
+            (:mod:`epi_orm_keras.losses`); their labels are NaN. Never test scenes.
+        render_dirs: folders whose scene folders (HCI layout, with GT; e.g.
+            written by ``render/render_lightfields.py``) are training scenes
+            like ``additional/*``.
+        pseudo_label_dirs: output folders of :mod:`epi_orm_keras.pseudo_labels`:
+            each scene's views with its pseudo GT (NaN where unlabelled) as
+            the label; the sampler centres patches on labelled pixels only.
+        patch: patch geometry (:class:`PatchConfig`).
+    """
+
+    data_dir: str | None = dataclasses.field(default=None, metadata={
+        "help": "HCI root; training uses additional/* with GT ($EPI_ORM_DATA when not given)"})
+    refocus: int = dataclasses.field(default=8, metadata={
+        "help": "EPIR levels per scene (0 = off)", "min": 0})
+    synthetic: int = dataclasses.field(default=0, metadata={
+        "help": "synthetic training light fields", "min": 0})
+    synthetic_seed: int = dataclasses.field(default=1000, metadata={
+        "help": "seed of the first synthetic training scene", "min": 0})
+    synthetic_size: tuple = dataclasses.field(default=(512, 512), metadata={
+        "help": "H W of the synthetic scenes", "nargs": 2, "min": 2 * EVAL_BORDER + 1})
+    val_scenes: tuple = dataclasses.field(default=("synthetic",), metadata={
+        "help": "validation sources: 'synthetic' (a held-out synthetic scene) or scene names"})
+    texture_scenes: tuple = dataclasses.field(default=("greek", "kitchen", "rosemary", "vinyl"),
+                                              metadata={"help": "no-GT scenes whose centre "
+                                                        "views texture the synthetic scenes "
+                                                        "(none given: procedural textures)",
+                                                        "nargs": "*"})
+    holdout_scenes: tuple = dataclasses.field(default=(), metadata={
+        "help": "training scenes whose bottom --holdout-rows rows are validated on instead "
+                "(<scene>_holdout)", "nargs": "*"})
+    holdout_rows: int = dataclasses.field(default=128, metadata={
+        "help": "rows of each held-out region", "min": 1})
+    selfsup_scenes: tuple = dataclasses.field(default=(), metadata={
+        "help": "scenes without GT trained on with the self-supervised photometric loss",
+        "nargs": "*"})
+    render_dirs: tuple = dataclasses.field(default=(), metadata={
+        "help": "folders of rendered scenes with GT (render/render_lightfields.py), trained on "
+                "like additional/* scenes", "nargs": "*"})
+    pseudo_label_dirs: tuple = dataclasses.field(default=(), metadata={
+        "help": "folders written by python -m epi_orm_keras.pseudo_labels: their scenes are "
+                "trained on with the pseudo GT as labels, centres drawn only where labelled",
+        "nargs": "*"})
+    patch: PatchConfig = PatchConfig()
+
+    def to_json(self) -> str:
+        values = dataclasses.asdict(self)
+        for name in ("render_dirs", "pseudo_label_dirs"):
+            if not values[name]:
+                del values[name]     # caches built before the field keep their fingerprint
+        return json.dumps(values, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "CacheSettings":
+        """Inverse of ``dataclasses.asdict`` (JSON lists back to tuples)."""
+        values = dict(values)
+        unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ValueError(f"unknown CacheSettings fields {unknown}")
+        if "patch" in values:
+            values["patch"] = PatchConfig(**values["patch"])
+        for name in ("synthetic_size", "val_scenes", "texture_scenes", "holdout_scenes",
+                     "selfsup_scenes", "render_dirs", "pseudo_label_dirs"):
+            if name in values:
+                values[name] = tuple(values[name])
+        return cls(**values)
+
+
+class TrainConfigError(ValueError):
+    """A :class:`TrainConfig` that cannot run here (backend, monitor); names the field."""
+
+
+def _flag(default, help, **meta):
+    return dataclasses.field(default=default, metadata={"help": help, **meta})
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """Resolved training settings (saved as ``config.json`` in the run folder).
+
+    Defaults are the paper's: 150 epochs x 5,000 steps = 750k iterations,
+    batch 128, RMSprop lr 1e-4, MAE, EPIR with 8 refocus levels. Fields with
+    help text are train.py's flags (:mod:`epi_orm_keras.cli`); ``data`` and
+    ``model`` contribute theirs (:class:`CacheSettings`; ``filters`` and
+    ``use_orm`` of :class:`ModelConfig`).
+    """
+
+    run_dir: str = _flag("runs/epi_orm", "output folder of this run")
+    cache: str | None = _flag(None, "patch cache file (None: <run-dir>/cache.h5)")
+    epochs: int = _flag(150, "epochs", min=1)
+    steps_per_epoch: int = _flag(5000, "training steps per epoch", min=1)
+    total_steps: int | None = _flag(None, "total steps (None: epochs x steps per epoch)",
+                                    flags=("--steps",), type=int, min=1)
+    batch_size: int = _flag(128, "training batch", min=1)
+    lr: float = _flag(1e-4, "RMSprop learning rate (the cosine schedule's peak); with --resume "
+                            "a new value takes effect from the resumed step", positive=True)
+    lr_schedule: str = _flag("constant", "learning rate over the steps: constant (the original) "
+                                         "or cosine (linear warm-up to --lr over --lr-warmup "
+                                         "steps, then a cosine decay to --lr-final at the last "
+                                         "step)", choices=("constant", "cosine"))
+    lr_warmup: int = _flag(0, "warm-up steps of the cosine schedule", min=0)
+    lr_final: float = _flag(1e-6, "the cosine schedule's rate at the last step", min=0.0)
+    val_pixels: int = _flag(8192, "validation pixels per scene (0 = all)", min=0)
+    seed: int = _flag(0, "seed of the weights and of the batch stream")
+    precision: str = _flag("fp32", "compute precision", choices=runtime.PRECISIONS,
+                           flags=("--precision", "--mixed-precision"))
+    backend: str | None = _flag(None, "Keras backend (None: KERAS_BACKEND, else tensorflow)",
+                                choices=runtime.BACKENDS, type=str)
+    distribute: bool = _flag(False, "all local devices: MirroredStrategy (TF) / DataParallel (JAX)")
+    checkpoint_every: int = _flag(500, "steps between checkpoints", min=1)
+    init_weights: str | None = _flag(None, "start from the weights of this .keras or Keras-2 "
+                                           ".hdf5 file", type=str)
+    bn_batches: int = _flag(100, "training batches over which BN statistics are recomputed "
+                                 "before each validation (0 = the original's moving averages)",
+                            min=0)
+    monitor: str = _flag("val_badpix_0.07", "the validation score that picks best.keras: "
+                                            "val_badpix_0.07 (all validation scenes pooled) "
+                                            "or val_<scene>_badpix_0.07")
+    photometric_weight: float = _flag(1.0, "weight of the photometric loss on the scenes "
+                                           "without GT (--selfsup-scenes), beside the MAE",
+                                      min=0.0)
+    augment: bool = _flag(False, "disparity-preserving augmentations of the training patches "
+                                 "(mirror, flip, transpose, gamma, gain, noise; "
+                                 "epi_orm_keras.augment)")
+    scene_share: tuple = _flag((), "NAME=FRACTION ...: these training scenes' shares of the "
+                                    "patch draws, the other scenes splitting the rest equally "
+                                    "(none: every scene equally likely, the original's sampling)")
+    ema_momentum: float = _flag(0.0, "weight averaging: the optimizer's exponential moving "
+                                     "average of the weights with this momentum (e.g. 0.999), "
+                                     "validated and saved in place of the raw weights (0 = "
+                                     "off, the original)", min=0.0)
+    fused_bn: bool = _flag(False, "BN through TensorFlow's fused kernel (same weights; README "
+                                  "'Deviations' says why it is not the default)")
+    data: CacheSettings = dataclasses.field(default_factory=CacheSettings)
+    model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
+
+    def __post_init__(self):
+        if isinstance(self.data, dict):
+            self.data = CacheSettings.from_dict(self.data)
+        if isinstance(self.model, dict):
+            self.model = ModelConfig.from_dict(self.model)
+        self.scene_share = tuple(self.scene_share)      # a list after a JSON round trip
+        problems = cli.config_problems(self) + cli.config_problems(self.data)
+        if not problems and not 0.0 <= self.ema_momentum < 1.0:
+            problems.append(f"TrainConfig.ema_momentum must be in [0, 1), got {self.ema_momentum}")
+        if not problems and self.lr_schedule == "cosine" and self.lr_final > self.lr:
+            problems.append(f"TrainConfig.lr_final ({self.lr_final:g}) must not exceed lr "
+                            f"({self.lr:g}): the cosine schedule decays from lr to lr_final")
+        if problems:
+            raise TrainConfigError("; ".join(problems))
+        if self.data.patch != self.model.patch:      # the cache cuts what the model reads
+            self.data = dataclasses.replace(self.data, patch=self.model.patch)
+
+    @property
+    def steps(self) -> int:
+        return self.total_steps if self.total_steps is not None else self.epochs * self.steps_per_epoch
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "TrainConfig":
+        """Inverse of :meth:`to_dict` (a run's ``config.json`` less its ``run_id``).
+
+        Raises:
+            ValueError: unknown or invalid fields.
+        """
+        values = {k: v for k, v in values.items() if k != "run_id"}
+        unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ValueError(f"unknown TrainConfig fields {unknown}")
+        return cls(**values)
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluateConfig:
+    """Settings of ``evaluate.py`` (its flags, generated by :mod:`epi_orm_keras.cli`).
+
+    Attributes:
+        scene: scene names under ``data_dir``, or ``("all",)``; none named and
+            no ``lf_dir``: cotton (or a synthetic scene when no dataset is found).
+        lf_dir: light-field folders given directly.
+        data_dir: HCI root (None: ``$EPI_ORM_DATA``, ``./hci_dataset`` or
+            ``../shared/hci_dataset``).
+        weights: model files (none: the bundled weights); several are compared.
+        input_y_order: None (each file's own order) or an override for all.
+        out: output folder.
+        batch_size: model batch; 512 keeps a 512x512 scene under 2 GB peak RSS
+            in fp32 at full speed (benchmarks/RESULTS.md).
+        mixed_precision: compute precision.
+        backend: Keras backend (None: ``KERAS_BACKEND``, else tensorflow).
+        tta: median over the 8 symmetric copies (8x the time).
+        keep_batch_norm: predict with BN layers instead of folding them.
+        synthetic, synthetic_seed: evaluate a generated scene with exact GT.
+        no_progress: no progress bar.
+    """
+
+    scene: tuple = dataclasses.field(default=(), metadata={
+        "help": "scene names under --data-dir, or 'all' (none and no --lf-dir: cotton)"})
+    lf_dir: tuple = dataclasses.field(default=(), metadata={
+        "help": "light-field folders (HCI layout or NNNN_RR_CC.png captures)", "type": Path})
+    data_dir: Path | None = dataclasses.field(default=None, metadata={
+        "help": "HCI dataset root (default $EPI_ORM_DATA, ./hci_dataset or ../shared/hci_dataset)",
+        "type": Path})
+    weights: tuple = dataclasses.field(default=(), metadata={
+        "help": "a .keras model or the original Keras-2 .hdf5; several files are compared on "
+                "the same scenes (none: the bundled weights/epi_orm_hci.keras)", "type": Path})
+    input_y_order: str | None = dataclasses.field(default=None, metadata={
+        "help": "view order of the vertical EPI patch, for every weights file (default: each "
+                "file's own: top-first for this project's weights, the authors' training "
+                "layout; bottom-first for a Keras-2 file, the layout of the authors' test "
+                "script)", "choices": tuple(INPUT_Y_ORDERS), "type": str})
+    out: Path = dataclasses.field(default=Path("outputs/eval"), metadata={
+        "help": "output folder", "type": Path})
+    batch_size: int = dataclasses.field(default=512, metadata={
+        "help": "model batch (512 keeps a 512x512 scene under 2 GB peak RSS)", "min": 1})
+    mixed_precision: str = dataclasses.field(default="fp32", metadata={
+        "help": "compute precision", "choices": runtime.PRECISIONS})
+    backend: str | None = dataclasses.field(default=None, metadata={
+        "help": "Keras backend (default: KERAS_BACKEND, else tensorflow)",
+        "choices": runtime.BACKENDS, "type": str})
+    tta: bool = dataclasses.field(default=False, metadata={
+        "help": "test-time augmentation: the median of the predictions for the 8 "
+                "disparity-preserving symmetries of the light field (mirror, flip, transpose "
+                "and their products); 8x the time. Off: the original's single prediction"})
+    keep_batch_norm: bool = dataclasses.field(default=False, metadata={
+        "help": "predict with the BN layers as trained instead of folded into the convolutions "
+                "(same numbers to float rounding, slower)"})
+    synthetic: bool = dataclasses.field(default=False, metadata={
+        "help": "evaluate a generated synthetic scene with exact GT (also what runs when no "
+                "dataset is found and no scene is named)"})
+    synthetic_seed: int = dataclasses.field(default=0, metadata={
+        "help": "seed of the synthetic scene"})
+    no_progress: bool = dataclasses.field(default=False, metadata={"help": "no progress bar"})

@@ -17,13 +17,12 @@ import keras
 import numpy as np
 
 from . import augment, epi, hci, metrics
-from .config import TRAINING_ORDER, PatchConfig, check_input_y_order
+from .config import TRAINING_ORDER, EvaluateConfig, PatchConfig, check_input_y_order
 from .lightfield import LightField, write_atomic, write_pfm
 from .model import config_from_model, fold_batch_norm, has_batch_norm
 
-# Model batch for full-map prediction: the largest that keeps a 512x512 scene under 2 GB
-# peak RSS in fp32 at the same speed (benchmarks/RESULTS.md).
-DEFAULT_BATCH = 512
+DEFAULT_BATCH = EvaluateConfig.batch_size
+"""Model batch for full-map prediction (its home and reason: :class:`config.EvaluateConfig`)."""
 
 
 def predict_disparity(model: keras.Model, stacks: epi.EPIStacks, batch_size: int = DEFAULT_BATCH,

@@ -49,10 +49,10 @@ import keras
 import numpy as np
 
 from . import cache as cache_lib
-from . import cli, hci, locks, metrics, runtime
+from . import hci, locks, metrics, runtime
 from .augment import AugmentSettings
 from .cache import CacheSettings
-from .config import ModelConfig
+from .config import ModelConfig, TrainConfig, TrainConfigError
 from .lightfield import write_atomic
 from .locks import LockError
 from .losses import SupervisedAndPhotometric
@@ -87,114 +87,8 @@ class RunFolderError(ValueError):
     """A run folder that cannot be started or resumed as asked; names the folder."""
 
 
-class TrainConfigError(ValueError):
-    """A :class:`TrainConfig` that cannot run here (backend, monitor); names the field."""
-
-
 class TrainingInterrupted(Exception):
     """Raised from a callback after SIGTERM/SIGINT, once the checkpoint is written."""
-
-
-def _flag(default, help, **meta):
-    return dataclasses.field(default=default, metadata={"help": help, **meta})
-
-
-@dataclasses.dataclass
-class TrainConfig:
-    """Resolved training settings (saved as ``config.json`` in the run folder).
-
-    Defaults are the paper's: 150 epochs x 5,000 steps = 750k iterations,
-    batch 128, RMSprop lr 1e-4, MAE, EPIR with 8 refocus levels. Fields with
-    help text are train.py's flags (:mod:`epi_orm_keras.cli`); ``data`` and
-    ``model`` contribute theirs (:class:`CacheSettings`; ``filters`` and
-    ``use_orm`` of :class:`ModelConfig`).
-    """
-
-    run_dir: str = _flag("runs/epi_orm", "output folder of this run")
-    cache: str | None = _flag(None, "patch cache file (None: <run-dir>/cache.h5)")
-    epochs: int = _flag(150, "epochs", min=1)
-    steps_per_epoch: int = _flag(5000, "training steps per epoch", min=1)
-    total_steps: int | None = _flag(None, "total steps (None: epochs x steps per epoch)",
-                                    flags=("--steps",), type=int, min=1)
-    batch_size: int = _flag(128, "training batch", min=1)
-    lr: float = _flag(1e-4, "RMSprop learning rate (the cosine schedule's peak); with --resume "
-                            "a new value takes effect from the resumed step", positive=True)
-    lr_schedule: str = _flag("constant", "learning rate over the steps: constant (the original) "
-                                         "or cosine (linear warm-up to --lr over --lr-warmup "
-                                         "steps, then a cosine decay to --lr-final at the last "
-                                         "step)", choices=("constant", "cosine"))
-    lr_warmup: int = _flag(0, "warm-up steps of the cosine schedule", min=0)
-    lr_final: float = _flag(1e-6, "the cosine schedule's rate at the last step", min=0.0)
-    val_pixels: int = _flag(8192, "validation pixels per scene (0 = all)", min=0)
-    seed: int = _flag(0, "seed of the weights and of the batch stream")
-    precision: str = _flag("fp32", "compute precision", choices=runtime.PRECISIONS,
-                           flags=("--precision", "--mixed-precision"))
-    backend: str | None = _flag(None, "Keras backend (None: KERAS_BACKEND, else tensorflow)",
-                                choices=runtime.BACKENDS, type=str)
-    distribute: bool = _flag(False, "all local devices: MirroredStrategy (TF) / DataParallel (JAX)")
-    checkpoint_every: int = _flag(500, "steps between checkpoints", min=1)
-    init_weights: str | None = _flag(None, "start from the weights of this .keras or Keras-2 "
-                                           ".hdf5 file", type=str)
-    bn_batches: int = _flag(100, "training batches over which BN statistics are recomputed "
-                                 "before each validation (0 = the original's moving averages)",
-                            min=0)
-    monitor: str = _flag("val_badpix_0.07", "the validation score that picks best.keras: "
-                                            "val_badpix_0.07 (all validation scenes pooled) "
-                                            "or val_<scene>_badpix_0.07")
-    photometric_weight: float = _flag(1.0, "weight of the photometric loss on the scenes "
-                                           "without GT (--selfsup-scenes), beside the MAE",
-                                      min=0.0)
-    augment: bool = _flag(False, "disparity-preserving augmentations of the training patches "
-                                 "(mirror, flip, transpose, gamma, gain, noise; "
-                                 "epi_orm_keras.augment)")
-    scene_share: tuple = _flag((), "NAME=FRACTION ...: these training scenes' shares of the "
-                                    "patch draws, the other scenes splitting the rest equally "
-                                    "(none: every scene equally likely, the original's sampling)")
-    ema_momentum: float = _flag(0.0, "weight averaging: the optimizer's exponential moving "
-                                     "average of the weights with this momentum (e.g. 0.999), "
-                                     "validated and saved in place of the raw weights (0 = "
-                                     "off, the original)", min=0.0)
-    fused_bn: bool = _flag(False, "BN through TensorFlow's fused kernel (same weights; README "
-                                  "'Deviations' says why it is not the default)")
-    data: CacheSettings = dataclasses.field(default_factory=CacheSettings)
-    model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
-
-    def __post_init__(self):
-        if isinstance(self.data, dict):
-            self.data = CacheSettings.from_dict(self.data)
-        if isinstance(self.model, dict):
-            self.model = ModelConfig.from_dict(self.model)
-        self.scene_share = tuple(self.scene_share)      # a list after a JSON round trip
-        problems = cli.config_problems(self) + cli.config_problems(self.data)
-        if not problems and not 0.0 <= self.ema_momentum < 1.0:
-            problems.append(f"TrainConfig.ema_momentum must be in [0, 1), got {self.ema_momentum}")
-        if not problems and self.lr_schedule == "cosine" and self.lr_final > self.lr:
-            problems.append(f"TrainConfig.lr_final ({self.lr_final:g}) must not exceed lr "
-                            f"({self.lr:g}): the cosine schedule decays from lr to lr_final")
-        if problems:
-            raise TrainConfigError("; ".join(problems))
-        if self.data.patch != self.model.patch:      # the cache cuts what the model reads
-            self.data = dataclasses.replace(self.data, patch=self.model.patch)
-
-    @property
-    def steps(self) -> int:
-        return self.total_steps if self.total_steps is not None else self.epochs * self.steps_per_epoch
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: dict) -> "TrainConfig":
-        """Inverse of :meth:`to_dict` (a run's ``config.json`` less its ``run_id``).
-
-        Raises:
-            ValueError: unknown or invalid fields.
-        """
-        values = {k: v for k, v in values.items() if k != "run_id"}
-        unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise ValueError(f"unknown TrainConfig fields {unknown}")
-        return cls(**values)
 
 
 def read_run_config(run_dir) -> TrainConfig | None:

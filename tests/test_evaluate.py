@@ -141,12 +141,22 @@ def test_tta_is_the_median_over_the_symmetries_in_either_view_order(spread_weigh
     with pytest.raises(ValueError, match="got \\[\\]"):
         evaluation.predict_batches(model, px, py, 16, [])
 
-def test_cli_batch_default_is_the_library_default():
+def test_cli_flags_are_the_config_fields_with_their_defaults(capsys):
+    """evaluate.py's flags come from EvaluateConfig: no flag gives its defaults,
+    --help shows them, and the library's batch is the same field."""
     import evaluate as evaluate_cli
 
     from epi_orm_keras import evaluation
+    from epi_orm_keras.config import EvaluateConfig
 
-    assert evaluate_cli.parse_args([]).batch_size == evaluation.DEFAULT_BATCH == 512
+    assert evaluate_cli.parse_args([]) == EvaluateConfig()
+    assert evaluation.DEFAULT_BATCH == EvaluateConfig().batch_size == 512
+    assert evaluate_cli.parse_args(["--scene", "dino", "--tta"]) == EvaluateConfig(
+        scene=("dino",), tta=True)
+    with pytest.raises(SystemExit):
+        evaluate_cli.parse_args(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(default: 512)" in text and "(default: outputs/eval)" in text
 
 
 def _main(capsys, *args):
@@ -222,15 +232,6 @@ def test_cli_synthetic_flag_and_fallback(tmp_path, monkeypatch):
     monkeypatch.delenv(lightfield.DATA_ENV, raising=False)
     monkeypatch.setattr(lightfield, "default_data_dir", lambda: None)
     assert next(evaluate_cli._light_fields(evaluate_cli.parse_args([]))).name == "synthetic_0"
-
-
-def test_cli_input_y_order_default_is_the_library_default():
-    import evaluate as evaluate_cli
-
-    from epi_orm_keras.config import INPUT_Y_ORDERS
-
-    assert evaluate_cli.INPUT_Y_ORDERS == tuple(INPUT_Y_ORDERS)
-    assert evaluate_cli.parse_args([]).input_y_order is None        # each file's own order
 
 
 def test_weights_labels():

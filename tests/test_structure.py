@@ -6,7 +6,8 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "epi_orm_keras"
 
 LAYERS = (
-    ("hci", "config", "runtime", "cli", "layers"),   # facts, settings, process set-up
+    ("hci", "runtime", "cli", "layers", "locks"),    # facts, process set-up, flags, locks
+    ("config",),                                      # every setting and CLI default (no Keras)
     ("lightfield", "metrics"),                        # files and scores
     ("epi", "refocus", "losses", "augment"),          # patches, EPIR, loss, augmentations
     ("synthetic", "pseudo_gt"),
