@@ -290,6 +290,9 @@ def build_cache(path, settings: CacheSettings, log=print) -> Path:
         try:
             _write_cache(Path(tmp), settings, real, pseudo, log)
             _check_written(Path(tmp))
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)       # mkstemp makes 0600: the usual file mode
             os.replace(tmp, path)
         except OSError as exc:
             raise CacheError(f"{path}: cannot write the cache ({exc.strerror or exc}); nothing "
