@@ -63,8 +63,10 @@ def copy_scenes(data_dir: Path, bundle: Path) -> list:
         shutil.rmtree(scenes_out)
     copied = []
     for scene in sorted((data_dir / "additional").iterdir()):
-        if scene.name in hci.TEST_SCENES:
-            raise SystemExit(f"error: {scene}: test scene {scene.name!r} under additional/")
+        try:
+            hci.check_source_scene(scene.name, "training scene", scene)
+        except hci.HeldOutSceneError as exc:
+            raise SystemExit(f"error: {exc}") from None
         if (scene / hci.GT_FILE).is_file():
             files = [scene / hci.GT_FILE] + [scene / lightfield.view_file_name(r, c)
                                               for r, c in dict.fromkeys(lightfield.cross_views())]

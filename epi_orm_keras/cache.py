@@ -39,7 +39,7 @@ import numpy as np
 
 from . import epi, hci, lightfield, locks, pseudo_gt, refocus, synthetic
 from .config import CacheSettings, PatchConfig
-from .hci import CFG_FILE, GT_FILE, TEST_SCENES, TRAINING_SCENES
+from .hci import CFG_FILE, GT_FILE, TRAINING_SCENES
 
 FORMAT_VERSION = 2
 """2: Fletcher-32 checksums on every dataset (1: none; such caches are stale)."""
@@ -84,8 +84,7 @@ def _rendered_scenes(settings: CacheSettings) -> list:
         if not scenes:
             raise CacheError(f"--render-dirs {folder}: no scene folder with {GT_FILE} in it")
         for scene in scenes:
-            if scene.name in TEST_SCENES:
-                raise CacheError(f"{scene}: test scene {scene.name!r} found among rendered scenes")
+            check_source(scene.name, "rendered training scene", scene)
         found += scenes
     return found
 
@@ -98,8 +97,7 @@ def _additional_scenes(settings: CacheSettings, warn: bool = False) -> list:
     if root.is_dir():
         for scene in sorted(root.iterdir()):
             if (scene / GT_FILE).is_file():
-                if scene.name in TEST_SCENES:
-                    raise CacheError(f"{scene}: test scene {scene.name!r} found among training scenes")
+                check_source(scene.name, "training scene", scene)
                 found.append(scene)
     missing = [name for name in TRAINING_SCENES if name not in {p.name for p in found}]
     if missing and warn:
@@ -112,8 +110,7 @@ def _additional_scenes(settings: CacheSettings, warn: bool = False) -> list:
 def _texture_images(settings: CacheSettings) -> list:
     textures = []
     for name in settings.texture_scenes:
-        if name in TEST_SCENES:
-            raise CacheError(f"texture scene {name!r} is a test scene")
+        check_source(name, "texture scene")
         if settings.data_dir is None:
             continue
         try:
@@ -123,6 +120,14 @@ def _texture_images(settings: CacheSettings) -> list:
             continue
         textures.append(lf.centre)
     return textures
+
+
+def check_source(name: str, role: str, path=None) -> None:
+    """:func:`hci.check_source_scene` as a :class:`CacheError`."""
+    try:
+        hci.check_source_scene(name, role, path)
+    except hci.HeldOutSceneError as exc:
+        raise CacheError(str(exc)) from None
 
 
 def _file_digest(paths) -> str:
@@ -181,10 +186,7 @@ def source_names(settings: CacheSettings) -> tuple[list, list]:
         if name == "synthetic":
             val.append("synthetic_val")
             continue
-        try:
-            hci.check_source_scene(name.split("/")[-1], "validation scene")
-        except hci.HeldOutSceneError as exc:
-            raise CacheError(str(exc)) from None
+        check_source(name.split("/")[-1], "validation scene")
         if settings.data_dir is None:
             raise CacheError(f"validation scene {name!r} needs a dataset folder (data_dir)")
         try:
@@ -207,7 +209,7 @@ def pseudo_label_scenes(settings: CacheSettings) -> list:
         for root in settings.pseudo_label_dirs:
             for folder in pseudo_gt.pseudo_scene_folders(root):
                 record = pseudo_gt.read_record(folder)
-                pseudo_gt.check_source(Path(record["source"]).name, record["source"])
+                check_source(Path(record["source"]).name, "pseudo-label source", record["source"])
                 found.append(folder)
     except pseudo_gt.PseudoLabelError as exc:
         raise CacheError(f"--pseudo-label-dirs: {exc}") from None
@@ -224,8 +226,7 @@ def pseudo_label_scenes(settings: CacheSettings) -> list:
 
 def _selfsup_scene(name: str, settings: CacheSettings) -> Path:
     """The folder of a self-supervised source; test scenes are refused."""
-    if name in TEST_SCENES:
-        raise CacheError(f"self-supervised scene {name!r} is a reported test scene")
+    check_source(name, "self-supervised scene")
     if settings.data_dir is None:
         raise CacheError(f"self-supervised scene {name!r} needs a dataset folder (data_dir)")
     return lightfield.find_scene(name, settings.data_dir)
@@ -362,8 +363,7 @@ def _write_cache(tmp: Path, settings: CacheSettings, real: list, pseudo: list, l
                 lf = synthetic.generate_light_field(VAL_SYNTHETIC_SEED, _synthetic_config(settings),
                                                     textures or None, name="synthetic_val")
             else:
-                if name in TEST_SCENES:
-                    raise CacheError(f"validation scene {name!r} is a reported test scene")
+                check_source(name.split("/")[-1], "validation scene")
                 lf = lightfield.load_scene(name, settings.data_dir)
             _write_levels(val.create_group(lf.name), lf, [0.0], margin)
 

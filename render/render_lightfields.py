@@ -390,8 +390,10 @@ def texture_images(texture_dir, names=TEXTURE_SCENES) -> list:
         return []
     paths = []
     for name in names:
-        if name in hci.TEST_SCENES:
-            raise SystemExit(f"error: texture scene {name!r} is a reported test scene")
+        try:
+            hci.check_source_scene(name, "texture scene")
+        except hci.HeldOutSceneError as exc:
+            raise SystemExit(f"error: {exc}") from None
         scene = lightfield.find_scene(name, texture_dir)
         paths.append(scene / lightfield.view_file_name(hci.CENTRE_VIEW, hci.CENTRE_VIEW))
     return paths

@@ -126,7 +126,8 @@ def test_no_training_data_is_an_error(tmp_path):
 
 
 def test_validation_on_test_scene_refused(tmp_path, data_dir):
-    with pytest.raises(cache.CacheError, match="'cotton' is a reported test scene"), \
+    with pytest.raises(cache.CacheError, match="'cotton' is one of the paper's reported scenes .*"
+                                               "it cannot be a validation scene"), \
             pytest.warns(UserWarning, match="training scenes without GT or not found"):
         cache.build_cache(tmp_path / "x.h5", _settings(data_dir=str(data_dir), synthetic=0,
                                                        refocus=0, val_scenes=("cotton",)),

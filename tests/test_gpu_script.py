@@ -43,7 +43,7 @@ def test_bundle_holds_the_cross_views_gt_and_texture_centres_only(data_dir, tmp_
     assert [p.name for p in cache.training_scene_paths(settings)] == ["antinous"]
 
     shutil.copytree(data_dir / "training" / "cotton", source / "cotton")
-    with pytest.raises(SystemExit, match="test scene 'cotton'"):
+    with pytest.raises(SystemExit, match="'cotton' is one of the paper's reported scenes"):
         _script().copy_scenes(tmp_path / "data", tmp_path / "bundle")
 
 

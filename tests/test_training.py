@@ -388,7 +388,7 @@ def test_scene_without_gt_trains_with_the_photometric_loss(data_dir, tmp_path):
     batch = sampling.PatchDataset(train_sources, 64, 1, seed=0, packed=True)[0][1]
     has_label = batch[:, 0, 0, 1]
     assert 0 < has_label.sum() < 64 and np.isfinite(batch).all()
-    with pytest.raises(cache.CacheError, match="self-supervised scene 'cotton' is a reported test"):
+    with pytest.raises(cache.CacheError, match="'cotton' is one of the paper's reported scenes .*it cannot be a self-supervised scene"):
         cache.fingerprint(_data(data_dir=str(data_dir), selfsup_scenes=("cotton",)))
 
 
