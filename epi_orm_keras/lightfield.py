@@ -360,12 +360,26 @@ def view_file_name(row: int, col: int, grid: int = GRID) -> str:
     return f"input_Cam{row * grid + col:03d}.png"
 
 
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+"""The first 8 bytes of every PNG file."""
+
+
 def _imread(path: Path, what: str = "image") -> np.ndarray:
     """``imageio.imread`` with its errors as :class:`LightFieldError` naming the file."""
+    path = Path(path)
     try:
-        return iio.imread(path)
+        with open(path, "rb") as handle:
+            head = handle.read(8)
     except FileNotFoundError:
         raise LightFieldError(f"{path}: {what} not found") from None
+    except OSError as exc:
+        raise LightFieldError(f"{path}: cannot read {what}: {exc.strerror or exc}") from None
+    if path.suffix.lower() == ".png" and head != PNG_SIGNATURE:
+        raise LightFieldError(f"{path}: cannot read {what}: not a PNG file (it starts with "
+                              f"{head[:8]!r}; a PNG starts with \\x89PNG); damaged or of "
+                              "another format")
+    try:
+        return iio.imread(path)
     except Exception as exc:  # imageio raises plugin-specific errors
         raise LightFieldError(f"{path}: cannot read {what}: {exc}") from None
 
@@ -562,6 +576,10 @@ def find_scene(name: str, data_dir) -> Path:
     scenes = list_scenes(data_dir)
     if name in scenes:
         return scenes[name]
+    base = name.split("/")[-1]
+    if "/" in name and base in scenes:
+        raise LightFieldError(f"scene {name!r}: {direct} does not exist; scene {base!r} is at "
+                              f"{scenes[base]} (pass --scene {base})")
     listed = ", ".join(sorted(scenes)) or "none"
     category = next((cat for cat, names in BENCHMARK_SCENES.items()
                      if name.split("/")[-1] in names), None)

@@ -35,6 +35,7 @@ import dataclasses
 import json
 import re
 import warnings
+import zipfile
 from pathlib import Path
 
 import h5py
@@ -341,6 +342,9 @@ def load_model_file(path, input_y_order: str | None = None, aux_heads: bool = Fa
         check_input_y_order(input_y_order, "--input-y-order")
     if path.suffix == ".keras":
         _check_file(path)
+        if not zipfile.is_zipfile(path):
+            raise WeightsError(f"{path}: not a complete .keras file (a .keras file is a zip "
+                               "archive; this one is truncated or damaged)")
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")

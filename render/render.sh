@@ -6,6 +6,17 @@ set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 env="${EPI_ORM_RENDER_ENV:-$root/.venv-render}"
 base="${EPI_ORM_RENDER_BASE_PYTHON:-python3.11}"
+case " $* " in
+    *" -h "*|*" --help "*)
+        if [ -x "$env/bin/python" ]; then
+            exec "$env/bin/python" "$root/render/render_lightfields.py" --help
+        fi
+        echo "usage: bash render/render.sh [--out DIR --scenes N --seed S --size PX --samples N"
+        echo "                              --no-denoise --all-views --texture-dir DIR --check-ids]"
+        echo "Sets up $env (Python 3.11 with Blender's bpy, ~1 GB) when it is missing,"
+        echo "then renders with render/render_lightfields.py (full help once it is set up)."
+        exit 0;;
+esac
 if [ ! -x "$env/bin/python" ] || ! "$env/bin/python" -c "import bpy, imageio" 2>/dev/null; then
     if ! command -v "$base" >/dev/null; then
         echo "error: $base not found; bpy needs CPython 3.11 (set EPI_ORM_RENDER_BASE_PYTHON)" >&2

@@ -478,6 +478,9 @@ def main(argv=None) -> int:
     if args.size < 16 or args.scenes < 1 or args.samples < 1:
         parser.error(f"--size >= 16, --scenes >= 1, --samples >= 1 needed; got {args.size}, "
                      f"{args.scenes}, {args.samples}")
+    if args.texture_dir and not Path(args.texture_dir).is_dir():
+        print(f"error: --texture-dir {args.texture_dir}: folder not found", file=sys.stderr)
+        return 2
     try:
         texture_dir = lightfield.resolve_data_dir(args.texture_dir)
         textures = texture_images(texture_dir) if texture_dir else []

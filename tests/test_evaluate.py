@@ -216,7 +216,7 @@ def test_cli_errors(small_weights, data_dir, tmp_path, capsys):
     damaged.write_bytes(small_weights.read_bytes()[:3000])
     code, _, err = _main(capsys, "--scene", "cotton", "--data-dir", str(data_dir), "--weights",
                          str(damaged), "--out", str(tmp_path / "o"))
-    assert code == 2 and "damaged.keras: cannot load Keras model" in err and len(err) < 2000
+    assert code == 2 and "damaged.keras: not a complete .keras file" in err and len(err) < 2000
 
 
 def test_cli_synthetic_flag_and_fallback(tmp_path, monkeypatch):
