@@ -181,6 +181,9 @@ def main(argv=None) -> int:
     except lightfield.LightFieldError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:           # a full disk, a read-only --out: one line, no traceback
+        print(f"error: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     print(table)
     print(f"outputs in {args.out}")
     return 0

@@ -143,6 +143,9 @@ def main(argv=None) -> int:
             TrainConfigError, WeightsError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:           # a full disk, a read-only run folder: one line
+        print(f"error: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     print(f"step {result['step']}, best val BadPix0.07 {result['best_badpix']}; run in {cfg.run_dir}")
     return 130 if result["interrupted"] else 0
 

@@ -568,7 +568,7 @@ def main(argv=None) -> int:
         data_dir = lightfield.resolve_data_dir(given.pop("data_dir", None))
         settings = CacheSettings(data_dir=str(data_dir) if data_dir else None, **given)
         build_cache(args.out, settings)
-    except (CacheError, lightfield.LightFieldError) as exc:
+    except (CacheError, lightfield.LightFieldError, locks.LockError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"wrote {args.out}")

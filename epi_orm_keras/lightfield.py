@@ -162,7 +162,13 @@ def check_output_dir(path, flag: str) -> None:
 
 
 def write_atomic(path, payload: bytes) -> None:
-    """Write bytes to ``path`` through a temporary file and a rename."""
+    """Write bytes to ``path`` through a temporary file and a rename.
+
+    Raises:
+        OSError: the write failed (a full disk, a read-only folder, no
+            permission); its ``strerror`` names the file and the cause, the
+            temporary file is removed and an existing ``path`` is unchanged.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
@@ -175,6 +181,11 @@ def write_atomic(path, payload: bytes) -> None:
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual file mode
         os.replace(tmp, path)
+    except OSError as exc:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise OSError(exc.errno, f"{path}: cannot write ({exc.strerror or exc}); an earlier "
+                                 "file of that name is unchanged") from None
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)

@@ -200,3 +200,23 @@ def test_metrics_json_is_strict_json(tmp_path):
     text = (tmp_path / "m.json").read_text()
     assert json.loads(text, parse_constant=lambda c: pytest.fail(c))["scenes"][0]["masks"] == \
         {"empty": {"badpix_0.07": None}}
+
+
+def test_a_full_disk_on_an_output_is_one_line_and_keeps_the_old_file(tmp_path, monkeypatch):
+    import os
+
+    from epi_orm_keras import lightfield
+
+    target = tmp_path / "table.txt"
+    target.write_text("old")
+
+    def full(fd):          # where a full disk shows when the data reach it
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full)
+    with pytest.raises(OSError) as caught:
+        lightfield.write_atomic(target, b"new" * 10_000)
+    assert caught.value.strerror == (f"{target}: cannot write (No space left on device); an "
+                                     "earlier file of that name is unchanged")
+    assert target.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == [
+        "table.txt"]
