@@ -153,7 +153,7 @@ def test_held_out_scenes_are_refused_as_sources(labelled, data_dir, tmp_path):
     record = json.loads((forged / pseudo_gt.RECORD_FILE).read_text())
     record["source"] = str(data_dir / "training" / "cotton")
     (forged / pseudo_gt.RECORD_FILE).write_text(json.dumps(record))
-    with pytest.raises(cache.CacheError, match="--pseudo-label-dirs: .*'cotton' is one of the "
-                                               "paper's reported scenes"):
+    with pytest.raises(cache.CacheError, match="training/cotton: 'cotton' is one of the paper's "
+                                               "reported scenes .*cannot be a pseudo-label source"):
         cache.pseudo_label_scenes(CacheSettings(data_dir=None,
                                                 pseudo_label_dirs=(str(tmp_path / "forged"),)))
