@@ -105,7 +105,7 @@ def score_weights(weights: Path, cfg, px, py, gt) -> dict:
     BN statistics as saved."""
     from epi_orm_keras import cache, hci, metrics
     from epi_orm_keras.evaluation import predict_batches
-    from epi_orm_keras.training import validation_logs, validation_pixels
+    from epi_orm_keras.validation import validation_logs, validation_pixels
     from epi_orm_keras.weights import load_model_file
 
     model, _, _ = load_model_file(weights)
@@ -147,7 +147,8 @@ def main(argv=None) -> int:
     from epi_orm_keras.cache import CacheSettings
     from epi_orm_keras.config import ModelConfig
     from epi_orm_keras.evaluation import predict_batches
-    from epi_orm_keras.training import TrainConfig, read_log, train
+    from epi_orm_keras.run_folder import read_log
+    from epi_orm_keras.training import TrainConfig, train
     from epi_orm_keras.weights import load_model_file
 
     keras.mixed_precision.set_dtype_policy("mixed_bfloat16" if args.precision == "bf16" else "float32")

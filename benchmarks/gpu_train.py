@@ -152,7 +152,8 @@ def _run(args) -> int:
     from epi_orm_keras.config import ModelConfig
     from epi_orm_keras.model import build_model
     from epi_orm_keras.sampling import TRAIN_STREAM, PatchDataset
-    from epi_orm_keras.training import TrainConfig, compile_model, read_log, train
+    from epi_orm_keras.run_folder import read_log
+    from epi_orm_keras.training import TrainConfig, compile_model, train
 
     out = args.out
     out.mkdir(parents=True, exist_ok=True)

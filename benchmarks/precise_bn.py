@@ -42,7 +42,7 @@ def main(argv=None) -> int:
     from epi_orm_keras import cache, hci, metrics, runtime
 
     runtime.set_precision(args.mixed_precision)
-    from epi_orm_keras.training import precise_batch_norm, validation_errors, validation_pixels
+    from epi_orm_keras.validation import precise_batch_norm, validation_errors, validation_pixels
     from epi_orm_keras.weights import load_model_file
 
     train_sources, val_sources, _ = cache.load_cache(args.cache)

@@ -39,7 +39,7 @@ def pixel_sets(data_dir: Path, out: Path, n_pixels: int, seed: int) -> dict:
     import numpy as np
 
     from epi_orm_keras import cache, epi, hci, lightfield
-    from epi_orm_keras.training import validation_pixels
+    from epi_orm_keras.validation import validation_pixels
 
     settings = cache.CacheSettings(data_dir=str(data_dir), refocus=0, synthetic=0,
                                    holdout_scenes=("antinous",))

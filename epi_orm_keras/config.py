@@ -268,7 +268,7 @@ class TrainConfig:
     epochs: int = _flag(150, "epochs", min=1)
     steps_per_epoch: int = _flag(5000, "training steps per epoch", min=1)
     total_steps: int | None = _flag(None, "total steps (None: epochs x steps per epoch)",
-                                    flags=("--steps",), type=int, min=1)
+                                    flags=("--steps",), type=int, min=0)
     batch_size: int = _flag(128, "training batch", min=1)
     lr: float = _flag(1e-4, "RMSprop learning rate (the cosine schedule's peak); with --resume "
                             "a new value takes effect from the resumed step", positive=True)

@@ -44,7 +44,8 @@ def finished_run(tiny_run, tmp_path):
 
 
 def test_fresh_start_in_a_run_folder_is_refused(finished_run):
-    from epi_orm_keras.training import RunFolderError, train
+    from epi_orm_keras.run_folder import RunFolderError
+    from epi_orm_keras.training import train
 
     run, _ = finished_run
     before = _snapshot(run)
@@ -55,7 +56,8 @@ def test_fresh_start_in_a_run_folder_is_refused(finished_run):
 
 
 def test_resume_without_a_complete_checkpoint_is_refused(finished_run):
-    from epi_orm_keras.training import RunFolderError, train
+    from epi_orm_keras.run_folder import RunFolderError
+    from epi_orm_keras.training import train
 
     run, _ = finished_run
     for ckpt in run.glob("ckpt-*"):
@@ -69,12 +71,12 @@ def test_resume_without_a_complete_checkpoint_is_refused(finished_run):
 
 
 def test_missing_state_file_is_skipped(finished_run):
-    from epi_orm_keras.training import _resume_point
+    from epi_orm_keras.run_folder import resume_point
 
     run, _ = finished_run
     (run / "ckpt-000000010" / "state.json").unlink()
     lines = []
-    ckpt, state, _ = _resume_point(run, lines.append)
+    ckpt, state, _ = resume_point(run, lines.append)
     assert ckpt.name == "ckpt-000000005" and state["step"] == 5
     assert lines == ["--resume: skipping ckpt-000000010: no state.json",
                      "--resume: falling back to ckpt-000000005 (step 5)"]
@@ -100,7 +102,8 @@ def test_resume_falls_back_and_prunes_only_this_run(finished_run):
     file) are skipped, saying why; the run continues from the newest complete
     one of its own (same run id, epochs recomputed from there); pruning keeps
     this run's two newest by step number and never touches another run's."""
-    from epi_orm_keras.training import read_log, train
+    from epi_orm_keras.run_folder import read_log
+    from epi_orm_keras.training import train
 
     run, first = finished_run
     foreign = run / "ckpt-000000300"

@@ -142,7 +142,7 @@ def test_holdout_region_never_shares_a_pixel_with_training(data_dir, tmp_path):
 
     from epi_orm_keras.config import ModelConfig
     from epi_orm_keras.model import build_model
-    from epi_orm_keras.training import monitor_choices, validation_logs, validation_pixels
+    from epi_orm_keras.validation import monitor_choices, validation_logs, validation_pixels
 
     settings = cache.CacheSettings(data_dir=str(data_dir), refocus=2, synthetic=0,
                                    val_scenes=("synthetic",), synthetic_size=SMALL,

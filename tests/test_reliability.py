@@ -42,7 +42,8 @@ def test_a_second_writer_is_refused_with_the_holders_pid(tmp_path, holder):
     """A run folder or a cache another process holds is refused at once,
     naming that process; nothing is written; once it is gone (killed, so its
     lock file stays) the lock is taken over and the take-over is reported."""
-    from epi_orm_keras.training import LOCK_FILE, train
+    from epi_orm_keras.run_folder import LOCK_FILE
+    from epi_orm_keras.training import train
 
     run = tmp_path / "run"
     pid = holder(run / LOCK_FILE).pid
@@ -107,7 +108,8 @@ def test_resume_checks(tiny_run, tmp_path):
     no config.json, a changed architecture or data, and --steps below the
     checkpoint are refused before anything is written."""
     from epi_orm_keras.config import ModelConfig
-    from epi_orm_keras.training import RunFolderError, TrainConfigError, read_run_config, train
+    from epi_orm_keras.run_folder import RunFolderError, read_run_config
+    from epi_orm_keras.training import TrainConfigError, train
 
     run = tmp_path / "run"
     shutil.copytree(tiny_run[0], run)

@@ -14,7 +14,8 @@ LAYERS = (
     ("cache",),
     ("sampling", "model"),
     ("weights",),
-    ("evaluation",),
+    ("evaluation", "run_folder"),
+    ("validation",),
     ("training", "pseudo_labels"),
 )
 """Modules from the bottom up; a module may import those of lower layers only."""

@@ -62,8 +62,9 @@ def test_small_model_learns_and_user_callbacks_see_validation(tmp_path):
     import keras
 
     from epi_orm_keras.model import build_model
-    from epi_orm_keras.training import (TrainConfig, read_log, train, validate,
-                                        validation_pixels)
+    from epi_orm_keras.run_folder import read_log
+    from epi_orm_keras.training import TrainConfig, train
+    from epi_orm_keras.validation import validate, validation_pixels
 
     class Record(keras.callbacks.Callback):
         def __init__(self):
@@ -133,7 +134,7 @@ def test_sigkill_mid_epoch_and_resume_equals_an_uninterrupted_run(tmp_path):
     """kill -9 in epoch 2, --resume: the run continues from the newest
     checkpoint (at most --checkpoint-every steps lost), with the same batch
     stream, and ends with the weights of a run that was never interrupted."""
-    from epi_orm_keras.training import read_log
+    from epi_orm_keras.run_folder import read_log
 
     run, whole = tmp_path / "killed" / "run", tmp_path / "whole" / "run"
     reference = subprocess.Popen(_train_cmd(whole), env=_env(), stdout=subprocess.DEVNULL,
@@ -199,7 +200,7 @@ def test_distribute_matches_single_device(tmp_path):
     """Two replicas (a subprocess: the CPU is split before TensorFlow starts)
     against one (train.py's main in this process), same arguments."""
     import train as train_cli
-    from epi_orm_keras.training import read_log
+    from epi_orm_keras.run_folder import read_log
 
     runs = {name: tmp_path / name / "run" for name in ("one", "two")}
     cmds = {name: _train_cmd(run, *extra) for (name, run), extra in
@@ -228,7 +229,9 @@ def test_resume_with_new_learning_rate_and_precise_bn(tiny_run, tmp_path):
     import train as train_cli
     from conftest import tiny_train_config
     from epi_orm_keras.model import batch_norm_layers
-    from epi_orm_keras.training import precise_batch_norm, read_log, read_run_config, train
+    from epi_orm_keras.run_folder import read_log, read_run_config
+    from epi_orm_keras.training import train
+    from epi_orm_keras.validation import precise_batch_norm
 
     run = tmp_path / "run"
     shutil.copytree(tiny_run[0], run)                  # 10 steps at lr 1e-3, epochs of 5
@@ -264,8 +267,8 @@ def test_warmup_cosine_schedule_values_and_resume(tmp_path):
     import keras
 
     import train as train_cli
-    from epi_orm_keras.training import (TrainConfig, TrainConfigError, WarmupCosine, read_log,
-                                        train)
+    from epi_orm_keras.run_folder import read_log
+    from epi_orm_keras.training import TrainConfig, TrainConfigError, WarmupCosine, train
 
     schedule = WarmupCosine(1e-3, 1e-5, 4, 20)
     expected = {0: 1e-3 / 4, 3: 1e-3, 4: 1e-3, 12: 1e-5 + 0.5 * (1e-3 - 1e-5),
@@ -312,7 +315,8 @@ def test_init_weights_bf16_and_a_nan_loss_stop(tmp_path):
     import keras
 
     from epi_orm_keras.model import build_model
-    from epi_orm_keras.training import TrainConfig, TrainConfigError, checkpoints_by_step, train
+    from epi_orm_keras.run_folder import checkpoints_by_step
+    from epi_orm_keras.training import TrainConfig, TrainConfigError, train
 
     keras.utils.set_random_seed(5)
     start = build_model(ModelConfig(filters=4))
@@ -369,7 +373,8 @@ def test_scene_without_gt_trains_with_the_photometric_loss(data_dir, tmp_path):
     import keras
 
     from epi_orm_keras import losses, sampling
-    from epi_orm_keras.training import TrainConfig, read_log, train
+    from epi_orm_keras.run_folder import read_log
+    from epi_orm_keras.training import TrainConfig, train
 
     root = tmp_path / "hci"
     shutil.copytree(data_dir / "additional" / "greek", root / "additional" / "greek")

@@ -115,7 +115,9 @@ def test_a_bottom_first_model_trains_and_validates_on_bottom_first_patches(tmp_p
     import keras
 
     from epi_orm_keras import cache, epi, hci, metrics, sampling
-    from epi_orm_keras.training import TrainConfig, read_log, train, validation_pixels
+    from epi_orm_keras.run_folder import read_log
+    from epi_orm_keras.training import TrainConfig, train
+    from epi_orm_keras.validation import validation_pixels
 
     cfg = TrainConfig(run_dir=str(tmp_path / "run"), total_steps=3, steps_per_epoch=3,
                       batch_size=8, lr=1e-3, val_pixels=40, bn_batches=0,

@@ -1,0 +1,422 @@
+"""A training run folder: checkpoints, the resume point, log.csv and the
+callbacks that write them.
+
+A run folder holds: ``config.json`` (the resolved :class:`config.TrainConfig`
+and the run's id), ``log.csv`` (``keras.callbacks.CSVLogger``: one row per
+epoch, Keras' 0-based epoch index), ``progress.png``, ``best.keras`` (best
+validation BadPix 0.07), ``last.keras`` and ``ckpt-<step>/`` (``model.keras``
+with the optimizer state, ``state.json`` with step, epoch, best score, run id
+and the running loss of a partial epoch), written every ``checkpoint_every``
+steps, at every epoch end and when SIGTERM/SIGINT stops the run.
+
+A run folder is never clobbered: starting in a folder that holds a run needs
+``resume=True`` (continue it) or ``overwrite=True`` (delete it first);
+resuming takes the newest complete checkpoint of the folder's run, falling
+back to older ones; only that run's checkpoints are pruned, by step number.
+Every file is written to a temporary name and renamed into place, except
+log.csv, which Keras appends to and a resume truncates to the checkpoint.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import re
+import shutil
+import signal
+import time
+from pathlib import Path
+
+import keras
+
+from .config import TrainConfig, TrainConfigError
+from .lightfield import write_atomic
+
+RUN_FILES = ("config.json", "log.csv", "progress.png", "best.keras", "last.keras")
+"""The files of a run folder besides its checkpoints (the cache is not part of a run)."""
+
+LOCK_FILE = ".lock"
+"""The run folder's lock file (:mod:`epi_orm_keras.locks`): one train() per folder."""
+
+DIVERGENCE_FACTOR = 10.0
+"""A running epoch loss above this multiple of the run's lowest epoch loss is
+divergence: the run stops without saving, so the last good checkpoints stay."""
+
+KEEP_CHECKPOINTS = 2
+"""Checkpoints kept per run: the newest and one to fall back on if it is damaged."""
+
+
+_CKPT = re.compile(r"^ckpt-(\d+)$")
+
+
+class RunFolderError(ValueError):
+    """A run folder that cannot be started or resumed as asked; names the folder."""
+
+
+class TrainingInterrupted(Exception):
+    """Raised from a callback after SIGTERM/SIGINT, once the checkpoint is written."""
+
+
+def learning_rate(model: keras.Model) -> float:
+    """The compiled optimizer's current learning rate."""
+    return float(keras.ops.convert_to_numpy(model.optimizer.learning_rate))
+
+
+def checkpoints_by_step(run_dir: Path) -> list:
+    """``ckpt-<step>`` folders of a run folder, sorted by step number (oldest first)."""
+    found = [(int(m.group(1)), p) for p in Path(run_dir).glob("ckpt-*")
+             if p.is_dir() and (m := _CKPT.match(p.name))]
+    return [p for _, p in sorted(found)]
+
+
+def read_checkpoint_state(ckpt: Path) -> dict:
+    """The run state of a checkpoint folder.
+
+    Raises:
+        RunFolderError: ``state.json`` or ``model.keras`` missing, or the state
+            unreadable; the message says which.
+    """
+    state_file, model_file = ckpt / "state.json", ckpt / "model.keras"
+    if not state_file.is_file():
+        raise RunFolderError(f"{ckpt.name}: no state.json")
+    if not model_file.is_file():
+        raise RunFolderError(f"{ckpt.name}: no model.keras")
+    try:
+        state = json.loads(state_file.read_text())
+        int(state["step"])
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
+        raise RunFolderError(f"{ckpt.name}: unreadable state.json ({exc})") from None
+    return state
+
+
+def run_contents(run_dir: Path) -> list:
+    """Names of the run artefacts (:data:`RUN_FILES`, checkpoints) in a folder."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        return []
+    names = [name for name in RUN_FILES if (run_dir / name).exists()]
+    return names + [p.name for p in checkpoints_by_step(run_dir)]
+
+
+def clear_run(run_dir: Path) -> list:
+    """Delete a run's artefacts (not the patch cache); returns what was removed."""
+    removed = run_contents(run_dir)
+    for name in removed:
+        target = Path(run_dir) / name
+        if target.is_dir():
+            shutil.rmtree(target)
+        else:
+            target.unlink()
+    for tmp in Path(run_dir).glob(".ckpt-*.tmp"):
+        shutil.rmtree(tmp, ignore_errors=True)
+    return removed
+
+
+def run_id_of_folder(run_dir: Path) -> str | None:
+    saved = run_dir / "config.json"
+    if not saved.is_file():
+        return None
+    try:
+        return json.loads(saved.read_text()).get("run_id")
+    except (ValueError, AttributeError, UnicodeDecodeError) as exc:
+        raise RunFolderError(f"{saved}: unreadable run config ({exc}); pass --overwrite to "
+                             "start a new run in this folder") from None
+
+
+def save_checkpoint(run_dir: Path, model: keras.Model, state: dict,
+                    keep: int = KEEP_CHECKPOINTS, model_file: Path | None = None) -> Path:
+    """Model (weights + optimizer state) and run state, atomically (folder
+    rename); then prune this run's older checkpoints to the newest ``keep``
+    by step number. Checkpoints of another run id are never touched.
+
+    Args:
+        model_file: a ``.keras`` file of ``model`` saved just now, moved into
+            the checkpoint instead of saving the model again.
+    """
+    final = run_dir / f"ckpt-{state['step']:09d}"
+    tmp = run_dir / f".ckpt-{state['step']:09d}.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    if model_file is None:
+        model.save(tmp / "model.keras")
+    else:
+        os.replace(model_file, tmp / "model.keras")
+    (tmp / "state.json").write_text(json.dumps(state, indent=2))
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    own = []
+    for ckpt in checkpoints_by_step(run_dir):
+        try:
+            other = read_checkpoint_state(ckpt)
+        except RunFolderError:
+            continue                     # damaged: kept for the user to inspect
+        if other.get("run_id") == state.get("run_id") and other["step"] <= state["step"]:
+            own.append(ckpt)
+    for old in own[:-keep]:
+        shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def resume_point(run_dir: Path, log):
+    """The newest complete checkpoint of the folder's run: (path, state, model)
+    or None when the folder holds no run at all.
+
+    Raises:
+        RunFolderError: the folder holds a run but no checkpoint of it loads.
+    """
+    run_id = run_id_of_folder(run_dir)
+    problems = []
+    for ckpt in reversed(checkpoints_by_step(run_dir)):
+        try:
+            state = read_checkpoint_state(ckpt)
+            if run_id is not None and state.get("run_id", run_id) != run_id:
+                raise RunFolderError(f"{ckpt.name}: belongs to run {state.get('run_id')}, "
+                                     f"not this folder's run {run_id}")
+            model = keras.saving.load_model(ckpt / "model.keras", safe_mode=True)
+        except Exception as exc:  # a damaged .keras raises zipfile, JSON or Keras errors alike
+            reason = (str(exc) or type(exc).__name__).splitlines()[0][:300]
+            problems.append(reason if reason.startswith(ckpt.name) else f"{ckpt.name}: {reason}")
+            log(f"--resume: skipping {problems[-1]}")
+            continue
+        if problems:
+            log(f"--resume: falling back to {ckpt.name} (step {state['step']})")
+        return ckpt, state, model
+    if run_contents(run_dir):
+        listed = "; ".join(problems) or "no checkpoint"
+        raise RunFolderError(f"{run_dir}: --resume found no complete checkpoint ({listed}); "
+                             "pass --overwrite to delete this run and start again")
+    return None
+
+def plot_progress(rows: list, path: Path) -> None:
+    """PNG of training loss and validation BadPix 0.07 per epoch (rows of log.csv)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    epochs = [int(r["epoch"]) + 1 for r in rows]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(9, 3.5))
+    ax1.plot(epochs, [float(r["loss"]) for r in rows], "o-", label="train MAE")
+    ax1.plot(epochs, [float(r["val_mae"]) for r in rows], "s-", label="val MAE")
+    ax1.set_xlabel("epoch")
+    ax1.set_ylabel("MAE (px)")
+    ax1.legend()
+    ax2.plot(epochs, [float(r["val_badpix_0.07"]) for r in rows], "o-", color="C3")
+    ax2.set_xlabel("epoch")
+    ax2.set_ylabel("val BadPix 0.07 (%)")
+    fig.tight_layout()
+    tmp = path.with_name(f".tmp-{path.name}")
+    fig.savefig(tmp, format="png", dpi=90)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def finite(value) -> bool:
+    return value is not None and math.isfinite(float(value))
+
+
+class RunCheckpoint(keras.callbacks.Callback):
+    """The run folder's state: step counting, a checkpoint every
+    ``checkpoint_every`` steps and at each epoch end, ``best.keras`` (lowest
+    ``monitor``) and ``last.keras``; adds ``step``, ``seconds`` and ``lr``
+    to the epoch logs and makes ``loss`` the mean over the whole epoch when the
+    epoch began before a resume. Must come after :class:`HCIValidation`.
+
+    Args:
+        run_dir: the run folder.
+        state: the run state (``step``, ``epochs_done``, ``best``, ``elapsed``,
+            ``run_id``, ``epoch_loss_sum``, ``epoch_loss_count``), updated in place.
+        checkpoint_every: steps between mid-epoch checkpoints.
+    """
+
+    def __init__(self, run_dir: Path, state: dict, checkpoint_every: int, log=print,
+                 monitor: str = "val_badpix_0.07", ema: bool = False):
+        super().__init__()
+        self.run_dir, self.state, self.every, self.log = Path(run_dir), state, checkpoint_every, log
+        self.monitor, self.ema = monitor, ema
+        self._segment_start = self._started = None
+        self.saved_step = None
+
+    def on_train_begin(self, logs=None):
+        self._started = time.perf_counter() - self.state["elapsed"]
+
+    def on_epoch_begin(self, epoch, logs=None):
+        self._segment_start = self.state["step"]
+
+    def _running_loss(self, logs) -> tuple[float, int]:
+        """(sum, count) of the batch losses of the current epoch so far."""
+        seen = self.state["step"] - self._segment_start
+        mean = float(logs.get("loss", 0.0)) if logs else 0.0
+        return (self.state["epoch_loss_sum"] + mean * seen,
+                self.state["epoch_loss_count"] + seen)
+
+    def _diverged(self, loss) -> bool:
+        """Stop the run (no save) when ``loss`` is far above the run's lowest epoch loss."""
+        lowest = self.state.get("lowest_loss")
+        if lowest is None or loss <= DIVERGENCE_FACTOR * lowest:
+            return False
+        self.log(f"step {self.state['step']}: loss {loss:.4g} is over {DIVERGENCE_FACTOR:g}x the "
+                 f"run's lowest epoch loss ({lowest:.4g}): diverged; stopping without saving "
+                 "(lower --lr and --resume from the last checkpoint)")
+        self.model.stop_training = True
+        return True
+
+    def on_train_batch_end(self, batch, logs=None):
+        self.state["step"] += 1
+        if not finite((logs or {}).get("loss")):
+            return
+        last_of_epoch = batch + 1 == self.params.get("steps")
+        if not last_of_epoch and self.state["step"] % self.every == 0:
+            if not self._diverged(float(logs["loss"])):
+                self.save(logs)
+
+    def save(self, logs=None) -> None:
+        """Checkpoint now (mid-epoch: with the epoch's running loss)."""
+        if self.saved_step == self.state["step"]:
+            return
+        total, count = self._running_loss(logs)
+        state = dict(self.state, epoch_loss_sum=total, epoch_loss_count=count,
+                     elapsed=time.perf_counter() - self._started, ema_in_model=False)
+        save_checkpoint(self.run_dir, self.model, state)
+        self.saved_step = self.state["step"]
+
+    def on_epoch_end(self, epoch, logs=None):
+        logs = logs if logs is not None else {}
+        if not finite(logs.get("loss")):
+            self.log(f"epoch {epoch + 1}: loss {logs.get('loss')}: not saved")
+            return
+        total, count = self._running_loss(logs)
+        if self._diverged(total / max(count, 1)):
+            return
+        lowest = min(total / max(count, 1), self.state.get("lowest_loss") or math.inf)
+        self.state.update(epochs_done=epoch + 1, epoch_loss_sum=0.0, epoch_loss_count=0,
+                          elapsed=time.perf_counter() - self._started, lowest_loss=lowest)
+        logs.update(loss=total / max(count, 1), step=self.state["step"],
+                    seconds=round(self.state["elapsed"], 1), lr=learning_rate(self.model))
+        score = logs.get(self.monitor)
+        # One serialisation serves best.keras, last.keras and the checkpoint (each
+        # save walks every layer: most of an epoch end's time on small models).
+        # best.keras is written before the checkpoint that records its score.
+        saved = self.run_dir / ".tmp-epoch-end.keras"
+        self.model.save(saved)
+        payload = saved.read_bytes()
+        if score is not None and (self.state["best"] is None or score < self.state["best"]):
+            self.state["best"] = float(score)
+            write_atomic(self.run_dir / "best.keras", payload)
+        write_atomic(self.run_dir / "last.keras", payload)
+        # SwapEMAWeights runs first: at an epoch end the model holds the average.
+        save_checkpoint(self.run_dir, self.model, dict(self.state, ema_in_model=self.ema),
+                        model_file=saved)
+        self.saved_step = self.state["step"]
+
+
+class StopOnSignal(keras.callbacks.Callback):
+    """SIGTERM or SIGINT (Ctrl-C) stops the run at the end of the current step,
+    after ``checkpoint.save()``, by raising :class:`TrainingInterrupted`. A
+    second SIGINT raises KeyboardInterrupt at once. Installed for the duration
+    of ``fit`` (a process started in the background inherits SIGINT ignored;
+    this handler takes it anyway)."""
+
+    def __init__(self, checkpoint: RunCheckpoint, log=print):
+        super().__init__()
+        self.checkpoint, self.log = checkpoint, log
+        self.received = None
+        self._previous = {}
+
+    def _handle(self, signum, frame):
+        if self.received is not None and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.received = signum
+
+    def on_train_begin(self, logs=None):
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            self._previous[signum] = signal.signal(signum, self._handle)
+
+    def on_train_end(self, logs=None):
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous = {}
+
+    def on_train_batch_end(self, batch, logs=None):
+        if self.received is not None:
+            self.log(f"\n{signal.Signals(self.received).name} at step "
+                     f"{self.checkpoint.state['step']}: saving a checkpoint")
+            self.checkpoint.save(logs)
+            save_model_atomic(self.model, self.checkpoint.run_dir / "last.keras")
+            self.on_train_end()
+            raise TrainingInterrupted(self.checkpoint.state["step"])
+
+
+class ProgressPlot(keras.callbacks.Callback):
+    """After each epoch, ``progress.png`` from log.csv (after CSVLogger)."""
+
+    def __init__(self, log_path: Path, png_path: Path):
+        super().__init__()
+        self.log_path, self.png_path = Path(log_path), Path(png_path)
+
+    def on_epoch_end(self, epoch, logs=None):
+        rows = [r for r in read_log(self.log_path) if r.get("val_mae") not in (None, "", "NA")]
+        if rows:
+            plot_progress(rows, self.png_path)
+
+
+def swap_ema_weights(model: keras.Model) -> None:
+    """Exchange the model's weights with its optimizer's moving average
+    (through ``keras.callbacks.SwapEMAWeights``, which does it at test begin)."""
+    swap = keras.callbacks.SwapEMAWeights()
+    swap.set_model(model)
+    swap.on_test_begin()
+
+
+def save_model_atomic(model: keras.Model, path: Path) -> None:
+    """``model.save(path)`` to a temporary name, then renamed into place."""
+    tmp = path.with_name(f".tmp-{path.name}")
+    model.save(tmp)
+    os.replace(tmp, path)
+
+
+def read_log(path: Path) -> list:
+    """Rows of a log.csv (dicts of strings); a truncated last line is dropped."""
+    if not Path(path).is_file():
+        return []
+    with open(path, newline="") as handle:
+        reader = csv.DictReader(handle)
+        return [row for row in reader
+                if None not in row.values() and None not in row and row.get("epoch")]
+
+
+def truncate_log(path: Path, epochs_done: int) -> None:
+    """Keep the rows of the epochs a checkpoint has seen (no duplicates after a crash)."""
+    path = Path(path)
+    if not path.is_file():
+        return
+    with open(path, newline="") as handle:
+        header = next(csv.reader(handle), None)
+    rows = [r for r in read_log(path) if int(r["epoch"]) < epochs_done]
+    if header is None:
+        path.unlink()
+        return
+    lines = [",".join(header)] + [",".join(r[k] for k in header) for r in rows]
+    write_atomic(path, ("\n".join(lines) + "\n").encode())
+
+
+def read_run_config(run_dir) -> TrainConfig | None:
+    """The :class:`TrainConfig` a run folder was last started with (None: no config.json).
+
+    Raises:
+        RunFolderError: config.json unreadable or from an incompatible version.
+    """
+    saved = Path(run_dir) / "config.json"
+    if not saved.is_file():
+        return None
+    try:
+        return TrainConfig.from_dict(json.loads(saved.read_text()))
+    except TrainConfigError as exc:
+        raise TrainConfigError(f"{saved}: {exc}") from None
+    except (ValueError, TypeError, AttributeError, UnicodeDecodeError) as exc:
+        raise RunFolderError(f"{saved}: not a run config of this version ({exc}); pass "
+                             "--overwrite to start a new run in this folder") from None
