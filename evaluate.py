@@ -18,9 +18,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "epi_orm_hci.keras"
+from epi_orm_keras.config import BUNDLED_WEIGHTS
 
 _WEIGHT_SUFFIXES = (".keras", ".hdf5", ".h5")
 
@@ -114,11 +113,11 @@ def main(argv=None) -> int:
     from epi_orm_keras import augment, evaluation, lightfield, weights
 
     runtime.set_precision(args.mixed_precision)
-    paths = list(args.weights) or [DEFAULT_WEIGHTS]
+    paths = list(args.weights) or [BUNDLED_WEIGHTS]
     for path in paths:
         if not path.is_file():
             if not args.weights:
-                print(f"error: no bundled weights at {DEFAULT_WEIGHTS}. Train them with "
+                print(f"error: no bundled weights at {BUNDLED_WEIGHTS}. Train them with "
                       "`python train.py` and pass --weights runs/<run>/best.keras, or pass "
                       "the authors' Keras-2 file with --weights model.hdf5.", file=sys.stderr)
             else:
@@ -132,8 +131,8 @@ def main(argv=None) -> int:
     entries = []
     for label, path in zip(weights_labels(paths), paths):
         try:
-            model, cfg, report = weights.load_model_file(path, input_y_order=args.input_y_order)
-            model = evaluation.inference_model(model, fold=not args.keep_batch_norm)
+            trained, cfg, report = weights.load_model_file(path, input_y_order=args.input_y_order)
+            model = evaluation.inference_model(trained, fold=not args.keep_batch_norm)
         except weights.WeightsError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
@@ -142,12 +141,20 @@ def main(argv=None) -> int:
         source = _order_source(args, report)
         print(f"{label}: input_y view order {cfg.input_y_order} ({source})")
         out = args.out / label if len(paths) > 1 else args.out
-        entries.append({"label": label, "model": model, "cfg": cfg,
+        entries.append({"label": label, "model": model, "trained": trained, "cfg": cfg,
                         "out": out, "description": {
                             "label": label, "path": str(path), "out": str(out),
                             "input_y_order": cfg.input_y_order, "input_y_order_source": source,
                             "format": "keras2" if report is not None else "keras3"}})
     symmetries = augment.SYMMETRIES if args.tta else None
+    adapt_settings = None
+    if args.adapt:
+        from epi_orm_keras import adaptation
+
+        adapt_settings = adaptation.AdaptSettings(steps=args.adapt, threshold=args.adapt_threshold,
+                                                  stride=args.adapt_stride)
+        print(f"--adapt {args.adapt}: each scene's own confident pseudo labels fine-tune a copy "
+              "of the weights first (not the paper's method; its time is in the runtime)")
     if symmetries:
         print(f"--tta: each pixel the median over {len(symmetries)} symmetric copies of its "
               "patches")
@@ -159,16 +166,25 @@ def main(argv=None) -> int:
             print(f"{lf.name}: {lf.shape[0]}x{lf.shape[1]}, {len(lf.views)} views")
             compared = []
             for entry in entries:
+                model, adapted = entry["model"], None
+                if args.adapt:
+                    student, adapted = adaptation.adapt(entry["trained"], lf, adapt_settings,
+                                                        args.batch_size)
+                    model = evaluation.inference_model(student, fold=not args.keep_batch_norm)
                 result = evaluation.evaluate_light_field(
-                    entry["model"], lf, entry["out"], args.batch_size,
+                    model, lf, entry["out"], args.batch_size,
                     progress=not args.no_progress, patch=entry["cfg"].patch,
-                    symmetries=symmetries)
-                result["weights"] = entry["label"]
+                    symmetries=symmetries,
+                    extra_runtime_s=adapted["seconds"] if adapted else 0.0)
+                # Adapted figures are rows of their own, never the paper comparison.
+                result["weights"] = entry["label"] + (f" +adapt {args.adapt}" if adapted else "")
+                if adapted:
+                    result["adapt"] = adapted
                 results.append(result)
                 compared.append((entry["label"], result["disparity"], result.get("metrics")))
                 if len(entries) > 1:
-                    evaluation.write_metrics([r for r in results if r["weights"] == entry["label"]],
-                                             entry["out"] / "metrics.json",
+                    own = [r for r in results if r["weights"] == result["weights"]]
+                    evaluation.write_metrics(own, entry["out"] / "metrics.json",
                                              weights=[entry["description"]])
                 result.pop("disparity")
             if len(entries) > 1:

@@ -171,7 +171,7 @@ def _write_png(path: Path, image: np.ndarray) -> None:
 
 def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size: int = DEFAULT_BATCH,
                          progress: bool = True, patch: PatchConfig | None = None,
-                         symmetries=None) -> dict:
+                         symmetries=None, extra_runtime_s: float = 0.0) -> dict:
     """Predict one light field and write its outputs under ``out_dir``.
 
     Writes ``disp_maps/<scene>.pfm`` (HCI submission format, full H x W),
@@ -189,6 +189,8 @@ def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size
             (``ModelConfig.patch`` from :func:`weights.load_model_file`);
             default: the model's geometry in the training order.
         symmetries: test-time augmentation (:func:`predict_batches`); None: off.
+        extra_runtime_s: seconds spent on this scene before the prediction
+            (test-time adaptation), counted in its runtime as the benchmark requires.
 
     Returns:
         ``{"scene", "runtime_s", "shape", "input_y_order", "tta" (the symmetries'
@@ -200,7 +202,7 @@ def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size
     stacks = epi.stacks_from_light_field(lf, patch)
     disp = predict_disparity(model, stacks, batch_size=batch_size, progress=progress,
                              symmetries=symmetries)
-    runtime = time.perf_counter() - start
+    runtime = time.perf_counter() - start + extra_runtime_s
     write_pfm(out_dir / "disp_maps" / f"{lf.name}.pfm", disp)
     write_atomic(out_dir / "runtimes" / f"{lf.name}.txt", f"{runtime:.6f}\n".encode())
     lo, hi = display_range(lf, disp)

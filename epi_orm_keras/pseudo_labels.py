@@ -24,7 +24,6 @@ re-thresholds). Run:
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -32,49 +31,10 @@ from pathlib import Path
 import numpy as np
 
 from . import lightfield
+from .config import PseudoLabelConfig
 from .lightfield import LightFieldError
 from .pseudo_gt import (MEDIAN_FILE, PSEUDO_GT_FILE, RECORD_FILE, SPREAD_FILE, PseudoLabelError,
                         check_source, coverage, file_sha256, grid_pixels, pseudo_gt)
-
-DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "epi_orm_hci.keras"
-
-
-@dataclasses.dataclass(frozen=True)
-class PseudoLabelConfig:
-    """Settings of one pseudo-labelling run (the CLI's flags).
-
-    Attributes:
-        out: folder of the per-scene label folders.
-        weights: the teacher (.keras or the authors' Keras-2 file).
-        scenes: scene names under ``data_dir`` (never test scenes).
-        lf_dirs: light-field folders given directly (a user's captures).
-        data_dir: HCI root ($EPI_ORM_DATA when not given).
-        threshold: largest spread (px) of the 8 copies that is labelled.
-        stride: label every ``stride``-th pixel along both axes (1: all).
-        batch_size: model batch.
-        precision: fp32 or bf16 compute for the teacher.
-    """
-
-    out: str = dataclasses.field(default="runs/pseudo", metadata={
-        "help": "output folder (one folder per scene; give it to train.py --pseudo-label-dirs)"})
-    weights: str = dataclasses.field(default=str(DEFAULT_WEIGHTS), metadata={
-        "help": "teacher weights (.keras or the authors' Keras-2 .hdf5)"})
-    scenes: tuple = dataclasses.field(default=("greek", "kitchen", "rosemary", "vinyl"), metadata={
-        "help": "scene names under --data-dir (never test scenes)", "nargs": "*"})
-    lf_dirs: tuple = dataclasses.field(default=(), metadata={
-        "help": "light-field folders to label (HCI layout or NNNN_RR_CC.png captures)",
-        "nargs": "*"})
-    data_dir: str | None = dataclasses.field(default=None, metadata={
-        "help": "HCI root ($EPI_ORM_DATA when not given)", "type": str})
-    threshold: float = dataclasses.field(default=0.1, metadata={
-        "help": "largest spread (max - min, px) of the 8 symmetric predictions that is "
-                "labelled", "positive": True})
-    stride: int = dataclasses.field(default=1, metadata={
-        "help": "label every STRIDE-th pixel along both axes", "min": 1})
-    batch_size: int = dataclasses.field(default=512, metadata={"help": "model batch", "min": 1})
-    precision: str = dataclasses.field(default="fp32", metadata={
-        "help": "teacher compute precision", "choices": ("fp32", "bf16")})
-
 
 def teacher_maps(model, stacks, stride: int = 1, batch_size: int = 512, symmetries=None,
                  progress: bool = True):

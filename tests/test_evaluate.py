@@ -351,12 +351,14 @@ def test_cli_keeps_finished_scenes_when_a_later_one_fails(small_weights, data_di
 
 
 def _crop_scene(src, dst, y0, x0, size):
-    """A size x size crop of an HCI scene folder (views, GT, cfg) in the same layout."""
+    """A size x size crop of an HCI scene folder (views, GT if any, cfg) in the same layout."""
     dst.mkdir(parents=True)
     for view in src.glob("input_Cam*.png"):
         iio.imwrite(dst / view.name, iio.imread(view)[y0:y0 + size, x0:x0 + size])
-    lightfield.write_pfm(dst / "gt_disp_lowres.pfm",
-                 lightfield.read_pfm(src / "gt_disp_lowres.pfm")[y0:y0 + size, x0:x0 + size])
+    if (src / "gt_disp_lowres.pfm").is_file():
+        lightfield.write_pfm(dst / "gt_disp_lowres.pfm",
+                             lightfield.read_pfm(src / "gt_disp_lowres.pfm")[y0:y0 + size,
+                                                                             x0:x0 + size])
     cfg = (src / "parameters.cfg").read_text()
     cfg = re.sub(r"(image_resolution_[xy]_px\s*=\s*)\d+", rf"\g<1>{size}", cfg)
     (dst / "parameters.cfg").write_text(cfg)
@@ -398,3 +400,36 @@ def test_cli_keras2_file_uses_the_test_script_layout(data_dir, tmp_path, capsys)
         summary = json.loads((out / "metrics.json").read_text())
         assert summary["weights"][0]["input_y_order"] == order
         assert summary["scenes"][0]["input_y_order"] == order
+
+
+def test_adapt_fine_tunes_a_copy_on_the_scenes_own_pseudo_labels(small_weights, data_dir,
+                                                                  tmp_path, capsys):
+    """--adapt: a copy of the weights is fine-tuned on the scene's confident
+    pseudo labels (BN statistics kept), the weights file is unchanged, the
+    time is in the runtime, and the row is labelled as adapted."""
+    import keras
+
+    from epi_orm_keras import adaptation
+
+    crop = tmp_path / "greekcrop"
+    _crop_scene(data_dir / "additional" / "greek", crop, 200, 240, 48)
+    lf = lightfield.read_light_field(crop)
+    model = keras.saving.load_model(small_weights)
+    before = [np.array(w) for w in model.weights]
+    student, record = adaptation.adapt(model, lf, adaptation.AdaptSettings(
+        steps=3, threshold=10.0, stride=2, lr=1e-3, batch_size=16), batch_size=256,
+        log=lambda *a: None)
+    assert record["coverage"] == 1.0 and record["labelled_pixels"] == 24 * 24
+    for w, b in zip(model.weights, before):
+        np.testing.assert_array_equal(np.asarray(w), b)          # the teacher is untouched
+    moved = {w.path: not np.allclose(np.asarray(w), b) for w, b in zip(student.weights, before)}
+    assert any(moved[p] for p in moved if p.endswith("kernel"))
+    assert not any(moved[p] for p in moved if "moving_" in p)    # BN statistics frozen
+    code, out, _ = _main(capsys, "--lf-dir", str(crop), "--weights", str(small_weights),
+                         "--out", str(tmp_path / "o"), "--no-progress", "--adapt", "1",
+                         "--adapt-stride", "4")
+    assert code == 0 and "+adapt 1" in out
+    summary = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    scene, = summary["scenes"]
+    assert scene["weights"].endswith("+adapt 1") and scene["adapt"]["steps"] == 1
+    assert scene["runtime_s"] >= scene["adapt"]["seconds"] > 0

@@ -17,6 +17,7 @@ LAYERS = (
     ("evaluation", "run_folder"),
     ("validation",),
     ("training", "pseudo_labels"),
+    ("adaptation",),
 )
 """Modules from the bottom up; a module may import those of lower layers only."""
 
