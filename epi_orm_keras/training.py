@@ -342,8 +342,8 @@ def _train_locked(cfg: TrainConfig, resume: bool, overwrite: bool, log, callback
         if state.get("ema_in_model"):
             swap_ema_weights(model)   # an epoch-end checkpoint holds the average in the model
         trained_lr = learning_rate(model)
-        scheduled = isinstance(model.optimizer._learning_rate,
-                               keras.optimizers.schedules.LearningRateSchedule)
+        # A schedule serialises as a dict in the optimizer's config, a constant as a float.
+        scheduled = isinstance(model.optimizer.get_config()["learning_rate"], dict)
         if cfg.lr_schedule == "cosine":
             # Rebuilt from cfg, so a changed --steps/--lr/--lr-final takes
             # effect; the optimizer's iteration count carries the position.

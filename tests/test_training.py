@@ -301,7 +301,7 @@ def test_warmup_cosine_schedule_values_and_resume(tmp_path):
     assert lrs == pytest.approx([cosine(5, 10), 1e-5, 1e-5], rel=1e-4)
     model = keras.saving.load_model(max(run.glob("ckpt-*")) / "model.keras")
     assert int(keras.ops.convert_to_numpy(model.optimizer.iterations)) == 15
-    assert isinstance(model.optimizer._learning_rate, WarmupCosine)
+    assert model.optimizer.get_config()["learning_rate"]["class_name"] == WarmupCosine.__name__
     with pytest.raises(TrainConfigError, match="resumes with --lr-schedule cosine"):
         train(TrainConfig(**{**resumed.__dict__, "lr_schedule": "constant", "total_steps": 20}),
               resume=True, log=lambda *x: None, verbose=0)
