@@ -67,11 +67,11 @@ def main(argv=None) -> int:
     parser.add_argument("--batch-size", type=int, default=1024)
     args = parser.parse_args(argv)
 
-    from tta import pixel_sets
+    from tta import pixel_sets, symmetric_set_predictions
 
-    from epi_orm_keras import augment, epi, lightfield, runtime, weights
-    from epi_orm_keras.evaluation import inference_model, symmetric_predictions
-    from epi_orm_keras.pseudo_labels import file_sha256
+    from epi_orm_keras import lightfield, runtime, weights
+    from epi_orm_keras.evaluation import inference_model
+    from epi_orm_keras.pseudo_gt import file_sha256
 
     data_dir = lightfield.resolve_data_dir(args.data_dir)
     if data_dir is None:
@@ -84,11 +84,8 @@ def main(argv=None) -> int:
     result = {"weights": str(args.weights), "sha256": file_sha256(args.weights),
               "precision": args.precision, "sets": {}}
     for name in SETS:
-        stacks, labels, ys, xs = sets[name]
-        stacks = epi.EPIStacks(stacks.rows, stacks.cols, stacks.margin, cfg.input_y_order)
-        px, py = epi.cut_patch_pairs(stacks, ys, xs)
-        preds = symmetric_predictions(model, px, py, args.batch_size, augment.SYMMETRIES,
-                                      cfg.input_y_order)
+        preds, labels = symmetric_set_predictions(model, cfg.input_y_order, sets[name],
+                                                  args.batch_size)
         result["sets"][name] = curve(preds, labels)
         print(f"| {name} | threshold | coverage | pseudo BadPix 0.07 / MSE*100 | "
               "single on the same pixels |")

@@ -51,10 +51,10 @@ def main(argv=None) -> int:
         parser.error("--labels needs one label per --weights file")
 
     import numpy as np
-    from tta import pixel_sets
+    from tta import pixel_sets, symmetric_set_predictions
 
-    from epi_orm_keras import augment, epi, lightfield, metrics, runtime, weights
-    from epi_orm_keras.evaluation import inference_model, symmetric_predictions
+    from epi_orm_keras import lightfield, metrics, runtime, weights
+    from epi_orm_keras.evaluation import inference_model
     from epi_orm_keras.pseudo_gt import file_sha256
 
     data_dir = lightfield.resolve_data_dir(args.data_dir)
@@ -70,11 +70,8 @@ def main(argv=None) -> int:
         model = inference_model(model)
         entry = {"path": str(path), "sha256": file_sha256(path), "precision": args.precision}
         for name in names:
-            stacks, truth, ys, xs = sets[name]
-            stacks = epi.EPIStacks(stacks.rows, stacks.cols, stacks.margin, cfg.input_y_order)
-            px, py = epi.cut_patch_pairs(stacks, ys, xs)
-            preds = symmetric_predictions(model, px, py, args.batch_size, augment.SYMMETRIES,
-                                          cfg.input_y_order)
+            preds, truth = symmetric_set_predictions(model, cfg.input_y_order, sets[name],
+                                                     args.batch_size)
             for kind, pred in (("single", preds[0]), ("tta", np.median(preds, axis=0))):
                 figures = metrics.summarise_errors(pred - truth)
                 figures["badpix_0.07_spread"] = binomial_spread(figures["badpix_0.07"], truth.size)

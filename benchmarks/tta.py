@@ -57,6 +57,23 @@ def pixel_sets(data_dir: Path, out: Path, n_pixels: int, seed: int) -> dict:
     return sets
 
 
+def symmetric_set_predictions(model, input_y_order: str, pixel_set, batch_size: int):
+    """The model's predictions for the 8 symmetric copies of every pixel of a
+    :func:`pixel_sets` entry, cut in ``input_y_order``.
+
+    Returns:
+        ((8, N) predictions, identity first; (N,) labels).
+    """
+    from epi_orm_keras import augment, epi
+    from epi_orm_keras.evaluation import symmetric_predictions
+
+    stacks, labels, ys, xs = pixel_set
+    stacks = dataclasses.replace(stacks, input_y_order=input_y_order)
+    px, py = epi.cut_patch_pairs(stacks, ys, xs)
+    return symmetric_predictions(model, px, py, batch_size, augment.SYMMETRIES,
+                                 input_y_order), labels
+
+
 def score(model, sets: dict, batch_size: int) -> dict:
     """Per pixel set: metrics of every symmetry alone and of the combinations."""
     import numpy as np
