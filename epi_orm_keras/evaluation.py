@@ -18,7 +18,8 @@ import numpy as np
 
 from . import augment, epi, hci, metrics
 from .config import TRAINING_ORDER, EvaluateConfig, PatchConfig, check_input_y_order
-from .lightfield import LightField, write_atomic, write_pfm
+from .formats import write_atomic, write_pfm
+from .lightfield import LightField
 from .model import config_from_model, fold_batch_norm, has_batch_norm
 
 DEFAULT_BATCH = EvaluateConfig.batch_size

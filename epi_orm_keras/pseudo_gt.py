@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import hci, lightfield
+from . import formats, hci, lightfield
 
 MEDIAN_FILE = "tta_median.pfm"
 SPREAD_FILE = "tta_spread.pfm"
@@ -115,7 +115,7 @@ def load_pseudo_light_field(folder) -> lightfield.LightField:
     source = Path(record["source"])
     check_source(source.name, source)
     lf = lightfield.read_light_field(source, load_gt=False)
-    label = lightfield.read_pfm(folder / PSEUDO_GT_FILE)
+    label = formats.read_pfm(folder / PSEUDO_GT_FILE)
     if label.shape != lf.shape:
         raise PseudoLabelError(f"{folder / PSEUDO_GT_FILE}: {label.shape[1]}x{label.shape[0]} "
                                f"map for the {lf.shape[1]}x{lf.shape[0]} views of {source}")

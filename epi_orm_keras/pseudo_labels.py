@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import lightfield
+from . import formats, lightfield
 from .config import PseudoLabelConfig
 from .lightfield import LightFieldError
 from .pseudo_gt import (MEDIAN_FILE, PSEUDO_GT_FILE, RECORD_FILE, SPREAD_FILE, PseudoLabelError,
@@ -116,7 +116,7 @@ def label_scenes(cfg: PseudoLabelConfig, log=print) -> list:
 
     sources = _sources(cfg)
     out = Path(cfg.out)
-    lightfield.check_output_dir(out, "--out")
+    formats.check_output_dir(out, "--out")
     teacher_sha = file_sha256(cfg.weights)
     runtime.set_precision(cfg.precision)
     model, model_cfg, _ = load_model_file(cfg.weights)
@@ -132,20 +132,20 @@ def label_scenes(cfg: PseudoLabelConfig, log=print) -> list:
                 f"{cfg.stride}")
             stacks = epi.stacks_from_light_field(lf, model_cfg.patch)
             median, spread = teacher_maps(fast, stacks, cfg.stride, cfg.batch_size, symmetries)
-            lightfield.write_pfm(scene_dir / MEDIAN_FILE, median)
-            lightfield.write_pfm(scene_dir / SPREAD_FILE, spread)
+            formats.write_pfm(scene_dir / MEDIAN_FILE, median)
+            formats.write_pfm(scene_dir / SPREAD_FILE, spread)
         else:
             log(f"pseudo-labels: {name}: teacher maps of an earlier run reused")
             median, spread = previous
         label = pseudo_gt(median, spread, cfg.threshold)
-        lightfield.write_pfm(scene_dir / PSEUDO_GT_FILE, label)
+        formats.write_pfm(scene_dir / PSEUDO_GT_FILE, label)
         record = {"scene": name, "source": str(Path(folder).resolve()),
                   "teacher": str(cfg.weights), "teacher_sha256": teacher_sha,
                   "teacher_input_y_order": model_cfg.input_y_order,
                   "symmetries": symmetries, "stride": cfg.stride, "threshold": cfg.threshold,
                   "precision": cfg.precision, "coverage": coverage(label, cfg.stride),
                   "labelled_pixels": int(np.isfinite(label).sum())}
-        lightfield.write_atomic(scene_dir / RECORD_FILE, json.dumps(record, indent=2).encode())
+        formats.write_atomic(scene_dir / RECORD_FILE, json.dumps(record, indent=2).encode())
         log(f"pseudo-labels: {name}: {record['labelled_pixels']} pixels labelled "
             f"({100 * record['coverage']:.1f}% of the grid) -> {scene_dir}")
         records.append(record)
@@ -162,8 +162,8 @@ def _previous_maps(scene_dir: Path, teacher_sha: str, symmetries, stride: int, s
                 and Path(record["source"]) == Path(source).resolve())
         if not same:
             return None
-        return (lightfield.read_pfm(scene_dir / MEDIAN_FILE),
-                lightfield.read_pfm(scene_dir / SPREAD_FILE))
+        return (formats.read_pfm(scene_dir / MEDIAN_FILE),
+                formats.read_pfm(scene_dir / SPREAD_FILE))
     except (OSError, ValueError, KeyError, TypeError, LightFieldError):
         return None
 

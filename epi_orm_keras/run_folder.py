@@ -32,7 +32,7 @@ from pathlib import Path
 import keras
 
 from .config import TrainConfig, TrainConfigError
-from .lightfield import write_atomic
+from .formats import write_atomic
 
 RUN_FILES = ("config.json", "log.csv", "progress.png", "best.keras", "last.keras")
 """The files of a run folder besides its checkpoints (the cache is not part of a run)."""

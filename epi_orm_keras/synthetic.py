@@ -23,7 +23,8 @@ import dataclasses
 import numpy as np
 
 from .hci import GRID
-from .lightfield import LightField, SceneParameters, all_views, cross_views
+from .formats import SceneParameters
+from .lightfield import LightField, all_views, cross_views
 from .refocus import sample_bilinear
 
 

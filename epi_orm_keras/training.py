@@ -32,7 +32,7 @@ from . import hci, locks, runtime
 from .augment import AugmentSettings
 from .cache import CacheSettings
 from .config import ModelConfig, TrainConfig, TrainConfigError
-from .lightfield import write_atomic
+from .formats import write_atomic
 from .locks import LockError
 from .losses import SupervisedAndPhotometric
 from .model import build_model, config_from_model

@@ -52,7 +52,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from epi_orm_keras import hci, lightfield  # noqa: E402
+from epi_orm_keras import formats, hci, lightfield  # noqa: E402
 
 CATEGORY = "rendered"
 """``category`` in the rendered scenes' parameters.cfg."""
@@ -399,22 +399,6 @@ def texture_images(texture_dir, names=TEXTURE_SCENES) -> list:
     return paths
 
 
-def write_cfg(path: Path, params: lightfield.SceneParameters, meta: dict) -> None:
-    """An HCI-style parameters.cfg ([intrinsics], [extrinsics], [meta])."""
-    p = params
-    lines = ["[intrinsics]", f"focal_length_mm = {p.focal_length_mm}",
-             f"image_resolution_x_px = {p.image_resolution_x_px}",
-             f"image_resolution_y_px = {p.image_resolution_y_px}",
-             f"sensor_size_mm = {p.sensor_size_mm}", f"fstop = {p.fstop}", "",
-             "[extrinsics]", f"num_cams_x = {p.num_cams_x}", f"num_cams_y = {p.num_cams_y}",
-             f"baseline_mm = {p.baseline_mm}", f"focus_distance_m = {p.focus_distance_m}",
-             "center_cam_x_m = 0.0", "center_cam_y_m = 0.0", "center_cam_z_m = 0.0",
-             "center_cam_rx_rad = 0.0", "center_cam_ry_rad = 0.0", "center_cam_rz_rad = 0.0", "",
-             "[meta]", f"category = {p.category}", f"disp_min = {p.disp_min}",
-             f"disp_max = {p.disp_max}"] + [f"{k} = {v}" for k, v in meta.items()]
-    lightfield.write_atomic(path, ("\n".join(lines) + "\n").encode())
-
-
 def render_scene(seed: int, out: Path, rig: RigConfig, textures: list, samples: int,
                  denoise: bool, all_views: bool = False, check_ids: bool = False, log=print) -> Path:
     """Render one scene into ``out/render_<seed>`` (skipped if complete).
@@ -446,7 +430,7 @@ def render_scene(seed: int, out: Path, rig: RigConfig, textures: list, samples: 
         log(f"{name}: view {k + 1}/{len(views)} ({time.monotonic() - start:.0f} s)")
     disp_min = math.floor(float(disparity.min()) * 10) / 10
     disp_max = math.ceil(float(disparity.max()) * 10) / 10
-    write_cfg(tmp / hci.CFG_FILE, rig.params(disp_min, disp_max),
+    formats.write_parameters(tmp / hci.CFG_FILE, rig.params(disp_min, disp_max),
               dict(scene=name, seed=seed, renderer=f"Blender {_bpy().app.version_string} Cycles",
                    samples=samples, denoise=denoise, objects=len(objects)))
     lightfield.write_atomic(tmp / "scene.json", json.dumps(spec, indent=1).encode())

@@ -8,6 +8,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "epi_orm_keras"
 LAYERS = (
     ("hci", "runtime", "cli", "layers", "locks"),    # facts, process set-up, flags, locks
     ("config",),                                      # every setting and CLI default (no Keras)
+    ("formats",),                                     # PFM, parameters.cfg, atomic writes
     ("lightfield", "metrics"),                        # files and scores
     ("epi", "refocus", "losses", "augment"),          # patches, EPIR, loss, augmentations
     ("synthetic", "pseudo_gt"),
