@@ -31,103 +31,23 @@ import json
 import os
 import sys
 import tempfile
-import warnings
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from . import epi, hci, lightfield, locks, pseudo_gt, refocus, synthetic
+from . import epi, lightfield, locks, pseudo_gt, refocus, synthetic
 from .config import CacheSettings, PatchConfig
-from .hci import CFG_FILE, GT_FILE, TRAINING_SCENES
+from .hci import CFG_FILE, GT_FILE
+from .sources import (CacheError, check_source, pseudo_label_scenes, selfsup_scene,  # noqa: F401
+                      source_names, texture_images, training_scene_paths)
 
 FORMAT_VERSION = 2
 """2: Fletcher-32 checksums on every dataset (1: none; such caches are stale)."""
 
 
-class CacheError(ValueError):
-    """A missing, stale, truncated or corrupt cache; the message names the file."""
-
-
 VAL_SYNTHETIC_SEED = 999_999
 """Seed of the held-out synthetic validation scene (never a training seed)."""
-
-
-def training_scene_paths(settings: CacheSettings, warn: bool = False) -> list:
-    """Training scenes with GT: ``additional/*`` folders that have one, then
-    the scene folders of each of ``settings.render_dirs``.
-
-    With ``warn`` (the cache build: once per build, and only when a cache is
-    built), warns how many of the benchmark's training scenes are absent or lack GT.
-
-    Raises:
-        CacheError: a test scene among them; a render folder missing or
-            holding no scene with GT.
-    """
-    scenes = _additional_scenes(settings, warn) + _rendered_scenes(settings)
-    seen = {}
-    for scene in scenes:
-        if scene.name in seen:
-            raise CacheError(f"training scene name {scene.name!r} is taken twice: {seen[scene.name]} "
-                             f"and {scene}; each scene is stored under its name, rename one")
-        seen[scene.name] = scene
-    return scenes
-
-
-def _rendered_scenes(settings: CacheSettings) -> list:
-    found = []
-    for folder in map(Path, settings.render_dirs):
-        if not folder.is_dir():
-            raise CacheError(f"--render-dirs {folder}: folder not found")
-        scenes = [p for p in sorted(folder.iterdir())
-                  if p.is_dir() and not p.name.startswith(".") and (p / GT_FILE).is_file()]
-        if not scenes:
-            raise CacheError(f"--render-dirs {folder}: no scene folder with {GT_FILE} in it")
-        for scene in scenes:
-            check_source(scene.name, "rendered training scene", scene)
-        found += scenes
-    return found
-
-
-def _additional_scenes(settings: CacheSettings, warn: bool = False) -> list:
-    if not settings.data_dir:
-        return []
-    root = Path(settings.data_dir) / "additional"
-    found = []
-    if root.is_dir():
-        for scene in sorted(root.iterdir()):
-            if (scene / GT_FILE).is_file():
-                check_source(scene.name, "training scene", scene)
-                found.append(scene)
-    missing = [name for name in TRAINING_SCENES if name not in {p.name for p in found}]
-    if missing and warn:
-        have = ", ".join(p.name for p in found) or "none"
-        warnings.warn(f"training scenes without GT or not found under {root}: {len(missing)} of "
-                      f"the paper's {len(TRAINING_SCENES)} (with GT: {have})", stacklevel=3)
-    return found
-
-
-def _texture_images(settings: CacheSettings) -> list:
-    textures = []
-    for name in settings.texture_scenes:
-        check_source(name, "texture scene")
-        if settings.data_dir is None:
-            continue
-        try:
-            lf = lightfield.read_light_field(lightfield.find_scene(name, settings.data_dir), views=[(4, 4)],
-                                     load_gt=False)
-        except lightfield.LightFieldError:
-            continue
-        textures.append(lf.centre)
-    return textures
-
-
-def check_source(name: str, role: str, path=None) -> None:
-    """:func:`hci.check_source_scene` as a :class:`CacheError`."""
-    try:
-        hci.check_source_scene(name, role, path)
-    except hci.HeldOutSceneError as exc:
-        raise CacheError(str(exc)) from None
 
 
 def _file_digest(paths) -> str:
@@ -154,82 +74,16 @@ def fingerprint(settings: CacheSettings) -> str:
         except (lightfield.LightFieldError, TypeError):
             pass
     for name in settings.selfsup_scenes:
-        sources.append(_selfsup_scene(name, settings))
+        sources.append(selfsup_scene(name, settings))
     for folder in pseudo_label_scenes(settings):
         digest.update(_file_digest([folder / pseudo_gt.PSEUDO_GT_FILE]).encode())
         sources.append(Path(pseudo_gt.read_record(folder)["source"]))
+    # The files a build reads: the 17 cross views, the GT and the cfg (not all 81 views).
+    read = {lightfield.view_file_name(r, c) for r, c in lightfield.cross_views()}
+    read |= {GT_FILE, CFG_FILE}
     for scene in sources:
-        files = [p for p in Path(scene).iterdir()
-                 if p.name.startswith("input_Cam") or p.name in (GT_FILE, CFG_FILE)]
-        digest.update(_file_digest(files).encode())
+        digest.update(_file_digest([p for p in Path(scene).iterdir() if p.name in read]).encode())
     return digest.hexdigest()
-
-
-def source_names(settings: CacheSettings) -> tuple[list, list]:
-    """The training and validation source names a cache of ``settings`` holds,
-    in its order, found without building it (so that flags naming them are
-    checked before the build); also refuses a test scene as a validation
-    source.
-
-    Returns:
-        (training names, validation names), each sorted as the cache stores them.
-
-    Raises:
-        CacheError: a validation scene that is a test scene or is not found.
-    """
-    train = [p.name for p in training_scene_paths(settings)]
-    train += [p.name for p in pseudo_label_scenes(settings)]
-    train += list(settings.selfsup_scenes)
-    train += [f"synthetic_{settings.synthetic_seed + i}" for i in range(settings.synthetic)]
-    val = [f"{name}_holdout" for name in settings.holdout_scenes]
-    for name in settings.val_scenes:
-        if name == "synthetic":
-            val.append("synthetic_val")
-            continue
-        check_source(name.split("/")[-1], "validation scene")
-        if settings.data_dir is None:
-            raise CacheError(f"validation scene {name!r} needs a dataset folder (data_dir)")
-        try:
-            val.append(lightfield.find_scene(name, settings.data_dir).name)
-        except lightfield.LightFieldError as exc:
-            raise CacheError(f"validation scene: {exc}") from None
-    return sorted(train), sorted(val)
-
-
-def pseudo_label_scenes(settings: CacheSettings) -> list:
-    """The pseudo-labelled scene folders of ``settings.pseudo_label_dirs``.
-
-    Raises:
-        CacheError: a folder missing or without scenes, a record that cannot
-            be read, a test scene as the source, or a scene name that is also
-            another training scene's (both folders named).
-    """
-    found = []
-    try:
-        for root in settings.pseudo_label_dirs:
-            for folder in pseudo_gt.pseudo_scene_folders(root):
-                record = pseudo_gt.read_record(folder)
-                check_source(Path(record["source"]).name, "pseudo-label source", record["source"])
-                found.append(folder)
-    except pseudo_gt.PseudoLabelError as exc:
-        raise CacheError(f"--pseudo-label-dirs: {exc}") from None
-    if found:
-        taken = {p.name: p for p in training_scene_paths(settings)}
-        for folder in found:
-            other = taken.get(folder.name)
-            if other is not None:
-                raise CacheError(f"training scene name {folder.name!r} is taken twice: {other} "
-                                 f"and the pseudo-labelled {folder}")
-            taken[folder.name] = folder
-    return found
-
-
-def _selfsup_scene(name: str, settings: CacheSettings) -> Path:
-    """The folder of a self-supervised source; test scenes are refused."""
-    check_source(name, "self-supervised scene")
-    if settings.data_dir is None:
-        raise CacheError(f"self-supervised scene {name!r} needs a dataset folder (data_dir)")
-    return lightfield.find_scene(name, settings.data_dir)
 
 
 def _write_levels(group: h5py.Group, lf: lightfield.LightField, alphas, margin: int,
@@ -262,10 +116,17 @@ def _synthetic_config(settings: CacheSettings) -> synthetic.SyntheticConfig:
     return synthetic.SyntheticConfig(height=height, width=width)
 
 
-def build_cache(path, settings: CacheSettings, log=print) -> Path:
+def build_cache(path, settings: CacheSettings, log=print, expected: str | None = None) -> Path:
     """Write the cache atomically: under a temporary name of its own, renamed
     into place only when complete and checked, while holding the cache's lock
     (:mod:`epi_orm_keras.locks`), so that two builders never share a file.
+
+    Args:
+        path: the cache file.
+        settings: what goes in it.
+        log: progress lines.
+        expected: the settings' :func:`fingerprint` when the caller has it
+            (each computation reads every source file).
 
     Raises:
         CacheError: no training source at all; ``path`` is a folder; the
@@ -289,7 +150,8 @@ def build_cache(path, settings: CacheSettings, log=print) -> Path:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
         os.close(fd)
         try:
-            _write_cache(Path(tmp), settings, real, pseudo, log)
+            _write_cache(Path(tmp), settings, real, pseudo, log,
+                         expected or fingerprint(settings))
             _check_written(Path(tmp))
             umask = os.umask(0)
             os.umask(umask)
@@ -317,12 +179,13 @@ def _check_written(path: Path) -> None:
             raise CacheError(f"{path}: incomplete after writing")
 
 
-def _write_cache(tmp: Path, settings: CacheSettings, real: list, pseudo: list, log) -> None:
+def _write_cache(tmp: Path, settings: CacheSettings, real: list, pseudo: list, log,
+                 digest: str) -> None:
     """Every group of the cache into the (empty, own) file ``tmp``."""
-    textures = _texture_images(settings)
+    textures = texture_images(settings)
     margin = settings.patch.margin
     with h5py.File(tmp, "w", libver="latest") as f:      # a file of our own (mkstemp)
-        f.attrs["fingerprint"] = fingerprint(settings)
+        f.attrs["fingerprint"] = digest
         f.attrs["settings"] = settings.to_json()
         f.attrs["format_version"] = FORMAT_VERSION
         train = f.create_group("train")
@@ -348,7 +211,7 @@ def _write_cache(tmp: Path, settings: CacheSettings, real: list, pseudo: list, l
                 "of the pixels")
             _write_levels(train.create_group(lf.name), lf, alphas, margin)
         for name in settings.selfsup_scenes:
-            lf = lightfield.read_light_field(_selfsup_scene(name, settings), load_gt=False)
+            lf = lightfield.read_light_field(selfsup_scene(name, settings), load_gt=False)
             alphas = refocus.refocus_schedule(*lf.disparity_range(), settings.refocus)
             log(f"cache: {name}: {len(alphas)} refocus level(s), no GT (photometric loss)")
             _write_levels(train.create_group(name), lf, alphas, margin)
@@ -529,15 +392,16 @@ def _verified(group: h5py.Group, name: str) -> np.ndarray:
                          f"damaged ({exc}); delete it to rebuild") from None
 
 
-def ensure_cache(path, settings: CacheSettings, log=print) -> Path:
-    """Build the cache if missing; rebuild it if its fingerprint is stale."""
+def ensure_cache(path, settings: CacheSettings, log=print, expected: str | None = None) -> Path:
+    """Build the cache if missing; rebuild it if its fingerprint is stale
+    (``expected``: the settings' fingerprint, when the caller has it)."""
     path = Path(path)
-    expected = fingerprint(settings)
+    expected = expected or fingerprint(settings)
     if path.is_file():
         if _read_fingerprint(path) == expected:
             return path
         log(f"cache: {path} is stale (settings or data changed): rebuilding")
-    return build_cache(path, settings, log=log)
+    return build_cache(path, settings, log=log, expected=expected)
 
 
 def _read_fingerprint(path: Path) -> str:

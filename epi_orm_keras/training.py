@@ -325,8 +325,9 @@ def _train_locked(cfg: TrainConfig, resume: bool, overwrite: bool, log, callback
     if point is None and cfg.init_weights:
         cfg, source = initial_weights(cfg, log)
     cache_path = Path(cfg.cache) if cfg.cache else run_dir / "cache.h5"
-    cache_lib.ensure_cache(cache_path, cfg.data, log=log)
-    train_sources, val_sources, _ = cache_lib.load_cache(cache_path, cache_lib.fingerprint(cfg.data))
+    expected = cache_lib.fingerprint(cfg.data)            # reads every source file: once
+    cache_lib.ensure_cache(cache_path, cfg.data, log=log, expected=expected)
+    train_sources, val_sources, _ = cache_lib.load_cache(cache_path, expected)
     picks = validation_pixels(val_sources, cfg.val_pixels, hci.EVAL_BORDER, cfg.seed)
     selfsup = any(not np.isfinite(levels[0].label).any() for levels in train_sources)
 

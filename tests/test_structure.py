@@ -12,6 +12,7 @@ LAYERS = (
     ("lightfield", "metrics"),                        # files and scores
     ("epi", "refocus", "losses", "augment"),          # patches, EPIR, loss, augmentations
     ("synthetic", "pseudo_gt"),
+    ("sources",),
     ("cache",),
     ("sampling", "model"),
     ("weights",),
