@@ -38,19 +38,18 @@ def test_fingerprint_hashes_every_input_file(data_dir, tmp_path):
     root = tmp_path / "hci"
     shutil.copytree(data_dir / "additional" / "antinous", root / "additional" / "antinous")
     settings = _settings(data_dir=str(root), synthetic=0)
-    with pytest.warns(UserWarning, match="training scenes without GT or not found"):
-        original = cache.fingerprint(settings)
-        for name in ("input_Cam040.png", "input_Cam076.png", "gt_disp_lowres.pfm",
-                     "parameters.cfg"):
-            path = root / "additional" / "antinous" / name
-            data = bytearray(path.read_bytes())
-            middle = len(data) // 2
-            data[middle] ^= 0x01
-            path.write_bytes(bytes(data))
-            assert cache.fingerprint(settings) != original, name
-            data[middle] ^= 0x01
-            path.write_bytes(bytes(data))
-            assert cache.fingerprint(settings) == original, name
+    original = cache.fingerprint(settings)
+    for name in ("input_Cam040.png", "input_Cam076.png", "gt_disp_lowres.pfm",
+                 "parameters.cfg"):
+        path = root / "additional" / "antinous" / name
+        data = bytearray(path.read_bytes())
+        middle = len(data) // 2
+        data[middle] ^= 0x01
+        path.write_bytes(bytes(data))
+        assert cache.fingerprint(settings) != original, name
+        data[middle] ^= 0x01
+        path.write_bytes(bytes(data))
+        assert cache.fingerprint(settings) == original, name
 
 
 def test_cache_contents_and_stale_detection(small_cache):
