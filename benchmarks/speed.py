@@ -29,31 +29,44 @@ import numpy as np  # noqa: E402
 import psutil  # noqa: E402
 
 
-def matmul_ceiling(dtype: str, sizes=(2048, 4096), repeats: int = 5) -> float:
-    """Best GFLOP/s of square matmuls (numpy for fp32, the Keras backend for
-    bf16): the best single timing over the sizes, as a ceiling is the most the
-    machine reaches, and this VM's speed varies by ~15% between runs."""
+GEMMS = ((4096, 4096, 4096), (2048, 16384, 2048), (16384, 1152, 1024))
+"""(m, k, n) of the ceiling's matrix products: square, a long inner dimension
+(little output to copy back per FLOP), and the tall-skinny shape of the
+network's convolutions as GEMMs (a batch of patch positions times kernel taps
+x 128 channels)."""
+
+
+def matmul_ceiling(dtype: str, gemms=GEMMS, repeats: int = 7, warmup: int = 2) -> float:
+    """Best GFLOP/s of matrix products on this machine: numpy for fp32; for
+    bf16 a compiled Keras ``Dense`` layer (``predict_on_batch``, the path the
+    network's inference takes, so that the ceiling is measured the way the
+    model runs). Each shape is warmed up (tracing, oneDNN kernel selection)
+    before ``repeats`` timings; the best single timing over all shapes is the
+    ceiling, as this VM's speed varies by ~15% between runs."""
     import keras
 
     best = 0.0
-    for n in sizes:
+    rng = np.random.default_rng(0)
+    for m, k, n in gemms:
         if dtype == "fp32":
-            a = np.random.rand(n, n).astype(np.float32)
-            b = np.random.rand(n, n).astype(np.float32)
+            a = rng.random((m, k), np.float32)
+            b = rng.random((k, n), np.float32)
 
             def run():
                 a @ b
         else:
-            a = keras.ops.cast(np.random.rand(n, n), "bfloat16")
-            b = keras.ops.cast(np.random.rand(n, n), "bfloat16")
+            layer = keras.Sequential([keras.Input((k,)),
+                                      keras.layers.Dense(n, use_bias=False, dtype="bfloat16")])
+            x = rng.random((m, k), np.float32)
 
             def run():
-                keras.ops.convert_to_numpy(keras.ops.matmul(a, b)[0, 0])
-        run()
+                layer.predict_on_batch(x)
+        for _ in range(warmup):
+            run()
         for _ in range(repeats):
             t0 = time.perf_counter()
             run()
-            best = max(best, 2 * n ** 3 / (time.perf_counter() - t0) / 1e9)
+            best = max(best, 2 * m * k * n / (time.perf_counter() - t0) / 1e9)
     return best
 
 
