@@ -66,3 +66,18 @@ def test_bundled_weights_reproduce_cotton(data_dir):
         assert got_tta[key] == pytest.approx(record["cotton_every_20th_pixel_tta"][key],
                                              abs=0.05), key
         assert got_tta[key] < got_single[key], key             # better on every figure
+
+
+def test_readme_status_table_quotes_the_record():
+    """The README's status table carries the recorded cotton figures (its one
+    home is the weights record), rounded as shown, and the paper's from hci."""
+    from epi_orm_keras import hci
+
+    record = json.loads(RECORD.read_text())
+    readme = (ROOT / "README.md").read_text()
+    table = readme[:readme.index("## Set up and test")]
+    for key in ("cotton", "cotton_tta"):
+        figures = record[key]
+        assert f"{figures['badpix_0.07']:.2f} / {figures['mse_x100']:.3f}" in table, key
+    paper = hci.PAPER_RESULTS["cotton"]["EPI-ORM"]
+    assert f"{paper[0]:.3f} / {paper[1]:.3f}" in table
