@@ -471,8 +471,12 @@ def main(argv=None) -> int:
     except lightfield.LightFieldError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    try:
+        lightfield.check_output_dir(args.out, "--out")
+    except OSError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     rig = RigConfig(size=args.size)
-    args.out.mkdir(parents=True, exist_ok=True)
     start = time.monotonic()
     for k in range(args.scenes):
         render_scene(args.seed + k, args.out, rig, textures, args.samples, not args.no_denoise,

@@ -133,14 +133,29 @@ def _weights(path):
 def test_sigkill_mid_epoch_and_resume_equals_an_uninterrupted_run(tmp_path):
     """kill -9 in epoch 2, --resume: the run continues from the newest
     checkpoint (at most --checkpoint-every steps lost), with the same batch
-    stream, and ends with the weights of a run that was never interrupted."""
-    from epi_orm_keras.run_folder import read_log
+    stream, and ends with the weights of a run that was never interrupted.
+    Meanwhile a second train.py on the uninterrupted run's folder is refused."""
+    from epi_orm_keras.run_folder import LOCK_FILE, read_log
 
     run, whole = tmp_path / "killed" / "run", tmp_path / "whole" / "run"
     reference = subprocess.Popen(_train_cmd(whole), env=_env(), stdout=subprocess.DEVNULL,
                                  stderr=subprocess.PIPE, text=True)
     proc = subprocess.Popen(_train_cmd(run), env=_env(), stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
+    # One writer per run folder: a second train.py on the reference's folder is
+    # refused at once, naming it; the reference goes on unharmed (checked below).
+    lock = whole / LOCK_FILE
+    deadline = time.time() + 120
+    while time.time() < deadline and not (lock.is_file() and lock.read_text() == str(reference.pid)):
+        time.sleep(0.02)
+    import io
+
+    import train as train_cli
+
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        assert train_cli.main(_train_cmd(whole)[2:]) == 2        # in this process: no start-up
+    assert f"run folder {whole} is in use by process {reference.pid}" in err.getvalue()
     deadline = time.time() + 240
     try:
         while time.time() < deadline:
@@ -166,6 +181,7 @@ def test_sigkill_mid_epoch_and_resume_equals_an_uninterrupted_run(tmp_path):
 
     _, err = reference.communicate(timeout=300)
     assert reference.returncode == 0, err[-2000:]
+    cache.load_cache(whole / "cache.h5")                 # the first writer's cache is intact
     resumed, uninterrupted = _weights(run / "last.keras"), _weights(whole / "last.keras")
     for a, b in zip(resumed, uninterrupted):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
