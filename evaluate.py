@@ -109,7 +109,11 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     from epi_orm_keras import runtime
 
-    runtime.select_backend(args.backend)
+    try:
+        runtime.select_backend(args.backend)
+    except runtime.RuntimeSettingError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     from epi_orm_keras import augment, evaluation, lightfield, weights
 
     runtime.set_precision(args.mixed_precision)

@@ -121,7 +121,11 @@ def main(argv=None) -> int:
     from epi_orm_keras import runtime
 
     args = parse_args(argv)           # the config classes import no Keras
-    backend = runtime.select_backend(getattr(args, "backend", None))
+    try:
+        backend = runtime.select_backend(getattr(args, "backend", None))
+    except runtime.RuntimeSettingError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     problem = _check_paths(args)
     if problem:
         print(f"error: {problem}", file=sys.stderr)

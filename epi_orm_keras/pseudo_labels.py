@@ -181,7 +181,11 @@ def main(argv=None) -> int:
     if not Path(cfg.weights).is_file():
         print(f"error: --weights {cfg.weights}: file not found", file=sys.stderr)
         return 2
-    runtime.select_backend(args.backend)
+    try:
+        runtime.select_backend(args.backend)
+    except runtime.RuntimeSettingError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     from .weights import WeightsError
 
     try:

@@ -28,6 +28,10 @@ NOISE = re.compile(
 """Start-up lines TensorFlow's C++ runtime prints on every CPU-only start
 (the CUDA probe, the oneDNN notice): not errors, and they bury real ones."""
 
+class RuntimeSettingError(ValueError):
+    """A backend or precision that cannot be used in this process; the CLIs print it."""
+
+
 BACKENDS = ("tensorflow", "jax", "torch")
 PRECISIONS = ("fp32", "bf16")
 
@@ -36,16 +40,18 @@ def select_backend(name: str | None) -> str:
     """Set ``KERAS_BACKEND`` (None keeps the environment's, default tensorflow).
 
     Raises:
-        SystemExit: Keras was already imported with another backend.
+        RuntimeSettingError: an unknown backend, or Keras already imported
+            with another one.
     """
     name = name or os.environ.get("KERAS_BACKEND", "tensorflow")
     if name not in BACKENDS:
-        raise SystemExit(f"unknown backend {name!r}; choose from {', '.join(BACKENDS)}")
+        raise RuntimeSettingError(f"unknown backend {name!r}; choose from {', '.join(BACKENDS)}")
     if "keras" in sys.modules:
         import keras
 
         if keras.backend.backend() != name:
-            raise SystemExit(f"Keras is already running with backend {keras.backend.backend()!r}; "
+            raise RuntimeSettingError(f"Keras is already running with backend "
+                                      f"{keras.backend.backend()!r}; "
                              f"cannot switch to {name!r} in this process")
     os.environ["KERAS_BACKEND"] = name
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
@@ -93,5 +99,6 @@ def set_precision(precision: str) -> None:
     import keras
 
     if precision not in PRECISIONS:
-        raise SystemExit(f"unknown precision {precision!r}; choose from {', '.join(PRECISIONS)}")
+        raise RuntimeSettingError(f"unknown precision {precision!r}; choose from "
+                                  f"{', '.join(PRECISIONS)}")
     keras.mixed_precision.set_dtype_policy("mixed_bfloat16" if precision == "bf16" else "float32")

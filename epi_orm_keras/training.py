@@ -64,7 +64,8 @@ def _strategy_scope(cfg: TrainConfig):
         print(f"distribute: DataParallel over {len(distribution.device_mesh.devices.reshape(-1))} "
               "devices")
         return contextlib.nullcontext()
-    raise SystemExit(f"--distribute supports the tensorflow and jax backends, not {backend}")
+    raise TrainConfigError(f"TrainConfig.distribute supports the tensorflow and jax backends, "
+                           f"not {backend}")
 
 
 @keras.saving.register_keras_serializable(package="epi_orm")
