@@ -255,9 +255,13 @@ class EPIORM(keras.Model):
     :class:`ModelConfig`.
     """
 
-    def __init__(self, n_views=9, patch_width=29, channels=3, filters=128, use_orm=True,
-                 aux_heads=False, layer2_blocks=4, mid_blocks=3, res_blocks=6,
-                 input_y_order=ModelConfig.input_y_order, batch_norm="layer", **kwargs):
+    # Defaults are ModelConfig's (a dataclass field's default is its class attribute).
+    def __init__(self, n_views=ModelConfig.n_views, patch_width=ModelConfig.patch_width,
+                 channels=ModelConfig.channels, filters=ModelConfig.filters,
+                 use_orm=ModelConfig.use_orm, aux_heads=ModelConfig.aux_heads,
+                 layer2_blocks=ModelConfig.layer2_blocks, mid_blocks=ModelConfig.mid_blocks,
+                 res_blocks=ModelConfig.res_blocks, input_y_order=ModelConfig.input_y_order,
+                 batch_norm="layer", **kwargs):
         cfg = ModelConfig(n_views=n_views, patch_width=patch_width, channels=channels,
                           filters=filters, use_orm=use_orm, aux_heads=aux_heads,
                           layer2_blocks=layer2_blocks, mid_blocks=mid_blocks,
