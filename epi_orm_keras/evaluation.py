@@ -276,9 +276,6 @@ def comparison_figure(lf: LightField, entries: list, path) -> None:
     write_atomic(Path(path), buffer.getvalue())
 
 
-SUMMARY_KEYS = ("badpix_0.07", "badpix_0.03", "badpix_0.01", "mse_x100")
-
-
 def _means_by_weights(results: list) -> dict:
     """``{weights label (None if unlabelled): (scored scenes, {key: mean})}`` over
     the results that have metrics, labels in order of appearance."""
@@ -287,7 +284,7 @@ def _means_by_weights(results: list) -> dict:
         scored = [r["metrics"] for r in results if "metrics" in r and r.get("weights") == label]
         if scored:
             means[label] = (len(scored), {key: float(np.mean([m[key] for m in scored]))
-                                          for key in SUMMARY_KEYS})
+                                          for key in metrics.HCI_KEYS})
     return means
 
 
@@ -342,7 +339,7 @@ def format_table(results: list) -> str:
         for r in (r for r in results if r["scene"] == scene):
             if "metrics" in r:
                 m = r["metrics"]
-                figures = "".join(f"{m[k]:>9.3f}" for k in SUMMARY_KEYS)
+                figures = "".join(f"{m[k]:>9.3f}" for k in metrics.HCI_KEYS)
             else:
                 figures = f"{'no GT':>9}{'':>27}"
             lines.append(f"{scene:<14}{r.get('weights') or '-':<{wide + 2}}"
@@ -354,7 +351,7 @@ def format_table(results: list) -> str:
     for label, (count, means) in _means_by_weights(results).items():
         if count > 1:
             lines.append(f"{'mean':<14}{label or '-':<{wide + 2}}{'':<14}"
-                         + "".join(f"{means[k]:>9.3f}" for k in SUMMARY_KEYS))
+                         + "".join(f"{means[k]:>9.3f}" for k in metrics.HCI_KEYS))
     return "\n".join(lines)
 
 

@@ -16,6 +16,13 @@ from .hci import EVAL_BORDER
 
 BADPIX_THRESHOLDS = (0.07, 0.03, 0.01)
 
+HCI_KEYS = tuple(f"badpix_{t}" for t in BADPIX_THRESHOLDS) + ("mse_x100",)
+"""The benchmark's figures, in the order tables show them."""
+
+METRIC_KEYS = ("mae",) + HCI_KEYS
+"""The validation figures of the epoch logs (the HCI ones and the MAE)."""
+
+
 def evaluation_mask(shape, border: int = EVAL_BORDER, mask=None) -> np.ndarray:
     """Bool (H, W): True inside the border (and inside ``mask`` if given)."""
     keep = np.zeros(shape, dtype=bool)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .hci import CENTRE_VIEW
+from .hci import CENTRE_VIEW, EVAL_BORDER
 from .lightfield import LightField
 
 
@@ -134,7 +134,8 @@ def warp_to_centre(view: np.ndarray, disparity: np.ndarray, row: int, col: int,
     return sample_bilinear(view, yy - disparity * (row - centre), xx - disparity * (col - centre))
 
 
-def warp_error(lf: LightField, disparity: np.ndarray, border: int = 15, mask=None) -> float:
+def warp_error(lf: LightField, disparity: np.ndarray, border: int = EVAL_BORDER,
+               mask=None) -> float:
     """Mean absolute grey-level difference between the centre view and every
     loaded side view warped into it with ``disparity``.
 

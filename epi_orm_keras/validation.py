@@ -18,10 +18,7 @@ from .model import recompute_batch_norm
 from .run_folder import finite
 from .sampling import BN_STREAM, PatchDataset
 
-METRIC_KEYS = ("mae", "badpix_0.07", "badpix_0.03", "badpix_0.01", "mse_x100")
-"""The validation metrics of the epoch logs."""
-
-VAL_KEYS = tuple(f"val_{key}" for key in METRIC_KEYS)
+VAL_KEYS = tuple(f"val_{key}" for key in metrics.METRIC_KEYS)
 """What :class:`HCIValidation` adds to the epoch logs (and so to log.csv)."""
 
 
@@ -96,11 +93,11 @@ def validation_logs(model: keras.Model, picks, batch_size: int = 1024) -> dict:
     and, with several validation scenes, ``val_<scene>_<metric>`` for each."""
     per_source = source_errors(model, picks, batch_size)
     logs = {f"val_{key}": float(value) for key, value in metrics.summarise_errors(
-        np.concatenate(list(per_source.values()))).items() if key in METRIC_KEYS}
+        np.concatenate(list(per_source.values()))).items() if key in metrics.METRIC_KEYS}
     if len(per_source) > 1:
         for name, errors in per_source.items():
             logs.update({f"val_{name}_{key}": float(value) for key, value in
-                         metrics.summarise_errors(errors).items() if key in METRIC_KEYS})
+                         metrics.summarise_errors(errors).items() if key in metrics.METRIC_KEYS})
     return logs
 
 

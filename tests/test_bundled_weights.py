@@ -16,10 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from epi_orm_keras.metrics import HCI_KEYS as KEYS
+
 ROOT = Path(__file__).resolve().parents[1]
 WEIGHTS = ROOT / "weights" / "epi_orm_hci.keras"
 RECORD = ROOT / "weights" / "epi_orm_hci.results.json"
-KEYS = ("badpix_0.07", "badpix_0.03", "badpix_0.01", "mse_x100")
 
 
 def test_bundled_weights_reproduce_cotton(data_dir):

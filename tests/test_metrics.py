@@ -57,3 +57,11 @@ def test_mask_restricts_pixels():
     assert m["pixels"] == 4 and m["badpix_0.07"] == 25.0
     with pytest.raises(ValueError, match=r"mask shape \(3, 3\) differs"):
         metrics.compute_metrics(disp, gt, mask=np.ones((3, 3), bool))
+
+
+def test_metric_keys_have_one_home():
+    from epi_orm_keras import metrics
+
+    figures = metrics.summarise_errors(np.array([0.0, 0.1]))
+    assert set(metrics.HCI_KEYS) | {"mae", "pixels"} == set(figures)
+    assert metrics.METRIC_KEYS == ("mae", "badpix_0.07", "badpix_0.03", "badpix_0.01", "mse_x100")
