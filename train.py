@@ -10,7 +10,7 @@ Examples:
     python train.py --filters 16 --steps 300 --steps-per-epoch 100 --synthetic 2
 
 The flags are the fields of TrainConfig, CacheSettings and ModelConfig
-(epi_orm_keras.training / .cache / .config), whose defaults they show. With
+(all in epi_orm_keras.config, which imports no Keras), whose defaults they show. With
 --resume the run's saved config.json is the starting point and only the flags
 given here change it.
 """
