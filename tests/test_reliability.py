@@ -157,9 +157,11 @@ def test_flag_checks_come_before_the_cache_build(tmp_path):
     from epi_orm_keras.training import TrainConfig, TrainConfigError, train
 
     cfg = tiny_train_config(tmp_path / "run", 5, monitor="val_nothing_badpix_0.07")
+    start = time.perf_counter()
     with pytest.raises(TrainConfigError, match="monitor 'val_nothing_badpix_0.07' is not a "
                                                "validation score"):
         train(cfg, log=lambda *a: None)
+    assert time.perf_counter() - start < 10
     cfg = tiny_train_config(tmp_path / "run", 5, scene_share=("greek=0.5",))
     with pytest.raises(TrainConfigError, match=r"scene shares name \['greek'\]"):
         train(cfg, log=lambda *a: None)
