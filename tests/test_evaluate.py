@@ -2,6 +2,7 @@ import dataclasses
 import json
 import re
 import shutil
+import time
 from pathlib import Path
 
 import imageio.v3 as iio
@@ -49,8 +50,10 @@ def test_prediction_equals_direct_patches(small_weights, synthetic_small, tmp_pa
 
     model, cfg, _ = load_model_file(small_weights)
     assert cfg == ModelConfig(filters=4)
+    start = time.perf_counter()
     result = evaluation.evaluate_light_field(model, synthetic_small, tmp_path, batch_size=256,
                                              progress=False)
+    elapsed = time.perf_counter() - start
     disp = result["disparity"]
     assert disp.shape == (96, 128) and np.isfinite(disp).all()
     stacks = epi.stacks_from_light_field(synthetic_small)
@@ -62,7 +65,9 @@ def test_prediction_equals_direct_patches(small_weights, synthetic_small, tmp_pa
     assert len(np.unique(disp)) > 1000  # pixel-dependent, not a constant
     back = lightfield.read_pfm(tmp_path / "disp_maps" / f"{synthetic_small.name}.pfm")
     np.testing.assert_array_equal(back, disp)
-    assert float((tmp_path / "runtimes" / f"{synthetic_small.name}.txt").read_text()) > 0
+    # The runtime file is the prediction's time: within the call's, as a float with 6 decimals.
+    text = (tmp_path / "runtimes" / f"{synthetic_small.name}.txt").read_text()
+    assert text == f"{result['runtime_s']:.6f}\n" and 0 < result["runtime_s"] <= elapsed
 
 
 @pytest.mark.parametrize("fold", [True, False])
@@ -287,7 +292,8 @@ def test_cli_boxes_stand_in_compares_two_weights(small_weights, data_dir, tmp_pa
     for label, scene in zip(("tiny", "other"), summary["scenes"]):
         maps[label] = lightfield.read_pfm(out / label / "disp_maps" / "boxes.pfm")
         assert maps[label].shape == (SIDE, SIDE) and np.isfinite(maps[label]).all()
-        assert float((out / label / "runtimes" / "boxes.txt").read_text()) > 0
+        runtime = (out / label / "runtimes" / "boxes.txt").read_text()
+        assert runtime == f"{scene['runtime_s']:.6f}\n" and scene["runtime_s"] > 0
         for figure in ("boxes_disp.png", "boxes_badpix007.png"):
             assert iio.imread(out / label / "figures" / figure).shape == (SIDE, SIDE, 3)
         assert set(scene["masks"]) == {"discontinuities", "planes", "smooth_surfaces"}
