@@ -431,8 +431,9 @@ def render_scene(seed: int, out: Path, rig: RigConfig, textures: list, samples: 
     disp_min = math.floor(float(disparity.min()) * 10) / 10
     disp_max = math.ceil(float(disparity.max()) * 10) / 10
     formats.write_parameters(tmp / hci.CFG_FILE, rig.params(disp_min, disp_max),
-              dict(scene=name, seed=seed, renderer=f"Blender {_bpy().app.version_string} Cycles",
-                   samples=samples, denoise=denoise, objects=len(objects)))
+                             dict(scene=name, seed=seed,
+                                  renderer=f"Blender {_bpy().app.version_string} Cycles",
+                                  samples=samples, denoise=denoise, objects=len(objects)))
     lightfield.write_atomic(tmp / "scene.json", json.dumps(spec, indent=1).encode())
     np.save(tmp / "object_index.npy", hit.astype(np.int16))
     if check_ids:
