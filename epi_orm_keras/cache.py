@@ -36,11 +36,11 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from . import epi, lightfield, locks, pseudo_gt, refocus, synthetic
+from . import epi, formats, lightfield, locks, pseudo_gt, refocus, synthetic
 from .config import CacheSettings, PatchConfig
 from .hci import CFG_FILE, GT_FILE
-from .sources import (CacheError, check_source, pseudo_label_scenes, selfsup_scene,  # noqa: F401
-                      source_names, texture_images, training_scene_paths)
+from .sources import (CacheError, pseudo_label_scenes, selfsup_scene, source_names,
+                      texture_images, training_scene_paths)
 
 FORMAT_VERSION = 2
 """2: Fletcher-32 checksums on every dataset (1: none; such caches are stale)."""
@@ -139,6 +139,7 @@ def build_cache(path, settings: CacheSettings, log=print, expected: str | None =
         raise CacheError(f"{path}: is a folder; the cache is a file path (e.g. {path / 'cache.h5'})")
     real = training_scene_paths(settings, warn=True)
     pseudo = pseudo_label_scenes(settings)
+    source_names(settings)            # refuses a held-out or missing validation scene now
     if not real and not pseudo and settings.synthetic == 0:
         raise CacheError(f"no training data: no scene with GT under {settings.data_dir}/additional, "
                          "no --pseudo-label-dirs and --synthetic 0")
@@ -153,9 +154,7 @@ def build_cache(path, settings: CacheSettings, log=print, expected: str | None =
             _write_cache(Path(tmp), settings, real, pseudo, log,
                          expected or fingerprint(settings))
             _check_written(Path(tmp))
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(tmp, 0o666 & ~umask)       # mkstemp makes 0600: the usual file mode
+            formats.usual_file_mode(tmp)
             os.replace(tmp, path)
         except OSError as exc:
             raise CacheError(f"{path}: cannot write the cache ({exc.strerror or exc}); nothing "
@@ -226,7 +225,6 @@ def _write_cache(tmp: Path, settings: CacheSettings, real: list, pseudo: list, l
                 lf = synthetic.generate_light_field(VAL_SYNTHETIC_SEED, _synthetic_config(settings),
                                                     textures or None, name="synthetic_val")
             else:
-                check_source(name.split("/")[-1], "validation scene")
                 lf = lightfield.load_scene(name, settings.data_dir)
             _write_levels(val.create_group(lf.name), lf, [0.0], margin)
 
@@ -321,7 +319,8 @@ def load_cache(path, expected_fingerprint: str | None = None) -> tuple[list, lis
                                  f"({expected_fingerprint[:12]}); rebuild it")
             # The settings' patch is the trained model's (TrainConfig keeps them
             # equal), so the stacks cut input_y in the order that model reads.
-            patch = PatchConfig(**json.loads(attrs["settings"])["patch"])
+            settings = json.loads(attrs["settings"])
+            patch = PatchConfig(**settings["patch"])
             groups = []
             for split in ("train", "val"):
                 scenes = []
@@ -334,7 +333,7 @@ def load_cache(path, expected_fingerprint: str | None = None) -> tuple[list, lis
                                                          patch.input_y_order),
                                            _verified(level, "label"), rows)
                               for _, level in sorted(scene.items())]
-                    _refuse_degenerate(path, split, scene_name, levels, settings_of(attrs))
+                    _refuse_degenerate(path, split, scene_name, levels, settings)
                     # Every level's label is gt - alpha: labelled at the same pixels.
                     centres = labelled_centres(levels[0].label, patch.margin, rows)
                     scenes.append([dataclasses.replace(level, centres=centres)
@@ -347,11 +346,6 @@ def load_cache(path, expected_fingerprint: str | None = None) -> tuple[list, lis
     if not groups[0]:
         raise CacheError(f"{path}: cache holds no training scene")
     return groups[0], groups[1], attrs
-
-
-def settings_of(attrs: dict) -> dict:
-    """The settings (a dict) a cache was built with, from its attributes."""
-    return json.loads(attrs["settings"])
 
 
 def _refuse_degenerate(path: Path, split: str, scene: str, levels: list, settings: dict) -> None:

@@ -72,11 +72,19 @@ def check_config_arguments(parser: argparse.ArgumentParser, args: argparse.Names
         value = getattr(args, field.name)
         flag = field.metadata.get("flags", (f"--{field.name.replace('_', '-')}",))[0]
         values = value if isinstance(value, (list, tuple)) else [value]
-        minimum = field.metadata.get("min")
-        if minimum is not None and any(v < minimum for v in values):
-            parser.error(f"{flag} must be >= {minimum}, got {' '.join(map(str, values))}")
-        if field.metadata.get("positive") and not all(v > 0 for v in values):
-            parser.error(f"{flag} must be > 0, got {' '.join(map(str, values))}")
+        for rule, holds in _range_rules(field.metadata):
+            if not all(holds(v) for v in values):
+                parser.error(f"{flag} {rule}, got {' '.join(map(str, values))}")
+
+
+def _range_rules(meta) -> list:
+    """``[(rule text, predicate)]`` of a field's ``min`` and ``positive`` metadata."""
+    rules = []
+    if meta.get("min") is not None:
+        rules.append((f"must be >= {meta['min']}", lambda v, m=meta["min"]: v >= m))
+    if meta.get("positive"):
+        rules.append(("must be > 0", lambda v: v > 0))
+    return rules
 
 
 def given_values(args: argparse.Namespace, cls) -> dict:
@@ -122,11 +130,9 @@ def config_problems(instance) -> list[str]:
             if "choices" in meta and item not in meta["choices"]:
                 problems.append(f"{where} must be one of {list(meta['choices'])}, got {item!r}")
                 break
-            if meta.get("min") is not None and item < meta["min"]:
-                problems.append(f"{where} must be >= {meta['min']}, got {item!r}")
-                break
-            if meta.get("positive") and not item > 0:
-                problems.append(f"{where} must be > 0, got {item!r}")
+            broken = [rule for rule, holds in _range_rules(meta) if not holds(item)]
+            if broken:
+                problems.append(f"{where} {broken[0]}, got {item!r}")
                 break
     return problems
 

@@ -128,6 +128,14 @@ def check_output_dir(path, flag: str) -> None:
         raise OSError(f"{flag} {path}: cannot write there ({exc.strerror or exc})") from None
 
 
+def usual_file_mode(path) -> None:
+    """Give a file made by ``tempfile.mkstemp`` (mode 0600) the mode a plain
+    ``open`` would have given it (0666 less the umask)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)
+
+
 def write_atomic(path, payload: bytes) -> None:
     """Write bytes to ``path`` through a temporary file and a rename.
 
@@ -144,9 +152,7 @@ def write_atomic(path, payload: bytes) -> None:
             handle.write(payload)
             handle.flush()
             os.fsync(handle.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual file mode
+        usual_file_mode(tmp)
         os.replace(tmp, path)
     except OSError as exc:
         if os.path.exists(tmp):

@@ -124,12 +124,12 @@ def label_scenes(cfg: PseudoLabelConfig, log=print) -> list:
     symmetries = [list(s) for s in augment.SYMMETRIES]
     records = []
     for name, folder in sources:
-        lf = lightfield.read_light_field(folder, load_gt=False)
         scene_dir = out / name
         previous = _previous_maps(scene_dir, teacher_sha, symmetries, cfg.stride, folder)
         if previous is None:
             log(f"pseudo-labels: {name}: teacher with {len(symmetries)} symmetries, stride "
                 f"{cfg.stride}")
+            lf = lightfield.read_light_field(folder, load_gt=False)
             stacks = epi.stacks_from_light_field(lf, model_cfg.patch)
             median, spread = teacher_maps(fast, stacks, cfg.stride, cfg.batch_size, symmetries)
             formats.write_pfm(scene_dir / MEDIAN_FILE, median)

@@ -30,8 +30,7 @@ import numpy as np
 from . import cache as cache_lib
 from . import hci, locks, runtime
 from .augment import AugmentSettings
-from .cache import CacheSettings
-from .config import ModelConfig, TrainConfig, TrainConfigError
+from .config import CacheSettings, ModelConfig, TrainConfig, TrainConfigError
 from .formats import write_atomic
 from .locks import LockError
 from .losses import SupervisedAndPhotometric
@@ -41,6 +40,7 @@ from .run_folder import (LOCK_FILE, ProgressPlot, RunCheckpoint, RunFolderError,
                          read_run_config, resume_point, run_contents, run_id_of_folder,
                          swap_ema_weights, truncate_log)
 from .sampling import TRAIN_STREAM, PatchDataset, parse_scene_shares, scene_probabilities
+from .sources import source_names
 from .validation import HCIValidation, PreciseBatchNorm, monitor_choices, validation_pixels
 
 def _strategy_scope(cfg: TrainConfig):
@@ -251,7 +251,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
     if resume and overwrite:
         raise RunFolderError(f"{run_dir}: --resume and --overwrite exclude each other")
     # Every check that needs no model and no cache, before anything is written.
-    train_names, val_names = cache_lib.source_names(cfg.data)
+    train_names, val_names = source_names(cfg.data)
     if cfg.monitor not in monitor_choices(val_names):
         raise TrainConfigError(f"TrainConfig.monitor {cfg.monitor!r} is not a validation score of "
                                f"this run; choose from {monitor_choices(val_names)}")
