@@ -121,6 +121,28 @@ class AugmentSettings:
     noise: float = 0.01
 
 
+def settings_for(name: str) -> AugmentSettings | None:
+    """The :class:`AugmentSettings` of a ``--augment`` choice
+    (:data:`epi_orm_keras.config.AUGMENTATIONS`).
+
+    Args:
+        name: "none" (None: no augmentation, the original), "symmetries" (the
+            three geometric ones, each with probability 1/2, so every batch
+            sample is one of the 8 symmetries with equal chance; intensities
+            unchanged) or "all" (these and the photometric ones).
+
+    Raises:
+        ValueError: an unknown name.
+    """
+    if name == "none":
+        return None
+    if name == "symmetries":
+        return AugmentSettings(gamma=(1.0, 1.0), gain=(1.0, 1.0), noise=0.0)
+    if name == "all":
+        return AugmentSettings()
+    raise ValueError(f"augment must be one of none, symmetries, all, got {name!r}")
+
+
 def augment_batch(px, py, rng: np.random.Generator, settings: AugmentSettings = AugmentSettings()):
     """Random disparity-preserving augmentations of a batch of patch pairs.
 

@@ -248,6 +248,10 @@ class TrainConfigError(ValueError):
     """A :class:`TrainConfig` that cannot run here (backend, monitor); names the field."""
 
 
+AUGMENTATIONS = ("none", "symmetries", "all")
+"""``--augment`` choices; :func:`epi_orm_keras.augment.settings_for` says what each applies."""
+
+
 def _flag(default, help, **meta):
     return dataclasses.field(default=default, metadata={"help": help, **meta})
 
@@ -297,9 +301,10 @@ class TrainConfig:
     photometric_weight: float = _flag(1.0, "weight of the photometric loss on the scenes "
                                            "without GT (--selfsup-scenes), beside the MAE",
                                       min=0.0)
-    augment: bool = _flag(False, "disparity-preserving augmentations of the training patches "
-                                 "(mirror, flip, transpose, gamma, gain, noise; "
-                                 "epi_orm_keras.augment)")
+    augment: str = _flag("none", "disparity-preserving augmentations of the training patches "
+                                 "(epi_orm_keras.augment): none (the original), symmetries "
+                                 "(mirror, flip, transpose: the 8 symmetries of --tta) or all "
+                                 "(these and gamma, gain, noise)", choices=AUGMENTATIONS)
     scene_share: tuple = _flag((), "NAME=FRACTION ...: these training scenes' shares of the "
                                     "patch draws, the other scenes splitting the rest equally "
                                     "(none: every scene equally likely, the original's sampling)")
@@ -309,6 +314,9 @@ class TrainConfig:
                                      "off, the original)", min=0.0)
     fused_bn: bool = _flag(False, "BN through TensorFlow's fused kernel (same weights; README "
                                   "'Deviations' says why it is not the default)")
+    freeze_bn: bool = _flag(False, "fine-tuning from --init-weights with every BN layer in "
+                                   "inference mode: its statistics, scale and offset stay the "
+                                   "file's (--bn-batches is then not used)")
     data: CacheSettings = dataclasses.field(default_factory=CacheSettings)
     model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
 
@@ -318,9 +326,14 @@ class TrainConfig:
         if isinstance(self.model, dict):
             self.model = ModelConfig.from_dict(self.model)
         self.scene_share = tuple(self.scene_share)      # a list after a JSON round trip
+        if isinstance(self.augment, bool):      # config.json of runs made when it was a switch
+            self.augment = "all" if self.augment else "none"
         problems = cli.config_problems(self) + cli.config_problems(self.data)
         if not problems and not 0.0 <= self.ema_momentum < 1.0:
             problems.append(f"TrainConfig.ema_momentum must be in [0, 1), got {self.ema_momentum}")
+        if not problems and self.freeze_bn and (self.init_weights is None or self.fused_bn):
+            problems.append("TrainConfig.freeze_bn fine-tunes the BN statistics of init_weights: "
+                            "it needs init_weights and the Keras BN layer (not fused_bn)")
         if not problems and self.lr_schedule == "cosine" and self.lr_final > self.lr:
             problems.append(f"TrainConfig.lr_final ({self.lr_final:g}) must not exceed lr "
                             f"({self.lr:g}): the cosine schedule decays from lr to lr_final")

@@ -86,9 +86,11 @@ BN_EPSILON = 1e-3
 BN_MOMENTUM = 0.99
 """Keras-2 ``BatchNormalization`` defaults, which the original uses."""
 
-BN_MODES = ("layer", "fused", "folded")
+BN_MODES = ("layer", "frozen", "fused", "folded")
 """How :func:`build_model` builds a block's BN: "layer", Keras'
-``BatchNormalization`` (the default); "fused", ``epi_orm_keras.layers.BatchNormalization``
+``BatchNormalization`` (the default); "frozen", the same layer not trainable,
+so that it runs in inference mode in training too and its statistics, scale
+and offset stay as loaded (fine-tuning, ``train.py --freeze-bn``); "fused", ``epi_orm_keras.layers.BatchNormalization``
 (the same variables and files, TensorFlow's fused kernel: faster training, not
 the default because its bf16 training has not been shown to reach the same
 loss, benchmarks/RESULTS.md); or "folded", left out (folded into the
@@ -113,7 +115,8 @@ def apply_conv_block(x, filters: int, kernel, names, initializer="glorot_uniform
             (default: Keras' glorot_uniform kernels, zero biases).
         batch_norm: one of :data:`BN_MODES`, or a mapping from BN layer name
             to mode (names not in it: "layer"): "layer" (the trained network,
-            Keras' BN layer), "fused" (the same with the fused BN layer) or
+            Keras' BN layer), "frozen" (the same, not trainable), "fused" (the
+            same with the fused BN layer) or
             "folded" (no BN layer: an inference graph whose BN is folded into
             ``conv2`` by :func:`fold_batch_norm`).
 
@@ -127,9 +130,10 @@ def apply_conv_block(x, filters: int, kernel, names, initializer="glorot_uniform
     x = keras.layers.Conv2D(filters, kernel, padding="valid", name=conv1, **extra)(x)
     x = keras.layers.Activation("relu", name=relu1)(x)
     x = keras.layers.Conv2D(filters, kernel, padding="valid", name=conv2, **extra)(x)
-    if mode in ("layer", "fused"):
+    if mode in ("layer", "frozen", "fused"):
         layer = FusedBatchNormalization if mode == "fused" else keras.layers.BatchNormalization
-        x = layer(axis=-1, momentum=BN_MOMENTUM, epsilon=BN_EPSILON, name=bn)(x)
+        x = layer(axis=-1, momentum=BN_MOMENTUM, epsilon=BN_EPSILON, name=bn,
+                  trainable=mode != "frozen")(x)
     elif mode != "folded":
         raise ValueError(f"batch_norm must be one of {BN_MODES}, got {mode!r} for {bn!r}")
     return keras.layers.Activation("relu", name=relu2)(x)
@@ -240,7 +244,8 @@ class EPIORM(keras.Model):
             defaults are the paper's network (2,387,201 parameters).
         batch_norm: how each block's BN is built, one of :data:`BN_MODES` or a
             mapping from BN layer name to mode (names not in it: "layer"):
-            "layer" (Keras' BN, the trained network), "fused" (the fused BN
+            "layer" (Keras' BN, the trained network), "frozen" (the same, not
+            trainable: inference mode in training), "fused" (the fused BN
             layer, same variables) or "folded" (no BN layer: an inference graph
             that :func:`fold_batch_norm` fills).
         **kwargs: ``name`` (default "epi_orm"), ``trainable``.

@@ -29,7 +29,7 @@ import numpy as np
 
 from . import cache as cache_lib
 from . import hci, locks, runtime
-from .augment import AugmentSettings
+from .augment import settings_for
 from .config import CacheSettings, ModelConfig, TrainConfig, TrainConfigError
 from .formats import write_atomic
 from .locks import LockError
@@ -365,7 +365,8 @@ def _train_locked(cfg: TrainConfig, resume: bool, overwrite: bool, log, callback
             log(f"--resume: {run_dir} holds no run yet, starting fresh")
         keras.utils.set_random_seed(cfg.seed)
         with _strategy_scope(cfg):
-            model = build_model(cfg.model, batch_norm="fused" if cfg.fused_bn else "layer")
+            model = build_model(cfg.model, batch_norm="fused" if cfg.fused_bn else
+                                "frozen" if cfg.freeze_bn else "layer")
             if source is not None:
                 _copy_weights(model, source, cfg.init_weights)
             compile_model(model, learning_rate_of(cfg),
@@ -381,7 +382,7 @@ def _train_locked(cfg: TrainConfig, resume: bool, overwrite: bool, log, callback
                                ema=bool(cfg.ema_momentum))
     # First, so that BN statistics, validation and the saved files see the average.
     ours = [keras.callbacks.SwapEMAWeights(swap_on_epoch=True)] if cfg.ema_momentum else []
-    if cfg.bn_batches:
+    if cfg.bn_batches and not cfg.freeze_bn:
         ours.append(PreciseBatchNorm(train_sources, cfg.bn_batches, cfg.batch_size, cfg.seed,
                                      probabilities))
     ours += [HCIValidation(picks, log), checkpoint,
@@ -395,7 +396,7 @@ def _train_locked(cfg: TrainConfig, resume: bool, overwrite: bool, log, callback
                                                          cfg.steps_per_epoch):
             data = PatchDataset(train_sources, cfg.batch_size, epochs * steps, cfg.seed,
                                 state["step"], TRAIN_STREAM, packed=selfsup,
-                                augment=AugmentSettings() if cfg.augment else None,
+                                augment=settings_for(cfg.augment),
                                 scene_probabilities=probabilities)
             fitted = model.fit(data, epochs=first_epoch + epochs, initial_epoch=first_epoch,
                                steps_per_epoch=steps, shuffle=False, verbose=verbose,
