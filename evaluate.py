@@ -114,7 +114,7 @@ def main(argv=None) -> int:
     except runtime.RuntimeSettingError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    from epi_orm_keras import augment, evaluation, lightfield, weights
+    from epi_orm_keras import augment, evaluation, inference, lightfield, weights
 
     runtime.set_precision(args.mixed_precision)
     paths = list(args.weights) or [BUNDLED_WEIGHTS]
@@ -136,7 +136,7 @@ def main(argv=None) -> int:
     for label, path in zip(weights_labels(paths), paths):
         try:
             trained, cfg, report = weights.load_model_file(path, input_y_order=args.input_y_order)
-            model = evaluation.inference_model(trained, fold=not args.keep_batch_norm)
+            model = inference.inference_model(trained, fold=not args.keep_batch_norm)
         except weights.WeightsError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
@@ -174,7 +174,7 @@ def main(argv=None) -> int:
                 if args.adapt:
                     student, adapted = adaptation.adapt(entry["trained"], lf, adapt_settings,
                                                         args.batch_size)
-                    model = evaluation.inference_model(student, fold=not args.keep_batch_norm)
+                    model = inference.inference_model(student, fold=not args.keep_batch_norm)
                 result = evaluation.evaluate_light_field(
                     model, lf, entry["out"], args.batch_size,
                     progress=not args.no_progress, patch=entry["cfg"].patch,

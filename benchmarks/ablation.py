@@ -104,7 +104,7 @@ def score_weights(weights: Path, cfg, px, py, gt) -> dict:
     antinous (the pixels every run of ``cfg``'s cache validates on), with their
     BN statistics as saved."""
     from epi_orm_keras import cache, hci, metrics
-    from epi_orm_keras.evaluation import predict_batches
+    from epi_orm_keras.inference import predict_batches
     from epi_orm_keras.validation import validation_logs, validation_pixels
     from epi_orm_keras.weights import load_model_file
 
@@ -146,7 +146,7 @@ def main(argv=None) -> int:
     from epi_orm_keras import epi, hci, lightfield, metrics
     from epi_orm_keras.cache import CacheSettings
     from epi_orm_keras.config import ModelConfig
-    from epi_orm_keras.evaluation import predict_batches
+    from epi_orm_keras.inference import predict_batches
     from epi_orm_keras.run_folder import read_log
     from epi_orm_keras.training import TrainConfig, train
     from epi_orm_keras.weights import load_model_file

@@ -41,7 +41,8 @@ def main(argv=None):
     from epi_orm_keras.config import ModelConfig
     from epi_orm_keras.model import build_model
     from epi_orm_keras.training import compile_model
-    from epi_orm_keras.validation import precise_batch_norm, validate, validation_pixels
+    from epi_orm_keras.inference import precise_batch_norm
+    from epi_orm_keras.validation import validate, validation_pixels
 
     size = synthetic.SyntheticConfig(height=256, width=256)
     sources = []

@@ -1,6 +1,6 @@
 """Validation scores of saved weights with their BN moving averages and after
 recomputing the BN statistics over training batches ("precise BN",
-``model.recompute_batch_norm``; README, deviations).
+``inference.recompute_batch_norm``; README, deviations).
 
     python benchmarks/precise_bn.py --weights runs/hci/last.keras --cache runs/hci/cache.h5
 
@@ -42,7 +42,8 @@ def main(argv=None) -> int:
     from epi_orm_keras import cache, hci, metrics, runtime
 
     runtime.set_precision(args.mixed_precision)
-    from epi_orm_keras.validation import precise_batch_norm, validation_errors, validation_pixels
+    from epi_orm_keras.inference import precise_batch_norm
+    from epi_orm_keras.validation import validation_errors, validation_pixels
     from epi_orm_keras.weights import load_model_file
 
     train_sources, val_sources, _ = cache.load_cache(args.cache)

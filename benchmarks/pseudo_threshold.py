@@ -2,7 +2,7 @@
 labels it keeps, on scenes with GT that are not test scenes.
 
 For each pixel set the teacher predicts the 8 symmetric copies of every pixel
-(:func:`evaluation.symmetric_predictions`); a threshold t keeps the pixels
+(:func:`inference.symmetric_predictions`); a threshold t keeps the pixels
 whose spread (max - min) is at most t, labelled with the median. Reported per
 t: coverage, BadPix 0.07 / MSE*100 of the kept labels, and of the single
 prediction on the same pixels. Pixel sets: ``synthetic_val`` (a scene no
@@ -70,7 +70,7 @@ def main(argv=None) -> int:
     from tta import pixel_sets, symmetric_set_predictions
 
     from epi_orm_keras import lightfield, runtime, weights
-    from epi_orm_keras.evaluation import inference_model
+    from epi_orm_keras.inference import inference_model
     from epi_orm_keras.pseudo_gt import file_sha256
 
     data_dir = lightfield.resolve_data_dir(args.data_dir)

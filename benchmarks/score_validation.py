@@ -54,7 +54,7 @@ def main(argv=None) -> int:
     from tta import pixel_sets, symmetric_set_predictions
 
     from epi_orm_keras import lightfield, metrics, runtime, weights
-    from epi_orm_keras.evaluation import inference_model
+    from epi_orm_keras.inference import inference_model
     from epi_orm_keras.pseudo_gt import file_sha256
 
     data_dir = lightfield.resolve_data_dir(args.data_dir)

@@ -91,8 +91,8 @@ def model_flops(model) -> float:
 
 
 def time_inference(model, px, py, batch: int, repeats: int) -> float:
-    """Median pixels/s of :func:`evaluation.predict_batches` over ``repeats`` runs."""
-    from epi_orm_keras.evaluation import predict_batches
+    """Median pixels/s of :func:`inference.predict_batches` over ``repeats`` runs."""
+    from epi_orm_keras.inference import predict_batches
 
     predict_batches(model, px[:batch], py[:batch], batch)
     rates = []
@@ -137,7 +137,7 @@ def main(argv=None):
 
     from epi_orm_keras import cache, epi, sampling, synthetic
     from epi_orm_keras.config import ModelConfig
-    from epi_orm_keras.evaluation import inference_model
+    from epi_orm_keras.inference import inference_model
     from epi_orm_keras.model import build_model
     from epi_orm_keras.training import compile_model
 

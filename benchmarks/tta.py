@@ -65,7 +65,7 @@ def symmetric_set_predictions(model, input_y_order: str, pixel_set, batch_size: 
         ((8, N) predictions, identity first; (N,) labels).
     """
     from epi_orm_keras import augment, epi
-    from epi_orm_keras.evaluation import symmetric_predictions
+    from epi_orm_keras.inference import symmetric_predictions
 
     stacks, labels, ys, xs = pixel_set
     stacks = dataclasses.replace(stacks, input_y_order=input_y_order)
@@ -79,7 +79,7 @@ def score(model, sets: dict, batch_size: int) -> dict:
     import numpy as np
 
     from epi_orm_keras import augment, epi, metrics
-    from epi_orm_keras.evaluation import predict_batches
+    from epi_orm_keras.inference import predict_batches
     from epi_orm_keras.model import config_from_model
 
     order = config_from_model(model).input_y_order
@@ -132,7 +132,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     from epi_orm_keras import lightfield, weights
-    from epi_orm_keras.evaluation import inference_model
+    from epi_orm_keras.inference import inference_model
 
     data_dir = lightfield.resolve_data_dir(args.data_dir)
     if data_dir is None:

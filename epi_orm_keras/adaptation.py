@@ -23,7 +23,7 @@ import numpy as np
 from . import epi
 from .cache import CachedSource, labelled_centres
 from .config import PseudoLabelConfig
-from .evaluation import inference_model
+from .inference import inference_model
 from .model import batch_norm_layers, config_from_model
 from .pseudo_gt import coverage, pseudo_gt
 from .pseudo_labels import teacher_maps

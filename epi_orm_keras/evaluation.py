@@ -8,7 +8,6 @@ border out).
 
 from __future__ import annotations
 
-import concurrent.futures
 import json
 import time
 from pathlib import Path
@@ -17,129 +16,11 @@ import keras
 import numpy as np
 
 from . import augment, epi, hci, metrics
-from .config import TRAINING_ORDER, EvaluateConfig, PatchConfig, check_input_y_order
+from .config import PatchConfig
 from .formats import write_atomic, write_pfm
 from .lightfield import LightField
-from .model import config_from_model, fold_batch_norm, has_batch_norm
-
-DEFAULT_BATCH = EvaluateConfig.batch_size
-"""Model batch for full-map prediction (its home and reason: :class:`config.EvaluateConfig`)."""
-
-
-def predict_disparity(model: keras.Model, stacks: epi.EPIStacks, batch_size: int = DEFAULT_BATCH,
-                      chunk_size: int | None = None, progress: bool = True,
-                      region=None, symmetries=None) -> np.ndarray:
-    """Predict the disparity of every pixel.
-
-    The next chunk's patches are cut in a worker thread while the model runs
-    on the current one, keeping the data pipeline off the critical path.
-    Batches go through ``predict_on_batch`` (``predict`` rebuilds a dataset
-    pipeline per call, slower: benchmarks/RESULTS.md); a short last
-    batch is padded to ``batch_size`` so that the model is traced only once.
-    Pass the model through :func:`inference_model` first for speed.
-
-    Args:
-        model: EPI-ORM model (single or three outputs; the last is used).
-        stacks: :class:`epi.EPIStacks` of the light field.
-        batch_size: model batch size.
-        chunk_size: pixels per chunk (default ``8 * batch_size``).
-        progress: show a Keras progress bar.
-        region: optional (y0, y1, x0, x1); pixels outside stay NaN.
-        symmetries: test-time augmentation (:func:`predict_batches`); None: off.
-
-    Returns:
-        float32 (H, W) disparity map.
-    """
-    chunk_size = chunk_size or 8 * batch_size
-    height, width = stacks.shape
-    out = np.full((height, width), np.nan, dtype=np.float32)
-    chunks = list(epi.iter_pixel_chunks((height, width), chunk_size, region))
-    bar = keras.utils.Progbar(sum(len(c[0]) for c in chunks)) if progress else None
-    with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
-        pending = pool.submit(epi.cut_patch_pairs, stacks, *chunks[0]) if chunks else None
-        for i, (ys, xs) in enumerate(chunks):
-            px, py = pending.result()
-            if i + 1 < len(chunks):
-                pending = pool.submit(epi.cut_patch_pairs, stacks, *chunks[i + 1])
-            out[ys, xs] = predict_batches(model, px, py, batch_size, symmetries,
-                                          stacks.input_y_order)
-            if bar is not None:
-                bar.add(len(ys))
-    return out
-
-
-def predict_batches(model: keras.Model, px: np.ndarray, py: np.ndarray, batch_size: int,
-                    symmetries=None, input_y_order: str = TRAINING_ORDER) -> np.ndarray:
-    """Disparities of patch pairs, ``batch_size`` at a time.
-
-    Args:
-        model: EPI-ORM model (single or three outputs; the last is used).
-        px, py: float32 (N, n_views, width, C) horizontal / vertical patches.
-        batch_size: model batch; a shorter last batch is edge-padded to it.
-        symmetries: None for the patches as given (the original's test); else
-            test-time augmentation: the median of the predictions for these
-            symmetric copies of every pair (a sequence of
-            :data:`augment.SYMMETRIES` entries), each with the pixel's
-            disparity (the median: the lower BadPix 0.07 of the two on the
-            validation scenes, RESULTS.md).
-        input_y_order: ``py``'s view order (the symmetries act on the
-            training order; only used with ``symmetries``).
-
-    Returns:
-        float32 (N,) disparities.
-    """
-    if symmetries is None:
-        return _predict_padded(model, px, py, batch_size)
-    preds = symmetric_predictions(model, px, py, batch_size, symmetries, input_y_order)
-    return np.median(preds, axis=0).astype(np.float32)
-
-
-def symmetric_predictions(model: keras.Model, px: np.ndarray, py: np.ndarray, batch_size: int,
-                          symmetries, input_y_order: str = TRAINING_ORDER) -> np.ndarray:
-    """The model's disparity for each symmetric copy of each patch pair.
-
-    Args:
-        model, px, py, batch_size: as :func:`predict_batches`.
-        symmetries: a non-empty sequence of :data:`augment.SYMMETRIES` entries.
-        input_y_order: ``py``'s view order (the symmetries act on the training order).
-
-    Returns:
-        float32 (len(symmetries), N): row k the predictions for symmetry k.
-    """
-    symmetries = [tuple(bool(flag) for flag in s) for s in symmetries]
-    unknown = [s for s in symmetries if s not in augment.SYMMETRIES]
-    if not symmetries or unknown:
-        raise ValueError(f"symmetries must be a non-empty sequence of augment.SYMMETRIES "
-                         f"entries (mirror, flip, transpose), got {symmetries}")
-    check_input_y_order(input_y_order)
-    # Reversing the view axis converts between the two input_y orders both ways.
-    reverse = input_y_order != TRAINING_ORDER
-    py = py[:, ::-1] if reverse else py
-    preds = np.empty((len(symmetries), len(px)), np.float32)
-    for k, symmetry in enumerate(symmetries):
-        sx, sy = augment.apply_symmetry(px, py, symmetry)
-        sy = sy[:, ::-1] if reverse else sy
-        preds[k] = _predict_padded(model, np.ascontiguousarray(sx), np.ascontiguousarray(sy),
-                                   batch_size)
-    return preds
-
-
-def _predict_padded(model: keras.Model, px: np.ndarray, py: np.ndarray,
-                    batch_size: int) -> np.ndarray:
-    """:func:`predict_batches` of the pairs as given."""
-    out = np.empty(len(px), dtype=np.float32)
-    for start in range(0, len(px), batch_size):
-        bx, by = px[start:start + batch_size], py[start:start + batch_size]
-        n = len(bx)
-        if n < batch_size:
-            pad = ((0, batch_size - n),) + ((0, 0),) * (bx.ndim - 1)
-            bx, by = np.pad(bx, pad, mode="edge"), np.pad(by, pad, mode="edge")
-        pred = model.predict_on_batch([bx, by])
-        if isinstance(pred, (list, tuple)):
-            pred = pred[-1]
-        out[start:start + n] = np.asarray(pred, dtype=np.float32).reshape(-1)[:n]
-    return out
-
+from .inference import DEFAULT_BATCH, predict_disparity
+from .model import config_from_model
 
 def colourise(disp: np.ndarray, vmin: float, vmax: float, cmap: str = "viridis") -> np.ndarray:
     """uint8 (H, W, 3) colour-mapped disparity; NaN shown black."""
@@ -181,7 +62,7 @@ def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size
     figures for every ``mask_*_lowres.png``).
 
     Args:
-        model: EPI-ORM model (see :func:`inference_model`).
+        model: EPI-ORM model (see :func:`inference.inference_model`).
         lf: the light field.
         out_dir: output folder.
         batch_size: model batch.
@@ -353,25 +234,3 @@ def format_table(results: list) -> str:
             lines.append(f"{'mean':<14}{label or '-':<{wide + 2}}{'':<14}"
                          + "".join(f"{means[k]:>9.3f}" for k in metrics.HCI_KEYS))
     return "\n".join(lines)
-
-
-def inference_model(model: keras.Model, fold: bool = True) -> keras.Model:
-    """The network to predict with, under the current dtype policy (set by
-    :func:`runtime.set_precision`, e.g. "bf16").
-
-    Args:
-        model: an :class:`~epi_orm_keras.model.EPIORM` (trained weights; any policy).
-        fold: fold BN into the convolution before it
-            (:func:`model.fold_batch_norm`; under bf16 the merge block's BN is
-            kept): the same outputs to float rounding, faster, most of all
-            in bf16 (benchmarks/RESULTS.md).
-            False: the same graph, weights copied.
-
-    Returns:
-        A new model; ``model`` is left as it is.
-    """
-    if fold and has_batch_norm(model):
-        return fold_batch_norm(model)
-    rebuilt = type(model).from_config(model.get_config())
-    rebuilt.set_weights(model.get_weights())
-    return rebuilt

@@ -48,7 +48,6 @@ import dataclasses
 from collections.abc import Mapping
 
 import keras
-import numpy as np
 
 from .config import ModelConfig
 from .layers import BatchNormalization as FusedBatchNormalization
@@ -95,12 +94,6 @@ and offset stay as loaded (fine-tuning, ``train.py --freeze-bn``); "fused", ``ep
 the default because its bf16 training has not been shown to reach the same
 loss, benchmarks/RESULTS.md); or "folded", left out (folded into the
 convolution before it by :func:`fold_batch_norm`)."""
-
-OUTPUT_BN_NAMES = ("S3_BN_last_3", "S_3_BN_last", "S_3_BN_last_")
-"""The BN nearest each output (merge block; auxiliary heads). Under bf16
-:func:`fold_batch_norm` keeps them by default: their folded bias, rounded to
-bf16, would shift every pixel of the output by the same error."""
-
 
 def apply_conv_block(x, filters: int, kernel, names, initializer="glorot_uniform",
                      batch_norm="layer"):
@@ -349,118 +342,3 @@ def batch_norm_layers(model: keras.Model) -> list:
 def has_batch_norm(model: keras.Model) -> bool:
     """True if the model holds BatchNormalization layers (is not fully folded)."""
     return bool(batch_norm_layers(model))
-
-
-def recompute_batch_norm(model: keras.Model, batches) -> int:
-    """Replace every BN layer's moving mean and variance by the plain average of
-    its batch statistics over ``batches``, the weights held fixed ("precise BN",
-    Wu & Johnson, "Rethinking 'Batch' in BatchNorm", 2021, Sec. 3).
-
-    Why (the one place this is written): the moving averages (momentum
-    :data:`BN_MOMENTUM`, as the original) mix statistics of the last hundred or
-    so steps' weights, and RMSprop moves the weights enough in that window that
-    the inference-mode network differs from the one being trained; the
-    validation figures with and without it are in benchmarks/RESULTS.md.
-
-    The average is exact: the n-th batch runs in training mode with momentum
-    ``1 - 1/n``, so the first batch replaces the old statistics and every batch
-    ends with weight 1/N. The calls are eager, which reads the momentum on
-    every call, on every backend; nothing but the moving statistics changes.
-
-    Args:
-        model: a Keras model with BatchNormalization layers.
-        batches: iterable of model inputs, e.g. ``[input_x, input_y]`` pairs of
-            shape (B, 9, 29, 3) each, drawn from the training data.
-
-    Returns:
-        The number of batches averaged.
-    """
-    layers = batch_norm_layers(model)
-    if not layers:
-        raise ValueError(f"model {model.name!r} has no BatchNormalization layer to recompute")
-    momenta = [layer.momentum for layer in layers]
-    count = 0
-    try:
-        for count, inputs in enumerate(batches, start=1):
-            for layer in layers:
-                layer.momentum = 1.0 - 1.0 / count
-            model(inputs, training=True)
-    finally:
-        for layer, momentum in zip(layers, momenta):
-            layer.momentum = momentum
-    if count == 0:
-        raise ValueError("recompute_batch_norm: no batches given")
-    return count
-
-
-def bn_layer_names(cfg: ModelConfig) -> list[str]:
-    """Names of the BN layers of the trained network for ``cfg``, in graph order."""
-    return [layer.name for layer in batch_norm_layers(build_model(cfg))]
-
-
-def batch_norm_mode(model: EPIORM) -> dict:
-    """``{BN name: mode}`` (:data:`BN_MODES`) that ``model`` was built with."""
-    modes = model.batch_norm
-    names = bn_layer_names(config_from_model(model))
-    if isinstance(modes, Mapping):
-        return {bn: modes.get(bn, "layer") for bn in names}
-    return {bn: modes for bn in names}
-
-
-def fold_batch_norm(model: keras.Model, keep=None) -> keras.Model:
-    """An inference-only copy of ``model`` with BN folded into the convolution
-    before it.
-
-    At inference BN is the per-channel affine map
-    ``y = gamma * (z - mean) / sqrt(var + eps) + beta`` of the convolution's
-    output ``z = W * x + b``, so it equals one convolution with
-    ``W' = W * s`` and ``b' = (b - mean) * s + beta``, ``s = gamma / sqrt(var + eps)``
-    (computed in float64). This removes two memory-bound passes per block
-    (and, under ``mixed_bfloat16``, the BN's casts to float32 and back).
-
-    Args:
-        model: a model from :func:`build_model` with BN layers (any dtype policy).
-        keep: names of BN layers to keep as they are. None: none under a
-            float32 policy; :data:`OUTPUT_BN_NAMES` under a 16-bit one (why:
-            :data:`OUTPUT_BN_NAMES`; the cotton figures are in benchmarks/RESULTS.md).
-
-    Returns:
-        A model of the same inputs, outputs and layer names, less the folded
-        BN layers, built under the current dtype policy. Not for training.
-    """
-    if not has_batch_norm(model):
-        raise ValueError(f"model {model.name!r} has no BatchNormalization layers to fold")
-    names = {layer.name for layer in model.layers}
-    if keep is None:
-        sixteen_bit = keras.mixed_precision.dtype_policy().compute_dtype in ("bfloat16", "float16")
-        keep = [name for name in OUTPUT_BN_NAMES if name in names] if sixteen_bit else []
-    keep = set(keep)
-    unknown = keep - names
-    if unknown:
-        raise ValueError(f"keep names BN layers that the model lacks: {sorted(unknown)}")
-    folded_bns = {}
-    for layer in model.layers:
-        if isinstance(layer, keras.layers.BatchNormalization) and layer.name not in keep:
-            conv = layer.input._keras_history.operation
-            if not isinstance(conv, keras.layers.Conv2D):
-                raise ValueError(f"BN layer {layer.name!r} follows {conv.name!r}, not a Conv2D: "
-                                 "cannot fold")
-            folded_bns[conv.name] = layer
-    modes = batch_norm_mode(model)          # BN already folded in ``model`` stays folded
-    modes.update({bn.name: "folded" for bn in folded_bns.values()})
-    folded = EPIORM(**config_from_model(model).to_dict(), batch_norm=modes)
-    for layer in folded.layers:
-        if not layer.weights:
-            continue
-        source = model.get_layer(layer.name)
-        if layer.name not in folded_bns:
-            layer.set_weights(source.get_weights())
-            continue
-        bn = folded_bns[layer.name]
-        kernel, bias = (np.asarray(w, dtype=np.float64) for w in source.get_weights())
-        gamma, beta, mean, var = (keras.ops.convert_to_numpy(w).astype(np.float64) for w in (
-            bn.gamma, bn.beta, bn.moving_mean, bn.moving_variance))
-        scale = gamma / np.sqrt(var + bn.epsilon)
-        layer.set_weights([(kernel * scale).astype(np.float32),
-                           ((bias - mean) * scale + beta).astype(np.float32)])
-    return folded

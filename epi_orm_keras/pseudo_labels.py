@@ -41,7 +41,7 @@ def teacher_maps(model, stacks, stride: int = 1, batch_size: int = 512, symmetri
     """Median and spread of the teacher's predictions for the symmetric copies.
 
     Args:
-        model: the teacher (pass it through :func:`evaluation.inference_model`).
+        model: the teacher (pass it through :func:`inference.inference_model`).
         stacks: :class:`epi.EPIStacks` of the light field, in the teacher's order.
         stride: every ``stride``-th pixel (:func:`grid_pixels`); others stay NaN.
         batch_size: model batch.
@@ -55,7 +55,7 @@ def teacher_maps(model, stacks, stride: int = 1, batch_size: int = 512, symmetri
 
     from .augment import SYMMETRIES
     from .epi import cut_patch_pairs
-    from .evaluation import symmetric_predictions
+    from .inference import symmetric_predictions
 
     symmetries = SYMMETRIES if symmetries is None else symmetries
     median = np.full(stacks.shape, np.nan, np.float32)
@@ -111,7 +111,7 @@ def label_scenes(cfg: PseudoLabelConfig, log=print) -> list:
         PseudoLabelError, LightFieldError, WeightsError: bad input, before any
             prediction.
     """
-    from . import augment, epi, evaluation, runtime
+    from . import augment, epi, inference, runtime
     from .weights import load_model_file
 
     sources = _sources(cfg)
@@ -120,7 +120,7 @@ def label_scenes(cfg: PseudoLabelConfig, log=print) -> list:
     teacher_sha = file_sha256(cfg.weights)
     runtime.set_precision(cfg.precision)
     model, model_cfg, _ = load_model_file(cfg.weights)
-    fast = evaluation.inference_model(model)
+    fast = inference.inference_model(model)
     symmetries = [list(s) for s in augment.SYMMETRIES]
     records = []
     for name, folder in sources:

@@ -4,7 +4,7 @@ epoch logs, and the BN statistics recomputed before them ("precise BN", a
 deviation: README "Deliberate deviations").
 
 Validation, the benchmarks and the ablation score with these functions;
-predictions go through :func:`evaluation.predict_batches`, the one inference
+predictions go through :func:`inference.predict_batches`, the one inference
 path of the project.
 """
 
@@ -14,9 +14,8 @@ import keras
 import numpy as np
 
 from . import metrics
-from .model import recompute_batch_norm
+from .inference import precise_batch_norm, predict_batches
 from .run_folder import finite
-from .sampling import BN_STREAM, PatchDataset
 
 VAL_KEYS = tuple(f"val_{key}" for key in metrics.METRIC_KEYS)
 """What :class:`HCIValidation` adds to the epoch logs (and so to log.csv)."""
@@ -47,24 +46,9 @@ def validation_pixels(val_sources: list, n_pixels: int, border: int, seed: int):
     return picks
 
 
-def precise_batch_norm(model: keras.Model, train_sources: list, n_batches: int, batch_size: int,
-                       seed: int, first_step: int = 0, probabilities=None) -> int:
-    """Recompute the BN statistics over ``n_batches`` training batches of
-    ``batch_size`` (:func:`model.recompute_batch_norm`): batches ``first_step``
-    .. ``first_step + n_batches - 1`` of the BN stream (:data:`sampling.BN_STREAM`),
-    apart from the training stream, which is the same with or without them;
-    ``probabilities``: the training stream's scene probabilities, so that the
-    statistics are those of the batches trained on.
-    """
-    batches = PatchDataset(train_sources, batch_size, n_batches, seed, first_step, BN_STREAM,
-                           scene_probabilities=probabilities)
-    return recompute_batch_norm(model, (batches[i][0] for i in range(n_batches)))
-
-
 def source_errors(model: keras.Model, picks, batch_size: int = 1024) -> dict:
     """``{scene name: prediction minus label at its validation pixels, (pixels,)}``."""
     from .epi import cut_patch_pairs
-    from .evaluation import predict_batches
 
     errors = {}
     for source, ys, xs in picks:
@@ -113,7 +97,7 @@ class PreciseBatchNorm(keras.callbacks.Callback):
     """At each epoch end, before validation: recompute the BN statistics over
     ``n_batches`` training batches (:func:`precise_batch_norm`), so that the
     validated and saved network is the one being trained (the rationale is at
-    :func:`model.recompute_batch_norm`). Batch ``epoch * n_batches + i`` of the
+    :func:`inference.recompute_batch_norm`). Batch ``epoch * n_batches + i`` of the
     BN stream: the same statistics after a resume."""
 
     def __init__(self, train_sources: list, n_batches: int, batch_size: int, seed: int,

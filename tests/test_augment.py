@@ -89,6 +89,35 @@ def test_augment_batch_is_seeded_and_photometric_changes_stay_in_range(synthetic
 
 
 
+def test_augment_choices_symmetries_only_reindex(synthetic_small):
+    """--augment symmetries: every sample is exactly one of its 8 symmetric
+    copies (intensities untouched), all 8 occur; none is no augmentation;
+    every choice of the flag has settings; a run saved when the flag was a
+    switch reads as none/all."""
+    from epi_orm_keras.config import AUGMENTATIONS, TrainConfig
+
+    ys, xs = np.mgrid[8:56:3, 8:56:3]
+    px, py = epi.cut_patch_pairs(epi.stacks_from_light_field(synthetic_small), ys.ravel(),
+                                 xs.ravel())
+    gx, gy = augment.augment_batch(px, py, np.random.default_rng(3),
+                                   augment.settings_for("symmetries"))
+    used = set()
+    for i in range(len(px)):
+        hits = [s for s in augment.SYMMETRIES
+                if all(np.array_equal(got, want[0]) for got, want in zip(
+                    (gx[i], gy[i]), augment.apply_symmetry(px[i:i + 1], py[i:i + 1], s)))]
+        assert hits, i
+        used.update(hits)
+    assert len(used) == 8
+    assert augment.settings_for("none") is None
+    assert augment.settings_for("all") == augment.AugmentSettings()
+    assert all(augment.settings_for(name) is not None for name in AUGMENTATIONS[1:])
+    with pytest.raises(ValueError, match="augment must be one of"):
+        augment.settings_for("rotate")
+    assert TrainConfig(augment=True).augment == "all"
+    assert TrainConfig(augment=False).augment == "none"
+
+
 def test_patch_dataset_augments_as_a_function_of_the_step(synthetic_small):
     from epi_orm_keras import cache, sampling
 

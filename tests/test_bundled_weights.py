@@ -26,7 +26,7 @@ RECORD = ROOT / "weights" / "epi_orm_hci.results.json"
 def test_bundled_weights_reproduce_cotton(data_dir):
     if not WEIGHTS.is_file():
         pytest.skip(f"no bundled weights at {WEIGHTS}")
-    from epi_orm_keras import augment, epi, evaluation, hci, lightfield, metrics
+    from epi_orm_keras import augment, epi, hci, inference, lightfield, metrics
     from epi_orm_keras.weights import load_model_file
 
     record = json.loads(RECORD.read_text())
@@ -36,14 +36,14 @@ def test_bundled_weights_reproduce_cotton(data_dir):
     assert record["validation"] not in hci.TEST_SCENES
     model, cfg, _ = load_model_file(WEIGHTS)
     assert cfg.input_y_order == "top-first"              # trained on the training layout
-    model = evaluation.inference_model(model)             # as evaluate.py predicts
+    model = inference.inference_model(model)             # as evaluate.py predicts
     lf = lightfield.load_scene("cotton", data_dir)
     stacks = epi.stacks_from_light_field(lf, cfg.patch)
     grid = np.arange(hci.EVAL_BORDER, 512 - hci.EVAL_BORDER, 5)
     ys, xs = (a.ravel() for a in np.meshgrid(grid, grid, indexing="ij"))
     px, py = epi.cut_patch_pairs(stacks, ys, xs)
     disp = np.full(lf.shape, np.nan, dtype=np.float32)
-    disp[ys, xs] = evaluation.predict_batches(model, px, py, batch_size=1024)
+    disp[ys, xs] = inference.predict_batches(model, px, py, batch_size=1024)
     got = metrics.compute_metrics(disp, lf.gt_disp)
     assert got["pixels"] == 97 * 97
     for key in KEYS:
@@ -56,7 +56,7 @@ def test_bundled_weights_reproduce_cotton(data_dir):
     sub = ((ys - hci.EVAL_BORDER) % 20 == 0) & ((xs - hci.EVAL_BORDER) % 20 == 0)
     tta = np.full(lf.shape, np.nan, dtype=np.float32)
     # One batch of all 625 per copy (padding to 1024 would predict 1.6x as many).
-    tta[ys[sub], xs[sub]] = evaluation.predict_batches(model, px[sub], py[sub], int(sub.sum()),
+    tta[ys[sub], xs[sub]] = inference.predict_batches(model, px[sub], py[sub], int(sub.sum()),
                                                        augment.SYMMETRIES)
     got_tta = metrics.compute_metrics(tta, lf.gt_disp)
     single = np.where(np.isfinite(tta), disp, np.nan)

@@ -74,13 +74,13 @@ def test_prediction_equals_direct_patches(small_weights, synthetic_small, tmp_pa
 def test_bf16_inference_model_keeps_weights(small_weights, synthetic_small, fold):
     import keras
 
-    from epi_orm_keras import evaluation
+    from epi_orm_keras import inference
     from epi_orm_keras.weights import load_model_file
 
     model, _, _ = load_model_file(small_weights)
     keras.mixed_precision.set_dtype_policy("mixed_bfloat16")
     try:
-        fast = evaluation.inference_model(model, fold=fold)
+        fast = inference.inference_model(model, fold=fold)
     finally:
         keras.mixed_precision.set_dtype_policy("float32")
     bn = [layer.name for layer in fast.layers if isinstance(layer, keras.layers.BatchNormalization)]
@@ -96,14 +96,14 @@ def test_bf16_inference_model_keeps_weights(small_weights, synthetic_small, fold
 
 
 def test_predict_batches_pads_the_last_batch(small_weights, synthetic_small):
-    from epi_orm_keras import evaluation
+    from epi_orm_keras import inference
     from epi_orm_keras.weights import load_model_file
 
     model, _, _ = load_model_file(small_weights)
     stacks = epi.stacks_from_light_field(synthetic_small)
     ys, xs = np.arange(7, 30), np.arange(11, 34)          # 23 pixels: batches 8, 8, 7
     px, py = epi.cut_patch_pairs(stacks, ys, xs)
-    got = evaluation.predict_batches(model, px, py, batch_size=8)
+    got = inference.predict_batches(model, px, py, batch_size=8)
     want = model.predict([px, py], verbose=0).reshape(-1)
     assert got.shape == (23,) and got.dtype == np.float32
     np.testing.assert_allclose(got, want, atol=1e-5)
@@ -115,7 +115,7 @@ def test_tta_is_the_median_over_the_symmetries_in_either_view_order(spread_weigh
     """predict_batches(symmetries=...) against a numpy median of the model's
     predictions on each symmetric pair; a bottom-first input_y is turned to
     the training order for the symmetries and back for the model."""
-    from epi_orm_keras import augment, evaluation
+    from epi_orm_keras import augment, inference
     from epi_orm_keras.weights import load_model_file
 
     model, _, _ = load_model_file(spread_weights)
@@ -127,35 +127,35 @@ def test_tta_is_the_median_over_the_symmetries_in_either_view_order(spread_weigh
         return model.predict([x, y], verbose=0).reshape(-1).astype(np.float64)
 
     singles = [plain(*augment.apply_symmetry(px, py, s)) for s in augment.SYMMETRIES]
-    got = evaluation.predict_batches(model, px, py, 16, augment.SYMMETRIES)
+    got = inference.predict_batches(model, px, py, 16, augment.SYMMETRIES)
     np.testing.assert_allclose(got, np.median(singles, axis=0), atol=1e-5)
     assert np.abs(got - np.mean(singles, axis=0)).max() > 1e-4         # not the mean
     assert np.abs(np.subtract(singles[1:], singles[0])).mean() > 1e-3  # 100x the tolerance
-    only = evaluation.predict_batches(model, px, py, 16, augment.SYMMETRIES[:1])
-    np.testing.assert_allclose(only, evaluation.predict_batches(model, px, py, 16), atol=1e-6)
+    only = inference.predict_batches(model, px, py, 16, augment.SYMMETRIES[:1])
+    np.testing.assert_allclose(only, inference.predict_batches(model, px, py, 16), atol=1e-6)
 
     bottom = dataclasses.replace(stacks, input_y_order="bottom-first")
     bx, by = epi.cut_patch_pairs(bottom, ys, xs)
     np.testing.assert_array_equal(by, py[:, ::-1])
     want = np.median([plain(a, b[:, ::-1]) for a, b in
                     (augment.apply_symmetry(px, py, s) for s in augment.SYMMETRIES)], axis=0)
-    got = evaluation.predict_batches(model, bx, by, 16, augment.SYMMETRIES, "bottom-first")
+    got = inference.predict_batches(model, bx, by, 16, augment.SYMMETRIES, "bottom-first")
     np.testing.assert_allclose(got, want, atol=1e-5)
     with pytest.raises(ValueError, match=r"got \[\(True, True\)\]"):
-        evaluation.predict_batches(model, px, py, 16, [(True, True)])
+        inference.predict_batches(model, px, py, 16, [(True, True)])
     with pytest.raises(ValueError, match="got \\[\\]"):
-        evaluation.predict_batches(model, px, py, 16, [])
+        inference.predict_batches(model, px, py, 16, [])
 
 def test_cli_flags_are_the_config_fields_with_their_defaults(capsys):
     """evaluate.py's flags come from EvaluateConfig: no flag gives its defaults,
     --help shows them, and the library's batch is the same field."""
     import evaluate as evaluate_cli
 
-    from epi_orm_keras import evaluation
+    from epi_orm_keras import inference
     from epi_orm_keras.config import EvaluateConfig
 
     assert evaluate_cli.parse_args([]) == EvaluateConfig()
-    assert evaluation.DEFAULT_BATCH == EvaluateConfig().batch_size == 512
+    assert inference.DEFAULT_BATCH == EvaluateConfig().batch_size == 512
     assert evaluate_cli.parse_args(["--scene", "dino", "--tta"]) == EvaluateConfig(
         scene=("dino",), tta=True)
     with pytest.raises(SystemExit):
@@ -316,7 +316,7 @@ def test_cli_boxes_stand_in_compares_two_weights(small_weights, data_dir, tmp_pa
 def test_cli_tta_writes_the_symmetry_median(spread_weights, data_dir, tmp_path, capsys):
     """--tta: the map is predict_disparity over the 8 symmetries (each pixel the
     median of its 8 symmetric copies' predictions); metrics.json names them."""
-    from epi_orm_keras import augment, evaluation
+    from epi_orm_keras import augment, inference
     from epi_orm_keras.weights import load_model_file
 
     scene = tmp_path / "cotton32"
@@ -329,10 +329,10 @@ def test_cli_tta_writes_the_symmetry_median(spread_weights, data_dir, tmp_path, 
     got = lightfield.read_pfm(out / "disp_maps" / "cotton32.pfm")
     model, _, _ = load_model_file(spread_weights)
     stacks = epi.stacks_from_light_field(lightfield.read_light_field(scene))
-    want = evaluation.predict_disparity(model, stacks, progress=False,
+    want = inference.predict_disparity(model, stacks, progress=False,
                                         symmetries=augment.SYMMETRIES)
     np.testing.assert_allclose(got, want, atol=1e-5)
-    plain = evaluation.predict_disparity(model, stacks, progress=False)
+    plain = inference.predict_disparity(model, stacks, progress=False)
     assert np.abs(got - plain).mean() > 1e-3                 # 100x the tolerance
     summary = json.loads((out / "metrics.json").read_text())
     assert summary["scenes"][0]["tta"] == [augment.symmetry_name(s) for s in augment.SYMMETRIES]

@@ -161,7 +161,7 @@ def test_model_get_config_round_trip(tmp_path):
     """get_config holds every hyper-parameter: a non-default architecture
     (ModelConfig(mid_blocks=4, res_blocks=5) used to come back as 3/6) survives
     get_config, serialisation and a .keras file, and folds for inference."""
-    from epi_orm_keras.evaluation import inference_model
+    from epi_orm_keras.inference import inference_model
     from epi_orm_keras.model import EPIORM
 
     cfg = ModelConfig(filters=8, mid_blocks=4, res_blocks=5, use_orm=False)
@@ -338,7 +338,8 @@ def test_backends_agree(tmp_path):
 
 @pytest.mark.parametrize("aux", [False, True])
 def test_fold_batch_norm_same_predictions(aux):
-    from epi_orm_keras.model import fold_batch_norm, has_batch_norm
+    from epi_orm_keras.inference import fold_batch_norm
+    from epi_orm_keras.model import has_batch_norm
 
     keras.utils.set_random_seed(5)
     cfg = ModelConfig(filters=8, aux_heads=aux)
@@ -361,7 +362,8 @@ def test_fold_batch_norm_same_predictions(aux):
 def test_fold_batch_norm_hand_computed():
     """One conv block: folded kernel and bias equal gamma / sqrt(var + eps) times
     the conv's, shifted by beta - mean * scale (hand-computed numbers)."""
-    from epi_orm_keras.model import BN_EPSILON, fold_batch_norm
+    from epi_orm_keras.inference import fold_batch_norm
+    from epi_orm_keras.model import BN_EPSILON
 
     keras.utils.set_random_seed(0)
     model = build_model(ModelConfig(filters=8))
@@ -379,7 +381,8 @@ def test_fold_batch_norm_hand_computed():
 
 
 def test_fold_batch_norm_bf16_keeps_the_output_bn():
-    from epi_orm_keras.model import OUTPUT_BN_NAMES, fold_batch_norm, has_batch_norm
+    from epi_orm_keras.inference import OUTPUT_BN_NAMES, fold_batch_norm
+    from epi_orm_keras.model import has_batch_norm
 
     keras.utils.set_random_seed(6)
     model = build_model(ModelConfig(filters=8))
@@ -411,7 +414,7 @@ def test_recompute_batch_norm_equals_numpy_average():
     the second BN's input normalised with batch statistics as in training."""
     import keras
 
-    from epi_orm_keras.model import recompute_batch_norm
+    from epi_orm_keras.inference import recompute_batch_norm
 
     rng = np.random.default_rng(3)
     inp = keras.Input((4,))

@@ -49,7 +49,7 @@ def test_pseudo_gt_is_the_median_where_the_copies_agree(labelled):
     import keras
 
     from epi_orm_keras import augment, epi
-    from epi_orm_keras.evaluation import _predict_padded
+    from epi_orm_keras.inference import _predict_padded
 
     root, crop, threshold, record = labelled
     scene = root / "labels" / "greekcrop"

@@ -15,7 +15,7 @@ LAYERS = (
     ("sources",),
     ("cache",),
     ("sampling", "model"),
-    ("weights",),
+    ("weights", "inference"),
     ("evaluation", "run_folder"),
     ("validation",),
     ("training", "pseudo_labels"),

@@ -247,7 +247,7 @@ def test_resume_with_new_learning_rate_and_precise_bn(tiny_run, tmp_path):
     from epi_orm_keras.model import batch_norm_layers
     from epi_orm_keras.run_folder import read_log, read_run_config
     from epi_orm_keras.training import train
-    from epi_orm_keras.validation import precise_batch_norm
+    from epi_orm_keras.inference import precise_batch_norm
 
     run = tmp_path / "run"
     shutil.copytree(tiny_run[0], run)                  # 10 steps at lr 1e-3, epochs of 5
@@ -271,6 +271,46 @@ def test_resume_with_new_learning_rate_and_precise_bn(tiny_run, tmp_path):
     for layer, before in zip(bn, saved):
         np.testing.assert_allclose(keras.ops.convert_to_numpy(layer.moving_variance), before,
                                    rtol=1e-5, err_msg=layer.name)
+
+
+def test_freeze_bn_keeps_the_file_statistics_and_resumes(tiny_run, tmp_path):
+    """--freeze-bn: fine-tuning from a file trains the convolutions while every
+    BN layer keeps the file's scale, offset and statistics (no precise BN), in
+    checkpoints and after a resume with the optimizer state; it needs a file."""
+    import keras
+
+    from conftest import tiny_train_config
+    from epi_orm_keras.model import batch_norm_layers
+    from epi_orm_keras.training import TrainConfigError, train
+
+    start = tiny_run[0] / "last.keras"
+    source = keras.saving.load_model(start)
+    bn_before = {layer.name: [np.asarray(w) for w in layer.weights]
+                 for layer in batch_norm_layers(source)}
+    run = tmp_path / "frozen"
+    cfg = tiny_train_config(run, 5, init_weights=str(start), freeze_bn=True, augment="symmetries",
+                            cache=str(tiny_run[0] / "cache.h5"))
+    train(cfg, log=lambda *a: None, verbose=0)
+    train(tiny_train_config(run, 10, init_weights=str(start), freeze_bn=True,
+                            augment="symmetries", cache=str(tiny_run[0] / "cache.h5")),
+          resume=True, log=lambda *a: None, verbose=0)
+    for name in ("ckpt-000000005", "ckpt-000000010"):
+        model = keras.saving.load_model(run / name / "model.keras")
+        state = json.loads((run / name / "state.json").read_text())
+        assert state["step"] == int(name[-2:])
+        for layer in batch_norm_layers(model):
+            assert not layer.trainable
+            for got, want in zip(layer.weights, bn_before[layer.name]):
+                np.testing.assert_array_equal(np.asarray(got), want, err_msg=layer.name)
+        moved = np.abs(np.asarray(model.get_layer("S3_c21").kernel)
+                       - np.asarray(source.get_layer("S3_c21").kernel)).max()
+        assert moved > 1e-5, name
+        assert model.optimizer.iterations.numpy() == state["step"]
+    # RMSprop holds one accumulator per trainable variable: none for BN's scale and offset.
+    assert len(source.optimizer.variables) - len(model.optimizer.variables) == 2 * len(bn_before)
+    assert json.loads((run / "config.json").read_text())["freeze_bn"] is True
+    with pytest.raises(TrainConfigError, match="freeze_bn .* needs init_weights"):
+        tiny_train_config(tmp_path / "x", 5, freeze_bn=True)
 
 
 def test_warmup_cosine_schedule_values_and_resume(tmp_path):
