@@ -20,8 +20,9 @@ differentiable in d. Two refinements make it usable as a training signal:
   centre view's mean absolute central difference along the EPI at the pixel.
 
 :func:`photometric_error` is written with ``keras.ops`` (any backend);
-:class:`SupervisedAndPhotometric` is the training loss that adds it, weighted,
-to the paper's MAE for samples without a label.
+:class:`PhotometricWhereUnlabelled` is the training loss that uses it, weighted,
+in place of the paper's MAE for samples without a label (a loss of the inputs,
+through ``Model.compute_loss``).
 """
 
 from __future__ import annotations
@@ -106,59 +107,48 @@ def photometric_error(input_x, input_y, disparity,
     return (weight_x * error_x + weight_y * error_y) / 2.0
 
 
-def pack_targets(labels, has_label, input_x, input_y):
-    """The targets :class:`SupervisedAndPhotometric` reads, as one array per sample.
-
-    Keras hands a loss only (y_true, y_pred), so the patches travel in y_true.
-
-    Args:
-        labels: (B, 1, 1, 1) disparities (any value where there is no label).
-        has_label: (B,) 1 where the label is GT, 0 where the loss must be photometric.
-        input_x, input_y: (B, V, W, C) patches.
-
-    Returns:
-        numpy float32 (B, 1, 1, 2 + 2 V W C): [label, has_label, input_x, input_y].
-    """
-    import numpy as np
-
-    batch = len(labels)
-    return np.concatenate([np.nan_to_num(np.asarray(labels, np.float32)).reshape(batch, 1),
-                           np.asarray(has_label, np.float32).reshape(batch, 1),
-                           np.asarray(input_x, np.float32).reshape(batch, -1),
-                           np.asarray(input_y, np.float32).reshape(batch, -1)],
-                          axis=1).reshape(batch, 1, 1, -1)
-
-
 @keras.saving.register_keras_serializable(package="epi_orm")
-class SupervisedAndPhotometric(keras.losses.Loss):
-    """The paper's MAE where a sample has GT, ``weight`` x :func:`photometric_error`
-    where it has none, averaged over the batch.
+class PhotometricWhereUnlabelled:
+    """The paper's MAE where a sample has a label, ``weight`` x
+    :func:`photometric_error` where it has none (a NaN label).
+
+    It needs the patches as well as the labels, so it is a loss of the model's
+    inputs: :class:`~epi_orm_keras.model.EPIORM` calls it from
+    ``compute_loss`` when it is the model's :attr:`~epi_orm_keras.model.EPIORM.input_loss`.
 
     Args:
-        patch_shape: (V, W, C) of the patches packed in y_true (:func:`pack_targets`).
         weight: weight of the photometric term.
         texture_threshold: see the module docstring.
     """
 
-    def __init__(self, patch_shape=(9, 29, 3), weight: float = 1.0,
-                 texture_threshold: float = DEFAULT_TEXTURE_THRESHOLD, name="mae_photometric",
-                 **kwargs):
-        super().__init__(name=name, **kwargs)
-        self.patch_shape = tuple(int(v) for v in patch_shape)
+    def __init__(self, weight: float = 1.0, texture_threshold: float = DEFAULT_TEXTURE_THRESHOLD):
         self.weight = float(weight)
         self.texture_threshold = float(texture_threshold)
 
-    def call(self, y_true, y_pred):
-        size = self.patch_shape[0] * self.patch_shape[1] * self.patch_shape[2]
-        packed = ops.reshape(y_true, (-1, 2 + 2 * size))
-        label, has_label = packed[:, 0], packed[:, 1]
-        input_x = ops.reshape(packed[:, 2:2 + size], (-1, *self.patch_shape))
-        input_y = ops.reshape(packed[:, 2 + size:], (-1, *self.patch_shape))
-        disparity = ops.reshape(ops.cast(y_pred, packed.dtype), (-1,))
-        supervised = ops.abs(disparity - ops.where(has_label > 0, label, disparity))
-        photometric = photometric_error(input_x, input_y, disparity, self.texture_threshold)
-        return has_label * supervised + (1.0 - has_label) * self.weight * photometric
+    def __call__(self, x, y, y_pred):
+        """Per-sample losses.
 
-    def get_config(self):
-        return {**super().get_config(), "patch_shape": self.patch_shape, "weight": self.weight,
-                "texture_threshold": self.texture_threshold}
+        Args:
+            x: the model inputs, ``{"input_x", "input_y"}`` or ``[input_x, input_y]``,
+                (B, V, W, C) each, top-first ``input_y``.
+            y: (B, 1, 1, 1) labels, NaN where a sample has none.
+            y_pred: (B, 1, 1, 1) predicted disparities.
+
+        Returns:
+            (B,) losses.
+        """
+        input_x, input_y = (x["input_x"], x["input_y"]) if isinstance(x, dict) else x
+        disparity = ops.reshape(ops.cast(y_pred, "float32"), (-1,))
+        label = ops.reshape(ops.cast(y, "float32"), (-1,))
+        has_label = ops.isfinite(label)
+        supervised = ops.abs(disparity - ops.where(has_label, label, 0.0))
+        photometric = photometric_error(ops.cast(input_x, "float32"), ops.cast(input_y, "float32"),
+                                        disparity, self.texture_threshold)
+        return ops.where(has_label, supervised, self.weight * photometric)
+
+    def get_config(self) -> dict:
+        return {"weight": self.weight, "texture_threshold": self.texture_threshold}
+
+    @classmethod
+    def from_config(cls, config):
+        return cls(**config)

@@ -291,6 +291,22 @@ class EPIORM(keras.Model):
         self._model_config = cfg
         self._batch_norm = batch_norm
 
+    input_loss = None
+    """A loss of the inputs as well as the labels, ``input_loss(x, y, y_pred) -> (B,)``
+    (the photometric loss, :class:`~epi_orm_keras.losses.PhotometricWhereUnlabelled`,
+    set by ``training.compile_model``), which :meth:`compute_loss` uses in place
+    of the compiled loss; None (the default): the compiled loss. Not saved."""
+
+    def compute_loss(self, x=None, y=None, y_pred=None, sample_weight=None, training=True):
+        """Keras' ``compute_loss``, or the mean of :attr:`input_loss` when one is set."""
+        if self.input_loss is None:
+            return super().compute_loss(x=x, y=y, y_pred=y_pred, sample_weight=sample_weight,
+                                        training=training)
+        total = keras.ops.mean(self.input_loss(x, y, y_pred))
+        for extra in self.losses:             # layer-added losses, as Keras' own would add
+            total = total + keras.ops.cast(extra, total.dtype)
+        return total
+
     @property
     def model_config(self) -> ModelConfig:
         """The architecture as a :class:`ModelConfig`."""

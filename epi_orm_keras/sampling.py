@@ -24,7 +24,6 @@ import numpy as np
 
 from . import epi
 from .augment import AugmentSettings, augment_batch
-from .losses import pack_targets
 
 TRAIN_STREAM = 0
 """Stream id of the training batches."""
@@ -176,17 +175,14 @@ class PatchDataset(keras.utils.PyDataset):
             each batch with (drawn from the batch's own generator), or None.
         scene_probabilities: (n_scenes,) scene probabilities
             (:func:`scene_probabilities`), or None for equal ones.
-        packed: targets for :class:`~epi_orm_keras.losses.SupervisedAndPhotometric`
-            (label, has-label flag and the patches, :func:`losses.pack_targets`)
-            instead of the labels.
         **kwargs: ``keras.utils.PyDataset`` options (workers, ...).
 
-    Items: ``({"input_x": (B, 9, 29, 3), "input_y": (B, 9, 29, 3)}, labels (B, 1, 1, 1))``,
-    or packed targets (B, 1, 1, 2 + 2 * 9 * 29 * 3).
+    Items: ``({"input_x": (B, 9, 29, 3), "input_y": (B, 9, 29, 3)}, labels (B, 1, 1, 1))``;
+    a label is NaN only for a sample of a scene without GT (the photometric loss's).
     """
 
     def __init__(self, scenes: list, batch_size: int, steps: int, seed: int = 0,
-                 first_step: int = 0, stream: int = TRAIN_STREAM, packed: bool = False,
+                 first_step: int = 0, stream: int = TRAIN_STREAM,
                  augment: AugmentSettings | None = None,
                  scene_probabilities: np.ndarray | None = None, **kwargs):
         super().__init__(**kwargs)
@@ -201,7 +197,6 @@ class PatchDataset(keras.utils.PyDataset):
         self.seed = seed
         self.first_step = first_step
         self.stream = stream
-        self.packed = packed
         self.augment = augment
         self.scene_probabilities = scene_probabilities
 
@@ -220,6 +215,4 @@ class PatchDataset(keras.utils.PyDataset):
         if not 0 <= index < self.steps:
             raise IndexError(f"PatchDataset index {index} outside [0, {self.steps})")
         px, py, labels = self.batch_at(self.first_step + index)
-        if self.packed:
-            labels = pack_targets(labels, np.isfinite(labels).reshape(-1), px, py)
         return {"input_x": px, "input_y": py}, labels

@@ -33,7 +33,7 @@ from .augment import settings_for
 from .config import CacheSettings, ModelConfig, TrainConfig, TrainConfigError
 from .formats import write_atomic
 from .locks import LockError
-from .losses import SupervisedAndPhotometric
+from .losses import PhotometricWhereUnlabelled
 from .model import build_model, config_from_model
 from .run_folder import (LOCK_FILE, ProgressPlot, RunCheckpoint, RunFolderError, StopOnSignal,
                          TrainingInterrupted, checkpoints_by_step, clear_run, learning_rate,
@@ -115,8 +115,9 @@ def learning_rate_of(cfg: "TrainConfig"):
 def compile_model(model: keras.Model, lr, photometric_weight: float | None = None,
                   ema_momentum: float = 0.0) -> None:
     """RMSprop(lr) with the MAE loss, as the original; with ``photometric_weight``
-    the MAE where there is GT plus that weight times the photometric loss where
-    there is none (:class:`losses.SupervisedAndPhotometric`).
+    the MAE where there is GT and that weight times the photometric loss where
+    there is none (:class:`losses.PhotometricWhereUnlabelled`, a loss of the
+    inputs, set as the model's ``input_loss``).
 
     Args:
         lr: a float or a ``keras.optimizers.schedules.LearningRateSchedule``.
@@ -125,16 +126,21 @@ def compile_model(model: keras.Model, lr, photometric_weight: float | None = Non
             ``keras.callbacks.SwapEMAWeights`` puts in the model for
             validation and saving.
     """
-    loss = "mae"
-    if photometric_weight is not None:
-        cfg = config_from_model(model)
-        loss = SupervisedAndPhotometric((cfg.n_views, cfg.patch_width, cfg.channels),
-                                        photometric_weight)
+    attach_input_loss(model, photometric_weight)
     ema = {"use_ema": True, "ema_momentum": ema_momentum} if ema_momentum else {}
-    model.compile(optimizer=keras.optimizers.RMSprop(learning_rate=lr, **ema), loss=loss)
+    model.compile(optimizer=keras.optimizers.RMSprop(learning_rate=lr, **ema),
+                  loss=None if photometric_weight is not None else "mae")
     # Create RMSprop's accumulators now: created inside the first traced step,
     # they make TensorFlow trace the training step a second time (seconds per run).
     model.optimizer.build(model.trainable_variables)
+
+
+def attach_input_loss(model: keras.Model, photometric_weight: float | None) -> None:
+    """The model's ``input_loss``: the photometric loss with this weight, or
+    None (the compiled MAE). Not saved with the model: a resumed run attaches
+    it again from its config."""
+    model.input_loss = (None if photometric_weight is None
+                        else PhotometricWhereUnlabelled(photometric_weight))
 
 
 def epoch_segments(step: int, total: int, steps_per_epoch: int) -> list:
@@ -336,6 +342,7 @@ def _train_locked(cfg: TrainConfig, resume: bool, overwrite: bool, log, callback
         ckpt, state, model = point
         state.setdefault("run_id", run_id_of_folder(run_dir) or uuid.uuid4().hex[:12])
         log(f"resuming from {ckpt.name} (step {state['step']})")
+        attach_input_loss(model, cfg.photometric_weight if selfsup else None)
         trained_ema = model.optimizer.ema_momentum if model.optimizer.use_ema else 0.0
         if not math.isclose(trained_ema, cfg.ema_momentum):
             raise TrainConfigError(f"{run_dir}: the run was made with ema_momentum "
@@ -395,7 +402,7 @@ def _train_locked(cfg: TrainConfig, resume: bool, overwrite: bool, log, callback
         for first_epoch, epochs, steps in epoch_segments(state["step"], cfg.steps,
                                                          cfg.steps_per_epoch):
             data = PatchDataset(train_sources, cfg.batch_size, epochs * steps, cfg.seed,
-                                state["step"], TRAIN_STREAM, packed=selfsup,
+                                state["step"], TRAIN_STREAM,
                                 augment=settings_for(cfg.augment),
                                 scene_probabilities=probabilities)
             fitted = model.fit(data, epochs=first_epoch + epochs, initial_epoch=first_epoch,

@@ -110,12 +110,12 @@ def test_training_loss_is_mae_with_gt_and_photometric_without(textured_patches):
     px, py, gt, _ = textured_patches
     px, py, gt = px[:6], py[:6], gt[:6]
     pred = (gt + np.float32(0.3)).reshape(-1, 1, 1, 1)
-    loss = losses.SupervisedAndPhotometric(weight=2.0, reduction=None)
-    with_gt = losses.pack_targets(gt.reshape(-1, 1, 1, 1), np.ones(6), px, py)
-    np.testing.assert_allclose(keras.ops.convert_to_numpy(loss(with_gt, pred)),
-                               np.abs(pred.ravel() - gt), rtol=1e-6)
-    without = losses.pack_targets(np.full((6, 1, 1, 1), np.nan), np.zeros(6), px, py)
-    np.testing.assert_allclose(keras.ops.convert_to_numpy(loss(without, pred)),
-                               2.0 * _error(px, py, pred.ravel()), rtol=1e-5)
-    again = losses.SupervisedAndPhotometric.from_config(loss.get_config())
-    assert again.weight == 2.0 and again.patch_shape == (9, 29, 3)
+    loss = losses.PhotometricWhereUnlabelled(weight=2.0)
+    labels = gt.reshape(-1, 1, 1, 1).copy()
+    labels[3:] = np.nan                               # the last three: no label
+    got = keras.ops.convert_to_numpy(loss({"input_x": px, "input_y": py}, labels, pred))
+    np.testing.assert_allclose(got[:3], np.abs(pred.ravel() - gt)[:3], rtol=1e-6)
+    np.testing.assert_allclose(got[3:], 2.0 * _error(px, py, pred.ravel())[3:], rtol=1e-5)
+    np.testing.assert_allclose(keras.ops.convert_to_numpy(loss([px, py], labels, pred)), got)
+    again = losses.PhotometricWhereUnlabelled.from_config(loss.get_config())
+    assert again.weight == 2.0 and again.texture_threshold == losses.DEFAULT_TEXTURE_THRESHOLD

@@ -430,7 +430,7 @@ def test_scene_without_gt_trains_with_the_photometric_loss(data_dir, tmp_path):
 
     from epi_orm_keras import losses, sampling
     from epi_orm_keras.run_folder import read_log
-    from epi_orm_keras.training import TrainConfig, train
+    from epi_orm_keras.training import TrainConfig, compile_model, train
 
     root = tmp_path / "hci"
     shutil.copytree(data_dir / "additional" / "greek", root / "additional" / "greek")
@@ -441,14 +441,21 @@ def test_scene_without_gt_trains_with_the_photometric_loss(data_dir, tmp_path):
     with pytest.warns(UserWarning, match="training scenes without GT or not found"):
         result = train(cfg, log=lambda *a: None, verbose=0)
     assert result["step"] == 4 and np.isfinite(float(read_log(tmp_path / "run" / "log.csv")[0]["loss"]))
-    model = keras.saving.load_model(tmp_path / "run" / "last.keras")
-    assert isinstance(model.loss, losses.SupervisedAndPhotometric) and model.loss.weight == 0.5
     train_sources, _, _ = cache.load_cache(tmp_path / "run" / "cache.h5")
     assert [levels[0].name for levels in train_sources] == ["greek", "synthetic_1000"]
     assert np.isnan(train_sources[0][0].label).all()
-    batch = sampling.PatchDataset(train_sources, 64, 1, seed=0, packed=True)[0][1]
-    has_label = batch[:, 0, 0, 1]
-    assert 0 < has_label.sum() < 64 and np.isfinite(batch).all()
+    x, labels = sampling.PatchDataset(train_sources, 64, 1, seed=0)[0]
+    unlabelled = np.isnan(labels.reshape(-1))
+    assert 0 < unlabelled.sum() < 64
+    # The loss fit minimised: compute_loss through the model's input_loss, from the inputs.
+    model = keras.saving.load_model(tmp_path / "run" / "last.keras")
+    assert model.input_loss is None                     # not saved; a resume attaches it
+    compile_model(model, 1e-3, photometric_weight=0.5)
+    pred = model.predict_on_batch(x)
+    want = np.where(unlabelled, 0.5 * keras.ops.convert_to_numpy(losses.photometric_error(
+        x["input_x"], x["input_y"], pred)), np.abs(pred.reshape(-1) - np.nan_to_num(labels.reshape(-1))))
+    got = float(keras.ops.convert_to_numpy(model.compute_loss(x=x, y=labels, y_pred=pred)))
+    assert got == pytest.approx(float(want.mean()), rel=1e-5)
     with pytest.raises(cache.CacheError, match="'cotton' is one of the paper's reported scenes .*it cannot be a self-supervised scene"):
         cache.fingerprint(_data(data_dir=str(data_dir), selfsup_scenes=("cotton",)))
 
