@@ -28,6 +28,7 @@ and train.log.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import shutil
@@ -42,6 +43,33 @@ WHEELS = ("keras", "namex", "optree")
 requirements, numpy, h5py, absl-py, rich, ml-dtypes, packaging, are there)."""
 SITE = Path("/tmp/epi_orm_site")
 """Where ``run`` installs the bundle's wheels when Keras is not importable."""
+
+
+GPU_DEFAULTS = {"backend": "jax", "precision": "bf16", "lr_schedule": "cosine", "lr_warmup": 500,
+                "seed": 17, "epochs": 8, "monitor": "val_antinous_holdout_badpix_0.07",
+                "init_weights": str(ROOT / "weights" / "epi_orm_hci.keras")}
+"""Where ``run`` differs from train.py's defaults: JAX, bf16, the warm-up +
+cosine schedule, 8 validations, the committed weights as the start
+(``--init-weights none``: from scratch), best.keras by antinous' held-out rows."""
+GPU_DATA_DEFAULTS = {"synthetic": 8, "holdout_scenes": ("antinous",), "val_scenes": ("synthetic",)}
+"""The same for the training data (:class:`~epi_orm_keras.config.CacheSettings`)."""
+
+
+def run_config(args, scratch: Path):
+    """The run's TrainConfig: train.py's defaults, then :data:`GPU_DEFAULTS`,
+    then the flags given; the data from the bundle, the run and cache in
+    ``scratch``. Its steps are sized later unless ``--steps`` is given."""
+    from epi_orm_keras import cli
+    from epi_orm_keras.config import CacheSettings, ModelConfig, TrainConfig
+
+    given = {**GPU_DEFAULTS, **cli.given_values(args, TrainConfig)}
+    if "init_weights" in vars(args):
+        given["init_weights"] = args.init_weights       # None for 'none'
+    data = CacheSettings(**{**GPU_DATA_DEFAULTS, **cli.given_values(args, CacheSettings),
+                            "data_dir": str(args.bundle / "hci")})
+    return TrainConfig(**{**given, "run_dir": str(scratch / "run"),
+                          "cache": str(scratch / "cache.h5")},
+                       data=data, model=ModelConfig(**cli.given_values(args, ModelConfig)))
 
 
 def copy_scenes(data_dir: Path, bundle: Path) -> list:
@@ -148,12 +176,10 @@ def _run(args) -> int:
 
     from epi_orm_keras import cache as cache_lib
     from epi_orm_keras import runtime
-    from epi_orm_keras.cache import CacheSettings
-    from epi_orm_keras.config import ModelConfig
     from epi_orm_keras.model import build_model
     from epi_orm_keras.sampling import TRAIN_STREAM, PatchDataset
     from epi_orm_keras.run_folder import read_log
-    from epi_orm_keras.training import TrainConfig, compile_model, train
+    from epi_orm_keras.training import compile_model, train
 
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -172,22 +198,20 @@ def _run(args) -> int:
     devices = [f"{d.platform}:{d.device_kind}" for d in jax.devices()]
     log(f"backend {keras.backend.backend()}, keras {keras.__version__}, jax {jax.__version__}, "
         f"devices {devices}")
-    data = CacheSettings(data_dir=str(args.bundle / "hci"), refocus=args.refocus,
-                         synthetic=args.synthetic, synthetic_size=tuple(args.synthetic_size),
-                         holdout_scenes=("antinous",), val_scenes=("synthetic",))
-    model_cfg = ModelConfig(filters=args.filters)
-    cache_path = scratch / "cache.h5"
+    cfg = run_config(args, scratch)
+    data, model_cfg = cfg.data, cfg.model
+    cache_path = Path(cfg.cache)
     t0 = time.monotonic()
     cache_lib.ensure_cache(cache_path, data, log=log)
     cache_s = time.monotonic() - t0
     log(f"cache ready in {cache_s:.0f} s")
 
     # Size the run: time training steps of the same network on real batches.
-    runtime.set_precision(args.precision)
+    runtime.set_precision(cfg.precision)
     train_sources, _, _ = cache_lib.load_cache(cache_path, cache_lib.fingerprint(data))
     probe = build_model(model_cfg)
-    compile_model(probe, args.lr)
-    batches = PatchDataset(train_sources, args.batch_size, args.probe_steps + 3, args.seed + 1, 0,
+    compile_model(probe, cfg.lr)
+    batches = PatchDataset(train_sources, cfg.batch_size, args.probe_steps + 3, cfg.seed + 1, 0,
                            TRAIN_STREAM)
     t0 = time.monotonic()
     probe.train_on_batch(*batches[0])
@@ -202,20 +226,14 @@ def _run(args) -> int:
     del probe
     keras.backend.clear_session()
     left = deadline - time.monotonic()
-    steps = args.steps or max(2 * args.epochs, int(probe_rate * left * (1 - args.reserve)))
-    steps_per_epoch = max(1, steps // args.epochs)
-    steps = steps_per_epoch * args.epochs
+    steps = cfg.total_steps or max(2 * cfg.epochs, int(probe_rate * left * (1 - args.reserve)))
+    steps_per_epoch = max(1, steps // cfg.epochs)
+    steps = steps_per_epoch * cfg.epochs
     log(f"first step (compile) {compile_s:.1f} s, {probe_rate:.2f} steps/s; {left:.0f} s left: "
-        f"{steps} steps = {args.epochs} x {steps_per_epoch}")
-
-    run_dir = scratch / "run"
-    cfg = TrainConfig(run_dir=str(run_dir), cache=str(cache_path), total_steps=steps,
-                      steps_per_epoch=steps_per_epoch, batch_size=args.batch_size, lr=args.lr,
-                      lr_schedule="cosine", lr_warmup=min(args.warmup, steps // 4),
-                      lr_final=args.lr_final, val_pixels=args.val_pixels, seed=args.seed,
-                      precision=args.precision, checkpoint_every=max(steps_per_epoch, 1),
-                      init_weights=str(args.init_weights) if args.init_weights else None,
-                      monitor="val_antinous_holdout_badpix_0.07", data=data, model=model_cfg)
+        f"{steps} steps = {cfg.epochs} x {steps_per_epoch}")
+    cfg = dataclasses.replace(cfg, total_steps=steps, steps_per_epoch=steps_per_epoch,
+                              checkpoint_every=steps_per_epoch,
+                              lr_warmup=min(cfg.lr_warmup, steps // 4))
 
     class Deadline(keras.callbacks.Callback):
         """Stops at the deadline; fit still ends the epoch (checkpoint, validation)."""
@@ -225,6 +243,7 @@ def _run(args) -> int:
                 self.model.stop_training = True
 
     t0 = time.monotonic()
+    run_dir = Path(cfg.run_dir)
     result = train(cfg, overwrite=True, log=log, callbacks=[Deadline()], verbose=2)
     train_s = time.monotonic() - t0
     rows = read_log(run_dir / "log.csv")
@@ -233,9 +252,9 @@ def _run(args) -> int:
             shutil.copy2(run_dir / name, out / name)
     best = min(rows, key=lambda r: float(r[cfg.monitor])) if rows else {}
     summary = {
-        "devices": devices, "backend": keras.backend.backend(), "precision": args.precision,
-        "keras": keras.__version__, "jax": jax.__version__, "filters": args.filters,
-        "batch_size": args.batch_size, "cache_seconds": round(cache_s, 1),
+        "devices": devices, "backend": keras.backend.backend(), "precision": cfg.precision,
+        "keras": keras.__version__, "jax": jax.__version__, "filters": cfg.model.filters,
+        "batch_size": cfg.batch_size, "cache_seconds": round(cache_s, 1),
         "first_step_seconds": round(compile_s, 1), "probe_steps_per_s": round(probe_rate, 2),
         "planned_steps": steps, "steps_done": result["step"],
         "train_seconds": round(train_s, 1),
@@ -250,6 +269,7 @@ def _run(args) -> int:
 
 
 def main(argv=None) -> int:
+    sys.path.insert(0, str(ROOT))
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -268,28 +288,23 @@ def main(argv=None) -> int:
                           "checkpoint and copies take the rest)")
     run.add_argument("--reserve", type=float, default=0.25,
                      help="share of the time left kept for validation, BN recomputation and checkpoints")
-    run.add_argument("--steps", type=int, default=None, help="planned steps (default: sized by timing)")
-    run.add_argument("--epochs", type=int, default=8, help="validations (the planned steps are split in these)")
-    run.add_argument("--probe-steps", type=int, default=20)
-    run.add_argument("--backend", default="jax", choices=("jax", "tensorflow", "torch"))
-    run.add_argument("--precision", default="bf16", choices=("fp32", "bf16"))
-    run.add_argument("--filters", type=int, default=128)
-    run.add_argument("--batch-size", type=int, default=128)
-    run.add_argument("--lr", type=float, default=1e-4)
-    run.add_argument("--lr-final", type=float, default=1e-6)
-    run.add_argument("--warmup", type=int, default=500)
-    run.add_argument("--seed", type=int, default=17)
-    run.add_argument("--val-pixels", type=int, default=8192)
-    run.add_argument("--synthetic", type=int, default=8)
-    run.add_argument("--synthetic-size", type=int, nargs=2, default=(512, 512))
-    run.add_argument("--refocus", type=int, default=8)
-    run.add_argument("--init-weights", default=str(ROOT / "weights" / "epi_orm_hci.keras"),
-                     help="start from these weights (must fit --filters); 'none': from scratch")
+    run.add_argument("--probe-steps", type=int, default=20,
+                     help="training steps timed to size the run")
+    from epi_orm_keras import cli
+    from epi_orm_keras.config import CacheSettings, ModelConfig, TrainConfig
+
+    cli.add_config_arguments(run, TrainConfig, "training (train.py's flags; defaults as "
+                                               "GPU_DEFAULTS says where they differ)")
+    cli.add_config_arguments(run, CacheSettings, "training data")
+    cli.add_config_arguments(run, ModelConfig, "model")
     args = parser.parse_args(argv)
     if args.command == "pack":
         return _pack(args)
-    if args.init_weights == "none":
+    for cls in (TrainConfig, CacheSettings, ModelConfig):
+        cli.check_config_arguments(run, args, cls)
+    if getattr(args, "init_weights", None) == "none":
         args.init_weights = None
+    args.backend = getattr(args, "backend", None) or GPU_DEFAULTS["backend"]
     return _run(args)
 
 

@@ -47,6 +47,29 @@ def test_bundle_holds_the_cross_views_gt_and_texture_centres_only(data_dir, tmp_
         _script().copy_scenes(tmp_path / "data", tmp_path / "bundle")
 
 
+def test_run_flags_are_train_configs_with_the_gpu_defaults(tmp_path):
+    """`run` takes train.py's flags (generated from TrainConfig), starting from
+    GPU_DEFAULTS; a bad value is refused like train.py refuses it."""
+    from epi_orm_keras.config import TrainConfig
+
+    script = _script()
+    seen = {}
+    script._run = lambda args: seen.__setitem__("args", args) or 0
+    script.main(["run", "--out", str(tmp_path / "out"), "--lr", "3e-5", "--freeze-bn",
+                 "--filters", "16", "--refocus", "2", "--bundle", str(tmp_path / "b")])
+    cfg = script.run_config(seen["args"], tmp_path / "scratch")
+    assert isinstance(cfg, TrainConfig) and cfg.lr == 3e-5 and cfg.freeze_bn
+    assert cfg.model.filters == 16 and cfg.data.refocus == 2 and cfg.data.synthetic == 8
+    assert (cfg.lr_schedule, cfg.precision, cfg.seed, cfg.epochs) == ("cosine", "bf16", 17, 8)
+    assert cfg.data.data_dir == str(tmp_path / "b" / "hci")
+    assert cfg.run_dir == str(tmp_path / "scratch" / "run") and cfg.init_weights.endswith(
+        "epi_orm_hci.keras")
+    script.main(["run", "--out", str(tmp_path / "o"), "--init-weights", "none"])
+    assert script.run_config(seen["args"], tmp_path).init_weights is None
+    with pytest.raises(SystemExit):
+        script.main(["run", "--out", str(tmp_path / "o"), "--lr", "-1"])
+
+
 def test_training_runs_under_jax_without_tensorflow(tmp_path):
     """Two training steps and a prediction under the JAX backend with
     TensorFlow made unimportable, as on the GPU machine."""
