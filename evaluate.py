@@ -116,7 +116,7 @@ def main(argv=None) -> int:
         return 2
     from epi_orm_keras import augment, evaluation, inference, lightfield, weights
 
-    runtime.set_precision(args.mixed_precision)
+    policy = runtime.dtype_policy_name(args.mixed_precision)
     paths = list(args.weights) or [BUNDLED_WEIGHTS]
     for path in paths:
         if not path.is_file():
@@ -136,7 +136,8 @@ def main(argv=None) -> int:
     for label, path in zip(weights_labels(paths), paths):
         try:
             trained, cfg, report = weights.load_model_file(path, input_y_order=args.input_y_order)
-            model = inference.inference_model(trained, fold=not args.keep_batch_norm)
+            model = inference.inference_model(trained, fold=not args.keep_batch_norm,
+                                              dtype=policy)
         except weights.WeightsError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
@@ -173,7 +174,7 @@ def main(argv=None) -> int:
                 model, adapted = entry["model"], None
                 if args.adapt:
                     student, adapted = adaptation.adapt(entry["trained"], lf, adapt_settings,
-                                                        args.batch_size)
+                                                        args.batch_size, dtype=policy)
                     model = inference.inference_model(student, fold=not args.keep_batch_norm)
                 result = evaluation.evaluate_light_field(
                     model, lf, entry["out"], args.batch_size,

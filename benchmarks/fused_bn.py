@@ -34,8 +34,10 @@ def main(argv=None):
     from epi_orm_keras import runtime
 
     runtime.select_backend(None)
-    runtime.set_precision(args.mixed_precision)
     import keras
+
+    # A script's own setting: the models it builds and loads compute in this precision.
+    keras.config.set_dtype_policy(runtime.dtype_policy_name(args.mixed_precision))
 
     from epi_orm_keras import cache, epi, sampling, synthetic
     from epi_orm_keras.config import ModelConfig

@@ -41,7 +41,10 @@ def main(argv=None) -> int:
 
     from epi_orm_keras import cache, hci, metrics, runtime
 
-    runtime.set_precision(args.mixed_precision)
+    import keras
+
+    # A script's own setting: the models it builds and loads compute in this precision.
+    keras.config.set_dtype_policy(runtime.dtype_policy_name(args.mixed_precision))
     from epi_orm_keras.inference import precise_batch_norm
     from epi_orm_keras.validation import validation_errors, validation_pixels
     from epi_orm_keras.weights import load_model_file

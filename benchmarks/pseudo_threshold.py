@@ -77,9 +77,8 @@ def main(argv=None) -> int:
     if data_dir is None:
         parser.error("no dataset: pass --data-dir or set $EPI_ORM_DATA")
     args.cache_dir.mkdir(parents=True, exist_ok=True)
-    runtime.set_precision(args.precision)
     model, cfg, _ = weights.load_model_file(args.weights)
-    model = inference_model(model)
+    model = inference_model(model, dtype=runtime.dtype_policy_name(args.precision))
     sets = pixel_sets(data_dir, args.cache_dir, args.pixels, 0)
     result = {"weights": str(args.weights), "sha256": file_sha256(args.weights),
               "precision": args.precision, "sets": {}}

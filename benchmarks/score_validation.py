@@ -61,13 +61,13 @@ def main(argv=None) -> int:
     if data_dir is None:
         parser.error("no dataset: pass --data-dir or set $EPI_ORM_DATA")
     args.cache_dir.mkdir(parents=True, exist_ok=True)
-    runtime.set_precision(args.precision)
+    policy = runtime.dtype_policy_name(args.precision)
     sets = pixel_sets(data_dir, args.cache_dir, 8192, 0)
     names = list(SETS) + ([] if args.no_cotton else [COTTON])
     results = json.loads(args.out.read_text()) if args.out.is_file() else {}
     for label, path in zip(labels, args.weights):
         model, cfg, _ = weights.load_model_file(path)
-        model = inference_model(model)
+        model = inference_model(model, dtype=policy)
         entry = {"path": str(path), "sha256": file_sha256(path), "precision": args.precision}
         for name in names:
             preds, truth = symmetric_set_predictions(model, cfg.input_y_order, sets[name],

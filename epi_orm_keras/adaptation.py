@@ -53,7 +53,7 @@ class AdaptSettings:
 
 
 def adapt(model: keras.Model, lf, settings: AdaptSettings, batch_size: int = 512,
-          log=print) -> tuple[keras.Model, dict]:
+          log=print, dtype: str | None = None) -> tuple[keras.Model, dict]:
     """Fine-tune a copy of ``model`` on ``lf``'s own confident pseudo labels.
 
     Args:
@@ -63,6 +63,8 @@ def adapt(model: keras.Model, lf, settings: AdaptSettings, batch_size: int = 512
         settings: :class:`AdaptSettings`.
         batch_size: model batch of the teacher's predictions.
         log: progress lines.
+        dtype: the dtype policy of the teacher's predictions and of the
+            student (e.g. "mixed_bfloat16"); None: ``model``'s.
 
     Returns:
         (student, record): the adapted copy, and ``{"steps", "threshold",
@@ -71,13 +73,13 @@ def adapt(model: keras.Model, lf, settings: AdaptSettings, batch_size: int = 512
     start = time.perf_counter()
     patch = config_from_model(model).patch
     stacks = epi.stacks_from_light_field(lf, patch)
-    median, spread = teacher_maps(inference_model(model), stacks, settings.stride, batch_size,
+    median, spread = teacher_maps(inference_model(model, dtype=dtype), stacks, settings.stride, batch_size,
                                   progress=False)
     label = pseudo_gt(median, spread, settings.threshold)
     record = {"steps": settings.steps, "threshold": settings.threshold, "stride": settings.stride,
               "lr": settings.lr, "coverage": coverage(label, settings.stride),
               "labelled_pixels": int(np.isfinite(label).sum())}
-    student = type(model).from_config(model.get_config())
+    student = type(model).from_config({**model.get_config(), "dtype": dtype or model.policy})
     student.set_weights(model.get_weights())
     if record["labelled_pixels"] and settings.steps:
         source = CachedSource(lf.name, 0.0, stacks, label, None,

@@ -149,24 +149,25 @@ def _predict_padded(model: keras.Model, px: np.ndarray, py: np.ndarray,
     return out
 
 
-def inference_model(model: keras.Model, fold: bool = True) -> keras.Model:
-    """The network to predict with, under the current dtype policy (set by
-    :func:`runtime.set_precision`, e.g. "bf16").
+def inference_model(model: keras.Model, fold: bool = True, dtype: str | None = None) -> keras.Model:
+    """The network to predict with.
 
     Args:
         model: an :class:`~epi_orm_keras.model.EPIORM` (trained weights; any policy).
         fold: fold BN into the convolution before it
-            (:func:`model.fold_batch_norm`; under bf16 the merge block's BN is
+            (:func:`fold_batch_norm`; under bf16 the merge block's BN is
             kept): the same outputs to float rounding, faster, most of all
             in bf16 (benchmarks/RESULTS.md).
             False: the same graph, weights copied.
+        dtype: the dtype policy to compute in (:func:`runtime.dtype_policy_name`,
+            e.g. "mixed_bfloat16"); None: ``model``'s own.
 
     Returns:
         A new model; ``model`` is left as it is.
     """
     if fold and has_batch_norm(model):
-        return fold_batch_norm(model)
-    rebuilt = type(model).from_config(model.get_config())
+        return fold_batch_norm(model, dtype=dtype)
+    rebuilt = type(model).from_config({**model.get_config(), "dtype": dtype or model.policy})
     rebuilt.set_weights(model.get_weights())
     return rebuilt
 
@@ -227,7 +228,7 @@ def batch_norm_mode(model: EPIORM) -> dict:
     return {bn: modes for bn in names}
 
 
-def fold_batch_norm(model: keras.Model, keep=None) -> keras.Model:
+def fold_batch_norm(model: keras.Model, keep=None, dtype: str | None = None) -> keras.Model:
     """An inference-only copy of ``model`` with BN folded into the convolution
     before it.
 
@@ -243,16 +244,18 @@ def fold_batch_norm(model: keras.Model, keep=None) -> keras.Model:
         keep: names of BN layers to keep as they are. None: none under a
             float32 policy; :data:`OUTPUT_BN_NAMES` under a 16-bit one (why:
             :data:`OUTPUT_BN_NAMES`; the cotton figures are in benchmarks/RESULTS.md).
+        dtype: the copy's dtype policy; None: ``model``'s.
 
     Returns:
         A model of the same inputs, outputs and layer names, less the folded
-        BN layers, built under the current dtype policy. Not for training.
+        BN layers. Not for training.
     """
     if not has_batch_norm(model):
         raise ValueError(f"model {model.name!r} has no BatchNormalization layers to fold")
+    dtype = dtype or model.policy
     names = {layer.name for layer in model.layers}
     if keep is None:
-        sixteen_bit = keras.mixed_precision.dtype_policy().compute_dtype in ("bfloat16", "float16")
+        sixteen_bit = keras.dtype_policies.get(dtype).compute_dtype in ("bfloat16", "float16")
         keep = [name for name in OUTPUT_BN_NAMES if name in names] if sixteen_bit else []
     keep = set(keep)
     unknown = keep - names
@@ -271,7 +274,7 @@ def fold_batch_norm(model: keras.Model, keep=None) -> keras.Model:
             folded_bns[conv.name] = layer
     modes = batch_norm_mode(model)          # BN already folded in ``model`` stays folded
     modes.update({bn.name: "folded" for bn in folded_bns.values()})
-    folded = EPIORM(**config_from_model(model).to_dict(), batch_norm=modes)
+    folded = EPIORM(**config_from_model(model).to_dict(), batch_norm=modes, dtype=dtype)
     for layer in folded.layers:
         if not layer.weights:
             continue

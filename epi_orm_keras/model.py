@@ -52,6 +52,7 @@ import keras
 from .config import ModelConfig
 from .layers import BatchNormalization as FusedBatchNormalization
 from .layers import OrientedRelation
+from .runtime import dtype_policy_scope
 
 ORM_INIT_STDDEV = 0.05
 """TruncatedNormal stddev of the ORM's (and auxiliary heads') 1x1 convolutions."""
@@ -241,6 +242,10 @@ class EPIORM(keras.Model):
             trainable: inference mode in training), "fused" (the fused BN
             layer, same variables) or "folded" (no BN layer: an inference graph
             that :func:`fold_batch_norm` fills).
+        dtype: the Keras dtype policy of its layers, e.g. "mixed_bfloat16"
+            (:func:`runtime.dtype_policy_name`); None: the global policy at
+            construction. Saved in ``get_config``; files written before it was
+            hold none and load in the global policy.
         **kwargs: ``name`` (default "epi_orm"), ``trainable``.
 
     Inputs ``input_x``, ``input_y``: (B, n_views, patch_width, channels).
@@ -259,7 +264,7 @@ class EPIORM(keras.Model):
                  use_orm=ModelConfig.use_orm, aux_heads=ModelConfig.aux_heads,
                  layer2_blocks=ModelConfig.layer2_blocks, mid_blocks=ModelConfig.mid_blocks,
                  res_blocks=ModelConfig.res_blocks, input_y_order=ModelConfig.input_y_order,
-                 batch_norm="layer", **kwargs):
+                 batch_norm="layer", dtype=None, **kwargs):
         cfg = ModelConfig(n_views=n_views, patch_width=patch_width, channels=channels,
                           filters=filters, use_orm=use_orm, aux_heads=aux_heads,
                           layer2_blocks=layer2_blocks, mid_blocks=mid_blocks,
@@ -268,6 +273,18 @@ class EPIORM(keras.Model):
             raise ValueError("ModelConfig(aux_heads=True) needs use_orm=True: the heads sit on "
                              "the first ORM outputs")
         batch_norm = _normalise_batch_norm(batch_norm)
+        policy = keras.dtype_policies.get(dtype or keras.config.dtype_policy().name).name
+        with dtype_policy_scope(policy):             # every layer of the graph in this policy
+            inputs, outputs = self._graph(cfg, batch_norm)
+        kwargs.setdefault("name", "epi_orm")
+        super().__init__(inputs=inputs, outputs=outputs, **kwargs)
+        self._model_config = cfg
+        self._batch_norm = batch_norm
+        self._policy = policy
+
+    @staticmethod
+    def _graph(cfg: ModelConfig, batch_norm):
+        """(inputs, outputs) of the network (the class docstring)."""
         shape = (cfg.n_views, cfg.patch_width, cfg.channels)
         inputs = [keras.Input(shape=shape, name=names.input) for names in BRANCHES]
         features, firsts = [], []
@@ -286,10 +303,7 @@ class EPIORM(keras.Model):
             aux = [apply_aux_head(first, cfg.filters, AUX_HEAD_NAMES[names.input], batch_norm)
                    for first, names in zip(firsts, BRANCHES)]
             outputs = [aux[0], aux[1], outputs]
-        kwargs.setdefault("name", "epi_orm")
-        super().__init__(inputs=inputs, outputs=outputs, **kwargs)
-        self._model_config = cfg
-        self._batch_norm = batch_norm
+        return inputs, outputs
 
     input_loss = None
     """A loss of the inputs as well as the labels, ``input_loss(x, y, y_pred) -> (B,)``
@@ -313,6 +327,12 @@ class EPIORM(keras.Model):
         return self._model_config
 
     @property
+    def policy(self) -> str:
+        """The dtype policy its layers compute in ("float32", "mixed_bfloat16"; the
+        output layer float32 in any)."""
+        return self._policy
+
+    @property
     def batch_norm(self):
         """The ``batch_norm`` argument: a mode string or ``{BN name: mode}``."""
         return self._batch_norm
@@ -320,16 +340,17 @@ class EPIORM(keras.Model):
     def get_config(self) -> dict:
         batch_norm = self._batch_norm
         return {"name": self.name, "trainable": self.trainable, **self._model_config.to_dict(),
-                "batch_norm": dict(batch_norm) if isinstance(batch_norm, Mapping) else batch_norm}
+                "batch_norm": dict(batch_norm) if isinstance(batch_norm, Mapping) else batch_norm,
+                "dtype": self._policy}
 
     @classmethod
     def from_config(cls, config):
         return cls(**config)
 
 
-def build_model(cfg: ModelConfig = ModelConfig(), batch_norm="layer") -> EPIORM:
-    """:class:`EPIORM` for a :class:`ModelConfig` (see there for ``batch_norm``)."""
-    return EPIORM(**cfg.to_dict(), batch_norm=batch_norm)
+def build_model(cfg: ModelConfig = ModelConfig(), batch_norm="layer", dtype=None) -> EPIORM:
+    """:class:`EPIORM` for a :class:`ModelConfig` (see there for ``batch_norm``, ``dtype``)."""
+    return EPIORM(**cfg.to_dict(), batch_norm=batch_norm, dtype=dtype)
 
 
 def weighted_layer_names(model: keras.Model) -> list[str]:

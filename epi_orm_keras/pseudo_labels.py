@@ -118,9 +118,8 @@ def label_scenes(cfg: PseudoLabelConfig, log=print) -> list:
     out = Path(cfg.out)
     formats.check_output_dir(out, "--out")
     teacher_sha = file_sha256(cfg.weights)
-    runtime.set_precision(cfg.precision)
     model, model_cfg, _ = load_model_file(cfg.weights)
-    fast = inference.inference_model(model)
+    fast = inference.inference_model(model, dtype=runtime.dtype_policy_name(cfg.precision))
     symmetries = [list(s) for s in augment.SYMMETRIES]
     records = []
     for name, folder in sources:

@@ -93,12 +93,32 @@ def quiet_import(backend: str) -> None:
             tf.config.list_physical_devices()
 
 
-def set_precision(precision: str) -> None:
-    """``fp32`` or ``bf16`` (Keras ``mixed_bfloat16``: bf16 compute, fp32 weights;
-    the model's output layer stays float32)."""
-    import keras
+def dtype_policy_name(precision: str) -> str:
+    """The Keras dtype policy of a precision: ``fp32`` -> "float32", ``bf16`` ->
+    "mixed_bfloat16" (bf16 compute, fp32 weights; the model's output layer
+    stays float32). Models take it as their ``dtype``
+    (:class:`~epi_orm_keras.model.EPIORM`); no global policy is changed.
 
+    Raises:
+        RuntimeSettingError: an unknown precision.
+    """
     if precision not in PRECISIONS:
         raise RuntimeSettingError(f"unknown precision {precision!r}; choose from "
                                   f"{', '.join(PRECISIONS)}")
-    keras.mixed_precision.set_dtype_policy("mixed_bfloat16" if precision == "bf16" else "float32")
+    return "mixed_bfloat16" if precision == "bf16" else "float32"
+
+
+@contextlib.contextmanager
+def dtype_policy_scope(name: str | None):
+    """Keras' global dtype policy set to ``name`` inside the block and restored
+    after it (None: unchanged): how a model is built, or a file written
+    without its own policy is loaded, in a given precision."""
+    import keras
+
+    previous = keras.config.dtype_policy()
+    if name is not None:
+        keras.config.set_dtype_policy(name)
+    try:
+        yield
+    finally:
+        keras.config.set_dtype_policy(previous)

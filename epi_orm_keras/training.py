@@ -217,8 +217,8 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
     """Run (or resume) training with ``model.fit``.
 
     Args:
-        cfg: :class:`TrainConfig`; its precision is applied here (the global
-            dtype policy); its backend must be the one Keras runs on.
+
+
         resume: continue from the newest complete ``ckpt-*`` of the run in
             ``cfg.run_dir`` (same step, optimizer state and batch stream),
             falling back to older ones. A ``cfg.lr`` other than the
@@ -316,13 +316,18 @@ def _train_locked(cfg: TrainConfig, resume: bool, overwrite: bool, log, callback
         clear_run(run_dir)
         log(f"--overwrite: removed {len(existing)} item(s) of the previous run in {run_dir}")
     run_dir.mkdir(parents=True, exist_ok=True)
-    runtime.set_precision(cfg.precision)
+    policy = runtime.dtype_policy_name(cfg.precision)
     point = source = None
     if resume:
-        with _strategy_scope(cfg):
+        # Checkpoints written before models saved their policy load in the run's.
+        with _strategy_scope(cfg), runtime.dtype_policy_scope(policy):
             point = resume_point(run_dir, log)
     if point is not None:
         state, model = point[1], point[2]
+        if model.policy != policy:
+            raise TrainConfigError(f"{run_dir}: the run's checkpoints compute in {model.policy}; "
+                                   f"resume it with the precision it was trained in, not "
+                                   f"{cfg.precision}")
         if cfg.steps < state["step"]:
             raise TrainConfigError(f"{run_dir}: the run's checkpoint is at step {state['step']}; "
                                    f"--steps {cfg.steps} would train nothing (give more steps)")
@@ -373,7 +378,7 @@ def _train_locked(cfg: TrainConfig, resume: bool, overwrite: bool, log, callback
         keras.utils.set_random_seed(cfg.seed)
         with _strategy_scope(cfg):
             model = build_model(cfg.model, batch_norm="fused" if cfg.fused_bn else
-                                "frozen" if cfg.freeze_bn else "layer")
+                                "frozen" if cfg.freeze_bn else "layer", dtype=policy)
             if source is not None:
                 _copy_weights(model, source, cfg.init_weights)
             compile_model(model, learning_rate_of(cfg),

@@ -1,7 +1,7 @@
 """Render training light fields with Blender (Cycles) in the HCI benchmark's layout.
 
 Runs in its own environment (``bpy`` pins Python 3.11 and numpy < 2; see
-README "Rendered training scenes"):
+EXPERIMENTS.md "Rendered training scenes"):
 
     python render/render_lightfields.py --out renders --scenes 60 --seed 0
 
@@ -189,7 +189,7 @@ def _bpy():
         import bpy
     except ImportError:
         raise SystemExit("error: this script needs Blender's Python module (bpy); set up its "
-                         "environment as README 'Rendered training scenes' says") from None
+                         "environment as EXPERIMENTS.md 'Rendered training scenes' says") from None
     return bpy
 
 

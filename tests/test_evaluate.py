@@ -78,11 +78,9 @@ def test_bf16_inference_model_keeps_weights(small_weights, synthetic_small, fold
     from epi_orm_keras.weights import load_model_file
 
     model, _, _ = load_model_file(small_weights)
-    keras.mixed_precision.set_dtype_policy("mixed_bfloat16")
-    try:
-        fast = inference.inference_model(model, fold=fold)
-    finally:
-        keras.mixed_precision.set_dtype_policy("float32")
+    fast = inference.inference_model(model, fold=fold, dtype="mixed_bfloat16")
+    assert keras.config.dtype_policy().name == "float32"         # per model, not global
+    assert fast.policy == "mixed_bfloat16" and model.policy == "float32"
     bn = [layer.name for layer in fast.layers if isinstance(layer, keras.layers.BatchNormalization)]
     assert bn == (["S3_BN_last_3"] if fold else [
         layer.name for layer in model.layers if isinstance(layer, keras.layers.BatchNormalization)])

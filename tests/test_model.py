@@ -10,7 +10,7 @@ import pytest
 
 from epi_orm_keras.config import ModelConfig
 from epi_orm_keras.layers import OrientedRelation
-from epi_orm_keras.model import build_model, weighted_layer_names
+from epi_orm_keras.model import EPIORM, build_model, weighted_layer_names
 from epi_orm_keras.weights import WeightsError, load_legacy_weights, load_model_file
 
 from keras2_layout import write_keras2_file
@@ -167,7 +167,7 @@ def test_model_get_config_round_trip(tmp_path):
     cfg = ModelConfig(filters=8, mid_blocks=4, res_blocks=5, use_orm=False)
     model = build_model(cfg, batch_norm={"S3_BN_last_3": "fused"})
     assert model.get_config() == {"name": "epi_orm", "trainable": True, **cfg.to_dict(),
-                                  "batch_norm": {"S3_BN_last_3": "fused"}}
+                                  "batch_norm": {"S3_BN_last_3": "fused"}, "dtype": "float32"}
     clone = EPIORM.from_config(model.get_config())
     revived = keras.saving.deserialize_keras_object(keras.saving.serialize_keras_object(model))
     model.save(tmp_path / "m.keras")
@@ -387,12 +387,8 @@ def test_fold_batch_norm_bf16_keeps_the_output_bn():
     keras.utils.set_random_seed(6)
     model = build_model(ModelConfig(filters=8))
     _randomise_bn(model, seed=3)
-    keras.mixed_precision.set_dtype_policy("mixed_bfloat16")
-    try:
-        fast = fold_batch_norm(model)
-        full = fold_batch_norm(model, keep=[])
-    finally:
-        keras.mixed_precision.set_dtype_policy("float32")
+    fast = fold_batch_norm(model, dtype="mixed_bfloat16")
+    full = fold_batch_norm(model, keep=[], dtype="mixed_bfloat16")
     kept = [layer.name for layer in fast.layers
             if isinstance(layer, keras.layers.BatchNormalization)]
     assert kept == ["S3_BN_last_3"] and kept[0] in OUTPUT_BN_NAMES and not has_batch_norm(full)
@@ -442,3 +438,24 @@ def test_recompute_batch_norm_equals_numpy_average():
     np.testing.assert_allclose(model.get_layer("d1").get_weights()[0], w1)
     with pytest.raises(ValueError, match="no batches"):
         recompute_batch_norm(model, [])
+
+
+def test_dtype_policy_is_the_models_and_travels_in_its_config():
+    """EPIORM(dtype=...) builds every layer in that policy (the output layer
+    float32) without touching the global one; get_config carries it; a config
+    written before it did (no "dtype") builds in the policy of its scope."""
+    from epi_orm_keras.runtime import dtype_policy_scope
+
+    model = build_model(ModelConfig(filters=4), dtype="mixed_bfloat16")
+    assert keras.config.dtype_policy().name == "float32"
+    assert model.policy == "mixed_bfloat16" and model.get_config()["dtype"] == "mixed_bfloat16"
+    assert {layer.compute_dtype for layer in model.layers if layer.weights and
+            layer.name != "loss_output"} == {"bfloat16"}
+    assert model.get_layer("loss_output").compute_dtype == "float32"
+    again = EPIORM.from_config(model.get_config())
+    assert again.get_layer("S3_c21").compute_dtype == "bfloat16"
+    old = {k: v for k, v in model.get_config().items() if k != "dtype"}
+    assert EPIORM.from_config(old).policy == "float32"
+    with dtype_policy_scope("mixed_bfloat16"):
+        assert EPIORM.from_config(old).policy == "mixed_bfloat16"
+    assert keras.config.dtype_policy().name == "float32"

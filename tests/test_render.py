@@ -32,7 +32,7 @@ def _render_python() -> str:
         return given                       # named: a broken one fails, it is not skipped
     local = ROOT / ".venv-render" / "bin" / "python"
     if not local.is_file():
-        pytest.skip("no renderer environment (README 'Rendered training scenes')")
+        pytest.skip("no renderer environment (EXPERIMENTS.md 'Rendered training scenes')")
     return str(local)
 
 

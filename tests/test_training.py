@@ -365,7 +365,8 @@ def test_warmup_cosine_schedule_values_and_resume(tmp_path):
 
 def test_init_weights_bf16_and_a_nan_loss_stop(tmp_path):
     """--init-weights copies a .keras model's weights in before the first step;
-    a library caller asking for bf16 trains in bf16 (train() sets the policy);
+    a library caller asking for bf16 trains in bf16 (the model's dtype policy,
+    saved with it; the global policy is left as it is);
     a NaN loss stops the run (TerminateOnNaN) and no NaN model is saved; a
     backend other than the running one is refused."""
     import keras
@@ -393,13 +394,11 @@ def test_init_weights_bf16_and_a_nan_loss_stop(tmp_path):
                       init_weights=str(tmp_path / "start.keras"), model=ModelConfig(filters=4),
                       precision="bf16", data=_data())
     lines = []
-    try:
-        result = train(cfg, log=lines.append, callbacks=[probe], verbose=0)
-        assert keras.mixed_precision.dtype_policy().name == "mixed_bfloat16"
-        saved = keras.saving.load_model(tmp_path / "run" / "ckpt-000000002" / "model.keras")
-        assert saved.get_layer("S3_c21").compute_dtype == "bfloat16"
-    finally:
-        keras.mixed_precision.set_dtype_policy("float32")
+    result = train(cfg, log=lines.append, callbacks=[probe], verbose=0)
+    assert keras.config.dtype_policy().name == "float32"        # the model's, not global
+    saved = keras.saving.load_model(tmp_path / "run" / "ckpt-000000002" / "model.keras")
+    assert saved.policy == "mixed_bfloat16" and saved.get_layer("S3_c21").compute_dtype == "bfloat16"
+    assert saved.get_layer("loss_output").compute_dtype == "float32"
     for got, want in zip(probe.initial, start.weights):
         np.testing.assert_array_equal(got, np.asarray(want))
     assert result["step"] == 3 and not result["interrupted"] and result["best_badpix"] is None
