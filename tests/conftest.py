@@ -60,28 +60,47 @@ def rng():
     return np.random.default_rng(1234)
 
 
-def tiny_train_config(run_dir, steps, **overrides):
-    """A TrainConfig that trains in seconds: 4 filters, one 64x64 synthetic
-    light field, epochs of 5 steps, a checkpoint every 5 steps."""
-    from epi_orm_keras.cache import CacheSettings
-    from epi_orm_keras.config import ModelConfig
-    from epi_orm_keras.training import TrainConfig
+TINY_DATA = dict(data_dir=None, refocus=0, synthetic=1, synthetic_size=(64, 64), texture_scenes=())
+"""Training data that builds a cache in seconds: one 64x64 synthetic light field."""
+
+
+def _tiny_data(**overrides):
+    from epi_orm_keras.config import CacheSettings
+
+    return CacheSettings(**{**TINY_DATA, **overrides})
+
+
+def _tiny_train_config(run_dir, steps, **overrides):
+    from epi_orm_keras.config import ModelConfig, TrainConfig
 
     base = dict(run_dir=str(run_dir), total_steps=steps, steps_per_epoch=5, batch_size=8, lr=1e-3,
                 val_pixels=50, checkpoint_every=5, bn_batches=2, model=ModelConfig(filters=4),
-                data=CacheSettings(data_dir=None, refocus=0, synthetic=1, synthetic_size=(64, 64),
-                                   texture_scenes=()))
+                data=_tiny_data())
     base.update(overrides)
     return TrainConfig(**base)
 
 
 @pytest.fixture(scope="session")
+def tiny_data():
+    """``tiny_data(**overrides)``: :data:`TINY_DATA` as CacheSettings, with overrides."""
+    return _tiny_data
+
+
+@pytest.fixture(scope="session")
+def tiny_config():
+    """``tiny_config(run_dir, steps, **overrides)``: a TrainConfig that trains in
+    seconds (4 filters, one 64x64 synthetic light field, epochs of 5 steps, a
+    checkpoint every 5 steps); the one home of the tests' tiny settings."""
+    return _tiny_train_config
+
+
+@pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory):
-    """A finished 10-step run of :func:`tiny_train_config` (epochs 1-2,
+    """A finished 10-step run of :func:`tiny_config` (epochs 1-2,
     checkpoints at steps 5 and 10) and train()'s result; copy it before use."""
     from epi_orm_keras.training import train
 
     run = tmp_path_factory.mktemp("tiny") / "run"
-    result = train(tiny_train_config(run, 10), log=lambda *a: None, verbose=0)
+    result = train(_tiny_train_config(run, 10), log=lambda *a: None, verbose=0)
     assert sorted(p.name for p in run.glob("ckpt-*")) == ["ckpt-000000005", "ckpt-000000010"]
     return run, result

@@ -18,16 +18,7 @@ import pytest
 
 from epi_orm_keras import cache, lightfield
 
-SMALL = (64, 64)
-
-
 # ------------------------------------------------------------ run folders
-
-def _cfg(run_dir, steps, **kw):
-    from conftest import tiny_train_config
-
-    return tiny_train_config(run_dir, steps, **kw)
-
 
 def _snapshot(run_dir):
     return {p.relative_to(run_dir).as_posix(): p.read_bytes() for p in sorted(run_dir.rglob("*"))
@@ -43,7 +34,7 @@ def finished_run(tiny_run, tmp_path):
     return run, result
 
 
-def test_fresh_start_in_a_run_folder_is_refused(finished_run):
+def test_fresh_start_in_a_run_folder_is_refused(finished_run, tiny_config):
     from epi_orm_keras.run_folder import RunFolderError
     from epi_orm_keras.training import train
 
@@ -51,11 +42,11 @@ def test_fresh_start_in_a_run_folder_is_refused(finished_run):
     before = _snapshot(run)
     with pytest.raises(RunFolderError, match=r"already holds a run \(config\.json, log\.csv.*"
                                              r"pass --resume to continue it or --overwrite"):
-        train(_cfg(run, 20), log=lambda *a: None)
+        train(tiny_config(run, 20), log=lambda *a: None)
     assert _snapshot(run) == before                      # nothing touched
 
 
-def test_resume_without_a_complete_checkpoint_is_refused(finished_run):
+def test_resume_without_a_complete_checkpoint_is_refused(finished_run, tiny_config):
     from epi_orm_keras.run_folder import RunFolderError
     from epi_orm_keras.training import train
 
@@ -66,7 +57,7 @@ def test_resume_without_a_complete_checkpoint_is_refused(finished_run):
     with pytest.raises(RunFolderError, match=r"--resume found no complete checkpoint "
                                              r"\(ckpt-000000010: no state.json; ckpt-000000005: "
                                              r"no state.json\); pass --overwrite"):
-        train(_cfg(run, 20), resume=True, log=lambda *a: None)
+        train(tiny_config(run, 20), resume=True, log=lambda *a: None)
     assert _snapshot(run) == before                      # log.csv and best.keras kept
 
 
@@ -82,14 +73,14 @@ def test_missing_state_file_is_skipped(finished_run):
                      "--resume: falling back to ckpt-000000005 (step 5)"]
 
 
-def test_overwrite_starts_a_new_run_and_keeps_the_cache(finished_run):
+def test_overwrite_starts_a_new_run_and_keeps_the_cache(finished_run, tiny_config):
     from epi_orm_keras.training import train
 
     run, first = finished_run
     cache_bytes = (run / "cache.h5").read_bytes()
     lines = []
     # Zero steps: the new run starts (config, empty log) without training.
-    result = train(_cfg(run, 0), overwrite=True, log=lines.append)
+    result = train(tiny_config(run, 0), overwrite=True, log=lines.append)
     assert result["run_id"] != first["run_id"] and result["step"] == 0
     assert "--overwrite: removed 7 item(s) of the previous run in " + str(run) in lines
     assert list(run.glob("ckpt-*")) == [] and not (run / "best.keras").exists()
@@ -97,7 +88,7 @@ def test_overwrite_starts_a_new_run_and_keeps_the_cache(finished_run):
     assert (run / "cache.h5").read_bytes() == cache_bytes
 
 
-def test_resume_falls_back_and_prunes_only_this_run(finished_run):
+def test_resume_falls_back_and_prunes_only_this_run(finished_run, tiny_config):
     """Newest checkpoints that cannot serve (another run's, a damaged model
     file) are skipped, saying why; the run continues from the newest complete
     one of its own (same run id, epochs recomputed from there); pruning keeps
@@ -118,7 +109,7 @@ def test_resume_falls_back_and_prunes_only_this_run(finished_run):
     # This run's newest checkpoint has a damaged model file: fall back past it too.
     (run / "ckpt-000000010" / "model.keras").write_bytes(b"not a zip")
     lines = []
-    result = train(_cfg(run, 20), resume=True, log=lines.append)
+    result = train(tiny_config(run, 20), resume=True, log=lines.append)
     assert any("ckpt-1000000000: belongs to run another-run" in line for line in lines)
     assert any("ckpt-000000300: belongs to run another-run" in line for line in lines)
     assert any(line.startswith("--resume: skipping ckpt-000000010: ") for line in lines)
@@ -159,9 +150,8 @@ def test_train_cli_checks_flags_and_paths(tmp_path, capsys):
 
 # ------------------------------------------------------------------ cache
 
-def test_damaged_cache_is_refused(tmp_path):
-    settings = cache.CacheSettings(data_dir=None, refocus=2, synthetic=1, synthetic_size=SMALL,
-                                   texture_scenes=())
+def test_damaged_cache_is_refused(tmp_path, tiny_data):
+    settings = tiny_data(refocus=2)
     path = tmp_path / "c.h5"
     cache.build_cache(path, settings, log=lambda *a: None)
     with h5py.File(path, "r") as f:

@@ -8,37 +8,34 @@ import pytest
 from epi_orm_keras import cache, refocus, sampling, synthetic
 from epi_orm_keras.config import PatchConfig
 
-SMALL = (64, 64)
-
-
-def _settings(**kw):
-    base = dict(data_dir=None, refocus=2, synthetic=1, synthetic_size=SMALL, texture_scenes=())
-    base.update(kw)
-    return cache.CacheSettings(**base)
+@pytest.fixture(scope="module")
+def settings(tiny_data):
+    """The tiny training data refocused at 2 levels (EPIR), with overrides."""
+    return lambda **kw: tiny_data(**{"refocus": 2, **kw})
 
 
 @pytest.fixture(scope="module")
-def small_cache(tmp_path_factory):
+def small_cache(tmp_path_factory, settings):
     path = tmp_path_factory.mktemp("cache") / "c.h5"
-    cache.build_cache(path, _settings(), log=lambda *a: None)
+    cache.build_cache(path, settings(), log=lambda *a: None)
     return path
 
 
-def test_fingerprint_changes_with_settings():
-    base = cache.fingerprint(_settings())
-    assert cache.fingerprint(_settings()) == base
+def test_fingerprint_changes_with_settings(settings):
+    base = cache.fingerprint(settings())
+    assert cache.fingerprint(settings()) == base
     for change in (dict(refocus=3), dict(synthetic=2), dict(synthetic_seed=5),
                    dict(patch=PatchConfig(width=31)), dict(texture_scenes=("greek",))):
-        assert cache.fingerprint(_settings(**change)) != base, change
+        assert cache.fingerprint(settings(**change)) != base, change
 
 
-def test_fingerprint_hashes_every_input_file(data_dir, tmp_path):
+def test_fingerprint_hashes_every_input_file(data_dir, tmp_path, settings):
     """One changed byte in any input file of a scene (a view PNG, the GT, the
     cfg) changes the fingerprint; restoring it restores the fingerprint."""
     root = tmp_path / "hci"
     shutil.copytree(data_dir / "additional" / "antinous", root / "additional" / "antinous")
-    settings = _settings(data_dir=str(root), synthetic=0)
-    original = cache.fingerprint(settings)
+    scene = settings(data_dir=str(root), synthetic=0)
+    original = cache.fingerprint(scene)
     for name in ("input_Cam040.png", "input_Cam076.png", "gt_disp_lowres.pfm",
                  "parameters.cfg"):
         path = root / "additional" / "antinous" / name
@@ -46,30 +43,30 @@ def test_fingerprint_hashes_every_input_file(data_dir, tmp_path):
         middle = len(data) // 2
         data[middle] ^= 0x01
         path.write_bytes(bytes(data))
-        assert cache.fingerprint(settings) != original, name
+        assert cache.fingerprint(scene) != original, name
         data[middle] ^= 0x01
         path.write_bytes(bytes(data))
-        assert cache.fingerprint(settings) == original, name
+        assert cache.fingerprint(scene) == original, name
 
 
-def test_cache_contents_and_stale_detection(small_cache):
-    train, val, attrs = cache.load_cache(small_cache, cache.fingerprint(_settings()))
+def test_cache_contents_and_stale_detection(small_cache, settings):
+    train, val, attrs = cache.load_cache(small_cache, cache.fingerprint(settings()))
     assert [len(levels) for levels in train] == [2] and len(val) == 1
     lf = synthetic.generate_light_field(1000, synthetic.SyntheticConfig(height=64, width=64))
     alphas = refocus.refocus_schedule(*lf.disparity_range(), 2)
     np.testing.assert_allclose([s.alpha for s in train[0]], alphas)
     np.testing.assert_allclose(train[0][1].label, lf.gt_disp - np.float32(alphas[1]), atol=1e-6)
     with pytest.raises(cache.CacheError, match=r"c\.h5: stale cache"):
-        cache.load_cache(small_cache, cache.fingerprint(_settings(refocus=3)))
+        cache.load_cache(small_cache, cache.fingerprint(settings(refocus=3)))
 
 
-def test_truncated_and_foreign_cache(small_cache, tmp_path):
+def test_truncated_and_foreign_cache(small_cache, tmp_path, settings):
     truncated = tmp_path / "trunc.h5"
     truncated.write_bytes(small_cache.read_bytes()[:5000])
     with pytest.raises(cache.CacheError, match=r"trunc\.h5: truncated or corrupt"):
         cache.load_cache(truncated)
     with pytest.raises(cache.CacheError, match=r"trunc\.h5: truncated or corrupt"):
-        cache.ensure_cache(truncated, _settings())
+        cache.ensure_cache(truncated, settings())
     foreign = tmp_path / "foreign.h5"
     with h5py.File(foreign, "w") as f:
         f["x"] = 1
@@ -119,21 +116,21 @@ def test_patch_dataset_is_a_function_of_seed_and_step(small_cache):
         whole[6]
 
 
-def test_no_training_data_is_an_error(tmp_path):
+def test_no_training_data_is_an_error(tmp_path, settings):
     with pytest.raises(cache.CacheError, match="no training data"):
-        cache.build_cache(tmp_path / "x.h5", _settings(synthetic=0))
+        cache.build_cache(tmp_path / "x.h5", settings(synthetic=0))
 
 
-def test_validation_on_test_scene_refused(tmp_path, data_dir):
+def test_validation_on_test_scene_refused(tmp_path, data_dir, settings):
     with pytest.raises(cache.CacheError, match="'cotton' is one of the paper's reported scenes .*"
                                                "it cannot be a validation scene"), \
             pytest.warns(UserWarning, match="training scenes without GT or not found"):
-        cache.build_cache(tmp_path / "x.h5", _settings(data_dir=str(data_dir), synthetic=0,
+        cache.build_cache(tmp_path / "x.h5", settings(data_dir=str(data_dir), synthetic=0,
                                                        refocus=0, val_scenes=("cotton",)),
                           log=lambda *a: None)
 
 
-def test_holdout_region_never_shares_a_pixel_with_training(data_dir, tmp_path):
+def test_holdout_region_never_shares_a_pixel_with_training(data_dir, tmp_path, settings):
     """antinous held out: training patches come from its top rows only, the
     `antinous_holdout` validation pixels from its bottom rows, and no patch of
     one reads a row of the other; validation is scored per scene."""
@@ -143,13 +140,11 @@ def test_holdout_region_never_shares_a_pixel_with_training(data_dir, tmp_path):
     from epi_orm_keras.model import build_model
     from epi_orm_keras.validation import monitor_choices, validation_logs, validation_pixels
 
-    settings = cache.CacheSettings(data_dir=str(data_dir), refocus=2, synthetic=0,
-                                   val_scenes=("synthetic",), synthetic_size=SMALL,
-                                   texture_scenes=(), holdout_scenes=("antinous",),
-                                   holdout_rows=128)
+    held = settings(data_dir=str(data_dir), synthetic=0, val_scenes=("synthetic",),
+                    holdout_scenes=("antinous",), holdout_rows=128)
     path = tmp_path / "h.h5"
     with pytest.warns(UserWarning, match="training scenes without GT or not found"):
-        cache.build_cache(path, settings, log=lambda *a: None)
+        cache.build_cache(path, held, log=lambda *a: None)
     train, val, _ = cache.load_cache(path)
     assert [levels[0].name for levels in train] == ["antinous"]
     assert [levels[0].name for levels in val] == ["antinous_holdout", "synthetic_val"]
@@ -168,7 +163,7 @@ def test_holdout_region_never_shares_a_pixel_with_training(data_dir, tmp_path):
     assert monitor_choices([s.name for s, _, _ in picks]) == [
         "val_badpix_0.07", "val_antinous_holdout_badpix_0.07", "val_synthetic_val_badpix_0.07"]
     with pytest.raises(cache.CacheError, match=r"holdout scenes \['greek'\] are not training"):
-        cache.build_cache(tmp_path / "g.h5", dataclasses.replace(settings, holdout_scenes=(
+        cache.build_cache(tmp_path / "g.h5", dataclasses.replace(held, holdout_scenes=(
             "greek",)), log=lambda *a: None)
 
 

@@ -146,14 +146,13 @@ def test_tta_is_the_median_over_the_symmetries_in_either_view_order(spread_weigh
 
 def test_cli_flags_are_the_config_fields_with_their_defaults(capsys):
     """evaluate.py's flags come from EvaluateConfig: no flag gives its defaults,
-    --help shows them, and the library's batch is the same field."""
+    --help shows them."""
     import evaluate as evaluate_cli
 
-    from epi_orm_keras import inference
     from epi_orm_keras.config import EvaluateConfig
 
     assert evaluate_cli.parse_args([]) == EvaluateConfig()
-    assert inference.DEFAULT_BATCH == EvaluateConfig().batch_size == 512
+    assert EvaluateConfig().batch_size == 512
     assert evaluate_cli.parse_args(["--scene", "dino", "--tta"]) == EvaluateConfig(
         scene=("dino",), tta=True)
     with pytest.raises(SystemExit):

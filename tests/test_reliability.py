@@ -12,7 +12,6 @@ import h5py
 import numpy as np
 import pytest
 
-from conftest import tiny_train_config
 from epi_orm_keras import cache, locks
 
 _HOLD = ("import sys, time\nfrom epi_orm_keras import locks\n"
@@ -38,7 +37,7 @@ def holder():
         proc.wait()
 
 
-def test_a_second_writer_is_refused_with_the_holders_pid(tmp_path, holder):
+def test_a_second_writer_is_refused_with_the_holders_pid(tmp_path, holder, tiny_config):
     """A run folder or a cache another process holds is refused at once,
     naming that process; nothing is written; once it is gone (killed, so its
     lock file stays) the lock is taken over and the take-over is reported."""
@@ -49,14 +48,14 @@ def test_a_second_writer_is_refused_with_the_holders_pid(tmp_path, holder):
     pid = holder(run / LOCK_FILE).pid
     start = time.perf_counter()
     with pytest.raises(locks.LockError, match=f"run folder {run} is in use by process {pid}"):
-        train(tiny_train_config(run, 5), log=lambda *a: None, verbose=0)
+        train(tiny_config(run, 5), log=lambda *a: None, verbose=0)
     assert time.perf_counter() - start < 10
     assert sorted(p.name for p in run.iterdir()) == [LOCK_FILE]
 
     target = tmp_path / "c.h5"
     lock = tmp_path / ".c.h5.lock"
     proc = holder(lock)
-    settings = tiny_train_config(run, 5).data
+    settings = tiny_config(run, 5).data
     with pytest.raises(locks.LockError, match=f"cache {target} is in use by process {proc.pid}"):
         cache.build_cache(target, settings, log=lambda *a: None)
     assert sorted(p.name for p in tmp_path.iterdir()) == [".c.h5.lock", "run"]
@@ -70,8 +69,8 @@ def test_a_second_writer_is_refused_with_the_holders_pid(tmp_path, holder):
     assert lines == [f"cache x: stale lock of process {proc.pid} (no longer running) taken over"]
 
 
-def test_a_cache_with_constant_arrays_is_refused_whatever_its_checksums(tmp_path):
-    settings = tiny_train_config(tmp_path / "run", 5).data
+def test_a_cache_with_constant_arrays_is_refused_whatever_its_checksums(tmp_path, tiny_config):
+    settings = tiny_config(tmp_path / "run", 5).data
     path = cache.build_cache(tmp_path / "c.h5", settings, log=lambda *a: None)
     cache.load_cache(path)
     with h5py.File(path, "r+") as f:
@@ -83,8 +82,8 @@ def test_a_cache_with_constant_arrays_is_refused_whatever_its_checksums(tmp_path
         cache.load_cache(path)
 
 
-def test_a_full_disk_leaves_no_temp_file_and_the_old_cache(tmp_path, monkeypatch):
-    settings = tiny_train_config(tmp_path / "run", 5).data
+def test_a_full_disk_leaves_no_temp_file_and_the_old_cache(tmp_path, monkeypatch, tiny_config):
+    settings = tiny_config(tmp_path / "run", 5).data
     path = cache.build_cache(tmp_path / "c.h5", settings, log=lambda *a: None)
     before = path.read_bytes()
 
@@ -103,7 +102,7 @@ def test_a_full_disk_leaves_no_temp_file_and_the_old_cache(tmp_path, monkeypatch
         cache.build_cache(tmp_path, settings)
 
 
-def test_resume_checks(tiny_run, tmp_path):
+def test_resume_checks(tiny_run, tmp_path, tiny_config):
     """config.json is held to the flags' rules; a folder with checkpoints but
     no config.json, a changed architecture or data, and --steps below the
     checkpoint are refused before anything is written."""
@@ -125,19 +124,19 @@ def test_resume_checks(tiny_run, tmp_path):
         read_run_config(run)
     (run / "config.json").unlink()
     with pytest.raises(RunFolderError, match="holds checkpoints but no config.json"):
-        train(tiny_train_config(run, 20), resume=True, **quiet)
+        train(tiny_config(run, 20), resume=True, **quiet)
     (run / "config.json").write_text(json.dumps(saved))
     with pytest.raises(TrainConfigError, match=r"keeps its architecture and training data; these "
                                                r"differ from its config.json: model.filters"):
-        train(tiny_train_config(run, 20, model=ModelConfig(filters=16)), resume=True, **quiet)
+        train(tiny_config(run, 20, model=ModelConfig(filters=16)), resume=True, **quiet)
     with pytest.raises(TrainConfigError, match=r"checkpoint is at step 10; --steps 5 would train"):
-        train(tiny_train_config(run, 5), resume=True, **quiet)
+        train(tiny_config(run, 5), resume=True, **quiet)
     snapshot["config.json"] = (run / "config.json").stat().st_mtime_ns
     assert {p.name: p.stat().st_mtime_ns for p in run.iterdir() if p.name != ".lock"} == \
         {k: v for k, v in snapshot.items() if k != ".lock"}
 
 
-def test_divergence_stops_before_pruning_good_checkpoints(tiny_run, tmp_path):
+def test_divergence_stops_before_pruning_good_checkpoints(tiny_run, tmp_path, tiny_config):
     """A resumed run at a huge rate diverges: it stops without saving, so the
     good checkpoints and last.keras stay as they were."""
     from epi_orm_keras.training import train
@@ -147,22 +146,22 @@ def test_divergence_stops_before_pruning_good_checkpoints(tiny_run, tmp_path):
     before = {p.name: p.stat().st_mtime_ns for p in run.glob("ckpt-*")}
     last = (run / "last.keras").read_bytes()
     lines = []
-    train(tiny_train_config(run, 40, lr=30.0), resume=True, log=lines.append, verbose=0)
+    train(tiny_config(run, 40, lr=30.0), resume=True, log=lines.append, verbose=0)
     assert any("diverged; stopping without saving" in line for line in lines), lines
     assert {p.name: p.stat().st_mtime_ns for p in run.glob("ckpt-*")} == before
     assert (run / "last.keras").read_bytes() == last
 
 
-def test_flag_checks_come_before_the_cache_build(tmp_path):
+def test_flag_checks_come_before_the_cache_build(tmp_path, tiny_config):
     from epi_orm_keras.training import TrainConfig, TrainConfigError, train
 
-    cfg = tiny_train_config(tmp_path / "run", 5, monitor="val_nothing_badpix_0.07")
+    cfg = tiny_config(tmp_path / "run", 5, monitor="val_nothing_badpix_0.07")
     start = time.perf_counter()
     with pytest.raises(TrainConfigError, match="monitor 'val_nothing_badpix_0.07' is not a "
                                                "validation score"):
         train(cfg, log=lambda *a: None)
     assert time.perf_counter() - start < 10
-    cfg = tiny_train_config(tmp_path / "run", 5, scene_share=("greek=0.5",))
+    cfg = tiny_config(tmp_path / "run", 5, scene_share=("greek=0.5",))
     with pytest.raises(TrainConfigError, match=r"scene shares name \['greek'\]"):
         train(cfg, log=lambda *a: None)
     assert not (tmp_path / "run" / "cache.h5").exists()

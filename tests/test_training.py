@@ -14,19 +14,9 @@ import numpy as np
 import pytest
 
 from epi_orm_keras import cache
-from epi_orm_keras.cache import CacheSettings
 from epi_orm_keras.config import ModelConfig
 
 ROOT = Path(__file__).resolve().parents[1]
-SMALL = (64, 64)
-
-
-def _data(**kw):
-    base = dict(data_dir=None, refocus=0, synthetic=1, synthetic_size=SMALL, texture_scenes=())
-    base.update(kw)
-    return CacheSettings(**base)
-
-
 def test_epoch_segments():
     from epi_orm_keras.training import epoch_segments
 
@@ -37,13 +27,13 @@ def test_epoch_segments():
     assert epoch_segments(60, 60, 20) == []
 
 
-def test_train_config_round_trip_and_flags():
+def test_train_config_round_trip_and_flags(tiny_data):
     """config.json -> TrainConfig -> config.json; train.py's flags and their
     defaults come from the dataclass fields."""
     import train as train_cli
     from epi_orm_keras.training import TrainConfig
 
-    cfg = TrainConfig(lr=3e-4, data=_data(val_scenes=("synthetic", "antinous")),
+    cfg = TrainConfig(lr=3e-4, data=tiny_data(val_scenes=("synthetic", "antinous")),
                       model=ModelConfig(filters=8, use_orm=False))
     again = TrainConfig.from_dict(json.loads(json.dumps({"run_id": "x", **cfg.to_dict()})))
     assert again == cfg
@@ -58,7 +48,7 @@ def test_train_config_round_trip_and_flags():
     assert resolved.model == ModelConfig(filters=8, use_orm=False)
 
 
-def test_small_model_learns_and_user_callbacks_see_validation(tmp_path):
+def test_small_model_learns_and_user_callbacks_see_validation(tmp_path, tiny_data):
     import keras
 
     from epi_orm_keras.model import build_model
@@ -77,7 +67,7 @@ def test_small_model_learns_and_user_callbacks_see_validation(tmp_path):
     model_cfg = ModelConfig(filters=16)
     cfg = TrainConfig(run_dir=str(tmp_path / "run"), epochs=2, steps_per_epoch=50,
                       batch_size=64, lr=1e-3, val_pixels=1024, checkpoint_every=1000, bn_batches=3,
-                      model=model_cfg, data=_data(synthetic=3, synthetic_size=(96, 96)))
+                      model=model_cfg, data=tiny_data(synthetic=3, synthetic_size=(96, 96)))
     record = Record()
     result = train(cfg, log=lambda *a: None, callbacks=[record], verbose=0)
     # The untrained model of the same seed, on the same validation pixels.
@@ -191,19 +181,28 @@ def test_sigkill_mid_epoch_and_resume_equals_an_uninterrupted_run(tmp_path):
     assert float(rows[1]["loss"]) == pytest.approx(float(ref_rows[1]["loss"]), rel=1e-4)
 
 
-def test_sigint_stops_with_a_checkpoint_at_that_step(tmp_path):
+def test_sigint_stops_with_a_checkpoint_at_that_step(tmp_path, capsys):
+    """Ctrl-C (SIGINT, sent to this process once epoch 1 is saved): train.py
+    stops at the end of the current step with a checkpoint of it, exit code 130."""
+    import threading
+
+    import train as train_cli
+
     run = tmp_path / "run"
-    cmd = _train_cmd(run)
+    cmd = _train_cmd(run)[2:]
     cmd[cmd.index("--checkpoint-every") + 1] = "1000"   # only the interrupt writes one mid-epoch
-    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                            text=True)
-    deadline = time.time() + 240
-    while time.time() < deadline and not list(run.glob("ckpt-000000020")):
-        time.sleep(0.02)
-    proc.send_signal(signal.SIGINT)
-    out, _ = proc.communicate(timeout=120)
-    assert proc.returncode == 130, out[-2000:]
-    assert "SIGINT at step" in out
+
+    def interrupt():
+        deadline = time.time() + 240
+        while time.time() < deadline and not (run / "ckpt-000000020" / "state.json").exists():
+            time.sleep(0.01)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    sender = threading.Thread(target=interrupt, daemon=True)
+    sender.start()
+    assert train_cli.main(cmd) == 130
+    sender.join(timeout=10)
+    assert "SIGINT at step" in capsys.readouterr().out
     steps = sorted(int(p.name.split("-")[1]) for p in run.glob("ckpt-*"))
     assert steps and 20 < steps[-1] < 60
     state = json.loads((run / f"ckpt-{steps[-1]:09d}" / "state.json").read_text())
@@ -236,14 +235,13 @@ def test_distribute_matches_single_device(tmp_path):
     assert losses["two"] == pytest.approx(losses["one"], rel=0.05), losses
 
 
-def test_resume_with_new_learning_rate_and_precise_bn(tiny_run, tmp_path):
+def test_resume_with_new_learning_rate_and_precise_bn(tiny_run, tmp_path, tiny_config):
     """--resume --lr: the new rate applies from the resumed step, the log
     records both; the resumed run's saved config is its starting point; the
     saved BN statistics are the precise-BN average of the epoch's own batches."""
     import keras
 
     import train as train_cli
-    from conftest import tiny_train_config
     from epi_orm_keras.model import batch_norm_layers
     from epi_orm_keras.run_folder import read_log, read_run_config
     from epi_orm_keras.training import train
@@ -251,7 +249,7 @@ def test_resume_with_new_learning_rate_and_precise_bn(tiny_run, tmp_path):
 
     run = tmp_path / "run"
     shutil.copytree(tiny_run[0], run)                  # 10 steps at lr 1e-3, epochs of 5
-    cfg = tiny_train_config(run, 10)
+    cfg = tiny_config(run, 10)
     resumed = train_cli.resolve_config(train_cli.parse_args(
         ["--run-dir", str(run), "--resume", "--steps", "15", "--lr", "2e-4"]))
     assert resumed.data == cfg.data and resumed.model == cfg.model and resumed.batch_size == 8
@@ -273,13 +271,12 @@ def test_resume_with_new_learning_rate_and_precise_bn(tiny_run, tmp_path):
                                    rtol=1e-5, err_msg=layer.name)
 
 
-def test_freeze_bn_keeps_the_file_statistics_and_resumes(tiny_run, tmp_path):
+def test_freeze_bn_keeps_the_file_statistics_and_resumes(tiny_run, tmp_path, tiny_config):
     """--freeze-bn: fine-tuning from a file trains the convolutions while every
     BN layer keeps the file's scale, offset and statistics (no precise BN), in
     checkpoints and after a resume with the optimizer state; it needs a file."""
     import keras
 
-    from conftest import tiny_train_config
     from epi_orm_keras.model import batch_norm_layers
     from epi_orm_keras.training import TrainConfigError, train
 
@@ -288,10 +285,10 @@ def test_freeze_bn_keeps_the_file_statistics_and_resumes(tiny_run, tmp_path):
     bn_before = {layer.name: [np.asarray(w) for w in layer.weights]
                  for layer in batch_norm_layers(source)}
     run = tmp_path / "frozen"
-    cfg = tiny_train_config(run, 5, init_weights=str(start), freeze_bn=True, augment="symmetries",
+    cfg = tiny_config(run, 5, init_weights=str(start), freeze_bn=True, augment="symmetries",
                             cache=str(tiny_run[0] / "cache.h5"))
     train(cfg, log=lambda *a: None, verbose=0)
-    train(tiny_train_config(run, 10, init_weights=str(start), freeze_bn=True,
+    train(tiny_config(run, 10, init_weights=str(start), freeze_bn=True,
                             augment="symmetries", cache=str(tiny_run[0] / "cache.h5")),
           resume=True, log=lambda *a: None, verbose=0)
     for name in ("ckpt-000000005", "ckpt-000000010"):
@@ -310,10 +307,10 @@ def test_freeze_bn_keeps_the_file_statistics_and_resumes(tiny_run, tmp_path):
     assert len(source.optimizer.variables) - len(model.optimizer.variables) == 2 * len(bn_before)
     assert json.loads((run / "config.json").read_text())["freeze_bn"] is True
     with pytest.raises(TrainConfigError, match="freeze_bn .* needs init_weights"):
-        tiny_train_config(tmp_path / "x", 5, freeze_bn=True)
+        tiny_config(tmp_path / "x", 5, freeze_bn=True)
 
 
-def test_warmup_cosine_schedule_values_and_resume(tmp_path):
+def test_warmup_cosine_schedule_values_and_resume(tmp_path, tiny_data):
     """WarmupCosine against hand-computed rates; a cosine run's log.csv holds
     the scheduled rate at each epoch end, a resume continues the schedule from
     the optimizer's restored step (and --steps stretches it), and a constant
@@ -339,7 +336,7 @@ def test_warmup_cosine_schedule_values_and_resume(tmp_path):
     cfg = TrainConfig(run_dir=str(run), total_steps=10, steps_per_epoch=5, batch_size=8,
                       lr=1e-3, lr_schedule="cosine", lr_warmup=2, lr_final=1e-5, val_pixels=50,
                       checkpoint_every=5, bn_batches=0, model=ModelConfig(filters=4),
-                      data=_data())
+                      data=tiny_data())
     train(cfg, log=lambda *x: None, verbose=0)
 
     def cosine(step, total):      # the rate after `step` optimizer updates
@@ -363,7 +360,7 @@ def test_warmup_cosine_schedule_values_and_resume(tmp_path):
               resume=True, log=lambda *x: None, verbose=0)
 
 
-def test_init_weights_bf16_and_a_nan_loss_stop(tmp_path):
+def test_init_weights_bf16_and_a_nan_loss_stop(tmp_path, tiny_data):
     """--init-weights copies a .keras model's weights in before the first step;
     a library caller asking for bf16 trains in bf16 (the model's dtype policy,
     saved with it; the global policy is left as it is);
@@ -392,7 +389,7 @@ def test_init_weights_bf16_and_a_nan_loss_stop(tmp_path):
     cfg = TrainConfig(run_dir=str(tmp_path / "run"), total_steps=10, steps_per_epoch=10,
                       batch_size=8, val_pixels=20, bn_batches=1, checkpoint_every=2,
                       init_weights=str(tmp_path / "start.keras"), model=ModelConfig(filters=4),
-                      precision="bf16", data=_data())
+                      precision="bf16", data=tiny_data())
     lines = []
     result = train(cfg, log=lines.append, callbacks=[probe], verbose=0)
     assert keras.config.dtype_policy().name == "float32"        # the model's, not global
@@ -415,11 +412,11 @@ def test_init_weights_bf16_and_a_nan_loss_stop(tmp_path):
     with pytest.raises(TrainConfigError, match=r"TrainConfig.scene_share \['antinous=0.5'\]: "
                                                r"scene shares name \['antinous'\]"):
         train(TrainConfig(run_dir=str(tmp_path / "r3"), scene_share=("antinous=0.5",),
-                          cache=str(tmp_path / "run" / "cache.h5"), data=_data()),
+                          cache=str(tmp_path / "run" / "cache.h5"), data=tiny_data()),
               log=lambda *a: None)
 
 
-def test_scene_without_gt_trains_with_the_photometric_loss(data_dir, tmp_path):
+def test_scene_without_gt_trains_with_the_photometric_loss(data_dir, tmp_path, tiny_data):
     """greek (no GT) as a self-supervised source beside a synthetic scene with
     GT: its samples carry no label, the loss is MAE + weight x photometric, and
     a test scene is refused as such a source."""
@@ -433,7 +430,7 @@ def test_scene_without_gt_trains_with_the_photometric_loss(data_dir, tmp_path):
 
     root = tmp_path / "hci"
     shutil.copytree(data_dir / "additional" / "greek", root / "additional" / "greek")
-    data = _data(data_dir=str(root), selfsup_scenes=("greek",))
+    data = tiny_data(data_dir=str(root), selfsup_scenes=("greek",))
     cfg = TrainConfig(run_dir=str(tmp_path / "run"), total_steps=4, steps_per_epoch=4,
                       batch_size=16, val_pixels=50, bn_batches=1, photometric_weight=0.5,
                       model=ModelConfig(filters=4), data=data)
@@ -456,17 +453,16 @@ def test_scene_without_gt_trains_with_the_photometric_loss(data_dir, tmp_path):
     got = float(keras.ops.convert_to_numpy(model.compute_loss(x=x, y=labels, y_pred=pred)))
     assert got == pytest.approx(float(want.mean()), rel=1e-5)
     with pytest.raises(cache.CacheError, match="'cotton' is one of the paper's reported scenes .*it cannot be a self-supervised scene"):
-        cache.fingerprint(_data(data_dir=str(data_dir), selfsup_scenes=("cotton",)))
+        cache.fingerprint(tiny_data(data_dir=str(data_dir), selfsup_scenes=("cotton",)))
 
 
-def test_weight_averaging_saves_the_average_and_resumes_exactly(tmp_path):
+def test_weight_averaging_saves_the_average_and_resumes_exactly(tmp_path, tiny_config):
     """--ema-momentum: best.keras/last.keras and the validation see the
     exponential moving average of the raw weights (numpy reference over the
     weights after every step), and a run resumed from an epoch-end checkpoint
     (the average in the model) ends with the same weights as the run itself."""
     import keras
 
-    from conftest import tiny_train_config
     from epi_orm_keras.training import TrainConfigError, train
 
     momentum = 0.8
@@ -478,7 +474,7 @@ def test_weight_averaging_saves_the_average_and_resumes_exactly(tmp_path):
             Raw.steps.append([np.array(v) for v in self.model.trainable_weights])
 
     run = tmp_path / "run"
-    cfg = tiny_train_config(run, 10, ema_momentum=momentum, bn_batches=0)
+    cfg = tiny_config(run, 10, ema_momentum=momentum, bn_batches=0)
     train(cfg, log=lambda *a: None, verbose=0, callbacks=[Raw()])
     average = [w.copy() for w in Raw.steps[0]]
     for step in Raw.steps[1:5]:
@@ -494,14 +490,14 @@ def test_weight_averaging_saves_the_average_and_resumes_exactly(tmp_path):
     resumed = tmp_path / "resumed"
     shutil.copytree(run, resumed)
     shutil.rmtree(resumed / "ckpt-000000010")
-    cfg2 = tiny_train_config(resumed, 10, ema_momentum=momentum, bn_batches=0)
+    cfg2 = tiny_config(resumed, 10, ema_momentum=momentum, bn_batches=0)
     train(cfg2, resume=True, log=lambda *a: None, verbose=0)
     for a, b in zip(keras.saving.load_model(run / "last.keras").weights,
                     keras.saving.load_model(resumed / "last.keras").weights):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
     with pytest.raises(TrainConfigError, match="made with ema_momentum 0.8; it resumes with the "
                                                "same --ema-momentum, not 0"):
-        train(tiny_train_config(resumed, 15, bn_batches=0), resume=True, log=lambda *a: None,
+        train(tiny_config(resumed, 15, bn_batches=0), resume=True, log=lambda *a: None,
               verbose=0)
     with pytest.raises(TrainConfigError, match=r"ema_momentum must be in \[0, 1\), got 1.0"):
-        tiny_train_config(run, 10, ema_momentum=1.0)
+        tiny_config(run, 10, ema_momentum=1.0)
