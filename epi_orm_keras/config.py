@@ -44,6 +44,15 @@ def check_input_y_order(value: str, owner: str = "input_y_order") -> str:
     return value
 
 
+def _known_fields(cls, values: dict) -> dict:
+    """``values`` as a new dict; ValueError naming any key that is not a field of ``cls``."""
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} fields {unknown}; known: {sorted(known)}")
+    return dict(values)
+
+
 @dataclasses.dataclass(frozen=True)
 class PatchConfig:
     """Geometry of one EPI patch pair (paper Sec. 3.1).
@@ -149,11 +158,7 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> "ModelConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown ModelConfig fields {unknown}; known: {sorted(known)}")
-        return cls(**values)
+        return cls(**_known_fields(cls, values))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -231,10 +236,7 @@ class CacheSettings:
     @classmethod
     def from_dict(cls, values: dict) -> "CacheSettings":
         """Inverse of ``dataclasses.asdict`` (JSON lists back to tuples)."""
-        values = dict(values)
-        unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise ValueError(f"unknown CacheSettings fields {unknown}")
+        values = _known_fields(cls, values)
         if "patch" in values:
             values["patch"] = PatchConfig(**values["patch"])
         for name in ("synthetic_size", "val_scenes", "texture_scenes", "holdout_scenes",
@@ -356,11 +358,7 @@ class TrainConfig:
         Raises:
             ValueError: unknown or invalid fields.
         """
-        values = {k: v for k, v in values.items() if k != "run_id"}
-        unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise ValueError(f"unknown TrainConfig fields {unknown}")
-        return cls(**values)
+        return cls(**_known_fields(cls, {k: v for k, v in values.items() if k != "run_id"}))
 
 
 BUNDLED_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "epi_orm_hci.keras"

@@ -224,8 +224,10 @@ def test_distribute_matches_single_device(tmp_path):
         cmd[cmd.index("--steps") + 1] = "10"
         cmd[cmd.index("--steps-per-epoch") + 1] = "10"
     # The two-replica run in a subprocess, beside the single-device one in this process.
-    two = subprocess.Popen(cmds["two"], env=_env(), stdout=subprocess.PIPE,
-                           stderr=subprocess.PIPE, text=True)
+    # One thread per op: the replicas' collectives wait on each other, and with
+    # the cores shared (the other test worker) oversubscribed pools stall them.
+    two = subprocess.Popen(cmds["two"], env=dict(_env(), TF_NUM_INTRAOP_THREADS="1"),
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     with contextlib.redirect_stdout(open(os.devnull, "w")):
         assert train_cli.main(cmds["one"][2:]) == 0
     stdout, stderr = two.communicate(timeout=300)
