@@ -52,7 +52,7 @@ VARIANTS = {
     "photometric": ("full + photometric loss on greek, kitchen, rosemary, vinyl",
                     dict(use_orm=True, refocus=8, synthetic=8, selfsup=True)),
     "augment": ("full + augmentations (mirror, flip, transpose, gamma, gain, noise)",
-                dict(use_orm=True, refocus=8, synthetic=8, augment=True)),
+                dict(use_orm=True, refocus=8, synthetic=8, augment="all")),
     "rendered-8": ("8 rendered light fields in place of the synthetic planes",
                    dict(use_orm=True, refocus=8, synthetic=0, rendered=8)),
     "rendered": ("all rendered light fields in place of the synthetic planes",
@@ -192,7 +192,7 @@ def main(argv=None) -> int:
                           cache=str(args.out / f"cache_r{variant['refocus']}_s{variant['synthetic']}"
                                     f"{'_selfsup' if selfsup else ''}"
                                     f"{f'_rendered{n_rendered}' if rendered else ''}.h5"),
-                          photometric_weight=weight, augment=variant.get("augment", False),
+                          photometric_weight=weight, augment=variant.get("augment", "none"),
                           scene_share=variant.get("scene_share", ()),
                           data=data, model=model_cfg)
         start = time.perf_counter()
