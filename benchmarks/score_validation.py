@@ -26,6 +26,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 SETS = ("synthetic_val", "antinous_holdout")
 COTTON = "cotton (every 5th pixel; reported only)"
+RENDERED = "rendered_val"
+RENDERED_PIXELS = 1024
+"""Pixels of each rendered validation scene (8 scenes: 8,192, as each other set)."""
 
 
 def binomial_spread(percent: float, n: int) -> float:
@@ -45,13 +48,18 @@ def main(argv=None) -> int:
     parser.add_argument("--precision", choices=("fp32", "bf16"), default="bf16")
     parser.add_argument("--no-cotton", action="store_true", help="skip the reported cotton sample")
     parser.add_argument("--batch-size", type=int, default=1024)
+    parser.add_argument("--render-dirs", type=Path, nargs="*", default=(),
+                        help="folders of rendered scenes (render/render.sh): 1,024 pixels of "
+                             "each, pooled as the set 'rendered_val' (RESULTS.md)")
+    parser.add_argument("--only-rendered", action="store_true",
+                        help="score the rendered set only")
     args = parser.parse_args(argv)
     labels = args.labels or [str(p) for p in args.weights]
     if len(labels) != len(args.weights):
         parser.error("--labels needs one label per --weights file")
 
     import numpy as np
-    from tta import pixel_sets, symmetric_set_predictions
+    from tta import pixel_sets, rendered_sets, symmetric_set_predictions
 
     from epi_orm_keras import lightfield, metrics, runtime, weights
     from epi_orm_keras.inference import inference_model
@@ -62,22 +70,33 @@ def main(argv=None) -> int:
         parser.error("no dataset: pass --data-dir or set $EPI_ORM_DATA")
     args.cache_dir.mkdir(parents=True, exist_ok=True)
     policy = runtime.dtype_policy_name(args.precision)
-    sets = pixel_sets(data_dir, args.cache_dir, 8192, 0)
-    names = list(SETS) + ([] if args.no_cotton else [COTTON])
+    sets = {} if args.only_rendered else pixel_sets(data_dir, args.cache_dir, 8192, 0)
+    names = [] if args.only_rendered else list(SETS) + ([] if args.no_cotton else [COTTON])
+    rendered = {}
+    for folder in args.render_dirs:
+        rendered.update(rendered_sets(folder, RENDERED_PIXELS))
+    if rendered:
+        names.append(RENDERED)
     results = json.loads(args.out.read_text()) if args.out.is_file() else {}
     for label, path in zip(labels, args.weights):
         model, cfg, _ = weights.load_model_file(path)
         model = inference_model(model, dtype=policy)
         entry = {"path": str(path), "sha256": file_sha256(path), "precision": args.precision}
         for name in names:
-            preds, truth = symmetric_set_predictions(model, cfg.input_y_order, sets[name],
-                                                     args.batch_size)
+            if name == RENDERED:           # the rendered scenes' pixels, pooled
+                parts = [symmetric_set_predictions(model, cfg.input_y_order, one,
+                                                   args.batch_size) for one in rendered.values()]
+                preds = np.concatenate([p for p, _ in parts], axis=1)
+                truth = np.concatenate([t for _, t in parts])
+            else:
+                preds, truth = symmetric_set_predictions(model, cfg.input_y_order, sets[name],
+                                                         args.batch_size)
             for kind, pred in (("single", preds[0]), ("tta", np.median(preds, axis=0))):
                 figures = metrics.summarise_errors(pred - truth)
                 figures["badpix_0.07_spread"] = binomial_spread(figures["badpix_0.07"], truth.size)
                 figures["pixels"] = int(truth.size)
                 entry[f"{name}/{kind}"] = figures
-        results[label] = entry
+        results[label] = {**results.get(label, {}), **entry}
         lightfield.write_atomic(args.out, json.dumps(results, indent=2).encode())
     print("| weights | " + " | ".join(f"{n} single | {n} --tta" for n in names) + " |")
     for label, entry in results.items():

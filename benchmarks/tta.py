@@ -57,6 +57,32 @@ def pixel_sets(data_dir: Path, out: Path, n_pixels: int, seed: int) -> dict:
     return sets
 
 
+def rendered_sets(render_dir: Path, n_per_scene: int, seed: int = 0) -> dict:
+    """``{scene: (stacks, labels, ys, xs)}``: ``n_per_scene`` pixels of each
+    rendered scene folder (with GT) under ``render_dir``, drawn with numpy's
+    ``seed`` from the HCI evaluation region (border excluded)."""
+    import numpy as np
+
+    from epi_orm_keras import epi, hci, lightfield
+
+    folders = [p for p in sorted(Path(render_dir).iterdir())
+               if p.is_dir() and (p / hci.GT_FILE).is_file()]
+    if not folders:
+        raise SystemExit(f"error: {render_dir}: no rendered scene folder with {hci.GT_FILE}")
+    rng = np.random.default_rng(seed)
+    sets = {}
+    for folder in folders:
+        lf = lightfield.read_light_field(folder)
+        border = hci.EVAL_BORDER
+        ys, xs = np.mgrid[border:lf.shape[0] - border, border:lf.shape[1] - border]
+        ys, xs = ys.ravel(), xs.ravel()
+        keep = np.isfinite(lf.gt_disp[ys, xs])
+        pick = rng.choice(int(keep.sum()), n_per_scene, replace=False)
+        ys, xs = ys[keep][pick], xs[keep][pick]
+        sets[folder.name] = (epi.stacks_from_light_field(lf), lf.gt_disp[ys, xs], ys, xs)
+    return sets
+
+
 def symmetric_set_predictions(model, input_y_order: str, pixel_set, batch_size: int):
     """The model's predictions for the 8 symmetric copies of every pixel of a
     :func:`pixel_sets` entry, cut in ``input_y_order``.
