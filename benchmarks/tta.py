@@ -64,11 +64,10 @@ def rendered_sets(render_dir: Path, n_per_scene: int, seed: int = 0) -> dict:
     import numpy as np
 
     from epi_orm_keras import epi, hci, lightfield
+    from epi_orm_keras.config import CacheSettings
+    from epi_orm_keras.sources import rendered_scenes
 
-    folders = [p for p in sorted(Path(render_dir).iterdir())
-               if p.is_dir() and (p / hci.GT_FILE).is_file()]
-    if not folders:
-        raise SystemExit(f"error: {render_dir}: no rendered scene folder with {hci.GT_FILE}")
+    folders = rendered_scenes(CacheSettings(render_dirs=(str(render_dir),)))
     rng = np.random.default_rng(seed)
     sets = {}
     for folder in folders:

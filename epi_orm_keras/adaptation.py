@@ -24,7 +24,7 @@ from . import epi
 from .cache import CachedSource, labelled_centres
 from .config import PseudoLabelConfig
 from .inference import inference_model
-from .model import batch_norm_layers, config_from_model
+from .model import config_from_model
 from .pseudo_gt import coverage, pseudo_gt
 from .pseudo_labels import teacher_maps
 from .sampling import PatchDataset
@@ -73,19 +73,19 @@ def adapt(model: keras.Model, lf, settings: AdaptSettings, batch_size: int = 512
     start = time.perf_counter()
     patch = config_from_model(model).patch
     stacks = epi.stacks_from_light_field(lf, patch)
-    median, spread = teacher_maps(inference_model(model, dtype=dtype), stacks, settings.stride, batch_size,
-                                  progress=False)
+    median, spread = teacher_maps(inference_model(model, dtype=dtype), stacks, settings.stride,
+                                  batch_size, progress=False)
     label = pseudo_gt(median, spread, settings.threshold)
     record = {"steps": settings.steps, "threshold": settings.threshold, "stride": settings.stride,
               "lr": settings.lr, "coverage": coverage(label, settings.stride),
               "labelled_pixels": int(np.isfinite(label).sum())}
-    student = type(model).from_config({**model.get_config(), "dtype": dtype or model.policy})
+    # BN frozen: inference mode, the trained statistics (model.BN_MODES).
+    student = type(model).from_config({**model.get_config(), "dtype": dtype or model.policy,
+                                       "batch_norm": "frozen"})
     student.set_weights(model.get_weights())
     if record["labelled_pixels"] and settings.steps:
         source = CachedSource(lf.name, 0.0, stacks, label, None,
                               labelled_centres(label, patch.margin))
-        for layer in batch_norm_layers(student):
-            layer.trainable = False           # inference-mode BN: the trained statistics
         compile_model(student, settings.lr)
         batches = PatchDataset([[source]], settings.batch_size, settings.steps, settings.seed)
         student.fit(batches, epochs=1, shuffle=False, verbose=0)

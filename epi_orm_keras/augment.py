@@ -26,6 +26,7 @@ import dataclasses
 
 import numpy as np
 
+from .config import AUGMENTATIONS
 from .lightfield import LightField
 
 
@@ -140,7 +141,7 @@ def settings_for(name: str) -> AugmentSettings | None:
         return AugmentSettings(gamma=(1.0, 1.0), gain=(1.0, 1.0), noise=0.0)
     if name == "all":
         return AugmentSettings()
-    raise ValueError(f"augment must be one of none, symmetries, all, got {name!r}")
+    raise ValueError(f"augment must be one of {', '.join(AUGMENTATIONS)}, got {name!r}")
 
 
 def augment_batch(px, py, rng: np.random.Generator, settings: AugmentSettings = AugmentSettings()):
@@ -163,6 +164,8 @@ def augment_batch(px, py, rng: np.random.Generator, settings: AugmentSettings = 
     for i in range(batch):
         a, b = apply_symmetry(px[i:i + 1], py[i:i + 1], tuple(chosen[:, i]))
         px[i], py[i] = a[0].copy(), b[0].copy()     # a, b may view each other's rows
+    if settings.gamma == (1, 1) and settings.gain == (1, 1) and settings.noise == 0:
+        return px, py                               # no photometric change ("symmetries")
     gamma = np.exp(rng.uniform(np.log(settings.gamma[0]), np.log(settings.gamma[1]), batch))
     gain = rng.uniform(settings.gain[0], settings.gain[1], (batch, channels))
     shape = (batch, 1, 1, channels)

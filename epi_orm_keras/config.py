@@ -334,8 +334,9 @@ class TrainConfig:
         if not problems and not 0.0 <= self.ema_momentum < 1.0:
             problems.append(f"TrainConfig.ema_momentum must be in [0, 1), got {self.ema_momentum}")
         if not problems and self.freeze_bn and (self.init_weights is None or self.fused_bn):
-            problems.append("TrainConfig.freeze_bn fine-tunes the BN statistics of init_weights: "
-                            "it needs init_weights and the Keras BN layer (not fused_bn)")
+            problems.append("TrainConfig.freeze_bn keeps the BN statistics of init_weights while "
+                            "fine-tuning: it needs init_weights and the Keras BN layer (not "
+                            "fused_bn)")
         if not problems and self.lr_schedule == "cosine" and self.lr_final > self.lr:
             problems.append(f"TrainConfig.lr_final ({self.lr_final:g}) must not exceed lr "
                             f"({self.lr:g}): the cosine schedule decays from lr to lr_final")

@@ -90,11 +90,12 @@ BN_MODES = ("layer", "frozen", "fused", "folded")
 """How :func:`build_model` builds a block's BN: "layer", Keras'
 ``BatchNormalization`` (the default); "frozen", the same layer not trainable,
 so that it runs in inference mode in training too and its statistics, scale
-and offset stay as loaded (fine-tuning, ``train.py --freeze-bn``); "fused", ``epi_orm_keras.layers.BatchNormalization``
-(the same variables and files, TensorFlow's fused kernel: faster training, not
-the default because its bf16 training has not been shown to reach the same
-loss, benchmarks/RESULTS.md); or "folded", left out (folded into the
-convolution before it by :func:`fold_batch_norm`)."""
+and offset stay as loaded (fine-tuning: ``train.py --freeze-bn``, test-time
+adaptation); "fused", ``epi_orm_keras.layers.BatchNormalization`` (the same
+variables and files, TensorFlow's fused kernel: faster training, not the
+default because its bf16 training has not been shown to reach the same loss,
+benchmarks/RESULTS.md); or "folded", left out (folded into the convolution
+before it by :func:`fold_batch_norm`)."""
 
 def apply_conv_block(x, filters: int, kernel, names, initializer="glorot_uniform",
                      batch_norm="layer"):

@@ -29,7 +29,7 @@ def training_scene_paths(settings: CacheSettings, warn: bool = False) -> list:
         CacheError: a test scene among them; a render folder missing or
             holding no scene with GT.
     """
-    scenes = _additional_scenes(settings, warn) + _rendered_scenes(settings)
+    scenes = _additional_scenes(settings, warn) + rendered_scenes(settings)
     seen = {}
     for scene in scenes:
         if scene.name in seen:
@@ -39,7 +39,12 @@ def training_scene_paths(settings: CacheSettings, warn: bool = False) -> list:
     return scenes
 
 
-def _rendered_scenes(settings: CacheSettings) -> list:
+def rendered_scenes(settings: CacheSettings) -> list:
+    """The scene folders (with GT) of ``settings.render_dirs``; test scenes refused.
+
+    Raises:
+        CacheError: a folder that is missing or holds no scene with GT.
+    """
     found = []
     for folder in map(Path, settings.render_dirs):
         if not folder.is_dir():

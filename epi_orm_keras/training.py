@@ -217,8 +217,9 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
     """Run (or resume) training with ``model.fit``.
 
     Args:
-
-
+        cfg: :class:`TrainConfig`; its precision becomes the model's dtype
+            policy (Keras' global policy is left as it is); its backend must
+            be the one Keras runs on.
         resume: continue from the newest complete ``ckpt-*`` of the run in
             ``cfg.run_dir`` (same step, optimizer state and batch stream),
             falling back to older ones. A ``cfg.lr`` other than the
