@@ -375,3 +375,54 @@ def _short(exc: Exception, limit: int = 600) -> str:
     kilobytes: it prints the target variable's values)."""
     text = " ".join(str(exc).split("Target variable:")[0].split())   # one paragraph
     return text if len(text) <= limit else text[:limit] + f" ... [{len(text) - limit} more characters]"
+
+
+def average_models(paths, dtype: str = "float32"):
+    """The uniform average of several models' weights ("model soup"): a
+    weight-space ensemble of fine-tunes from one start, one network's cost.
+
+    Why: fine-tunes of the same weights with BN frozen share their BN
+    statistics and stay in one basin, where the average of the weights is a
+    network of its own (Wortsman et al., "Model soups", ICML 2022); it is the
+    across-run counterpart of the optimizer's EMA. Not the paper's method.
+
+    Args:
+        paths: two or more model files (:func:`load_model_file`) of one
+            architecture and ``input_y`` order.
+        dtype: dtype policy of the returned model.
+
+    Returns:
+        (model, cfg): an :class:`~epi_orm_keras.model.EPIORM` with plain BN
+        layers whose every variable is the mean of the files' (float64 mean,
+        stored as float32), and its :class:`ModelConfig`.
+
+    Raises:
+        WeightsError: fewer than two files, or files of different
+            architectures or view orders (named).
+    """
+    from .model import build_model, weighted_layer_names
+
+    paths = [Path(p) for p in paths]
+    if len(paths) < 2:
+        raise WeightsError(f"averaging needs two or more model files, got {len(paths)}")
+    sums, cfg = None, None
+    for path in paths:
+        model, this_cfg, _ = load_model_file(path)
+        if cfg is None:
+            cfg = this_cfg
+        elif this_cfg != cfg:
+            diff = {k: (v, this_cfg.to_dict()[k]) for k, v in cfg.to_dict().items()
+                    if this_cfg.to_dict()[k] != v}
+            raise WeightsError(f"{path}: another network than {paths[0]} ({diff}); only one "
+                               "architecture and view order can be averaged")
+        layer_weights = {name: model.get_layer(name).get_weights()
+                         for name in weighted_layer_names(model)}
+        if sums is None:
+            sums = {name: [w.astype(np.float64) for w in ws] for name, ws in layer_weights.items()}
+        else:
+            for name, ws in layer_weights.items():
+                sums[name] = [s + w for s, w in zip(sums[name], ws)]
+    out = build_model(cfg, dtype=dtype)
+    for name, ws in sums.items():
+        out.get_layer(name).set_weights([(w / len(paths)).astype(np.float32) for w in ws])
+    return out, cfg
