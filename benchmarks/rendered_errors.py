@@ -107,7 +107,9 @@ def main(argv=None) -> int:
     for name, (stacks, _, ys, xs) in sets.items():
         folder = args.render_dir / name
         classes.append(pixel_classes(folder, ys, xs))
-        contrast.append(local_contrast(lightfield.read_light_field(folder).centre, ys, xs))
+        # The centre view, from the stacks already read (not the views again).
+        centre = stacks.rows[:, stacks.n_views // 2, stacks.margin:stacks.margin + stacks.shape[1]]
+        contrast.append(local_contrast(centre, ys, xs))
     classes, contrast = np.concatenate(classes), np.concatenate(contrast)
     edges = np.quantile(contrast, [0, 0.25, 0.5, 0.75, 1])
     groups = {name: classes == i for i, name in enumerate(CLASSES)}

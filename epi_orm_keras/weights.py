@@ -411,8 +411,8 @@ def average_models(paths, dtype: str = "float32"):
         if cfg is None:
             cfg = this_cfg
         elif this_cfg != cfg:
-            diff = {k: (v, this_cfg.to_dict()[k]) for k, v in cfg.to_dict().items()
-                    if this_cfg.to_dict()[k] != v}
+            first, this = cfg.to_dict(), this_cfg.to_dict()
+            diff = {k: (first[k], this[k]) for k in first if first[k] != this[k]}
             raise WeightsError(f"{path}: another network than {paths[0]} ({diff}); only one "
                                "architecture and view order can be averaged")
         layer_weights = {name: model.get_layer(name).get_weights()
