@@ -61,19 +61,21 @@ def weights_labels(paths) -> list[str]:
 
 def _light_fields(args):
     """Yield LightFields lazily (one in memory at a time); every scene name is
-    resolved before the first is read, so a typo fails before any work."""
-    from epi_orm_keras import lightfield, synthetic
+    resolved, and every output name checked for a collision, before the first
+    is read, so a typo fails before any work."""
+    from epi_orm_keras import formats, lightfield, synthetic
 
     for folder in args.lf_dir:
         if not folder.is_dir():
-            raise lightfield.LightFieldError(f"--lf-dir {folder}: light-field folder not found")
+            raise formats.LightFieldError(f"--lf-dir {folder}: light-field folder not found")
     data_dir = lightfield.resolve_data_dir(args.data_dir)
     scenes = args.scene
+    generated = None
     if args.synthetic or (not scenes and not args.lf_dir and data_dir is None):
         if not args.synthetic:
             print("no dataset found (set --data-dir or $EPI_ORM_DATA): evaluating a generated "
                   f"synthetic scene (seed {args.synthetic_seed}) with exact GT")
-        yield synthetic.generate_light_field(args.synthetic_seed)
+        generated = f"synthetic_{args.synthetic_seed}"
     elif not scenes and not args.lf_dir:
         scenes = ("cotton",)
         print("no --scene or --lf-dir given: evaluating cotton, a reported scene of the paper "
@@ -81,20 +83,24 @@ def _light_fields(args):
     paths = []
     if scenes:
         if data_dir is None:
-            raise lightfield.LightFieldError("no dataset folder: pass --data-dir or set $EPI_ORM_DATA")
+            raise formats.LightFieldError("no dataset folder: pass --data-dir or set $EPI_ORM_DATA")
         names = sorted(lightfield.list_scenes(data_dir)) if tuple(scenes) == ("all",) else scenes
         paths = [lightfield.find_scene(name, data_dir) for name in names]
     paths += list(args.lf_dir)
     # Outputs are named by the folder's name: two folders of one name would overwrite each other.
-    by_name = {}
+    by_name = {generated: f"the --synthetic scene {generated}"} if generated else {}
     for path in paths:
-        if path.name in by_name and by_name[path.name].resolve() != path.resolve():
-            raise lightfield.LightFieldError(
+        if path.name in by_name and (isinstance(by_name[path.name], str)
+                                     or by_name[path.name].resolve() != path.resolve()):
+            raise formats.LightFieldError(
                 f"two scenes named {path.name!r}: {by_name[path.name]} and {path}; their outputs "
                 f"(disp_maps/{path.name}.pfm, ...) would overwrite each other: rename one folder")
         by_name[path.name] = path
+    if generated:
+        yield synthetic.generate_light_field(args.synthetic_seed)
     for path in by_name.values():
-        yield lightfield.read_light_field(path)
+        if not isinstance(path, str):
+            yield lightfield.read_light_field(path)
 
 
 def _order_source(args, report) -> str:
@@ -105,7 +111,22 @@ def _order_source(args, report) -> str:
     return "recorded with the weights: the layout they were trained on"
 
 
-def main(argv=None) -> int:
+def main(argv=None, scene_model=None) -> int:
+    """Evaluate as the command line says (module docstring).
+
+    Args:
+        argv: the flags (None: ``sys.argv``).
+        scene_model: the seam through which a study changes the network per
+            scene from above (``experiments/self_training/adapt.py``):
+            ``scene_model(trained, lf, batch_size, policy) -> (model, record)``
+            returns the model to predict ``lf`` with (BN not folded) and a
+            record (``"label"`` appended to the row's name, ``"seconds"``
+            added to the runtime, the rest written to metrics.json), or
+            (None, None) for the weights as they are. None: the paper's path.
+
+    Returns:
+        The exit code: 0, or 2 after a one-line error.
+    """
     args = parse_args(argv)
     from epi_orm_keras import runtime
 
@@ -114,9 +135,12 @@ def main(argv=None) -> int:
     except runtime.RuntimeSettingError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    from epi_orm_keras import augment, evaluation, inference, lightfield, weights
+    from epi_orm_keras import evaluation, formats, inference, lightfield, symmetry, weights
 
-    policy = runtime.dtype_policy_name(args.mixed_precision)
+    precision, reason = runtime.resolve_precision(args.mixed_precision)
+    if args.mixed_precision == "auto":
+        print(f"--mixed-precision auto: {precision} ({reason})")
+    policy = runtime.dtype_policy_name(precision)
     paths = list(args.weights) or [BUNDLED_WEIGHTS]
     for path in paths:
         if not path.is_file():
@@ -128,9 +152,9 @@ def main(argv=None) -> int:
                 print(f"error: {path}: weights file not found", file=sys.stderr)
             return 2
     try:
-        lightfield.check_output_dir(args.out, "--out")
+        formats.check_output_dir(args.out, "--out")
     except OSError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {formats.os_error_line(exc)}", file=sys.stderr)
         return 2
     entries = []
     for label, path in zip(weights_labels(paths), paths):
@@ -150,16 +174,9 @@ def main(argv=None) -> int:
                         "out": out, "description": {
                             "label": label, "path": str(path), "out": str(out),
                             "input_y_order": cfg.input_y_order, "input_y_order_source": source,
-                            "format": "keras2" if report is not None else "keras3"}})
-    symmetries = augment.SYMMETRIES if args.tta else None
-    adapt_settings = None
-    if args.adapt:
-        from epi_orm_keras import adaptation
-
-        adapt_settings = adaptation.AdaptSettings(steps=args.adapt, threshold=args.adapt_threshold,
-                                                  stride=args.adapt_stride)
-        print(f"--adapt {args.adapt}: each scene's own confident pseudo labels fine-tune a copy "
-              "of the weights first (not the paper's method; its time is in the runtime)")
+                            "format": "keras2" if report is not None else "keras3",
+                            "precision": precision, "precision_reason": reason}})
+    symmetries = symmetry.SYMMETRIES if args.tta else None
     if symmetries:
         print(f"--tta: each pixel the median over {len(symmetries)} symmetric copies of its "
               "patches")
@@ -171,20 +188,20 @@ def main(argv=None) -> int:
             print(f"{lf.name}: {lf.shape[0]}x{lf.shape[1]}, {len(lf.views)} views")
             compared = []
             for entry in entries:
-                model, adapted = entry["model"], None
-                if args.adapt:
-                    student, adapted = adaptation.adapt(entry["trained"], lf, adapt_settings,
-                                                        args.batch_size, dtype=policy)
-                    model = inference.inference_model(student, fold=not args.keep_batch_norm)
+                model, changed = entry["model"], None
+                if scene_model is not None:
+                    student, changed = scene_model(entry["trained"], lf, args.batch_size, policy)
+                    if student is not None:
+                        model = inference.inference_model(student, fold=not args.keep_batch_norm)
                 result = evaluation.evaluate_light_field(
                     model, lf, entry["out"], args.batch_size,
                     progress=not args.no_progress, patch=entry["cfg"].patch,
                     symmetries=symmetries,
-                    extra_runtime_s=adapted["seconds"] if adapted else 0.0)
-                # Adapted figures are rows of their own, never the paper comparison.
-                result["weights"] = entry["label"] + (f" +adapt {args.adapt}" if adapted else "")
-                if adapted:
-                    result["adapt"] = adapted
+                    extra_runtime_s=changed["seconds"] if changed else 0.0)
+                # A study's figures are rows of their own, never the paper comparison.
+                result["weights"] = entry["label"] + (changed["label"] if changed else "")
+                if changed:
+                    result["study"] = changed
                 results.append(result)
                 compared.append((entry["label"], result["disparity"], result.get("metrics")))
                 if len(entries) > 1:
@@ -198,12 +215,12 @@ def main(argv=None) -> int:
             # After every scene, so that an interrupted run keeps the scenes it finished.
             evaluation.write_metrics(results, args.out / "metrics.json", weights=described)
             table = evaluation.format_table(results)
-            lightfield.write_atomic(args.out / "table.txt", (table + "\n").encode())
-    except lightfield.LightFieldError as exc:
+            formats.write_atomic(args.out / "table.txt", (table + "\n").encode())
+    except formats.LightFieldError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:           # a full disk, a read-only --out: one line, no traceback
-        print(f"error: {exc.strerror or exc}", file=sys.stderr)
+        print(f"error: {formats.os_error_line(exc)}", file=sys.stderr)
         return 2
     print(table)
     print(f"outputs in {args.out}")

@@ -18,15 +18,17 @@ given here change it.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 from pathlib import Path
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(prog: str | None = None, description: str | None = None
+                 ) -> argparse.ArgumentParser:
     from epi_orm_keras import cli
     from epi_orm_keras.config import CacheSettings, ModelConfig, TrainConfig
 
-    parser = argparse.ArgumentParser(description=__doc__,
+    parser = argparse.ArgumentParser(prog=prog, description=description or __doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     cli.add_config_arguments(parser, TrainConfig, "training")
     cli.add_config_arguments(parser, CacheSettings, "training data (the patch cache)")
@@ -40,11 +42,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def parse_args(argv=None):
+def parse_args(argv=None, parser=None):
     from epi_orm_keras import cli
     from epi_orm_keras.config import CacheSettings, ModelConfig, TrainConfig
 
-    parser = build_parser()
+    parser = parser or build_parser()
     args = parser.parse_args(argv)
     cli.check_config_arguments(parser, args, TrainConfig)
     cli.check_config_arguments(parser, args, CacheSettings)
@@ -63,8 +65,6 @@ def resolve_config(args):
     Raises:
         RunFolderError: the run folder's config.json cannot be read.
     """
-    import dataclasses
-
     from epi_orm_keras import cli, lightfield
     from epi_orm_keras.config import CacheSettings, ModelConfig, TrainConfig
     from epi_orm_keras.training import read_run_config
@@ -87,13 +87,13 @@ def resolve_config(args):
 
 def _check_paths(args) -> str | None:
     """An error message for a path that cannot work, before any heavy work."""
-    from epi_orm_keras import lightfield
+    from epi_orm_keras import formats, lightfield
     from epi_orm_keras.config import TrainConfig
 
     try:
         lightfield.given_data_dir(getattr(args, "data_dir", None))
-        lightfield.check_output_dir(getattr(args, "run_dir", TrainConfig.run_dir), "--run-dir")
-    except (lightfield.LightFieldError, OSError) as exc:
+        formats.check_output_dir(getattr(args, "run_dir", TrainConfig.run_dir), "--run-dir")
+    except (formats.LightFieldError, OSError) as exc:
         return str(exc)
     init = getattr(args, "init_weights", None)
     if init and not Path(init).is_file():
@@ -101,7 +101,19 @@ def _check_paths(args) -> str | None:
     cache = getattr(args, "cache", None)
     if cache and Path(cache).is_dir():
         return f"--cache {cache}: is a folder, expected a file path"
+    if cache:
+        try:
+            lightfield_formats_check(Path(cache).parent, "--cache")
+        except OSError as exc:
+            return str(exc.strerror or exc)
     return None
+
+
+def lightfield_formats_check(folder: Path, flag: str) -> None:
+    """``formats.check_output_dir`` (imported here: the module imports no package at load)."""
+    from epi_orm_keras import formats
+
+    formats.check_output_dir(folder, flag)
 
 
 def _split_cpu(backend: str, count: int) -> None:
@@ -117,10 +129,22 @@ def _split_cpu(backend: str, count: int) -> None:
             cpu, [tf.config.LogicalDeviceConfiguration() for _ in range(count)])
 
 
-def main(argv=None) -> int:
+def main(argv=None, hooks=None, parser=None) -> int:
+    """Train as the command line says (module docstring).
+
+    Args:
+        argv: the flags (None: ``sys.argv``).
+        hooks: a factory ``hooks(args) -> training.TrainingHooks``: the seam
+            through which a study's CLI (``experiments/<study>/train.py``)
+            trains with its transform or loss; None: the paper's recipe.
+        parser: the study's parser (:func:`build_parser` plus its flags).
+
+    Returns:
+        The exit code: 0, 2 after a one-line error, 130 when interrupted.
+    """
     from epi_orm_keras import runtime
 
-    args = parse_args(argv)           # the config classes import no Keras
+    args = parse_args(argv, parser)           # the config classes import no Keras
     try:
         backend = runtime.select_backend(getattr(args, "backend", None))
     except runtime.RuntimeSettingError as exc:
@@ -132,23 +156,30 @@ def main(argv=None) -> int:
         return 2
     if args.cpu_devices:
         _split_cpu(backend, args.cpu_devices)
-    from epi_orm_keras import cache, lightfield
+    from epi_orm_keras import cache, formats
     from epi_orm_keras.locks import LockError
-    from epi_orm_keras.training import RunFolderError, TrainConfigError, train
+    from epi_orm_keras.training import (RunFolderError, TrainConfigError, TrainingHooks,
+                                        train)
     from epi_orm_keras.weights import WeightsError
 
     try:
         cfg = resolve_config(args)
+        if cfg.precision == "auto":
+            chosen, reason = runtime.resolve_precision(cfg.precision)
+            print(f"--precision auto: {chosen} ({reason})")
+            cfg = dataclasses.replace(cfg, precision=chosen, precision_reason=reason)
         # Keras' progress bar redraws a line per step: fine on a terminal,
-        # megabytes in a log file; one line per epoch there.
+        # megabytes in a log file, where the validation's line is the only
+        # one per epoch.
         result = train(cfg, resume=args.resume, overwrite=args.overwrite,
-                       verbose="auto" if sys.stdout.isatty() else 2)
-    except (cache.CacheError, lightfield.LightFieldError, LockError, RunFolderError,
+                       verbose="auto" if sys.stdout.isatty() else 0,
+                       hooks=hooks(args) if hooks else TrainingHooks())
+    except (cache.CacheError, formats.LightFieldError, LockError, RunFolderError,
             TrainConfigError, WeightsError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:           # a full disk, a read-only run folder: one line
-        print(f"error: {exc.strerror or exc}", file=sys.stderr)
+        print(f"error: {formats.os_error_line(exc)}", file=sys.stderr)
         return 2
     print(f"step {result['step']}, best val BadPix0.07 {result['best_badpix']}; run in {cfg.run_dir}")
     return 130 if result["interrupted"] else 0

@@ -206,7 +206,8 @@ def _run(args) -> int:
     log(f"cache ready in {cache_s:.0f} s")
 
     # Size the run: time training steps of the same network on real batches.
-    train_sources, _, _ = cache_lib.load_cache(cache_path, cache_lib.fingerprint(data))
+    loaded = cache_lib.load_cache(cache_path, cache_lib.fingerprint(data))
+    train_sources = loaded.train
     probe = build_model(model_cfg, dtype=runtime.dtype_policy_name(cfg.precision))
     compile_model(probe, cfg.lr)
     batches = PatchDataset(train_sources, cfg.batch_size, args.probe_steps + 3, cfg.seed + 1, 0,

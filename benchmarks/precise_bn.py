@@ -49,7 +49,11 @@ def main(argv=None) -> int:
     from epi_orm_keras.validation import validation_errors, validation_pixels
     from epi_orm_keras.weights import load_model_file
 
-    train_sources, val_sources, _ = cache.load_cache(args.cache)
+    loaded = cache.load_cache(args.cache)
+
+    train_sources = loaded.train
+
+    val_sources = loaded.val
     picks = validation_pixels(val_sources, args.val_pixels, hci.EVAL_BORDER, args.seed)
 
     def score(model) -> str:

@@ -4,10 +4,6 @@ training throughput in fp32 and bf16, patch cutting and sampling rates, peak RSS
     python benchmarks/speed.py [--pixels 8192] [--train-steps 10] [--repeats 3]
     python benchmarks/speed.py --skip-inference      # training figures only
 
-Training is timed with both BN implementations of the same network, the fused
-layer (``batch_norm="fused"``) and Keras' own ``BatchNormalization`` (the
-default, ``batch_norm="layer"``), interleaved in the same run.
-
 Each figure is also printed as a ratio to this machine's matmul ceiling.
 Inference is timed the way evaluate.py predicts (BN folded into the
 convolutions, ``predict_on_batch``), and also with the BN layers kept, as
@@ -186,30 +182,19 @@ def main(argv=None):
     sample_rate = 50 / (time.perf_counter() - t0)
     print(f"sampler: {sample_rate:,.0f} batches/s of {args.train_batch}")
     train_rates = {}
-    # Interleaved (precision outer, BN inner) so that drifts of this VM's speed hit both kinds.
     for precision in ("fp32", "bf16"):
-        for bn in ("layer", "fused"):
-            keras.mixed_precision.set_dtype_policy(
-                "mixed_bfloat16" if precision == "bf16" else "float32")
-            keras.utils.set_random_seed(0)
-            model = build_model(cfg, batch_norm=bn)
-            compile_model(model, 1e-4)
-            rate = time_training(model, lambda b: sampling.sample_batch([[source]], rng, b),
-                                 args.train_steps, args.train_batch, args.repeats)
-            train_rates[precision, bn] = rate
-            # forward + backward ~ 3x the forward FLOPs
-            achieved = rate * args.train_batch * 3 * model_flops(model) / 1e9
-            label = "Keras BN" if bn == "layer" else "fused BN"
-            print(f"training {precision}, {label}: {rate:.2f} steps/s at batch {args.train_batch} "
-                  f"(~{achieved:.0f} GFLOP/s = {achieved / ceiling[precision]:.0%} of the "
-                  f"ceiling); sampler is {sample_rate / rate:.0f}x faster than a step")
-    keras.mixed_precision.set_dtype_policy("float32")
-    for bn, label in (("layer", "Keras BN"), ("fused", "fused BN")):
-        print(f"bf16 / fp32 training, {label}: "
-              f"{train_rates['bf16', bn] / train_rates['fp32', bn]:.2f}x")
-    for precision in ("fp32", "bf16"):
-        print(f"fused / Keras BN training, {precision}: "
-              f"{train_rates[precision, 'fused'] / train_rates[precision, 'layer']:.2f}x")
+        keras.utils.set_random_seed(0)
+        model = build_model(cfg, dtype=runtime.dtype_policy_name(precision))
+        compile_model(model, 1e-4)
+        rate = time_training(model, lambda b: sampling.sample_batch([[source]], rng, b),
+                             args.train_steps, args.train_batch, args.repeats)
+        train_rates[precision] = rate
+        # forward + backward ~ 3x the forward FLOPs
+        achieved = rate * args.train_batch * 3 * model_flops(model) / 1e9
+        print(f"training {precision}: {rate:.2f} steps/s at batch {args.train_batch} "
+              f"(~{achieved:.0f} GFLOP/s = {achieved / ceiling[precision]:.0%} of the "
+              f"ceiling); sampler is {sample_rate / rate:.0f}x faster than a step")
+    print(f"bf16 / fp32 training: {train_rates['bf16'] / train_rates['fp32']:.2f}x")
     peak = psutil.Process().memory_info().rss
     try:
         import resource

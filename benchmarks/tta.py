@@ -44,7 +44,8 @@ def pixel_sets(data_dir: Path, out: Path, n_pixels: int, seed: int) -> dict:
     settings = cache.CacheSettings(data_dir=str(data_dir), refocus=0, synthetic=0,
                                    holdout_scenes=("antinous",))
     path = cache.ensure_cache(out / f"cache_{cache.fingerprint(settings)[:12]}.h5", settings)
-    _, val_sources, _ = cache.load_cache(path)
+    loaded = cache.load_cache(path)
+    val_sources = loaded.val
     sets = {}
     for source, ys, xs in validation_pixels(val_sources, n_pixels, hci.EVAL_BORDER, seed):
         sets[source.name] = (source.stacks, source.label[ys, xs], ys, xs)
@@ -64,10 +65,11 @@ def rendered_sets(render_dir: Path, n_per_scene: int, seed: int = 0) -> dict:
     import numpy as np
 
     from epi_orm_keras import epi, hci, lightfield
-    from epi_orm_keras.config import CacheSettings
-    from epi_orm_keras.sources import rendered_scenes
+    from epi_orm_keras.hci import GT_FILE
 
-    folders = rendered_scenes(CacheSettings(render_dirs=(str(render_dir),)))
+    folders = sorted(p for p in Path(render_dir).iterdir() if (p / GT_FILE).is_file())
+    if not folders:
+        raise lightfield.LightFieldError(f"{render_dir}: no scene folder with {GT_FILE} in it")
     rng = np.random.default_rng(seed)
     sets = {}
     for folder in folders:
@@ -89,13 +91,13 @@ def symmetric_set_predictions(model, input_y_order: str, pixel_set, batch_size: 
     Returns:
         ((8, N) predictions, identity first; (N,) labels).
     """
-    from epi_orm_keras import augment, epi
+    from epi_orm_keras import epi, symmetry
     from epi_orm_keras.inference import symmetric_predictions
 
     stacks, labels, ys, xs = pixel_set
     stacks = dataclasses.replace(stacks, input_y_order=input_y_order)
     px, py = epi.cut_patch_pairs(stacks, ys, xs)
-    return symmetric_predictions(model, px, py, batch_size, augment.SYMMETRIES,
+    return symmetric_predictions(model, px, py, batch_size, symmetry.SYMMETRIES,
                                  input_y_order), labels
 
 
@@ -103,7 +105,7 @@ def score(model, sets: dict, batch_size: int) -> dict:
     """Per pixel set: metrics of every symmetry alone and of the combinations."""
     import numpy as np
 
-    from epi_orm_keras import augment, epi, metrics
+    from epi_orm_keras import epi, metrics, symmetry
     from epi_orm_keras.inference import predict_batches
     from epi_orm_keras.model import config_from_model
 
@@ -112,11 +114,11 @@ def score(model, sets: dict, batch_size: int) -> dict:
     for name, (stacks, labels, ys, xs) in sets.items():
         stacks = dataclasses.replace(stacks, input_y_order=order)   # as the weights expect
         px, py = epi.cut_patch_pairs(stacks, ys, xs)
-        preds = {augment.symmetry_name(s): predict_batches(model, px, py, batch_size, (s,),
+        preds = {symmetry.symmetry_name(s): predict_batches(model, px, py, batch_size, (s,),
                                                            stacks.input_y_order)
-                 for s in augment.SYMMETRIES}
+                 for s in symmetry.SYMMETRIES}
         stack = np.stack(list(preds.values()))
-        no_transpose = np.stack([preds[augment.symmetry_name(s)] for s in augment.SYMMETRIES
+        no_transpose = np.stack([preds[symmetry.symmetry_name(s)] for s in symmetry.SYMMETRIES
                                  if not s[2]])
         combined = {"identity": preds["identity"], "mean of 8": stack.mean(axis=0),
                     "median of 8": np.median(stack, axis=0),
@@ -156,7 +158,7 @@ def main(argv=None) -> int:
     parser.add_argument("--batch-size", type=int, default=1024)
     args = parser.parse_args(argv)
 
-    from epi_orm_keras import lightfield, weights
+    from epi_orm_keras import formats, lightfield, weights
     from epi_orm_keras.inference import inference_model
 
     data_dir = lightfield.resolve_data_dir(args.data_dir)
@@ -175,7 +177,7 @@ def main(argv=None) -> int:
         start = time.perf_counter()
         model, _, _ = weights.load_model_file(path)
         results[str(path)] = score(inference_model(model), sets, args.batch_size)
-        lightfield.write_atomic(report, json.dumps(results, indent=2).encode())
+        formats.write_atomic(report, json.dumps(results, indent=2).encode())
         print(f"{path}: {time.perf_counter() - start:.0f} s", flush=True)
     print(table(results))
     return 0

@@ -4,6 +4,7 @@ The original did EPIR offline in MATLAB and read PNGs while training; here one
 h5 file holds what the sampler needs, built once:
 
     /attrs: fingerprint, settings (JSON), format version
+    /train/<source>                attrs: kind (sources.SOURCE_KINDS), centre_rows
     /train/<source>/<level>/rows   uint8 (H, V, W + 2m, C)   (EPIStacks layout)
     /train/<source>/<level>/cols   uint8 (W, V, H + 2m, C)
     /train/<source>/<level>/label  float32 (H, W) = gt - alpha;  attrs: alpha
@@ -16,6 +17,11 @@ dataset is stored with HDF5's Fletcher-32 checksum per chunk and the file with
 checksummed metadata (``libver="latest"``), so damage anywhere in the file is
 found when the cache is loaded, not trained on.
 
+A build holds ``.<cache name>.lock`` beside the cache (:mod:`epi_orm_keras.locks`;
+the small file stays, empty, when no build runs) and writes the finished file
+through :func:`formats.atomic_path`; a build finds and removes the temporary
+files of builds that were killed.
+
 Build from the command line:
     python -m epi_orm_keras.cache build --out cache/hci.h5 [--refocus 8] [--synthetic 8]
 
@@ -27,23 +33,22 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import hashlib
+import io
 import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from . import epi, formats, lightfield, locks, pseudo_gt, refocus, synthetic
-from .config import CacheSettings, PatchConfig
+from . import epi, formats, lightfield, locks, refocus, synthetic
+from .config import TRAINING_ORDER, CacheSettings
 from .hci import CFG_FILE, GT_FILE
-from .sources import (CacheError, pseudo_label_scenes, selfsup_scene, source_names,
-                      texture_images, training_scene_paths)
+from .sources import CacheError, texture_images, training_scenes, validation_scenes
 
-FORMAT_VERSION = 2
-"""2: Fletcher-32 checksums on every dataset (1: none; such caches are stale)."""
+FORMAT_VERSION = 3
+"""3: each training scene's kind stored with it; Fletcher-32 checksums on
+every dataset. Caches of other versions are stale (rebuilt)."""
 
 
 VAL_SYNTHETIC_SEED = 999_999
@@ -62,22 +67,12 @@ def fingerprint(settings: CacheSettings) -> str:
     """SHA-256 of the settings and of every input file's bytes."""
     digest = hashlib.sha256(f"v{FORMAT_VERSION}".encode())
     digest.update(settings.to_json().encode())
-    sources = list(training_scene_paths(settings))
-    for name in settings.val_scenes:
-        if name != "synthetic":
-            if settings.data_dir is None:
-                raise CacheError(f"validation scene {name!r} needs a dataset folder (data_dir)")
-            sources.append(lightfield.find_scene(name, settings.data_dir))
+    sources = list(training_scenes(settings)) + validation_scenes(settings)
     for name in settings.texture_scenes:
         try:
             sources.append(lightfield.find_scene(name, settings.data_dir))
-        except (lightfield.LightFieldError, TypeError):
+        except (formats.LightFieldError, TypeError):
             pass
-    for name in settings.selfsup_scenes:
-        sources.append(selfsup_scene(name, settings))
-    for folder in pseudo_label_scenes(settings):
-        digest.update(_file_digest([folder / pseudo_gt.PSEUDO_GT_FILE]).encode())
-        sources.append(Path(pseudo_gt.read_record(folder)["source"]))
     # The files a build reads: the 17 cross views, the GT and the cfg (not all 81 views).
     read = {lightfield.view_file_name(r, c) for r, c in lightfield.cross_views()}
     read |= {GT_FILE, CFG_FILE}
@@ -87,9 +82,11 @@ def fingerprint(settings: CacheSettings) -> str:
 
 
 def _write_levels(group: h5py.Group, lf: lightfield.LightField, alphas, margin: int,
-                  centre_rows=None) -> None:
+                  centre_rows=None, kind: str = "gt") -> None:
     """One h5 group per refocus level; ``centre_rows`` (lo, hi): the rows the
-    sampler may centre patches on (default: all rows a patch fits around)."""
+    sampler may centre patches on (default: all rows a patch fits around);
+    ``kind``: the source's :data:`sources.SOURCE_KINDS` entry."""
+    group.attrs["kind"] = kind
     if centre_rows is not None:
         group.attrs["centre_rows"] = np.asarray(centre_rows, np.int64)
     for k, alpha in enumerate(alphas):
@@ -137,31 +134,42 @@ def build_cache(path, settings: CacheSettings, log=print, expected: str | None =
     path = Path(path)
     if path.is_dir():
         raise CacheError(f"{path}: is a folder; the cache is a file path (e.g. {path / 'cache.h5'})")
-    real = training_scene_paths(settings, warn=True)
-    pseudo = pseudo_label_scenes(settings)
-    source_names(settings)            # refuses a held-out or missing validation scene now
-    if not real and not pseudo and settings.synthetic == 0:
+    real = training_scenes(settings, warn=True)
+    validation_scenes(settings)       # refuses a held-out or missing validation scene now
+    if not real and settings.synthetic == 0:
         raise CacheError(f"no training data: no scene with GT under {settings.data_dir}/additional, "
-                         "no --pseudo-label-dirs and --synthetic 0")
+                         "no --extra-scenes and --synthetic 0")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise CacheError(f"{path}: cannot create its folder ({exc.strerror or exc})") from None
-    with locks.exclusive(path.with_name(f".{path.name}.lock"), f"cache {path}", log):
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        os.close(fd)
-        try:
-            _write_cache(Path(tmp), settings, real, pseudo, log,
-                         expected or fingerprint(settings))
-            _check_written(Path(tmp))
-            formats.usual_file_mode(tmp)
-            os.replace(tmp, path)
-        except OSError as exc:
-            raise CacheError(f"{path}: cannot write the cache ({exc.strerror or exc}); nothing "
-                             "was replaced") from None
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+    try:
+        held = locks.exclusive(path.with_name(f".{path.name}.lock"), f"cache {path}", log)
+        held.__enter__()
+    except locks.LockError:
+        raise
+    except OSError as exc:
+        raise CacheError(f"{path}: cannot write there ({formats.os_error_line(exc)})") from None
+    try:
+        for stale in formats.temp_files(path):     # the lock is ours: their writer is gone
+            log(f"cache: removing {stale.name}, left by a build that was stopped")
+            stale.unlink(missing_ok=True)
+        # HDF5 writes into memory; the disk sees one plain write of the finished
+        # file. Why: an HDF5 write that fails on a full disk leaves h5py objects
+        # that fail again when they are finalised, and the process then dies
+        # with a segmentation fault; a Python write fails cleanly.
+        buffer = io.BytesIO()
+        _write_cache(buffer, settings, real, log, expected or fingerprint(settings))
+        with formats.atomic_path(path) as tmp:
+            with open(tmp, "wb") as handle:
+                handle.write(buffer.getbuffer())
+            del buffer
+            _check_written(tmp)
+    except OSError as exc:
+        raise CacheError(f"{path}: cannot write the cache ({formats.os_error_line(exc)}); "
+                         "nothing was replaced") from None
+    finally:
+        held.__exit__(None, None, None)
     return path
 
 
@@ -178,12 +186,12 @@ def _check_written(path: Path) -> None:
             raise CacheError(f"{path}: incomplete after writing")
 
 
-def _write_cache(tmp: Path, settings: CacheSettings, real: list, pseudo: list, log,
-                 digest: str) -> None:
-    """Every group of the cache into the (empty, own) file ``tmp``."""
+def _write_cache(target, settings: CacheSettings, real: dict, log, digest: str) -> None:
+    """Every group of the cache into ``target`` (a file object); ``real``:
+    the training scene folders and their kinds (:func:`sources.training_scenes`)."""
     textures = texture_images(settings)
-    margin = settings.patch.margin
-    with h5py.File(tmp, "w", libver="latest") as f:      # a file of our own (mkstemp)
+    margin = settings.margin
+    with h5py.File(target, "w", libver="latest") as f:
         f.attrs["fingerprint"] = digest
         f.attrs["settings"] = settings.to_json()
         f.attrs["format_version"] = FORMAT_VERSION
@@ -192,28 +200,22 @@ def _write_cache(tmp: Path, settings: CacheSettings, real: list, pseudo: list, l
         unknown = sorted(set(settings.holdout_scenes) - {p.name for p in real})
         if unknown:
             raise CacheError(f"holdout scenes {unknown} are not training scenes with GT under "
-                             f"{settings.data_dir}/additional")
-        for scene in real:
+                             f"{settings.data_dir}/additional or --extra-scenes")
+        for scene, kind in real.items():
             lf = lightfield.read_light_field(scene)
             alphas = refocus.refocus_schedule(*lf.disparity_range(), settings.refocus)
-            log(f"cache: {scene.name}: {len(alphas)} refocus level(s)")
+            labelled = {"gt": "", "none": ", no GT",
+                        "partial": f", GT on {100 * np.isfinite(lf.gt_disp).mean():.1f}% "
+                                   "of the pixels"}[kind]
+            log(f"cache: {scene.name}: {len(alphas)} refocus level(s){labelled}")
             rows = None
             if scene.name in settings.holdout_scenes:
+                if kind != "gt":
+                    raise CacheError(f"holdout scene {scene}: validation needs a GT at every "
+                                     f"pixel; this scene's is {kind}")
                 rows, held = holdout_split(lf.shape[0], settings.holdout_rows, margin, scene)
                 _write_levels(val.create_group(f"{scene.name}_holdout"), lf, [0.0], margin, held)
-            _write_levels(train.create_group(scene.name), lf, alphas, margin, rows)
-        for folder in pseudo:
-            lf = pseudo_gt.load_pseudo_light_field(folder)
-            alphas = refocus.refocus_schedule(*lf.disparity_range(), settings.refocus)
-            share = 100 * float(np.isfinite(lf.gt_disp).mean())
-            log(f"cache: {lf.name}: {len(alphas)} refocus level(s), pseudo GT on {share:.1f}% "
-                "of the pixels")
-            _write_levels(train.create_group(lf.name), lf, alphas, margin)
-        for name in settings.selfsup_scenes:
-            lf = lightfield.read_light_field(selfsup_scene(name, settings), load_gt=False)
-            alphas = refocus.refocus_schedule(*lf.disparity_range(), settings.refocus)
-            log(f"cache: {name}: {len(alphas)} refocus level(s), no GT (photometric loss)")
-            _write_levels(train.create_group(name), lf, alphas, margin)
+            _write_levels(train.create_group(scene.name), lf, alphas, margin, rows, kind)
         for i in range(settings.synthetic):
             lf = synthetic.generate_light_field(settings.synthetic_seed + i,
                                                 _synthetic_config(settings), textures or None)
@@ -255,35 +257,62 @@ def holdout_split(height: int, holdout_rows: int, margin: int, scene="scene"):
 class CachedSource:
     """One (scene, refocus level) in memory.
 
-    ``centre_rows``: (lo, hi), the rows patches may be centred on (a scene
-    with a held-out region), or None for every row a patch fits around.
-    ``label`` is NaN everywhere for a scene without GT (self-supervised).
-    ``centres``: for a label that is finite at only part of the pixels (a
-    pseudo GT), the flat indices (y * W + x) of the labelled pixels a patch
-    may be centred on; None when every pixel or none is labelled."""
+    Attributes:
+        name: the scene's name.
+        alpha: the level's refocus shift (px); ``label`` is ``gt - alpha``.
+        stacks: the level's :class:`epi.EPIStacks`.
+        label: float32 (H, W); NaN where the scene has no label.
+        kind: the scene's :data:`sources.SOURCE_KINDS` entry ("gt",
+            "partial", "none"), decided when the cache was built.
+        centre_rows: (lo, hi), the rows patches may be centred on (a scene
+            with a held-out region), or None for every row a patch fits around.
+        centres: for a "partial" scene, the flat indices (y * W + x) of the
+            labelled pixels a patch may be centred on; else None.
+    """
 
     name: str
     alpha: float
     stacks: epi.EPIStacks
     label: np.ndarray
+    kind: str = "gt"
     centre_rows: tuple | None = None
     centres: np.ndarray | None = None
 
 
-def labelled_centres(label: np.ndarray, margin: int, centre_rows=None) -> np.ndarray | None:
+@dataclasses.dataclass
+class Cache:
+    """A patch cache in memory (:func:`load_cache`).
+
+    Attributes:
+        train: per training scene, the list of its :class:`CachedSource` levels.
+        val: per validation scene, its one level.
+        attrs: the file's attributes (fingerprint, settings, format_version).
+    """
+
+    train: list
+    val: list
+    attrs: dict
+
+    @property
+    def train_names(self) -> list:
+        return [levels[0].name for levels in self.train]
+
+    def kinds(self) -> dict:
+        """``{training scene name: kind}``."""
+        return {levels[0].name: levels[0].kind for levels in self.train}
+
+
+def labelled_centres(label: np.ndarray, margin: int, centre_rows=None) -> np.ndarray:
     """Flat indices of the pixels the sampler may centre a patch on: inside
     ``margin`` of every edge, within ``centre_rows``, and labelled (finite).
 
     Returns:
-        int64 (n,) sorted, or None when the label is finite everywhere or
-        nowhere (then every centre counts: :func:`sampling.draw_indices`).
+        int64 (n,) sorted.
 
     Raises:
-        CacheError: a partial label with no usable centre.
+        CacheError: no usable centre.
     """
     finite = np.isfinite(label)
-    if finite.all() or not finite.any():
-        return None
     height, width = label.shape
     low, high = centre_rows or (margin, height - margin)
     allowed = np.zeros_like(finite)
@@ -295,12 +324,18 @@ def labelled_centres(label: np.ndarray, margin: int, centre_rows=None) -> np.nda
     return centres
 
 
-def load_cache(path, expected_fingerprint: str | None = None) -> tuple[list, list, dict]:
+def load_cache(path, expected_fingerprint: str | None = None,
+               input_y_order: str = TRAINING_ORDER) -> Cache:
     """Read the whole cache into memory.
 
+    Args:
+        path: the cache file.
+        expected_fingerprint: refuse a cache whose fingerprint differs (stale).
+        input_y_order: the view order of the model that reads the patches
+            (:attr:`ModelConfig.input_y_order`); the stacks cut ``input_y`` so.
+
     Returns:
-        (train_sources, val_sources, attrs): lists of :class:`CachedSource`
-        grouped per scene (``train[i]`` is the list of levels of scene i).
+        :class:`Cache`.
 
     Raises:
         CacheError: missing, truncated, corrupt, or stale (fingerprint differs).
@@ -317,27 +352,25 @@ def load_cache(path, expected_fingerprint: str | None = None) -> tuple[list, lis
                 raise CacheError(f"{path}: stale cache: fingerprint {attrs['fingerprint'][:12]} "
                                  f"does not match the current data and settings "
                                  f"({expected_fingerprint[:12]}); rebuild it")
-            # The settings' patch is the trained model's (TrainConfig keeps them
-            # equal), so the stacks cut input_y in the order that model reads.
-            settings = json.loads(attrs["settings"])
-            patch = PatchConfig(**settings["patch"])
+            margin = CacheSettings.from_dict(json.loads(attrs["settings"])).margin
             groups = []
             for split in ("train", "val"):
                 scenes = []
                 for scene_name, scene in f[split].items():
                     rows = scene.attrs.get("centre_rows")
                     rows = None if rows is None else tuple(int(r) for r in rows)
+                    kind = str(scene.attrs.get("kind", "gt"))
                     levels = [CachedSource(scene_name, float(level.attrs["alpha"]),
                                            epi.EPIStacks(_verified(level, "rows"),
-                                                         _verified(level, "cols"), patch.margin,
-                                                         patch.input_y_order),
-                                           _verified(level, "label"), rows)
+                                                         _verified(level, "cols"), margin,
+                                                         input_y_order),
+                                           _verified(level, "label"), kind, rows)
                               for _, level in sorted(scene.items())]
-                    _refuse_degenerate(path, split, scene_name, levels, settings)
-                    # Every level's label is gt - alpha: labelled at the same pixels.
-                    centres = labelled_centres(levels[0].label, patch.margin, rows)
-                    scenes.append([dataclasses.replace(level, centres=centres)
-                                   for level in levels])
+                    _refuse_degenerate(path, split, scene_name, levels)
+                    if kind == "partial":     # every level's label is gt - alpha: same pixels
+                        centres = labelled_centres(levels[0].label, margin, rows)
+                        levels = [dataclasses.replace(level, centres=centres) for level in levels]
+                    scenes.append(levels)
                 groups.append(scenes)
     except CacheError:
         raise
@@ -345,13 +378,13 @@ def load_cache(path, expected_fingerprint: str | None = None) -> tuple[list, lis
         raise CacheError(f"{path}: truncated or corrupt cache file ({exc}); delete it to rebuild") from None
     if not groups[0]:
         raise CacheError(f"{path}: cache holds no training scene")
-    return groups[0], groups[1], attrs
+    return Cache(groups[0], [levels[0] for levels in groups[1]], attrs)
 
 
-def _refuse_degenerate(path: Path, split: str, scene: str, levels: list, settings: dict) -> None:
+def _refuse_degenerate(path: Path, split: str, scene: str, levels: list) -> None:
     """Refuse arrays that no build writes, whatever their checksums say (all
-    zeros checksum to zero): constant views, or no label at all in a scene
-    that is not a self-supervised one.
+    zeros checksum to zero): constant views, or no finite label in a scene
+    whose kind says it has labels.
 
     Raises:
         CacheError: naming the file, the scene and what is wrong.
@@ -364,7 +397,7 @@ def _refuse_degenerate(path: Path, split: str, scene: str, levels: list, setting
                                  f"{array.flat[0]} (a damaged or unfinished build); delete it "
                                  "to rebuild")
         finite = np.isfinite(level.label)
-        if not finite.any() and scene not in settings.get("selfsup_scenes", ()):
+        if not finite.any() and level.kind != "none":
             raise CacheError(f"{path}: {split}/{scene}: no finite label in a scene with GT; "
                              "delete it to rebuild")
 
@@ -426,7 +459,7 @@ def main(argv=None) -> int:
         data_dir = lightfield.resolve_data_dir(given.pop("data_dir", None))
         settings = CacheSettings(data_dir=str(data_dir) if data_dir else None, **given)
         build_cache(args.out, settings)
-    except (CacheError, lightfield.LightFieldError, locks.LockError) as exc:
+    except (CacheError, formats.LightFieldError, locks.LockError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"wrote {args.out}")

@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 
 from . import cli, runtime
-from .hci import EVAL_BORDER
+from .hci import EVAL_BORDER, NO_GT_SCENES
 
 INPUT_Y_ORDERS = {
     "top-first": "the authors' training layout (load_LF.py): input_y[i] from view row i",
@@ -180,16 +180,17 @@ class CacheSettings:
             ``<scene>_holdout`` (training and validation patches never share
             a pixel).
         holdout_rows: image rows of each held-out region.
-        selfsup_scenes: scenes without GT (e.g. greek, kitchen, rosemary,
-            vinyl) trained on with the photometric loss
-            (:mod:`epi_orm_keras.losses`); their labels are NaN. Never test scenes.
-        render_dirs: folders whose scene folders (HCI layout, with GT; e.g.
-            written by ``render/render_lightfields.py``) are training scenes
-            like ``additional/*``.
-        pseudo_label_dirs: output folders of :mod:`epi_orm_keras.pseudo_labels`:
-            each scene's views with its pseudo GT (NaN where unlabelled) as
-            the label; the sampler centres patches on labelled pixels only.
-        patch: patch geometry (:class:`PatchConfig`).
+        extra_scenes: further training scene folders in the HCI layout (the
+            seam through which a study adds data: rendered scenes, pseudo
+            labels). Each one's kind is decided here, once, from its files
+            (:func:`sources.source_kind`): with a GT finite everywhere, a
+            scene like ``additional/*``; with NaN at some pixels, a partial GT
+            (the sampler centres patches on labelled pixels only); without a
+            GT file, unlabelled (trained on only through an input loss,
+            ``training.TrainingHooks``). Never test scenes.
+        patch_width: patch width the cache is cut for; it must equal the
+            model's ``ModelConfig.patch_width`` (:class:`TrainConfig` refuses
+            a mismatch). The view order is the model's alone.
     """
 
     data_dir: str | None = dataclasses.field(default=None, metadata={
@@ -204,7 +205,7 @@ class CacheSettings:
         "help": "H W of the synthetic scenes", "nargs": 2, "min": 2 * EVAL_BORDER + 1})
     val_scenes: tuple = dataclasses.field(default=("synthetic",), metadata={
         "help": "validation sources: 'synthetic' (a held-out synthetic scene) or scene names"})
-    texture_scenes: tuple = dataclasses.field(default=("greek", "kitchen", "rosemary", "vinyl"),
+    texture_scenes: tuple = dataclasses.field(default=NO_GT_SCENES,
                                               metadata={"help": "no-GT scenes whose centre "
                                                         "views texture the synthetic scenes "
                                                         "(none given: procedural textures)",
@@ -214,33 +215,26 @@ class CacheSettings:
                 "(<scene>_holdout)", "nargs": "*"})
     holdout_rows: int = dataclasses.field(default=128, metadata={
         "help": "rows of each held-out region", "min": 1})
-    selfsup_scenes: tuple = dataclasses.field(default=(), metadata={
-        "help": "scenes without GT trained on with the self-supervised photometric loss",
+    extra_scenes: tuple = dataclasses.field(default=(), metadata={
+        "help": "further training scene folders (HCI layout): with a GT like additional/*; "
+                "NaN in the GT marks unlabelled pixels, where no patch is centred",
         "nargs": "*"})
-    render_dirs: tuple = dataclasses.field(default=(), metadata={
-        "help": "folders of rendered scenes with GT (render/render_lightfields.py), trained on "
-                "like additional/* scenes", "nargs": "*"})
-    pseudo_label_dirs: tuple = dataclasses.field(default=(), metadata={
-        "help": "folders written by python -m epi_orm_keras.pseudo_labels: their scenes are "
-                "trained on with the pseudo GT as labels, centres drawn only where labelled",
-        "nargs": "*"})
-    patch: PatchConfig = PatchConfig()
+    patch_width: int = ModelConfig.patch_width
+
+    @property
+    def margin(self) -> int:
+        """Pixels each side of a patch's centre (14 for width 29)."""
+        return self.patch_width // 2
 
     def to_json(self) -> str:
-        values = dataclasses.asdict(self)
-        for name in ("render_dirs", "pseudo_label_dirs"):
-            if not values[name]:
-                del values[name]     # caches built before the field keep their fingerprint
-        return json.dumps(values, sort_keys=True)
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
 
     @classmethod
     def from_dict(cls, values: dict) -> "CacheSettings":
         """Inverse of ``dataclasses.asdict`` (JSON lists back to tuples)."""
         values = _known_fields(cls, values)
-        if "patch" in values:
-            values["patch"] = PatchConfig(**values["patch"])
         for name in ("synthetic_size", "val_scenes", "texture_scenes", "holdout_scenes",
-                     "selfsup_scenes", "render_dirs", "pseudo_label_dirs"):
+                     "extra_scenes"):
             if name in values:
                 values[name] = tuple(values[name])
         return cls(**values)
@@ -248,10 +242,6 @@ class CacheSettings:
 
 class TrainConfigError(ValueError):
     """A :class:`TrainConfig` that cannot run here (backend, monitor); names the field."""
-
-
-AUGMENTATIONS = ("none", "symmetries", "all")
-"""``--augment`` choices; :func:`epi_orm_keras.augment.settings_for` says what each applies."""
 
 
 def _flag(default, help, **meta):
@@ -286,8 +276,12 @@ class TrainConfig:
     lr_final: float = _flag(1e-6, "the cosine schedule's rate at the last step", min=0.0)
     val_pixels: int = _flag(8192, "validation pixels per scene (0 = all)", min=0)
     seed: int = _flag(0, "seed of the weights and of the batch stream")
-    precision: str = _flag("fp32", "compute precision", choices=runtime.PRECISIONS,
+    precision: str = _flag("fp32", "compute precision: fp32 (the original's), bf16, or auto "
+                                   "(bf16 where the CPU or GPU has bf16 matrix units, else "
+                                   "fp32)", choices=runtime.PRECISIONS,
                            flags=("--precision", "--mixed-precision"))
+    precision_reason: str = ""
+    """Why ``precision`` is what it is, when ``auto`` chose it (config.json)."""
     backend: str | None = _flag(None, "Keras backend (None: KERAS_BACKEND, else tensorflow)",
                                 choices=runtime.BACKENDS, type=str)
     distribute: bool = _flag(False, "all local devices: MirroredStrategy (TF) / DataParallel (JAX)")
@@ -300,22 +294,10 @@ class TrainConfig:
     monitor: str = _flag("val_badpix_0.07", "the validation score that picks best.keras: "
                                             "val_badpix_0.07 (all validation scenes pooled) "
                                             "or val_<scene>_badpix_0.07")
-    photometric_weight: float = _flag(1.0, "weight of the photometric loss on the scenes "
-                                           "without GT (--selfsup-scenes), beside the MAE",
-                                      min=0.0)
-    augment: str = _flag("none", "disparity-preserving augmentations of the training patches "
-                                 "(epi_orm_keras.augment): none (the original), symmetries "
-                                 "(mirror, flip, transpose: the 8 symmetries of --tta) or all "
-                                 "(these and gamma, gain, noise)", choices=AUGMENTATIONS)
-    scene_share: tuple = _flag((), "NAME=FRACTION ...: these training scenes' shares of the "
-                                    "patch draws, the other scenes splitting the rest equally "
-                                    "(none: every scene equally likely, the original's sampling)")
     ema_momentum: float = _flag(0.0, "weight averaging: the optimizer's exponential moving "
                                      "average of the weights with this momentum (e.g. 0.999), "
                                      "validated and saved in place of the raw weights (0 = "
                                      "off, the original)", min=0.0)
-    fused_bn: bool = _flag(False, "BN through TensorFlow's fused kernel (same weights; README "
-                                  "'Deviations' says why it is not the default)")
     freeze_bn: bool = _flag(False, "fine-tuning from --init-weights with every BN layer in "
                                    "inference mode: its statistics, scale and offset stay the "
                                    "file's (--bn-batches is then not used)")
@@ -327,23 +309,21 @@ class TrainConfig:
             self.data = CacheSettings.from_dict(self.data)
         if isinstance(self.model, dict):
             self.model = ModelConfig.from_dict(self.model)
-        self.scene_share = tuple(self.scene_share)      # a list after a JSON round trip
-        if isinstance(self.augment, bool):      # config.json of runs made when it was a switch
-            self.augment = "all" if self.augment else "none"
         problems = cli.config_problems(self) + cli.config_problems(self.data)
         if not problems and not 0.0 <= self.ema_momentum < 1.0:
             problems.append(f"TrainConfig.ema_momentum must be in [0, 1), got {self.ema_momentum}")
-        if not problems and self.freeze_bn and (self.init_weights is None or self.fused_bn):
+        if not problems and self.freeze_bn and self.init_weights is None:
             problems.append("TrainConfig.freeze_bn keeps the BN statistics of init_weights while "
-                            "fine-tuning: it needs init_weights and the Keras BN layer (not "
-                            "fused_bn)")
+                            "fine-tuning: it needs init_weights")
         if not problems and self.lr_schedule == "cosine" and self.lr_final > self.lr:
             problems.append(f"TrainConfig.lr_final ({self.lr_final:g}) must not exceed lr "
                             f"({self.lr:g}): the cosine schedule decays from lr to lr_final")
+        if not problems and self.data.patch_width != self.model.patch_width:
+            problems.append(f"TrainConfig.data.patch_width ({self.data.patch_width}) must equal "
+                            f"model.patch_width ({self.model.patch_width}): the cache is cut "
+                            "for the patches the model reads")
         if problems:
             raise TrainConfigError("; ".join(problems))
-        if self.data.patch != self.model.patch:      # the cache cuts what the model reads
-            self.data = dataclasses.replace(self.data, patch=self.model.patch)
 
     @property
     def steps(self) -> int:
@@ -354,43 +334,18 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> "TrainConfig":
-        """Inverse of :meth:`to_dict` (a run's ``config.json`` less its ``run_id``).
+        """Inverse of :meth:`to_dict` (a run's ``config.json`` less its ``run_id``
+        and ``study``).
 
         Raises:
             ValueError: unknown or invalid fields.
         """
-        return cls(**_known_fields(cls, {k: v for k, v in values.items() if k != "run_id"}))
+        return cls(**_known_fields(cls, {k: v for k, v in values.items()
+                                            if k not in ("run_id", "study")}))
 
 
 BUNDLED_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "epi_orm_hci.keras"
 """The project's bundled weights (trained here; RESULTS.md)."""
-
-
-@dataclasses.dataclass(frozen=True)
-class PseudoLabelConfig:
-    """Settings of one pseudo-labelling run: the flags of
-    ``python -m epi_orm_keras.pseudo_labels``, each field described by its help text."""
-
-    out: str = dataclasses.field(default="runs/pseudo", metadata={
-        "help": "output folder (one folder per scene; give it to train.py --pseudo-label-dirs)"})
-    weights: str = dataclasses.field(default=str(BUNDLED_WEIGHTS), metadata={
-        "help": "teacher weights (.keras or the authors' Keras-2 .hdf5)"})
-    scenes: tuple = dataclasses.field(default=("greek", "kitchen", "rosemary", "vinyl"), metadata={
-        "help": "scene names under --data-dir (never test scenes)", "nargs": "*"})
-    lf_dirs: tuple = dataclasses.field(default=(), metadata={
-        "help": "light-field folders to label (HCI layout or NNNN_RR_CC.png captures)",
-        "nargs": "*"})
-    data_dir: str | None = dataclasses.field(default=None, metadata={
-        "help": "HCI root ($EPI_ORM_DATA when not given)", "type": str})
-    # The rule and its measurement: RESULTS.md, "Self-training" (never cotton).
-    threshold: float = dataclasses.field(default=0.12, metadata={
-        "help": "largest spread (max - min, px) of the 8 symmetric predictions that is "
-                "labelled", "positive": True})
-    stride: int = dataclasses.field(default=1, metadata={
-        "help": "label every STRIDE-th pixel along both axes", "min": 1})
-    batch_size: int = dataclasses.field(default=512, metadata={"help": "model batch", "min": 1})
-    precision: str = dataclasses.field(default="fp32", metadata={
-        "help": "teacher compute precision", "choices": ("fp32", "bf16")})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -419,7 +374,8 @@ class EvaluateConfig:
     batch_size: int = dataclasses.field(default=512, metadata={
         "help": "model batch (512 keeps a 512x512 scene under 2 GB peak RSS)", "min": 1})
     mixed_precision: str = dataclasses.field(default="fp32", metadata={
-        "help": "compute precision", "choices": runtime.PRECISIONS})
+        "help": "compute precision: fp32 (the original's), bf16, or auto (bf16 where the CPU "
+                "or GPU has bf16 matrix units, else fp32)", "choices": runtime.PRECISIONS})
     backend: str | None = dataclasses.field(default=None, metadata={
         "help": "Keras backend (default: KERAS_BACKEND, else tensorflow)",
         "choices": runtime.BACKENDS, "type": str})
@@ -436,11 +392,3 @@ class EvaluateConfig:
     synthetic_seed: int = dataclasses.field(default=0, metadata={
         "help": "seed of the synthetic scene"})
     no_progress: bool = dataclasses.field(default=False, metadata={"help": "no progress bar"})
-    adapt: int = dataclasses.field(default=0, metadata={
-        "help": "test-time adaptation: fine-tune a copy of the weights for ADAPT steps on the "
-                "scene's own confident pseudo labels before predicting it (not the paper's "
-                "method; reported in rows of their own; 0 = off)", "min": 0})
-    adapt_threshold: float = dataclasses.field(default=PseudoLabelConfig.threshold, metadata={
-        "help": "--adapt: pseudo-label spread threshold (px)", "positive": True})
-    adapt_stride: int = dataclasses.field(default=3, metadata={
-        "help": "--adapt: label every ADAPT_STRIDE-th pixel", "min": 1})

@@ -15,7 +15,7 @@ from pathlib import Path
 import keras
 import numpy as np
 
-from . import augment, epi, hci, metrics
+from . import epi, hci, metrics, symmetry
 from .config import PatchConfig
 from .formats import write_atomic, write_pfm
 from .lightfield import LightField
@@ -89,7 +89,7 @@ def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size
     write_atomic(out_dir / "runtimes" / f"{lf.name}.txt", f"{runtime:.6f}\n".encode())
     lo, hi = display_range(lf, disp)
     _write_png(out_dir / "figures" / f"{lf.name}_disp.png", colourise(disp, lo, hi))
-    names = None if symmetries is None else [augment.symmetry_name(s) for s in symmetries]
+    names = None if symmetries is None else [symmetry.symmetry_name(s) for s in symmetries]
     result = {"scene": lf.name, "runtime_s": runtime, "shape": list(disp.shape),
               "input_y_order": patch.input_y_order, "tta": names}
     if lf.gt_disp is not None:

@@ -15,6 +15,7 @@ Which folders are scenes and where they are found is :mod:`epi_orm_keras.lightfi
 from __future__ import annotations
 
 import configparser
+import contextlib
 import dataclasses
 import os
 import tempfile
@@ -136,33 +137,65 @@ def usual_file_mode(path) -> None:
     os.chmod(path, 0o666 & ~umask)
 
 
-def write_atomic(path, payload: bytes) -> None:
-    """Write bytes to ``path`` through a temporary file and a rename.
+def temp_files(path) -> list:
+    """The temporary files :func:`atomic_path` makes for ``path`` (left behind
+    only by a process that was killed while writing)."""
+    path = Path(path)
+    return sorted(path.parent.glob(f".{path.name}.*.tmp"))
+
+
+def os_error_line(exc: OSError) -> str:
+    """One line for an OSError that names its file when it has one."""
+    text = exc.strerror or str(exc)
+    if exc.filename and str(exc.filename) not in text:
+        text = f"{exc.filename}: {text}"
+    return text
+
+
+@contextlib.contextmanager
+def atomic_path(path):
+    """The one atomic write of the project: yields a temporary path beside
+    ``path``; when the block ends without an exception the file written there
+    is flushed to disk and renamed onto ``path``.
+
+    Every file the project writes (outputs, checkpoints, ``.keras`` models,
+    caches, plots) goes through here, so a failed or interrupted write never
+    leaves a half-written file under the final name.
 
     Raises:
         OSError: the write failed (a full disk, a read-only folder, no
-            permission); its ``strerror`` names the file and the cause, the
-            temporary file is removed and an existing ``path`` is unchanged.
+            permission); its message (``strerror``) names ``path`` and the
+            cause; the temporary file is removed and an existing ``path`` is
+            unchanged.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    tmp = None
     try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(payload)
-            handle.flush()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        os.close(fd)
+        yield Path(tmp)
+        with open(tmp, "rb") as handle:
             os.fsync(handle.fileno())
         usual_file_mode(tmp)
         os.replace(tmp, path)
     except OSError as exc:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
         raise OSError(exc.errno, f"{path}: cannot write ({exc.strerror or exc}); an earlier "
                                  "file of that name is unchanged") from None
-    except BaseException:
-        if os.path.exists(tmp):
+    finally:
+        if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
-        raise
+
+
+def write_atomic(path, payload: bytes) -> None:
+    """Write bytes to ``path`` through :func:`atomic_path`.
+
+    Raises:
+        OSError: see :func:`atomic_path`.
+    """
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as handle:
+            handle.write(payload)
 
 
 # ---------------------------------------------------------------- parameters.cfg
@@ -229,7 +262,36 @@ def read_parameters(path) -> SceneParameters:
             raise LightFieldError(
                 f"{path}: {field.name} = {text!r} is not a valid {kind}"
             ) from None
-    return SceneParameters(**fields)
+    params = SceneParameters(**fields)
+    problem = parameter_problem(params)
+    if problem:
+        raise LightFieldError(f"{path}: {problem}")
+    return params
+
+
+POSITIVE_PARAMETERS = ("focal_length_mm", "sensor_size_mm", "fstop", "image_resolution_x_px",
+                       "image_resolution_y_px", "num_cams_x", "num_cams_y", "baseline_mm",
+                       "focus_distance_m", "depth_map_scale")
+"""``parameters.cfg`` values that must be > 0 when present."""
+
+
+def parameter_problem(params: SceneParameters) -> str | None:
+    """What is wrong with a scene's parameters (None: nothing): a number that
+    is not finite, a size or length that is not positive, or a disparity range
+    whose minimum is not below its maximum."""
+    import math
+
+    for field in dataclasses.fields(SceneParameters):
+        value = getattr(params, field.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            return f"{field.name} = {value} is not a finite number"
+        if field.name in POSITIVE_PARAMETERS and value is not None and value <= 0:
+            return f"{field.name} = {value} must be positive"
+    for low, high in (("disp_min", "disp_max"), ("frustum_disp_min", "frustum_disp_max")):
+        lo, hi = getattr(params, low), getattr(params, high)
+        if lo is not None and hi is not None and not lo < hi:
+            return f"{low} = {lo} must be below {high} = {hi}"
+    return None
 
 
 def _rig_scale(params: SceneParameters, where: str) -> tuple[float, float]:

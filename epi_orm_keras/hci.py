@@ -39,6 +39,11 @@ BENCHMARK_SCENES = {
 TRAINING_SCENES = BENCHMARK_SCENES["additional"]
 """The 16 scenes the paper trains on (Sec. 4.1)."""
 
+NO_GT_SCENES = ("greek", "kitchen", "rosemary", "vinyl")
+"""The ``additional/`` scenes of this project's dataset folder that come without
+GT (the benchmark withholds it): sources of textures and of the studies'
+unlabelled data, never of labels."""
+
 BENCHMARK_URL = "https://lightfield-analysis.uni-konstanz.de/"
 """Where the benchmark is downloaded (after registration; CC BY-NC-SA 4.0)."""
 

@@ -5,10 +5,9 @@ the benchmarks predict through :func:`predict_batches` (patch pairs) or
 :func:`predict_disparity` (a full map), optionally with test-time symmetries
 (the median of the 8 symmetric copies, ``--tta``). The network they run is
 :func:`inference_model`: BN folded into the convolution before it
-(:func:`fold_batch_norm`). The BN statistics it folds are either the training
-moving averages (the original) or recomputed over training batches
-(:func:`recompute_batch_norm`, :func:`precise_batch_norm`, a deviation: README
-"Deliberate deviations").
+(:func:`fold_batch_norm`). It imports nothing of training: the BN statistics
+it folds are those the weights file holds (recomputed during training by
+:mod:`epi_orm_keras.validation`).
 """
 
 from __future__ import annotations
@@ -19,10 +18,9 @@ from collections.abc import Mapping
 import keras
 import numpy as np
 
-from . import augment, epi
-from .config import TRAINING_ORDER, EvaluateConfig, ModelConfig, check_input_y_order
-from .model import EPIORM, batch_norm_layers, build_model, config_from_model, has_batch_norm
-from .sampling import BN_STREAM, PatchDataset
+from . import epi, symmetry
+from .config import TRAINING_ORDER, EvaluateConfig, check_input_y_order
+from .model import EPIORM, batch_norm_layers, config_from_model, has_batch_norm
 
 OUTPUT_BN_NAMES = ("S3_BN_last_3", "S_3_BN_last", "S_3_BN_last_")
 """The BN nearest each output (merge block; auxiliary heads). Under bf16
@@ -87,7 +85,7 @@ def predict_batches(model: keras.Model, px: np.ndarray, py: np.ndarray, batch_si
         symmetries: None for the patches as given (the original's test); else
             test-time augmentation: the median of the predictions for these
             symmetric copies of every pair (a sequence of
-            :data:`augment.SYMMETRIES` entries), each with the pixel's
+            :data:`symmetry.SYMMETRIES` entries), each with the pixel's
             disparity (the median: the lower BadPix 0.07 of the two on the
             validation scenes, RESULTS.md).
         input_y_order: ``py``'s view order (the symmetries act on the
@@ -108,24 +106,24 @@ def symmetric_predictions(model: keras.Model, px: np.ndarray, py: np.ndarray, ba
 
     Args:
         model, px, py, batch_size: as :func:`predict_batches`.
-        symmetries: a non-empty sequence of :data:`augment.SYMMETRIES` entries.
+        symmetries: a non-empty sequence of :data:`symmetry.SYMMETRIES` entries.
         input_y_order: ``py``'s view order (the symmetries act on the training order).
 
     Returns:
         float32 (len(symmetries), N): row k the predictions for symmetry k.
     """
     symmetries = [tuple(bool(flag) for flag in s) for s in symmetries]
-    unknown = [s for s in symmetries if s not in augment.SYMMETRIES]
+    unknown = [s for s in symmetries if s not in symmetry.SYMMETRIES]
     if not symmetries or unknown:
-        raise ValueError(f"symmetries must be a non-empty sequence of augment.SYMMETRIES "
+        raise ValueError(f"symmetries must be a non-empty sequence of symmetry.SYMMETRIES "
                          f"entries (mirror, flip, transpose), got {symmetries}")
     check_input_y_order(input_y_order)
     # Reversing the view axis converts between the two input_y orders both ways.
     reverse = input_y_order != TRAINING_ORDER
     py = py[:, ::-1] if reverse else py
     preds = np.empty((len(symmetries), len(px)), np.float32)
-    for k, symmetry in enumerate(symmetries):
-        sx, sy = augment.apply_symmetry(px, py, symmetry)
+    for k, flags in enumerate(symmetries):
+        sx, sy = symmetry.apply_symmetry(px, py, flags)
         sy = sy[:, ::-1] if reverse else sy
         preds[k] = _predict_padded(model, np.ascontiguousarray(sx), np.ascontiguousarray(sy),
                                    batch_size)
@@ -172,60 +170,15 @@ def inference_model(model: keras.Model, fold: bool = True, dtype: str | None = N
     return rebuilt
 
 
-def recompute_batch_norm(model: keras.Model, batches) -> int:
-    """Replace every BN layer's moving mean and variance by the plain average of
-    its batch statistics over ``batches``, the weights held fixed ("precise BN",
-    Wu & Johnson, "Rethinking 'Batch' in BatchNorm", 2021, Sec. 3).
-
-    Why (the one place this is written): the moving averages (momentum
-    :data:`BN_MOMENTUM`, as the original) mix statistics of the last hundred or
-    so steps' weights, and RMSprop moves the weights enough in that window that
-    the inference-mode network differs from the one being trained; the
-    validation figures with and without it are in benchmarks/RESULTS.md.
-
-    The average is exact: the n-th batch runs in training mode with momentum
-    ``1 - 1/n``, so the first batch replaces the old statistics and every batch
-    ends with weight 1/N. The calls are eager, which reads the momentum on
-    every call, on every backend; nothing but the moving statistics changes.
-
-    Args:
-        model: a Keras model with BatchNormalization layers.
-        batches: iterable of model inputs, e.g. ``[input_x, input_y]`` pairs of
-            shape (B, 9, 29, 3) each, drawn from the training data.
-
-    Returns:
-        The number of batches averaged.
-    """
-    layers = batch_norm_layers(model)
-    if not layers:
-        raise ValueError(f"model {model.name!r} has no BatchNormalization layer to recompute")
-    momenta = [layer.momentum for layer in layers]
-    count = 0
-    try:
-        for count, inputs in enumerate(batches, start=1):
-            for layer in layers:
-                layer.momentum = 1.0 - 1.0 / count
-            model(inputs, training=True)
-    finally:
-        for layer, momentum in zip(layers, momenta):
-            layer.momentum = momentum
-    if count == 0:
-        raise ValueError("recompute_batch_norm: no batches given")
-    return count
-
-
-def bn_layer_names(cfg: ModelConfig) -> list[str]:
-    """Names of the BN layers of the trained network for ``cfg``, in graph order."""
-    return [layer.name for layer in batch_norm_layers(build_model(cfg))]
-
-
 def batch_norm_mode(model: EPIORM) -> dict:
-    """``{BN name: mode}`` (:data:`BN_MODES`) that ``model`` was built with."""
+    """``{BN name: mode}`` (:data:`model.BN_MODES`) that ``model`` was built
+    with, read from the model itself: its BN layers, and the names its
+    ``batch_norm`` mapping lists as folded."""
     modes = model.batch_norm
-    names = bn_layer_names(config_from_model(model))
-    if isinstance(modes, Mapping):
-        return {bn: modes.get(bn, "layer") for bn in names}
-    return {bn: modes for bn in names}
+    found = dict(modes) if isinstance(modes, Mapping) else {}
+    for layer in batch_norm_layers(model):
+        found.setdefault(layer.name, modes if isinstance(modes, str) else "layer")
+    return found
 
 
 def fold_batch_norm(model: keras.Model, keep=None, dtype: str | None = None) -> keras.Model:
@@ -290,17 +243,3 @@ def fold_batch_norm(model: keras.Model, keep=None, dtype: str | None = None) -> 
         layer.set_weights([(kernel * scale).astype(np.float32),
                            ((bias - mean) * scale + beta).astype(np.float32)])
     return folded
-
-
-def precise_batch_norm(model: keras.Model, train_sources: list, n_batches: int, batch_size: int,
-                       seed: int, first_step: int = 0, probabilities=None) -> int:
-    """Recompute the BN statistics over ``n_batches`` training batches of
-    ``batch_size`` (:func:`model.recompute_batch_norm`): batches ``first_step``
-    .. ``first_step + n_batches - 1`` of the BN stream (:data:`sampling.BN_STREAM`),
-    apart from the training stream, which is the same with or without them;
-    ``probabilities``: the training stream's scene probabilities, so that the
-    statistics are those of the batches trained on.
-    """
-    batches = PatchDataset(train_sources, batch_size, n_batches, seed, first_step, BN_STREAM,
-                           scene_probabilities=probabilities)
-    return recompute_batch_norm(model, (batches[i][0] for i in range(n_batches)))

@@ -24,10 +24,7 @@ from pathlib import Path
 import imageio.v3 as iio
 import numpy as np
 
-# The file formats, imported here too: scene readers' callers read and write through lightfield.
-from .formats import (LightFieldError, SceneParameters, check_output_dir,  # noqa: F401
-                      depth_from_disparity, disparity_from_depth, read_parameters, read_pfm,
-                      write_atomic, write_pfm)
+from .formats import LightFieldError, SceneParameters, read_parameters, read_pfm
 from .hci import BENCHMARK_SCENES, BENCHMARK_URL, CFG_FILE, GRID, GT_FILE
 
 DATA_ENV = "EPI_ORM_DATA"
@@ -36,6 +33,11 @@ DATA_ENV = "EPI_ORM_DATA"
 _HCI_VIEW = re.compile(r"^input_Cam(\d{3})\.png$")
 _CAPTURE_VIEW = re.compile(r"^(.+)_(\d{2})_(\d{2})\.png$")
 _MASK = re.compile(r"^mask_(.+)_lowres\.png$")
+
+
+def is_view_file(name: str) -> bool:
+    """True for a view's file name: ``input_CamNNN.png`` or ``<id>_RR_CC.png``."""
+    return bool(_HCI_VIEW.match(name) or _CAPTURE_VIEW.match(name))
 
 
 def cross_views(grid: int = GRID) -> list[tuple[int, int]]:

@@ -50,7 +50,6 @@ from collections.abc import Mapping
 import keras
 
 from .config import ModelConfig
-from .layers import BatchNormalization as FusedBatchNormalization
 from .layers import OrientedRelation
 from .runtime import dtype_policy_scope
 
@@ -86,15 +85,12 @@ BN_EPSILON = 1e-3
 BN_MOMENTUM = 0.99
 """Keras-2 ``BatchNormalization`` defaults, which the original uses."""
 
-BN_MODES = ("layer", "frozen", "fused", "folded")
+BN_MODES = ("layer", "frozen", "folded")
 """How :func:`build_model` builds a block's BN: "layer", Keras'
 ``BatchNormalization`` (the default); "frozen", the same layer not trainable,
 so that it runs in inference mode in training too and its statistics, scale
 and offset stay as loaded (fine-tuning: ``train.py --freeze-bn``, test-time
-adaptation); "fused", ``epi_orm_keras.layers.BatchNormalization`` (the same
-variables and files, TensorFlow's fused kernel: faster training, not the
-default because its bf16 training has not been shown to reach the same loss,
-benchmarks/RESULTS.md); or "folded", left out (folded into the convolution
+adaptation); or "folded", left out (folded into the convolution
 before it by :func:`fold_batch_norm`)."""
 
 def apply_conv_block(x, filters: int, kernel, names, initializer="glorot_uniform",
@@ -110,8 +106,7 @@ def apply_conv_block(x, filters: int, kernel, names, initializer="glorot_uniform
             (default: Keras' glorot_uniform kernels, zero biases).
         batch_norm: one of :data:`BN_MODES`, or a mapping from BN layer name
             to mode (names not in it: "layer"): "layer" (the trained network,
-            Keras' BN layer), "frozen" (the same, not trainable), "fused" (the
-            same with the fused BN layer) or
+            Keras' BN layer), "frozen" (the same, not trainable) or
             "folded" (no BN layer: an inference graph whose BN is folded into
             ``conv2`` by :func:`fold_batch_norm`).
 
@@ -125,9 +120,8 @@ def apply_conv_block(x, filters: int, kernel, names, initializer="glorot_uniform
     x = keras.layers.Conv2D(filters, kernel, padding="valid", name=conv1, **extra)(x)
     x = keras.layers.Activation("relu", name=relu1)(x)
     x = keras.layers.Conv2D(filters, kernel, padding="valid", name=conv2, **extra)(x)
-    if mode in ("layer", "frozen", "fused"):
-        layer = FusedBatchNormalization if mode == "fused" else keras.layers.BatchNormalization
-        x = layer(axis=-1, momentum=BN_MOMENTUM, epsilon=BN_EPSILON, name=bn,
+    if mode in ("layer", "frozen"):
+        x = keras.layers.BatchNormalization(axis=-1, momentum=BN_MOMENTUM, epsilon=BN_EPSILON, name=bn,
                   trainable=mode != "frozen")(x)
     elif mode != "folded":
         raise ValueError(f"batch_norm must be one of {BN_MODES}, got {mode!r} for {bn!r}")
@@ -240,8 +234,7 @@ class EPIORM(keras.Model):
         batch_norm: how each block's BN is built, one of :data:`BN_MODES` or a
             mapping from BN layer name to mode (names not in it: "layer"):
             "layer" (Keras' BN, the trained network), "frozen" (the same, not
-            trainable: inference mode in training), "fused" (the fused BN
-            layer, same variables) or "folded" (no BN layer: an inference graph
+            trainable: inference mode in training) or "folded" (no BN layer: an inference graph
             that :func:`fold_batch_norm` fills).
         dtype: the Keras dtype policy of its layers, e.g. "mixed_bfloat16"
             (:func:`runtime.dtype_policy_name`); None: the global policy at

@@ -1,8 +1,9 @@
 """A training run folder: checkpoints, the resume point, log.csv and the
 callbacks that write them.
 
-A run folder holds: ``config.json`` (the resolved :class:`config.TrainConfig`
-and the run's id), ``log.csv`` (``keras.callbacks.CSVLogger``: one row per
+A run folder holds: ``config.json`` (the resolved :class:`config.TrainConfig`,
+the run's id and, for a study's run, the study's name), ``.lock`` (held while
+a process trains there, :mod:`epi_orm_keras.locks`; it stays, empty), ``log.csv`` (``keras.callbacks.CSVLogger``: one row per
 epoch, Keras' 0-based epoch index), ``progress.png``, ``best.keras`` (best
 validation BadPix 0.07), ``last.keras`` and ``ckpt-<step>/`` (``model.keras``
 with the optimizer state, ``state.json`` with step, epoch, best score, run id
@@ -32,7 +33,7 @@ from pathlib import Path
 import keras
 
 from .config import TrainConfig, TrainConfigError
-from .formats import write_atomic
+from .formats import atomic_path, write_atomic
 
 RUN_FILES = ("config.json", "log.csv", "progress.png", "best.keras", "last.keras")
 """The files of a run folder besides its checkpoints (the cache is not part of a run)."""
@@ -109,9 +110,19 @@ def clear_run(run_dir: Path) -> list:
             shutil.rmtree(target)
         else:
             target.unlink()
-    for tmp in Path(run_dir).glob(".ckpt-*.tmp"):
-        shutil.rmtree(tmp, ignore_errors=True)
+    remove_stale_temps(run_dir)
     return removed
+
+
+def remove_stale_temps(run_dir: Path) -> None:
+    """Delete the temporary files and checkpoint folders a killed writer left
+    in a run folder; called with the folder's lock held, so no live writer
+    owns them."""
+    for tmp in Path(run_dir).glob(".*.tmp"):
+        if tmp.is_dir():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            tmp.unlink(missing_ok=True)
 
 
 def run_id_of_folder(run_dir: Path) -> str | None:
@@ -125,29 +136,54 @@ def run_id_of_folder(run_dir: Path) -> str | None:
                              "start a new run in this folder") from None
 
 
+def model_bytes(model: keras.Model, folder: Path) -> bytes:
+    """``model`` as the bytes of a ``.keras`` file (weights and optimizer
+    state), saved through a temporary folder in ``folder``.
+
+    Raises:
+        OSError: the save failed; the message names ``folder``.
+    """
+    import tempfile
+
+    try:
+        with tempfile.TemporaryDirectory(dir=folder, prefix=".model-", suffix=".tmp") as tmp:
+            model.save(Path(tmp) / "model.keras")
+            return (Path(tmp) / "model.keras").read_bytes()
+    except OSError as exc:
+        raise OSError(exc.errno, f"{folder}: cannot save the model there "
+                                 f"({exc.strerror or exc})") from None
+
+
 def save_checkpoint(run_dir: Path, model: keras.Model, state: dict,
-                    keep: int = KEEP_CHECKPOINTS, model_file: Path | None = None) -> Path:
+                    payload: bytes | None = None, keep: int = KEEP_CHECKPOINTS) -> Path:
     """Model (weights + optimizer state) and run state, atomically (folder
     rename); then prune this run's older checkpoints to the newest ``keep``
     by step number. Checkpoints of another run id are never touched.
 
     Args:
-        model_file: a ``.keras`` file of ``model`` saved just now, moved into
-            the checkpoint instead of saving the model again.
+        payload: :func:`model_bytes` of ``model`` made just now (saves a
+            second serialisation), or None.
+
+    Raises:
+        OSError: a write failed; the message names the checkpoint folder.
     """
     final = run_dir / f"ckpt-{state['step']:09d}"
     tmp = run_dir / f".ckpt-{state['step']:09d}.tmp"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    if model_file is None:
-        model.save(tmp / "model.keras")
-    else:
-        os.replace(model_file, tmp / "model.keras")
-    (tmp / "state.json").write_text(json.dumps(state, indent=2))
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
+    try:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir(parents=True)
+        with open(tmp / "model.keras", "wb") as handle:
+            handle.write(model_bytes(model, run_dir) if payload is None else payload)
+            os.fsync(handle.fileno())
+        (tmp / "state.json").write_text(json.dumps(state, indent=2))
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise OSError(exc.errno, f"{final}: cannot write the checkpoint ({exc.strerror or exc}); "
+                                 "the earlier checkpoints are unchanged") from None
     own = []
     for ckpt in checkpoints_by_step(run_dir):
         try:
@@ -209,10 +245,9 @@ def plot_progress(rows: list, path: Path) -> None:
     ax2.set_xlabel("epoch")
     ax2.set_ylabel("val BadPix 0.07 (%)")
     fig.tight_layout()
-    tmp = path.with_name(f".tmp-{path.name}")
-    fig.savefig(tmp, format="png", dpi=90)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=90)
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 def finite(value) -> bool:
@@ -301,16 +336,14 @@ class RunCheckpoint(keras.callbacks.Callback):
         # One serialisation serves best.keras, last.keras and the checkpoint (each
         # save walks every layer: most of an epoch end's time on small models).
         # best.keras is written before the checkpoint that records its score.
-        saved = self.run_dir / ".tmp-epoch-end.keras"
-        self.model.save(saved)
-        payload = saved.read_bytes()
+        payload = model_bytes(self.model, self.run_dir)
         if score is not None and (self.state["best"] is None or score < self.state["best"]):
             self.state["best"] = float(score)
             write_atomic(self.run_dir / "best.keras", payload)
         write_atomic(self.run_dir / "last.keras", payload)
         # SwapEMAWeights runs first: at an epoch end the model holds the average.
         save_checkpoint(self.run_dir, self.model, dict(self.state, ema_in_model=self.ema),
-                        model_file=saved)
+                        payload)
         self.saved_step = self.state["step"]
 
 
@@ -373,10 +406,8 @@ def swap_ema_weights(model: keras.Model) -> None:
 
 
 def save_model_atomic(model: keras.Model, path: Path) -> None:
-    """``model.save(path)`` to a temporary name, then renamed into place."""
-    tmp = path.with_name(f".tmp-{path.name}")
-    model.save(tmp)
-    os.replace(tmp, path)
+    """``model`` as a ``.keras`` file at ``path``, written atomically."""
+    write_atomic(path, model_bytes(model, Path(path).parent))
 
 
 def read_log(path: Path) -> list:
@@ -402,6 +433,15 @@ def truncate_log(path: Path, epochs_done: int) -> None:
         return
     lines = [",".join(header)] + [",".join(r[k] for k in header) for r in rows]
     write_atomic(path, ("\n".join(lines) + "\n").encode())
+
+
+def run_study(run_dir) -> str:
+    """The ``study`` a run folder's config.json names ("" for the paper's recipe)."""
+    saved = Path(run_dir) / "config.json"
+    try:
+        return str(json.loads(saved.read_text()).get("study", "")) if saved.is_file() else ""
+    except (ValueError, AttributeError, UnicodeDecodeError):
+        return ""
 
 
 def read_run_config(run_dir) -> TrainConfig | None:

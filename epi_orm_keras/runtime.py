@@ -33,7 +33,81 @@ class RuntimeSettingError(ValueError):
 
 
 BACKENDS = ("tensorflow", "jax", "torch")
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = ("fp32", "bf16", "auto")
+"""Compute precisions: fp32 (the original's), bf16 (``mixed_bfloat16``), or
+auto (:func:`resolve_precision`: bf16 where the machine has bf16 matrix units)."""
+
+
+def _cpu_flags() -> set:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as handle:
+            for line in handle:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def _gpu_bf16() -> str | None:
+    """The name of a GPU of the running backend with native bf16 (compute
+    capability 8.0 or later), or None."""
+    import keras
+
+    backend = keras.backend.backend()
+    try:
+        if backend == "tensorflow":
+            import tensorflow as tf
+
+            for gpu in tf.config.list_physical_devices("GPU"):
+                details = tf.config.experimental.get_device_details(gpu)
+                if tuple(details.get("compute_capability", (0, 0))) >= (8, 0):
+                    return details.get("device_name", gpu.name)
+        elif backend == "jax":
+            import jax
+
+            for device in jax.devices():
+                if device.platform == "gpu" and float(getattr(device, "compute_capability",
+                                                              "0")) >= 8.0:
+                    return device.device_kind
+        elif backend == "torch":
+            import torch
+
+            if torch.cuda.is_available() and torch.cuda.get_device_capability() >= (8, 0):
+                return torch.cuda.get_device_name()
+    except Exception:  # a probe that fails means no usable GPU, never a failed run
+        return None
+    return None
+
+
+def resolve_precision(precision: str) -> tuple[str, str]:
+    """The precision to compute in, and why.
+
+    ``auto`` is bf16 where matrix units compute bf16 natively (a GPU of
+    compute capability >= 8.0, or a CPU with AMX-BF16 or AVX512-BF16), fp32
+    elsewhere: without them bf16 is emulated and training runs an order of
+    magnitude slower than fp32 (benchmarks/RESULTS.md). Call it after
+    :func:`select_backend`.
+
+    Returns:
+        (``"fp32"`` or ``"bf16"``, the reason in words).
+
+    Raises:
+        RuntimeSettingError: an unknown precision.
+    """
+    if precision not in PRECISIONS:
+        raise RuntimeSettingError(f"unknown precision {precision!r}; choose from "
+                                  f"{', '.join(PRECISIONS)}")
+    if precision != "auto":
+        return precision, "as asked"
+    gpu = _gpu_bf16()
+    if gpu:
+        return "bf16", f"auto: the GPU {gpu} computes bf16 natively"
+    native = sorted(_cpu_flags() & {"amx_bf16", "avx512_bf16"})
+    if native:
+        return "bf16", f"auto: the CPU has bf16 matrix units ({', '.join(native)})"
+    return "fp32", ("auto: no bf16 matrix units (no GPU of compute capability 8+, no AMX-BF16 "
+                    "or AVX512-BF16 on the CPU), where bf16 is emulated and slower")
 
 
 def select_backend(name: str | None) -> str:
@@ -100,11 +174,12 @@ def dtype_policy_name(precision: str) -> str:
     (:class:`~epi_orm_keras.model.EPIORM`); no global policy is changed.
 
     Raises:
-        RuntimeSettingError: an unknown precision.
+        RuntimeSettingError: an unknown precision, or "auto" (resolve it
+            first: :func:`resolve_precision`).
     """
-    if precision not in PRECISIONS:
-        raise RuntimeSettingError(f"unknown precision {precision!r}; choose from "
-                                  f"{', '.join(PRECISIONS)}")
+    if precision not in ("fp32", "bf16"):
+        raise RuntimeSettingError(f"precision {precision!r} has no dtype policy; give fp32 or "
+                                  "bf16 (auto is resolved first, runtime.resolve_precision)")
     return "mixed_bfloat16" if precision == "bf16" else "float32"
 
 

@@ -2,14 +2,17 @@
 draws them (paper Sec. 4.1), and the seeded ``keras.utils.PyDataset`` that
 feeds ``model.fit``.
 
-One batch: for each sample a scene uniformly at random (or with the shares
-of :func:`scene_probabilities`, an option), a refocus level uniformly, and a
-centre (y, x) uniform in [m, H - m) x [m, W - m) with m the patch margin (14),
-or within the scene's ``centre_rows`` when part of it is held out for
-validation, or uniform over the labelled pixels of a pseudo GT (so that no
-NaN label reaches the loss); the patch pair is cut by :func:`epi.cut_patch_pairs` (the one
-cutter of training, validation and inference) and labelled with the level's
-``gt - alpha``.
+One batch: for each sample a scene uniformly at random, a refocus level
+uniformly, and a centre (y, x) uniform in [m, H - m) x [m, W - m) with m the
+patch margin (14), or within the scene's ``centre_rows`` when part of it is
+held out for validation, or uniform over the labelled pixels of a partial GT
+(so that no NaN label reaches the loss); the patch pair is cut by
+:func:`epi.cut_patch_pairs` (the one cutter of training, validation and
+inference) and labelled with the level's ``gt - alpha``.
+
+A study changes the batches from above through one seam,
+``PatchDataset(transform=...)``: a function of the patch pair and the
+batch's own generator (the symmetric augmentation study's).
 
 Batch ``k`` of a run is a pure function of ``(stream, seed, k)``: its generator
 is ``np.random.default_rng([stream, seed, k])``. So a resumed run continues
@@ -23,7 +26,6 @@ import keras
 import numpy as np
 
 from . import epi
-from .augment import AugmentSettings, augment_batch
 
 TRAIN_STREAM = 0
 """Stream id of the training batches."""
@@ -32,87 +34,19 @@ BN_STREAM = 1
 """Stream id of the batches that recompute BN statistics (precise BN)."""
 
 
-def parse_scene_shares(items) -> dict:
-    """``("antinous=0.25", ...)`` -> ``{"antinous": 0.25, ...}``.
-
-    Raises:
-        ValueError: an item not of the form NAME=FRACTION with 0 < FRACTION < 1,
-            or a name given twice.
-    """
-    shares = {}
-    for item in items:
-        name, sep, value = str(item).partition("=")
-        try:
-            share = float(value)
-        except ValueError:
-            share = None
-        if not sep or not name or share is None or not 0 < share < 1:
-            raise ValueError(f"scene share {item!r}: expected NAME=FRACTION with 0 < FRACTION < 1")
-        if name in shares:
-            raise ValueError(f"scene share {item!r}: {name!r} given twice")
-        shares[name] = share
-    return shares
-
-
-def scene_probabilities(scenes: list, shares: dict) -> np.ndarray | None:
-    """Probability of each training scene in the draws: the named scenes get
-    their shares, the others split the rest equally.
-
-    Why: the original draws its 16 scenes equally often, which is sound when
-    they are alike; here one real scene sits beside tens of synthetic or
-    rendered ones, and each added scene would otherwise thin the real one out.
-
-    Args:
-        scenes: training scene names, or ``cache.load_cache(...)[0]`` (names
-            from their levels), in the cache's order.
-        shares: ``{scene name: fraction}`` (:func:`parse_scene_shares`); empty:
-            None, every scene equally likely (the original's sampling).
-
-    Returns:
-        float64 (n_scenes,) summing to 1, or None.
-
-    Raises:
-        ValueError: a name that is not a training scene, or shares that leave
-            nothing for the other scenes (sum >= 1, or every scene named).
-    """
-    if not shares:
-        return None
-    names = [levels if isinstance(levels, str) else levels[0].name for levels in scenes]
-    unknown = sorted(set(shares) - set(names))
-    if unknown:
-        raise ValueError(f"scene shares name {unknown}, which are not training scenes of the "
-                         f"cache ({', '.join(names)})")
-    total = sum(shares.values())
-    others = [i for i, name in enumerate(names) if name not in shares]
-    if total >= 1 or not others:
-        raise ValueError(f"scene shares {shares} sum to {total:g} over {len(shares)} of "
-                         f"{len(names)} scenes; they must leave a share below 1 to the others")
-    probabilities = np.full(len(names), (1 - total) / len(others))
-    for i, name in enumerate(names):
-        if name in shares:
-            probabilities[i] = shares[name]
-    return probabilities
-
-
-def draw_indices(scenes: list, rng: np.random.Generator, batch_size: int,
-                 probabilities: np.ndarray | None = None):
+def draw_indices(scenes: list, rng: np.random.Generator, batch_size: int):
     """Random (scene, level, y, x) indices of one batch.
 
     Args:
-        scenes: ``cache.load_cache(...)[0]``: per scene, its list of
+        scenes: ``cache.load_cache(...).train``: per scene, its list of
             :class:`~epi_orm_keras.cache.CachedSource` levels.
         rng: the batch's generator.
         batch_size: B.
-        probabilities: (n_scenes,) scene probabilities
-            (:func:`scene_probabilities`), or None for equal ones.
 
     Returns:
         (scene_ids, level_ids, ys, xs), each int64 (B,).
     """
-    if probabilities is None:
-        scene_ids = rng.integers(len(scenes), size=batch_size)
-    else:
-        scene_ids = rng.choice(len(scenes), size=batch_size, p=probabilities)
+    scene_ids = rng.integers(len(scenes), size=batch_size)
     level_ids = np.empty(batch_size, dtype=np.int64)
     ys = np.empty(batch_size, dtype=np.int64)
     xs = np.empty(batch_size, dtype=np.int64)
@@ -121,7 +55,7 @@ def draw_indices(scenes: list, rng: np.random.Generator, batch_size: int,
         level_ids[sel] = rng.integers(len(scenes[scene_id]), size=sel.size)
         first = scenes[scene_id][0]
         height, width = first.stacks.shape
-        if first.centres is not None:         # a partial (pseudo) GT: labelled centres only
+        if first.centres is not None:         # a partial GT: labelled centres only
             ys[sel], xs[sel] = np.divmod(first.centres[rng.integers(first.centres.size,
                                                                     size=sel.size)], width)
             continue
@@ -132,15 +66,14 @@ def draw_indices(scenes: list, rng: np.random.Generator, batch_size: int,
     return scene_ids, level_ids, ys, xs
 
 
-def sample_batch(scenes: list, rng: np.random.Generator, batch_size: int,
-                 probabilities: np.ndarray | None = None):
-    """One training batch (``probabilities``: see :func:`draw_indices`).
+def sample_batch(scenes: list, rng: np.random.Generator, batch_size: int):
+    """One training batch (:func:`draw_indices`).
 
     Returns:
         (input_x, input_y, labels): float32 (B, n_views, width, C) twice, in
         [0, 1], and float32 (B, 1, 1, 1) disparities.
     """
-    scene_ids, level_ids, ys, xs = draw_indices(scenes, rng, batch_size, probabilities)
+    scene_ids, level_ids, ys, xs = draw_indices(scenes, rng, batch_size)
     first = scenes[0][0].stacks
     shape = (batch_size, first.n_views, 2 * first.margin + 1, first.rows.shape[-1])
     px, py = np.empty(shape, np.float32), np.empty(shape, np.float32)
@@ -165,26 +98,23 @@ class PatchDataset(keras.utils.PyDataset):
     (stream, seed, step), whatever was drawn before.
 
     Args:
-        scenes: ``cache.load_cache(...)[0]``.
+        scenes: ``cache.load_cache(...).train``.
         batch_size: B (the paper's 128).
         steps: number of batches (``len(self)``).
         seed: the run's seed.
         first_step: global step of item 0 (a resumed run's step).
         stream: :data:`TRAIN_STREAM` or :data:`BN_STREAM`.
-        augment: :class:`~epi_orm_keras.augment.AugmentSettings` to augment
-            each batch with (drawn from the batch's own generator), or None.
-        scene_probabilities: (n_scenes,) scene probabilities
-            (:func:`scene_probabilities`), or None for equal ones.
+        transform: ``transform(px, py, rng) -> (px, py)``, applied to each
+            batch with the batch's own generator (after the draw, so the
+            draw is the same with or without it), or None (the paper's).
         **kwargs: ``keras.utils.PyDataset`` options (workers, ...).
 
     Items: ``({"input_x": (B, 9, 29, 3), "input_y": (B, 9, 29, 3)}, labels (B, 1, 1, 1))``;
-    a label is NaN only for a sample of a scene without GT (the photometric loss's).
+    a label is NaN only for a sample of a scene without GT (kind "none").
     """
 
     def __init__(self, scenes: list, batch_size: int, steps: int, seed: int = 0,
-                 first_step: int = 0, stream: int = TRAIN_STREAM,
-                 augment: AugmentSettings | None = None,
-                 scene_probabilities: np.ndarray | None = None, **kwargs):
+                 first_step: int = 0, stream: int = TRAIN_STREAM, transform=None, **kwargs):
         super().__init__(**kwargs)
         if not scenes:
             raise ValueError("PatchDataset needs at least one training scene")
@@ -197,8 +127,7 @@ class PatchDataset(keras.utils.PyDataset):
         self.seed = seed
         self.first_step = first_step
         self.stream = stream
-        self.augment = augment
-        self.scene_probabilities = scene_probabilities
+        self.transform = transform
 
     def __len__(self) -> int:
         return self.steps
@@ -206,9 +135,9 @@ class PatchDataset(keras.utils.PyDataset):
     def batch_at(self, step: int):
         """(input_x, input_y, labels) of global step ``step`` (see :func:`sample_batch`)."""
         rng = batch_generator(self.stream, self.seed, step)
-        px, py, labels = sample_batch(self.scenes, rng, self.batch_size, self.scene_probabilities)
-        if self.augment is not None:
-            px, py = augment_batch(px, py, rng, self.augment)
+        px, py, labels = sample_batch(self.scenes, rng, self.batch_size)
+        if self.transform is not None:
+            px, py = self.transform(px, py, rng)
         return px, py, labels
 
     def __getitem__(self, index: int):

@@ -1,7 +1,8 @@
-"""Where a patch cache's data come from: the training, validation, texture,
-self-supervised and pseudo-labelled sources of :class:`config.CacheSettings`,
-the guards on them (no held-out benchmark scene, no name taken twice), and
-the fingerprint of their files. The h5 format is :mod:`epi_orm_keras.cache`'s.
+"""Where a patch cache's data come from: the training, validation and texture
+sources of :class:`config.CacheSettings`, the kind of each training source
+(decided once, here), the guards on them (no held-out benchmark scene, no
+name taken twice), and the fingerprint's file list. The h5 format is
+:mod:`epi_orm_keras.cache`'s.
 """
 
 from __future__ import annotations
@@ -9,27 +10,67 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 
-from . import hci, lightfield, pseudo_gt
+import numpy as np
+
+from . import formats, hci, lightfield
 from .config import CacheSettings
 from .hci import GT_FILE, TRAINING_SCENES
 
+SOURCE_KINDS = {
+    "gt": "a GT finite at every pixel (the paper's training scenes)",
+    "partial": "a GT with NaN at unlabelled pixels: patches are centred on labelled pixels only",
+    "none": "no GT: trained on only through an input loss (training.TrainingHooks.input_loss)",
+}
+"""What a training source's labels are; stored with each scene in the cache."""
+
 
 class CacheError(ValueError):
-    """A missing, stale, truncated or corrupt cache; the message names the file."""
+    """A missing, stale, truncated or corrupt cache, or a source that cannot be
+    used; the message names the file."""
 
 
-def training_scene_paths(settings: CacheSettings, warn: bool = False) -> list:
-    """Training scenes with GT: ``additional/*`` folders that have one, then
-    the scene folders of each of ``settings.render_dirs``.
-
-    With ``warn`` (the cache build: once per build, and only when a cache is
-    built), warns how many of the benchmark's training scenes are absent or lack GT.
+def source_kind(scene: Path) -> str:
+    """The kind (:data:`SOURCE_KINDS`) of a training scene folder, from its GT file.
 
     Raises:
-        CacheError: a test scene among them; a render folder missing or
-            holding no scene with GT.
+        CacheError: a GT file that cannot be read or holds no finite value.
     """
-    scenes = _additional_scenes(settings, warn) + rendered_scenes(settings)
+    gt_file = Path(scene) / GT_FILE
+    if not gt_file.is_file():
+        return "none"
+    try:
+        finite = np.isfinite(formats.read_pfm(gt_file))
+    except formats.LightFieldError as exc:
+        raise CacheError(str(exc)) from None
+    if not finite.any():
+        raise CacheError(f"{gt_file}: no finite disparity; a scene without labels has no "
+                         f"{GT_FILE} at all")
+    return "gt" if finite.all() else "partial"
+
+
+def training_scenes(settings: CacheSettings, warn: bool = False) -> dict:
+    """Training scene folders and their kinds: ``additional/*`` folders with a
+    GT, then ``settings.extra_scenes`` in the order given.
+
+    With ``warn`` (the cache build: once per build), warns how many of the
+    benchmark's training scenes are absent or lack GT.
+
+    Returns:
+        ``{folder (Path): kind}`` (:data:`SOURCE_KINDS`).
+
+    Raises:
+        CacheError: a test scene among them; an extra scene folder that is
+            missing or has no views; a name taken twice (both folders named).
+    """
+    scenes = {scene: "gt" for scene in _additional_scenes(settings, warn)}
+    for scene in map(Path, settings.extra_scenes):
+        if not scene.is_dir():
+            raise CacheError(f"--extra-scenes {scene}: scene folder not found")
+        if not any(lightfield.is_view_file(n) for n in (p.name for p in scene.iterdir())):
+            raise CacheError(f"--extra-scenes {scene}: no light-field views in it (expected "
+                             "input_CamNNN.png or <id>_RR_CC.png)")
+        check_source(scene.name, "training scene", scene)
+        scenes[scene] = source_kind(scene)
     seen = {}
     for scene in scenes:
         if scene.name in seen:
@@ -37,26 +78,6 @@ def training_scene_paths(settings: CacheSettings, warn: bool = False) -> list:
                              f"and {scene}; each scene is stored under its name, rename one")
         seen[scene.name] = scene
     return scenes
-
-
-def rendered_scenes(settings: CacheSettings) -> list:
-    """The scene folders (with GT) of ``settings.render_dirs``; test scenes refused.
-
-    Raises:
-        CacheError: a folder that is missing or holds no scene with GT.
-    """
-    found = []
-    for folder in map(Path, settings.render_dirs):
-        if not folder.is_dir():
-            raise CacheError(f"--render-dirs {folder}: folder not found")
-        scenes = [p for p in sorted(folder.iterdir())
-                  if p.is_dir() and not p.name.startswith(".") and (p / GT_FILE).is_file()]
-        if not scenes:
-            raise CacheError(f"--render-dirs {folder}: no scene folder with {GT_FILE} in it")
-        for scene in scenes:
-            check_source(scene.name, "rendered training scene", scene)
-        found += scenes
-    return found
 
 
 def _additional_scenes(settings: CacheSettings, warn: bool = False) -> list:
@@ -78,15 +99,16 @@ def _additional_scenes(settings: CacheSettings, warn: bool = False) -> list:
 
 
 def texture_images(settings: CacheSettings) -> list:
+    """Centre views of ``settings.texture_scenes`` found under the data folder."""
     textures = []
     for name in settings.texture_scenes:
         check_source(name, "texture scene")
         if settings.data_dir is None:
             continue
         try:
-            lf = lightfield.read_light_field(lightfield.find_scene(name, settings.data_dir), views=[(4, 4)],
-                                     load_gt=False)
-        except lightfield.LightFieldError:
+            lf = lightfield.read_light_field(lightfield.find_scene(name, settings.data_dir),
+                                             views=[(4, 4)], load_gt=False)
+        except formats.LightFieldError:
             continue
         textures.append(lf.centre)
     return textures
@@ -100,68 +122,41 @@ def check_source(name: str, role: str, path=None) -> None:
         raise CacheError(str(exc)) from None
 
 
-def source_names(settings: CacheSettings) -> tuple[list, list]:
-    """The training and validation source names a cache of ``settings`` holds,
-    in its order, found without building it (so that flags naming them are
-    checked before the build); also refuses a test scene as a validation
-    source.
-
-    Returns:
-        (training names, validation names), each sorted as the cache stores them.
+def validation_scenes(settings: CacheSettings) -> list:
+    """The real validation scene folders of ``settings.val_scenes`` (not
+    ``synthetic``); test scenes refused.
 
     Raises:
-        CacheError: a validation scene that is a test scene or is not found.
+        CacheError: a test scene, or one that is not found.
     """
-    train = [p.name for p in training_scene_paths(settings)]
-    train += [p.name for p in pseudo_label_scenes(settings)]
-    train += list(settings.selfsup_scenes)
-    train += [f"synthetic_{settings.synthetic_seed + i}" for i in range(settings.synthetic)]
-    val = [f"{name}_holdout" for name in settings.holdout_scenes]
+    found = []
     for name in settings.val_scenes:
         if name == "synthetic":
-            val.append("synthetic_val")
             continue
         check_source(name.split("/")[-1], "validation scene")
         if settings.data_dir is None:
             raise CacheError(f"validation scene {name!r} needs a dataset folder (data_dir)")
         try:
-            val.append(lightfield.find_scene(name, settings.data_dir).name)
-        except lightfield.LightFieldError as exc:
+            found.append(lightfield.find_scene(name, settings.data_dir))
+        except formats.LightFieldError as exc:
             raise CacheError(f"validation scene: {exc}") from None
-    return sorted(train), sorted(val)
-
-
-def pseudo_label_scenes(settings: CacheSettings) -> list:
-    """The pseudo-labelled scene folders of ``settings.pseudo_label_dirs``.
-
-    Raises:
-        CacheError: a folder missing or without scenes, a record that cannot
-            be read, a test scene as the source, or a scene name that is also
-            another training scene's (both folders named).
-    """
-    found = []
-    try:
-        for root in settings.pseudo_label_dirs:
-            for folder in pseudo_gt.pseudo_scene_folders(root):
-                record = pseudo_gt.read_record(folder)
-                check_source(Path(record["source"]).name, "pseudo-label source", record["source"])
-                found.append(folder)
-    except pseudo_gt.PseudoLabelError as exc:
-        raise CacheError(f"--pseudo-label-dirs: {exc}") from None
-    if found:
-        taken = {p.name: p for p in training_scene_paths(settings)}
-        for folder in found:
-            other = taken.get(folder.name)
-            if other is not None:
-                raise CacheError(f"training scene name {folder.name!r} is taken twice: {other} "
-                                 f"and the pseudo-labelled {folder}")
-            taken[folder.name] = folder
     return found
 
 
-def selfsup_scene(name: str, settings: CacheSettings) -> Path:
-    """The folder of a self-supervised source; test scenes are refused."""
-    check_source(name, "self-supervised scene")
-    if settings.data_dir is None:
-        raise CacheError(f"self-supervised scene {name!r} needs a dataset folder (data_dir)")
-    return lightfield.find_scene(name, settings.data_dir)
+def source_names(settings: CacheSettings) -> tuple[list, list]:
+    """The training and validation source names a cache of ``settings`` holds,
+    found without building it (so that flags naming them are checked before
+    the build).
+
+    Returns:
+        (training names, validation names), each sorted as the cache stores them.
+
+    Raises:
+        CacheError: see :func:`training_scenes` and :func:`validation_scenes`.
+    """
+    train = [p.name for p in training_scenes(settings)]
+    train += [f"synthetic_{settings.synthetic_seed + i}" for i in range(settings.synthetic)]
+    val = [f"{name}_holdout" for name in settings.holdout_scenes]
+    val += ["synthetic_val" for name in settings.val_scenes if name == "synthetic"]
+    val += [p.name for p in validation_scenes(settings)]
+    return sorted(train), sorted(val)

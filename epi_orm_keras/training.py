@@ -12,7 +12,9 @@ batches with the weights fixed (0 keeps the original's moving averages).
 The loop is Keras' own: :func:`train` builds the callbacks and calls
 ``model.fit``; a caller adds its own ``keras.callbacks.Callback`` objects
 (TensorBoard, ...) through ``train(..., callbacks=[...])``. They see the
-validation figures as ``val_*`` in the epoch logs.
+validation figures as ``val_*`` in the epoch logs. A study changes training
+only from above, through :class:`TrainingHooks` (a batch transform, an input
+loss) and the cache's ``extra_scenes`` (sources with a partial or no GT).
 """
 
 from __future__ import annotations
@@ -22,32 +24,29 @@ import dataclasses
 import json
 import math
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 
 import keras
-import numpy as np
 
 from . import cache as cache_lib
 from . import hci, locks, runtime
-from .augment import settings_for
 from .config import CacheSettings, ModelConfig, TrainConfig, TrainConfigError
 from .formats import write_atomic
 from .locks import LockError
-from .losses import PhotometricWhereUnlabelled
-from .model import build_model, config_from_model
+from .model import build_model
 from .run_folder import (LOCK_FILE, ProgressPlot, RunCheckpoint, RunFolderError, StopOnSignal,
                          TrainingInterrupted, checkpoints_by_step, clear_run, learning_rate,
-                         read_run_config, resume_point, run_contents, run_id_of_folder,
-                         swap_ema_weights, truncate_log)
-from .sampling import TRAIN_STREAM, PatchDataset, parse_scene_shares, scene_probabilities
+                         read_run_config, remove_stale_temps, resume_point, run_contents,
+                         run_study, swap_ema_weights, truncate_log)
+from .sampling import TRAIN_STREAM, PatchDataset
 from .sources import source_names
 from .validation import HCIValidation, PreciseBatchNorm, monitor_choices, validation_pixels
+
 
 def _strategy_scope(cfg: TrainConfig):
     """Context in which to build the model: MirroredStrategy (TensorFlow) or a
     DataParallel distribution (JAX) with --distribute, else a no-op."""
-    import contextlib
-
     if not cfg.distribute:
         return contextlib.nullcontext()
     backend = keras.backend.backend()
@@ -68,56 +67,36 @@ def _strategy_scope(cfg: TrainConfig):
                            f"not {backend}")
 
 
-@keras.saving.register_keras_serializable(package="epi_orm")
-class WarmupCosine(keras.optimizers.schedules.LearningRateSchedule):
-    """Linear warm-up from 0 to ``peak`` over ``warmup`` steps, then a cosine
-    decay from ``peak`` to ``final`` at step ``total``, constant after it.
-
-    A deviation from the paper's constant rate (Sec. 4.1), for fine-tuning:
-    the warm-up keeps a fresh RMSprop (whose first updates are ~3x the rate
-    in size, its accumulator starting at zero) from jolting trained weights,
-    and the decay anneals at the end of a run of known length.
-
-    Args:
-        peak, final: learning rates (float).
-        warmup, total: step counts (int), ``0 <= warmup < total``; the step is
-            the optimizer's iteration count, which a resumed run restores.
-    """
-
-    def __init__(self, peak: float, final: float, warmup: int, total: int):
-        if not 0 <= warmup < total:
-            raise ValueError(f"WarmupCosine needs 0 <= warmup < total, got warmup={warmup}, "
-                             f"total={total}")
-        self.peak, self.final, self.warmup, self.total = float(peak), float(final), int(warmup), int(total)
-
-    def __call__(self, step):
-        step = keras.ops.cast(step, "float32")
-        warm = self.peak * (step + 1.0) / max(self.warmup, 1)
-        t = keras.ops.clip((step - self.warmup) / (self.total - self.warmup), 0.0, 1.0)
-        decay = self.final + 0.5 * (self.peak - self.final) * (1.0 + keras.ops.cos(math.pi * t))
-        return keras.ops.where(step < self.warmup, warm, decay)
-
-    def get_config(self) -> dict:
-        return {"peak": self.peak, "final": self.final, "warmup": self.warmup, "total": self.total}
-
-
 def learning_rate_of(cfg: "TrainConfig"):
-    """The optimizer's ``learning_rate`` for ``cfg``: a float (constant) or a
-    :class:`WarmupCosine` over the run's ``cfg.steps``."""
+    """The optimizer's ``learning_rate`` for ``cfg``: a float (constant, the
+    paper's, Sec. 4.1) or Keras' ``CosineDecay`` with a linear warm-up from 0
+    to ``cfg.lr`` over ``cfg.lr_warmup`` steps, then a cosine decay to
+    ``cfg.lr_final`` at the run's last step (``cfg.steps``), constant after it.
+
+    Why the schedule (a deviation, for fine-tuning): the warm-up keeps a fresh
+    RMSprop (whose first updates are ~3x the rate in size, its accumulator
+    starting at zero) from jolting trained weights, and the decay anneals at
+    the end of a run of known length. The step is the optimizer's iteration
+    count, which a resumed run restores.
+
+    Raises:
+        TrainConfigError: a warm-up as long as the run.
+    """
     if cfg.lr_schedule == "constant":
         return cfg.lr
     if cfg.lr_warmup >= cfg.steps:
         raise TrainConfigError(f"TrainConfig.lr_warmup ({cfg.lr_warmup}) must be below the run's "
                                f"steps ({cfg.steps})")
-    return WarmupCosine(cfg.lr, cfg.lr_final, cfg.lr_warmup, cfg.steps)
+    decay = dict(decay_steps=cfg.steps - cfg.lr_warmup, alpha=cfg.lr_final / cfg.lr)
+    if cfg.lr_warmup:
+        return keras.optimizers.schedules.CosineDecay(0.0, warmup_target=cfg.lr,
+                                                      warmup_steps=cfg.lr_warmup, **decay)
+    return keras.optimizers.schedules.CosineDecay(cfg.lr, **decay)
 
 
-def compile_model(model: keras.Model, lr, photometric_weight: float | None = None,
-                  ema_momentum: float = 0.0) -> None:
-    """RMSprop(lr) with the MAE loss, as the original; with ``photometric_weight``
-    the MAE where there is GT and that weight times the photometric loss where
-    there is none (:class:`losses.PhotometricWhereUnlabelled`, a loss of the
-    inputs, set as the model's ``input_loss``).
+def compile_model(model: keras.Model, lr, ema_momentum: float = 0.0,
+                  input_loss=None) -> None:
+    """RMSprop(lr) with the MAE loss, as the original.
 
     Args:
         lr: a float or a ``keras.optimizers.schedules.LearningRateSchedule``.
@@ -125,22 +104,36 @@ def compile_model(model: keras.Model, lr, photometric_weight: float | None = Non
             of the weights (Keras' ``use_ema``), which
             ``keras.callbacks.SwapEMAWeights`` puts in the model for
             validation and saving.
+        input_loss: a loss of the inputs (:attr:`model.EPIORM.input_loss`,
+            through ``compute_loss``) in place of the MAE, or None.
     """
-    attach_input_loss(model, photometric_weight)
+    model.input_loss = input_loss
     ema = {"use_ema": True, "ema_momentum": ema_momentum} if ema_momentum else {}
     model.compile(optimizer=keras.optimizers.RMSprop(learning_rate=lr, **ema),
-                  loss=None if photometric_weight is not None else "mae")
+                  loss=None if input_loss is not None else "mae")
     # Create RMSprop's accumulators now: created inside the first traced step,
     # they make TensorFlow trace the training step a second time (seconds per run).
     model.optimizer.build(model.trainable_variables)
 
 
-def attach_input_loss(model: keras.Model, photometric_weight: float | None) -> None:
-    """The model's ``input_loss``: the photometric loss with this weight, or
-    None (the compiled MAE). Not saved with the model: a resumed run attaches
-    it again from its config."""
-    model.input_loss = (None if photometric_weight is None
-                        else PhotometricWhereUnlabelled(photometric_weight))
+@dataclasses.dataclass(frozen=True)
+class TrainingHooks:
+    """The one seam through which a study changes training from above
+    (``experiments/<study>``); the paper's recipe is ``TrainingHooks()``.
+
+    Attributes:
+        name: the study's name, written to ``config.json`` as ``"study"``; a
+            run resumes only with the hooks of the same name.
+        transform: ``transform(px, py, rng) -> (px, py)`` applied to every
+            training batch (:class:`sampling.PatchDataset`), or None.
+        input_loss: a loss of the inputs, ``input_loss(x, y, y_pred) -> (B,)``,
+            that replaces the MAE (:meth:`model.EPIORM.compute_loss`); needed
+            for training sources without labels (kind "none"), or None.
+    """
+
+    name: str = ""
+    transform: Callable | None = None
+    input_loss: Callable | None = None
 
 
 def epoch_segments(step: int, total: int, steps_per_epoch: int) -> list:
@@ -213,8 +206,14 @@ def _copy_weights(model: keras.Model, source: keras.Model, path) -> None:
 
 
 def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = False,
-          callbacks=(), verbose="auto") -> dict:
+          callbacks=(), verbose="auto", hooks: TrainingHooks = TrainingHooks()) -> dict:
     """Run (or resume) training with ``model.fit``.
+
+    The steps, each a function below: check the request (:func:`_check_request`),
+    take the run folder's lock, prepare the folder, find the resume point,
+    load the data (:func:`_load_data`), build or restore the model
+    (:func:`_new_model`, :func:`_resumed_model`), the callbacks
+    (:func:`_callbacks`) and fit (:func:`_fit`).
 
     Args:
         cfg: :class:`TrainConfig`; its precision becomes the model's dtype
@@ -231,6 +230,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
         callbacks: more ``keras.callbacks.Callback`` objects, run after this
             module's (they see ``val_*``, ``step``, ``seconds``, ``lr``).
         verbose: ``model.fit``'s progress bar setting.
+        hooks: a study's :class:`TrainingHooks` (default: none, the paper's).
 
     Returns:
         ``{"step", "best_badpix", "interrupted", "run_id", "history"}``
@@ -241,31 +241,15 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
             ``overwrite`` is set, both are set, nothing of the run resumes, or
             it holds checkpoints but no config.json.
         TrainConfigError: ``cfg.backend`` is not the backend Keras runs on,
-            ``cfg.monitor`` or ``cfg.scene_share`` names no source of this
-            run, or a resume that changes the architecture or the data, or
-            asks for fewer steps than its checkpoint has done.
+            ``cfg.monitor`` names no source of this run, a training source
+            without labels and no input loss, or a resume that changes the
+            architecture, the data or the study, or asks for fewer steps than
+            its checkpoint has done.
         LockError: another process is training in ``cfg.run_dir``.
-        CacheError: see :func:`cache.ensure_cache` (checked before the build:
-            a test scene as a validation source).
+        CacheError: see :func:`cache.ensure_cache`.
     """
+    cfg = _check_request(cfg, resume, overwrite)
     run_dir = Path(cfg.run_dir)
-    running = keras.backend.backend()
-    if cfg.backend is not None and cfg.backend != running:
-        raise TrainConfigError(f"TrainConfig.backend is {cfg.backend!r} but Keras runs on "
-                               f"{running!r}; the backend is chosen before Keras is imported "
-                               "(KERAS_BACKEND, or train.py --backend)")
-    cfg = dataclasses.replace(cfg, backend=running)
-    if resume and overwrite:
-        raise RunFolderError(f"{run_dir}: --resume and --overwrite exclude each other")
-    # Every check that needs no model and no cache, before anything is written.
-    train_names, val_names = source_names(cfg.data)
-    if cfg.monitor not in monitor_choices(val_names):
-        raise TrainConfigError(f"TrainConfig.monitor {cfg.monitor!r} is not a validation score of "
-                               f"this run; choose from {monitor_choices(val_names)}")
-    try:
-        probabilities = scene_probabilities(train_names, parse_scene_shares(cfg.scene_share))
-    except ValueError as exc:
-        raise TrainConfigError(f"TrainConfig.scene_share {list(cfg.scene_share)}: {exc}") from None
     with contextlib.ExitStack() as held:
         try:
             held.enter_context(locks.exclusive(run_dir / LOCK_FILE, f"run folder {run_dir}", log))
@@ -273,16 +257,70 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
             raise
         except OSError as exc:
             raise RunFolderError(f"{run_dir}: cannot write there ({exc.strerror or exc})") from None
-        return _train_locked(cfg, resume, overwrite, log, callbacks, verbose, probabilities)
+        _prepare_folder(cfg, resume, overwrite, hooks, log)
+        point = _resume_point(cfg, log) if resume else None
+        source = None
+        if point is None and cfg.init_weights:
+            cfg, source = initial_weights(cfg, log)
+        data = _load_data(cfg, hooks, log)
+        if point is not None:
+            model, state = _resumed_model(cfg, point, hooks, log)
+        else:
+            if resume:
+                log(f"--resume: {run_dir} holds no run yet, starting fresh")
+            model, state = _new_model(cfg, source, hooks)
+        config = {"run_id": state["run_id"], **({"study": hooks.name} if hooks.name else {}),
+                  **cfg.to_dict()}
+        write_atomic(run_dir / "config.json", json.dumps(config, indent=2).encode())
+        truncate_log(run_dir / "log.csv", state["epochs_done"])
+        checkpoint, ours = _callbacks(cfg, state, data, log)
+        return _fit(cfg, model, state, data, checkpoint, ours + list(callbacks), verbose, hooks)
 
 
-def _check_resume(run_dir: Path, cfg: TrainConfig) -> None:
+def _check_request(cfg: TrainConfig, resume: bool, overwrite: bool) -> TrainConfig:
+    """``cfg`` with the running backend, once every check that needs no model
+    and no cache has passed (nothing is written before them)."""
+    running = keras.backend.backend()
+    if cfg.backend is not None and cfg.backend != running:
+        raise TrainConfigError(f"TrainConfig.backend is {cfg.backend!r} but Keras runs on "
+                               f"{running!r}; the backend is chosen before Keras is imported "
+                               "(KERAS_BACKEND, or train.py --backend)")
+    if resume and overwrite:
+        raise RunFolderError(f"{cfg.run_dir}: --resume and --overwrite exclude each other")
+    _, val_names = source_names(cfg.data)
+    if cfg.monitor not in monitor_choices(val_names):
+        raise TrainConfigError(f"TrainConfig.monitor {cfg.monitor!r} is not a validation score of "
+                               f"this run; choose from {monitor_choices(val_names)}")
+    return dataclasses.replace(cfg, backend=running)
+
+
+def _prepare_folder(cfg: TrainConfig, resume: bool, overwrite: bool, hooks: TrainingHooks,
+                    log) -> None:
+    """Refuse what the folder cannot do; clear it with ``overwrite``; remove
+    the temporary files a killed run left (the lock is held)."""
+    run_dir = Path(cfg.run_dir)
+    if resume:
+        _check_resume(run_dir, cfg, hooks)
+    existing = run_contents(run_dir)
+    if existing and not (resume or overwrite):
+        raise RunFolderError(
+            f"{run_dir} already holds a run ({', '.join(existing[:6])}"
+            f"{', ...' if len(existing) > 6 else ''}); pass --resume to continue it or "
+            "--overwrite to delete it and start again")
+    if overwrite and existing:
+        clear_run(run_dir)
+        log(f"--overwrite: removed {len(existing)} item(s) of the previous run in {run_dir}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(run_dir)
+
+
+def _check_resume(run_dir: Path, cfg: TrainConfig, hooks: TrainingHooks) -> None:
     """Refuse a resume whose folder lacks its config, or that changes what a
-    resumed run cannot change (the architecture, the training data).
+    resumed run cannot change (the architecture, the training data, the study).
 
     Raises:
         RunFolderError: checkpoints without config.json.
-        TrainConfigError: the model or data settings differ from config.json's.
+        TrainConfigError: the model, data or study differ from config.json's.
     """
     saved = read_run_config(run_dir)
     if saved is None:
@@ -299,121 +337,136 @@ def _check_resume(run_dir: Path, cfg: TrainConfig) -> None:
         raise TrainConfigError(f"{run_dir}: a resumed run keeps its architecture and training "
                                f"data; these differ from its config.json: {', '.join(changed)} "
                                "(start a new run with --run-dir, or --overwrite)")
+    study = run_study(run_dir)
+    if study != hooks.name:
+        made = f"the study {study!r}" if study else "the paper's recipe (train.py)"
+        asked = f"the study {hooks.name!r}" if hooks.name else "train.py"
+        raise TrainConfigError(f"{run_dir}: the run was made with {made}; resume it with the "
+                               f"same command, not {asked}")
 
 
-def _train_locked(cfg: TrainConfig, resume: bool, overwrite: bool, log, callbacks, verbose,
-                  probabilities) -> dict:
-    """:func:`train` once the run folder's lock is held."""
+def _resume_point(cfg: TrainConfig, log):
+    """The newest complete checkpoint ``(path, state, model)``, checked
+    against ``cfg``, or None when the folder holds no run."""
     run_dir = Path(cfg.run_dir)
-    if resume:
-        _check_resume(run_dir, cfg)
-    existing = run_contents(run_dir)
-    if existing and not (resume or overwrite):
-        raise RunFolderError(
-            f"{run_dir} already holds a run ({', '.join(existing[:6])}"
-            f"{', ...' if len(existing) > 6 else ''}); pass --resume to continue it or "
-            "--overwrite to delete it and start again")
-    if overwrite and existing:
-        clear_run(run_dir)
-        log(f"--overwrite: removed {len(existing)} item(s) of the previous run in {run_dir}")
-    run_dir.mkdir(parents=True, exist_ok=True)
     policy = runtime.dtype_policy_name(cfg.precision)
-    point = source = None
-    if resume:
-        # Checkpoints written before models saved their policy load in the run's.
-        with _strategy_scope(cfg), runtime.dtype_policy_scope(policy):
-            point = resume_point(run_dir, log)
-    if point is not None:
-        state, model = point[1], point[2]
-        if model.policy != policy:
-            raise TrainConfigError(f"{run_dir}: the run's checkpoints compute in {model.policy}; "
-                                   f"resume it with the precision it was trained in, not "
-                                   f"{cfg.precision}")
-        if cfg.steps < state["step"]:
-            raise TrainConfigError(f"{run_dir}: the run's checkpoint is at step {state['step']}; "
-                                   f"--steps {cfg.steps} would train nothing (give more steps)")
-        if config_from_model(model) != cfg.model:
-            raise TrainConfigError(f"{run_dir}: the checkpoint's model ({config_from_model(model)}) "
-                                   f"is not the one config.json describes ({cfg.model})")
-    if point is None and cfg.init_weights:
-        cfg, source = initial_weights(cfg, log)
-    cache_path = Path(cfg.cache) if cfg.cache else run_dir / "cache.h5"
+    with _strategy_scope(cfg):
+        point = resume_point(run_dir, log)
+    if point is None:
+        return None
+    _, state, model = point
+    if model.policy != policy:
+        raise TrainConfigError(f"{run_dir}: the run's checkpoints compute in {model.policy}; "
+                               f"resume it with the precision it was trained in, not "
+                               f"{cfg.precision}")
+    if cfg.steps < state["step"]:
+        raise TrainConfigError(f"{run_dir}: the run's checkpoint is at step {state['step']}; "
+                               f"--steps {cfg.steps} would train nothing (give more steps)")
+    if model.model_config != cfg.model:
+        raise TrainConfigError(f"{run_dir}: the checkpoint's model ({model.model_config}) "
+                               f"is not the one config.json describes ({cfg.model})")
+    return point
+
+
+def _load_data(cfg: TrainConfig, hooks: TrainingHooks, log):
+    """The run's :class:`cache.Cache` (built or rebuilt when needed) and its
+    fixed validation pixels: ``(cache, picks)``.
+
+    Raises:
+        TrainConfigError: a training source without labels and no input loss.
+    """
+    cache_path = Path(cfg.cache) if cfg.cache else Path(cfg.run_dir) / "cache.h5"
     expected = cache_lib.fingerprint(cfg.data)            # reads every source file: once
     cache_lib.ensure_cache(cache_path, cfg.data, log=log, expected=expected)
-    train_sources, val_sources, _ = cache_lib.load_cache(cache_path, expected)
-    picks = validation_pixels(val_sources, cfg.val_pixels, hci.EVAL_BORDER, cfg.seed)
-    selfsup = any(not np.isfinite(levels[0].label).any() for levels in train_sources)
+    data = cache_lib.load_cache(cache_path, expected, cfg.model.input_y_order)
+    unlabelled = [name for name, kind in data.kinds().items() if kind == "none"]
+    if unlabelled and hooks.input_loss is None:
+        raise TrainConfigError(f"training scenes {unlabelled} have no GT, and the MAE needs "
+                               "labels: give them a GT, or train them through a study with an "
+                               "input loss (experiments/photometric)")
+    picks = validation_pixels(data.val, cfg.val_pixels, hci.EVAL_BORDER, cfg.seed)
+    return data, picks
 
-    if point is not None:
-        ckpt, state, model = point
-        state.setdefault("run_id", run_id_of_folder(run_dir) or uuid.uuid4().hex[:12])
-        log(f"resuming from {ckpt.name} (step {state['step']})")
-        attach_input_loss(model, cfg.photometric_weight if selfsup else None)
-        trained_ema = model.optimizer.ema_momentum if model.optimizer.use_ema else 0.0
-        if not math.isclose(trained_ema, cfg.ema_momentum):
-            raise TrainConfigError(f"{run_dir}: the run was made with ema_momentum "
-                                   f"{trained_ema:g}; it resumes with the same --ema-momentum, "
-                                   f"not {cfg.ema_momentum:g}")
-        if state.get("ema_in_model"):
-            swap_ema_weights(model)   # an epoch-end checkpoint holds the average in the model
-        trained_lr = learning_rate(model)
-        # A schedule serialises as a dict in the optimizer's config, a constant as a float.
-        scheduled = isinstance(model.optimizer.get_config()["learning_rate"], dict)
-        if cfg.lr_schedule == "cosine":
-            # Rebuilt from cfg, so a changed --steps/--lr/--lr-final takes
-            # effect; the optimizer's iteration count carries the position.
-            model.optimizer.learning_rate = learning_rate_of(cfg)
-            if not math.isclose(trained_lr, learning_rate(model), rel_tol=1e-6):
-                log(f"learning rate {trained_lr:g} -> {learning_rate(model):g} (cosine schedule) "
-                    f"from step {state['step']}")
-        elif scheduled:
-            raise TrainConfigError(f"{run_dir}: the run was made with a learning-rate schedule; "
-                                   "it resumes with --lr-schedule cosine")
-        elif not math.isclose(trained_lr, cfg.lr, rel_tol=1e-6):
-            # A step decay by hand: the optimizer's accumulators are kept.
-            model.optimizer.learning_rate = cfg.lr
-            log(f"learning rate {trained_lr:g} -> {cfg.lr:g} from step {state['step']}")
-    else:
-        if resume:
-            log(f"--resume: {run_dir} holds no run yet, starting fresh")
-        keras.utils.set_random_seed(cfg.seed)
-        with _strategy_scope(cfg):
-            model = build_model(cfg.model, batch_norm="fused" if cfg.fused_bn else
-                                "frozen" if cfg.freeze_bn else "layer", dtype=policy)
-            if source is not None:
-                _copy_weights(model, source, cfg.init_weights)
-            compile_model(model, learning_rate_of(cfg),
-                          cfg.photometric_weight if selfsup else None, cfg.ema_momentum)
-        state = {"step": 0, "epochs_done": 0, "epoch_loss_sum": 0.0, "epoch_loss_count": 0,
-                 "best": None, "elapsed": 0.0, "run_id": uuid.uuid4().hex[:12]}
-    state.setdefault("best", state.pop("best_badpix", None))
-    write_atomic(run_dir / "config.json", json.dumps(
-        {"run_id": state["run_id"], **cfg.to_dict()}, indent=2).encode())
-    truncate_log(run_dir / "log.csv", state["epochs_done"])
 
+def _new_model(cfg: TrainConfig, source, hooks: TrainingHooks):
+    """A compiled model (the file's weights when ``source``) and a fresh run state."""
+    keras.utils.set_random_seed(cfg.seed)
+    with _strategy_scope(cfg):
+        model = build_model(cfg.model, batch_norm="frozen" if cfg.freeze_bn else "layer",
+                            dtype=runtime.dtype_policy_name(cfg.precision))
+        if source is not None:
+            _copy_weights(model, source, cfg.init_weights)
+        compile_model(model, learning_rate_of(cfg), cfg.ema_momentum, hooks.input_loss)
+    state = {"step": 0, "epochs_done": 0, "epoch_loss_sum": 0.0, "epoch_loss_count": 0,
+             "best": None, "elapsed": 0.0, "run_id": uuid.uuid4().hex[:12]}
+    return model, state
+
+
+def _resumed_model(cfg: TrainConfig, point, hooks: TrainingHooks, log):
+    """The checkpoint's model and state, set up to continue under ``cfg``:
+    the input loss attached again, the EMA average swapped out, and the
+    learning rate of ``cfg`` from the resumed step on."""
+    ckpt, state, model = point
+    log(f"resuming from {ckpt.name} (step {state['step']})")
+    model.input_loss = hooks.input_loss
+    trained_ema = model.optimizer.ema_momentum if model.optimizer.use_ema else 0.0
+    if not math.isclose(trained_ema, cfg.ema_momentum):
+        raise TrainConfigError(f"{cfg.run_dir}: the run was made with ema_momentum "
+                               f"{trained_ema:g}; it resumes with the same --ema-momentum, "
+                               f"not {cfg.ema_momentum:g}")
+    if state.get("ema_in_model"):
+        swap_ema_weights(model)   # an epoch-end checkpoint holds the average in the model
+    trained_lr = learning_rate(model)
+    # A schedule serialises as a dict in the optimizer's config, a constant as a float.
+    scheduled = isinstance(model.optimizer.get_config()["learning_rate"], dict)
+    if cfg.lr_schedule == "cosine":
+        # Rebuilt from cfg, so a changed --steps/--lr/--lr-final takes effect;
+        # the optimizer's iteration count carries the position.
+        model.optimizer.learning_rate = learning_rate_of(cfg)
+        if not math.isclose(trained_lr, learning_rate(model), rel_tol=1e-6):
+            log(f"learning rate {trained_lr:g} -> {learning_rate(model):g} (cosine schedule) "
+                f"from step {state['step']}")
+    elif scheduled:
+        raise TrainConfigError(f"{cfg.run_dir}: the run was made with a learning-rate schedule; "
+                               "it resumes with --lr-schedule cosine")
+    elif not math.isclose(trained_lr, cfg.lr, rel_tol=1e-6):
+        # A step decay by hand: the optimizer's accumulators are kept.
+        model.optimizer.learning_rate = cfg.lr
+        log(f"learning rate {trained_lr:g} -> {cfg.lr:g} from step {state['step']}")
+    return model, state
+
+
+def _callbacks(cfg: TrainConfig, state: dict, data, log):
+    """This module's callbacks, in the order they must run: the EMA swap
+    first (so that BN statistics, validation and the saved files see the
+    average), precise BN, validation, the checkpoint, the logs."""
+    cache, picks = data
+    run_dir = Path(cfg.run_dir)
     checkpoint = RunCheckpoint(run_dir, state, cfg.checkpoint_every, log, cfg.monitor,
                                ema=bool(cfg.ema_momentum))
-    # First, so that BN statistics, validation and the saved files see the average.
     ours = [keras.callbacks.SwapEMAWeights(swap_on_epoch=True)] if cfg.ema_momentum else []
     if cfg.bn_batches and not cfg.freeze_bn:
-        ours.append(PreciseBatchNorm(train_sources, cfg.bn_batches, cfg.batch_size, cfg.seed,
-                                     probabilities))
+        ours.append(PreciseBatchNorm(cache.train, cfg.bn_batches, cfg.batch_size, cfg.seed))
     ours += [HCIValidation(picks, log), checkpoint,
              keras.callbacks.CSVLogger(str(run_dir / "log.csv"), append=True),
              ProgressPlot(run_dir / "log.csv", run_dir / "progress.png"),
              keras.callbacks.TerminateOnNaN(), StopOnSignal(checkpoint, log)]
-    history = []
-    interrupted = False
+    return checkpoint, ours
+
+
+def _fit(cfg: TrainConfig, model, state: dict, data, checkpoint, callbacks, verbose,
+         hooks: TrainingHooks) -> dict:
+    """``model.fit`` over the run's remaining steps (:func:`epoch_segments`)."""
+    cache, _ = data
+    history, interrupted = [], False
     try:
         for first_epoch, epochs, steps in epoch_segments(state["step"], cfg.steps,
                                                          cfg.steps_per_epoch):
-            data = PatchDataset(train_sources, cfg.batch_size, epochs * steps, cfg.seed,
-                                state["step"], TRAIN_STREAM,
-                                augment=settings_for(cfg.augment),
-                                scene_probabilities=probabilities)
-            fitted = model.fit(data, epochs=first_epoch + epochs, initial_epoch=first_epoch,
+            batches = PatchDataset(cache.train, cfg.batch_size, epochs * steps, cfg.seed,
+                                   state["step"], TRAIN_STREAM, transform=hooks.transform)
+            fitted = model.fit(batches, epochs=first_epoch + epochs, initial_epoch=first_epoch,
                                steps_per_epoch=steps, shuffle=False, verbose=verbose,
-                               callbacks=ours + list(callbacks))
+                               callbacks=callbacks)
             history += [{k: v[i] for k, v in fitted.history.items()}
                         for i in range(len(fitted.epoch))]
             if model.stop_training:          # TerminateOnNaN (or a user's callback)

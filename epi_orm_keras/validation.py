@@ -14,8 +14,10 @@ import keras
 import numpy as np
 
 from . import metrics
-from .inference import precise_batch_norm, predict_batches
+from .inference import predict_batches
+from .model import batch_norm_layers
 from .run_folder import finite
+from .sampling import BN_STREAM, PatchDataset
 
 VAL_KEYS = tuple(f"val_{key}" for key in metrics.METRIC_KEYS)
 """What :class:`HCIValidation` adds to the epoch logs (and so to log.csv)."""
@@ -31,8 +33,7 @@ def validation_pixels(val_sources: list, n_pixels: int, border: int, seed: int):
     """
     rng = np.random.default_rng(seed + 7919)
     picks = []
-    for levels in val_sources:
-        source = levels[0]
+    for source in val_sources:
         height, width = source.stacks.shape
         low, high = source.centre_rows or (0, height)
         ys, xs = np.mgrid[max(border, low):min(height - border, high), border:width - border]
@@ -93,26 +94,78 @@ def monitor_choices(names) -> list:
                                   if len(names) > 1 else [])
 
 
+def recompute_batch_norm(model: keras.Model, batches) -> int:
+    """Replace every BN layer's moving mean and variance by the plain average of
+    its batch statistics over ``batches``, the weights held fixed ("precise BN",
+    Wu & Johnson, "Rethinking 'Batch' in BatchNorm", 2021, Sec. 3).
+
+    Why (the one place this is written): the moving averages (momentum
+    :data:`model.BN_MOMENTUM`, as the original) mix statistics of the last hundred or
+    so steps' weights, and RMSprop moves the weights enough in that window that
+    the inference-mode network differs from the one being trained; the
+    validation figures with and without it are in benchmarks/RESULTS.md.
+
+    The average is exact: the n-th batch runs in training mode with momentum
+    ``1 - 1/n``, so the first batch replaces the old statistics and every batch
+    ends with weight 1/N. The calls are eager, which reads the momentum on
+    every call, on every backend; nothing but the moving statistics changes.
+
+    Args:
+        model: a Keras model with BatchNormalization layers.
+        batches: iterable of model inputs, e.g. ``[input_x, input_y]`` pairs of
+            shape (B, 9, 29, 3) each, drawn from the training data.
+
+    Returns:
+        The number of batches averaged.
+    """
+    layers = batch_norm_layers(model)
+    if not layers:
+        raise ValueError(f"model {model.name!r} has no BatchNormalization layer to recompute")
+    momenta = [layer.momentum for layer in layers]
+    count = 0
+    try:
+        for count, inputs in enumerate(batches, start=1):
+            for layer in layers:
+                layer.momentum = 1.0 - 1.0 / count
+            model(inputs, training=True)
+    finally:
+        for layer, momentum in zip(layers, momenta):
+            layer.momentum = momentum
+    if count == 0:
+        raise ValueError("recompute_batch_norm: no batches given")
+    return count
+
+
+
+
+def precise_batch_norm(model: keras.Model, train_sources: list, n_batches: int, batch_size: int,
+                       seed: int, first_step: int = 0) -> int:
+    """Recompute the BN statistics over ``n_batches`` training batches of
+    ``batch_size`` (:func:`recompute_batch_norm`): batches ``first_step``
+    .. ``first_step + n_batches - 1`` of the BN stream (:data:`sampling.BN_STREAM`),
+    apart from the training stream, which is the same with or without them.
+    """
+    batches = PatchDataset(train_sources, batch_size, n_batches, seed, first_step, BN_STREAM)
+    return recompute_batch_norm(model, (batches[i][0] for i in range(n_batches)))
+
+
 class PreciseBatchNorm(keras.callbacks.Callback):
     """At each epoch end, before validation: recompute the BN statistics over
     ``n_batches`` training batches (:func:`precise_batch_norm`), so that the
     validated and saved network is the one being trained (the rationale is at
-    :func:`inference.recompute_batch_norm`). Batch ``epoch * n_batches + i`` of the
+    :func:`recompute_batch_norm`). Batch ``epoch * n_batches + i`` of the
     BN stream: the same statistics after a resume."""
 
-    def __init__(self, train_sources: list, n_batches: int, batch_size: int, seed: int,
-                 probabilities=None):
+    def __init__(self, train_sources: list, n_batches: int, batch_size: int, seed: int):
         super().__init__()
         self.train_sources, self.n_batches = train_sources, n_batches
         self.batch_size, self.seed = batch_size, seed
-        self.probabilities = probabilities
 
     def on_epoch_end(self, epoch, logs=None):
         if logs is not None and not finite(logs.get("loss")):
             return
         precise_batch_norm(self.model, self.train_sources, self.n_batches, self.batch_size,
-                           self.seed, first_step=epoch * self.n_batches,
-                           probabilities=self.probabilities)
+                           self.seed, first_step=epoch * self.n_batches)
 
 
 class HCIValidation(keras.callbacks.Callback):

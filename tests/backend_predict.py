@@ -21,8 +21,7 @@ def main(argv):
     from epi_orm_keras.model import build_model
     import keras
 
-    # The fused BN layer: TensorFlow's kernel there, Keras' ops on JAX and PyTorch.
-    model = build_model(ModelConfig(filters=int(filters)), batch_norm="fused")
+    model = build_model(ModelConfig(filters=int(filters)))
     model.load_weights(weights)
     data = np.load(inputs)
     pred = model.predict([data["x"], data["y"]], verbose=0)

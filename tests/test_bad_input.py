@@ -16,7 +16,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from epi_orm_keras import cache, lightfield
+from epi_orm_keras import cache, formats, lightfield
 
 # ------------------------------------------------------------ run folders
 
@@ -191,25 +191,25 @@ def test_grayscale_or_grey_alpha_view_refused(tmp_path):
     scene = _tiny_scene(tmp_path / "s")
     assert lightfield.read_light_field(scene).centre.shape == (40, 40, 3)
     iio.imwrite(scene / "input_Cam013.png", np.zeros((40, 40), np.uint8))
-    with pytest.raises(lightfield.LightFieldError, match=r"input_Cam013\.png: a grayscale image "
+    with pytest.raises(formats.LightFieldError, match=r"input_Cam013\.png: a grayscale image "
                                                  r"\(1 channel, shape \(40, 40\)\); EPI-ORM needs RGB"):
         lightfield.read_light_field(scene)
     iio.imwrite(scene / "input_Cam013.png", np.zeros((40, 40, 2), np.uint8))
-    with pytest.raises(lightfield.LightFieldError, match=r"grayscale \+ alpha image \(2 channels"):
+    with pytest.raises(formats.LightFieldError, match=r"grayscale \+ alpha image \(2 channels"):
         lightfield.read_light_field(scene)
 
 
 def test_decoding_errors_name_the_file(tmp_path):
     cfg = tmp_path / "parameters.cfg"
     cfg.write_bytes(bytes(range(128, 256)) * 4)
-    with pytest.raises(lightfield.LightFieldError, match=r"parameters\.cfg: not a text file \(byte 0"):
-        lightfield.read_parameters(cfg)
+    with pytest.raises(formats.LightFieldError, match=r"parameters\.cfg: not a text file \(byte 0"):
+        formats.read_parameters(cfg)
     cfg.write_text("[meta]\ndisp_min = 50%\n")      # '%' is text, not interpolation
-    with pytest.raises(lightfield.LightFieldError, match=r"disp_min = '50%' is not a valid float"):
-        lightfield.read_parameters(cfg)
+    with pytest.raises(formats.LightFieldError, match=r"disp_min = '50%' is not a valid float"):
+        formats.read_parameters(cfg)
     scene = _tiny_scene(tmp_path / "s")
     (scene / "mask_planes_lowres.png").write_bytes(b"\x89PNG garbage")
-    with pytest.raises(lightfield.LightFieldError, match=r"mask_planes_lowres\.png: cannot read mask"):
+    with pytest.raises(formats.LightFieldError, match=r"mask_planes_lowres\.png: cannot read mask"):
         lightfield.read_light_field(scene)
 
 

@@ -26,7 +26,7 @@ RECORD = ROOT / "weights" / "epi_orm_hci.results.json"
 def test_bundled_weights_reproduce_cotton(data_dir):
     if not WEIGHTS.is_file():
         pytest.skip(f"no bundled weights at {WEIGHTS}")
-    from epi_orm_keras import augment, epi, hci, inference, lightfield, metrics
+    from epi_orm_keras import epi, hci, inference, lightfield, metrics, symmetry
     from epi_orm_keras.weights import load_model_file
 
     record = json.loads(RECORD.read_text())
@@ -57,7 +57,7 @@ def test_bundled_weights_reproduce_cotton(data_dir):
     tta = np.full(lf.shape, np.nan, dtype=np.float32)
     # One batch of all 625 per copy (padding to 1024 would predict 1.6x as many).
     tta[ys[sub], xs[sub]] = inference.predict_batches(model, px[sub], py[sub], int(sub.sum()),
-                                                       augment.SYMMETRIES)
+                                                       symmetry.SYMMETRIES)
     got_tta = metrics.compute_metrics(tta, lf.gt_disp)
     single = np.where(np.isfinite(tta), disp, np.nan)
     got_single = metrics.compute_metrics(single, lf.gt_disp)

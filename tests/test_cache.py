@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from epi_orm_keras import cache, refocus, sampling, synthetic
-from epi_orm_keras.config import PatchConfig
 
 @pytest.fixture(scope="module")
 def settings(tiny_data):
@@ -25,7 +24,7 @@ def test_fingerprint_changes_with_settings(settings):
     base = cache.fingerprint(settings())
     assert cache.fingerprint(settings()) == base
     for change in (dict(refocus=3), dict(synthetic=2), dict(synthetic_seed=5),
-                   dict(patch=PatchConfig(width=31)), dict(texture_scenes=("greek",))):
+                   dict(patch_width=31), dict(texture_scenes=("greek",))):
         assert cache.fingerprint(settings(**change)) != base, change
 
 
@@ -50,7 +49,10 @@ def test_fingerprint_hashes_every_input_file(data_dir, tmp_path, settings):
 
 
 def test_cache_contents_and_stale_detection(small_cache, settings):
-    train, val, attrs = cache.load_cache(small_cache, cache.fingerprint(settings()))
+    loaded = cache.load_cache(small_cache, cache.fingerprint(settings()))
+    train = loaded.train
+    val = loaded.val
+    attrs = loaded.attrs
     assert [len(levels) for levels in train] == [2] and len(val) == 1
     lf = synthetic.generate_light_field(1000, synthetic.SyntheticConfig(height=64, width=64))
     alphas = refocus.refocus_schedule(*lf.disparity_range(), 2)
@@ -75,7 +77,8 @@ def test_truncated_and_foreign_cache(small_cache, tmp_path, settings):
 
 
 def test_sampled_patches_equal_refocused_slices(small_cache):
-    train, _, _ = cache.load_cache(small_cache)
+    loaded = cache.load_cache(small_cache)
+    train = loaded.train
     lf = synthetic.generate_light_field(1000, synthetic.SyntheticConfig(height=64, width=64))
     alphas = [s.alpha for s in train[0]]
     px, py, labels = sampling.sample_batch(train, np.random.default_rng(5), 32)
@@ -96,7 +99,8 @@ def test_sampled_patches_equal_refocused_slices(small_cache):
 def test_patch_dataset_is_a_function_of_seed_and_step(small_cache):
     """Item i of a dataset starting at step k is batch k + i of the stream, in
     any order of access; another seed or stream gives other batches."""
-    train, _, _ = cache.load_cache(small_cache)
+    loaded = cache.load_cache(small_cache)
+    train = loaded.train
     whole = sampling.PatchDataset(train, batch_size=8, steps=6, seed=3)
     tail = sampling.PatchDataset(train, batch_size=8, steps=2, seed=3, first_step=4)
     later = [tail[1], tail[0]]
@@ -145,11 +149,13 @@ def test_holdout_region_never_shares_a_pixel_with_training(data_dir, tmp_path, s
     path = tmp_path / "h.h5"
     with pytest.warns(UserWarning, match="training scenes without GT or not found"):
         cache.build_cache(path, held, log=lambda *a: None)
-    train, val, _ = cache.load_cache(path)
+    loaded = cache.load_cache(path)
+    train = loaded.train
+    val = loaded.val
     assert [levels[0].name for levels in train] == ["antinous"]
-    assert [levels[0].name for levels in val] == ["antinous_holdout", "synthetic_val"]
+    assert [source.name for source in val] == ["antinous_holdout", "synthetic_val"]
     assert train[0][0].centre_rows == (14, 370) and len(train[0]) == 2
-    assert val[0][0].centre_rows == (398, 498)
+    assert val[0].centre_rows == (398, 498)
     _, _, ys, _ = sampling.draw_indices(train, np.random.default_rng(0), 20000)
     picks = validation_pixels(val, 0, 15, 0)
     val_ys = picks[0][1]
@@ -167,39 +173,3 @@ def test_holdout_region_never_shares_a_pixel_with_training(data_dir, tmp_path, s
             "greek",)), log=lambda *a: None)
 
 
-def test_scene_shares_set_the_draw_probabilities(small_cache):
-    """Named scenes get their shares of the draws, the others split the rest;
-    no shares keeps the original's equal draws (the same stream as before)."""
-    train, _, _ = cache.load_cache(small_cache)
-    scenes = [[dataclasses.replace(level, name=name) for level in train[0]]
-              for name in ("antinous", "s1", "s2", "s3")]
-    assert sampling.parse_scene_shares(("antinous=0.4",)) == {"antinous": 0.4}
-    probabilities = sampling.scene_probabilities(scenes, {"antinous": 0.4})
-    np.testing.assert_allclose(probabilities, [0.4, 0.2, 0.2, 0.2])
-    np.testing.assert_allclose(sampling.scene_probabilities(scenes, {"s1": 0.1, "s3": 0.5}),
-                               [0.2, 0.1, 0.2, 0.5])
-    ids = sampling.draw_indices(scenes, np.random.default_rng(1), 40000, probabilities)[0]
-    # 4 standard deviations of a 40,000-draw frequency at p = 0.4 and 0.2: 0.0098, 0.0080.
-    assert abs(np.mean(ids == 0) - 0.4) < 0.0098
-    assert all(abs(np.mean(ids == k) - 0.2) < 0.008 for k in (1, 2, 3))
-    assert sampling.scene_probabilities(scenes, {}) is None
-    np.testing.assert_array_equal(sampling.draw_indices(scenes, np.random.default_rng(3), 100)[0],
-                                  np.random.default_rng(3).integers(4, size=100))
-    shared = sampling.PatchDataset(scenes, 8, 2, seed=3, scene_probabilities=probabilities)
-    px, _, labels = shared.batch_at(1)
-    ids, levels, ys, xs = sampling.draw_indices(scenes, sampling.batch_generator(0, 3, 1), 8,
-                                                probabilities)
-    want = np.array([scenes[i][k].label[y, x] for i, k, y, x in zip(ids, levels, ys, xs)])
-    np.testing.assert_array_equal(labels.reshape(-1), want)
-    for bad in ("antinous", "antinous=1", "antinous=0", "antinous=x", "=0.2"):
-        with pytest.raises(ValueError, match="expected NAME=FRACTION"):
-            sampling.parse_scene_shares((bad,))
-    with pytest.raises(ValueError, match="'s1' given twice"):
-        sampling.parse_scene_shares(("s1=0.1", "s1=0.2"))
-    with pytest.raises(ValueError, match=r"name \['greek'\], which are not training scenes of the "
-                                         r"cache \(antinous, s1, s2, s3\)"):
-        sampling.scene_probabilities(scenes, {"greek": 0.5})
-    with pytest.raises(ValueError, match="sum to 1.1 over 2 of 4 scenes"):
-        sampling.scene_probabilities(scenes, {"s1": 0.6, "s2": 0.5})
-    with pytest.raises(ValueError, match="sum to 0.8 over 4 of 4 scenes"):
-        sampling.scene_probabilities(scenes, dict(antinous=0.2, s1=0.2, s2=0.2, s3=0.2))

@@ -9,7 +9,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from epi_orm_keras import epi, hci, lightfield
+from epi_orm_keras import epi, formats, hci, lightfield
 from epi_orm_keras.config import ModelConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,7 +63,7 @@ def test_prediction_equals_direct_patches(small_weights, synthetic_small, tmp_pa
     direct = model.predict([px, py], verbose=0).reshape(-1)
     np.testing.assert_allclose(disp[ys, xs], direct, atol=1e-5)
     assert len(np.unique(disp)) > 1000  # pixel-dependent, not a constant
-    back = lightfield.read_pfm(tmp_path / "disp_maps" / f"{synthetic_small.name}.pfm")
+    back = formats.read_pfm(tmp_path / "disp_maps" / f"{synthetic_small.name}.pfm")
     np.testing.assert_array_equal(back, disp)
     # The runtime file is the prediction's time: within the call's, as a float with 6 decimals.
     text = (tmp_path / "runtimes" / f"{synthetic_small.name}.txt").read_text()
@@ -113,7 +113,7 @@ def test_tta_is_the_median_over_the_symmetries_in_either_view_order(spread_weigh
     """predict_batches(symmetries=...) against a numpy median of the model's
     predictions on each symmetric pair; a bottom-first input_y is turned to
     the training order for the symmetries and back for the model."""
-    from epi_orm_keras import augment, inference
+    from epi_orm_keras import inference, symmetry
     from epi_orm_keras.weights import load_model_file
 
     model, _, _ = load_model_file(spread_weights)
@@ -124,20 +124,20 @@ def test_tta_is_the_median_over_the_symmetries_in_either_view_order(spread_weigh
     def plain(x, y):
         return model.predict([x, y], verbose=0).reshape(-1).astype(np.float64)
 
-    singles = [plain(*augment.apply_symmetry(px, py, s)) for s in augment.SYMMETRIES]
-    got = inference.predict_batches(model, px, py, 16, augment.SYMMETRIES)
+    singles = [plain(*symmetry.apply_symmetry(px, py, s)) for s in symmetry.SYMMETRIES]
+    got = inference.predict_batches(model, px, py, 16, symmetry.SYMMETRIES)
     np.testing.assert_allclose(got, np.median(singles, axis=0), atol=1e-5)
     assert np.abs(got - np.mean(singles, axis=0)).max() > 1e-4         # not the mean
     assert np.abs(np.subtract(singles[1:], singles[0])).mean() > 1e-3  # 100x the tolerance
-    only = inference.predict_batches(model, px, py, 16, augment.SYMMETRIES[:1])
+    only = inference.predict_batches(model, px, py, 16, symmetry.SYMMETRIES[:1])
     np.testing.assert_allclose(only, inference.predict_batches(model, px, py, 16), atol=1e-6)
 
     bottom = dataclasses.replace(stacks, input_y_order="bottom-first")
     bx, by = epi.cut_patch_pairs(bottom, ys, xs)
     np.testing.assert_array_equal(by, py[:, ::-1])
     want = np.median([plain(a, b[:, ::-1]) for a, b in
-                    (augment.apply_symmetry(px, py, s) for s in augment.SYMMETRIES)], axis=0)
-    got = inference.predict_batches(model, bx, by, 16, augment.SYMMETRIES, "bottom-first")
+                    (symmetry.apply_symmetry(px, py, s) for s in symmetry.SYMMETRIES)], axis=0)
+    got = inference.predict_batches(model, bx, by, 16, symmetry.SYMMETRIES, "bottom-first")
     np.testing.assert_allclose(got, want, atol=1e-5)
     with pytest.raises(ValueError, match=r"got \[\(True, True\)\]"):
         inference.predict_batches(model, px, py, 16, [(True, True)])
@@ -256,7 +256,7 @@ def _cropped_copy(source, target, side):
         if path.name.startswith("input_Cam") or path.name.endswith("_lowres.png"):
             iio.imwrite(target / path.name, iio.imread(path)[:side, :side])
         elif path.name == "gt_disp_lowres.pfm":
-            lightfield.write_pfm(target / path.name, lightfield.read_pfm(path)[:side, :side])
+            formats.write_pfm(target / path.name, formats.read_pfm(path)[:side, :side])
         elif path.name == "parameters.cfg":
             text = path.read_text().replace("image_resolution_x_px = 512",
                                             f"image_resolution_x_px = {side}")
@@ -279,7 +279,7 @@ def test_cli_boxes_stand_in_compares_two_weights(small_weights, data_dir, tmp_pa
     assert "input_y view order top-first (recorded with the weights" in stdout
     from epi_orm_keras import metrics
 
-    gt = lightfield.read_pfm(root / "training" / "boxes" / "gt_disp_lowres.pfm")
+    gt = formats.read_pfm(root / "training" / "boxes" / "gt_disp_lowres.pfm")
     summary = json.loads((out / "metrics.json").read_text())
     assert [w["label"] for w in summary["weights"]] == ["tiny", "other"]
     assert {w["input_y_order"] for w in summary["weights"]} == {"top-first"}
@@ -287,7 +287,7 @@ def test_cli_boxes_stand_in_compares_two_weights(small_weights, data_dir, tmp_pa
                                                                        ("boxes", "other")]
     maps = {}
     for label, scene in zip(("tiny", "other"), summary["scenes"]):
-        maps[label] = lightfield.read_pfm(out / label / "disp_maps" / "boxes.pfm")
+        maps[label] = formats.read_pfm(out / label / "disp_maps" / "boxes.pfm")
         assert maps[label].shape == (SIDE, SIDE) and np.isfinite(maps[label]).all()
         runtime = (out / label / "runtimes" / "boxes.txt").read_text()
         assert runtime == f"{scene['runtime_s']:.6f}\n" and scene["runtime_s"] > 0
@@ -313,7 +313,7 @@ def test_cli_boxes_stand_in_compares_two_weights(small_weights, data_dir, tmp_pa
 def test_cli_tta_writes_the_symmetry_median(spread_weights, data_dir, tmp_path, capsys):
     """--tta: the map is predict_disparity over the 8 symmetries (each pixel the
     median of its 8 symmetric copies' predictions); metrics.json names them."""
-    from epi_orm_keras import augment, inference
+    from epi_orm_keras import inference, symmetry
     from epi_orm_keras.weights import load_model_file
 
     scene = tmp_path / "cotton32"
@@ -323,16 +323,16 @@ def test_cli_tta_writes_the_symmetry_median(spread_weights, data_dir, tmp_path, 
                               "--out", str(out), "--tta", "--no-progress")
     assert code == 0, err[-3000:]
     assert "--tta: each pixel the median over 8 symmetric copies" in stdout
-    got = lightfield.read_pfm(out / "disp_maps" / "cotton32.pfm")
+    got = formats.read_pfm(out / "disp_maps" / "cotton32.pfm")
     model, _, _ = load_model_file(spread_weights)
     stacks = epi.stacks_from_light_field(lightfield.read_light_field(scene))
     want = inference.predict_disparity(model, stacks, progress=False,
-                                        symmetries=augment.SYMMETRIES)
+                                        symmetries=symmetry.SYMMETRIES)
     np.testing.assert_allclose(got, want, atol=1e-5)
     plain = inference.predict_disparity(model, stacks, progress=False)
     assert np.abs(got - plain).mean() > 1e-3                 # 100x the tolerance
     summary = json.loads((out / "metrics.json").read_text())
-    assert summary["scenes"][0]["tta"] == [augment.symmetry_name(s) for s in augment.SYMMETRIES]
+    assert summary["scenes"][0]["tta"] == [symmetry.symmetry_name(s) for s in symmetry.SYMMETRIES]
 
 def test_cli_keeps_finished_scenes_when_a_later_one_fails(small_weights, data_dir, tmp_path,
                                                           capsys):
@@ -359,8 +359,8 @@ def _crop_scene(src, dst, y0, x0, size):
     for view in src.glob("input_Cam*.png"):
         iio.imwrite(dst / view.name, iio.imread(view)[y0:y0 + size, x0:x0 + size])
     if (src / "gt_disp_lowres.pfm").is_file():
-        lightfield.write_pfm(dst / "gt_disp_lowres.pfm",
-                             lightfield.read_pfm(src / "gt_disp_lowres.pfm")[y0:y0 + size,
+        formats.write_pfm(dst / "gt_disp_lowres.pfm",
+                             formats.read_pfm(src / "gt_disp_lowres.pfm")[y0:y0 + size,
                                                                              x0:x0 + size])
     cfg = (src / "parameters.cfg").read_text()
     cfg = re.sub(r"(image_resolution_[xy]_px\s*=\s*)\d+", rf"\g<1>{size}", cfg)
@@ -397,42 +397,9 @@ def test_cli_keras2_file_uses_the_test_script_layout(data_dir, tmp_path, capsys)
         assert code == 0, err[-3000:]
         assert f"original_define_epi_3out: input_y view order {order}" in stdout
         assert "not used: S3_c_1_last" in stdout
-        disp = lightfield.read_pfm(out / "disp_maps" / "cotton_crop.pfm")
+        disp = formats.read_pfm(out / "disp_maps" / "cotton_crop.pfm")
         got = disp[pixels[inside, 0] - best[0], pixels[inside, 1] - best[1]]
         np.testing.assert_allclose(got, want[order][inside], atol=5e-4, rtol=0)
         summary = json.loads((out / "metrics.json").read_text())
         assert summary["weights"][0]["input_y_order"] == order
         assert summary["scenes"][0]["input_y_order"] == order
-
-
-def test_adapt_fine_tunes_a_copy_on_the_scenes_own_pseudo_labels(small_weights, data_dir,
-                                                                  tmp_path, capsys):
-    """--adapt: a copy of the weights is fine-tuned on the scene's confident
-    pseudo labels (BN statistics kept), the weights file is unchanged, the
-    time is in the runtime, and the row is labelled as adapted."""
-    import keras
-
-    from epi_orm_keras import adaptation
-
-    crop = tmp_path / "greekcrop"
-    _crop_scene(data_dir / "additional" / "greek", crop, 200, 240, 48)
-    lf = lightfield.read_light_field(crop)
-    model = keras.saving.load_model(small_weights)
-    before = [np.array(w) for w in model.weights]
-    student, record = adaptation.adapt(model, lf, adaptation.AdaptSettings(
-        steps=3, threshold=10.0, stride=2, lr=1e-3, batch_size=16), batch_size=256,
-        log=lambda *a: None)
-    assert record["coverage"] == 1.0 and record["labelled_pixels"] == 24 * 24
-    for w, b in zip(model.weights, before):
-        np.testing.assert_array_equal(np.asarray(w), b)          # the teacher is untouched
-    moved = {w.path: not np.allclose(np.asarray(w), b) for w, b in zip(student.weights, before)}
-    assert any(moved[p] for p in moved if p.endswith("kernel"))
-    assert not any(moved[p] for p in moved if "moving_" in p)    # BN statistics frozen
-    code, out, _ = _main(capsys, "--lf-dir", str(crop), "--weights", str(small_weights),
-                         "--out", str(tmp_path / "o"), "--no-progress", "--adapt", "1",
-                         "--adapt-stride", "4")
-    assert code == 0 and "+adapt 1" in out
-    summary = json.loads((tmp_path / "o" / "metrics.json").read_text())
-    scene, = summary["scenes"]
-    assert scene["weights"].endswith("+adapt 1") and scene["adapt"]["steps"] == 1
-    assert scene["runtime_s"] >= scene["adapt"]["seconds"] > 0

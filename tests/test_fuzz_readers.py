@@ -1,5 +1,5 @@
 """Property-based fuzzing of the file readers: any bytes either parse or raise
-the project's own :class:`lightfield.LightFieldError` (which names the file), never
+the project's own :class:`formats.LightFieldError` (which names the file), never
 anything else. Fixed example budgets, derandomised, so CI runs the same cases."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from epi_orm_keras import hci, lightfield
+from epi_orm_keras import formats, hci, lightfield
 
 BUDGET = settings(max_examples=150, deadline=None, derandomize=True)
 
@@ -25,7 +25,7 @@ PFM_HEADERS = st.sampled_from([b"Pf\n4 3\n-1\n", b"PF\n2 2\n1.0\n", b"Pf 1 1 -1 
 def _parses_or_names_the_file(read, path):
     try:
         read(path)
-    except lightfield.LightFieldError as exc:
+    except formats.LightFieldError as exc:
         assert path.name in str(exc)
 
 
@@ -34,7 +34,7 @@ def _parses_or_names_the_file(read, path):
 def test_pfm_reader(tmp_path_factory, header, body):
     path = tmp_path_factory.getbasetemp() / "fuzz.pfm"
     path.write_bytes(header + body)
-    _parses_or_names_the_file(lightfield.read_pfm, path)
+    _parses_or_names_the_file(formats.read_pfm, path)
 
 
 CFG_TEXT = st.text(alphabet=st.sampled_from(list("[]=:%#;\n\t -.0123456789abcdefmnopstx_é")),
@@ -47,7 +47,7 @@ CFG_TEXT = st.text(alphabet=st.sampled_from(list("[]=:%#;\n\t -.0123456789abcdef
 def test_cfg_reader(tmp_path_factory, payload):
     path = tmp_path_factory.getbasetemp() / "parameters.cfg"
     path.write_bytes(payload)
-    _parses_or_names_the_file(lightfield.read_parameters, path)
+    _parses_or_names_the_file(formats.read_parameters, path)
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +59,7 @@ def template(tmp_path_factory):
     for row, col in dict.fromkeys(lightfield.cross_views()):
         iio.imwrite(folder / f"input_Cam{9 * row + col:03d}.png",
                     rng.integers(0, 256, (8, 8, 3), dtype=np.uint8))
-    lightfield.write_pfm(folder / hci.GT_FILE, rng.normal(size=(8, 8)).astype(np.float32))
+    formats.write_pfm(folder / hci.GT_FILE, rng.normal(size=(8, 8)).astype(np.float32))
     (folder / hci.CFG_FILE).write_text("[meta]\ndisp_min = -1.0\ndisp_max = 1.0\n"
                                       "image_resolution_x_px = 8\nimage_resolution_y_px = 8\n")
     iio.imwrite(folder / "mask_planes_lowres.png", np.full((8, 8), 255, np.uint8))
@@ -87,7 +87,7 @@ def test_light_field_folder_reader(template, tmp_path_factory, target, payload, 
     (folder / target).write_bytes(data)
     try:
         lf = lightfield.read_light_field(folder)
-    except lightfield.LightFieldError as exc:
+    except formats.LightFieldError as exc:
         assert target in str(exc) or str(folder) in str(exc)
     else:
         assert lf.centre.shape == (8, 8, 3)

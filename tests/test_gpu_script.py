@@ -40,7 +40,7 @@ def test_bundle_holds_the_cross_views_gt_and_texture_centres_only(data_dir, tmp_
     assert lf.gt_disp is not None and lf.shape == (512, 512)
     # The bundle is a dataset root the cache takes like the original.
     settings = cache.CacheSettings(data_dir=str(tmp_path / "bundle" / "hci"), synthetic=0)
-    assert [p.name for p in cache.training_scene_paths(settings)] == ["antinous"]
+    assert [p.name for p in cache.training_scenes(settings)] == ["antinous"]
 
     shutil.copytree(data_dir / "training" / "cotton", source / "cotton")
     with pytest.raises(SystemExit, match="'cotton' is one of the paper's reported scenes"):
@@ -86,9 +86,11 @@ def test_training_runs_under_jax_without_tensorflow(tmp_path):
         "import numpy as np, keras\n"
         "from epi_orm_keras.config import ModelConfig\n"
         "from epi_orm_keras.model import build_model\n"
-        "from epi_orm_keras.training import WarmupCosine, compile_model\n"
+        "from epi_orm_keras.config import TrainConfig\n"
+        "from epi_orm_keras.training import compile_model, learning_rate_of\n"
         "m = build_model(ModelConfig(filters=4))\n"
-        "compile_model(m, WarmupCosine(1e-3, 1e-5, 1, 10))\n"
+        "compile_model(m, learning_rate_of(TrainConfig(lr_schedule='cosine', lr_warmup=1, "
+        "total_steps=10)))\n"
         "x = np.random.default_rng(0).random((2, 9, 29, 3), np.float32)\n"
         "y = np.zeros((2, 1, 1, 1), np.float32)\n"
         "for _ in range(2): m.train_on_batch([x, x], y)\n"

@@ -4,7 +4,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from epi_orm_keras import hci, lightfield
+from epi_orm_keras import formats, hci, lightfield
 
 
 # ------------------------------------------------------------------------ PFM
@@ -16,8 +16,8 @@ def test_pfm_round_trip_bit_exact(tmp_path, rng, little_endian, shape):
     data.flat[0] = np.inf
     data.flat[1] = np.nan
     path = tmp_path / "x.pfm"
-    lightfield.write_pfm(path, data, little_endian=little_endian)
-    back = lightfield.read_pfm(path)
+    formats.write_pfm(path, data, little_endian=little_endian)
+    back = formats.read_pfm(path)
     assert back.dtype == np.float32 and back.shape == shape
     assert back.tobytes() == data.tobytes()
 
@@ -25,7 +25,7 @@ def test_pfm_round_trip_bit_exact(tmp_path, rng, little_endian, shape):
 def test_pfm_rows_stored_bottom_up_and_header(tmp_path):
     data = np.array([[1, 2, 3], [4, 5, 6]], dtype=np.float32)
     path = tmp_path / "x.pfm"
-    lightfield.write_pfm(path, data)
+    formats.write_pfm(path, data)
     raw = path.read_bytes()
     assert raw.startswith(b"Pf\n3 2\n-1\n")
     body = np.frombuffer(raw[len(b"Pf\n3 2\n-1\n"):], dtype="<f4").reshape(2, 3)
@@ -36,30 +36,30 @@ def test_pfm_big_endian_written_by_hand(tmp_path):
     values = np.array([[1.5, -2.0], [3.25, 4.0]], dtype=np.float32)
     path = tmp_path / "big.pfm"
     path.write_bytes(b"Pf\n2 2\n1.0\n" + values[::-1].astype(">f4").tobytes())
-    np.testing.assert_array_equal(lightfield.read_pfm(path), values)
+    np.testing.assert_array_equal(formats.read_pfm(path), values)
 
 
 def test_real_gt_round_trip(cotton, tmp_path):
     gt = cotton.gt_disp
     assert gt.shape == (512, 512) and gt.dtype == np.float32
     assert -1.7 < gt.min() < -1.4 and 1.3 < gt.max() < 1.6  # parameters.cfg: -1.6..1.5
-    lightfield.write_pfm(tmp_path / "gt.pfm", gt)
-    assert lightfield.read_pfm(tmp_path / "gt.pfm").tobytes() == gt.tobytes()
+    formats.write_pfm(tmp_path / "gt.pfm", gt)
+    assert formats.read_pfm(tmp_path / "gt.pfm").tobytes() == gt.tobytes()
 
 
 def test_pfm_errors_name_file(tmp_path):
     bad = tmp_path / "notpfm.pfm"
     bad.write_bytes(b"P6\n2 2\n255\n" + bytes(12))
-    with pytest.raises(lightfield.LightFieldError, match=r"notpfm\.pfm: not a PFM"):
-        lightfield.read_pfm(bad)
+    with pytest.raises(formats.LightFieldError, match=r"notpfm\.pfm: not a PFM"):
+        formats.read_pfm(bad)
     good = tmp_path / "t.pfm"
-    lightfield.write_pfm(good, np.ones((8, 8), np.float32))
+    formats.write_pfm(good, np.ones((8, 8), np.float32))
     truncated = tmp_path / "trunc.pfm"
     truncated.write_bytes(good.read_bytes()[:-10])
-    with pytest.raises(lightfield.LightFieldError, match=r"trunc\.pfm: truncated PFM: 8x8x1 needs 256"):
-        lightfield.read_pfm(truncated)
-    with pytest.raises(lightfield.LightFieldError, match="not found"):
-        lightfield.read_pfm(tmp_path / "absent.pfm")
+    with pytest.raises(formats.LightFieldError, match=r"trunc\.pfm: truncated PFM: 8x8x1 needs 256"):
+        formats.read_pfm(truncated)
+    with pytest.raises(formats.LightFieldError, match="not found"):
+        formats.read_pfm(tmp_path / "absent.pfm")
 
 
 # ------------------------------------------------------------ parameters.cfg
@@ -93,8 +93,8 @@ def test_missing_cfg_falls_back_to_gt(data_dir, tmp_path):
 def test_bad_cfg_value(tmp_path):
     cfg = tmp_path / "parameters.cfg"
     cfg.write_text("[meta]\ndisp_min = low\n")
-    with pytest.raises(lightfield.LightFieldError, match=r"parameters\.cfg: disp_min = 'low'"):
-        lightfield.read_parameters(cfg)
+    with pytest.raises(formats.LightFieldError, match=r"parameters\.cfg: disp_min = 'low'"):
+        formats.read_parameters(cfg)
 
 
 # ------------------------------------------------------------------- scenes
@@ -108,12 +108,12 @@ def test_find_scene_across_categories(data_dir):
 
 
 def test_unknown_scene_lists_scenes(data_dir):
-    with pytest.raises(lightfield.LightFieldError, match=r"unknown scene 'boxs'.*antinous.*cotton"):
+    with pytest.raises(formats.LightFieldError, match=r"unknown scene 'boxs'.*antinous.*cotton"):
         lightfield.find_scene("boxs", data_dir)
 
 
 def test_missing_benchmark_scene_says_where_and_how(data_dir, tmp_path):
-    with pytest.raises(lightfield.LightFieldError) as info:
+    with pytest.raises(formats.LightFieldError) as info:
         lightfield.find_scene("boxes", data_dir)
     message = str(info.value)
     assert message.startswith(f"scene 'boxes' is an HCI benchmark training scene that this data "
@@ -122,7 +122,7 @@ def test_missing_benchmark_scene_says_where_and_how(data_dir, tmp_path):
     assert hci.BENCHMARK_URL in message and "antinous, backgammon, cotton" in message
     # A folder in the right place but without views says so.
     (tmp_path / "stratified" / "dots").mkdir(parents=True)
-    with pytest.raises(lightfield.LightFieldError, match=r"stratified/dots \(has no input_CamNNN\.png"):
+    with pytest.raises(formats.LightFieldError, match=r"stratified/dots \(has no input_CamNNN\.png"):
         lightfield.find_scene("dots", tmp_path)
     # Once laid out like the benchmark, the same name resolves.
     standin = tmp_path / "training" / "boxes"
@@ -145,12 +145,12 @@ def test_cross_views_loaded(cotton):
 def test_view_subset_and_missing_views_named(data_dir, tmp_path):
     lf = lightfield.read_light_field(data_dir / "training" / "cotton", views=[(4, 4), (0, 4)])
     assert sorted(lf.views) == [(0, 4), (4, 4)]
-    with pytest.raises(lightfield.LightFieldError, match=r"missing 64 view\(s\): input_Cam000\.png"):
+    with pytest.raises(formats.LightFieldError, match=r"missing 64 view\(s\): input_Cam000\.png"):
         lightfield.read_light_field(data_dir / "training" / "cotton", views="all")
     scene = tmp_path / "broken"
     shutil.copytree(data_dir / "training" / "cotton", scene)
     (scene / "input_Cam013.png").unlink()
-    with pytest.raises(lightfield.LightFieldError, match=r"broken: missing 1 view\(s\): input_Cam013\.png"):
+    with pytest.raises(formats.LightFieldError, match=r"broken: missing 1 view\(s\): input_Cam013\.png"):
         lightfield.read_light_field(scene)
 
 
@@ -158,7 +158,7 @@ def test_wrong_image_size_named(data_dir, tmp_path):
     scene = tmp_path / "resized"
     shutil.copytree(data_dir / "training" / "dino", scene)
     iio.imwrite(scene / "input_Cam044.png", np.zeros((500, 512, 3), np.uint8))
-    with pytest.raises(lightfield.LightFieldError, match=r"input_Cam044\.png: image size 512x500"):
+    with pytest.raises(formats.LightFieldError, match=r"input_Cam044\.png: image size 512x500"):
         lightfield.read_light_field(scene)
 
 
@@ -173,7 +173,7 @@ def test_capture_missing_view_named(tmp_path, lytro_dir):
     folder = tmp_path / "cap"
     shutil.copytree(lytro_dir, folder)
     (folder / "2067_05_01.png").unlink()
-    with pytest.raises(lightfield.LightFieldError, match=r"missing 1 view\(s\): 2067_05_01\.png"):
+    with pytest.raises(formats.LightFieldError, match=r"missing 1 view\(s\): 2067_05_01\.png"):
         lightfield.read_light_field(folder)
 
 

@@ -165,9 +165,9 @@ def test_model_get_config_round_trip(tmp_path):
     from epi_orm_keras.model import EPIORM
 
     cfg = ModelConfig(filters=8, mid_blocks=4, res_blocks=5, use_orm=False)
-    model = build_model(cfg, batch_norm={"S3_BN_last_3": "fused"})
+    model = build_model(cfg, batch_norm={"S3_BN_last_3": "frozen"})
     assert model.get_config() == {"name": "epi_orm", "trainable": True, **cfg.to_dict(),
-                                  "batch_norm": {"S3_BN_last_3": "fused"}, "dtype": "float32"}
+                                  "batch_norm": {"S3_BN_last_3": "frozen"}, "dtype": "float32"}
     clone = EPIORM.from_config(model.get_config())
     revived = keras.saving.deserialize_keras_object(keras.saving.serialize_keras_object(model))
     model.save(tmp_path / "m.keras")
@@ -284,8 +284,8 @@ def _backend_available(name):
 
 
 def test_backends_agree(tmp_path):
-    """Inference, one training step (BN in training mode: TensorFlow's fused
-    kernel against keras.ops on JAX and PyTorch) and inference after it."""
+    """Inference, one training step (BN in training mode) and inference after
+    it agree across TensorFlow, JAX and PyTorch."""
     model = build_model(ModelConfig(filters=32))
     _randomise_bn(model, seed=5)
     # Widen the output spread so that atol 1e-4 compares input-dependent values.
@@ -459,37 +459,3 @@ def test_dtype_policy_is_the_models_and_travels_in_its_config():
     with dtype_policy_scope("mixed_bfloat16"):
         assert EPIORM.from_config(old).policy == "mixed_bfloat16"
     assert keras.config.dtype_policy().name == "float32"
-
-
-def test_average_models_is_the_mean_of_every_variable(tmp_path):
-    """weights.average_models: each variable (kernels, BN scale, offset and
-    statistics) is the mean of the files'; a frozen-BN model averages with a
-    plain one by layer name; other architectures are refused, naming the file."""
-    from epi_orm_keras.weights import average_models
-
-    cfg = ModelConfig(filters=4)
-    paths, models = [], []
-    for seed, bn in ((1, "layer"), (2, "frozen"), (3, "layer")):
-        keras.utils.set_random_seed(seed)
-        model = build_model(cfg, batch_norm=bn)
-        bn_layer = model.get_layer("res1_BN1")
-        rng = np.random.default_rng(seed)
-        bn_layer.set_weights([rng.uniform(0.5, 2, w.shape).astype(np.float32)
-                              for w in bn_layer.get_weights()])
-        paths.append(tmp_path / f"m{seed}.keras")
-        model.save(paths[-1])
-        models.append(model)
-    soup, soup_cfg = average_models(paths)
-    assert soup_cfg == cfg
-    for name in weighted_layer_names(soup):
-        expected = [np.mean([m.get_layer(name).get_weights()[i] for m in models], axis=0)
-                    for i in range(len(soup.get_layer(name).get_weights()))]
-        for got, want in zip(soup.get_layer(name).get_weights(), expected):
-            np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
-    assert all(layer.trainable for layer in soup.layers)   # plain BN layers
-    other = tmp_path / "other.keras"
-    build_model(ModelConfig(filters=8)).save(other)
-    with pytest.raises(WeightsError, match=r"other\.keras.*filters"):
-        average_models([paths[0], other])
-    with pytest.raises(WeightsError, match="two or more"):
-        average_models(paths[:1])

@@ -161,9 +161,6 @@ def test_flag_checks_come_before_the_cache_build(tmp_path, tiny_config):
                                                "validation score"):
         train(cfg, log=lambda *a: None)
     assert time.perf_counter() - start < 10
-    cfg = tiny_config(tmp_path / "run", 5, scene_share=("greek=0.5",))
-    with pytest.raises(TrainConfigError, match=r"scene shares name \['greek'\]"):
-        train(cfg, log=lambda *a: None)
     assert not (tmp_path / "run" / "cache.h5").exists()
     with pytest.raises(TrainConfigError, match=r"lr_final \(0.01\) must not exceed lr"):
         TrainConfig(lr=1e-3, lr_schedule="cosine", lr_final=1e-2)
@@ -174,13 +171,15 @@ def test_scene_name_collisions_are_refused_naming_both_folders(tmp_path, data_di
 
     renders = tmp_path / "renders"
     shutil.copytree(data_dir / "additional" / "antinous", renders / "antinous")
-    settings = CacheSettings(data_dir=str(data_dir), render_dirs=(str(renders),))
+    settings = CacheSettings(data_dir=str(data_dir), extra_scenes=(str(renders / "antinous"),))
     with pytest.raises(cache.CacheError, match=r"'antinous' is taken twice: .*additional/antinous "
                                                r"and .*renders/antinous"):
-        cache.training_scene_paths(settings)
-    settings = CacheSettings(data_dir=None, render_dirs=(str(renders), str(renders) + "/"))
+        cache.training_scenes(settings)
+    other = tmp_path / "elsewhere" / "antinous"
+    shutil.copytree(renders / "antinous", other)
+    settings = CacheSettings(data_dir=None, extra_scenes=(str(renders / "antinous"), str(other)))
     with pytest.raises(cache.CacheError, match="taken twice"):
-        cache.training_scene_paths(settings)
+        cache.training_scenes(settings)
 
 
 def test_evaluate_refuses_two_scenes_of_one_name_before_predicting(tmp_path, data_dir):
@@ -208,7 +207,7 @@ def test_metrics_json_is_strict_json(tmp_path):
 def test_a_full_disk_on_an_output_is_one_line_and_keeps_the_old_file(tmp_path, monkeypatch):
     import os
 
-    from epi_orm_keras import lightfield
+    from epi_orm_keras import formats, lightfield
 
     target = tmp_path / "table.txt"
     target.write_text("old")
@@ -218,7 +217,7 @@ def test_a_full_disk_on_an_output_is_one_line_and_keeps_the_old_file(tmp_path, m
 
     monkeypatch.setattr(os, "fsync", full)
     with pytest.raises(OSError) as caught:
-        lightfield.write_atomic(target, b"new" * 10_000)
+        formats.write_atomic(target, b"new" * 10_000)
     assert caught.value.strerror == (f"{target}: cannot write (No space left on device); an "
                                      "earlier file of that name is unchanged")
     assert target.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == [

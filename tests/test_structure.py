@@ -10,16 +10,15 @@ LAYERS = (
     ("config",),                                      # every setting and CLI default (no Keras)
     ("formats",),                                     # PFM, parameters.cfg, atomic writes
     ("lightfield", "metrics"),                        # files and scores
-    ("epi", "refocus", "losses", "augment"),          # patches, EPIR, loss, augmentations
-    ("synthetic", "pseudo_gt"),
+    ("epi", "refocus", "symmetry"),                   # patches, EPIR, the 8 symmetries
+    ("synthetic",),
     ("sources",),
     ("cache",),
     ("sampling", "model"),
     ("weights", "inference"),
     ("evaluation", "run_folder"),
     ("validation",),
-    ("training", "pseudo_labels"),
-    ("adaptation",),
+    ("training",),
 )
 """Modules from the bottom up; a module may import those of lower layers only."""
 
@@ -54,3 +53,35 @@ def test_no_module_shadows_the_standard_library():
 
     shadowing = [p.stem for p in PACKAGE.glob("*.py") if p.stem in sys.stdlib_module_names]
     assert shadowing == []
+
+
+def _imports_anywhere(path: Path) -> set:
+    """Every top-level module name ``path`` imports (absolute imports)."""
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names.update(alias.name.split(".")[0] for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names.add(node.module.split(".")[0])
+    return names
+
+
+def test_the_core_imports_no_experiment():
+    """Neither the package nor the two CLIs import experiments/: a study plugs
+    in from above (training.TrainingHooks, evaluate.main(scene_model=...))."""
+    root = PACKAGE.parent
+    files = sorted(PACKAGE.glob("*.py")) + [root / "train.py", root / "evaluate.py"]
+    assert [p.name for p in files if "experiments" in _imports_anywhere(p)] == []
+
+
+def test_inference_imports_nothing_of_training():
+    """Predicting pulls in no trainer: inference and what it imports (to the
+    bottom) reach none of sampling, training, validation, run_folder, cache."""
+    seen, todo = set(), ["inference"]
+    while todo:
+        module = todo.pop()
+        if module in seen:
+            continue
+        seen.add(module)
+        todo += sorted(_package_imports(PACKAGE / f"{module}.py"))
+    assert seen & {"sampling", "training", "validation", "run_folder", "cache"} == set()

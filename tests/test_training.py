@@ -73,7 +73,8 @@ def test_small_model_learns_and_user_callbacks_see_validation(tmp_path, tiny_dat
     # The untrained model of the same seed, on the same validation pixels.
     keras.utils.set_random_seed(cfg.seed)
     initial = build_model(model_cfg)
-    _, val, _ = cache.load_cache(tmp_path / "run" / "cache.h5")
+    loaded = cache.load_cache(tmp_path / "run" / "cache.h5")
+    val = loaded.val
     picks = validation_pixels(val, cfg.val_pixels, 15, cfg.seed)
     before = validate(initial, picks)["mae"]
     after = result["history"][-1]["val_mae"]
@@ -264,7 +265,8 @@ def test_resume_with_new_learning_rate_and_precise_bn(tiny_run, tmp_path, tiny_c
     assert lrs == pytest.approx([1e-3, 1e-3, 2e-4], rel=1e-6)
     model = keras.saving.load_model(max(run.glob("ckpt-*")) / "model.keras")
     assert float(keras.ops.convert_to_numpy(model.optimizer.learning_rate)) == pytest.approx(2e-4)
-    train_sources, _, _ = cache.load_cache(run / "cache.h5")
+    loaded = cache.load_cache(run / "cache.h5")
+    train_sources = loaded.train
     bn = batch_norm_layers(model)
     saved = [keras.ops.convert_to_numpy(layer.moving_variance) for layer in bn]
     precise_batch_norm(model, train_sources, 2, 8, seed=0, first_step=2 * 2)   # epoch index 2
@@ -313,7 +315,8 @@ def test_freeze_bn_keeps_the_file_statistics_and_resumes(tiny_run, tmp_path, tin
 
 
 def test_warmup_cosine_schedule_values_and_resume(tmp_path, tiny_data):
-    """WarmupCosine against hand-computed rates; a cosine run's log.csv holds
+    """The warm-up + cosine schedule (Keras' CosineDecay) against hand-computed
+    rates; a cosine run's log.csv holds
     the scheduled rate at each epoch end, a resume continues the schedule from
     the optimizer's restored step (and --steps stretches it), and a constant
     --lr cannot silently replace a schedule."""
@@ -323,16 +326,20 @@ def test_warmup_cosine_schedule_values_and_resume(tmp_path, tiny_data):
 
     import train as train_cli
     from epi_orm_keras.run_folder import read_log
-    from epi_orm_keras.training import TrainConfig, TrainConfigError, WarmupCosine, train
+    from epi_orm_keras.training import TrainConfig, TrainConfigError, learning_rate_of, train
 
-    schedule = WarmupCosine(1e-3, 1e-5, 4, 20)
-    expected = {0: 1e-3 / 4, 3: 1e-3, 4: 1e-3, 12: 1e-5 + 0.5 * (1e-3 - 1e-5),
-                20: 1e-5, 25: 1e-5}
+    schedule = learning_rate_of(TrainConfig(lr=1e-3, lr_final=1e-5, lr_schedule="cosine",
+                                            lr_warmup=4, total_steps=20))
+    expected = {0: 0.0, 3: 0.75e-3, 4: 1e-3, 12: 1e-5 + 0.5 * (1e-3 - 1e-5), 20: 1e-5, 25: 1e-5}
     for step, value in expected.items():
-        assert float(keras.ops.convert_to_numpy(schedule(step))) == pytest.approx(value, rel=1e-5)
-    assert WarmupCosine(**schedule.get_config()).get_config() == schedule.get_config()
-    with pytest.raises(ValueError, match="warmup=20, total=20"):
-        WarmupCosine(1e-3, 1e-5, 20, 20)
+        assert float(keras.ops.convert_to_numpy(schedule(step))) == pytest.approx(value, rel=1e-5,
+                                                                                   abs=1e-12)
+    plain = learning_rate_of(TrainConfig(lr=1e-3, lr_final=1e-5, lr_schedule="cosine",
+                                         total_steps=20))
+    assert float(keras.ops.convert_to_numpy(plain(0))) == pytest.approx(1e-3)
+    assert float(keras.ops.convert_to_numpy(plain(10))) == pytest.approx(1e-5 + 0.5 * (1e-3 - 1e-5))
+    with pytest.raises(TrainConfigError, match=r"lr_warmup \(20\) must be below the run's steps"):
+        learning_rate_of(TrainConfig(lr_schedule="cosine", lr_warmup=20, total_steps=20))
 
     run = tmp_path / "run"
     cfg = TrainConfig(run_dir=str(run), total_steps=10, steps_per_epoch=5, batch_size=8,
@@ -356,7 +363,7 @@ def test_warmup_cosine_schedule_values_and_resume(tmp_path, tiny_data):
     assert lrs == pytest.approx([cosine(5, 10), 1e-5, 1e-5], rel=1e-4)
     model = keras.saving.load_model(max(run.glob("ckpt-*")) / "model.keras")
     assert int(keras.ops.convert_to_numpy(model.optimizer.iterations)) == 15
-    assert model.optimizer.get_config()["learning_rate"]["class_name"] == WarmupCosine.__name__
+    assert model.optimizer.get_config()["learning_rate"]["class_name"] == "CosineDecay"
     with pytest.raises(TrainConfigError, match="resumes with --lr-schedule cosine"):
         train(TrainConfig(**{**resumed.__dict__, "lr_schedule": "constant", "total_steps": 20}),
               resume=True, log=lambda *x: None, verbose=0)
@@ -411,51 +418,6 @@ def test_init_weights_bf16_and_a_nan_loss_stop(tmp_path, tiny_data):
     other = "jax" if keras.backend.backend() != "jax" else "tensorflow"
     with pytest.raises(TrainConfigError, match=f"TrainConfig.backend is '{other}' but Keras"):
         train(TrainConfig(run_dir=str(tmp_path / "r2"), backend=other))
-    with pytest.raises(TrainConfigError, match=r"TrainConfig.scene_share \['antinous=0.5'\]: "
-                                               r"scene shares name \['antinous'\]"):
-        train(TrainConfig(run_dir=str(tmp_path / "r3"), scene_share=("antinous=0.5",),
-                          cache=str(tmp_path / "run" / "cache.h5"), data=tiny_data()),
-              log=lambda *a: None)
-
-
-def test_scene_without_gt_trains_with_the_photometric_loss(data_dir, tmp_path, tiny_data):
-    """greek (no GT) as a self-supervised source beside a synthetic scene with
-    GT: its samples carry no label, the loss is MAE + weight x photometric, and
-    a test scene is refused as such a source."""
-    import shutil
-
-    import keras
-
-    from epi_orm_keras import losses, sampling
-    from epi_orm_keras.run_folder import read_log
-    from epi_orm_keras.training import TrainConfig, compile_model, train
-
-    root = tmp_path / "hci"
-    shutil.copytree(data_dir / "additional" / "greek", root / "additional" / "greek")
-    data = tiny_data(data_dir=str(root), selfsup_scenes=("greek",))
-    cfg = TrainConfig(run_dir=str(tmp_path / "run"), total_steps=4, steps_per_epoch=4,
-                      batch_size=16, val_pixels=50, bn_batches=1, photometric_weight=0.5,
-                      model=ModelConfig(filters=4), data=data)
-    with pytest.warns(UserWarning, match="training scenes without GT or not found"):
-        result = train(cfg, log=lambda *a: None, verbose=0)
-    assert result["step"] == 4 and np.isfinite(float(read_log(tmp_path / "run" / "log.csv")[0]["loss"]))
-    train_sources, _, _ = cache.load_cache(tmp_path / "run" / "cache.h5")
-    assert [levels[0].name for levels in train_sources] == ["greek", "synthetic_1000"]
-    assert np.isnan(train_sources[0][0].label).all()
-    x, labels = sampling.PatchDataset(train_sources, 64, 1, seed=0)[0]
-    unlabelled = np.isnan(labels.reshape(-1))
-    assert 0 < unlabelled.sum() < 64
-    # The loss fit minimised: compute_loss through the model's input_loss, from the inputs.
-    model = keras.saving.load_model(tmp_path / "run" / "last.keras")
-    assert model.input_loss is None                     # not saved; a resume attaches it
-    compile_model(model, 1e-3, photometric_weight=0.5)
-    pred = model.predict_on_batch(x)
-    want = np.where(unlabelled, 0.5 * keras.ops.convert_to_numpy(losses.photometric_error(
-        x["input_x"], x["input_y"], pred)), np.abs(pred.reshape(-1) - np.nan_to_num(labels.reshape(-1))))
-    got = float(keras.ops.convert_to_numpy(model.compute_loss(x=x, y=labels, y_pred=pred)))
-    assert got == pytest.approx(float(want.mean()), rel=1e-5)
-    with pytest.raises(cache.CacheError, match="'cotton' is one of the paper's reported scenes .*it cannot be a self-supervised scene"):
-        cache.fingerprint(tiny_data(data_dir=str(data_dir), selfsup_scenes=("cotton",)))
 
 
 def test_weight_averaging_saves_the_average_and_resumes_exactly(tmp_path, tiny_config):

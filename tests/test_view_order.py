@@ -90,7 +90,9 @@ def test_init_weights_from_a_keras2_file_trains_and_saves_bottom_first(data_dir,
 def _one_scene(tmp_path):
     from epi_orm_keras import cache
 
-    train_sources, _, _ = cache.load_cache(tmp_path / "run" / "cache.h5")
+    loaded = cache.load_cache(tmp_path / "run" / "cache.h5")
+
+    train_sources = loaded.train
     return train_sources
 
 
@@ -126,8 +128,10 @@ def test_a_bottom_first_model_trains_and_validates_on_bottom_first_patches(tmp_p
                                          synthetic_size=(64, 64), texture_scenes=()))
     _Recorder.install(monkeypatch)
     train(cfg, log=lambda *a: None, verbose=0)
-    train_sources, val_sources, _ = cache.load_cache(tmp_path / "run" / "cache.h5")
-    assert {s.stacks.input_y_order for levels in train_sources + val_sources for s in levels} \
+    loaded = cache.load_cache(tmp_path / "run" / "cache.h5")
+    train_sources = loaded.train
+    val_sources = loaded.val
+    assert {s.stacks.input_y_order for levels in train_sources + [val_sources] for s in levels} \
         == {"bottom-first"}
     for step, (inputs, _) in _Recorder.batches:
         rng = sampling.batch_generator(sampling.TRAIN_STREAM, cfg.seed, step)

@@ -1,0 +1,106 @@
+"""Shared fixtures. Tests that need the real HCI data read it from
+``$EPI_ORM_DATA`` (set by .ci/run to ../shared/hci_dataset) and skip with that
+reason when it is absent."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("KERAS_BACKEND", "tensorflow")
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+from epi_orm_keras import lightfield  # noqa: E402
+
+
+def _data_root() -> Path | None:
+    env = os.environ.get(lightfield.DATA_ENV)
+    if env:
+        return Path(env) if Path(env).is_dir() else None
+    candidate = Path(__file__).resolve().parents[1] / "shared" / "hci_dataset"
+    return candidate if candidate.is_dir() else None
+
+
+@pytest.fixture(scope="session")
+def data_dir() -> Path:
+    root = _data_root()
+    if root is None:
+        pytest.skip(f"needs the HCI dataset: set {lightfield.DATA_ENV} to the hci_dataset folder "
+                    "(../shared/hci_dataset)")
+    return root
+
+
+@pytest.fixture(scope="session")
+def lytro_dir(data_dir) -> Path:
+    path = data_dir.parent / "lytro" / "2067"
+    if not path.is_dir():
+        pytest.skip(f"needs the Lytro sample at {path}")
+    return path
+
+
+@pytest.fixture(scope="session")
+def cotton(data_dir):
+    return lightfield.load_scene("cotton", data_dir)
+
+
+@pytest.fixture(scope="session")
+def synthetic_small():
+    """A seeded 96x128 synthetic light field (fast)."""
+    from epi_orm_keras import synthetic
+
+    cfg = synthetic.SyntheticConfig(height=96, width=128, n_planes=4, min_size=20, max_size=70)
+    return synthetic.generate_light_field(7, cfg)
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(1234)
+
+
+TINY_DATA = dict(data_dir=None, refocus=0, synthetic=1, synthetic_size=(64, 64), texture_scenes=())
+"""Training data that builds a cache in seconds: one 64x64 synthetic light field."""
+
+
+def _tiny_data(**overrides):
+    from epi_orm_keras.config import CacheSettings
+
+    return CacheSettings(**{**TINY_DATA, **overrides})
+
+
+def _tiny_train_config(run_dir, steps, **overrides):
+    from epi_orm_keras.config import ModelConfig, TrainConfig
+
+    base = dict(run_dir=str(run_dir), total_steps=steps, steps_per_epoch=5, batch_size=8, lr=1e-3,
+                val_pixels=50, checkpoint_every=5, bn_batches=2, model=ModelConfig(filters=4),
+                data=_tiny_data())
+    base.update(overrides)
+    return TrainConfig(**base)
+
+
+@pytest.fixture(scope="session")
+def tiny_data():
+    """``tiny_data(**overrides)``: :data:`TINY_DATA` as CacheSettings, with overrides."""
+    return _tiny_data
+
+
+@pytest.fixture(scope="session")
+def tiny_config():
+    """``tiny_config(run_dir, steps, **overrides)``: a TrainConfig that trains in
+    seconds (4 filters, one 64x64 synthetic light field, epochs of 5 steps, a
+    checkpoint every 5 steps); the one home of the tests' tiny settings."""
+    return _tiny_train_config
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory):
+    """A finished 10-step run of :func:`tiny_config` (epochs 1-2,
+    checkpoints at steps 5 and 10) and train()'s result; copy it before use."""
+    from epi_orm_keras.training import train
+
+    run = tmp_path_factory.mktemp("tiny") / "run"
+    result = train(_tiny_train_config(run, 10), log=lambda *a: None, verbose=0)
+    assert sorted(p.name for p in run.glob("ckpt-*")) == ["ckpt-000000005", "ckpt-000000010"]
+    return run, result

@@ -1,0 +1,102 @@
+"""The pseudo-label threshold curve: coverage against the accuracy of the
+labels it keeps, on scenes with GT that are not test scenes.
+
+For each pixel set the teacher predicts the 8 symmetric copies of every pixel
+(:func:`inference.symmetric_predictions`); a threshold t keeps the pixels
+whose spread (max - min) is at most t, labelled with the median. Reported per
+t: coverage, BadPix 0.07 / MSE*100 of the kept labels, and of the single
+prediction on the same pixels. Pixel sets: ``synthetic_val`` (a scene no
+weights train on) and ``antinous_holdout`` (antinous' bottom 128 rows),
+drawn as training draws its validation pixels (benchmarks/tta.py).
+
+    python -m experiments.self_training.pseudo_threshold --weights weights/epi_orm_hci.keras \
+        --out results/pseudo_threshold.json
+
+The rule that picks ``pseudo_labels --threshold`` is in RESULTS.md
+("Self-training"); cotton is not scored here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("KERAS_BACKEND", "tensorflow")
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))  # tta.py's pixel sets
+
+THRESHOLDS = (0.02, 0.04, 0.06, 0.08, 0.10, 0.12, 0.15, 0.20, 0.30, 0.50)
+SETS = ("synthetic_val", "antinous_holdout")
+
+
+def curve(preds, labels, thresholds=THRESHOLDS) -> list:
+    """Rows of the curve for (8, N) predictions and (N,) labels."""
+    import numpy as np
+
+    from epi_orm_keras import metrics
+
+    median = np.median(preds, axis=0)
+    spread = preds.max(axis=0) - preds.min(axis=0)
+    rows = []
+    for t in thresholds:
+        keep = spread <= t
+        row = {"threshold": t, "coverage": float(keep.mean()), "pixels": int(keep.sum())}
+        if keep.any():
+            pseudo = metrics.summarise_errors(median[keep] - labels[keep])
+            single = metrics.summarise_errors(preds[0][keep] - labels[keep])
+            row.update({"pseudo_badpix_0.07": pseudo["badpix_0.07"],
+                        "pseudo_mse_x100": pseudo["mse_x100"],
+                        "single_badpix_0.07": single["badpix_0.07"],
+                        "single_mse_x100": single["mse_x100"]})
+        rows.append(row)
+    return rows
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--weights", type=Path, required=True)
+    parser.add_argument("--data-dir", type=Path, default=None)
+    parser.add_argument("--out", type=Path, default=Path("results/pseudo_threshold.json"))
+    parser.add_argument("--cache-dir", type=Path, default=Path("runs/pseudo_threshold"))
+    parser.add_argument("--pixels", type=int, default=16384, help="pixels per set (0: all)")
+    parser.add_argument("--precision", choices=("fp32", "bf16"), default="bf16")
+    parser.add_argument("--batch-size", type=int, default=1024)
+    args = parser.parse_args(argv)
+
+    from tta import pixel_sets, symmetric_set_predictions
+
+    from epi_orm_keras import formats, lightfield, runtime, weights
+    from epi_orm_keras.inference import inference_model
+    from experiments.self_training.pseudo_gt import file_sha256
+
+    data_dir = lightfield.resolve_data_dir(args.data_dir)
+    if data_dir is None:
+        parser.error("no dataset: pass --data-dir or set $EPI_ORM_DATA")
+    args.cache_dir.mkdir(parents=True, exist_ok=True)
+    model, cfg, _ = weights.load_model_file(args.weights)
+    model = inference_model(model, dtype=runtime.dtype_policy_name(args.precision))
+    sets = pixel_sets(data_dir, args.cache_dir, args.pixels, 0)
+    result = {"weights": str(args.weights), "sha256": file_sha256(args.weights),
+              "precision": args.precision, "sets": {}}
+    for name in SETS:
+        preds, labels = symmetric_set_predictions(model, cfg.input_y_order, sets[name],
+                                                  args.batch_size)
+        result["sets"][name] = curve(preds, labels)
+        print(f"| {name} | threshold | coverage | pseudo BadPix 0.07 / MSE*100 | "
+              "single on the same pixels |")
+        for row in result["sets"][name]:
+            print(f"| | {row['threshold']:.2f} | {100 * row['coverage']:.1f}% | "
+                  f"{row.get('pseudo_badpix_0.07', float('nan')):.2f} / "
+                  f"{row.get('pseudo_mse_x100', float('nan')):.3f} | "
+                  f"{row.get('single_badpix_0.07', float('nan')):.2f} / "
+                  f"{row.get('single_mse_x100', float('nan')):.3f} |", flush=True)
+    formats.write_atomic(args.out, json.dumps(result, indent=2).encode())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,114 @@
+"""Score weights files on the validation pixels of the self-training rule
+(RESULTS.md, "Self-training"): 8,192 pixels each of ``synthetic_val`` and
+``antinous_holdout`` as training's ``--seed 0`` draws them, single prediction
+and median of the 8 symmetries (``--tta``), with each BadPix figure's binomial
+spread; cotton's every-5th-pixel sample is scored and reported only.
+
+    python -m experiments.self_training.score_validation --weights weights/epi_orm_hci.keras \
+        runs/r1_plain/best.keras --out results/self_training_scores.json
+
+Results are merged into ``--out`` per weights file (an interrupted scoring
+keeps the files it finished) and printed as a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("KERAS_BACKEND", "tensorflow")
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))  # tta.py's pixel sets
+
+SETS = ("synthetic_val", "antinous_holdout")
+COTTON = "cotton (every 5th pixel; reported only)"
+RENDERED = "rendered_val"
+RENDERED_PIXELS = 1024
+"""Pixels of each rendered validation scene (8 scenes: 8,192, as each other set)."""
+
+
+def binomial_spread(percent: float, n: int) -> float:
+    """Standard deviation (points) of a BadPix percentage measured on n pixels."""
+    p = percent / 100
+    return 100 * math.sqrt(max(p * (1 - p), 0.0) / max(n, 1))
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--weights", type=Path, nargs="+", required=True)
+    parser.add_argument("--labels", nargs="+", default=None, help="row labels (default: paths)")
+    parser.add_argument("--data-dir", type=Path, default=None)
+    parser.add_argument("--out", type=Path, default=Path("results/self_training_scores.json"))
+    parser.add_argument("--cache-dir", type=Path, default=Path("runs/pseudo_threshold"))
+    parser.add_argument("--precision", choices=("fp32", "bf16"), default="bf16")
+    parser.add_argument("--no-cotton", action="store_true", help="skip the reported cotton sample")
+    parser.add_argument("--batch-size", type=int, default=1024)
+    parser.add_argument("--render-dirs", type=Path, nargs="*", default=(),
+                        help="folders of rendered scenes (render/render.sh): 1,024 pixels of "
+                             "each, pooled as the set 'rendered_val' (RESULTS.md)")
+    parser.add_argument("--only-rendered", action="store_true",
+                        help="score the rendered set only")
+    args = parser.parse_args(argv)
+    labels = args.labels or [str(p) for p in args.weights]
+    if len(labels) != len(args.weights):
+        parser.error("--labels needs one label per --weights file")
+
+    import numpy as np
+    from tta import pixel_sets, rendered_sets, symmetric_set_predictions
+
+    from epi_orm_keras import formats, lightfield, metrics, runtime, weights
+    from epi_orm_keras.inference import inference_model
+    from experiments.self_training.pseudo_gt import file_sha256
+
+    data_dir = lightfield.resolve_data_dir(args.data_dir)
+    if data_dir is None:
+        parser.error("no dataset: pass --data-dir or set $EPI_ORM_DATA")
+    args.cache_dir.mkdir(parents=True, exist_ok=True)
+    policy = runtime.dtype_policy_name(args.precision)
+    sets = {} if args.only_rendered else pixel_sets(data_dir, args.cache_dir, 8192, 0)
+    names = [] if args.only_rendered else list(SETS) + ([] if args.no_cotton else [COTTON])
+    rendered = {}
+    for folder in args.render_dirs:
+        rendered.update(rendered_sets(folder, RENDERED_PIXELS))
+    if rendered:
+        names.append(RENDERED)
+    results = json.loads(args.out.read_text()) if args.out.is_file() else {}
+    for label, path in zip(labels, args.weights):
+        model, cfg, _ = weights.load_model_file(path)
+        model = inference_model(model, dtype=policy)
+        entry = {"path": str(path), "sha256": file_sha256(path), "precision": args.precision}
+        for name in names:
+            if name == RENDERED:           # the rendered scenes' pixels, pooled
+                parts = [symmetric_set_predictions(model, cfg.input_y_order, one,
+                                                   args.batch_size) for one in rendered.values()]
+                preds = np.concatenate([p for p, _ in parts], axis=1)
+                truth = np.concatenate([t for _, t in parts])
+            else:
+                preds, truth = symmetric_set_predictions(model, cfg.input_y_order, sets[name],
+                                                         args.batch_size)
+            for kind, pred in (("single", preds[0]), ("tta", np.median(preds, axis=0))):
+                figures = metrics.summarise_errors(pred - truth)
+                figures["badpix_0.07_spread"] = binomial_spread(figures["badpix_0.07"], truth.size)
+                figures["pixels"] = int(truth.size)
+                entry[f"{name}/{kind}"] = figures
+        results[label] = {**results.get(label, {}), **entry}
+        formats.write_atomic(args.out, json.dumps(results, indent=2).encode())
+    print("| weights | " + " | ".join(f"{n} single | {n} --tta" for n in names) + " |")
+    for label, entry in results.items():
+        cells = []
+        for name in names:
+            for kind in ("single", "tta"):
+                m = entry.get(f"{name}/{kind}")
+                cells.append("-" if m is None else f"{m['badpix_0.07']:.2f} ± "
+                             f"{m['badpix_0.07_spread']:.2f} / {m['mse_x100']:.3f}")
+        print(f"| {label} | " + " | ".join(cells) + " |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
