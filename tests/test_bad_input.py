@@ -88,6 +88,7 @@ def test_overwrite_starts_a_new_run_and_keeps_the_cache(finished_run, tiny_confi
     assert (run / "cache.h5").read_bytes() == cache_bytes
 
 
+@pytest.mark.slow
 def test_resume_falls_back_and_prunes_only_this_run(finished_run, tiny_config):
     """Newest checkpoints that cannot serve (another run's, a damaged model
     file) are skipped, saying why; the run continues from the newest complete

@@ -23,6 +23,7 @@ WEIGHTS = ROOT / "weights" / "epi_orm_hci.keras"
 RECORD = ROOT / "weights" / "epi_orm_hci.results.json"
 
 
+@pytest.mark.slow
 def test_bundled_weights_reproduce_cotton(data_dir):
     if not WEIGHTS.is_file():
         pytest.skip(f"no bundled weights at {WEIGHTS}")

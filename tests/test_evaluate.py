@@ -264,6 +264,7 @@ def _cropped_copy(source, target, side):
                                                          f"image_resolution_y_px = {side}"))
 
 
+@pytest.mark.slow
 def test_cli_boxes_stand_in_compares_two_weights(small_weights, data_dir, tmp_path, capsys):
     """`--scene boxes` on a folder laid out like the benchmark (cotton's files,
     cropped to 160x160, as training/boxes), scored with two weights files side
@@ -367,6 +368,7 @@ def _crop_scene(src, dst, y0, x0, size):
     (dst / "parameters.cfg").write_text(cfg)
 
 
+@pytest.mark.slow
 def test_cli_keras2_file_uses_the_test_script_layout(data_dir, tmp_path, capsys):
     """evaluate.py with the Keras-2 reference file on a 64x64 crop of cotton: by default
     the map equals the original network's outputs on the test-script patches

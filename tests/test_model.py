@@ -283,6 +283,7 @@ def _backend_available(name):
                                      "torch": "torch"}[name]) is not None
 
 
+@pytest.mark.slow
 def test_backends_agree(tmp_path):
     """Inference, one training step (BN in training mode) and inference after
     it agree across TensorFlow, JAX and PyTorch."""

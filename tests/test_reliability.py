@@ -136,6 +136,7 @@ def test_resume_checks(tiny_run, tmp_path, tiny_config):
         {k: v for k, v in snapshot.items() if k != ".lock"}
 
 
+@pytest.mark.slow
 def test_divergence_stops_before_pruning_good_checkpoints(tiny_run, tmp_path, tiny_config):
     """A resumed run at a huge rate diverges: it stops without saving, so the
     good checkpoints and last.keras stay as they were."""

@@ -48,6 +48,7 @@ def test_train_config_round_trip_and_flags(tiny_data):
     assert resolved.model == ModelConfig(filters=8, use_orm=False)
 
 
+@pytest.mark.slow
 def test_small_model_learns_and_user_callbacks_see_validation(tmp_path, tiny_data):
     import keras
 
@@ -121,6 +122,7 @@ def _weights(path):
     return [np.asarray(w) for w in keras.saving.load_model(path).weights]
 
 
+@pytest.mark.slow
 def test_sigkill_mid_epoch_and_resume_equals_an_uninterrupted_run(tmp_path):
     """kill -9 in epoch 2, --resume: the run continues from the newest
     checkpoint (at most --checkpoint-every steps lost), with the same batch
@@ -182,6 +184,7 @@ def test_sigkill_mid_epoch_and_resume_equals_an_uninterrupted_run(tmp_path):
     assert float(rows[1]["loss"]) == pytest.approx(float(ref_rows[1]["loss"]), rel=1e-4)
 
 
+@pytest.mark.slow
 def test_sigint_stops_with_a_checkpoint_at_that_step(tmp_path, capsys):
     """Ctrl-C (SIGINT, sent to this process once epoch 1 is saved): train.py
     stops at the end of the current step with a checkpoint of it, exit code 130."""
@@ -212,6 +215,7 @@ def test_sigint_stops_with_a_checkpoint_at_that_step(tmp_path, capsys):
     assert (run / "last.keras").is_file()
 
 
+@pytest.mark.slow
 def test_distribute_matches_single_device(tmp_path):
     """Two replicas (a subprocess: the CPU is split before TensorFlow starts)
     against one (train.py's main in this process), same arguments."""
@@ -238,6 +242,7 @@ def test_distribute_matches_single_device(tmp_path):
     assert losses["two"] == pytest.approx(losses["one"], rel=0.05), losses
 
 
+@pytest.mark.slow
 def test_resume_with_new_learning_rate_and_precise_bn(tiny_run, tmp_path, tiny_config):
     """--resume --lr: the new rate applies from the resumed step, the log
     records both; the resumed run's saved config is its starting point; the
@@ -275,6 +280,7 @@ def test_resume_with_new_learning_rate_and_precise_bn(tiny_run, tmp_path, tiny_c
                                    rtol=1e-5, err_msg=layer.name)
 
 
+@pytest.mark.slow
 def test_freeze_bn_keeps_the_file_statistics_and_resumes(tiny_run, tmp_path, tiny_config):
     """--freeze-bn: fine-tuning from a file trains the convolutions while every
     BN layer keeps the file's scale, offset and statistics (no precise BN), in
@@ -314,6 +320,7 @@ def test_freeze_bn_keeps_the_file_statistics_and_resumes(tiny_run, tmp_path, tin
         tiny_config(tmp_path / "x", 5, freeze_bn=True)
 
 
+@pytest.mark.slow
 def test_warmup_cosine_schedule_values_and_resume(tmp_path, tiny_data):
     """The warm-up + cosine schedule (Keras' CosineDecay) against hand-computed
     rates; a cosine run's log.csv holds
@@ -369,6 +376,7 @@ def test_warmup_cosine_schedule_values_and_resume(tmp_path, tiny_data):
               resume=True, log=lambda *x: None, verbose=0)
 
 
+@pytest.mark.slow
 def test_init_weights_bf16_and_a_nan_loss_stop(tmp_path, tiny_data):
     """--init-weights copies a .keras model's weights in before the first step;
     a library caller asking for bf16 trains in bf16 (the model's dtype policy,
@@ -420,6 +428,7 @@ def test_init_weights_bf16_and_a_nan_loss_stop(tmp_path, tiny_data):
         train(TrainConfig(run_dir=str(tmp_path / "r2"), backend=other))
 
 
+@pytest.mark.slow
 def test_weight_averaging_saves_the_average_and_resumes_exactly(tmp_path, tiny_config):
     """--ema-momentum: best.keras/last.keras and the validation see the
     exponential moving average of the raw weights (numpy reference over the
@@ -465,3 +474,24 @@ def test_weight_averaging_saves_the_average_and_resumes_exactly(tmp_path, tiny_c
               verbose=0)
     with pytest.raises(TrainConfigError, match=r"ema_momentum must be in \[0, 1\), got 1.0"):
         tiny_config(run, 10, ema_momentum=1.0)
+
+
+def test_readme_python_example_runs_shrunk(tmp_path, tiny_data):
+    """README's Python example as written (EarlyStopping on val_badpix_0.07
+    with mode="min"), on the tiny data: it trains to the end and the
+    callback saw the validation score."""
+    import re
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    code = re.search(r"```python\n(.*?)```", readme, re.S).group(1)
+    code = code.replace('TrainConfig(run_dir="runs/mine", total_steps=2000, steps_per_epoch=500,',
+                        f'TrainConfig(run_dir={str(tmp_path / "mine")!r}, total_steps=4, '
+                        'steps_per_epoch=2, batch_size=8, val_pixels=50, bn_batches=1,')
+    code = code.replace('data=CacheSettings(data_dir="../shared/hci_dataset", synthetic=8),',
+                        'data=TINY,')
+    code = code.replace("model=ModelConfig())", "model=ModelConfig(filters=4))")
+    assert "TINY" in code and "total_steps=4" in code, code
+    scope = {"TINY": tiny_data()}
+    exec(compile(code, "README.md", "exec"), scope)
+    assert scope["result"]["step"] == 4
+    assert all("val_badpix_0.07" in logs for logs in scope["result"]["history"])

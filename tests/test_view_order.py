@@ -46,6 +46,7 @@ def _authors_test_layout(lf, ys, xs):
     return np.stack(out).astype(np.float32) * np.float32(1 / 255)
 
 
+@pytest.mark.slow
 def test_init_weights_from_a_keras2_file_trains_and_saves_bottom_first(data_dir, tmp_path,
                                                                        monkeypatch):
     """Fine-tuning the authors' Keras-2 file: the run adopts its bottom-first
@@ -109,6 +110,7 @@ def test_a_conflicting_order_with_init_weights_is_refused(tmp_path):
     assert not (tmp_path / "run" / "config.json").exists()
 
 
+@pytest.mark.slow
 def test_a_bottom_first_model_trains_and_validates_on_bottom_first_patches(tmp_path,
                                                                            monkeypatch):
     """From scratch with a bottom-first ModelConfig: every batch's input_y is

@@ -15,6 +15,7 @@ from epi_orm_keras.training import TrainConfig, TrainConfigError, TrainingHooks,
 from experiments.photometric import loss
 
 
+@pytest.mark.slow
 def test_scene_without_gt_trains_with_the_photometric_loss(data_dir, tmp_path, tiny_data):
     """greek (no GT) through --extra-scenes: its samples carry no label, the
     loss is MAE + weight x photometric, the core without the study's loss

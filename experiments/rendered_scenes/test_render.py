@@ -87,6 +87,7 @@ def test_scene_draw_is_a_function_of_the_seed():
     assert "image" not in kinds
 
 
+@pytest.mark.slow
 def test_tiny_render_obeys_the_disparity_convention(data_dir, tmp_path):
     """A 64x64 render (17 views, 4 samples): read back through the project's
     readers; the views warp onto the centre view with the GT far better than

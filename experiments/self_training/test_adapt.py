@@ -37,6 +37,7 @@ def _crop_scene(src, dst, y0, x0, size):
     (dst / "parameters.cfg").write_text(cfg)
 
 
+@pytest.mark.slow
 def test_adapt_fine_tunes_a_copy_on_the_scenes_own_pseudo_labels(small_weights, data_dir,
                                                                   tmp_path, capsys):
     """--adapt: a copy of the weights is fine-tuned on the scene's confident
