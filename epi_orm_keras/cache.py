@@ -204,9 +204,8 @@ def _write_cache(target, settings: CacheSettings, real: dict, log, digest: str) 
         for scene, kind in real.items():
             lf = lightfield.read_light_field(scene)
             alphas = refocus.refocus_schedule(*lf.disparity_range(), settings.refocus)
-            labelled = {"gt": "", "none": ", no GT",
-                        "partial": f", GT on {100 * np.isfinite(lf.gt_disp).mean():.1f}% "
-                                   "of the pixels"}[kind]
+            labelled = (f", GT on {100 * np.isfinite(lf.gt_disp).mean():.1f}% of the pixels"
+                        if kind == "partial" else ", no GT" if kind == "none" else "")
             log(f"cache: {scene.name}: {len(alphas)} refocus level(s){labelled}")
             rows = None
             if scene.name in settings.holdout_scenes:

@@ -62,7 +62,7 @@ def training_scenes(settings: CacheSettings, warn: bool = False) -> dict:
         CacheError: a test scene among them; an extra scene folder that is
             missing or has no views; a name taken twice (both folders named).
     """
-    scenes = {scene: "gt" for scene in _additional_scenes(settings, warn)}
+    scenes = {scene: source_kind(scene) for scene in _additional_scenes(settings, warn)}
     for scene in map(Path, settings.extra_scenes):
         if not scene.is_dir():
             raise CacheError(f"--extra-scenes {scene}: scene folder not found")

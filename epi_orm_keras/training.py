@@ -40,7 +40,7 @@ from .run_folder import (LOCK_FILE, ProgressPlot, RunCheckpoint, RunFolderError,
                          read_run_config, remove_stale_temps, resume_point, run_contents,
                          run_study, swap_ema_weights, truncate_log)
 from .sampling import TRAIN_STREAM, PatchDataset
-from .sources import source_names
+from .sources import source_names, training_scenes
 from .validation import HCIValidation, PreciseBatchNorm, monitor_choices, validation_pixels
 
 
@@ -248,7 +248,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
         LockError: another process is training in ``cfg.run_dir``.
         CacheError: see :func:`cache.ensure_cache`.
     """
-    cfg = _check_request(cfg, resume, overwrite)
+    cfg = _check_request(cfg, resume, overwrite, hooks)
     run_dir = Path(cfg.run_dir)
     with contextlib.ExitStack() as held:
         try:
@@ -262,7 +262,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
         source = None
         if point is None and cfg.init_weights:
             cfg, source = initial_weights(cfg, log)
-        data = _load_data(cfg, hooks, log)
+        data = _load_data(cfg, log)
         if point is not None:
             model, state = _resumed_model(cfg, point, hooks, log)
         else:
@@ -277,7 +277,8 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
         return _fit(cfg, model, state, data, checkpoint, ours + list(callbacks), verbose, hooks)
 
 
-def _check_request(cfg: TrainConfig, resume: bool, overwrite: bool) -> TrainConfig:
+def _check_request(cfg: TrainConfig, resume: bool, overwrite: bool,
+                   hooks: TrainingHooks) -> TrainConfig:
     """``cfg`` with the running backend, once every check that needs no model
     and no cache has passed (nothing is written before them)."""
     running = keras.backend.backend()
@@ -288,6 +289,11 @@ def _check_request(cfg: TrainConfig, resume: bool, overwrite: bool) -> TrainConf
     if resume and overwrite:
         raise RunFolderError(f"{cfg.run_dir}: --resume and --overwrite exclude each other")
     _, val_names = source_names(cfg.data)
+    unlabelled = [p.name for p, kind in training_scenes(cfg.data).items() if kind == "none"]
+    if unlabelled and hooks.input_loss is None:
+        raise TrainConfigError(f"training scenes {unlabelled} have no GT, and the MAE needs "
+                               "labels: give them a GT, or train them through a study with an "
+                               "input loss (experiments/photometric)")
     if cfg.monitor not in monitor_choices(val_names):
         raise TrainConfigError(f"TrainConfig.monitor {cfg.monitor!r} is not a validation score of "
                                f"this run; choose from {monitor_choices(val_names)}")
@@ -368,22 +374,13 @@ def _resume_point(cfg: TrainConfig, log):
     return point
 
 
-def _load_data(cfg: TrainConfig, hooks: TrainingHooks, log):
+def _load_data(cfg: TrainConfig, log):
     """The run's :class:`cache.Cache` (built or rebuilt when needed) and its
-    fixed validation pixels: ``(cache, picks)``.
-
-    Raises:
-        TrainConfigError: a training source without labels and no input loss.
-    """
+    fixed validation pixels: ``(cache, picks)``."""
     cache_path = Path(cfg.cache) if cfg.cache else Path(cfg.run_dir) / "cache.h5"
     expected = cache_lib.fingerprint(cfg.data)            # reads every source file: once
     cache_lib.ensure_cache(cache_path, cfg.data, log=log, expected=expected)
     data = cache_lib.load_cache(cache_path, expected, cfg.model.input_y_order)
-    unlabelled = [name for name, kind in data.kinds().items() if kind == "none"]
-    if unlabelled and hooks.input_loss is None:
-        raise TrainConfigError(f"training scenes {unlabelled} have no GT, and the MAE needs "
-                               "labels: give them a GT, or train them through a study with an "
-                               "input loss (experiments/photometric)")
     picks = validation_pixels(data.val, cfg.val_pixels, hci.EVAL_BORDER, cfg.seed)
     return data, picks
 

@@ -411,7 +411,7 @@ def test_recompute_batch_norm_equals_numpy_average():
     the second BN's input normalised with batch statistics as in training."""
     import keras
 
-    from epi_orm_keras.inference import recompute_batch_norm
+    from epi_orm_keras.validation import recompute_batch_norm
 
     rng = np.random.default_rng(3)
     inp = keras.Input((4,))

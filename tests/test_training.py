@@ -253,7 +253,7 @@ def test_resume_with_new_learning_rate_and_precise_bn(tiny_run, tmp_path, tiny_c
     from epi_orm_keras.model import batch_norm_layers
     from epi_orm_keras.run_folder import read_log, read_run_config
     from epi_orm_keras.training import train
-    from epi_orm_keras.inference import precise_batch_norm
+    from epi_orm_keras.validation import precise_batch_norm
 
     run = tmp_path / "run"
     shutil.copytree(tiny_run[0], run)                  # 10 steps at lr 1e-3, epochs of 5
@@ -295,11 +295,11 @@ def test_freeze_bn_keeps_the_file_statistics_and_resumes(tiny_run, tmp_path, tin
     bn_before = {layer.name: [np.asarray(w) for w in layer.weights]
                  for layer in batch_norm_layers(source)}
     run = tmp_path / "frozen"
-    cfg = tiny_config(run, 5, init_weights=str(start), freeze_bn=True, augment="symmetries",
-                            cache=str(tiny_run[0] / "cache.h5"))
+    cfg = tiny_config(run, 5, init_weights=str(start), freeze_bn=True,
+                      cache=str(tiny_run[0] / "cache.h5"))
     train(cfg, log=lambda *a: None, verbose=0)
     train(tiny_config(run, 10, init_weights=str(start), freeze_bn=True,
-                            augment="symmetries", cache=str(tiny_run[0] / "cache.h5")),
+                      cache=str(tiny_run[0] / "cache.h5")),
           resume=True, log=lambda *a: None, verbose=0)
     for name in ("ckpt-000000005", "ckpt-000000010"):
         model = keras.saving.load_model(run / name / "model.keras")

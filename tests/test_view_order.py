@@ -82,7 +82,7 @@ def test_init_weights_from_a_keras2_file_trains_and_saves_bottom_first(data_dir,
 
     saved = json.loads((tmp_path / "run" / "config.json").read_text())
     assert saved["model"]["input_y_order"] == "bottom-first"
-    assert saved["data"]["patch"]["input_y_order"] == "bottom-first"
+    assert "input_y_order" not in json.dumps(saved["data"])   # the order is the model's alone
     for name in ("last.keras", "ckpt-000000001/model.keras"):
         model = keras.saving.load_model(tmp_path / "run" / name)
         assert model.model_config.input_y_order == "bottom-first", name
@@ -91,10 +91,7 @@ def test_init_weights_from_a_keras2_file_trains_and_saves_bottom_first(data_dir,
 def _one_scene(tmp_path):
     from epi_orm_keras import cache
 
-    loaded = cache.load_cache(tmp_path / "run" / "cache.h5")
-
-    train_sources = loaded.train
-    return train_sources
+    return cache.load_cache(tmp_path / "run" / "cache.h5").train
 
 
 def test_a_conflicting_order_with_init_weights_is_refused(tmp_path):
@@ -130,7 +127,7 @@ def test_a_bottom_first_model_trains_and_validates_on_bottom_first_patches(tmp_p
                                          synthetic_size=(64, 64), texture_scenes=()))
     _Recorder.install(monkeypatch)
     train(cfg, log=lambda *a: None, verbose=0)
-    loaded = cache.load_cache(tmp_path / "run" / "cache.h5")
+    loaded = cache.load_cache(tmp_path / "run" / "cache.h5", input_y_order="bottom-first")
     train_sources = loaded.train
     val_sources = loaded.val
     assert {s.stacks.input_y_order for levels in train_sources + [val_sources] for s in levels} \

@@ -51,8 +51,11 @@ def test_scene_without_gt_trains_with_the_photometric_loss(data_dir, tmp_path, t
     assert got == pytest.approx(float(want.mean()), rel=1e-5)
     # A resume needs the study's command: config.json names it.
     more = TrainConfig(**{**cfg.__dict__, "total_steps": 8})
-    with pytest.raises(TrainConfigError, match="made with the study 'photometric'"):
-        train(more, resume=True, log=lambda *a: None, verbose=0)
+    other = TrainingHooks(name="other", input_loss=hooks.input_loss)
+    with pytest.raises(TrainConfigError, match="made with the study 'photometric'; resume it "
+                                               "with the same command, not the study 'other'"):
+        train(more, resume=True, log=lambda *a: None, verbose=0, hooks=other)
+    assert train(more, resume=True, log=lambda *a: None, verbose=0, hooks=hooks)["step"] == 8
     cotton = tmp_path / "scenes2" / "cotton"
     shutil.copytree(data_dir / "training" / "cotton", cotton)
     with pytest.raises(cache.CacheError, match="'cotton' is one of the paper's reported scenes"):

@@ -3,7 +3,7 @@
 Runs in its own environment (``bpy`` pins Python 3.11 and numpy < 2; see
 EXPERIMENTS.md "Rendered training scenes"):
 
-    python render/render_lightfields.py --out renders --scenes 60 --seed 0
+    python experiments/rendered_scenes/render/render_lightfields.py --out renders --scenes 60 --seed 0
 
 Each scene ``<out>/render_<seed>/`` holds what an HCI scene folder holds:
 ``input_CamNNN.png`` for the 17 cross views (``--all-views``: all 81),
@@ -49,7 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]      # the repository (epi_orm_keras)
 sys.path.insert(0, str(ROOT))
 
 from epi_orm_keras import formats, hci, lightfield  # noqa: E402
