@@ -90,6 +90,14 @@ def _check_paths(args) -> str | None:
     from epi_orm_keras import formats, lightfield
     from epi_orm_keras.config import TrainConfig
 
+    cache = getattr(args, "cache", None)
+    if cache and Path(cache).is_dir():
+        return f"--cache {cache}: is a folder, expected a file path"
+    if cache:
+        try:
+            formats.check_output_dir(Path(cache).parent, f"--cache {cache}: its folder")
+        except OSError as exc:
+            return formats.os_error_line(exc)
     try:
         lightfield.given_data_dir(getattr(args, "data_dir", None))
         formats.check_output_dir(getattr(args, "run_dir", TrainConfig.run_dir), "--run-dir")
@@ -98,22 +106,7 @@ def _check_paths(args) -> str | None:
     init = getattr(args, "init_weights", None)
     if init and not Path(init).is_file():
         return f"--init-weights {init}: file not found"
-    cache = getattr(args, "cache", None)
-    if cache and Path(cache).is_dir():
-        return f"--cache {cache}: is a folder, expected a file path"
-    if cache:
-        try:
-            lightfield_formats_check(Path(cache).parent, "--cache")
-        except OSError as exc:
-            return str(exc.strerror or exc)
     return None
-
-
-def lightfield_formats_check(folder: Path, flag: str) -> None:
-    """``formats.check_output_dir`` (imported here: the module imports no package at load)."""
-    from epi_orm_keras import formats
-
-    formats.check_output_dir(folder, flag)
 
 
 def _split_cpu(backend: str, count: int) -> None:

@@ -178,7 +178,8 @@ def _run(args) -> int:
     from epi_orm_keras.model import build_model
     from epi_orm_keras.sampling import TRAIN_STREAM, PatchDataset
     from epi_orm_keras.run_folder import read_log
-    from epi_orm_keras.training import compile_model, train
+    from epi_orm_keras.optimizer import compile_model
+    from epi_orm_keras.training import train
 
     out = args.out
     out.mkdir(parents=True, exist_ok=True)

@@ -135,7 +135,7 @@ def main(argv=None):
     from epi_orm_keras.config import ModelConfig
     from epi_orm_keras.inference import inference_model
     from epi_orm_keras.model import build_model
-    from epi_orm_keras.training import compile_model
+    from epi_orm_keras.optimizer import compile_model
 
     print(f"machine: {platform.machine()}, {psutil.cpu_count()} cores; backend "
           f"{keras.backend.backend()}; keras {keras.__version__}; date {time.strftime('%Y-%m-%d')}")

@@ -38,12 +38,12 @@ def pixel_sets(data_dir: Path, out: Path, n_pixels: int, seed: int) -> dict:
     them with ``--seed``) and cotton's every-5th pixel sample."""
     import numpy as np
 
-    from epi_orm_keras import cache, epi, hci, lightfield
+    from epi_orm_keras import cache, epi, hci, lightfield, sources
     from epi_orm_keras.validation import validation_pixels
 
     settings = cache.CacheSettings(data_dir=str(data_dir), refocus=0, synthetic=0,
                                    holdout_scenes=("antinous",))
-    path = cache.ensure_cache(out / f"cache_{cache.fingerprint(settings)[:12]}.h5", settings)
+    path = cache.ensure_cache(out / f"cache_{sources.fingerprint(settings)[:12]}.h5", settings)
     loaded = cache.load_cache(path)
     val_sources = loaded.val
     sets = {}

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import io
 import json
 import sys
@@ -43,42 +42,11 @@ import numpy as np
 
 from . import epi, formats, lightfield, locks, refocus, synthetic
 from .config import TRAINING_ORDER, CacheSettings
-from .hci import CFG_FILE, GT_FILE
-from .sources import CacheError, texture_images, training_scenes, validation_scenes
-
-FORMAT_VERSION = 3
-"""3: each training scene's kind stored with it; Fletcher-32 checksums on
-every dataset. Caches of other versions are stale (rebuilt)."""
-
+from .sources import (FORMAT_VERSION, CacheError, fingerprint, holdout_split, texture_images,
+                      training_scenes, validation_scenes)
 
 VAL_SYNTHETIC_SEED = 999_999
 """Seed of the held-out synthetic validation scene (never a training seed)."""
-
-
-def _file_digest(paths) -> str:
-    digest = hashlib.sha256()
-    for path in sorted(paths):
-        digest.update(str(Path(path).name).encode())
-        digest.update(Path(path).read_bytes())
-    return digest.hexdigest()
-
-
-def fingerprint(settings: CacheSettings) -> str:
-    """SHA-256 of the settings and of every input file's bytes."""
-    digest = hashlib.sha256(f"v{FORMAT_VERSION}".encode())
-    digest.update(settings.to_json().encode())
-    sources = list(training_scenes(settings)) + validation_scenes(settings)
-    for name in settings.texture_scenes:
-        try:
-            sources.append(lightfield.find_scene(name, settings.data_dir))
-        except (formats.LightFieldError, TypeError):
-            pass
-    # The files a build reads: the 17 cross views, the GT and the cfg (not all 81 views).
-    read = {lightfield.view_file_name(r, c) for r, c in lightfield.cross_views()}
-    read |= {GT_FILE, CFG_FILE}
-    for scene in sources:
-        digest.update(_file_digest([p for p in Path(scene).iterdir() if p.name in read]).encode())
-    return digest.hexdigest()
 
 
 def _write_levels(group: h5py.Group, lf: lightfield.LightField, alphas, margin: int,
@@ -228,28 +196,6 @@ def _write_cache(target, settings: CacheSettings, real: dict, log, digest: str) 
             else:
                 lf = lightfield.load_scene(name, settings.data_dir)
             _write_levels(val.create_group(lf.name), lf, [0.0], margin)
-
-
-def holdout_split(height: int, holdout_rows: int, margin: int, scene="scene"):
-    """Centre rows of the training part and of the held-out bottom part of a
-    scene, so that no patch of one touches a row of the other.
-
-    A patch centred on row y reads rows y - margin .. y + margin (the vertical
-    EPI), so training centres stop ``margin`` rows above the split and
-    held-out centres start ``margin`` rows below it.
-
-    Returns:
-        ((lo, hi) training centre rows, (lo, hi) held-out centre rows), half-open.
-
-    Raises:
-        CacheError: either part would hold no patch centre.
-    """
-    split = height - holdout_rows
-    train_rows, held_rows = (margin, split - margin), (split + margin, height - margin)
-    if train_rows[1] <= train_rows[0] or held_rows[1] <= held_rows[0]:
-        raise CacheError(f"{scene}: holdout_rows {holdout_rows} of {height} rows leaves no patch "
-                         f"centre in the training or the held-out part (margin {margin})")
-    return train_rows, held_rows
 
 
 @dataclasses.dataclass

@@ -10,6 +10,8 @@ The paper's numbers for comparison are in :mod:`epi_orm_keras.hci`.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .hci import EVAL_BORDER
@@ -73,3 +75,8 @@ def summarise_errors(err: np.ndarray) -> dict:
     result["mae"] = float(np.mean(np.abs(err))) if err.size else float("nan")
     result["pixels"] = int(err.size)
     return result
+
+
+def finite(value) -> bool:
+    """True for a number that is not None, NaN or infinite (an epoch loss, a score)."""
+    return value is not None and math.isfinite(float(value))

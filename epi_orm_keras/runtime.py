@@ -197,3 +197,33 @@ def dtype_policy_scope(name: str | None):
         yield
     finally:
         keras.config.set_dtype_policy(previous)
+
+
+def distribution_scope(distribute: bool):
+    """Context in which to build a model: MirroredStrategy (TensorFlow) or a
+    DataParallel distribution (JAX) over all local devices when
+    ``distribute`` (train.py --distribute), else a no-op.
+
+    Raises:
+        RuntimeSettingError: ``distribute`` under another backend.
+    """
+    import keras
+
+    if not distribute:
+        return contextlib.nullcontext()
+    backend = keras.backend.backend()
+    if backend == "tensorflow":
+        import tensorflow as tf
+
+        gpus = tf.config.list_logical_devices("GPU")
+        devices = [d.name for d in (gpus or tf.config.list_logical_devices("CPU"))]
+        print(f"distribute: MirroredStrategy over {len(devices)} devices")
+        return tf.distribute.MirroredStrategy(devices=devices).scope()
+    if backend == "jax":
+        distribution = keras.distribution.DataParallel()
+        keras.distribution.set_distribution(distribution)
+        print(f"distribute: DataParallel over {len(distribution.device_mesh.devices.reshape(-1))} "
+              "devices")
+        return contextlib.nullcontext()
+    raise RuntimeSettingError(f"TrainConfig.distribute supports the tensorflow and jax backends, "
+                           f"not {backend}")

@@ -7,6 +7,7 @@ name taken twice), and the fingerprint's file list. The h5 format is
 
 from __future__ import annotations
 
+import hashlib
 import warnings
 from pathlib import Path
 
@@ -14,7 +15,7 @@ import numpy as np
 
 from . import formats, hci, lightfield
 from .config import CacheSettings
-from .hci import GT_FILE, TRAINING_SCENES
+from .hci import CFG_FILE, GT_FILE, TRAINING_SCENES
 
 SOURCE_KINDS = {
     "gt": "a GT finite at every pixel (the paper's training scenes)",
@@ -30,18 +31,22 @@ class CacheError(ValueError):
 
 
 def source_kind(scene: Path) -> str:
-    """The kind (:data:`SOURCE_KINDS`) of a training scene folder, from its GT file.
+    """The kind (:data:`SOURCE_KINDS`) of a training scene folder, from its GT
+    file; its parameters, its centre view and the GT's size are checked on
+    the way, so that a bad scene is refused before a cache is built.
 
     Raises:
-        CacheError: a GT file that cannot be read or holds no finite value.
+        CacheError: bad scene parameters, a missing or unreadable view, a GT
+            that cannot be read, is not the views' size, or holds no finite value.
     """
     gt_file = Path(scene) / GT_FILE
-    if not gt_file.is_file():
-        return "none"
     try:
-        finite = np.isfinite(formats.read_pfm(gt_file))
+        lf = lightfield.read_light_field(scene, views=[(hci.CENTRE_VIEW, hci.CENTRE_VIEW)])
     except formats.LightFieldError as exc:
         raise CacheError(str(exc)) from None
+    if lf.gt_disp is None:
+        return "none"
+    finite = np.isfinite(lf.gt_disp)
     if not finite.any():
         raise CacheError(f"{gt_file}: no finite disparity; a scene without labels has no "
                          f"{GT_FILE} at all")
@@ -160,3 +165,56 @@ def source_names(settings: CacheSettings) -> tuple[list, list]:
     val += ["synthetic_val" for name in settings.val_scenes if name == "synthetic"]
     val += [p.name for p in validation_scenes(settings)]
     return sorted(train), sorted(val)
+
+
+FORMAT_VERSION = 3
+"""3: each training scene's kind stored with it; Fletcher-32 checksums on
+every dataset. Caches of other versions are stale (rebuilt)."""
+
+
+def _file_digest(paths) -> str:
+    digest = hashlib.sha256()
+    for path in sorted(paths):
+        digest.update(str(Path(path).name).encode())
+        digest.update(Path(path).read_bytes())
+    return digest.hexdigest()
+
+
+def fingerprint(settings: CacheSettings) -> str:
+    """SHA-256 of the settings and of every input file's bytes."""
+    digest = hashlib.sha256(f"v{FORMAT_VERSION}".encode())
+    digest.update(settings.to_json().encode())
+    sources = list(training_scenes(settings)) + validation_scenes(settings)
+    for name in settings.texture_scenes:
+        try:
+            sources.append(lightfield.find_scene(name, settings.data_dir))
+        except (formats.LightFieldError, TypeError):
+            pass
+    # The files a build reads: the 17 cross views, the GT and the cfg (not all 81 views).
+    read = {lightfield.view_file_name(r, c) for r, c in lightfield.cross_views()}
+    read |= {GT_FILE, CFG_FILE}
+    for scene in sources:
+        digest.update(_file_digest([p for p in Path(scene).iterdir() if p.name in read]).encode())
+    return digest.hexdigest()
+
+
+def holdout_split(height: int, holdout_rows: int, margin: int, scene="scene"):
+    """Centre rows of the training part and of the held-out bottom part of a
+    scene, so that no patch of one touches a row of the other.
+
+    A patch centred on row y reads rows y - margin .. y + margin (the vertical
+    EPI), so training centres stop ``margin`` rows above the split and
+    held-out centres start ``margin`` rows below it.
+
+    Returns:
+        ((lo, hi) training centre rows, (lo, hi) held-out centre rows), half-open.
+
+    Raises:
+        CacheError: either part would hold no patch centre.
+    """
+    split = height - holdout_rows
+    train_rows, held_rows = (margin, split - margin), (split + margin, height - margin)
+    if train_rows[1] <= train_rows[0] or held_rows[1] <= held_rows[0]:
+        raise CacheError(f"{scene}: holdout_rows {holdout_rows} of {height} rows leaves no patch "
+                         f"centre in the training or the held-out part (margin {margin})")
+    return train_rows, held_rows

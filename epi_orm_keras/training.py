@@ -35,85 +35,15 @@ from .config import CacheSettings, ModelConfig, TrainConfig, TrainConfigError
 from .formats import write_atomic
 from .locks import LockError
 from .model import build_model
-from .run_folder import (LOCK_FILE, ProgressPlot, RunCheckpoint, RunFolderError, StopOnSignal,
-                         TrainingInterrupted, checkpoints_by_step, clear_run, learning_rate,
+from .optimizer import compile_model, learning_rate_of
+from .callbacks import ProgressPlot, RunCheckpoint, StopOnSignal
+from .run_folder import (LOCK_FILE, RunFolderError, TrainingInterrupted, checkpoints_by_step,
+                         clear_run, learning_rate,
                          read_run_config, remove_stale_temps, resume_point, run_contents,
                          run_study, swap_ema_weights, truncate_log)
 from .sampling import TRAIN_STREAM, PatchDataset
 from .sources import source_names, training_scenes
 from .validation import HCIValidation, PreciseBatchNorm, monitor_choices, validation_pixels
-
-
-def _strategy_scope(cfg: TrainConfig):
-    """Context in which to build the model: MirroredStrategy (TensorFlow) or a
-    DataParallel distribution (JAX) with --distribute, else a no-op."""
-    if not cfg.distribute:
-        return contextlib.nullcontext()
-    backend = keras.backend.backend()
-    if backend == "tensorflow":
-        import tensorflow as tf
-
-        gpus = tf.config.list_logical_devices("GPU")
-        devices = [d.name for d in (gpus or tf.config.list_logical_devices("CPU"))]
-        print(f"distribute: MirroredStrategy over {len(devices)} devices")
-        return tf.distribute.MirroredStrategy(devices=devices).scope()
-    if backend == "jax":
-        distribution = keras.distribution.DataParallel()
-        keras.distribution.set_distribution(distribution)
-        print(f"distribute: DataParallel over {len(distribution.device_mesh.devices.reshape(-1))} "
-              "devices")
-        return contextlib.nullcontext()
-    raise TrainConfigError(f"TrainConfig.distribute supports the tensorflow and jax backends, "
-                           f"not {backend}")
-
-
-def learning_rate_of(cfg: "TrainConfig"):
-    """The optimizer's ``learning_rate`` for ``cfg``: a float (constant, the
-    paper's, Sec. 4.1) or Keras' ``CosineDecay`` with a linear warm-up from 0
-    to ``cfg.lr`` over ``cfg.lr_warmup`` steps, then a cosine decay to
-    ``cfg.lr_final`` at the run's last step (``cfg.steps``), constant after it.
-
-    Why the schedule (a deviation, for fine-tuning): the warm-up keeps a fresh
-    RMSprop (whose first updates are ~3x the rate in size, its accumulator
-    starting at zero) from jolting trained weights, and the decay anneals at
-    the end of a run of known length. The step is the optimizer's iteration
-    count, which a resumed run restores.
-
-    Raises:
-        TrainConfigError: a warm-up as long as the run.
-    """
-    if cfg.lr_schedule == "constant":
-        return cfg.lr
-    if cfg.lr_warmup >= cfg.steps:
-        raise TrainConfigError(f"TrainConfig.lr_warmup ({cfg.lr_warmup}) must be below the run's "
-                               f"steps ({cfg.steps})")
-    decay = dict(decay_steps=cfg.steps - cfg.lr_warmup, alpha=cfg.lr_final / cfg.lr)
-    if cfg.lr_warmup:
-        return keras.optimizers.schedules.CosineDecay(0.0, warmup_target=cfg.lr,
-                                                      warmup_steps=cfg.lr_warmup, **decay)
-    return keras.optimizers.schedules.CosineDecay(cfg.lr, **decay)
-
-
-def compile_model(model: keras.Model, lr, ema_momentum: float = 0.0,
-                  input_loss=None) -> None:
-    """RMSprop(lr) with the MAE loss, as the original.
-
-    Args:
-        lr: a float or a ``keras.optimizers.schedules.LearningRateSchedule``.
-        ema_momentum: > 0: the optimizer keeps an exponential moving average
-            of the weights (Keras' ``use_ema``), which
-            ``keras.callbacks.SwapEMAWeights`` puts in the model for
-            validation and saving.
-        input_loss: a loss of the inputs (:attr:`model.EPIORM.input_loss`,
-            through ``compute_loss``) in place of the MAE, or None.
-    """
-    model.input_loss = input_loss
-    ema = {"use_ema": True, "ema_momentum": ema_momentum} if ema_momentum else {}
-    model.compile(optimizer=keras.optimizers.RMSprop(learning_rate=lr, **ema),
-                  loss=None if input_loss is not None else "mae")
-    # Create RMSprop's accumulators now: created inside the first traced step,
-    # they make TensorFlow trace the training step a second time (seconds per run).
-    model.optimizer.build(model.trainable_variables)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -356,7 +286,7 @@ def _resume_point(cfg: TrainConfig, log):
     against ``cfg``, or None when the folder holds no run."""
     run_dir = Path(cfg.run_dir)
     policy = runtime.dtype_policy_name(cfg.precision)
-    with _strategy_scope(cfg):
+    with runtime.distribution_scope(cfg.distribute):
         point = resume_point(run_dir, log)
     if point is None:
         return None
@@ -388,7 +318,7 @@ def _load_data(cfg: TrainConfig, log):
 def _new_model(cfg: TrainConfig, source, hooks: TrainingHooks):
     """A compiled model (the file's weights when ``source``) and a fresh run state."""
     keras.utils.set_random_seed(cfg.seed)
-    with _strategy_scope(cfg):
+    with runtime.distribution_scope(cfg.distribute):
         model = build_model(cfg.model, batch_norm="frozen" if cfg.freeze_bn else "layer",
                             dtype=runtime.dtype_policy_name(cfg.precision))
         if source is not None:

@@ -14,9 +14,9 @@ import keras
 import numpy as np
 
 from . import metrics
+from .metrics import finite
 from .inference import predict_batches
 from .model import batch_norm_layers
-from .run_folder import finite
 from .sampling import BN_STREAM, PatchDataset
 
 VAL_KEYS = tuple(f"val_{key}" for key in metrics.METRIC_KEYS)

@@ -16,7 +16,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from epi_orm_keras import cache, formats, lightfield
+from epi_orm_keras import cache, formats, lightfield, sources
 
 # ------------------------------------------------------------ run folders
 
@@ -159,7 +159,7 @@ def test_damaged_cache_is_refused(tmp_path, tiny_data):
         rows = f["train/synthetic_1000/01/rows"]
         assert rows.fletcher32 and rows.chunks
         offset = rows.id.get_chunk_info(0).byte_offset
-    cache.load_cache(path, cache.fingerprint(settings))       # intact: loads
+    cache.load_cache(path, sources.fingerprint(settings))       # intact: loads
     for where in (offset + 100, path.stat().st_size // 2):
         damaged = tmp_path / f"damaged{where}.h5"
         raw = bytearray(path.read_bytes())
@@ -243,3 +243,95 @@ def test_cli_start_is_quiet(tmp_path):
                           timeout=300, env=env, cwd=tmp_path)
     assert proc.returncode == 2
     assert proc.stderr.strip() == f"error: {tmp_path / 'none.weights.h5'}: weights file not found"
+
+
+# ------------------------------------------------------------ scene metadata
+
+@pytest.mark.parametrize("edit, message", [
+    (("disp_min", "nan"), "disp_min = nan is not a finite number"),
+    (("disp_max", "-9"), r"disp_min = -\S+ must be below disp_max = -9.0"),
+    (("image_resolution_x_px", "0"), "image_resolution_x_px = 0 must be positive"),
+])
+def test_bad_scene_parameters_are_refused_naming_the_scene(data_dir, tmp_path, tiny_data,
+                                                           edit, message):
+    """parameters.cfg read by the one reader: the cache (before the build),
+    and evaluate.py (before predicting), each one line naming the file."""
+    import re
+
+    import evaluate
+
+    scene = tmp_path / "additional" / "antinous"
+    shutil.copytree(data_dir / "additional" / "antinous", scene)
+    cfg = scene / "parameters.cfg"
+    key, value = edit
+    cfg.write_text(re.sub(rf"^{key} = .*$", f"{key} = {value}", cfg.read_text(), flags=re.M))
+    with pytest.raises(formats.LightFieldError, match=rf"parameters.cfg: {message}"):
+        formats.read_parameters(cfg)
+    with pytest.raises(cache.CacheError, match=rf"antinous/parameters.cfg: {message}"):
+        sources.training_scenes(tiny_data(data_dir=str(tmp_path)))
+    assert evaluate.main(["--lf-dir", str(scene), "--out", str(tmp_path / "o")]) == 2
+    assert not (tmp_path / "o" / "disp_maps").exists()
+
+
+def test_a_gt_of_the_wrong_size_is_refused_before_the_build(data_dir, tmp_path, tiny_data):
+    scene = tmp_path / "extra" / "mine"
+    shutil.copytree(data_dir / "additional" / "greek", scene)
+    formats.write_pfm(scene / "gt_disp_lowres.pfm", np.zeros((10, 12), np.float32))
+    with pytest.raises(cache.CacheError, match=r"mine/gt_disp_lowres.pfm: disparity map is 12x10"):
+        sources.training_scenes(tiny_data(extra_scenes=(str(scene),)))
+
+
+def test_evaluate_refuses_a_capture_named_like_the_synthetic_scene(tmp_path, data_dir, capsys):
+    import evaluate
+
+    folder = tmp_path / "synthetic_0"
+    shutil.copytree(data_dir / "additional" / "greek", folder)
+    code = evaluate.main(["--synthetic", "--lf-dir", str(folder), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 2 and "two scenes named 'synthetic_0'" in err and "--synthetic" in err
+    assert not (tmp_path / "o" / "disp_maps").exists()
+
+
+# ----------------------------------------------------------------- precision
+
+def test_precision_auto_follows_the_matrix_units(monkeypatch):
+    from epi_orm_keras import runtime
+
+    runtime.select_backend(None)
+    monkeypatch.setattr(runtime, "_gpu_bf16", lambda: None)
+    monkeypatch.setattr(runtime, "_cpu_flags", lambda: {"avx2", "amx_bf16", "amx_tile"})
+    assert runtime.resolve_precision("auto") == (
+        "bf16", "auto: the CPU has bf16 matrix units (amx_bf16)")
+    monkeypatch.setattr(runtime, "_cpu_flags", lambda: {"avx2", "avx512f"})
+    precision, reason = runtime.resolve_precision("auto")
+    assert precision == "fp32" and "no bf16 matrix units" in reason
+    monkeypatch.setattr(runtime, "_gpu_bf16", lambda: "NVIDIA H100")
+    assert runtime.resolve_precision("auto")[0] == "bf16"
+    assert runtime.resolve_precision("fp32") == ("fp32", "as asked")
+    with pytest.raises(runtime.RuntimeSettingError, match="auto is resolved first"):
+        runtime.dtype_policy_name("auto")
+
+
+def test_train_py_precision_auto_is_recorded_and_prints_one_line_per_epoch(tmp_path, capsys,
+                                                                           monkeypatch):
+    """Redirected (not a terminal), train.py prints the validation's one line
+    per epoch and no Keras progress lines; --precision auto's choice and its
+    reason are printed and written to config.json."""
+    import train
+    from epi_orm_keras import runtime
+
+    monkeypatch.setattr(runtime, "_gpu_bf16", lambda: None)
+    monkeypatch.setattr(runtime, "_cpu_flags", lambda: set())
+    code = train.main(["--run-dir", str(tmp_path / "run"), "--data-dir", str(tmp_path),
+                       "--filters", "4", "--synthetic", "1", "--synthetic-size", "64", "64",
+                       "--refocus", "0", "--texture-scenes", "--steps", "4",
+                       "--steps-per-epoch", "2", "--batch-size", "8", "--val-pixels", "50",
+                       "--bn-batches", "1", "--precision", "auto"])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "--precision auto: fp32 (auto: no bf16 matrix units" in out
+    assert [line.split(":")[0] for line in out.splitlines() if line.startswith("epoch ")] == \
+        ["epoch 1", "epoch 2"]
+    assert "Epoch 1/" not in out and "step" not in out.split("epoch 1:")[0].split("\n")[-1]
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert saved["precision"] == "fp32" and saved["precision_reason"].startswith("auto: no bf16")

@@ -5,7 +5,7 @@ import h5py
 import numpy as np
 import pytest
 
-from epi_orm_keras import cache, refocus, sampling, synthetic
+from epi_orm_keras import cache, refocus, sampling, sources, synthetic
 
 @pytest.fixture(scope="module")
 def settings(tiny_data):
@@ -21,11 +21,11 @@ def small_cache(tmp_path_factory, settings):
 
 
 def test_fingerprint_changes_with_settings(settings):
-    base = cache.fingerprint(settings())
-    assert cache.fingerprint(settings()) == base
+    base = sources.fingerprint(settings())
+    assert sources.fingerprint(settings()) == base
     for change in (dict(refocus=3), dict(synthetic=2), dict(synthetic_seed=5),
                    dict(patch_width=31), dict(texture_scenes=("greek",))):
-        assert cache.fingerprint(settings(**change)) != base, change
+        assert sources.fingerprint(settings(**change)) != base, change
 
 
 def test_fingerprint_hashes_every_input_file(data_dir, tmp_path, settings):
@@ -34,7 +34,7 @@ def test_fingerprint_hashes_every_input_file(data_dir, tmp_path, settings):
     root = tmp_path / "hci"
     shutil.copytree(data_dir / "additional" / "antinous", root / "additional" / "antinous")
     scene = settings(data_dir=str(root), synthetic=0)
-    original = cache.fingerprint(scene)
+    original = sources.fingerprint(scene)
     for name in ("input_Cam040.png", "input_Cam076.png", "gt_disp_lowres.pfm",
                  "parameters.cfg"):
         path = root / "additional" / "antinous" / name
@@ -42,14 +42,14 @@ def test_fingerprint_hashes_every_input_file(data_dir, tmp_path, settings):
         middle = len(data) // 2
         data[middle] ^= 0x01
         path.write_bytes(bytes(data))
-        assert cache.fingerprint(scene) != original, name
+        assert sources.fingerprint(scene) != original, name
         data[middle] ^= 0x01
         path.write_bytes(bytes(data))
-        assert cache.fingerprint(scene) == original, name
+        assert sources.fingerprint(scene) == original, name
 
 
 def test_cache_contents_and_stale_detection(small_cache, settings):
-    loaded = cache.load_cache(small_cache, cache.fingerprint(settings()))
+    loaded = cache.load_cache(small_cache, sources.fingerprint(settings()))
     train = loaded.train
     val = loaded.val
     attrs = loaded.attrs
@@ -59,7 +59,7 @@ def test_cache_contents_and_stale_detection(small_cache, settings):
     np.testing.assert_allclose([s.alpha for s in train[0]], alphas)
     np.testing.assert_allclose(train[0][1].label, lf.gt_disp - np.float32(alphas[1]), atol=1e-6)
     with pytest.raises(cache.CacheError, match=r"c\.h5: stale cache"):
-        cache.load_cache(small_cache, cache.fingerprint(settings(refocus=3)))
+        cache.load_cache(small_cache, sources.fingerprint(settings(refocus=3)))
 
 
 def test_truncated_and_foreign_cache(small_cache, tmp_path, settings):

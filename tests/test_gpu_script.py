@@ -87,7 +87,7 @@ def test_training_runs_under_jax_without_tensorflow(tmp_path):
         "from epi_orm_keras.config import ModelConfig\n"
         "from epi_orm_keras.model import build_model\n"
         "from epi_orm_keras.config import TrainConfig\n"
-        "from epi_orm_keras.training import compile_model, learning_rate_of\n"
+        "from epi_orm_keras.optimizer import compile_model, learning_rate_of\n"
         "m = build_model(ModelConfig(filters=4))\n"
         "compile_model(m, learning_rate_of(TrainConfig(lr_schedule='cosine', lr_warmup=1, "
         "total_steps=10)))\n"

@@ -14,10 +14,10 @@ LAYERS = (
     ("synthetic",),
     ("sources",),
     ("cache",),
-    ("sampling", "model"),
+    ("sampling", "model", "optimizer"),
     ("weights", "inference"),
     ("evaluation", "run_folder"),
-    ("validation",),
+    ("validation", "callbacks"),
     ("training",),
 )
 """Modules from the bottom up; a module may import those of lower layers only."""
@@ -84,4 +84,5 @@ def test_inference_imports_nothing_of_training():
             continue
         seen.add(module)
         todo += sorted(_package_imports(PACKAGE / f"{module}.py"))
-    assert seen & {"sampling", "training", "validation", "run_folder", "cache"} == set()
+    assert seen & {"sampling", "training", "validation", "run_folder", "cache", "callbacks",
+                   "optimizer"} == set()

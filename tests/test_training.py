@@ -333,7 +333,8 @@ def test_warmup_cosine_schedule_values_and_resume(tmp_path, tiny_data):
 
     import train as train_cli
     from epi_orm_keras.run_folder import read_log
-    from epi_orm_keras.training import TrainConfig, TrainConfigError, learning_rate_of, train
+    from epi_orm_keras.optimizer import learning_rate_of
+    from epi_orm_keras.training import TrainConfig, TrainConfigError, train
 
     schedule = learning_rate_of(TrainConfig(lr=1e-3, lr_final=1e-5, lr_schedule="cosine",
                                             lr_warmup=4, total_steps=20))

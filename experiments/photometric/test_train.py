@@ -8,10 +8,11 @@ import keras
 import numpy as np
 import pytest
 
-from epi_orm_keras import cache, sampling
+from epi_orm_keras import cache, sampling, sources
 from epi_orm_keras.config import ModelConfig
 from epi_orm_keras.run_folder import read_log
-from epi_orm_keras.training import TrainConfig, TrainConfigError, TrainingHooks, compile_model, train
+from epi_orm_keras.optimizer import compile_model
+from epi_orm_keras.training import TrainConfig, TrainConfigError, TrainingHooks, train
 from experiments.photometric import loss
 
 
@@ -59,4 +60,4 @@ def test_scene_without_gt_trains_with_the_photometric_loss(data_dir, tmp_path, t
     cotton = tmp_path / "scenes2" / "cotton"
     shutil.copytree(data_dir / "training" / "cotton", cotton)
     with pytest.raises(cache.CacheError, match="'cotton' is one of the paper's reported scenes"):
-        cache.fingerprint(tiny_data(extra_scenes=(str(cotton),)))
+        sources.fingerprint(tiny_data(extra_scenes=(str(cotton),)))

@@ -25,7 +25,7 @@ from epi_orm_keras.cache import CachedSource, labelled_centres
 from epi_orm_keras.inference import inference_model
 from epi_orm_keras.model import config_from_model
 from epi_orm_keras.sampling import PatchDataset
-from epi_orm_keras.training import compile_model
+from epi_orm_keras.optimizer import compile_model
 
 from .pseudo_gt import coverage, pseudo_gt
 from .pseudo_labels import PseudoLabelConfig, teacher_maps

@@ -10,10 +10,10 @@ weights train on) and ``antinous_holdout`` (antinous' bottom 128 rows),
 drawn as training draws its validation pixels (benchmarks/tta.py).
 
     python -m experiments.self_training.pseudo_threshold --weights weights/epi_orm_hci.keras \
-        --out results/pseudo_threshold.json
+        --out experiments/self_training/results/pseudo_threshold.json
 
-The rule that picks ``pseudo_labels --threshold`` is in RESULTS.md
-("Self-training"); cotton is not scored here.
+The rule that picks ``pseudo_labels --threshold`` is in NOTES.md; cotton
+is not scored here.
 """
 
 from __future__ import annotations
@@ -56,30 +56,46 @@ def curve(preds, labels, thresholds=THRESHOLDS) -> list:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m experiments.self_training.pseudo_threshold",
+                                     description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--weights", type=Path, required=True)
     parser.add_argument("--data-dir", type=Path, default=None)
-    parser.add_argument("--out", type=Path, default=Path("results/pseudo_threshold.json"))
-    parser.add_argument("--cache-dir", type=Path, default=Path("runs/pseudo_threshold"))
+    parser.add_argument("--out", type=Path, required=True,
+                        help="JSON record (e.g. experiments/self_training/results/"
+                             "pseudo_threshold.json)")
+    parser.add_argument("--cache-dir", type=Path, default=None,
+                        help="keep the pixel-set cache here (default: a temporary folder)")
     parser.add_argument("--pixels", type=int, default=16384, help="pixels per set (0: all)")
     parser.add_argument("--precision", choices=("fp32", "bf16"), default="bf16")
     parser.add_argument("--batch-size", type=int, default=1024)
     args = parser.parse_args(argv)
+    from experiments import checks
 
+    return checks.run(lambda: _curves(args))
+
+
+def _curves(args) -> int:
+    from experiments import checks
+
+    checks.positive(args.batch_size, "--batch-size")
+    if args.pixels < 0:
+        raise checks.ScriptError(f"--pixels must be >= 0, got {args.pixels}")
+    checks.output_file(args.out)
+    data_dir = checks.data_folder(args.data_dir)
+    from epi_orm_keras import runtime
+
+    runtime.select_backend(None)
+    (model, cfg, _), = checks.loaded_models([args.weights])
     from tta import pixel_sets, symmetric_set_predictions
 
-    from epi_orm_keras import formats, lightfield, runtime, weights
+    from epi_orm_keras import formats
     from epi_orm_keras.inference import inference_model
     from experiments.self_training.pseudo_gt import file_sha256
 
-    data_dir = lightfield.resolve_data_dir(args.data_dir)
-    if data_dir is None:
-        parser.error("no dataset: pass --data-dir or set $EPI_ORM_DATA")
-    args.cache_dir.mkdir(parents=True, exist_ok=True)
-    model, cfg, _ = weights.load_model_file(args.weights)
     model = inference_model(model, dtype=runtime.dtype_policy_name(args.precision))
-    sets = pixel_sets(data_dir, args.cache_dir, args.pixels, 0)
+    with checks.scratch_folder(args.cache_dir) as scratch:
+        sets = pixel_sets(data_dir, scratch, args.pixels, 0)
     result = {"weights": str(args.weights), "sha256": file_sha256(args.weights),
               "precision": args.precision, "sets": {}}
     for name in SETS:
@@ -99,4 +115,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(main())

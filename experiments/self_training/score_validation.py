@@ -5,7 +5,7 @@ and median of the 8 symmetries (``--tta``), with each BadPix figure's binomial
 spread; cotton's every-5th-pixel sample is scored and reported only.
 
     python -m experiments.self_training.score_validation --weights weights/epi_orm_hci.keras \
-        runs/r1_plain/best.keras --out results/self_training_scores.json
+        runs/r1_plain/best.keras --out experiments/self_training/results/scores.json
 
 Results are merged into ``--out`` per weights file (an interrupted scoring
 keeps the files it finished) and printed as a Markdown table.
@@ -38,48 +38,64 @@ def binomial_spread(percent: float, n: int) -> float:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m experiments.self_training.score_validation",
+                                     description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--weights", type=Path, nargs="+", required=True)
     parser.add_argument("--labels", nargs="+", default=None, help="row labels (default: paths)")
     parser.add_argument("--data-dir", type=Path, default=None)
-    parser.add_argument("--out", type=Path, default=Path("results/self_training_scores.json"))
-    parser.add_argument("--cache-dir", type=Path, default=Path("runs/pseudo_threshold"))
+    parser.add_argument("--out", type=Path, required=True,
+                        help="JSON record, merged into when it exists (e.g. "
+                             "experiments/self_training/results/scores.json)")
+    parser.add_argument("--cache-dir", type=Path, default=None,
+                        help="keep the pixel-set cache here (default: a temporary folder)")
     parser.add_argument("--precision", choices=("fp32", "bf16"), default="bf16")
     parser.add_argument("--no-cotton", action="store_true", help="skip the reported cotton sample")
     parser.add_argument("--batch-size", type=int, default=1024)
     parser.add_argument("--render-dirs", type=Path, nargs="*", default=(),
-                        help="folders of rendered scenes (render/render.sh): 1,024 pixels of "
-                             "each, pooled as the set 'rendered_val' (RESULTS.md)")
+                        help="folders of rendered scenes (experiments/rendered_scenes): 1,024 "
+                             "pixels of each, pooled as the set 'rendered_val'")
     parser.add_argument("--only-rendered", action="store_true",
                         help="score the rendered set only")
     args = parser.parse_args(argv)
     labels = args.labels or [str(p) for p in args.weights]
     if len(labels) != len(args.weights):
         parser.error("--labels needs one label per --weights file")
+    from experiments import checks
+
+    return checks.run(lambda: _score(args, labels))
+
+
+def _score(args, labels) -> int:
+    from experiments import checks
+
+    checks.positive(args.batch_size, "--batch-size")
+    checks.output_file(args.out)
+    checks.folders(args.render_dirs, "--render-dirs")
+    data_dir = None if args.only_rendered else checks.data_folder(args.data_dir)
+    from epi_orm_keras import runtime
+
+    runtime.select_backend(None)
+    loaded = checks.loaded_models(args.weights)
+    results = json.loads(args.out.read_text()) if args.out.is_file() else {}
 
     import numpy as np
     from tta import pixel_sets, rendered_sets, symmetric_set_predictions
 
-    from epi_orm_keras import formats, lightfield, metrics, runtime, weights
+    from epi_orm_keras import formats, metrics
     from epi_orm_keras.inference import inference_model
     from experiments.self_training.pseudo_gt import file_sha256
 
-    data_dir = lightfield.resolve_data_dir(args.data_dir)
-    if data_dir is None:
-        parser.error("no dataset: pass --data-dir or set $EPI_ORM_DATA")
-    args.cache_dir.mkdir(parents=True, exist_ok=True)
     policy = runtime.dtype_policy_name(args.precision)
-    sets = {} if args.only_rendered else pixel_sets(data_dir, args.cache_dir, 8192, 0)
-    names = [] if args.only_rendered else list(SETS) + ([] if args.no_cotton else [COTTON])
     rendered = {}
     for folder in args.render_dirs:
         rendered.update(rendered_sets(folder, RENDERED_PIXELS))
+    with checks.scratch_folder(args.cache_dir) as scratch:
+        sets = {} if args.only_rendered else pixel_sets(data_dir, scratch, 8192, 0)
+    names = [] if args.only_rendered else list(SETS) + ([] if args.no_cotton else [COTTON])
     if rendered:
         names.append(RENDERED)
-    results = json.loads(args.out.read_text()) if args.out.is_file() else {}
-    for label, path in zip(labels, args.weights):
-        model, cfg, _ = weights.load_model_file(path)
+    for label, path, (model, cfg, _) in zip(labels, args.weights, loaded):
         model = inference_model(model, dtype=policy)
         entry = {"path": str(path), "sha256": file_sha256(path), "precision": args.precision}
         for name in names:
@@ -111,4 +127,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(main())

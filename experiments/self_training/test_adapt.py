@@ -9,7 +9,7 @@ import keras
 import numpy as np
 import pytest
 
-from epi_orm_keras import formats, lightfield
+from epi_orm_keras import lightfield
 from epi_orm_keras.config import ModelConfig
 from epi_orm_keras.model import build_model
 from experiments.self_training import adapt as adapt_cli

@@ -90,7 +90,7 @@ def test_epir_of_a_pseudo_gt_equals_it_as_gt_and_no_nan_reaches_the_loss(labelle
 
     from epi_orm_keras import sampling
     from epi_orm_keras.model import build_model
-    from epi_orm_keras.training import compile_model
+    from epi_orm_keras.optimizer import compile_model
 
     root, crop, _, _ = labelled
     common = dict(refocus=3, synthetic=0, synthetic_size=(SIZE, SIZE), texture_scenes=())

@@ -1,0 +1,101 @@
+"""Argument and file checks for the studies' scripts, made before any work,
+each failure one line naming the flag, the path and what to do (the CLIs'
+standard). The core's CLIs have their own in train.py and evaluate.py."""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+import tempfile
+from pathlib import Path
+
+
+class ScriptError(ValueError):
+    """Bad input to a study's script; printed as one line."""
+
+
+def data_folder(given):
+    """The HCI dataset root (``--data-dir`` or ``$EPI_ORM_DATA``), which must exist."""
+    from epi_orm_keras import formats, lightfield
+
+    try:
+        data_dir = lightfield.resolve_data_dir(given)
+    except formats.LightFieldError as exc:
+        raise ScriptError(str(exc)) from None
+    if data_dir is None:
+        raise ScriptError("no dataset folder: pass --data-dir or set $EPI_ORM_DATA")
+    return data_dir
+
+
+def model_files(paths, flag: str = "--weights") -> None:
+    """Every file exists and is a .keras file or a Keras-2 HDF5 file (the
+    content is loaded and checked by :func:`loaded_models`)."""
+    for path in map(Path, paths):
+        if not path.is_file():
+            raise ScriptError(f"{flag} {path}: file not found")
+
+
+def loaded_models(paths, flag: str = "--weights") -> list:
+    """``weights.load_model_file`` of each path, all before any is used."""
+    from epi_orm_keras.weights import WeightsError, load_model_file
+
+    model_files(paths, flag)
+    loaded = []
+    for path in paths:
+        try:
+            loaded.append(load_model_file(path))
+        except WeightsError as exc:
+            raise ScriptError(f"{flag}: {exc}") from None
+    return loaded
+
+
+def folders(paths, flag: str) -> None:
+    for path in map(Path, paths):
+        if not path.is_dir():
+            raise ScriptError(f"{flag} {path}: folder not found")
+
+
+def output_file(path, flag: str = "--out") -> Path:
+    """A file path whose folder can be written (created if missing), not a folder."""
+    from epi_orm_keras import formats
+
+    path = Path(path)
+    if path.is_dir():
+        raise ScriptError(f"{flag} {path}: is a folder; give a file path")
+    try:
+        formats.check_output_dir(path.parent, f"{flag} {path}: its folder")
+    except OSError as exc:
+        raise ScriptError(formats.os_error_line(exc)) from None
+    return path
+
+
+def positive(value, flag: str) -> None:
+    if value < 1:
+        raise ScriptError(f"{flag} must be >= 1, got {value}")
+
+
+@contextlib.contextmanager
+def scratch_folder(given):
+    """``given`` (created), or a temporary folder removed afterwards: scratch
+    files go into the checkout only when asked."""
+    if given is not None:
+        Path(given).mkdir(parents=True, exist_ok=True)
+        yield Path(given)
+        return
+    with tempfile.TemporaryDirectory(prefix="epi-orm-scratch-") as tmp:
+        yield Path(tmp)
+
+
+def run(main_body) -> int:
+    """Run ``main_body()``; a :class:`ScriptError` or OSError becomes one line and exit 2."""
+    from epi_orm_keras import formats
+
+    try:
+        return main_body()
+    except ScriptError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+    except formats.LightFieldError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+    except OSError as exc:
+        print(f"error: {formats.os_error_line(exc)}", file=sys.stderr)
+    return 2
