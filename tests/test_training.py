@@ -488,7 +488,7 @@ def test_readme_python_example_runs_shrunk(tmp_path, tiny_data):
     code = code.replace('TrainConfig(run_dir="runs/mine", total_steps=2000, steps_per_epoch=500,',
                         f'TrainConfig(run_dir={str(tmp_path / "mine")!r}, total_steps=4, '
                         'steps_per_epoch=2, batch_size=8, val_pixels=50, bn_batches=1,')
-    code = code.replace('data=CacheSettings(data_dir="../shared/hci_dataset", synthetic=8),',
+    code = code.replace('data=CacheSettings(data_dir=os.environ["EPI_ORM_DATA"], synthetic=8),',
                         'data=TINY,')
     code = code.replace("model=ModelConfig())", "model=ModelConfig(filters=4))")
     assert "TINY" in code and "total_steps=4" in code, code
