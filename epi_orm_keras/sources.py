@@ -39,14 +39,26 @@ def source_kind(scene: Path) -> str:
         CacheError: bad scene parameters, a missing or unreadable view, a GT
             that cannot be read, is not the views' size, or holds no finite value.
     """
-    gt_file = Path(scene) / GT_FILE
+    scene = Path(scene)
+    gt_file = scene / GT_FILE
     try:
-        lf = lightfield.read_light_field(scene, views=[(hci.CENTRE_VIEW, hci.CENTRE_VIEW)])
+        params = (formats.read_parameters(scene / CFG_FILE) if (scene / CFG_FILE).is_file()
+                  else formats.SceneParameters())
+        if not gt_file.is_file():
+            return "none"
+        gt = formats.read_pfm(gt_file)
     except formats.LightFieldError as exc:
         raise CacheError(str(exc)) from None
-    if lf.gt_disp is None:
-        return "none"
-    finite = np.isfinite(lf.gt_disp)
+    size = (params.image_resolution_y_px, params.image_resolution_x_px)
+    if None in size:                      # no size in parameters.cfg: the centre view's header
+        import imageio.v3 as iio
+
+        view = scene / lightfield.view_file_name(hci.CENTRE_VIEW, hci.CENTRE_VIEW)
+        size = iio.improps(view).shape[:2] if view.is_file() else gt.shape
+    if gt.shape != tuple(size):
+        raise CacheError(f"{gt_file}: disparity map is {gt.shape[1]}x{gt.shape[0]}, views are "
+                         f"{size[1]}x{size[0]}")
+    finite = np.isfinite(gt)
     if not finite.any():
         raise CacheError(f"{gt_file}: no finite disparity; a scene without labels has no "
                          f"{GT_FILE} at all")

@@ -34,6 +34,7 @@ def finished_run(tiny_run, tmp_path):
     return run, result
 
 
+@pytest.mark.slow
 def test_fresh_start_in_a_run_folder_is_refused(finished_run, tiny_config):
     from epi_orm_keras.run_folder import RunFolderError
     from epi_orm_keras.training import train
@@ -46,6 +47,7 @@ def test_fresh_start_in_a_run_folder_is_refused(finished_run, tiny_config):
     assert _snapshot(run) == before                      # nothing touched
 
 
+@pytest.mark.slow
 def test_resume_without_a_complete_checkpoint_is_refused(finished_run, tiny_config):
     from epi_orm_keras.run_folder import RunFolderError
     from epi_orm_keras.training import train
@@ -61,6 +63,7 @@ def test_resume_without_a_complete_checkpoint_is_refused(finished_run, tiny_conf
     assert _snapshot(run) == before                      # log.csv and best.keras kept
 
 
+@pytest.mark.slow
 def test_missing_state_file_is_skipped(finished_run):
     from epi_orm_keras.run_folder import resume_point
 
@@ -73,6 +76,7 @@ def test_missing_state_file_is_skipped(finished_run):
                      "--resume: falling back to ckpt-000000005 (step 5)"]
 
 
+@pytest.mark.slow
 def test_overwrite_starts_a_new_run_and_keeps_the_cache(finished_run, tiny_config):
     from epi_orm_keras.training import train
 
@@ -312,6 +316,7 @@ def test_precision_auto_follows_the_matrix_units(monkeypatch):
         runtime.dtype_policy_name("auto")
 
 
+@pytest.mark.slow
 def test_train_py_precision_auto_is_recorded_and_prints_one_line_per_epoch(tmp_path, capsys,
                                                                            monkeypatch):
     """Redirected (not a terminal), train.py prints the validation's one line

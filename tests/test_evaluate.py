@@ -221,6 +221,7 @@ def test_cli_errors(small_weights, data_dir, tmp_path, capsys):
     assert code == 2 and "damaged.keras: not a complete .keras file" in err and len(err) < 2000
 
 
+@pytest.mark.slow
 def test_cli_synthetic_flag_and_fallback(tmp_path, monkeypatch):
     """--synthetic yields the generated scene (with exact GT) before any named
     one; with nothing named and no dataset anywhere it is the fallback."""
@@ -311,6 +312,7 @@ def test_cli_boxes_stand_in_compares_two_weights(small_weights, data_dir, tmp_pa
 
 
 
+@pytest.mark.slow
 def test_cli_tta_writes_the_symmetry_median(spread_weights, data_dir, tmp_path, capsys):
     """--tta: the map is predict_disparity over the 8 symmetries (each pixel the
     median of its 8 symmetric copies' predictions); metrics.json names them."""

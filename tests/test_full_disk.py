@@ -36,6 +36,7 @@ def _cli(*args, cwd=ROOT):
                           text=True, timeout=300)
 
 
+@pytest.mark.slow
 def test_a_cache_build_on_a_full_disk_fails_cleanly(small_fs, tmp_path):
     """The build does not fit in 1 MiB: rc 2 (no segmentation fault), one line
     naming the cache and 'No space left', no temporary file, and an earlier
@@ -52,6 +53,7 @@ def test_a_cache_build_on_a_full_disk_fails_cleanly(small_fs, tmp_path):
     assert formats.temp_files(out) == []
 
 
+@pytest.mark.slow
 def test_a_checkpoint_on_a_full_disk_names_its_path(small_fs, tmp_path):
     """train.py with its run folder on the small filesystem and the cache
     elsewhere: the first checkpoint does not fit; one line naming it, rc 2."""
@@ -66,6 +68,7 @@ def test_a_checkpoint_on_a_full_disk_names_its_path(small_fs, tmp_path):
     assert not list((small_fs / "run").glob(".*.tmp"))
 
 
+@pytest.mark.slow
 def test_unwritable_paths_are_refused_naming_the_path(tmp_path):
     """/proc as a cache folder: the cache CLI and train.py say which path."""
     done = _cli("-m", "epi_orm_keras.cache", "build", "--out", "/proc/c16.h5", "--data-dir",

@@ -70,6 +70,7 @@ def test_run_flags_are_train_configs_with_the_gpu_defaults(tmp_path):
         script.main(["run", "--out", str(tmp_path / "o"), "--lr", "-1"])
 
 
+@pytest.mark.slow
 def test_training_runs_under_jax_without_tensorflow(tmp_path):
     """Two training steps and a prediction under the JAX backend with
     TensorFlow made unimportable, as on the GPU machine."""

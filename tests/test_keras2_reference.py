@@ -55,6 +55,7 @@ def _aux_weighted_names():
                   if "relu" not in name)
 
 
+@pytest.mark.slow
 def test_loads_into_one_output_model_and_reports_aux_layers(loaded, stored):
     model, cfg, report = loaded
     assert cfg == ModelConfig(input_y_order="bottom-first")   # Keras-2 file: test-script layout
@@ -69,6 +70,7 @@ def test_loads_into_one_output_model_and_reports_aux_layers(loaded, stored):
         np.testing.assert_allclose(pred, want, atol=5e-4, rtol=0)
 
 
+@pytest.mark.slow
 def test_loads_into_three_output_model(reference, stored):
     cfg = ModelConfig(aux_heads=True)
     model = build_model(cfg)

@@ -157,6 +157,7 @@ def test_config_dict_round_trip():
 
 # ------------------------------------------------------------------ saving
 
+@pytest.mark.slow
 def test_model_get_config_round_trip(tmp_path):
     """get_config holds every hyper-parameter: a non-default architecture
     (ModelConfig(mid_blocks=4, res_blocks=5) used to come back as 3/6) survives
@@ -184,6 +185,7 @@ def test_model_get_config_round_trip(tmp_path):
     np.testing.assert_allclose(folded.predict([x, y], verbose=0), ref, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_keras_and_weights_h5_round_trip(tmp_path):
     model = build_model(ModelConfig(filters=8))
     _randomise_bn(model)

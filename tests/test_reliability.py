@@ -102,6 +102,7 @@ def test_a_full_disk_leaves_no_temp_file_and_the_old_cache(tmp_path, monkeypatch
         cache.build_cache(tmp_path, settings)
 
 
+@pytest.mark.slow
 def test_resume_checks(tiny_run, tmp_path, tiny_config):
     """config.json is held to the flags' rules; a folder with checkpoints but
     no config.json, a changed architecture or data, and --steps below the

@@ -477,6 +477,7 @@ def test_weight_averaging_saves_the_average_and_resumes_exactly(tmp_path, tiny_c
         tiny_config(run, 10, ema_momentum=1.0)
 
 
+@pytest.mark.slow
 def test_readme_python_example_runs_shrunk(tmp_path, tiny_data):
     """README's Python example as written (EarlyStopping on val_badpix_0.07
     with mode="min"), on the tiny data: it trains to the end and the

@@ -160,6 +160,7 @@ def test_held_out_scenes_are_refused_as_sources(labelled, data_dir, tmp_path):
         cache.training_scenes(CacheSettings(data_dir=None, extra_scenes=(str(forged),)))
 
 
+@pytest.mark.slow
 def test_every_source_is_checked_before_the_first_is_labelled(labelled, tmp_path, capsys):
     """--lf-dirs alone labels only those folders (no default scenes added); an
     empty folder after a good one is refused before anything is labelled; a

@@ -11,6 +11,7 @@ from epi_orm_keras.weights import WeightsError
 from experiments.self_training.soup import average_models, main
 
 
+@pytest.mark.slow
 def test_average_models_is_the_mean_of_every_variable(tmp_path):
     """average_models: each variable (kernels, BN scale, offset and
     statistics) is the mean of the files'; a frozen-BN model averages with a
