@@ -104,3 +104,54 @@ def tiny_run(tmp_path_factory):
     result = train(_tiny_train_config(run, 10), log=lambda *a: None, verbose=0)
     assert sorted(p.name for p in run.glob("ckpt-*")) == ["ckpt-000000005", "ckpt-000000010"]
     return run, result
+
+
+@pytest.fixture(scope="session")
+def settings(tiny_data):
+    """The tiny training data refocused at 2 levels (EPIR), with overrides."""
+    return lambda **kw: tiny_data(**{"refocus": 2, **kw})
+
+
+@pytest.fixture(scope="session")
+def small_cache(tmp_path_factory, settings):
+    path = tmp_path_factory.mktemp("cache") / "c.h5"
+    from epi_orm_keras import cache
+
+    cache.build_cache(path, settings(), log=lambda *a: None)
+    return path
+
+
+def _tiny_weights(folder, seed, name="tiny", gain=20):
+    """A tiny EPI-ORM (4 filters) with random weights, saved as a .keras file;
+    ``gain`` scales the output layer's kernel (the spread of its outputs)."""
+    import keras
+
+    from epi_orm_keras.config import ModelConfig
+    from epi_orm_keras.model import build_model
+
+    keras.utils.set_random_seed(seed)
+    cfg = ModelConfig(filters=4)
+    model = build_model(cfg)
+    head = model.get_layer("loss_output")
+    head.set_weights([head.get_weights()[0] * gain, head.get_weights()[1]])
+    path = folder / f"{name}.keras"
+    model.save(path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def small_weights(tmp_path_factory):
+    return _tiny_weights(tmp_path_factory.mktemp("weights"), 3)
+
+
+@pytest.fixture(scope="session")
+def spread_weights(tmp_path_factory):
+    """Outputs 250x as spread as small_weights', so that the symmetric copies
+    of a patch get predictions far apart compared with float rounding."""
+    return _tiny_weights(tmp_path_factory.mktemp("spread"), 3, name="spread", gain=5000)
+
+
+@pytest.fixture(scope="session")
+def make_tiny_weights():
+    """The function behind small_weights: ``(folder, seed, name, gain) -> .keras path``."""
+    return _tiny_weights

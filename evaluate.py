@@ -135,7 +135,7 @@ def main(argv=None, scene_model=None) -> int:
     except runtime.RuntimeSettingError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    from epi_orm_keras import evaluation, formats, inference, lightfield, symmetry, weights
+    from epi_orm_keras import evaluation, formats, inference, symmetry, weights
 
     precision, reason = runtime.resolve_precision(args.mixed_precision)
     if args.mixed_precision == "auto":

@@ -18,114 +18,7 @@ import pytest
 
 from epi_orm_keras import cache, formats, lightfield, sources
 
-# ------------------------------------------------------------ run folders
-
-def _snapshot(run_dir):
-    return {p.relative_to(run_dir).as_posix(): p.read_bytes() for p in sorted(run_dir.rglob("*"))
-            if p.is_file() and p.name != "cache.h5"}
-
-
-@pytest.fixture
-def finished_run(tiny_run, tmp_path):
-    """A copy of a 10-step run: epochs 1-2, checkpoints at steps 5 and 10."""
-    source, result = tiny_run
-    run = tmp_path / "run"
-    shutil.copytree(source, run)
-    return run, result
-
-
-@pytest.mark.slow
-def test_fresh_start_in_a_run_folder_is_refused(finished_run, tiny_config):
-    from epi_orm_keras.run_folder import RunFolderError
-    from epi_orm_keras.training import train
-
-    run, _ = finished_run
-    before = _snapshot(run)
-    with pytest.raises(RunFolderError, match=r"already holds a run \(config\.json, log\.csv.*"
-                                             r"pass --resume to continue it or --overwrite"):
-        train(tiny_config(run, 20), log=lambda *a: None)
-    assert _snapshot(run) == before                      # nothing touched
-
-
-@pytest.mark.slow
-def test_resume_without_a_complete_checkpoint_is_refused(finished_run, tiny_config):
-    from epi_orm_keras.run_folder import RunFolderError
-    from epi_orm_keras.training import train
-
-    run, _ = finished_run
-    for ckpt in run.glob("ckpt-*"):
-        (ckpt / "state.json").unlink()
-    before = _snapshot(run)
-    with pytest.raises(RunFolderError, match=r"--resume found no complete checkpoint "
-                                             r"\(ckpt-000000010: no state.json; ckpt-000000005: "
-                                             r"no state.json\); pass --overwrite"):
-        train(tiny_config(run, 20), resume=True, log=lambda *a: None)
-    assert _snapshot(run) == before                      # log.csv and best.keras kept
-
-
-@pytest.mark.slow
-def test_missing_state_file_is_skipped(finished_run):
-    from epi_orm_keras.run_folder import resume_point
-
-    run, _ = finished_run
-    (run / "ckpt-000000010" / "state.json").unlink()
-    lines = []
-    ckpt, state, _ = resume_point(run, lines.append)
-    assert ckpt.name == "ckpt-000000005" and state["step"] == 5
-    assert lines == ["--resume: skipping ckpt-000000010: no state.json",
-                     "--resume: falling back to ckpt-000000005 (step 5)"]
-
-
-@pytest.mark.slow
-def test_overwrite_starts_a_new_run_and_keeps_the_cache(finished_run, tiny_config):
-    from epi_orm_keras.training import train
-
-    run, first = finished_run
-    cache_bytes = (run / "cache.h5").read_bytes()
-    lines = []
-    # Zero steps: the new run starts (config, empty log) without training.
-    result = train(tiny_config(run, 0), overwrite=True, log=lines.append)
-    assert result["run_id"] != first["run_id"] and result["step"] == 0
-    assert "--overwrite: removed 7 item(s) of the previous run in " + str(run) in lines
-    assert list(run.glob("ckpt-*")) == [] and not (run / "best.keras").exists()
-    assert json.loads((run / "config.json").read_text())["run_id"] == result["run_id"]
-    assert (run / "cache.h5").read_bytes() == cache_bytes
-
-
-@pytest.mark.slow
-def test_resume_falls_back_and_prunes_only_this_run(finished_run, tiny_config):
-    """Newest checkpoints that cannot serve (another run's, a damaged model
-    file) are skipped, saying why; the run continues from the newest complete
-    one of its own (same run id, epochs recomputed from there); pruning keeps
-    this run's two newest by step number and never touches another run's."""
-    from epi_orm_keras.run_folder import read_log
-    from epi_orm_keras.training import train
-
-    run, first = finished_run
-    foreign = run / "ckpt-000000300"
-    shutil.copytree(run / "ckpt-000000010", foreign)
-    state = json.loads((foreign / "state.json").read_text())
-    state.update(step=300, run_id="another-run")
-    (foreign / "state.json").write_text(json.dumps(state))
-    big = run / "ckpt-1000000000"           # 10 digits: sorts before ckpt-000000005 by name
-    shutil.copytree(run / "ckpt-000000010", big)
-    state.update(step=1_000_000_000)
-    (big / "state.json").write_text(json.dumps(state))
-    # This run's newest checkpoint has a damaged model file: fall back past it too.
-    (run / "ckpt-000000010" / "model.keras").write_bytes(b"not a zip")
-    lines = []
-    result = train(tiny_config(run, 20), resume=True, log=lines.append)
-    assert any("ckpt-1000000000: belongs to run another-run" in line for line in lines)
-    assert any("ckpt-000000300: belongs to run another-run" in line for line in lines)
-    assert any(line.startswith("--resume: skipping ckpt-000000010: ") for line in lines)
-    assert "--resume: falling back to ckpt-000000005 (step 5)" in lines
-    assert "resuming from ckpt-000000005 (step 5)" in lines
-    assert result["step"] == 20 and result["run_id"] == first["run_id"]
-    assert [int(r["epoch"]) for r in read_log(run / "log.csv")] == [0, 1, 2, 3]
-    assert [int(r["step"]) for r in read_log(run / "log.csv")] == [5, 10, 15, 20]
-    names = sorted(p.name for p in run.glob("ckpt-*"))
-    assert names == ["ckpt-000000015", "ckpt-000000020", "ckpt-000000300", "ckpt-1000000000"]
-
+# ------------------------------------------------------------ flags
 
 def test_train_cli_checks_flags_and_paths(tmp_path, capsys):
     import train as train_cli
@@ -277,14 +170,6 @@ def test_bad_scene_parameters_are_refused_naming_the_scene(data_dir, tmp_path, t
     assert not (tmp_path / "o" / "disp_maps").exists()
 
 
-def test_a_gt_of_the_wrong_size_is_refused_before_the_build(data_dir, tmp_path, tiny_data):
-    scene = tmp_path / "extra" / "mine"
-    shutil.copytree(data_dir / "additional" / "greek", scene)
-    formats.write_pfm(scene / "gt_disp_lowres.pfm", np.zeros((10, 12), np.float32))
-    with pytest.raises(cache.CacheError, match=r"mine/gt_disp_lowres.pfm: disparity map is 12x10"):
-        sources.training_scenes(tiny_data(extra_scenes=(str(scene),)))
-
-
 def test_evaluate_refuses_a_capture_named_like_the_synthetic_scene(tmp_path, data_dir, capsys):
     import evaluate
 
@@ -316,27 +201,25 @@ def test_precision_auto_follows_the_matrix_units(monkeypatch):
         runtime.dtype_policy_name("auto")
 
 
-@pytest.mark.slow
-def test_train_py_precision_auto_is_recorded_and_prints_one_line_per_epoch(tmp_path, capsys,
-                                                                           monkeypatch):
-    """Redirected (not a terminal), train.py prints the validation's one line
-    per epoch and no Keras progress lines; --precision auto's choice and its
-    reason are printed and written to config.json."""
+def test_train_py_precision_auto_is_printed_and_recorded(tmp_path, capsys, monkeypatch):
+    """--precision auto: train.py prints the choice and its reason and hands
+    train() a config holding both (config.json is that config)."""
     import train
-    from epi_orm_keras import runtime
+    from epi_orm_keras import runtime, training
+
+    seen = {}
+
+    def fake_train(cfg, **kwargs):
+        seen["cfg"] = cfg
+        return {"step": 0, "best_badpix": None, "interrupted": False}
 
     monkeypatch.setattr(runtime, "_gpu_bf16", lambda: None)
     monkeypatch.setattr(runtime, "_cpu_flags", lambda: set())
-    code = train.main(["--run-dir", str(tmp_path / "run"), "--data-dir", str(tmp_path),
-                       "--filters", "4", "--synthetic", "1", "--synthetic-size", "64", "64",
-                       "--refocus", "0", "--texture-scenes", "--steps", "4",
-                       "--steps-per-epoch", "2", "--batch-size", "8", "--val-pixels", "50",
-                       "--bn-batches", "1", "--precision", "auto"])
+    monkeypatch.setattr(training, "train", fake_train)
+    assert train.main(["--run-dir", str(tmp_path / "run"), "--data-dir", str(tmp_path),
+                       "--precision", "auto"]) == 0
     out = capsys.readouterr().out
-    assert code == 0
     assert "--precision auto: fp32 (auto: no bf16 matrix units" in out
-    assert [line.split(":")[0] for line in out.splitlines() if line.startswith("epoch ")] == \
-        ["epoch 1", "epoch 2"]
-    assert "Epoch 1/" not in out and "step" not in out.split("epoch 1:")[0].split("\n")[-1]
-    saved = json.loads((tmp_path / "run" / "config.json").read_text())
-    assert saved["precision"] == "fp32" and saved["precision_reason"].startswith("auto: no bf16")
+    cfg = seen["cfg"]
+    assert cfg.precision == "fp32" and cfg.precision_reason.startswith("auto: no bf16")
+    assert cfg.to_dict()["precision_reason"] == cfg.precision_reason

@@ -1,8 +1,6 @@
-import dataclasses
 import json
 import re
 import shutil
-import time
 from pathlib import Path
 
 import imageio.v3 as iio
@@ -10,139 +8,9 @@ import numpy as np
 import pytest
 
 from epi_orm_keras import epi, formats, hci, lightfield
-from epi_orm_keras.config import ModelConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
-
-def _tiny_weights(folder, seed, name="tiny", gain=20):
-    """A tiny EPI-ORM (4 filters) with random weights, saved as a .keras file;
-    ``gain`` scales the output layer's kernel (the spread of its outputs)."""
-    import keras
-
-    from epi_orm_keras.model import build_model
-
-    keras.utils.set_random_seed(seed)
-    cfg = ModelConfig(filters=4)
-    model = build_model(cfg)
-    head = model.get_layer("loss_output")
-    head.set_weights([head.get_weights()[0] * gain, head.get_weights()[1]])
-    path = folder / f"{name}.keras"
-    model.save(path)
-    return path
-
-
-@pytest.fixture(scope="module")
-def small_weights(tmp_path_factory):
-    return _tiny_weights(tmp_path_factory.mktemp("weights"), 3)
-
-
-@pytest.fixture(scope="module")
-def spread_weights(tmp_path_factory):
-    """Outputs 250x as spread as small_weights', so that the symmetric copies
-    of a patch get predictions far apart compared with float rounding."""
-    return _tiny_weights(tmp_path_factory.mktemp("spread"), 3, name="spread", gain=5000)
-
-
-def test_prediction_equals_direct_patches(small_weights, synthetic_small, tmp_path):
-    from epi_orm_keras import evaluation
-    from epi_orm_keras.weights import load_model_file
-
-    model, cfg, _ = load_model_file(small_weights)
-    assert cfg == ModelConfig(filters=4)
-    start = time.perf_counter()
-    result = evaluation.evaluate_light_field(model, synthetic_small, tmp_path, batch_size=256,
-                                             progress=False)
-    elapsed = time.perf_counter() - start
-    disp = result["disparity"]
-    assert disp.shape == (96, 128) and np.isfinite(disp).all()
-    stacks = epi.stacks_from_light_field(synthetic_small)
-    ys = np.array([0, 0, 95, 50, 13, 95])
-    xs = np.array([0, 127, 0, 64, 2, 127])
-    px, py = epi.cut_patch_pairs(stacks, ys, xs)
-    direct = model.predict([px, py], verbose=0).reshape(-1)
-    np.testing.assert_allclose(disp[ys, xs], direct, atol=1e-5)
-    assert len(np.unique(disp)) > 1000  # pixel-dependent, not a constant
-    back = formats.read_pfm(tmp_path / "disp_maps" / f"{synthetic_small.name}.pfm")
-    np.testing.assert_array_equal(back, disp)
-    # The runtime file is the prediction's time: within the call's, as a float with 6 decimals.
-    text = (tmp_path / "runtimes" / f"{synthetic_small.name}.txt").read_text()
-    assert text == f"{result['runtime_s']:.6f}\n" and 0 < result["runtime_s"] <= elapsed
-
-
-@pytest.mark.parametrize("fold", [True, False])
-def test_bf16_inference_model_keeps_weights(small_weights, synthetic_small, fold):
-    import keras
-
-    from epi_orm_keras import inference
-    from epi_orm_keras.weights import load_model_file
-
-    model, _, _ = load_model_file(small_weights)
-    fast = inference.inference_model(model, fold=fold, dtype="mixed_bfloat16")
-    assert keras.config.dtype_policy().name == "float32"         # per model, not global
-    assert fast.policy == "mixed_bfloat16" and model.policy == "float32"
-    bn = [layer.name for layer in fast.layers if isinstance(layer, keras.layers.BatchNormalization)]
-    assert bn == (["S3_BN_last_3"] if fold else [
-        layer.name for layer in model.layers if isinstance(layer, keras.layers.BatchNormalization)])
-    assert len(bn) == (1 if fold else 27)
-    stacks = epi.stacks_from_light_field(synthetic_small)
-    px, py = epi.cut_patch_pairs(stacks, np.arange(40, 60), np.arange(50, 70))
-    a = model.predict([px, py], verbose=0)
-    b = fast.predict([px, py], verbose=0)
-    assert fast.get_layer("S3_c21").compute_dtype == "bfloat16"
-    np.testing.assert_allclose(a, b, atol=0.05 * np.abs(a).max() + 1e-3)
-
-
-def test_predict_batches_pads_the_last_batch(small_weights, synthetic_small):
-    from epi_orm_keras import inference
-    from epi_orm_keras.weights import load_model_file
-
-    model, _, _ = load_model_file(small_weights)
-    stacks = epi.stacks_from_light_field(synthetic_small)
-    ys, xs = np.arange(7, 30), np.arange(11, 34)          # 23 pixels: batches 8, 8, 7
-    px, py = epi.cut_patch_pairs(stacks, ys, xs)
-    got = inference.predict_batches(model, px, py, batch_size=8)
-    want = model.predict([px, py], verbose=0).reshape(-1)
-    assert got.shape == (23,) and got.dtype == np.float32
-    np.testing.assert_allclose(got, want, atol=1e-5)
-
-
-
-def test_tta_is_the_median_over_the_symmetries_in_either_view_order(spread_weights,
-                                                                     synthetic_small):
-    """predict_batches(symmetries=...) against a numpy median of the model's
-    predictions on each symmetric pair; a bottom-first input_y is turned to
-    the training order for the symmetries and back for the model."""
-    from epi_orm_keras import inference, symmetry
-    from epi_orm_keras.weights import load_model_file
-
-    model, _, _ = load_model_file(spread_weights)
-    stacks = epi.stacks_from_light_field(synthetic_small)
-    ys, xs = np.arange(5, 28), np.arange(40, 63)          # 23 pixels: batches 16, 7
-    px, py = epi.cut_patch_pairs(stacks, ys, xs)
-
-    def plain(x, y):
-        return model.predict([x, y], verbose=0).reshape(-1).astype(np.float64)
-
-    singles = [plain(*symmetry.apply_symmetry(px, py, s)) for s in symmetry.SYMMETRIES]
-    got = inference.predict_batches(model, px, py, 16, symmetry.SYMMETRIES)
-    np.testing.assert_allclose(got, np.median(singles, axis=0), atol=1e-5)
-    assert np.abs(got - np.mean(singles, axis=0)).max() > 1e-4         # not the mean
-    assert np.abs(np.subtract(singles[1:], singles[0])).mean() > 1e-3  # 100x the tolerance
-    only = inference.predict_batches(model, px, py, 16, symmetry.SYMMETRIES[:1])
-    np.testing.assert_allclose(only, inference.predict_batches(model, px, py, 16), atol=1e-6)
-
-    bottom = dataclasses.replace(stacks, input_y_order="bottom-first")
-    bx, by = epi.cut_patch_pairs(bottom, ys, xs)
-    np.testing.assert_array_equal(by, py[:, ::-1])
-    want = np.median([plain(a, b[:, ::-1]) for a, b in
-                    (symmetry.apply_symmetry(px, py, s) for s in symmetry.SYMMETRIES)], axis=0)
-    got = inference.predict_batches(model, bx, by, 16, symmetry.SYMMETRIES, "bottom-first")
-    np.testing.assert_allclose(got, want, atol=1e-5)
-    with pytest.raises(ValueError, match=r"got \[\(True, True\)\]"):
-        inference.predict_batches(model, px, py, 16, [(True, True)])
-    with pytest.raises(ValueError, match="got \\[\\]"):
-        inference.predict_batches(model, px, py, 16, [])
 
 def test_cli_flags_are_the_config_fields_with_their_defaults(capsys):
     """evaluate.py's flags come from EvaluateConfig: no flag gives its defaults,
@@ -266,13 +134,14 @@ def _cropped_copy(source, target, side):
 
 
 @pytest.mark.slow
-def test_cli_boxes_stand_in_compares_two_weights(small_weights, data_dir, tmp_path, capsys):
+def test_cli_boxes_stand_in_compares_two_weights(small_weights, make_tiny_weights, data_dir,
+                                                 tmp_path, capsys):
     """`--scene boxes` on a folder laid out like the benchmark (cotton's files,
     cropped to 160x160, as training/boxes), scored with two weights files side
     by side: full-size submission files, figures, per-mask metrics, the paper's row."""
     root = tmp_path / "hci"
     _cropped_copy(data_dir / "training" / "cotton", root / "training" / "boxes", SIDE)
-    other = _tiny_weights(tmp_path, 11, name="other")
+    other = make_tiny_weights(tmp_path, 11, name="other")
     out = tmp_path / "out"
     code, stdout, err = _main(capsys, "--scene", "boxes", "--data-dir", str(root), "--weights",
                               str(small_weights), str(other), "--out", str(out), "--batch-size",
@@ -311,7 +180,6 @@ def test_cli_boxes_stand_in_compares_two_weights(small_weights, data_dir, tmp_pa
     assert all(line in table_file for line in table)
 
 
-
 @pytest.mark.slow
 def test_cli_tta_writes_the_symmetry_median(spread_weights, data_dir, tmp_path, capsys):
     """--tta: the map is predict_disparity over the 8 symmetries (each pixel the
@@ -336,6 +204,7 @@ def test_cli_tta_writes_the_symmetry_median(spread_weights, data_dir, tmp_path, 
     assert np.abs(got - plain).mean() > 1e-3                 # 100x the tolerance
     summary = json.loads((out / "metrics.json").read_text())
     assert summary["scenes"][0]["tta"] == [symmetry.symmetry_name(s) for s in symmetry.SYMMETRIES]
+
 
 def test_cli_keeps_finished_scenes_when_a_later_one_fails(small_weights, data_dir, tmp_path,
                                                           capsys):

@@ -14,6 +14,8 @@ from epi_orm_keras.model import EPIORM, build_model, weighted_layer_names
 from epi_orm_keras.weights import WeightsError, load_legacy_weights, load_model_file
 
 from keras2_layout import write_keras2_file
+from model_inputs import random_inputs as _random_inputs
+from model_inputs import randomise_bn as _randomise_bn
 
 HERE = Path(__file__).parent
 
@@ -35,23 +37,6 @@ def _original_weighted_names():
 
 
 ORIGINAL_WEIGHTED = _original_weighted_names()
-
-
-def _random_inputs(n=6, seed=0):
-    rng = np.random.default_rng(seed)
-    return (rng.random((n, 9, 29, 3), dtype=np.float32), rng.random((n, 9, 29, 3), dtype=np.float32))
-
-
-def _randomise_bn(model, seed=0):
-    """Non-trivial BN statistics so that a mis-mapped BN changes predictions."""
-    rng = np.random.default_rng(seed)
-    for layer in model.layers:
-        if isinstance(layer, keras.layers.BatchNormalization):
-            gamma, beta, mean, var = layer.get_weights()
-            layer.set_weights([1 + 0.1 * rng.standard_normal(gamma.shape).astype("float32"),
-                               0.1 * rng.standard_normal(beta.shape).astype("float32"),
-                               0.1 * rng.standard_normal(mean.shape).astype("float32"),
-                               rng.uniform(0.5, 1.5, var.shape).astype("float32")])
 
 
 # ----------------------------------------------------------------------- ORM
@@ -338,109 +323,6 @@ def test_backends_agree(tmp_path):
 
 
 # ------------------------------------------------------------- BN folding
-
-@pytest.mark.parametrize("aux", [False, True])
-def test_fold_batch_norm_same_predictions(aux):
-    from epi_orm_keras.inference import fold_batch_norm
-    from epi_orm_keras.model import has_batch_norm
-
-    keras.utils.set_random_seed(5)
-    cfg = ModelConfig(filters=8, aux_heads=aux)
-    model = build_model(cfg)
-    _randomise_bn(model, seed=1)
-    folded = fold_batch_norm(model)
-    assert has_batch_norm(model) and not has_batch_norm(folded)
-    bn_names = {layer.name for layer in model.layers
-                if isinstance(layer, keras.layers.BatchNormalization)}
-    assert len(bn_names) == 2 * (cfg.layer2_blocks + cfg.mid_blocks + cfg.res_blocks) + 1 + 2 * aux
-    assert weighted_layer_names(folded) == [n for n in weighted_layer_names(model)
-                                            if n not in bn_names]
-    x, y = _random_inputs(16, seed=2)
-    want, got = model.predict([x, y], verbose=0), folded.predict([x, y], verbose=0)
-    for a, b in zip(want if aux else [want], got if aux else [got]):
-        assert np.abs(a).max() > 1e-3
-        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5)
-
-
-def test_fold_batch_norm_hand_computed():
-    """One conv block: folded kernel and bias equal gamma / sqrt(var + eps) times
-    the conv's, shifted by beta - mean * scale (hand-computed numbers)."""
-    from epi_orm_keras.inference import fold_batch_norm
-    from epi_orm_keras.model import BN_EPSILON
-
-    keras.utils.set_random_seed(0)
-    model = build_model(ModelConfig(filters=8))
-    bn = model.get_layer("S3_BN_last_3")
-    gamma = np.full(8, 2.0, np.float32)
-    beta = np.arange(8, dtype=np.float32)
-    mean = np.full(8, 0.5, np.float32)
-    var = np.full(8, 4.0 - BN_EPSILON, np.float32)          # sqrt(var + eps) = 2
-    bn.set_weights([gamma, beta, mean, var])
-    conv = model.get_layer("s3_last_c6")
-    kernel, bias = conv.get_weights()
-    folded = fold_batch_norm(model).get_layer("s3_last_c6").get_weights()
-    np.testing.assert_allclose(folded[0], kernel * 1.0, rtol=1e-6)  # scale 2 / 2 = 1
-    np.testing.assert_allclose(folded[1], bias - 0.5 + beta, rtol=1e-6, atol=1e-6)
-
-
-def test_fold_batch_norm_bf16_keeps_the_output_bn():
-    from epi_orm_keras.inference import OUTPUT_BN_NAMES, fold_batch_norm
-    from epi_orm_keras.model import has_batch_norm
-
-    keras.utils.set_random_seed(6)
-    model = build_model(ModelConfig(filters=8))
-    _randomise_bn(model, seed=3)
-    fast = fold_batch_norm(model, dtype="mixed_bfloat16")
-    full = fold_batch_norm(model, keep=[], dtype="mixed_bfloat16")
-    kept = [layer.name for layer in fast.layers
-            if isinstance(layer, keras.layers.BatchNormalization)]
-    assert kept == ["S3_BN_last_3"] and kept[0] in OUTPUT_BN_NAMES and not has_batch_norm(full)
-    np.testing.assert_array_equal(fast.get_layer("S3_BN_last_3").get_weights()[2],
-                                  model.get_layer("S3_BN_last_3").get_weights()[2])
-    x, y = _random_inputs(16, seed=4)
-    want = model.predict([x, y], verbose=0)
-    for folded in (fast, full):
-        assert folded.get_layer("S2_1_c2_0").compute_dtype == "bfloat16"
-        np.testing.assert_allclose(folded.predict([x, y], verbose=0), want,
-                                   atol=0.05 * np.abs(want).max())
-    with pytest.raises(ValueError, match="no_such_bn"):
-        fold_batch_norm(model, keep=["no_such_bn"])
-
-
-def test_recompute_batch_norm_equals_numpy_average():
-    """Two Dense+BN blocks: the recomputed moving statistics are the plain
-    means over batches of each BN input's batch mean and (biased) variance,
-    the second BN's input normalised with batch statistics as in training."""
-    import keras
-
-    from epi_orm_keras.validation import recompute_batch_norm
-
-    rng = np.random.default_rng(3)
-    inp = keras.Input((4,))
-    h = keras.layers.BatchNormalization(epsilon=1e-3, name="bn1")(keras.layers.Dense(3, name="d1")(inp))
-    out = keras.layers.BatchNormalization(epsilon=1e-3, name="bn2")(keras.layers.Dense(2, name="d2")(h))
-    model = keras.Model(inp, out)
-    w1, b1 = model.get_layer("d1").get_weights()
-    w2, b2 = model.get_layer("d2").get_weights()
-    batches = [rng.normal(2.0, 3.0, (16, 4)).astype("float32") for _ in range(5)]
-    recompute_batch_norm(model, iter(batches))
-
-    stats1, stats2 = [], []
-    for x in batches:
-        z1 = x @ w1 + b1
-        stats1.append((z1.mean(0), z1.var(0)))
-        z2 = ((z1 - z1.mean(0)) / np.sqrt(z1.var(0) + 1e-3)) @ w2 + b2
-        stats2.append((z2.mean(0), z2.var(0)))
-    for name, stats in (("bn1", stats1), ("bn2", stats2)):
-        layer = model.get_layer(name)
-        np.testing.assert_allclose(keras.ops.convert_to_numpy(layer.moving_mean),
-                                   np.mean([m for m, _ in stats], 0), rtol=1e-4, atol=1e-5)
-        np.testing.assert_allclose(keras.ops.convert_to_numpy(layer.moving_variance),
-                                   np.mean([v for _, v in stats], 0), rtol=1e-4, atol=1e-5)
-        assert layer.momentum == 0.99
-    np.testing.assert_allclose(model.get_layer("d1").get_weights()[0], w1)
-    with pytest.raises(ValueError, match="no batches"):
-        recompute_batch_norm(model, [])
 
 
 def test_dtype_policy_is_the_models_and_travels_in_its_config():

@@ -168,22 +168,6 @@ def test_flag_checks_come_before_the_cache_build(tmp_path, tiny_config):
         TrainConfig(lr=1e-3, lr_schedule="cosine", lr_final=1e-2)
 
 
-def test_scene_name_collisions_are_refused_naming_both_folders(tmp_path, data_dir):
-    from epi_orm_keras.cache import CacheSettings
-
-    renders = tmp_path / "renders"
-    shutil.copytree(data_dir / "additional" / "antinous", renders / "antinous")
-    settings = CacheSettings(data_dir=str(data_dir), extra_scenes=(str(renders / "antinous"),))
-    with pytest.raises(cache.CacheError, match=r"'antinous' is taken twice: .*additional/antinous "
-                                               r"and .*renders/antinous"):
-        cache.training_scenes(settings)
-    other = tmp_path / "elsewhere" / "antinous"
-    shutil.copytree(renders / "antinous", other)
-    settings = CacheSettings(data_dir=None, extra_scenes=(str(renders / "antinous"), str(other)))
-    with pytest.raises(cache.CacheError, match="taken twice"):
-        cache.training_scenes(settings)
-
-
 def test_evaluate_refuses_two_scenes_of_one_name_before_predicting(tmp_path, data_dir):
     import evaluate
 
@@ -209,7 +193,7 @@ def test_metrics_json_is_strict_json(tmp_path):
 def test_a_full_disk_on_an_output_is_one_line_and_keeps_the_old_file(tmp_path, monkeypatch):
     import os
 
-    from epi_orm_keras import formats, lightfield
+    from epi_orm_keras import formats
 
     target = tmp_path / "table.txt"
     target.write_text("old")

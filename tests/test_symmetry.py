@@ -1,7 +1,6 @@
 """The 8 symmetries keep the disparity convention (the warp test with the
 transformed label) and equal the patches of the transformed light field."""
 
-import dataclasses
 
 import numpy as np
 import pytest

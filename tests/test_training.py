@@ -166,6 +166,11 @@ def test_sigkill_mid_epoch_and_resume_equals_an_uninterrupted_run(tmp_path):
                           timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     assert f"resuming from ckpt-{killed_at:09d}" in done.stdout
+    # Redirected, train.py prints one line per epoch (the validation's) and no
+    # Keras progress lines: epochs 2 and 3 here.
+    assert [line.split(":")[0] for line in done.stdout.splitlines()
+            if line.startswith("epoch ")] == ["epoch 2", "epoch 3"]
+    assert "Epoch 3/" not in done.stdout and "━" not in done.stdout
     rows = read_log(run / "log.csv")
     assert [int(r["epoch"]) for r in rows] == [0, 1, 2]
     assert [int(r["step"]) for r in rows] == [20, 40, 60]
@@ -240,44 +245,6 @@ def test_distribute_matches_single_device(tmp_path):
     assert "distribute: MirroredStrategy over 2 devices" in stdout, stdout[-2000:]
     losses = {name: float(read_log(run / "log.csv")[0]["loss"]) for name, run in runs.items()}
     assert losses["two"] == pytest.approx(losses["one"], rel=0.05), losses
-
-
-@pytest.mark.slow
-def test_resume_with_new_learning_rate_and_precise_bn(tiny_run, tmp_path, tiny_config):
-    """--resume --lr: the new rate applies from the resumed step, the log
-    records both; the resumed run's saved config is its starting point; the
-    saved BN statistics are the precise-BN average of the epoch's own batches."""
-    import keras
-
-    import train as train_cli
-    from epi_orm_keras.model import batch_norm_layers
-    from epi_orm_keras.run_folder import read_log, read_run_config
-    from epi_orm_keras.training import train
-    from epi_orm_keras.validation import precise_batch_norm
-
-    run = tmp_path / "run"
-    shutil.copytree(tiny_run[0], run)                  # 10 steps at lr 1e-3, epochs of 5
-    cfg = tiny_config(run, 10)
-    resumed = train_cli.resolve_config(train_cli.parse_args(
-        ["--run-dir", str(run), "--resume", "--steps", "15", "--lr", "2e-4"]))
-    assert resumed.data == cfg.data and resumed.model == cfg.model and resumed.batch_size == 8
-    assert resumed.lr == 2e-4 and resumed.total_steps == 15
-    lines = []
-    train(resumed, resume=True, log=lines.append, verbose=0)
-    assert "learning rate 0.001 -> 0.0002 from step 10" in lines
-    assert read_run_config(run).lr == 2e-4
-    lrs = [float(r["lr"]) for r in read_log(run / "log.csv")]
-    assert lrs == pytest.approx([1e-3, 1e-3, 2e-4], rel=1e-6)
-    model = keras.saving.load_model(max(run.glob("ckpt-*")) / "model.keras")
-    assert float(keras.ops.convert_to_numpy(model.optimizer.learning_rate)) == pytest.approx(2e-4)
-    loaded = cache.load_cache(run / "cache.h5")
-    train_sources = loaded.train
-    bn = batch_norm_layers(model)
-    saved = [keras.ops.convert_to_numpy(layer.moving_variance) for layer in bn]
-    precise_batch_norm(model, train_sources, 2, 8, seed=0, first_step=2 * 2)   # epoch index 2
-    for layer, before in zip(bn, saved):
-        np.testing.assert_allclose(keras.ops.convert_to_numpy(layer.moving_variance), before,
-                                   rtol=1e-5, err_msg=layer.name)
 
 
 @pytest.mark.slow

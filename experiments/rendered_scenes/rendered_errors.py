@@ -97,7 +97,7 @@ def main(argv=None) -> int:
     from experiments.self_training.score_validation import RENDERED_PIXELS
     from tta import rendered_sets
 
-    from epi_orm_keras import epi, formats, lightfield, runtime, weights
+    from epi_orm_keras import epi, formats, runtime, weights
     from epi_orm_keras.inference import inference_model, predict_batches
 
     sets = rendered_sets(args.render_dir, RENDERED_PIXELS)

@@ -10,21 +10,8 @@ import numpy as np
 import pytest
 
 from epi_orm_keras import lightfield
-from epi_orm_keras.config import ModelConfig
-from epi_orm_keras.model import build_model
 from experiments.self_training import adapt as adapt_cli
 from experiments.self_training import adaptation
-
-
-@pytest.fixture(scope="module")
-def small_weights(tmp_path_factory):
-    keras.utils.set_random_seed(3)
-    model = build_model(ModelConfig(filters=4))
-    head = model.get_layer("loss_output")
-    head.set_weights([head.get_weights()[0] * 20, head.get_weights()[1]])
-    path = tmp_path_factory.mktemp("weights") / "tiny.keras"
-    model.save(path)
-    return path
 
 
 def _crop_scene(src, dst, y0, x0, size):
