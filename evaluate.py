@@ -159,12 +159,16 @@ def main(argv=None, scene_model=None) -> int:
     entries = []
     for label, path in zip(weights_labels(paths), paths):
         try:
-            trained, cfg, report = weights.load_model_file(path, input_y_order=args.input_y_order)
+            reports = []
+            trained = weights.load_model_file(path, input_y_order=args.input_y_order,
+                                              report=reports.append)
             model = inference.inference_model(trained, fold=not args.keep_batch_norm,
                                               dtype=policy)
         except weights.WeightsError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
+        report = reports[0] if reports else None
+        cfg = trained.model_config
         if report is not None:
             print(report.summary())
         source = _order_source(args, report)

@@ -64,10 +64,10 @@ def main(argv=None) -> int:
 
     print(f"machine {platform.machine()}, {os.cpu_count()} CPUs; date {time.strftime('%Y-%m-%d')}; "
           f"{args.weights}, {args.mixed_precision}")
-    model, _, _ = load_model_file(args.weights)
+    model = load_model_file(args.weights)
     print(f"{'moving averages (as saved)':>28}: {score(model)}")
     for count in args.batches:
-        model, _, _ = load_model_file(args.weights)
+        model = load_model_file(args.weights)
         start = time.perf_counter()
         precise_batch_norm(model, train_sources, count, args.batch_size, args.seed)
         took = time.perf_counter() - start

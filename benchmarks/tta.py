@@ -175,7 +175,7 @@ def main(argv=None) -> int:
     results = json.loads(report.read_text()) if report.is_file() else {}
     for path in args.weights:
         start = time.perf_counter()
-        model, _, _ = weights.load_model_file(path)
+        model = weights.load_model_file(path)
         results[str(path)] = score(inference_model(model), sets, args.batch_size)
         formats.write_atomic(report, json.dumps(results, indent=2).encode())
         print(f"{path}: {time.perf_counter() - start:.0f} s", flush=True)

@@ -293,6 +293,10 @@ def load_cache(path, expected_fingerprint: str | None = None,
             attrs = {key: (v.decode() if isinstance(v, bytes) else v) for key, v in f.attrs.items()}
             if "fingerprint" not in attrs or "train" not in f:
                 raise CacheError(f"{path}: not an EPI-ORM patch cache (no fingerprint / train group)")
+            if attrs.get("format_version") != FORMAT_VERSION:
+                raise CacheError(f"{path}: written by another version of this project (format "
+                                 f"{attrs.get('format_version')}, this one reads "
+                                 f"{FORMAT_VERSION}); delete it to rebuild")
             if expected_fingerprint is not None and attrs["fingerprint"] != expected_fingerprint:
                 raise CacheError(f"{path}: stale cache: fingerprint {attrs['fingerprint'][:12]} "
                                  f"does not match the current data and settings "
@@ -304,7 +308,7 @@ def load_cache(path, expected_fingerprint: str | None = None,
                 for scene_name, scene in f[split].items():
                     rows = scene.attrs.get("centre_rows")
                     rows = None if rows is None else tuple(int(r) for r in rows)
-                    kind = str(scene.attrs.get("kind", "gt"))
+                    kind = str(scene.attrs["kind"])
                     levels = [CachedSource(scene_name, float(level.attrs["alpha"]),
                                            epi.EPIStacks(_verified(level, "rows"),
                                                          _verified(level, "cols"), margin,

@@ -110,8 +110,8 @@ def initial_weights(cfg: TrainConfig, log=print):
     from .config import TRAINING_ORDER
     from .weights import load_model_file
 
-    source, source_cfg, _ = load_model_file(cfg.init_weights)
-    order = source_cfg.input_y_order
+    source = load_model_file(cfg.init_weights)
+    order = source.model_config.input_y_order
     if cfg.model.input_y_order != order:
         if cfg.model.input_y_order != TRAINING_ORDER:
             raise TrainConfigError(

@@ -307,7 +307,8 @@ def is_legacy_file(path) -> bool:
         return False
 
 
-def load_model_file(path, input_y_order: str | None = None, aux_heads: bool = False):
+def load_model_file(path, input_y_order: str | None = None, aux_heads: bool = False,
+                    report=None):
     """A ready :class:`~epi_orm_keras.model.EPIORM` from a model file.
 
     * ``.keras``: this project's models (training checkpoints, ``best.keras``,
@@ -324,11 +325,12 @@ def load_model_file(path, input_y_order: str | None = None, aux_heads: bool = Fa
             for a Keras-2 file, the way the authors' test script feeds it.
         aux_heads: Keras-2 files only: build the released three-output model
             (else its auxiliary heads are reported as unused).
+        report: called with the :class:`LegacyLoadReport` of a Keras-2 file
+            (what was loaded, what the file holds beyond the model), or None.
 
     Returns:
-        (model, cfg, report): ``cfg`` is the model's :class:`ModelConfig`,
-        ``cfg.input_y_order`` the order to cut patches in; ``report`` is a
-        :class:`LegacyLoadReport` for a Keras-2 file, else None.
+        The :class:`~epi_orm_keras.model.EPIORM`; its ``model_config`` holds
+        the architecture and the ``input_y`` order to cut patches in.
 
     Raises:
         WeightsError: the file is missing, empty, not a ``.keras`` / Keras-2
@@ -359,15 +361,18 @@ def load_model_file(path, input_y_order: str | None = None, aux_heads: bool = Fa
             config = {**model.get_config(), "input_y_order": input_y_order}
             relabelled = EPIORM.from_config(config)
             relabelled.set_weights(model.get_weights())
-            model, cfg = relabelled, relabelled.model_config
-        return model, cfg, None
+            model = relabelled
+        return model
     check_hdf5(path)
     if not is_legacy_file(path):
         raise WeightsError(f"{path}: an HDF5 file without the Keras-2 layout (no layer_names): "
                            "EPI-ORM models are .keras files or the authors' Keras-2 .hdf5")
     cfg = ModelConfig(aux_heads=aux_heads, input_y_order=input_y_order or KERAS2_DEFAULT_ORDER)
     model = build_model(cfg)
-    return model, cfg, load_legacy_weights(model, path, cfg)
+    loaded = load_legacy_weights(model, path, cfg)
+    if report is not None:
+        report(loaded)
+    return model
 
 
 def _short(exc: Exception, limit: int = 600) -> str:

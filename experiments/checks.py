@@ -86,15 +86,26 @@ def scratch_folder(given):
         yield Path(tmp)
 
 
+def add_pixel_set_arguments(parser) -> None:
+    """The flags of the scripts that score weights on the validation pixel sets."""
+    parser.add_argument("--data-dir", type=Path, default=None,
+                        help="HCI root (default: $EPI_ORM_DATA)")
+    parser.add_argument("--cache-dir", type=Path, default=None,
+                        help="keep the pixel-set cache here (default: a temporary folder)")
+    parser.add_argument("--precision", choices=("fp32", "bf16"), default="bf16",
+                        help="compute precision (default: bf16)")
+    parser.add_argument("--batch-size", type=int, default=1024, help="model batch (default: 1024)")
+
+
 def run(main_body) -> int:
     """Run ``main_body()``; a :class:`ScriptError` or OSError becomes one line and exit 2."""
     from epi_orm_keras import formats
 
+    from epi_orm_keras.weights import WeightsError
+
     try:
         return main_body()
-    except ScriptError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-    except formats.LightFieldError as exc:
+    except (ScriptError, formats.LightFieldError, WeightsError) as exc:
         print(f"error: {exc}", file=sys.stderr)
     except OSError as exc:
         print(f"error: {formats.os_error_line(exc)}", file=sys.stderr)

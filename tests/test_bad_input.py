@@ -66,10 +66,17 @@ def test_damaged_cache_is_refused(tmp_path, tiny_data):
             cache.load_cache(damaged)
     with h5py.File(tmp_path / "old.h5", "w") as f:                # a cache without checksums
         f.attrs["fingerprint"] = "x"
+        f.attrs["format_version"] = sources.FORMAT_VERSION
         f.attrs["settings"] = json.dumps({"patch_width": 29})
         f.create_dataset("train/s/00/rows", data=np.zeros((4, 9, 4, 3), np.uint8))
+        f["train/s"].attrs["kind"] = "gt"
         f["train/s/00"].attrs["alpha"] = 0.0
     with pytest.raises(cache.CacheError, match=r"carries no checksum.*delete the cache"):
+        cache.load_cache(tmp_path / "old.h5")
+    with h5py.File(tmp_path / "old.h5", "a") as f:                # an earlier format
+        f.attrs["format_version"] = 2
+    with pytest.raises(cache.CacheError, match=r"old\.h5: written by another version of this "
+                                               r"project \(format 2, this one reads 3\)"):
         cache.load_cache(tmp_path / "old.h5")
 
 

@@ -35,7 +35,8 @@ def test_bundled_weights_reproduce_cotton(data_dir):
     assert record["weights"] == WEIGHTS.relative_to(ROOT).as_posix()
     assert hashlib.sha256(WEIGHTS.read_bytes()).hexdigest() == record["sha256"]
     assert record["validation"] not in hci.TEST_SCENES
-    model, cfg, _ = load_model_file(WEIGHTS)
+    model = load_model_file(WEIGHTS)
+    cfg = model.model_config
     assert cfg.input_y_order == "top-first"              # trained on the training layout
     model = inference.inference_model(model)             # as evaluate.py predicts
     lf = lightfield.load_scene("cotton", data_dir)

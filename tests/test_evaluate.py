@@ -195,7 +195,7 @@ def test_cli_tta_writes_the_symmetry_median(spread_weights, data_dir, tmp_path, 
     assert code == 0, err[-3000:]
     assert "--tta: each pixel the median over 8 symmetric copies" in stdout
     got = formats.read_pfm(out / "disp_maps" / "cotton32.pfm")
-    model, _, _ = load_model_file(spread_weights)
+    model = load_model_file(spread_weights)
     stacks = epi.stacks_from_light_field(lightfield.read_light_field(scene))
     want = inference.predict_disparity(model, stacks, progress=False,
                                         symmetries=symmetry.SYMMETRIES)

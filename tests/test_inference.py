@@ -19,7 +19,9 @@ def test_prediction_equals_direct_patches(small_weights, synthetic_small, tmp_pa
     from epi_orm_keras import evaluation
     from epi_orm_keras.weights import load_model_file
 
-    model, cfg, _ = load_model_file(small_weights)
+    model = load_model_file(small_weights)
+
+    cfg = model.model_config
     assert cfg == ModelConfig(filters=4)
     start = time.perf_counter()
     result = evaluation.evaluate_light_field(model, synthetic_small, tmp_path, batch_size=256,
@@ -48,7 +50,7 @@ def test_bf16_inference_model_keeps_weights(small_weights, synthetic_small, fold
     from epi_orm_keras import inference
     from epi_orm_keras.weights import load_model_file
 
-    model, _, _ = load_model_file(small_weights)
+    model = load_model_file(small_weights)
     fast = inference.inference_model(model, fold=fold, dtype="mixed_bfloat16")
     assert keras.config.dtype_policy().name == "float32"         # per model, not global
     assert fast.policy == "mixed_bfloat16" and model.policy == "float32"
@@ -68,7 +70,7 @@ def test_predict_batches_pads_the_last_batch(small_weights, synthetic_small):
     from epi_orm_keras import inference
     from epi_orm_keras.weights import load_model_file
 
-    model, _, _ = load_model_file(small_weights)
+    model = load_model_file(small_weights)
     stacks = epi.stacks_from_light_field(synthetic_small)
     ys, xs = np.arange(7, 30), np.arange(11, 34)          # 23 pixels: batches 8, 8, 7
     px, py = epi.cut_patch_pairs(stacks, ys, xs)
@@ -86,7 +88,7 @@ def test_tta_is_the_median_over_the_symmetries_in_either_view_order(spread_weigh
     from epi_orm_keras import inference, symmetry
     from epi_orm_keras.weights import load_model_file
 
-    model, _, _ = load_model_file(spread_weights)
+    model = load_model_file(spread_weights)
     stacks = epi.stacks_from_light_field(synthetic_small)
     ys, xs = np.arange(5, 28), np.arange(40, 63)          # 23 pixels: batches 16, 7
     px, py = epi.cut_patch_pairs(stacks, ys, xs)

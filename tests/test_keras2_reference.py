@@ -45,8 +45,11 @@ def stored(reference):
 
 @pytest.fixture(scope="module")
 def loaded(reference):
-    """The reference file in the one-output model, via load_model_file."""
-    return load_model_file(reference / FILE)
+    """The reference file in the one-output model, via load_model_file:
+    (model, its config, the load report)."""
+    reports = []
+    model = load_model_file(reference / FILE, report=reports.append)
+    return model, model.model_config, reports[0]
 
 
 def _aux_weighted_names():
@@ -157,14 +160,16 @@ def test_keras_2_2_names_and_any_sequential_names(reference, tmp_path, reference
     mapping.update({"sequential": "sequential_1", "sequential_1": "sequential_2",
                     "sequential_2": "sequential_3", "sequential_3": "sequential_4"})
     _rename_groups(path, mapping)
-    model, _, report = load_model_file(path)
+    report = []
+    model = load_model_file(path, report=report.append)
+    report = report[0] if report else None
     assert report.bn_matching == "graph"
     got = _weights_of(model)
     for key, value in reference_weights.items():
         np.testing.assert_array_equal(got[key], value)
     # Arbitrary Sequential group names: weights carry the inner layer names.
     _rename_groups(path, {"sequential_1": "layer2_x", "sequential_4": "whatever"})
-    model, _, _ = load_model_file(path)
+    model = load_model_file(path)
     for key, value in _weights_of(model).items():
         np.testing.assert_array_equal(value, reference_weights[key])
 
@@ -181,7 +186,9 @@ def test_without_model_config_bn_matched_by_auto_name_number(reference, tmp_path
             _rename_groups(path, {name: _one_based(name) for name in bns})
         with h5py.File(path, "a") as f:
             del f.attrs["model_config"]
-        model, _, report = load_model_file(path)
+        report = []
+        model = load_model_file(path, report=report.append)
+        report = report[0] if report else None
         assert report.bn_matching == "auto-name order"
         for key, value in _weights_of(model).items():
             np.testing.assert_array_equal(value, reference_weights[key])
@@ -239,19 +246,23 @@ def test_empty_and_non_hdf5_files(tmp_path):
 
 
 def test_override_order_and_saved_order(reference, tmp_path, small_keras_model):
-    _, cfg, _ = load_model_file(reference / FILE, input_y_order="top-first")
+    loaded = load_model_file(reference / FILE, input_y_order="top-first")
+    cfg = loaded.model_config
     assert cfg.input_y_order == "top-first"
     with pytest.raises(ValueError, match=r"--input-y-order must be one of .*'sideways'"):
         load_model_file(reference / FILE, input_y_order="sideways")
     # This project's models: the order in the .keras file's config, top-first by default.
-    model, cfg, _ = load_model_file(small_keras_model)
+    model = load_model_file(small_keras_model)
+    cfg = model.model_config
     assert cfg.input_y_order == "top-first" == model.get_config()["input_y_order"]
-    bottom, cfg, _ = load_model_file(small_keras_model, input_y_order="bottom-first")
+    bottom = load_model_file(small_keras_model, input_y_order="bottom-first")
+    cfg = bottom.model_config
     assert cfg.input_y_order == "bottom-first" == bottom.model_config.input_y_order
     for a, b in zip(model.weights, bottom.weights):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     build_model(ModelConfig(filters=4, input_y_order="bottom-first")).save(tmp_path / "b.keras")
-    _, cfg, _ = load_model_file(tmp_path / "b.keras")
+    loaded = load_model_file(tmp_path / "b.keras")
+    cfg = loaded.model_config
     assert cfg.input_y_order == "bottom-first"
 
 

@@ -247,7 +247,10 @@ def test_legacy_file_with_wrong_shape_or_missing_layer(tmp_path, source_model):
 def test_load_model_file_dispatch(tmp_path, source_model):
     legacy = tmp_path / "model.hdf5"
     write_keras2_file(legacy, source_model)
-    model, cfg, report = load_model_file(legacy)
+    report = []
+    model = load_model_file(legacy, report=report.append)
+    cfg = model.model_config
+    report = report[0] if report else None
     assert report is not None and cfg == ModelConfig(input_y_order="bottom-first")
     assert report.bn_matching == "auto-name order"      # the helper's file has no graph
     small = build_model(ModelConfig(filters=8))
@@ -256,7 +259,10 @@ def test_load_model_file_dispatch(tmp_path, source_model):
                                            r"Keras-2 layout"):
         load_model_file(tmp_path / "small.weights.h5")
     small.save(tmp_path / "small.keras")
-    model, cfg, report = load_model_file(tmp_path / "small.keras")
+    report = []
+    model = load_model_file(tmp_path / "small.keras", report=report.append)
+    cfg = model.model_config
+    report = report[0] if report else None
     assert report is None and cfg == ModelConfig(filters=8) and model.count_params() == \
         small.count_params()
     with pytest.raises(WeightsError, match="not found"):

@@ -108,3 +108,22 @@ def test_a_gt_of_the_wrong_size_is_refused_before_the_build(data_dir, tmp_path, 
     formats.write_pfm(scene / "gt_disp_lowres.pfm", np.zeros((10, 12), np.float32))
     with pytest.raises(cache.CacheError, match=r"mine/gt_disp_lowres.pfm: disparity map is 12x10"):
         sources.training_scenes(tiny_data(extra_scenes=(str(scene),)))
+
+
+def test_source_kinds_come_from_the_files(data_dir, tmp_path, tiny_data):
+    """An extra scene's kind: a GT finite everywhere "gt", with NaN "partial",
+    no GT file "none"; a GT with no finite value is refused before any build."""
+    base = tmp_path / "scenes"
+    kinds = {}
+    for name, gt in (("full", np.zeros((512, 512), np.float32)),
+                     ("part", np.where(np.eye(512, dtype=bool), 0.5, np.nan).astype(np.float32)),
+                     ("none", None)):
+        scene = base / name
+        shutil.copytree(data_dir / "additional" / "greek", scene)
+        if gt is not None:
+            formats.write_pfm(scene / "gt_disp_lowres.pfm", gt)
+        kinds[name] = sources.source_kind(scene)
+    assert kinds == {"full": "gt", "part": "partial", "none": "none"}
+    formats.write_pfm(base / "part" / "gt_disp_lowres.pfm", np.full((512, 512), np.nan, np.float32))
+    with pytest.raises(cache.CacheError, match=r"part/gt_disp_lowres.pfm: no finite disparity"):
+        sources.training_scenes(tiny_data(extra_scenes=(str(base / "part"),)))

@@ -101,7 +101,7 @@ def score_weights(weights: Path, cfg, px, py, gt) -> dict:
     from epi_orm_keras.validation import validation_logs, validation_pixels
     from epi_orm_keras.weights import load_model_file
 
-    model, _, _ = load_model_file(weights)
+    model = load_model_file(weights)
     loaded = cache.load_cache(cfg.cache)
     val_sources = loaded.val
     logs = validation_logs(model, validation_pixels(val_sources, cfg.val_pixels, hci.EVAL_BORDER,
@@ -182,7 +182,7 @@ def main(argv=None) -> int:
         start = time.perf_counter()
         train(cfg, resume=True, log=lambda *a: None)
         minutes = (time.perf_counter() - start) / 60
-        model, _, _ = load_model_file(run_dir / "last.keras")
+        model = load_model_file(run_dir / "last.keras")
         pred = predict_batches(model, px, py, batch_size=1024)
         last = read_log(run_dir / "log.csv")[-1]
         holdout = {k: float(last[f"val_antinous_holdout_{k}"]) for k in HOLDOUT_KEYS}

@@ -121,7 +121,8 @@ def main(argv=None) -> int:
 
     results = {}
     for path in args.weights:
-        model, cfg, _ = weights.load_model_file(path)
+        model = weights.load_model_file(path)
+        cfg = model.model_config
         model = inference_model(model, dtype=runtime.dtype_policy_name("bf16"))
         errors = []
         for stacks, labels, ys, xs in sets.values():

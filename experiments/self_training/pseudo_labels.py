@@ -159,7 +159,8 @@ def label_scenes(cfg: PseudoLabelConfig, log=print) -> list:
     out = Path(cfg.out)
     formats.check_output_dir(out, "--out")
     teacher_sha = file_sha256(cfg.weights)
-    model, model_cfg, _ = load_model_file(cfg.weights)
+    model = load_model_file(cfg.weights)
+    model_cfg = model.model_config
     fast = inference.inference_model(model, dtype=runtime.dtype_policy_name(cfg.precision))
     symmetries = [list(s) for s in symmetry.SYMMETRIES]
     records = []

@@ -59,18 +59,15 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m experiments.self_training.pseudo_threshold",
                                      description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    from experiments import checks
+
     parser.add_argument("--weights", type=Path, required=True)
-    parser.add_argument("--data-dir", type=Path, default=None)
     parser.add_argument("--out", type=Path, required=True,
                         help="JSON record (e.g. experiments/self_training/results/"
                              "pseudo_threshold.json)")
-    parser.add_argument("--cache-dir", type=Path, default=None,
-                        help="keep the pixel-set cache here (default: a temporary folder)")
     parser.add_argument("--pixels", type=int, default=16384, help="pixels per set (0: all)")
-    parser.add_argument("--precision", choices=("fp32", "bf16"), default="bf16")
-    parser.add_argument("--batch-size", type=int, default=1024)
+    checks.add_pixel_set_arguments(parser)
     args = parser.parse_args(argv)
-    from experiments import checks
 
     return checks.run(lambda: _curves(args))
 
@@ -86,7 +83,8 @@ def _curves(args) -> int:
     from epi_orm_keras import runtime
 
     runtime.select_backend(None)
-    (model, cfg, _), = checks.loaded_models([args.weights])
+    model, = checks.loaded_models([args.weights])
+    cfg = model.model_config
     from tta import pixel_sets, symmetric_set_predictions
 
     from epi_orm_keras import formats

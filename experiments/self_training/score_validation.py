@@ -41,17 +41,15 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m experiments.self_training.score_validation",
                                      description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    from experiments import checks
+
     parser.add_argument("--weights", type=Path, nargs="+", required=True)
     parser.add_argument("--labels", nargs="+", default=None, help="row labels (default: paths)")
-    parser.add_argument("--data-dir", type=Path, default=None)
     parser.add_argument("--out", type=Path, required=True,
                         help="JSON record, merged into when it exists (e.g. "
                              "experiments/self_training/results/scores.json)")
-    parser.add_argument("--cache-dir", type=Path, default=None,
-                        help="keep the pixel-set cache here (default: a temporary folder)")
-    parser.add_argument("--precision", choices=("fp32", "bf16"), default="bf16")
     parser.add_argument("--no-cotton", action="store_true", help="skip the reported cotton sample")
-    parser.add_argument("--batch-size", type=int, default=1024)
+    checks.add_pixel_set_arguments(parser)
     parser.add_argument("--render-dirs", type=Path, nargs="*", default=(),
                         help="folders of rendered scenes (experiments/rendered_scenes): 1,024 "
                              "pixels of each, pooled as the set 'rendered_val'")
@@ -61,8 +59,6 @@ def main(argv=None) -> int:
     labels = args.labels or [str(p) for p in args.weights]
     if len(labels) != len(args.weights):
         parser.error("--labels needs one label per --weights file")
-    from experiments import checks
-
     return checks.run(lambda: _score(args, labels))
 
 
@@ -95,7 +91,8 @@ def _score(args, labels) -> int:
     names = [] if args.only_rendered else list(SETS) + ([] if args.no_cotton else [COTTON])
     if rendered:
         names.append(RENDERED)
-    for label, path, (model, cfg, _) in zip(labels, args.weights, loaded):
+    for label, path, model in zip(labels, args.weights, loaded):
+        cfg = model.model_config
         model = inference_model(model, dtype=policy)
         entry = {"path": str(path), "sha256": file_sha256(path), "precision": args.precision}
         for name in names:

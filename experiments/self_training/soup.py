@@ -52,7 +52,8 @@ def average_models(paths, dtype: str = "float32"):
         raise WeightsError(f"averaging needs two or more model files, got {len(paths)}")
     sums, cfg = None, None
     for path in paths:
-        model, this_cfg, _ = load_model_file(path)
+        model = load_model_file(path)
+        this_cfg = model.model_config
         if cfg is None:
             cfg = this_cfg
         elif this_cfg != cfg:
@@ -91,32 +92,27 @@ def main(argv=None) -> int:
     if missing:
         parser.error(f"no such model file: {', '.join(missing)}")
 
-    from epi_orm_keras import formats, runtime
+    from experiments import checks
 
-    try:
-        formats.check_output_dir(args.out.parent, "--out")
-    except OSError as exc:
-        print(f"error: {formats.os_error_line(exc)}", file=sys.stderr)
-        return 2
+    return checks.run(lambda: _write_soup(args))
+
+
+def _write_soup(args) -> int:
+    from epi_orm_keras import formats, runtime
+    from experiments import checks
+
+    checks.output_file(args.out)
     runtime.select_backend(None)
     from epi_orm_keras.run_folder import save_model_atomic
-    from epi_orm_keras.weights import WeightsError
 
     from .pseudo_gt import file_sha256
 
-    try:
-        model, _ = average_models(args.weights)
-        save_model_atomic(model, args.out)
-        record = {"ingredients": [{"path": str(p), "sha256": file_sha256(p)}
-                                  for p in args.weights], "sha256": file_sha256(args.out)}
-        formats.write_atomic(args.out.with_name(args.out.name + ".json"),
-                             json.dumps(record, indent=2).encode())
-    except WeightsError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:
-        print(f"error: {formats.os_error_line(exc)}", file=sys.stderr)
-        return 2
+    model, _ = average_models(args.weights)
+    save_model_atomic(model, args.out)
+    record = {"ingredients": [{"path": str(p), "sha256": file_sha256(p)} for p in args.weights],
+              "sha256": file_sha256(args.out)}
+    formats.write_atomic(args.out.with_name(args.out.name + ".json"),
+                         json.dumps(record, indent=2).encode())
     print(f"{args.out}: the mean of {len(args.weights)} models")
     return 0
 

@@ -1,0 +1,21 @@
+"""The model card's generated tables are those its JSON records give."""
+
+import importlib.util
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_results_page_holds_the_generated_tables():
+    spec = importlib.util.spec_from_file_location("tables", ROOT / "results" / "tables.py")
+    tables = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tables)
+    page = (ROOT / "RESULTS.md").read_text()
+    generated = tables.tables()
+    assert set(generated) == {"ablation", "tta"}
+    for title, table in generated.items():
+        assert table in page, title
+    # The numbers come from the records: the bundled weights' median of 8 on
+    # antinous' 8,192 held-out pixels.
+    assert "| bundled | antinous_holdout, 8,192 px | 28.78 / 1.798 | 24.00 / 1.415 | 23.68 / 1.399" \
+        in generated["tta"]
