@@ -24,6 +24,13 @@ def _data_root() -> Path | None:
     return candidate if candidate.is_dir() else None
 
 
+def pytest_collection_modifyitems(config, items):
+    """The slow tests first (in their order): under two xdist workers each
+    takes its share of the long ones at the start, and the quick ones fill in
+    at the end, instead of a long test starting last and running alone."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
 @pytest.fixture(scope="session")
 def data_dir() -> Path:
     root = _data_root()

@@ -54,17 +54,21 @@ def test_a_cache_build_on_a_full_disk_fails_cleanly(small_fs, tmp_path):
 
 
 @pytest.mark.slow
-def test_a_checkpoint_on_a_full_disk_names_its_path(small_fs, tmp_path):
-    """train.py with its run folder on the small filesystem and the cache
-    elsewhere: the first checkpoint does not fit; one line naming it, rc 2."""
-    done = _cli("train.py", "--run-dir", str(small_fs / "run"), "--cache",
-                str(tmp_path / "c.h5"), "--data-dir", str(tmp_path), "--filters", "16",
-                "--steps", "4", "--steps-per-epoch", "2", "--checkpoint-every", "2",
-                "--batch-size", "8", "--val-pixels", "50", "--bn-batches", "1", *TINY)
-    assert done.returncode == 2, (done.returncode, done.stderr[-2000:])
-    lines = [line for line in done.stderr.splitlines() if line.startswith("error:")]
-    assert len(lines) == 1 and str(small_fs / "run") in lines[0], done.stderr
-    assert "No space left" in lines[0] and "Traceback" not in done.stderr
+def test_a_checkpoint_on_a_full_disk_names_its_path(small_fs, tmp_path, capsys):
+    """train.py (in this process) with its run folder on the small filesystem
+    and the cache elsewhere: a checkpoint does not fit; one line naming it,
+    rc 2, no temporary file left in the run folder."""
+    import train
+
+    code = train.main(["--run-dir", str(small_fs / "run"), "--cache", str(tmp_path / "c.h5"),
+                       "--data-dir", str(tmp_path), "--filters", "16", "--steps", "4",
+                       "--steps-per-epoch", "2", "--checkpoint-every", "2", "--batch-size", "8",
+                       "--val-pixels", "50", "--bn-batches", "1", *TINY])
+    err = capsys.readouterr().err
+    assert code == 2, err[-2000:]
+    lines = [line for line in err.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1 and str(small_fs / "run") in lines[0], err
+    assert "No space left" in lines[0]
     assert not list((small_fs / "run").glob(".*.tmp"))
 
 

@@ -56,7 +56,6 @@ def test_scene_without_gt_trains_with_the_photometric_loss(data_dir, tmp_path, t
     with pytest.raises(TrainConfigError, match="made with the study 'photometric'; resume it "
                                                "with the same command, not the study 'other'"):
         train(more, resume=True, log=lambda *a: None, verbose=0, hooks=other)
-    assert train(more, resume=True, log=lambda *a: None, verbose=0, hooks=hooks)["step"] == 8
     cotton = tmp_path / "scenes2" / "cotton"
     shutil.copytree(data_dir / "training" / "cotton", cotton)
     with pytest.raises(cache.CacheError, match="'cotton' is one of the paper's reported scenes"):

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .adaptation import MAX_STEPS, AdaptSettings
+from .config import MAX_STEPS, AdaptSettings
 
 
 def split_args(argv=None):

@@ -14,7 +14,6 @@ is read; it works on a user's own capture as on a benchmark scene.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 
 import keras
@@ -28,33 +27,8 @@ from epi_orm_keras.sampling import PatchDataset
 from epi_orm_keras.optimizer import compile_model
 
 from .pseudo_gt import coverage, pseudo_gt
-from .pseudo_labels import PseudoLabelConfig, teacher_maps
-
-MAX_STEPS = 20_000
-"""The most adaptation steps one scene may take (about 2 hours at batch 64 on
-two CPU cores): a larger --adapt is refused before any work."""
-
-
-@dataclasses.dataclass(frozen=True)
-class AdaptSettings:
-    """Test-time adaptation settings.
-
-    Attributes:
-        steps: fine-tuning steps (0: none).
-        threshold: pseudo-label spread threshold (px), as for training.
-        stride: label every ``stride``-th pixel.
-        lr: RMSprop learning rate.
-        batch_size: fine-tuning batch.
-        seed: seed of the batch stream.
-    """
-
-    steps: int = 0
-    threshold: float = PseudoLabelConfig.threshold
-    stride: int = 3
-    lr: float = 1e-5
-    batch_size: int = 64
-    seed: int = 0
-
+from .config import AdaptSettings
+from .pseudo_labels import teacher_maps
 
 def adapt(model: keras.Model, lf, settings: AdaptSettings, batch_size: int = 512,
           log=print, dtype: str | None = None, progress: bool = False):

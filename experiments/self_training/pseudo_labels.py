@@ -20,7 +20,6 @@ again (an interrupted run resumes; a new ``--threshold`` only re-thresholds).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -28,42 +27,12 @@ from pathlib import Path
 import numpy as np
 
 from epi_orm_keras import formats, lightfield
-from epi_orm_keras.config import BUNDLED_WEIGHTS
 from epi_orm_keras.formats import LightFieldError
-from epi_orm_keras.hci import GT_FILE, NO_GT_SCENES
+from epi_orm_keras.hci import GT_FILE
 
+from .config import PseudoLabelConfig
 from .pseudo_gt import (MEDIAN_FILE, RECORD_FILE, SPREAD_FILE, PseudoLabelError, check_source,
                         coverage, file_sha256, grid_pixels, link_views, pseudo_gt)
-
-
-@dataclasses.dataclass(frozen=True)
-class PseudoLabelConfig:
-    """Settings of one pseudo-labelling run: the flags of
-    ``python -m experiments.self_training.pseudo_labels``, each field described
-    by its help text. ``scenes`` defaults to the no-GT scenes only when no
-    ``--lf-dirs`` is given (:func:`main`)."""
-
-    out: str = dataclasses.field(default="runs/pseudo", metadata={
-        "help": "output folder (one scene folder each; give them to train.py --extra-scenes OUT/*)"})
-    weights: str = dataclasses.field(default=str(BUNDLED_WEIGHTS), metadata={
-        "help": "teacher weights (.keras or the authors' Keras-2 .hdf5)"})
-    scenes: tuple = dataclasses.field(default=NO_GT_SCENES, metadata={
-        "help": "scene names under --data-dir (never test scenes); the default only when no "
-                "--lf-dirs is given", "nargs": "*"})
-    lf_dirs: tuple = dataclasses.field(default=(), metadata={
-        "help": "light-field folders to label (HCI layout or NNNN_RR_CC.png captures)",
-        "nargs": "*"})
-    data_dir: str | None = dataclasses.field(default=None, metadata={
-        "help": "HCI root ($EPI_ORM_DATA when not given)", "type": str})
-    # The rule and its measurement: NOTES.md, "The threshold" (never cotton).
-    threshold: float = dataclasses.field(default=0.12, metadata={
-        "help": "largest spread (max - min, px) of the 8 symmetric predictions that is "
-                "labelled", "positive": True})
-    stride: int = dataclasses.field(default=1, metadata={
-        "help": "label every STRIDE-th pixel along both axes", "min": 1})
-    batch_size: int = dataclasses.field(default=512, metadata={"help": "model batch", "min": 1})
-    precision: str = dataclasses.field(default="fp32", metadata={
-        "help": "teacher compute precision", "choices": ("fp32", "bf16")})
 
 
 def teacher_maps(model, stacks, stride: int = 1, batch_size: int = 512, symmetries=None,

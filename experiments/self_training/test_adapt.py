@@ -11,7 +11,7 @@ import pytest
 
 from epi_orm_keras import lightfield
 from experiments.self_training import adapt as adapt_cli
-from experiments.self_training import adaptation
+from experiments.self_training import adaptation, config
 
 
 def _crop_scene(src, dst, y0, x0, size):
@@ -35,7 +35,7 @@ def test_adapt_fine_tunes_a_copy_on_the_scenes_own_pseudo_labels(small_weights, 
     lf = lightfield.read_light_field(crop)
     model = keras.saving.load_model(small_weights)
     before = [np.array(w) for w in model.weights]
-    student, record = adaptation.adapt(model, lf, adaptation.AdaptSettings(
+    student, record = adaptation.adapt(model, lf, config.AdaptSettings(
         steps=3, threshold=10.0, stride=2, lr=1e-3, batch_size=16), batch_size=256,
         log=lambda *a: None)
     assert record["coverage"] == 1.0 and record["labelled_pixels"] == 24 * 24
@@ -53,9 +53,9 @@ def test_adapt_fine_tunes_a_copy_on_the_scenes_own_pseudo_labels(small_weights, 
     assert scene["weights"].endswith("+adapt 1") and scene["study"]["steps"] == 1
     assert scene["runtime_s"] >= scene["study"]["seconds"] > 0
     # No confident pixel: nothing adapted, said so, the row says 0 steps were run.
-    student, record = adaptation.adapt(model, lf, adaptation.AdaptSettings(
+    student, record = adaptation.adapt(model, lf, config.AdaptSettings(
         steps=3, threshold=1e-9, stride=2), batch_size=256, log=lambda *a: None)
     assert student is None and record["steps"] == 0 and record["label"] == " (not adapted)"
     with pytest.raises(SystemExit):
-        adapt_cli.main(["--adapt", str(adaptation.MAX_STEPS + 1), "--lf-dir", str(crop)])
+        adapt_cli.main(["--adapt", str(config.MAX_STEPS + 1), "--lf-dir", str(crop)])
     assert "--adapt must be in 1.." in capsys.readouterr().err

@@ -11,7 +11,7 @@ from epi_orm_keras import cache, formats, lightfield
 from epi_orm_keras.cache import CacheSettings
 from epi_orm_keras.config import ModelConfig
 from epi_orm_keras.hci import GT_FILE
-from experiments.self_training import pseudo_gt, pseudo_labels
+from experiments.self_training import config, pseudo_gt, pseudo_labels
 
 SIZE = 64
 
@@ -32,13 +32,13 @@ def labelled(data_dir, tmp_path_factory):
         iio.imwrite(crop / view.name, iio.imread(view)[200:200 + SIZE, 240:240 + SIZE])
     keras.utils.set_random_seed(3)
     build_model(ModelConfig(filters=4)).save(root / "teacher.keras")
-    cfg = pseudo_labels.PseudoLabelConfig(out=str(root / "labels"), weights=str(root / "teacher.keras"),
+    cfg = config.PseudoLabelConfig(out=str(root / "labels"), weights=str(root / "teacher.keras"),
                                           scenes=(), lf_dirs=(str(crop),), stride=2, threshold=10.0)
     pseudo_labels.label_scenes(cfg, log=lambda *a: None)
     spread = formats.read_pfm(root / "labels" / "greekcrop" / pseudo_gt.SPREAD_FILE)
     threshold = float(np.nanmedian(spread))
     lines = []
-    cfg = pseudo_labels.PseudoLabelConfig(**{**cfg.__dict__, "threshold": threshold})
+    cfg = config.PseudoLabelConfig(**{**cfg.__dict__, "threshold": threshold})
     record, = pseudo_labels.label_scenes(cfg, log=lines.append)
     assert any("teacher maps of an earlier run reused" in line for line in lines), lines
     return root, crop, threshold, record
@@ -140,13 +140,13 @@ def test_held_out_scenes_are_refused_as_sources(labelled, data_dir, tmp_path):
          "'cotton' is one of the paper's reported scenes"),
         ({"scenes": ("bedroom",), "data_dir": str(data_dir)}, "benchmark folder test/"),
     ]:
-        cfg = pseudo_labels.PseudoLabelConfig(out=str(tmp_path / "x"),
+        cfg = config.PseudoLabelConfig(out=str(tmp_path / "x"),
                                               weights=str(root / "teacher.keras"), **kwargs)
         with pytest.raises(pseudo_gt.PseudoLabelError, match=match):
             pseudo_labels.label_scenes(cfg, log=lambda *a: None)
     renamed = tmp_path / "stratified" / "mine"
     shutil.copytree(crop, renamed)
-    cfg = pseudo_labels.PseudoLabelConfig(out=str(tmp_path / "x"), scenes=(),
+    cfg = config.PseudoLabelConfig(out=str(tmp_path / "x"), scenes=(),
                                           weights=str(root / "teacher.keras"),
                                           lf_dirs=(str(renamed),))
     with pytest.raises(pseudo_gt.PseudoLabelError, match=r"mine.*benchmark folder stratified/"):
@@ -174,7 +174,7 @@ def test_every_source_is_checked_before_the_first_is_labelled(labelled, tmp_path
     err = capsys.readouterr().err
     assert code == 2 and str(empty) in err and "Traceback" not in err
     assert not out.exists()
-    cfg = pseudo_labels.PseudoLabelConfig(out=str(out), weights=str(root / "teacher.keras"),
+    cfg = config.PseudoLabelConfig(out=str(out), weights=str(root / "teacher.keras"),
                                           scenes=(), lf_dirs=(str(crop),), stride=8,
                                           threshold=1e-12)
     with pytest.raises(pseudo_gt.PseudoLabelError, match="no pixel of greekcrop"):
