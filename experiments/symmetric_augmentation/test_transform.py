@@ -3,6 +3,7 @@ all 8 occur, labels stay, and through the core's batch-transform seam the
 batch is a function of (seed, step)."""
 
 import numpy as np
+import pytest
 
 from epi_orm_keras import cache, epi, sampling, symmetry
 from experiments.symmetric_augmentation.transform import symmetric_copies
@@ -35,3 +36,24 @@ def test_patch_dataset_transforms_as_a_function_of_the_step(synthetic_small):
     np.testing.assert_array_equal(augmented[3][0]["input_x"], late[0][0]["input_x"])
     np.testing.assert_array_equal(augmented[3][1], plain[3][1])        # labels unchanged
     assert not np.array_equal(augmented[3][0]["input_x"], plain[3][0]["input_x"])
+
+
+@pytest.mark.slow
+def test_the_study_cli_trains_and_resumes_only_as_the_study(tmp_path, capsys):
+    """NOTES.md's command, shrunk: a run through the study's train.py names
+    the study in config.json, and train.py refuses to resume it."""
+    import json
+
+    import train
+    from experiments.symmetric_augmentation import train as study
+
+    flags = ["--run-dir", str(tmp_path / "run"), "--data-dir", str(tmp_path), "--filters", "4",
+             "--synthetic", "1", "--synthetic-size", "64", "64", "--refocus", "0",
+             "--texture-scenes", "--steps", "2", "--steps-per-epoch", "2", "--batch-size", "8",
+             "--val-pixels", "50", "--bn-batches", "1"]
+    assert study.main(flags) == 0
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["study"] == \
+        "symmetric_augmentation"
+    capsys.readouterr()
+    assert train.main(flags + ["--resume", "--steps", "4"]) == 2
+    assert "made with the study 'symmetric_augmentation'" in capsys.readouterr().err
