@@ -301,9 +301,10 @@ class EPIORM(keras.Model):
 
     input_loss = None
     """A loss of the inputs as well as the labels, ``input_loss(x, y, y_pred) -> (B,)``
-    (the photometric loss, :class:`~epi_orm_keras.losses.PhotometricWhereUnlabelled`,
-    set by ``optimizer.compile_model``), which :meth:`compute_loss` uses in place
-    of the compiled loss; None (the default): the compiled loss. Not saved."""
+    (a study's, e.g. the photometric loss of ``experiments/photometric``, set by
+    ``optimizer.compile_model`` from ``training.TrainingHooks``), which
+    :meth:`compute_loss` uses in place of the compiled loss; None (the
+    default): the compiled loss. Not saved."""
 
     def compute_loss(self, x=None, y=None, y_pred=None, sample_weight=None, training=True):
         """Keras' ``compute_loss``, or the mean of :attr:`input_loss` when one is set."""

@@ -72,17 +72,19 @@ def test_a_checkpoint_on_a_full_disk_names_its_path(small_fs, tmp_path, capsys):
     assert not list((small_fs / "run").glob(".*.tmp"))
 
 
-@pytest.mark.slow
-def test_unwritable_paths_are_refused_naming_the_path(tmp_path):
-    """/proc as a cache folder: the cache CLI and train.py say which path."""
-    done = _cli("-m", "epi_orm_keras.cache", "build", "--out", "/proc/c16.h5", "--data-dir",
-                str(tmp_path), *TINY)
-    assert done.returncode == 2 and "/proc/c16.h5" in done.stderr, done.stderr
-    assert "Traceback" not in done.stderr
-    done = _cli("train.py", "--run-dir", str(tmp_path / "run"), "--cache", "/proc/c.h5",
-                "--data-dir", str(tmp_path), *TINY)
-    assert done.returncode == 2 and "/proc/c.h5" in done.stderr, done.stderr
-    assert "Traceback" not in done.stderr and not (tmp_path / "run").exists()
+def test_unwritable_paths_are_refused_naming_the_path(tmp_path, capsys):
+    """/proc as a cache folder: the cache CLI and train.py say which path,
+    before anything is written."""
+    import train
+
+    assert cache.main(["build", "--out", "/proc/c16.h5", "--data-dir", str(tmp_path), *TINY]) == 2
+    err = capsys.readouterr().err
+    assert "/proc/c16.h5" in err and len(err.strip().splitlines()) == 1, err
+    assert train.main(["--run-dir", str(tmp_path / "run"), "--cache", "/proc/c.h5",
+                       "--data-dir", str(tmp_path), *TINY]) == 2
+    err = capsys.readouterr().err
+    assert "/proc/c.h5" in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "run").exists()
 
 
 def test_a_killed_builds_temporary_file_is_removed_by_the_next(tmp_path, tiny_data):
