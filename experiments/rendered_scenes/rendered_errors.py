@@ -11,7 +11,7 @@ per-pixel ``object_index.npy`` of ``render/render.sh``) and the centre view:
   gradient, averaged over 9x9 pixels), pooled over the scenes.
 
     python -m experiments.rendered_scenes.rendered_errors --render-dir runs/render_val \\
-        --weights weights/epi_orm_hci.keras weights/self_training_student.keras \\
+        --weights weights/epi_orm_hci.keras experiments/self_training/student.keras \\
         --out results/rendered_errors.json
 
 Single prediction, bf16, BN folded; BadPix 0.07 and mean signed error per
