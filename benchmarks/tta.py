@@ -32,6 +32,10 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 COMBINATIONS = ("identity", "mean of 8", "median of 8", "mean of 4 (no transpose)")
 
 
+PIXEL_SETS = ("antinous_holdout", "synthetic_val", "cotton (every 5th pixel; reported only)")
+"""The pixel sets of :func:`pixel_sets`, in its order."""
+
+
 def pixel_sets(data_dir: Path, out: Path, n_pixels: int, seed: int) -> dict:
     """``{name: (stacks, labels (N,), ys (N,), xs (N,))}``: the validation
     pixels of ``synthetic_val`` and ``antinous_holdout`` (as training draws
@@ -158,24 +162,37 @@ def main(argv=None) -> int:
     parser.add_argument("--batch-size", type=int, default=1024)
     args = parser.parse_args(argv)
 
-    from epi_orm_keras import formats, lightfield, weights
-    from epi_orm_keras.inference import inference_model
+    if args.batch_size < 1 or args.pixels < 0:
+        parser.error("--batch-size must be >= 1 and --pixels >= 0")
+    if args.only and set(args.only) - set(PIXEL_SETS):
+        parser.error(f"--only {sorted(set(args.only) - set(PIXEL_SETS))}: not among the pixel "
+                     f"sets {list(PIXEL_SETS)}")
+    missing = [str(p) for p in args.weights if not p.is_file()]
+    if missing:
+        parser.error(f"--weights: no such file: {', '.join(missing)}")
+    from epi_orm_keras import formats, lightfield, runtime, weights
 
-    data_dir = lightfield.resolve_data_dir(args.data_dir)
+    try:
+        data_dir = lightfield.resolve_data_dir(args.data_dir)
+        formats.check_output_dir(args.out, "--out")
+    except (formats.LightFieldError, OSError) as exc:
+        parser.error(str(exc))
     if data_dir is None:
         parser.error("no dataset: pass --data-dir or set $EPI_ORM_DATA")
-    args.out.mkdir(parents=True, exist_ok=True)
+    runtime.select_backend(None)
+    from epi_orm_keras.inference import inference_model
+
+    try:
+        models = [weights.load_model_file(path) for path in args.weights]
+    except weights.WeightsError as exc:
+        parser.error(str(exc))
     sets = pixel_sets(data_dir, args.out, args.pixels, args.seed)
     if args.only:
-        unknown = sorted(set(args.only) - set(sets))
-        if unknown:
-            parser.error(f"--only {unknown}: not among the pixel sets {sorted(sets)}")
         sets = {name: value for name, value in sets.items() if name in args.only}
     report = args.out / "tta.json"
     results = json.loads(report.read_text()) if report.is_file() else {}
-    for path in args.weights:
+    for path, model in zip(args.weights, models):
         start = time.perf_counter()
-        model = weights.load_model_file(path)
         results[str(path)] = score(inference_model(model), sets, args.batch_size)
         formats.write_atomic(report, json.dumps(results, indent=2).encode())
         print(f"{path}: {time.perf_counter() - start:.0f} s", flush=True)

@@ -89,20 +89,34 @@ def main(argv=None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--render-dir", type=Path, required=True)
     parser.add_argument("--weights", type=Path, nargs="+", required=True)
-    parser.add_argument("--out", type=Path, default=Path("results/rendered_errors.json"))
+    parser.add_argument("--out", type=Path, required=True,
+                        help="JSON record (e.g. experiments/rendered_scenes/rendered_errors.json)")
     parser.add_argument("--batch-size", type=int, default=1024)
     args = parser.parse_args(argv)
+    from experiments import checks
+
+    return checks.run(lambda: _errors(args))
+
+
+def _errors(args) -> int:
+    from experiments import checks
+
+    checks.positive(args.batch_size, "--batch-size")
+    checks.folders([args.render_dir], "--render-dir")
+    checks.output_file(args.out)
+    from epi_orm_keras import runtime
+
+    runtime.select_backend(None)
+    loaded = checks.loaded_models(args.weights)
 
     import numpy as np
     from experiments.self_training.score_validation import RENDERED_PIXELS
     from tta import rendered_sets
 
-    from epi_orm_keras import epi, formats, runtime, weights
+    from epi_orm_keras import epi, formats
     from epi_orm_keras.inference import inference_model, predict_batches
 
     sets = rendered_sets(args.render_dir, RENDERED_PIXELS)
-    if not sets:
-        parser.error(f"{args.render_dir}: no rendered scene with GT")
     classes, contrast = [], []
     for name, (stacks, _, ys, xs) in sets.items():
         folder = args.render_dir / name
@@ -120,8 +134,7 @@ def main(argv=None) -> int:
     groups["all"] = np.ones(classes.shape, dtype=bool)
 
     results = {}
-    for path in args.weights:
-        model = weights.load_model_file(path)
+    for path, model in zip(args.weights, loaded):
         cfg = model.model_config
         model = inference_model(model, dtype=runtime.dtype_policy_name("bf16"))
         errors = []
@@ -131,7 +144,6 @@ def main(argv=None) -> int:
             pred = predict_batches(model, px, py, args.batch_size, None, cfg.input_y_order)
             errors.append(pred - labels)
         results[str(path)] = group_figures(np.concatenate(errors), groups)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     formats.write_atomic(args.out, json.dumps(results, indent=2).encode())
 
     print("| group | share of pixels | " + " | ".join(str(p) for p in args.weights) + " |")

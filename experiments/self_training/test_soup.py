@@ -68,3 +68,15 @@ def test_soup_cli_refuses_bad_input_before_averaging(tmp_path, capsys):
     assert not (tmp_path / "s.keras").exists()
     assert main([*map(str, good), "--out", str(tmp_path / "s.keras")]) == 0
     assert (tmp_path / "s.keras.json").is_file()
+
+
+def test_the_kept_student_loads():
+    """The study's published student.keras (plain BN, fp32, top-first) loads
+    through the core's reader, like the bundled weights."""
+    from pathlib import Path
+
+    from epi_orm_keras.weights import load_model_file
+
+    model = load_model_file(Path(__file__).resolve().parent / "student.keras")
+    assert model.model_config == ModelConfig()
+    assert model.batch_norm == "layer" and model.policy == "float32"
