@@ -1,22 +1,19 @@
 """Reduced-budget ablation (paper Table 1): ORM on/off, EPIR 0 vs 8, synthetic
-light fields on/off, the photometric loss on the no-GT scenes on/off,
-disparity-preserving augmentations on/off, rendered light fields in place of
-and beside the synthetic planes, each trained for the same number of steps,
-scored on the held-out bottom rows of antinous (the real validation;
-`--holdout-scenes antinous` in every variant) and on cotton.
+light fields on/off, rendered light fields in place of and beside the
+synthetic planes, each trained for the same number of steps, scored on the
+held-out bottom rows of antinous (the real validation; `--holdout-scenes
+antinous` in every variant) and on cotton (reported).
 
     python -m experiments.ablation.ablation --steps 1500 --filters 128 --out runs/ablation
-    python -m experiments.ablation.ablation --variants full photometric --steps 1200 --filters 64
     python -m experiments.ablation.ablation --variants rendered-8 rendered rendered+synthetic \
         --render-dir renders --steps 1500 --out runs/ablation18
 
 The rendered variants take the scene folders of ``--render-dir`` (written by
-``render/render_lightfields.py``): ``rendered-8`` the first 8 (as many as the
-synthetic planes, so antinous keeps its share of the batches), ``rendered``
-all of them, both in place of the planes; ``rendered+synthetic`` all of them
-beside the 8 planes, and ``rendered+synthetic-share`` the same with antinous
-drawn as often as beside the 8 planes alone (1/9 of the patches; the other
-variants draw every scene equally often, so added scenes thin antinous out).
+``experiments/rendered_scenes/render``) as ``--extra-scenes``: ``rendered-8``
+the first 8 (as many as the synthetic planes), ``rendered`` all of them, both
+in place of the planes; ``rendered+synthetic`` all of them beside the 8
+planes. (The photometric, augmentation and scene-share variants of the
+recorded tables ran at tag ``options-before-core-split``.)
 
 ``--init-weights weights/epi_orm_hci.keras --lr 1e-5`` fine-tunes trained
 weights instead of training from scratch; the table then starts with a row
@@ -121,7 +118,9 @@ def main(argv=None) -> int:
     parser.add_argument("--precision", choices=("fp32", "bf16"), default="bf16")
     parser.add_argument("--out", type=Path, default=Path("runs/ablation"))
     parser.add_argument("--data-dir", default=None)
-    parser.add_argument("--variants", nargs="+", choices=sorted(VARIANTS), default=list(VARIANTS))
+    parser.add_argument("--variants", nargs="+", choices=sorted(VARIANTS),
+                        default=[k for k, (_, v) in VARIANTS.items() if "rendered" not in v],
+                        help="variants to run (default: those without rendered scenes)")
     parser.add_argument("--render-dir", type=Path, default=None,
                         help="rendered scene folders for the rendered variants")
     parser.add_argument("--seed", type=int, default=0, help="seed of the weights and the batch stream")
