@@ -3,7 +3,6 @@ all 8 occur, labels stay, and through the core's batch-transform seam the
 batch is a function of (seed, step)."""
 
 import numpy as np
-import pytest
 
 from epi_orm_keras import cache, epi, sampling, symmetry
 from experiments.symmetric_augmentation.transform import symmetric_copies
@@ -38,22 +37,24 @@ def test_patch_dataset_transforms_as_a_function_of_the_step(synthetic_small):
     assert not np.array_equal(augmented[3][0]["input_x"], plain[3][0]["input_x"])
 
 
-@pytest.mark.slow
-def test_the_study_cli_trains_and_resumes_only_as_the_study(tmp_path, capsys):
-    """NOTES.md's command, shrunk: a run through the study's train.py names
-    the study in config.json, and train.py refuses to resume it."""
-    import json
-
-    import train
+def test_the_study_cli_hands_train_its_hooks(tmp_path, monkeypatch):
+    """NOTES.md's command: the study's train.py is train.py's flags with the
+    study's hooks (its name, for config.json, and the transform); the run
+    itself is the core's, tested there, and a resume under another name is
+    refused (experiments/photometric/test_train.py)."""
+    from epi_orm_keras import training
     from experiments.symmetric_augmentation import train as study
 
-    flags = ["--run-dir", str(tmp_path / "run"), "--data-dir", str(tmp_path), "--filters", "4",
-             "--synthetic", "1", "--synthetic-size", "64", "64", "--refocus", "0",
-             "--texture-scenes", "--steps", "2", "--steps-per-epoch", "2", "--batch-size", "8",
-             "--val-pixels", "50", "--bn-batches", "1"]
-    assert study.main(flags) == 0
-    assert json.loads((tmp_path / "run" / "config.json").read_text())["study"] == \
-        "symmetric_augmentation"
-    capsys.readouterr()
-    assert train.main(flags + ["--resume", "--steps", "4"]) == 2
-    assert "made with the study 'symmetric_augmentation'" in capsys.readouterr().err
+    seen = {}
+
+    def fake_train(cfg, **kwargs):
+        seen.update(cfg=cfg, **kwargs)
+        return {"step": 2, "best_badpix": None, "interrupted": False}
+
+    monkeypatch.setattr(training, "train", fake_train)
+    assert study.main(["--run-dir", str(tmp_path / "run"), "--data-dir", str(tmp_path),
+                       "--steps", "2", "--filters", "4"]) == 0
+    hooks = seen["hooks"]
+    assert hooks.name == "symmetric_augmentation" and hooks.transform is symmetric_copies
+    assert hooks.input_loss is None
+    assert seen["cfg"].total_steps == 2 and seen["cfg"].model.filters == 4
