@@ -88,19 +88,21 @@ def _light_fields(args):
         paths = [lightfield.find_scene(name, data_dir) for name in names]
     paths += list(args.lf_dir)
     # Outputs are named by the folder's name: two folders of one name would overwrite each other.
-    by_name = {generated: f"the --synthetic scene {generated}"} if generated else {}
+    by_name = {}
     for path in paths:
-        if path.name in by_name and (isinstance(by_name[path.name], str)
-                                     or by_name[path.name].resolve() != path.resolve()):
+        other = by_name.get(path.name)
+        if other is not None and other.resolve() == path.resolve():
+            continue                                    # one folder named twice
+        if other is not None or path.name == generated:
             raise formats.LightFieldError(
-                f"two scenes named {path.name!r}: {by_name[path.name]} and {path}; their outputs "
-                f"(disp_maps/{path.name}.pfm, ...) would overwrite each other: rename one folder")
+                f"two scenes named {path.name!r}: {other or 'the --synthetic scene'} and "
+                f"{path}; their outputs (disp_maps/{path.name}.pfm, ...) would overwrite each "
+                "other: rename one folder")
         by_name[path.name] = path
     if generated:
         yield synthetic.generate_light_field(args.synthetic_seed)
     for path in by_name.values():
-        if not isinstance(path, str):
-            yield lightfield.read_light_field(path)
+        yield lightfield.read_light_field(path)
 
 
 def _order_source(args, report) -> str:

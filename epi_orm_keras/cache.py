@@ -31,6 +31,7 @@ Build from the command line:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import io
 import json
@@ -107,17 +108,33 @@ def build_cache(path, settings: CacheSettings, log=print, expected: str | None =
     if not real and settings.synthetic == 0:
         raise CacheError(f"no training data: no scene with GT under {settings.data_dir}/additional, "
                          "no --extra-scenes and --synthetic 0")
+    kinds = {scene.name: kind for scene, kind in real.items()}
+    unknown = sorted(set(settings.holdout_scenes) - set(kinds))
+    if unknown:
+        raise CacheError(f"holdout scenes {unknown} are not training scenes with GT under "
+                         f"{settings.data_dir}/additional or --extra-scenes")
+    partial = [name for name in settings.holdout_scenes if kinds[name] != "gt"]
+    if partial:
+        raise CacheError(f"holdout scenes {partial}: validation needs a GT at every pixel; "
+                         "theirs is partial or absent")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise CacheError(f"{path}: cannot create its folder ({exc.strerror or exc})") from None
-    try:
-        held = locks.exclusive(path.with_name(f".{path.name}.lock"), f"cache {path}", log)
-        held.__enter__()
-    except locks.LockError:
-        raise
-    except OSError as exc:
-        raise CacheError(f"{path}: cannot write there ({formats.os_error_line(exc)})") from None
+    with contextlib.ExitStack() as held:
+        try:
+            held.enter_context(locks.exclusive(path.with_name(f".{path.name}.lock"),
+                                               f"cache {path}", log))
+        except locks.LockError:
+            raise
+        except OSError as exc:
+            raise CacheError(f"{path}: cannot write there ({formats.os_error_line(exc)})") from None
+        _write_locked(path, settings, real, log, expected)
+    return path
+
+
+def _write_locked(path: Path, settings: CacheSettings, real: dict, log, expected) -> None:
+    """:func:`build_cache` once the cache's lock is held."""
     try:
         for stale in formats.temp_files(path):     # the lock is ours: their writer is gone
             log(f"cache: removing {stale.name}, left by a build that was stopped")
@@ -136,9 +153,6 @@ def build_cache(path, settings: CacheSettings, log=print, expected: str | None =
     except OSError as exc:
         raise CacheError(f"{path}: cannot write the cache ({formats.os_error_line(exc)}); "
                          "nothing was replaced") from None
-    finally:
-        held.__exit__(None, None, None)
-    return path
 
 
 def _check_written(path: Path) -> None:
@@ -165,10 +179,6 @@ def _write_cache(target, settings: CacheSettings, real: dict, log, digest: str) 
         f.attrs["format_version"] = FORMAT_VERSION
         train = f.create_group("train")
         val = f.create_group("val")
-        unknown = sorted(set(settings.holdout_scenes) - {p.name for p in real})
-        if unknown:
-            raise CacheError(f"holdout scenes {unknown} are not training scenes with GT under "
-                             f"{settings.data_dir}/additional or --extra-scenes")
         for scene, kind in real.items():
             lf = lightfield.read_light_field(scene)
             alphas = refocus.refocus_schedule(*lf.disparity_range(), settings.refocus)
@@ -177,9 +187,6 @@ def _write_cache(target, settings: CacheSettings, real: dict, log, digest: str) 
             log(f"cache: {scene.name}: {len(alphas)} refocus level(s){labelled}")
             rows = None
             if scene.name in settings.holdout_scenes:
-                if kind != "gt":
-                    raise CacheError(f"holdout scene {scene}: validation needs a GT at every "
-                                     f"pixel; this scene's is {kind}")
                 rows, held = holdout_split(lf.shape[0], settings.holdout_rows, margin, scene)
                 _write_levels(val.create_group(f"{scene.name}_holdout"), lf, [0.0], margin, held)
             _write_levels(train.create_group(scene.name), lf, alphas, margin, rows, kind)

@@ -160,10 +160,11 @@ def validation_scenes(settings: CacheSettings) -> list:
     return found
 
 
-def source_names(settings: CacheSettings) -> tuple[list, list]:
+def source_names(settings: CacheSettings, scenes: dict | None = None) -> tuple[list, list]:
     """The training and validation source names a cache of ``settings`` holds,
     found without building it (so that flags naming them are checked before
-    the build).
+    the build); ``scenes``: :func:`training_scenes` of ``settings`` when the
+    caller has it (each call reads every scene's GT).
 
     Returns:
         (training names, validation names), each sorted as the cache stores them.
@@ -171,7 +172,7 @@ def source_names(settings: CacheSettings) -> tuple[list, list]:
     Raises:
         CacheError: see :func:`training_scenes` and :func:`validation_scenes`.
     """
-    train = [p.name for p in training_scenes(settings)]
+    train = [p.name for p in (training_scenes(settings) if scenes is None else scenes)]
     train += [f"synthetic_{settings.synthetic_seed + i}" for i in range(settings.synthetic)]
     val = [f"{name}_holdout" for name in settings.holdout_scenes]
     val += ["synthetic_val" for name in settings.val_scenes if name == "synthetic"]

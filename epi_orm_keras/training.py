@@ -218,8 +218,9 @@ def _check_request(cfg: TrainConfig, resume: bool, overwrite: bool,
                                "(KERAS_BACKEND, or train.py --backend)")
     if resume and overwrite:
         raise RunFolderError(f"{cfg.run_dir}: --resume and --overwrite exclude each other")
-    _, val_names = source_names(cfg.data)
-    unlabelled = [p.name for p, kind in training_scenes(cfg.data).items() if kind == "none"]
+    scenes = training_scenes(cfg.data)
+    _, val_names = source_names(cfg.data, scenes)
+    unlabelled = [p.name for p, kind in scenes.items() if kind == "none"]
     if unlabelled and hooks.input_loss is None:
         raise TrainConfigError(f"training scenes {unlabelled} have no GT, and the MAE needs "
                                "labels: give them a GT, or train them through a study with an "
