@@ -17,7 +17,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import evaluate  # noqa: E402
+from epi_orm_keras.commands import evaluate  # noqa: E402
 
 
 def main(argv=None) -> int:

@@ -49,7 +49,7 @@ GPU_DEFAULTS = {"backend": "jax", "precision": "bf16", "lr_schedule": "cosine", 
                 "seed": 17, "epochs": 8, "monitor": "val_antinous_holdout_badpix_0.07"}
 """Where ``run`` differs from train.py's defaults: JAX, bf16, the warm-up +
 cosine schedule, 8 validations, best.keras by antinous' held-out rows; and
-the bundled weights as the start (``config.BUNDLED_WEIGHTS``; ``--init-weights
+the bundled weights as the start (``presets.BUNDLED_PRESET``; ``--init-weights
 none``: from scratch)."""
 GPU_DATA_DEFAULTS = {"synthetic": 8, "holdout_scenes": ("antinous",), "val_scenes": ("synthetic",)}
 """The same for the training data (:class:`~epi_orm_keras.config.CacheSettings`)."""
@@ -60,9 +60,10 @@ def run_config(args, scratch: Path):
     then the flags given; the data from the bundle, the run and cache in
     ``scratch``. Its steps are sized later unless ``--steps`` is given."""
     from epi_orm_keras import cli
-    from epi_orm_keras.config import BUNDLED_WEIGHTS, CacheSettings, ModelConfig, TrainConfig
+    from epi_orm_keras.config import CacheSettings, ModelConfig, TrainConfig
+    from epi_orm_keras.presets import BUNDLED_PRESET
 
-    given = {**GPU_DEFAULTS, "init_weights": str(BUNDLED_WEIGHTS),
+    given = {**GPU_DEFAULTS, "init_weights": BUNDLED_PRESET,
              **cli.given_values(args, TrainConfig)}       # init_weights None for 'none'
     data = CacheSettings(**{**GPU_DATA_DEFAULTS, **cli.given_values(args, CacheSettings),
                             "data_dir": str(args.bundle / "hci")})

@@ -32,10 +32,39 @@ DEFAULT_BATCH = EvaluateConfig.batch_size
 """Model batch for full-map prediction (its home and reason: :class:`config.EvaluateConfig`)."""
 
 
+CONFIDENCE_SCALE = 0.07
+"""The spread (px) at which :func:`tta_confidence` is 0.5: BadPix's threshold."""
+
+
+def tta_confidence(predictions: np.ndarray) -> np.ndarray:
+    """Per-pixel confidence from the spread of the symmetric predictions.
+
+    ``c = s / (s + spread)`` with ``spread = max - min`` over the copies and
+    ``s`` = :data:`CONFIDENCE_SCALE`: 1 where the copies agree, 0.5 where they
+    span one BadPix threshold. Where the copies agree their median is
+    accurate (the ranking measured in RESULTS.md, "Confidence").
+
+    Args:
+        predictions: (K, ...) the predictions of the K symmetric copies.
+
+    Returns:
+        float32 of ``predictions.shape[1:]``, in (0, 1].
+    """
+    spread = predictions.max(axis=0) - predictions.min(axis=0)
+    return (CONFIDENCE_SCALE / (CONFIDENCE_SCALE + spread)).astype(np.float32)
+
+
 def predict_disparity(model: keras.Model, stacks: epi.EPIStacks, batch_size: int = DEFAULT_BATCH,
                       chunk_size: int | None = None, progress: bool = True,
                       region=None, symmetries=None) -> np.ndarray:
-    """Predict the disparity of every pixel.
+    """:func:`predict_maps`' disparity alone (same arguments)."""
+    return predict_maps(model, stacks, batch_size, chunk_size, progress, region, symmetries)[0]
+
+
+def predict_maps(model: keras.Model, stacks: epi.EPIStacks, batch_size: int = DEFAULT_BATCH,
+                 chunk_size: int | None = None, progress: bool = True,
+                 region=None, symmetries=None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Predict the disparity of every pixel, and with symmetries its confidence.
 
     The next chunk's patches are cut in a worker thread while the model runs
     on the current one, keeping the data pipeline off the critical path.
@@ -54,11 +83,13 @@ def predict_disparity(model: keras.Model, stacks: epi.EPIStacks, batch_size: int
         symmetries: test-time augmentation (:func:`predict_batches`); None: off.
 
     Returns:
-        float32 (H, W) disparity map.
+        (disparity, confidence): float32 (H, W) maps; confidence
+        (:func:`tta_confidence`) only with ``symmetries``, else None.
     """
     chunk_size = chunk_size or 8 * batch_size
     height, width = stacks.shape
     out = np.full((height, width), np.nan, dtype=np.float32)
+    confidence = None if symmetries is None else np.full_like(out, np.nan)
     chunks = list(epi.iter_pixel_chunks((height, width), chunk_size, region))
     bar = keras.utils.Progbar(sum(len(c[0]) for c in chunks)) if progress else None
     with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
@@ -67,11 +98,16 @@ def predict_disparity(model: keras.Model, stacks: epi.EPIStacks, batch_size: int
             px, py = pending.result()
             if i + 1 < len(chunks):
                 pending = pool.submit(epi.cut_patch_pairs, stacks, *chunks[i + 1])
-            out[ys, xs] = predict_batches(model, px, py, batch_size, symmetries,
-                                          stacks.input_y_order)
+            if symmetries is None:
+                out[ys, xs] = _predict_padded(model, px, py, batch_size)
+            else:
+                preds = symmetric_predictions(model, px, py, batch_size, symmetries,
+                                              stacks.input_y_order)
+                out[ys, xs] = np.median(preds, axis=0)
+                confidence[ys, xs] = tta_confidence(preds)
             if bar is not None:
                 bar.add(len(ys))
-    return out
+    return out, confidence
 
 
 def predict_batches(model: keras.Model, px: np.ndarray, py: np.ndarray, batch_size: int,

@@ -342,6 +342,27 @@ class EPIORM(keras.Model):
     def from_config(cls, config):
         return cls(**config)
 
+    @classmethod
+    def from_preset(cls, preset: str = "epi_orm_hci") -> "EPIORM":
+        """The model of a bundled preset name or a preset folder (:mod:`presets`),
+        as keras-hub's ``from_preset``.
+
+        Raises:
+            PresetError: an unknown name, or a folder that is not a preset.
+        """
+        from .presets import PresetError, load_preset, preset_folder, preset_names
+
+        folder = preset_folder(preset)
+        if folder is None:
+            raise PresetError(f"{preset}: no such preset (bundled: {', '.join(preset_names())})")
+        return load_preset(folder)
+
+    def save_to_preset(self, preset_dir, metadata: dict | None = None):
+        """Write this model as a preset folder (:func:`presets.save_preset`)."""
+        from .presets import save_preset
+
+        return save_preset(self, preset_dir, metadata)
+
 
 def build_model(cfg: ModelConfig = ModelConfig(), batch_norm="layer", dtype=None) -> EPIORM:
     """:class:`EPIORM` for a :class:`ModelConfig` (see there for ``batch_norm``, ``dtype``)."""

@@ -309,8 +309,9 @@ def is_legacy_file(path) -> bool:
 
 def load_model_file(path, input_y_order: str | None = None, aux_heads: bool = False,
                     report=None):
-    """A ready :class:`~epi_orm_keras.model.EPIORM` from a model file.
+    """A ready :class:`~epi_orm_keras.model.EPIORM` from a preset or a model file.
 
+    * a preset name (``"epi_orm_hci"``) or preset folder (:mod:`presets`).
     * ``.keras``: this project's models (training checkpoints, ``best.keras``,
       the bundled weights), loaded with ``safe_mode=True``; the file's config
       holds the architecture and the ``input_y`` order.
@@ -319,7 +320,7 @@ def load_model_file(path, input_y_order: str | None = None, aux_heads: bool = Fa
       (:func:`load_legacy_weights`).
 
     Args:
-        path: the model file.
+        path: the preset name, preset folder or model file.
         input_y_order: override of the ``input_y`` view order
             (:data:`config.INPUT_Y_ORDERS`). None: the file's own; "bottom-first"
             for a Keras-2 file, the way the authors' test script feeds it.
@@ -339,9 +340,17 @@ def load_model_file(path, input_y_order: str | None = None, aux_heads: bool = Fa
     from . import layers  # noqa: F401  (registers the project's layers for .keras files)
     from .model import EPIORM, build_model
 
-    path = Path(path)
+    from .presets import PresetError, load_preset, preset_folder
+
     if input_y_order is not None:
         check_input_y_order(input_y_order, "--input-y-order")
+    try:
+        folder = preset_folder(path)
+        if folder is not None:
+            return _with_order(load_preset(folder), input_y_order)
+    except PresetError as exc:
+        raise WeightsError(str(exc)) from None
+    path = Path(path)
     if path.suffix == ".keras":
         _check_file(path)
         if not zipfile.is_zipfile(path):
@@ -356,13 +365,7 @@ def load_model_file(path, input_y_order: str | None = None, aux_heads: bool = Fa
         if not isinstance(model, EPIORM):
             raise WeightsError(f"{path}: holds a {type(model).__name__} named {model.name!r}, "
                                "not an EPI-ORM model (epi_orm>EPIORM)")
-        cfg = model.model_config
-        if input_y_order is not None and input_y_order != cfg.input_y_order:
-            config = {**model.get_config(), "input_y_order": input_y_order}
-            relabelled = EPIORM.from_config(config)
-            relabelled.set_weights(model.get_weights())
-            model = relabelled
-        return model
+        return _with_order(model, input_y_order)
     check_hdf5(path)
     if not is_legacy_file(path):
         raise WeightsError(f"{path}: an HDF5 file without the Keras-2 layout (no layer_names): "
@@ -373,6 +376,15 @@ def load_model_file(path, input_y_order: str | None = None, aux_heads: bool = Fa
     if report is not None:
         report(loaded)
     return model
+
+
+def _with_order(model, input_y_order: str | None):
+    """``model``, rebuilt with ``input_y_order`` when that is given and differs."""
+    if input_y_order is None or input_y_order == model.model_config.input_y_order:
+        return model
+    relabelled = type(model).from_config({**model.get_config(), "input_y_order": input_y_order})
+    relabelled.set_weights(model.get_weights())
+    return relabelled
 
 
 def _short(exc: Exception, limit: int = 600) -> str:

@@ -21,7 +21,7 @@ from epi_orm_keras import cache, formats, lightfield, sources
 # ------------------------------------------------------------ flags
 
 def test_train_cli_checks_flags_and_paths(tmp_path, capsys):
-    import train as train_cli
+    from epi_orm_keras.commands import train as train_cli
 
     def run(*args):
         try:
@@ -162,7 +162,7 @@ def test_bad_scene_parameters_are_refused_naming_the_scene(data_dir, tmp_path, t
     and evaluate.py (before predicting), each one line naming the file."""
     import re
 
-    import evaluate
+    from epi_orm_keras.commands import evaluate
 
     scene = tmp_path / "additional" / "antinous"
     shutil.copytree(data_dir / "additional" / "antinous", scene)
@@ -178,7 +178,7 @@ def test_bad_scene_parameters_are_refused_naming_the_scene(data_dir, tmp_path, t
 
 
 def test_evaluate_refuses_a_capture_named_like_the_synthetic_scene(tmp_path, data_dir, capsys):
-    import evaluate
+    from epi_orm_keras.commands import evaluate
 
     folder = tmp_path / "synthetic_0"
     shutil.copytree(data_dir / "additional" / "greek", folder)
@@ -211,7 +211,7 @@ def test_precision_auto_follows_the_matrix_units(monkeypatch):
 def test_train_py_precision_auto_is_printed_and_recorded(tmp_path, capsys, monkeypatch):
     """--precision auto: train.py prints the choice and its reason and hands
     train() a config holding both (config.json is that config)."""
-    import train
+    from epi_orm_keras.commands import train
     from epi_orm_keras import runtime, training
 
     seen = {}

@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_cli_flags_are_the_config_fields_with_their_defaults(capsys):
     """evaluate.py's flags come from EvaluateConfig: no flag gives its defaults,
     --help shows them."""
-    import evaluate as evaluate_cli
+    from epi_orm_keras.commands import evaluate as evaluate_cli
 
     from epi_orm_keras.config import EvaluateConfig
 
@@ -31,7 +31,7 @@ def test_cli_flags_are_the_config_fields_with_their_defaults(capsys):
 
 def _main(capsys, *args):
     """evaluate.main in this process (no interpreter start): (exit code, stdout, stderr)."""
-    import evaluate as evaluate_cli
+    from epi_orm_keras.commands import evaluate as evaluate_cli
 
     try:
         code = evaluate_cli.main(list(args))
@@ -93,7 +93,7 @@ def test_cli_errors(small_weights, data_dir, tmp_path, capsys):
 def test_cli_synthetic_flag_and_fallback(tmp_path, monkeypatch):
     """--synthetic yields the generated scene (with exact GT) before any named
     one; with nothing named and no dataset anywhere it is the fallback."""
-    import evaluate as evaluate_cli
+    from epi_orm_keras.commands import evaluate as evaluate_cli
 
     lfs = evaluate_cli._light_fields(evaluate_cli.parse_args(["--synthetic", "--synthetic-seed",
                                                               "4"]))
@@ -106,7 +106,7 @@ def test_cli_synthetic_flag_and_fallback(tmp_path, monkeypatch):
 
 
 def test_weights_labels():
-    import evaluate as evaluate_cli
+    from epi_orm_keras.commands import evaluate as evaluate_cli
 
     paths = [Path("weights/epi_orm_hci.keras"), Path("EPI_test/model.hdf5"),
              Path("runs/a/best.keras"), Path("runs/b/best.keras"), Path("x/m.keras"),

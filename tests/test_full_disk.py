@@ -58,7 +58,7 @@ def test_a_checkpoint_on_a_full_disk_names_its_path(small_fs, tmp_path, capsys):
     """train.py (in this process) with its run folder on the small filesystem
     and the cache elsewhere: a checkpoint does not fit; one line naming it,
     rc 2, no temporary file left in the run folder."""
-    import train
+    from epi_orm_keras.commands import train
 
     code = train.main(["--run-dir", str(small_fs / "run"), "--cache", str(tmp_path / "c.h5"),
                        "--data-dir", str(tmp_path), "--filters", "16", "--steps", "4",
@@ -75,7 +75,7 @@ def test_a_checkpoint_on_a_full_disk_names_its_path(small_fs, tmp_path, capsys):
 def test_unwritable_paths_are_refused_naming_the_path(tmp_path, capsys):
     """/proc as a cache folder: the cache CLI and train.py say which path,
     before anything is written."""
-    import train
+    from epi_orm_keras.commands import train
 
     assert cache.main(["build", "--out", "/proc/c16.h5", "--data-dir", str(tmp_path), *TINY]) == 2
     err = capsys.readouterr().err

@@ -276,10 +276,18 @@ def _backend_available(name):
                                      "torch": "torch"}[name]) is not None
 
 
+INSTALL_HINT = {"jax": "pip install -r requirements-dev.txt",
+                "torch": "the CPU build: pip install torch --index-url "
+                         "https://download.pytorch.org/whl/cpu (README)"}
+
+
 @pytest.mark.slow
-def test_backends_agree(tmp_path):
+@pytest.mark.parametrize("backend", ["jax", "torch"])
+def test_backends_agree(tmp_path, backend):
     """Inference, one training step (BN in training mode) and inference after
-    it agree across TensorFlow, JAX and PyTorch."""
+    it agree between TensorFlow (this process) and JAX / PyTorch (a subprocess)."""
+    if not _backend_available(backend):
+        pytest.skip(f"{backend} is not installed ({INSTALL_HINT[backend]})")
     model = build_model(ModelConfig(filters=32))
     _randomise_bn(model, seed=5)
     # Widen the output spread so that atol 1e-4 compares input-dependent values.
@@ -289,41 +297,28 @@ def test_backends_agree(tmp_path):
     x, y = _random_inputs(16, seed=9)
     labels = np.random.default_rng(9).normal(size=(16, 1, 1, 1)).astype(np.float32)
     np.savez(tmp_path / "in.npz", x=x, y=y, labels=labels)
-    results, running = {}, {}
-    # The other backends in subprocesses, started first so that they run beside this one.
-    for backend in ("jax", "torch", "tensorflow"):
-        if not _backend_available(backend):
-            continue
-        out = tmp_path / f"{backend}.npz"
-        args = [str(tmp_path / "w.weights.h5"), str(tmp_path / "in.npz"), str(out), "32"]
-        if backend != keras.backend.backend():
-            env = dict(os.environ, KERAS_BACKEND=backend, JAX_PLATFORMS="cpu",
-                       PYTHONPATH=str(HERE.parent) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-            running[backend] = subprocess.Popen(
-                [sys.executable, str(HERE / "backend_predict.py"), *args], env=env,
-                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            continue
-        # This process's own backend: no interpreter start needed.
-        sys.path.insert(0, str(HERE))
-        try:
-            import backend_predict
-        finally:
-            sys.path.remove(str(HERE))
-        backend_predict.main(args)
-        results[backend] = dict(np.load(out))
-    for backend, proc in running.items():
-        stdout, stderr = proc.communicate(timeout=300)
-        assert proc.returncode == 0, stderr[-3000:]
-        assert stdout.strip().splitlines()[-1] == backend
-        results[backend] = dict(np.load(tmp_path / f"{backend}.npz"))
-    assert {"tensorflow", "jax"} <= set(results), f"backends run: {sorted(results)}"
-    reference = results["tensorflow"]
-    for backend, got in results.items():
-        np.testing.assert_allclose(got["pred"], reference["pred"], atol=1e-4, err_msg=backend)
-        assert got["loss"] == pytest.approx(float(reference["loss"]), rel=1e-4), backend
-        np.testing.assert_allclose(got["pred_after"], reference["pred_after"],
-                                   atol=1e-4 * np.abs(reference["pred_after"]).max(),
-                                   err_msg=backend)
+    args = [str(tmp_path / "w.weights.h5"), str(tmp_path / "in.npz")]
+    env = dict(os.environ, KERAS_BACKEND=backend, JAX_PLATFORMS="cpu",
+               PYTHONPATH=str(HERE.parent) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    # The other backend starts first so that it runs beside this one.
+    proc = subprocess.Popen([sys.executable, str(HERE / "backend_predict.py"), *args,
+                             str(tmp_path / f"{backend}.npz"), "32"], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sys.path.insert(0, str(HERE))
+    try:
+        import backend_predict
+    finally:
+        sys.path.remove(str(HERE))
+    backend_predict.main(args + [str(tmp_path / "tensorflow.npz"), "32"])
+    reference = dict(np.load(tmp_path / "tensorflow.npz"))
+    stdout, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 0, stderr[-3000:]
+    assert stdout.strip().splitlines()[-1] == backend
+    got = dict(np.load(tmp_path / f"{backend}.npz"))
+    np.testing.assert_allclose(got["pred"], reference["pred"], atol=1e-4)
+    assert got["loss"] == pytest.approx(float(reference["loss"]), rel=1e-4)
+    np.testing.assert_allclose(got["pred_after"], reference["pred_after"],
+                               atol=1e-4 * np.abs(reference["pred_after"]).max())
     assert np.std(reference["pred"]) > 3e-3  # not a degenerate constant output
     assert np.abs(reference["pred_after"] - reference["pred"]).max() > 1e-2   # the step moved it
 

@@ -169,7 +169,7 @@ def test_flag_checks_come_before_the_cache_build(tmp_path, tiny_config):
 
 
 def test_evaluate_refuses_two_scenes_of_one_name_before_predicting(tmp_path, data_dir):
-    import evaluate
+    from epi_orm_keras.commands import evaluate
 
     a, b = tmp_path / "a" / "greek", tmp_path / "b" / "greek"
     for folder in (a, b):

@@ -30,7 +30,7 @@ def test_epoch_segments():
 def test_train_config_round_trip_and_flags(tiny_data):
     """config.json -> TrainConfig -> config.json; train.py's flags and their
     defaults come from the dataclass fields."""
-    import train as train_cli
+    from epi_orm_keras.commands import train as train_cli
     from epi_orm_keras.training import TrainConfig
 
     cfg = TrainConfig(lr=3e-4, data=tiny_data(val_scenes=("synthetic", "antinous")),
@@ -143,7 +143,7 @@ def test_sigkill_mid_epoch_and_resume_equals_an_uninterrupted_run(tmp_path):
         time.sleep(0.02)
     import io
 
-    import train as train_cli
+    from epi_orm_keras.commands import train as train_cli
 
     err = io.StringIO()
     with contextlib.redirect_stderr(err):
@@ -195,7 +195,7 @@ def test_sigint_stops_with_a_checkpoint_at_that_step(tmp_path, capsys):
     stops at the end of the current step with a checkpoint of it, exit code 130."""
     import threading
 
-    import train as train_cli
+    from epi_orm_keras.commands import train as train_cli
 
     run = tmp_path / "run"
     cmd = _train_cmd(run)[2:]
@@ -224,7 +224,7 @@ def test_sigint_stops_with_a_checkpoint_at_that_step(tmp_path, capsys):
 def test_distribute_matches_single_device(tmp_path):
     """Two replicas (a subprocess: the CPU is split before TensorFlow starts)
     against one (train.py's main in this process), same arguments."""
-    import train as train_cli
+    from epi_orm_keras.commands import train as train_cli
     from epi_orm_keras.run_folder import read_log
 
     runs = {name: tmp_path / name / "run" for name in ("one", "two")}
@@ -298,7 +298,7 @@ def test_warmup_cosine_schedule_values_and_resume(tmp_path, tiny_data):
 
     import keras
 
-    import train as train_cli
+    from epi_orm_keras.commands import train as train_cli
     from epi_orm_keras.run_folder import read_log
     from epi_orm_keras.optimizer import learning_rate_of
     from epi_orm_keras.training import TrainConfig, TrainConfigError, train

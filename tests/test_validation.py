@@ -56,7 +56,7 @@ def test_resume_with_new_learning_rate_and_precise_bn(tiny_run, tmp_path, tiny_c
     from epi_orm_keras.run_folder import read_log, read_run_config
     from epi_orm_keras.training import train
     from epi_orm_keras.validation import precise_batch_norm
-    import train as train_cli
+    from epi_orm_keras.commands import train as train_cli
 
     run = tmp_path / "run"
     shutil.copytree(tiny_run[0], run)                  # 10 steps at lr 1e-3, epochs of 5

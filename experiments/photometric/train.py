@@ -20,7 +20,7 @@ SETTINGS_FILE = "photometric.json"
 
 
 def build_parser():
-    import train
+    from epi_orm_keras.commands import train
 
     parser = train.build_parser(prog="python -m experiments.photometric.train",
                                 description=__doc__)
@@ -56,7 +56,7 @@ def hooks(args):
 
 
 def main(argv=None) -> int:
-    import train
+    from epi_orm_keras.commands import train
 
     return train.main(argv, hooks=hooks, parser=build_parser())
 

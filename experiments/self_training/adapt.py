@@ -44,7 +44,7 @@ def split_args(argv=None):
 
 
 def main(argv=None) -> int:
-    import evaluate
+    from epi_orm_keras.commands import evaluate
 
     settings, rest = split_args(argv)
     if settings is None:

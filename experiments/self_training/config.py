@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from epi_orm_keras.config import BUNDLED_WEIGHTS
+from epi_orm_keras.presets import BUNDLED_PRESET
 from epi_orm_keras.hci import NO_GT_SCENES
 
 
@@ -19,8 +19,8 @@ class PseudoLabelConfig:
 
     out: str = dataclasses.field(default="runs/pseudo", metadata={
         "help": "output folder (one scene folder each; give them to train.py --extra-scenes OUT/*)"})
-    weights: str = dataclasses.field(default=str(BUNDLED_WEIGHTS), metadata={
-        "help": "teacher weights (.keras or the authors' Keras-2 .hdf5)"})
+    weights: str = dataclasses.field(default=BUNDLED_PRESET, metadata={
+        "help": "teacher weights (a preset, .keras or the authors' Keras-2 .hdf5)"})
     scenes: tuple = dataclasses.field(default=NO_GT_SCENES, metadata={
         "help": "scene names under --data-dir (never test scenes); the default only when no "
                 "--lf-dirs is given", "nargs": "*"})

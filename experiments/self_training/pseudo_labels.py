@@ -122,12 +122,13 @@ def label_scenes(cfg: PseudoLabelConfig, log=print) -> list:
             for a re-threshold, no GT is written).
     """
     from epi_orm_keras import epi, inference, runtime, symmetry
+    from epi_orm_keras.presets import weights_file
     from epi_orm_keras.weights import load_model_file
 
     sources = _sources(cfg)
     out = Path(cfg.out)
     formats.check_output_dir(out, "--out")
-    teacher_sha = file_sha256(cfg.weights)
+    teacher_sha = file_sha256(weights_file(cfg.weights))
     model = load_model_file(cfg.weights)
     model_cfg = model.model_config
     fast = inference.inference_model(model, dtype=runtime.dtype_policy_name(cfg.precision))
@@ -197,8 +198,10 @@ def main(argv=None) -> int:
     if given.get("lf_dirs") and "scenes" not in given:
         given["scenes"] = ()          # --lf-dirs alone labels those folders only
     cfg = PseudoLabelConfig(**given)
-    if not Path(cfg.weights).is_file():
-        print(f"error: --weights {cfg.weights}: file not found", file=sys.stderr)
+    from epi_orm_keras.presets import weights_file
+
+    if not weights_file(cfg.weights).is_file():
+        print(f"error: --weights {cfg.weights}: no such file or preset", file=sys.stderr)
         return 2
     try:
         runtime.select_backend(args.backend)

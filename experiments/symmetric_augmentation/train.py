@@ -21,7 +21,7 @@ def hooks(args):
 
 
 def main(argv=None) -> int:
-    import train
+    from epi_orm_keras.commands import train
 
     parser = train.build_parser(prog="python -m experiments.symmetric_augmentation.train",
                                 description=__doc__)
