@@ -10,8 +10,8 @@ type and choices come from the field itself, so each default is written once
 * ``type``: the element type where the default cannot tell (a None default).
 * ``nargs``: for tuple fields (default ``+``).
 * ``choices``: allowed values.
-* ``min``: the smallest allowed value (numbers; for tuples, every element);
-  ``positive``: True for "> 0" (floats).
+* ``min`` / ``max``: the smallest / largest allowed value (numbers; for
+  tuples, every element); ``positive``: True for "> 0" (floats).
 
 Flags default to ``argparse.SUPPRESS``: the parsed namespace holds only what
 was given, so a caller can tell an explicit value from a default (a resumed run
@@ -65,7 +65,8 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls, title: str | None
 
 
 def check_config_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace, cls) -> None:
-    """``parser.error`` for a given flag of ``cls`` below its ``min`` or not ``positive``."""
+    """``parser.error`` for a given flag of ``cls`` outside its ``min`` / ``max`` or not
+    ``positive``."""
     for field in flag_fields(cls):
         if field.name not in vars(args):
             continue
@@ -82,6 +83,8 @@ def _range_rules(meta) -> list:
     rules = []
     if meta.get("min") is not None:
         rules.append((f"must be >= {meta['min']}", lambda v, m=meta["min"]: v >= m))
+    if meta.get("max") is not None:
+        rules.append((f"must be <= {meta['max']}", lambda v, m=meta["max"]: v <= m))
     if meta.get("positive"):
         rules.append(("must be > 0", lambda v: v > 0))
     return rules

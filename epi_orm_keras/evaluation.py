@@ -16,21 +16,10 @@ import keras
 import numpy as np
 
 from . import epi, hci, metrics, symmetry
-from .config import PatchConfig
 from .formats import write_atomic, write_pfm
 from .lightfield import LightField
-from .inference import DEFAULT_BATCH, predict_disparity
+from .inference import DEFAULT_BATCH, predict_maps
 from .model import config_from_model
-
-def colourise(disp: np.ndarray, vmin: float, vmax: float, cmap: str = "viridis") -> np.ndarray:
-    """uint8 (H, W, 3) colour-mapped disparity; NaN shown black."""
-    from matplotlib import colormaps
-
-    scaled = (np.asarray(disp, dtype=np.float64) - vmin) / max(vmax - vmin, 1e-9)
-    rgb = colormaps[cmap](np.clip(np.nan_to_num(scaled), 0, 1))[..., :3]
-    rgb[~np.isfinite(disp)] = 0
-    return (rgb * 255).round().astype(np.uint8)
-
 
 def badpix_map(disp: np.ndarray, gt: np.ndarray, centre: np.ndarray,
                threshold: float = 0.07, border: int = hci.EVAL_BORDER) -> np.ndarray:
@@ -45,50 +34,43 @@ def badpix_map(disp: np.ndarray, gt: np.ndarray, centre: np.ndarray,
     return image.round().astype(np.uint8)
 
 
-def _write_png(path: Path, image: np.ndarray) -> None:
-    import imageio.v3 as iio
-
-    write_atomic(path, iio.imwrite("<bytes>", image, extension=".png"))
-
-
 def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size: int = DEFAULT_BATCH,
-                         progress: bool = True, patch: PatchConfig | None = None,
-                         symmetries=None, extra_runtime_s: float = 0.0) -> dict:
+                         progress: bool = True, symmetries=None, extra_runtime_s: float = 0.0,
+                         title: str = "") -> dict:
     """Predict one light field and write its outputs under ``out_dir``.
 
     Writes ``disp_maps/<scene>.pfm`` (HCI submission format, full H x W),
-    ``runtimes/<scene>.txt`` (seconds), ``figures/<scene>_disp.png`` and, with
-    GT, ``figures/<scene>_badpix007.png`` and the metrics (with per-mask
-    figures for every ``mask_*_lowres.png``).
+    ``runtimes/<scene>.txt`` (seconds), ``figures/<scene>.png``
+    (:func:`scene_figure`) and, with symmetries, ``confidence/<scene>.pfm``.
 
     Args:
-        model: EPI-ORM model (see :func:`inference.inference_model`).
+        model: EPI-ORM model (see :func:`inference.inference_model`); its
+            config gives the patch geometry and ``input_y`` order.
         lf: the light field.
         out_dir: output folder.
         batch_size: model batch.
         progress: show a progress bar.
-        patch: patch geometry and ``input_y`` view order the weights expect
-            (``ModelConfig.patch`` from :func:`weights.load_model_file`);
-            default: the model's geometry in the training order.
-        symmetries: test-time augmentation (:func:`predict_batches`); None: off.
+        symmetries: test-time augmentation (:func:`inference.predict_maps`); None: off.
         extra_runtime_s: seconds spent on this scene before the prediction
             (test-time adaptation), counted in its runtime as the benchmark requires.
+        title: the figure's title (the weights' label).
 
     Returns:
         ``{"scene", "runtime_s", "shape", "input_y_order", "tta" (the symmetries'
-        names or None), "disparity", and with GT "metrics", "masks"}``.
+        names or None), "disparity", "confidence" (None without symmetries),
+        and with GT "metrics", "masks" and with symmetries "sparsification"}``.
     """
     out_dir = Path(out_dir)
-    patch = patch or config_from_model(model).patch
+    patch = config_from_model(model).patch
     start = time.perf_counter()
     stacks = epi.stacks_from_light_field(lf, patch)
-    disp = predict_disparity(model, stacks, batch_size=batch_size, progress=progress,
-                             symmetries=symmetries)
+    disp, confidence = predict_maps(model, stacks, batch_size=batch_size, progress=progress,
+                                    symmetries=symmetries)
     runtime = time.perf_counter() - start + extra_runtime_s
     write_pfm(out_dir / "disp_maps" / f"{lf.name}.pfm", disp)
     write_atomic(out_dir / "runtimes" / f"{lf.name}.txt", f"{runtime:.6f}\n".encode())
-    lo, hi = display_range(lf, disp)
-    _write_png(out_dir / "figures" / f"{lf.name}_disp.png", colourise(disp, lo, hi))
+    if confidence is not None:
+        write_pfm(out_dir / "confidence" / f"{lf.name}.pfm", confidence)
     names = None if symmetries is None else [symmetry.symmetry_name(s) for s in symmetries]
     result = {"scene": lf.name, "runtime_s": runtime, "shape": list(disp.shape),
               "input_y_order": patch.input_y_order, "tta": names}
@@ -96,10 +78,69 @@ def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size
         result["metrics"] = metrics.compute_metrics(disp, lf.gt_disp)
         result["masks"] = {name: metrics.compute_metrics(disp, lf.gt_disp, mask=mask)
                            for name, mask in sorted(lf.masks.items())}
-        _write_png(out_dir / "figures" / f"{lf.name}_badpix007.png",
-                   badpix_map(disp, lf.gt_disp, lf.centre))
+        if confidence is not None:
+            result["sparsification"] = metrics.sparsification(disp, lf.gt_disp, confidence)
+    figure = scene_figure(lf, disp, result.get("metrics"), confidence, title)
+    write_atomic(out_dir / "figures" / f"{lf.name}.png", figure_png(figure))
     result["disparity"] = disp
+    result["confidence"] = confidence
     return result
+
+
+def scene_figure(lf: LightField, disp: np.ndarray, scores: dict | None = None,
+                 confidence: np.ndarray | None = None, title: str = ""):
+    """A scene's figure: the centre view, the disparity (colour bar in px), with
+    GT the BadPix 0.07 error map (legend; BadPix and MSE in its title), and
+    the confidence map (colour bar) when there is one.
+
+    Returns:
+        A matplotlib ``Figure`` (no pyplot state): one axes per panel, each
+        colour bar an axes of its own labelled with its quantity.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Patch
+
+    panels = 2 + (lf.gt_disp is not None) + (confidence is not None)
+    fig = Figure(figsize=(4.2 * panels, 4.4), dpi=100)
+    FigureCanvasAgg(fig)
+    axes = list(fig.subplots(1, panels, squeeze=True))
+    fig.suptitle(f"{lf.name}" + (f" ({title})" if title else ""))
+    axes[0].imshow(lf.centre)
+    axes[0].set_title("centre view")
+    lo, hi = display_range(lf, disp)
+    image = axes[1].imshow(disp, cmap="viridis", vmin=lo, vmax=hi)
+    fig.colorbar(image, ax=axes[1], fraction=0.046, pad=0.04).set_label("disparity (px)")
+    axes[1].set_title("disparity" + (" (range of the GT)" if lf.gt_disp is not None else ""))
+    panel = 2
+    if lf.gt_disp is not None:
+        axes[panel].imshow(badpix_map(disp, lf.gt_disp, lf.centre))
+        text = (f"BadPix 0.07 {scores['badpix_0.07']:.2f}, MSE*100 {scores['mse_x100']:.3f}"
+                if scores else "error")
+        axes[panel].set_title(text)
+        axes[panel].legend(handles=[Patch(color=(0.9, 0.12, 0.12), label="|error| > 0.07 px"),
+                                    Patch(color=(0.16, 0.16, 0.16), label="not scored (border)")],
+                           loc="lower right", fontsize=8, framealpha=0.85)
+        panel += 1
+    if confidence is not None:
+        image = axes[panel].imshow(confidence, cmap="magma", vmin=0, vmax=1)
+        fig.colorbar(image, ax=axes[panel], fraction=0.046, pad=0.04).set_label(
+            "confidence (1: the 8 copies agree)")
+        axes[panel].set_title("confidence (--tta)")
+    for ax in axes:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.tight_layout()
+    return fig
+
+
+def figure_png(fig) -> bytes:
+    """A matplotlib Figure as PNG bytes."""
+    import io as stdio
+
+    buffer = stdio.BytesIO()
+    fig.savefig(buffer, format="png")
+    return buffer.getvalue()
 
 
 def display_range(lf: LightField, disp: np.ndarray) -> tuple[float, float]:
@@ -125,8 +166,6 @@ def comparison_figure(lf: LightField, entries: list, path) -> None:
         entries: ``[(label, disparity (H, W), metrics dict or None), ...]``.
         path: output PNG.
     """
-    import io as stdio
-
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -152,9 +191,7 @@ def comparison_figure(lf: LightField, entries: list, path) -> None:
     for ax in axes.ravel():
         ax.set_axis_off()
     fig.tight_layout()
-    buffer = stdio.BytesIO()
-    fig.savefig(buffer, format="png")
-    write_atomic(Path(path), buffer.getvalue())
+    write_atomic(Path(path), figure_png(fig))
 
 
 def _means_by_weights(results: list) -> dict:

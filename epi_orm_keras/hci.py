@@ -36,6 +36,13 @@ BENCHMARK_SCENES = {
 }
 """The benchmark's scenes by category folder."""
 
+SUBMISSION_SCENES = (BENCHMARK_SCENES["stratified"] + BENCHMARK_SCENES["training"]
+                     + BENCHMARK_SCENES["test"])
+"""The scenes a benchmark submission holds (the web evaluation scores these 12)."""
+
+SUBMISSION_SHAPE = (512, 512)
+"""The size of every map in a submission."""
+
 TRAINING_SCENES = BENCHMARK_SCENES["additional"]
 """The 16 scenes the paper trains on (Sec. 4.1)."""
 

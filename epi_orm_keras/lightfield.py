@@ -278,17 +278,25 @@ def _locate_views(path: Path, names: list[str], wanted) -> dict:
 # ------------------------------------------------------------------- scene lookup
 
 
+def _data_dir_candidates() -> tuple[Path, ...]:
+    return (Path("hci_dataset"), Path("..") / "shared" / "hci_dataset",
+            Path(__file__).resolve().parents[2] / "shared" / "hci_dataset")
+
+
 def default_data_dir() -> Path | None:
     """The HCI dataset root: ``$EPI_ORM_DATA``, else ``./hci_dataset`` or a
     ``shared/hci_dataset`` folder beside the checkout when they exist, else None."""
     env = os.environ.get(DATA_ENV)
     if env:
         return Path(env)
-    for candidate in (Path("hci_dataset"), Path("..") / "shared" / "hci_dataset",
-                      Path(__file__).resolve().parents[2] / "shared" / "hci_dataset"):
-        if candidate.is_dir():
-            return candidate
-    return None
+    return next((c for c in _data_dir_candidates() if c.is_dir()), None)
+
+
+def data_dir_hint() -> str:
+    """What to set when no dataset folder is found, and where it was looked for."""
+    looked = ", ".join(str(c) for c in dict.fromkeys(_data_dir_candidates()))
+    return (f"pass --data-dir or export {DATA_ENV}=<folder holding training/, additional/, "
+            f"stratified/>; {DATA_ENV} is not set and none of {looked} exists")
 
 
 def resolve_data_dir(data_dir=None) -> Path | None:

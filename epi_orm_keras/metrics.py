@@ -80,3 +80,61 @@ def summarise_errors(err: np.ndarray) -> dict:
 def finite(value) -> bool:
     """True for a number that is not None, NaN or infinite (an epoch loss, a score)."""
     return value is not None and math.isfinite(float(value))
+
+
+SPARSIFICATION_FRACTIONS = (0.25, 0.5, 0.75, 0.9, 1.0)
+"""The shares of most confident pixels that tables report."""
+
+SPARSIFICATION_KEYS = ("badpix_0.07", "mse_x100")
+"""The figures a sparsification curve follows."""
+
+
+def sparsification(disp, gt, confidence, border: int = EVAL_BORDER, mask=None,
+                   steps: int = 100) -> dict:
+    """The sparsification curve of a confidence map and its area against the oracle's.
+
+    Pixels are ranked by confidence (most confident first) and each figure is
+    computed on the most confident share; the oracle ranks them by their true
+    error. AUSE (area under the sparsification error) is the mean gap between
+    the two curves over the shares 1/steps, 2/steps, ..., 1, in the figure's
+    units: 0 for a confidence that ranks as the error does.
+
+    Args:
+        disp, gt, border, mask: as :func:`compute_metrics`.
+        confidence: (H, W), higher where the estimate is trusted more.
+        steps: shares on which the area is computed.
+
+    Returns:
+        ``{"fractions": SPARSIFICATION_FRACTIONS, key: [figure per fraction],
+        "oracle_" + key: [...], "ause_" + key: float}`` for each of
+        :data:`SPARSIFICATION_KEYS`.
+    """
+    disp, gt, confidence = (np.asarray(a, dtype=np.float64) for a in (disp, gt, confidence))
+    if not disp.shape == gt.shape == confidence.shape:
+        raise ValueError(f"shapes differ: estimate {disp.shape}, GT {gt.shape}, "
+                         f"confidence {confidence.shape}")
+    keep = (evaluation_mask(gt.shape, border, mask) & np.isfinite(disp) & np.isfinite(gt)
+            & np.isfinite(confidence))
+    err = np.abs(disp - gt)[keep]
+    if not err.size:
+        raise ValueError("no pixel to rank: every evaluated pixel is masked or not finite")
+    by_confidence = err[np.argsort(-confidence[keep], kind="stable")]
+    by_error = np.sort(err)
+    counts = np.arange(1, err.size + 1)
+
+    def curves(ranked):
+        return {"badpix_0.07": 100.0 * np.cumsum(ranked > 0.07) / counts,
+                "mse_x100": 100.0 * np.cumsum(ranked ** 2) / counts}
+
+    def at(curve, fraction):
+        return float(curve[max(1, math.ceil(fraction * err.size)) - 1])
+
+    ranked, oracle = curves(by_confidence), curves(by_error)
+    grid = np.arange(1, steps + 1) / steps
+    result = {"fractions": list(SPARSIFICATION_FRACTIONS)}
+    for key in SPARSIFICATION_KEYS:
+        result[key] = [at(ranked[key], f) for f in SPARSIFICATION_FRACTIONS]
+        result[f"oracle_{key}"] = [at(oracle[key], f) for f in SPARSIFICATION_FRACTIONS]
+        result[f"ause_{key}"] = float(np.mean([at(ranked[key], f) - at(oracle[key], f)
+                                               for f in grid]))
+    return result

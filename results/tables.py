@@ -12,7 +12,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 
-WEIGHTS_LABELS = {"weights/epi_orm_hci.keras": "bundled",
+WEIGHTS_LABELS = {"weights/epi_orm_hci.keras": "bundled",   # the bundled preset, as the records name it
                   "runs/long17/best.keras": "long17 best.keras",
                   "runs/long17/last.keras": "long17 last.keras"}
 """Row labels of the weights files the records name."""

@@ -1,5 +1,5 @@
-"""The committed weights reproduce the cotton figures recorded in
-weights/epi_orm_hci.results.json (and RESULTS.md).
+"""The bundled preset reproduces the cotton figures recorded in its
+metadata.json (and RESULTS.md).
 
 The full 512x512 map takes minutes on a 2-core CPU, so the test predicts every
 5th row and column of the evaluated region (9,409 pixels, each an independent
@@ -17,25 +17,25 @@ import numpy as np
 import pytest
 
 from epi_orm_keras.metrics import HCI_KEYS as KEYS
+from epi_orm_keras.presets import BUNDLED_PRESET, METADATA_FILE, PRESET_DIR, WEIGHTS_FILE
 
 ROOT = Path(__file__).resolve().parents[1]
-WEIGHTS = ROOT / "weights" / "epi_orm_hci.keras"
-RECORD = ROOT / "weights" / "epi_orm_hci.results.json"
+
+WEIGHTS = PRESET_DIR / BUNDLED_PRESET / WEIGHTS_FILE
+RECORD = PRESET_DIR / BUNDLED_PRESET / METADATA_FILE
 
 
 @pytest.mark.slow
 def test_bundled_weights_reproduce_cotton(data_dir):
-    if not WEIGHTS.is_file():
-        pytest.skip(f"no bundled weights at {WEIGHTS}")
     from epi_orm_keras import epi, hci, inference, lightfield, metrics, symmetry
     from epi_orm_keras.weights import load_model_file
 
     record = json.loads(RECORD.read_text())
     # The record describes this very file.
-    assert record["weights"] == WEIGHTS.relative_to(ROOT).as_posix()
-    assert hashlib.sha256(WEIGHTS.read_bytes()).hexdigest() == record["sha256"]
+    assert record["preset"] == BUNDLED_PRESET
+    assert hashlib.sha256(WEIGHTS.read_bytes()).hexdigest() == record["weights_sha256"]
     assert record["validation"] not in hci.TEST_SCENES
-    model = load_model_file(WEIGHTS)
+    model = load_model_file(BUNDLED_PRESET)
     cfg = model.model_config
     assert cfg.input_y_order == "top-first"              # trained on the training layout
     model = inference.inference_model(model)             # as evaluate.py predicts

@@ -62,8 +62,7 @@ def test_run_flags_are_train_configs_with_the_gpu_defaults(tmp_path):
     assert cfg.model.filters == 16 and cfg.data.refocus == 2 and cfg.data.synthetic == 8
     assert (cfg.lr_schedule, cfg.precision, cfg.seed, cfg.epochs) == ("cosine", "bf16", 17, 8)
     assert cfg.data.data_dir == str(tmp_path / "b" / "hci")
-    assert cfg.run_dir == str(tmp_path / "scratch" / "run") and cfg.init_weights.endswith(
-        "epi_orm_hci.keras")
+    assert cfg.run_dir == str(tmp_path / "scratch" / "run") and cfg.init_weights == "epi_orm_hci"
     script.main(["run", "--out", str(tmp_path / "o"), "--init-weights", "none"])
     assert script.run_config(seen["args"], tmp_path).init_weights is None
     with pytest.raises(SystemExit):
