@@ -355,7 +355,7 @@ class EPIORM(keras.Model):
         folder = preset_folder(preset)
         if folder is None:
             raise PresetError(f"{preset}: no such preset (bundled: {', '.join(preset_names())})")
-        return load_preset(folder)
+        return load_preset(folder, cls)
 
     def save_to_preset(self, preset_dir, metadata: dict | None = None):
         """Write this model as a preset folder (:func:`presets.save_preset`)."""

@@ -63,15 +63,17 @@ def read_metadata(name_or_path) -> dict:
     return json.loads(path.read_text(encoding="utf-8")) if path.is_file() else {}
 
 
-def load_preset(folder):
-    """The :class:`~epi_orm_keras.model.EPIORM` of a preset folder.
+def load_preset(folder, cls=None):
+    """The model of a preset folder (with its weights).
+
+    Args:
+        folder: the preset folder.
+        cls: the class the model must be (the caller's :class:`~epi_orm_keras.model.EPIORM`).
 
     Raises:
-        PresetError: the config is not an EPI-ORM model, or the weights do not fit it.
+        PresetError: the config is not a model of ``cls``, or the weights do not fit it.
     """
     import keras
-
-    from .model import EPIORM
 
     folder = Path(folder)
     try:
@@ -79,9 +81,9 @@ def load_preset(folder):
         model = keras.saving.deserialize_keras_object(config)
     except Exception as exc:
         raise PresetError(f"{folder / CONFIG_FILE}: cannot build the model: {exc}") from None
-    if not isinstance(model, EPIORM):
+    if cls is not None and not isinstance(model, cls):
         raise PresetError(f"{folder / CONFIG_FILE}: holds a {type(model).__name__}, "
-                          "not an EPI-ORM model")
+                          f"not an EPI-ORM model ({cls.__name__})")
     try:
         model.load_weights(folder / WEIGHTS_FILE)
     except Exception as exc:
@@ -106,7 +108,7 @@ def save_preset(model, folder, metadata: dict | None = None) -> Path:
     """
     import keras
 
-    from . import __version__
+    from epi_orm_keras import __version__
 
     folder = Path(folder)
     if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):

@@ -347,7 +347,7 @@ def load_model_file(path, input_y_order: str | None = None, aux_heads: bool = Fa
     try:
         folder = preset_folder(path)
         if folder is not None:
-            return _with_order(load_preset(folder), input_y_order)
+            return _with_order(load_preset(folder, EPIORM), input_y_order)
     except PresetError as exc:
         raise WeightsError(str(exc)) from None
     path = Path(path)

@@ -142,11 +142,15 @@ def test_cli_start_is_quiet(tmp_path):
 
     root = Path(__file__).resolve().parents[1]
     env = {k: v for k, v in os.environ.items() if k != "TF_CPP_MIN_LOG_LEVEL"}
-    proc = subprocess.run([sys.executable, str(root / "evaluate.py"), "--weights",
-                           str(tmp_path / "none.weights.h5")], capture_output=True, text=True,
+    bad = tmp_path / "bad.keras"
+    bad.write_text("not a zip")
+    proc = subprocess.run([sys.executable, str(root / "evaluate.py"), "--weights", str(bad),
+                           "--synthetic"], capture_output=True, text=True,
                           timeout=300, env=env, cwd=tmp_path)
     assert proc.returncode == 2
-    assert proc.stderr.strip() == f"error: {tmp_path / 'none.weights.h5'}: weights file not found"
+    assert "precision" in proc.stdout                 # Keras started before the load failed
+    assert proc.stderr.strip() == (f"error: {bad}: not a complete .keras file (a .keras file is "
+                                   "a zip archive; this one is truncated or damaged)")
 
 
 # ------------------------------------------------------------ scene metadata

@@ -26,7 +26,7 @@ def test_cli_flags_are_the_config_fields_with_their_defaults(capsys):
     with pytest.raises(SystemExit):
         evaluate_cli.parse_args(["--help"])
     text = " ".join(capsys.readouterr().out.split())
-    assert "(default: 512)" in text and "(default: outputs/eval)" in text
+    assert "(default: 512)" in text and "(default: outputs/eval, or outputs/eval_N" in text
 
 
 def _main(capsys, *args):

@@ -8,15 +8,15 @@ PACKAGE = Path(__file__).resolve().parents[1] / "epi_orm_keras"
 LAYERS = (
     ("hci", "runtime", "cli", "layers", "locks"),    # facts, process set-up, flags, locks
     ("config",),                                      # every setting and CLI default (no Keras)
-    ("formats",),                                     # PFM, parameters.cfg, atomic writes
-    ("lightfield", "metrics"),                        # files and scores
+    ("formats", "presets"),                           # PFM, parameters.cfg, atomic writes; presets
+    ("lightfield", "metrics", "submission"),          # files, scores, the benchmark's zip
     ("epi", "refocus", "symmetry"),                   # patches, EPIR, the 8 symmetries
     ("synthetic",),
     ("sources",),
     ("cache",),
     ("sampling", "model", "optimizer"),
     ("weights", "inference"),
-    ("evaluation", "run_folder"),
+    ("evaluation", "run_folder", "prediction"),
     ("validation", "callbacks"),
     ("training",),
 )
