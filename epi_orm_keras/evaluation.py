@@ -74,13 +74,17 @@ def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size
     names = None if symmetries is None else [symmetry.symmetry_name(s) for s in symmetries]
     result = {"scene": lf.name, "runtime_s": runtime, "shape": list(disp.shape),
               "input_y_order": patch.input_y_order, "tta": names}
-    if lf.gt_disp is not None:
+    if lf.gt_disp is not None and min(disp.shape) <= 2 * hci.EVAL_BORDER:
+        result["unscored"] = (f"{disp.shape[0]}x{disp.shape[1]} leaves no pixel inside the "
+                              f"benchmark's {hci.EVAL_BORDER}-pixel border")
+    elif lf.gt_disp is not None:
         result["metrics"] = metrics.compute_metrics(disp, lf.gt_disp)
         result["masks"] = {name: metrics.compute_metrics(disp, lf.gt_disp, mask=mask)
                            for name, mask in sorted(lf.masks.items())}
         if confidence is not None:
             result["sparsification"] = metrics.sparsification(disp, lf.gt_disp, confidence)
-    figure = scene_figure(lf, disp, result.get("metrics"), confidence, title)
+    figure = scene_figure(lf, disp, result.get("metrics"), confidence, title,
+                          scored="metrics" in result)
     write_atomic(out_dir / "figures" / f"{lf.name}.png", figure_png(figure))
     result["disparity"] = disp
     result["confidence"] = confidence
@@ -88,7 +92,7 @@ def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size
 
 
 def scene_figure(lf: LightField, disp: np.ndarray, scores: dict | None = None,
-                 confidence: np.ndarray | None = None, title: str = ""):
+                 confidence: np.ndarray | None = None, title: str = "", scored: bool = True):
     """A scene's figure: the centre view, the disparity (colour bar in px), with
     GT the BadPix 0.07 error map (legend; BadPix and MSE in its title), and
     the confidence map (colour bar) when there is one.
@@ -101,7 +105,8 @@ def scene_figure(lf: LightField, disp: np.ndarray, scores: dict | None = None,
     from matplotlib.figure import Figure
     from matplotlib.patches import Patch
 
-    panels = 2 + (lf.gt_disp is not None) + (confidence is not None)
+    with_gt = lf.gt_disp is not None and scored
+    panels = 2 + with_gt + (confidence is not None)
     fig = Figure(figsize=(4.2 * panels, 4.4), dpi=100)
     FigureCanvasAgg(fig)
     axes = list(fig.subplots(1, panels, squeeze=True))
@@ -113,7 +118,7 @@ def scene_figure(lf: LightField, disp: np.ndarray, scores: dict | None = None,
     fig.colorbar(image, ax=axes[1], fraction=0.046, pad=0.04).set_label("disparity (px)")
     axes[1].set_title("disparity" + (" (range of the GT)" if lf.gt_disp is not None else ""))
     panel = 2
-    if lf.gt_disp is not None:
+    if with_gt:
         axes[panel].imshow(badpix_map(disp, lf.gt_disp, lf.centre))
         text = (f"BadPix 0.07 {scores['badpix_0.07']:.2f}, MSE*100 {scores['mse_x100']:.3f}"
                 if scores else "error")
@@ -259,9 +264,11 @@ def format_table(results: list) -> str:
                 m = r["metrics"]
                 figures = "".join(f"{m[k]:>9.3f}" for k in metrics.HCI_KEYS)
             else:
-                figures = f"{'no GT':>9}{'':>27}"
+                figures = f"{'too small' if 'unscored' in r else 'no GT':>9}{'':>27}"
             lines.append(f"{scene:<14}{r.get('weights') or '-':<{wide + 2}}"
                          f"{r.get('input_y_order', '-'):<14}{figures}{r['runtime_s']:>9.1f}")
+            if "sparsification" in r:
+                lines.extend(_sparsification_lines(r["sparsification"]))
         paper = hci.PAPER_RESULTS.get(scene, {}).get("EPI-ORM")
         if paper:
             lines.append(f"{scene:<14}{'paper EPI-ORM':<{wide + 2}}{'':<14}{paper[0]:>9.3f}"
@@ -271,3 +278,14 @@ def format_table(results: list) -> str:
             lines.append(f"{'mean':<14}{label or '-':<{wide + 2}}{'':<14}"
                          + "".join(f"{means[k]:>9.3f}" for k in metrics.HCI_KEYS))
     return "\n".join(lines)
+
+
+def _sparsification_lines(curve: dict) -> list[str]:
+    """The table's lines for a sparsification curve (:func:`metrics.sparsification`)."""
+    shares = " / ".join(f"{round(100 * f)}" for f in curve["fractions"])
+    lines = [f"  most confident {shares} % of pixels:"]
+    for key, name in (("badpix_0.07", "BadPix 0.07"), ("mse_x100", "MSE*100")):
+        values = " / ".join(f"{v:.2f}" if key.startswith("badpix") else f"{v:.3f}"
+                            for v in curve[key])
+        lines.append(f"    {name:<12}{values}   (AUSE {curve[f'ause_{key}']:.3f})")
+    return lines

@@ -1,6 +1,10 @@
+import dataclasses
 import json
+import os
 import re
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import imageio.v3 as iio
@@ -33,8 +37,9 @@ def _main(capsys, *args):
     """evaluate.main in this process (no interpreter start): (exit code, stdout, stderr)."""
     from epi_orm_keras.commands import evaluate as evaluate_cli
 
+    args = list(args) if "--precision" in args else ["--precision", "fp32", *args]
     try:
-        code = evaluate_cli.main(list(args))
+        code = evaluate_cli.main(args)
     except SystemExit as exc:          # argparse errors
         code = exc.code
     captured = capsys.readouterr()
@@ -95,14 +100,15 @@ def test_cli_synthetic_flag_and_fallback(tmp_path, monkeypatch):
     one; with nothing named and no dataset anywhere it is the fallback."""
     from epi_orm_keras.commands import evaluate as evaluate_cli
 
-    lfs = evaluate_cli._light_fields(evaluate_cli.parse_args(["--synthetic", "--synthetic-seed",
-                                                              "4"]))
+    lfs = evaluate_cli._light_fields(*evaluate_cli._scene_sources(evaluate_cli.parse_args(
+        ["--synthetic", "--synthetic-seed", "4"])))
     lf = next(lfs)
     assert lf.name == "synthetic_4" and lf.gt_disp.shape == (512, 512)
     assert next(lfs, None) is None
     monkeypatch.delenv(lightfield.DATA_ENV, raising=False)
     monkeypatch.setattr(lightfield, "default_data_dir", lambda: None)
-    assert next(evaluate_cli._light_fields(evaluate_cli.parse_args([]))).name == "synthetic_0"
+    generated, paths = evaluate_cli._scene_sources(evaluate_cli.parse_args([]))
+    assert next(evaluate_cli._light_fields(generated, paths)).name == "synthetic_0"
 
 
 def test_weights_labels():
@@ -162,8 +168,7 @@ def test_cli_boxes_stand_in_compares_two_weights(small_weights, make_tiny_weight
         assert maps[label].shape == (SIDE, SIDE) and np.isfinite(maps[label]).all()
         runtime = (out / label / "runtimes" / "boxes.txt").read_text()
         assert runtime == f"{scene['runtime_s']:.6f}\n" and scene["runtime_s"] > 0
-        for figure in ("boxes_disp.png", "boxes_badpix007.png"):
-            assert iio.imread(out / label / "figures" / figure).shape == (SIDE, SIDE, 3)
+        assert iio.imread(out / label / "figures" / "boxes.png").ndim == 3
         assert set(scene["masks"]) == {"discontinuities", "planes", "smooth_surfaces"}
         assert scene["metrics"]["mse_x100"] == pytest.approx(metrics.mse100(maps[label], gt))
         assert scene["metrics"]["badpix_0.07"] == pytest.approx(metrics.badpix(maps[label], gt, 0.07))
@@ -187,14 +192,16 @@ def test_cli_tta_writes_the_symmetry_median(spread_weights, data_dir, tmp_path, 
     from epi_orm_keras import inference, symmetry
     from epi_orm_keras.weights import load_model_file
 
-    scene = tmp_path / "cotton32"
-    _cropped_copy(data_dir / "training" / "cotton", scene, 32)
+    from epi_orm_keras import metrics
+
+    scene = tmp_path / "cotton40"
+    _cropped_copy(data_dir / "training" / "cotton", scene, 40)
     out = tmp_path / "out"
     code, stdout, err = _main(capsys, "--lf-dir", str(scene), "--weights", str(spread_weights),
                               "--out", str(out), "--tta", "--no-progress")
     assert code == 0, err[-3000:]
     assert "--tta: each pixel the median over 8 symmetric copies" in stdout
-    got = formats.read_pfm(out / "disp_maps" / "cotton32.pfm")
+    got = formats.read_pfm(out / "disp_maps" / "cotton40.pfm")
     model = load_model_file(spread_weights)
     stacks = epi.stacks_from_light_field(lightfield.read_light_field(scene))
     want = inference.predict_disparity(model, stacks, progress=False,
@@ -204,6 +211,19 @@ def test_cli_tta_writes_the_symmetry_median(spread_weights, data_dir, tmp_path, 
     assert np.abs(got - plain).mean() > 1e-3                 # 100x the tolerance
     summary = json.loads((out / "metrics.json").read_text())
     assert summary["scenes"][0]["tta"] == [symmetry.symmetry_name(s) for s in symmetry.SYMMETRIES]
+    # The confidence map: the spread of the same 8 copies, and its sparsification curve.
+    confidence = formats.read_pfm(out / "confidence" / "cotton40.pfm")
+    ys, xs = np.array([0, 17, 39]), np.array([0, 22, 39])
+    px, py = epi.cut_patch_pairs(stacks, ys, xs)
+    copies = inference.symmetric_predictions(model, px, py, 512, symmetry.SYMMETRIES)
+    np.testing.assert_allclose(confidence[ys, xs], inference.tta_confidence(copies), atol=1e-5)
+    curve = summary["scenes"][0]["sparsification"]
+    gt = formats.read_pfm(scene / "gt_disp_lowres.pfm")
+    assert curve == pytest.approx(metrics.sparsification(got, gt, confidence))
+    assert curve["badpix_0.07"][-1] == pytest.approx(summary["scenes"][0]["metrics"]["badpix_0.07"])
+    table = (out / "table.txt").read_text()
+    assert "most confident 25 / 50 / 75 / 90 / 100 % of pixels:" in table
+    assert f"(AUSE {curve['ause_badpix_0.07']:.3f})" in table
 
 
 def test_cli_keeps_finished_scenes_when_a_later_one_fails(small_weights, data_dir, tmp_path,
@@ -276,3 +296,110 @@ def test_cli_keras2_file_uses_the_test_script_layout(data_dir, tmp_path, capsys)
         summary = json.loads((out / "metrics.json").read_text())
         assert summary["weights"][0]["input_y_order"] == order
         assert summary["scenes"][0]["input_y_order"] == order
+
+
+def test_cli_never_mixes_two_runs_in_one_folder(small_weights, tmp_path, capsys):
+    """A second run into an explicit --out is refused and leaves the first's
+    files byte-identical; --overwrite empties it first; with no --out a run
+    beside an earlier one writes the next free folder."""
+    scene = tmp_path / "s"
+    from epi_orm_keras import synthetic
+
+    lf = synthetic.generate_light_field(2, synthetic.SyntheticConfig(height=36, width=36,
+                                                                     min_size=8, max_size=20))
+    scene.mkdir()
+    for (row, col), view in lf.views.items():
+        iio.imwrite(scene / lightfield.view_file_name(row, col), view)
+    out = tmp_path / "out"
+    args = ["--lf-dir", str(scene), "--weights", str(small_weights), "--no-progress",
+            "--precision", "fp32"]
+    assert _main(capsys, *args, "--out", str(out))[0] == 0
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    code, _, err = _main(capsys, *args, "--out", str(out))
+    assert code == 2 and f"--out {out}: already holds an evaluation" in err and "--overwrite" in err
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    (out / "stray.txt").write_text("from another run")
+    code, stdout, _ = _main(capsys, *args, "--out", str(out), "--overwrite")
+    assert code == 0 and f"--overwrite: emptying {out}" in stdout
+    assert not (out / "stray.txt").exists() and (out / "disp_maps" / "s.pfm").is_file()
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        assert _main(capsys, *args)[0] == 0
+        code, stdout, _ = _main(capsys, *args)
+    finally:
+        os.chdir(cwd)
+    assert code == 0 and "writing eval_2 beside it" in stdout
+    assert (tmp_path / "outputs" / "eval_2" / "disp_maps" / "s.pfm").is_file()
+
+
+def test_bad_names_are_refused_before_keras_starts(tmp_path):
+    """A typo in a scene name, a missing --lf-dir or weights file, and no
+    dataset folder: one line each, and TensorFlow never imported."""
+    script = ("import sys\n"
+              "from epi_orm_keras.commands import evaluate\n"
+              "codes = [evaluate.main(a) for a in (['--scene', 'cottn'], ['--lf-dir', 'nowhere'],"
+              " ['--weights', 'none.keras'], ['--scene', 'cotton', '--data-dir', 'no_data'])]\n"
+              "print(codes, 'tensorflow' in sys.modules, 'keras' in sys.modules)\n")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1])
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          env=env, cwd=tmp_path, timeout=60)
+    assert proc.stdout.split("\n")[-2] == "[2, 2, 2, 2] False False", proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert lines[0].startswith("error: unknown scene 'cottn'")
+    assert lines[1] == "error: --lf-dir nowhere: light-field folder not found"
+    assert lines[2] == "error: --weights none.keras: no such file or preset"
+    assert lines[3] == "error: --data-dir no_data: dataset folder not found"
+
+
+def test_missing_data_folder_names_the_flag_the_variable_and_where_it_looked(monkeypatch):
+    from epi_orm_keras import lightfield
+
+    monkeypatch.delenv("EPI_ORM_DATA", raising=False)
+    hint = lightfield.data_dir_hint()
+    assert "--data-dir" in hint and "export EPI_ORM_DATA=" in hint
+    assert "hci_dataset" in hint and "none of" in hint
+
+
+def test_scene_figure_has_every_panel_and_colour_bar(synthetic_small):
+    """With GT and a confidence map: centre view, disparity, error map (legend,
+    scores in its title), confidence; each map's colour bar labelled."""
+    from epi_orm_keras import evaluation
+
+    disp = synthetic_small.gt_disp + 0.1
+    confidence = np.full(disp.shape, 0.5, np.float32)
+    scores = {"badpix_0.07": 12.34, "mse_x100": 1.5}
+    fig = evaluation.scene_figure(synthetic_small, disp, scores, confidence, "tiny")
+    axes = fig.axes
+    panels = [ax for ax in axes if ax.get_title()]
+    assert [ax.get_title() for ax in panels] == [
+        "centre view", "disparity (range of the GT)", "BadPix 0.07 12.34, MSE*100 1.500",
+        "confidence (--tta)"]
+    bars = [ax for ax in axes if not ax.get_title()]
+    assert [ax.get_ylabel() for ax in bars] == ["disparity (px)",
+                                                "confidence (1: the 8 copies agree)"]
+    legend = panels[2].get_legend()
+    assert [t.get_text() for t in legend.get_texts()] == ["|error| > 0.07 px",
+                                                          "not scored (border)"]
+    assert fig._suptitle.get_text() == f"{synthetic_small.name} (tiny)"
+    lo, hi = panels[1].images[0].get_clim()
+    assert (lo, hi) == (float(np.nanmin(synthetic_small.gt_disp)),
+                        float(np.nanmax(synthetic_small.gt_disp)))
+    plain = evaluation.scene_figure(dataclasses.replace(synthetic_small, gt_disp=None), disp)
+    assert [ax.get_title() for ax in plain.axes if ax.get_title()] == ["centre view", "disparity"]
+
+
+@pytest.mark.slow
+def test_cli_submission_checks_before_zipping(small_weights, data_dir, tmp_path, capsys):
+    """--submission of a scene the benchmark does not score: refused in one
+    line, no zip; a .zip name is required at parse time."""
+    scene = tmp_path / "cotton40"
+    _cropped_copy(data_dir / "training" / "cotton", scene, 40)
+    code, _, err = _main(capsys, "--lf-dir", str(scene), "--weights", str(small_weights),
+                         "--out", str(tmp_path / "o"), "--no-progress", "--submission",
+                         str(tmp_path / "s.zip"))
+    assert code == 2 and "'cotton40' is not one the benchmark scores" in err
+    assert not (tmp_path / "s.zip").exists()
+    code, _, err = _main(capsys, "--submission", str(tmp_path / "s.tar"))
+    assert code == 2 and "expected a .zip file name" in err

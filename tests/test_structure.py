@@ -70,7 +70,7 @@ def test_the_core_imports_no_experiment():
     """Neither the package nor the two CLIs import experiments/: a study plugs
     in from above (training.TrainingHooks, evaluate.main(scene_model=...))."""
     root = PACKAGE.parent
-    files = sorted(PACKAGE.glob("*.py")) + [root / "train.py", root / "evaluate.py"]
+    files = sorted(PACKAGE.glob("**/*.py")) + [root / "train.py", root / "evaluate.py"]
     assert [p.name for p in files if "experiments" in _imports_anywhere(p)] == []
 
 

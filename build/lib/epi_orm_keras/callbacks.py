@@ -1,0 +1,190 @@
+"""The Keras callbacks of a training run (paper Sec. 4.1's loop, with this
+project's run folder): the step count, checkpoints, ``best.keras`` /
+``last.keras`` and the divergence stop (:class:`RunCheckpoint`), a clean stop
+on SIGTERM/SIGINT (:class:`StopOnSignal`) and ``progress.png``
+(:class:`ProgressPlot`). The run folder's layout is :mod:`epi_orm_keras.run_folder`'s;
+validation and precise BN are :mod:`epi_orm_keras.validation`'s.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import time
+from pathlib import Path
+
+import keras
+
+from .formats import atomic_path, write_atomic
+from .metrics import finite
+from .run_folder import (TrainingInterrupted, learning_rate, model_bytes, read_log,
+                         save_checkpoint, save_model_atomic)
+
+DIVERGENCE_FACTOR = 10.0
+"""A running epoch loss above this multiple of the run's lowest epoch loss is
+divergence: the run stops without saving, so the last good checkpoints stay."""
+
+def plot_progress(rows: list, path: Path) -> None:
+    """PNG of training loss and validation BadPix 0.07 per epoch (rows of log.csv)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    epochs = [int(r["epoch"]) + 1 for r in rows]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(9, 3.5))
+    ax1.plot(epochs, [float(r["loss"]) for r in rows], "o-", label="train MAE")
+    ax1.plot(epochs, [float(r["val_mae"]) for r in rows], "s-", label="val MAE")
+    ax1.set_xlabel("epoch")
+    ax1.set_ylabel("MAE (px)")
+    ax1.legend()
+    ax2.plot(epochs, [float(r["val_badpix_0.07"]) for r in rows], "o-", color="C3")
+    ax2.set_xlabel("epoch")
+    ax2.set_ylabel("val BadPix 0.07 (%)")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=90)
+    plt.close(fig)
+
+
+class RunCheckpoint(keras.callbacks.Callback):
+    """The run folder's state: step counting, a checkpoint every
+    ``checkpoint_every`` steps and at each epoch end, ``best.keras`` (lowest
+    ``monitor``) and ``last.keras``; adds ``step``, ``seconds`` and ``lr``
+    to the epoch logs and makes ``loss`` the mean over the whole epoch when the
+    epoch began before a resume. Must come after :class:`HCIValidation`.
+
+    Args:
+        run_dir: the run folder.
+        state: the run state (``step``, ``epochs_done``, ``best``, ``elapsed``,
+            ``run_id``, ``epoch_loss_sum``, ``epoch_loss_count``), updated in place.
+        checkpoint_every: steps between mid-epoch checkpoints.
+    """
+
+    def __init__(self, run_dir: Path, state: dict, checkpoint_every: int, log=print,
+                 monitor: str = "val_badpix_0.07", ema: bool = False):
+        super().__init__()
+        self.run_dir, self.state, self.every, self.log = Path(run_dir), state, checkpoint_every, log
+        self.monitor, self.ema = monitor, ema
+        self._segment_start = self._started = None
+        self.saved_step = None
+
+    def on_train_begin(self, logs=None):
+        self._started = time.perf_counter() - self.state["elapsed"]
+
+    def on_epoch_begin(self, epoch, logs=None):
+        self._segment_start = self.state["step"]
+
+    def _running_loss(self, logs) -> tuple[float, int]:
+        """(sum, count) of the batch losses of the current epoch so far."""
+        seen = self.state["step"] - self._segment_start
+        mean = float(logs.get("loss", 0.0)) if logs else 0.0
+        return (self.state["epoch_loss_sum"] + mean * seen,
+                self.state["epoch_loss_count"] + seen)
+
+    def _diverged(self, loss) -> bool:
+        """Stop the run (no save) when ``loss`` is far above the run's lowest epoch loss."""
+        lowest = self.state.get("lowest_loss")
+        if lowest is None or loss <= DIVERGENCE_FACTOR * lowest:
+            return False
+        self.log(f"step {self.state['step']}: loss {loss:.4g} is over {DIVERGENCE_FACTOR:g}x the "
+                 f"run's lowest epoch loss ({lowest:.4g}): diverged; stopping without saving "
+                 "(lower --lr and --resume from the last checkpoint)")
+        self.model.stop_training = True
+        return True
+
+    def on_train_batch_end(self, batch, logs=None):
+        self.state["step"] += 1
+        if not finite((logs or {}).get("loss")):
+            return
+        last_of_epoch = batch + 1 == self.params.get("steps")
+        if not last_of_epoch and self.state["step"] % self.every == 0:
+            if not self._diverged(float(logs["loss"])):
+                self.save(logs)
+
+    def save(self, logs=None) -> None:
+        """Checkpoint now (mid-epoch: with the epoch's running loss)."""
+        if self.saved_step == self.state["step"]:
+            return
+        total, count = self._running_loss(logs)
+        state = dict(self.state, epoch_loss_sum=total, epoch_loss_count=count,
+                     elapsed=time.perf_counter() - self._started, ema_in_model=False)
+        save_checkpoint(self.run_dir, self.model, state)
+        self.saved_step = self.state["step"]
+
+    def on_epoch_end(self, epoch, logs=None):
+        logs = logs if logs is not None else {}
+        if not finite(logs.get("loss")):
+            self.log(f"epoch {epoch + 1}: loss {logs.get('loss')}: not saved")
+            return
+        total, count = self._running_loss(logs)
+        if self._diverged(total / max(count, 1)):
+            return
+        lowest = min(total / max(count, 1), self.state.get("lowest_loss") or math.inf)
+        self.state.update(epochs_done=epoch + 1, epoch_loss_sum=0.0, epoch_loss_count=0,
+                          elapsed=time.perf_counter() - self._started, lowest_loss=lowest)
+        logs.update(loss=total / max(count, 1), step=self.state["step"],
+                    seconds=round(self.state["elapsed"], 1), lr=learning_rate(self.model))
+        score = logs.get(self.monitor)
+        # One serialisation serves best.keras, last.keras and the checkpoint (each
+        # save walks every layer: most of an epoch end's time on small models).
+        # best.keras is written before the checkpoint that records its score.
+        payload = model_bytes(self.model, self.run_dir)
+        if score is not None and (self.state["best"] is None or score < self.state["best"]):
+            self.state["best"] = float(score)
+            write_atomic(self.run_dir / "best.keras", payload)
+        write_atomic(self.run_dir / "last.keras", payload)
+        # SwapEMAWeights runs first: at an epoch end the model holds the average.
+        save_checkpoint(self.run_dir, self.model, dict(self.state, ema_in_model=self.ema),
+                        payload)
+        self.saved_step = self.state["step"]
+
+
+class StopOnSignal(keras.callbacks.Callback):
+    """SIGTERM or SIGINT (Ctrl-C) stops the run at the end of the current step,
+    after ``checkpoint.save()``, by raising :class:`TrainingInterrupted`. A
+    second SIGINT raises KeyboardInterrupt at once. Installed for the duration
+    of ``fit`` (a process started in the background inherits SIGINT ignored;
+    this handler takes it anyway)."""
+
+    def __init__(self, checkpoint: RunCheckpoint, log=print):
+        super().__init__()
+        self.checkpoint, self.log = checkpoint, log
+        self.received = None
+        self._previous = {}
+
+    def _handle(self, signum, frame):
+        if self.received is not None and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.received = signum
+
+    def on_train_begin(self, logs=None):
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            self._previous[signum] = signal.signal(signum, self._handle)
+
+    def on_train_end(self, logs=None):
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous = {}
+
+    def on_train_batch_end(self, batch, logs=None):
+        if self.received is not None:
+            self.log(f"\n{signal.Signals(self.received).name} at step "
+                     f"{self.checkpoint.state['step']}: saving a checkpoint")
+            self.checkpoint.save(logs)
+            save_model_atomic(self.model, self.checkpoint.run_dir / "last.keras")
+            self.on_train_end()
+            raise TrainingInterrupted(self.checkpoint.state["step"])
+
+
+class ProgressPlot(keras.callbacks.Callback):
+    """After each epoch, ``progress.png`` from log.csv (after CSVLogger)."""
+
+    def __init__(self, log_path: Path, png_path: Path):
+        super().__init__()
+        self.log_path, self.png_path = Path(log_path), Path(png_path)
+
+    def on_epoch_end(self, epoch, logs=None):
+        rows = [r for r in read_log(self.log_path) if r.get("val_mae") not in (None, "", "NA")]
+        if rows:
+            plot_progress(rows, self.png_path)

@@ -1,0 +1,151 @@
+"""Command-line flags generated from the configuration dataclasses.
+
+A dataclass field becomes a flag when its metadata has ``help``; the default,
+type and choices come from the field itself, so each default is written once
+(in the dataclass) and ``--help`` shows it. Metadata keys:
+
+* ``help``: the flag's help text (required for a flag).
+* ``flags``: the option strings (default ``--<field-name>``, underscores as
+  dashes); a True-by-default bool is switched off by its flag (``--no-orm``).
+* ``type``: the element type where the default cannot tell (a None default).
+* ``nargs``: for tuple fields (default ``+``).
+* ``choices``: allowed values.
+* ``min`` / ``max``: the smallest / largest allowed value (numbers; for
+  tuples, every element); ``positive``: True for "> 0" (floats).
+
+Flags default to ``argparse.SUPPRESS``: the parsed namespace holds only what
+was given, so a caller can tell an explicit value from a default (a resumed run
+keeps its saved settings unless a flag overrides them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+
+def _default(field: dataclasses.Field):
+    if field.default is not dataclasses.MISSING:
+        return field.default
+    if field.default_factory is not dataclasses.MISSING:
+        return field.default_factory()
+    return None
+
+
+def flag_fields(cls) -> list:
+    """The fields of dataclass ``cls`` that are command-line flags."""
+    return [f for f in dataclasses.fields(cls) if "help" in f.metadata]
+
+
+def add_config_arguments(parser: argparse.ArgumentParser, cls, title: str | None = None) -> None:
+    """Add a flag for every flag field of dataclass ``cls`` (see the module docstring)."""
+    group = parser.add_argument_group(title or cls.__name__)
+    for field in flag_fields(cls):
+        meta = field.metadata
+        default = _default(field)
+        flags = meta.get("flags", (f"--{field.name.replace('_', '-')}",))
+        kwargs = {"dest": field.name, "default": argparse.SUPPRESS}
+        shown = (" ".join(map(str, default)) or "none") if isinstance(default, tuple) else default
+        help_text = meta["help"] if default is None else f"{meta['help']} (default: {shown})"
+        if not isinstance(default, bool) and "choices" not in meta:
+            kwargs["metavar"] = flags[0].lstrip("-").upper().replace("-", "_")
+            if isinstance(default, tuple) and meta.get("nargs") not in (None, "+", "*"):
+                kwargs["metavar"] = tuple(kwargs["metavar"] for _ in range(meta["nargs"]))
+        if isinstance(default, bool):
+            kwargs["action"] = "store_false" if default else "store_true"
+            help_text = meta["help"]
+        elif isinstance(default, tuple):
+            kwargs["nargs"] = meta.get("nargs", "+")
+            kwargs["type"] = meta.get("type", type(default[0]) if default else str)
+        else:
+            kwargs["type"] = meta.get("type", type(default) if default is not None else str)
+        if "choices" in meta:
+            kwargs["choices"] = meta["choices"]
+        group.add_argument(*flags, help=help_text, **kwargs)
+
+
+def check_config_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace, cls) -> None:
+    """``parser.error`` for a given flag of ``cls`` outside its ``min`` / ``max`` or not
+    ``positive``."""
+    for field in flag_fields(cls):
+        if field.name not in vars(args):
+            continue
+        value = getattr(args, field.name)
+        flag = field.metadata.get("flags", (f"--{field.name.replace('_', '-')}",))[0]
+        values = value if isinstance(value, (list, tuple)) else [value]
+        for rule, holds in _range_rules(field.metadata):
+            if not all(holds(v) for v in values):
+                parser.error(f"{flag} {rule}, got {' '.join(map(str, values))}")
+
+
+def _range_rules(meta) -> list:
+    """``[(rule text, predicate)]`` of a field's ``min`` and ``positive`` metadata."""
+    rules = []
+    if meta.get("min") is not None:
+        rules.append((f"must be >= {meta['min']}", lambda v, m=meta["min"]: v >= m))
+    if meta.get("max") is not None:
+        rules.append((f"must be <= {meta['max']}", lambda v, m=meta["max"]: v <= m))
+    if meta.get("positive"):
+        rules.append(("must be > 0", lambda v: v > 0))
+    return rules
+
+
+def given_values(args: argparse.Namespace, cls) -> dict:
+    """``{field: value}`` of the flags of ``cls`` given on the command line
+    (lists turned into tuples, as the dataclasses hold them)."""
+    given = {}
+    for field in flag_fields(cls):
+        if field.name in vars(args):
+            value = getattr(args, field.name)
+            given[field.name] = tuple(value) if isinstance(value, list) else value
+    return given
+
+
+def config_problems(instance) -> list[str]:
+    """What is wrong with a config dataclass instance's flag fields, checked
+    as the flags are (type, ``min``, ``positive``, ``choices``), so that a
+    config read from a file (a run's config.json) is held to the CLI's rules.
+
+    Returns:
+        Messages such as ``"TrainConfig.lr must be > 0, got -1.0"``; empty when valid.
+    """
+    owner = type(instance).__name__
+    problems = []
+    for field in flag_fields(type(instance)):
+        meta = field.metadata
+        value, default = getattr(instance, field.name), _default(field)
+        where = f"{owner}.{field.name}"
+        if value is None and default is None:
+            continue
+        if isinstance(default, tuple):
+            if not isinstance(value, (tuple, list)):
+                problems.append(f"{where} must be a list, got {value!r}")
+                continue
+            kind = meta.get("type", type(default[0]) if default else None)
+            values = list(value)
+        else:
+            kind = meta.get("type", type(default) if default is not None else None)
+            values = [value]
+        for item in values:
+            if kind is not None and not _is_a(item, kind):
+                problems.append(f"{where} must be {kind.__name__}, got {item!r}")
+                break
+            if "choices" in meta and item not in meta["choices"]:
+                problems.append(f"{where} must be one of {list(meta['choices'])}, got {item!r}")
+                break
+            broken = [rule for rule, holds in _range_rules(meta) if not holds(item)]
+            if broken:
+                problems.append(f"{where} {broken[0]}, got {item!r}")
+                break
+    return problems
+
+
+def _is_a(value, kind) -> bool:
+    """``isinstance`` as JSON values need it: bools are not numbers, ints are floats."""
+    if kind is bool:
+        return isinstance(value, bool)
+    if isinstance(value, bool):
+        return False
+    if kind is float:
+        return isinstance(value, (int, float))
+    return isinstance(value, kind)

@@ -1,0 +1,326 @@
+"""Predict full-resolution disparity maps and score them with the HCI metrics.
+
+Examples:
+    epi-orm-evaluate --scene cotton                 # the bundled preset; bf16 where native
+    epi-orm-evaluate --scene all --out outputs/all
+    epi-orm-evaluate --lf-dir lytro/2067            # a capture of NNNN_RR_CC.png views
+    epi-orm-evaluate --weights model.hdf5 --scene cotton   # the authors' Keras-2 file
+    epi-orm-evaluate --weights epi_orm_hci model.hdf5 --scene cotton
+    epi-orm-evaluate --scene cotton --tta           # median of 8 symmetries + confidence
+    epi-orm-evaluate --scene cotton dino --submission outputs/submission.zip
+
+Each scene writes disp_maps/<scene>.pfm, runtimes/<scene>.txt, figures/<scene>.png
+(with --tta also confidence/<scene>.pfm), and the run metrics.json and table.txt.
+With several --weights files every scene is scored with each: outputs go to
+<out>/<label>/ (label: the file name without its suffix), <out>/metrics.json
+holds them all, <out>/figures/compare_<scene>.png shows them side by side, and
+the table has a row per weights file beside the paper's row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import shutil
+import sys
+from pathlib import Path
+
+from epi_orm_keras.config import DEFAULT_EVAL_OUT, EvaluateConfig
+from epi_orm_keras.presets import BUNDLED_PRESET, PresetError, preset_folder
+
+_WEIGHT_SUFFIXES = (".keras", ".hdf5", ".h5")
+
+
+def parse_args(argv=None):
+    """The :class:`~epi_orm_keras.config.EvaluateConfig` of the command line
+    (its flags are the dataclass's fields; the module imports no Keras)."""
+    from epi_orm_keras import cli
+
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    cli.add_config_arguments(parser, EvaluateConfig, "evaluation")
+    args = parser.parse_args(argv)
+    cli.check_config_arguments(parser, args, EvaluateConfig)
+    cfg = EvaluateConfig(**cli.given_values(args, EvaluateConfig))
+    if cfg.submission is not None and len(cfg.weights) > 1:
+        parser.error("--submission takes the maps of one weights file; got "
+                     f"{len(cfg.weights)} --weights")
+    if cfg.submission is not None and cfg.submission.suffix != ".zip":
+        parser.error(f"--submission {cfg.submission}: expected a .zip file name")
+    return cfg
+
+
+def weights_labels(paths) -> list[str]:
+    """Short distinct labels for weights files: the name without its weights
+    suffix, prefixed by the parent folder's name where names collide."""
+    def stem(path):
+        name = path.name
+        for suffix in _WEIGHT_SUFFIXES:
+            if name.endswith(suffix):
+                return name[: -len(suffix)] or name
+        return name
+
+    labels = [stem(p) for p in paths]
+    labels = [f"{p.parent.name}_{label}" if labels.count(label) > 1 and p.parent.name else label
+              for p, label in zip(paths, labels)]
+    seen = {}
+    unique = []
+    for label in labels:
+        seen[label] = seen.get(label, 0) + 1
+        unique.append(label if seen[label] == 1 else f"{label}_{seen[label]}")
+    return unique
+
+
+def _scene_sources(args):
+    """``(synthetic seed or None, [scene folders])`` to evaluate, every name
+    resolved and every output name checked for a collision before anything is
+    read or loaded, so that a typo fails at once.
+
+    Raises:
+        LightFieldError: a missing folder, an unknown scene, two scenes of one name.
+    """
+    from epi_orm_keras import formats, lightfield
+
+    for folder in args.lf_dir:
+        if not folder.is_dir():
+            raise formats.LightFieldError(f"--lf-dir {folder}: light-field folder not found")
+    data_dir = lightfield.resolve_data_dir(args.data_dir)
+    scenes = args.scene
+    generated = None
+    if args.synthetic or (not scenes and not args.lf_dir and data_dir is None):
+        if not args.synthetic:
+            print(f"no dataset found ({lightfield.data_dir_hint()}): evaluating a generated "
+                  f"synthetic scene (seed {args.synthetic_seed}) with exact GT")
+        generated = args.synthetic_seed
+    elif not scenes and not args.lf_dir:
+        scenes = ("cotton",)
+        print("no --scene or --lf-dir given: evaluating cotton, a reported scene of the paper "
+              "whose GT is in the benchmark's training/ folder")
+    paths = []
+    if scenes:
+        if data_dir is None:
+            raise formats.LightFieldError(f"no dataset folder for --scene "
+                                          f"{' '.join(scenes)}: {lightfield.data_dir_hint()}")
+        names = sorted(lightfield.list_scenes(data_dir)) if tuple(scenes) == ("all",) else scenes
+        paths = [lightfield.find_scene(name, data_dir) for name in names]
+    paths += list(args.lf_dir)
+    # Outputs are named by the folder's name: two folders of one name would overwrite each other.
+    by_name = {}
+    for path in paths:
+        other = by_name.get(path.name)
+        if other is not None and other.resolve() == path.resolve():
+            continue                                    # one folder named twice
+        if other is not None or (generated is not None and path.name == f"synthetic_{generated}"):
+            raise formats.LightFieldError(
+                f"two scenes named {path.name!r}: {other or 'the --synthetic scene'} and "
+                f"{path}; their outputs (disp_maps/{path.name}.pfm, ...) would overwrite each "
+                "other: rename one folder")
+        by_name[path.name] = path
+    return generated, list(by_name.values())
+
+
+def _light_fields(generated, paths):
+    """The LightFields of :func:`_scene_sources`, read one at a time."""
+    from epi_orm_keras import lightfield, synthetic
+
+    if generated is not None:
+        yield synthetic.generate_light_field(generated)
+    for path in paths:
+        yield lightfield.read_light_field(path)
+
+
+def _output_folder(args) -> Path:
+    """The folder this run writes: ``--out``, emptied with ``--overwrite``;
+    an explicit non-empty ``--out`` is refused; the default, when it holds an
+    earlier run, becomes the first free ``<out>_2``, ``<out>_3``, ...
+
+    Raises:
+        OSError: a non-empty ``--out`` without ``--overwrite``, or a folder
+            that cannot be written.
+    """
+    from epi_orm_keras import formats
+
+    out = args.out or DEFAULT_EVAL_OUT
+    explicit = args.out is not None
+    if out.is_dir() and any(out.iterdir()):
+        if args.overwrite:
+            print(f"--overwrite: emptying {out}")
+            for child in out.iterdir():
+                shutil.rmtree(child) if child.is_dir() and not child.is_symlink() else child.unlink()
+        elif explicit:
+            held = ", ".join(sorted(p.name for p in out.iterdir())[:5])
+            raise OSError(f"--out {out}: already holds an evaluation ({held}); pass --overwrite "
+                          "to empty it first, or another --out")
+        else:
+            number = 2
+            while (out.parent / f"{out.name}_{number}").exists():
+                number += 1
+            print(f"{out} holds an earlier evaluation: writing {out.name}_{number} beside it")
+            out = out.parent / f"{out.name}_{number}"
+    formats.check_output_dir(out, "--out")
+    return out
+
+
+def _order_source(args, report) -> str:
+    if args.input_y_order:
+        return "set by --input-y-order"
+    if report is not None:
+        return "default for an original Keras-2 file: the authors' test-script layout"
+    return "recorded with the weights: the layout they were trained on"
+
+
+def main(argv=None, scene_model=None) -> int:
+    """Evaluate as the command line says (module docstring).
+
+    Args:
+        argv: the flags (None: ``sys.argv``).
+        scene_model: the seam through which a study changes the network per
+            scene from above (``experiments/self_training/adapt.py``):
+            ``scene_model(trained, lf, batch_size, policy) -> (model, record)``
+            returns the model to predict ``lf`` with (BN not folded) and a
+            record (``"label"`` appended to the row's name, ``"seconds"``
+            added to the runtime, the rest written to metrics.json), or
+            (None, None) for the weights as they are. None: the paper's path.
+
+    Returns:
+        The exit code: 0, or 2 after a one-line error.
+    """
+    from epi_orm_keras import formats, runtime
+
+    args = parse_args(argv)
+    paths = list(args.weights) or [Path(BUNDLED_PRESET)]
+    try:
+        generated, scene_paths = _scene_sources(args)     # names checked before Keras starts
+        for path in paths:
+            if preset_folder(path) is None and not path.is_file():
+                raise formats.LightFieldError(f"--weights {path}: no such file or preset")
+        backend = runtime.select_backend(args.backend)
+        out = _output_folder(args)
+    except (formats.LightFieldError, PresetError, runtime.RuntimeSettingError) as exc:
+        return error_exit(exc)
+    except OSError as exc:
+        return error_exit(formats.os_error_line(exc))
+    from epi_orm_keras import evaluation, symmetry, weights
+
+    precision, reason = runtime.resolve_precision(args.precision)
+    print(f"precision {precision} ({reason}); backend {backend}")
+    try:
+        entries = _load_entries(args, paths, out, precision, reason)
+    except weights.WeightsError as exc:
+        return error_exit(exc)
+    symmetries = symmetry.SYMMETRIES if args.tta else None
+    if symmetries:
+        print(f"--tta: each pixel the median over {len(symmetries)} symmetric copies of its "
+              "patches; their spread gives confidence/<scene>.pfm")
+    described = [e["description"] for e in entries]
+    results = []
+    table = evaluation.format_table(results)
+    try:
+        for lf in _light_fields(generated, scene_paths):
+            copies = f" x {len(symmetries)} copies" if symmetries else ""
+            print(f"{lf.name}: {lf.shape[0]}x{lf.shape[1]}, {len(lf.views)} views, "
+                  f"{lf.shape[0] * lf.shape[1]:,} pixels{copies}")
+            _evaluate_scene(args, lf, entries, results, out, symmetries, scene_model)
+            # After every scene, so that an interrupted run keeps the scenes it finished.
+            evaluation.write_metrics(results, out / "metrics.json", weights=described)
+            table = evaluation.format_table(results)
+            formats.write_atomic(out / "table.txt", (table + "\n").encode())
+        if args.submission is not None:
+            _write_submission(args, entries[0]["out"], results)
+    except formats.LightFieldError as exc:
+        return error_exit(exc)
+    except OSError as exc:           # a full disk, a read-only --out: one line, no traceback
+        return error_exit(formats.os_error_line(exc))
+    print(table)
+    print(f"outputs in {out}")
+    return 0
+
+
+def error_exit(problem) -> int:
+    """Print ``problem`` as the one-line error of a CLI; the exit code 2."""
+    print(f"error: {problem}", file=sys.stderr)
+    return 2
+
+
+def _load_entries(args, paths, out, precision, reason) -> list:
+    """One entry per weights file: its label, model to predict with, trained
+    model, output folder and description.
+
+    Raises:
+        WeightsError: a file that cannot be loaded.
+    """
+    from epi_orm_keras import inference, runtime, weights
+
+    entries = []
+    for label, path in zip(weights_labels(paths), paths):
+        reports = []
+        trained = weights.load_model_file(path, input_y_order=args.input_y_order,
+                                          report=reports.append)
+        model = inference.inference_model(trained, fold=not args.keep_batch_norm,
+                                          dtype=runtime.dtype_policy_name(precision))
+        report = reports[0] if reports else None
+        cfg = trained.model_config
+        if report is not None:
+            print(report.summary())
+        source = _order_source(args, report)
+        print(f"{label}: input_y view order {cfg.input_y_order} ({source})")
+        target = out / label if len(paths) > 1 else out
+        entries.append({"label": label, "model": model, "trained": trained, "out": target,
+                        "description": {
+                            "label": label, "path": str(path), "out": str(target),
+                            "input_y_order": cfg.input_y_order, "input_y_order_source": source,
+                            "format": "keras2" if report is not None else "keras3",
+                            "precision": precision, "precision_reason": reason}})
+    return entries
+
+
+def _evaluate_scene(args, lf, entries, results, out, symmetries, scene_model) -> None:
+    """Predict and score ``lf`` with every entry, appending to ``results``."""
+    from epi_orm_keras import evaluation, inference, runtime
+
+    policy = runtime.dtype_policy_name(entries[0]["description"]["precision"])
+    compared = []
+    for entry in entries:
+        model, changed = entry["model"], None
+        if scene_model is not None:
+            student, changed = scene_model(entry["trained"], lf, args.batch_size, policy)
+            if student is not None:
+                model = inference.inference_model(student, fold=not args.keep_batch_norm)
+        result = evaluation.evaluate_light_field(
+            model, lf, entry["out"], args.batch_size, progress=not args.no_progress,
+            symmetries=symmetries, extra_runtime_s=changed["seconds"] if changed else 0.0,
+            title=entry["label"])
+        # A study's figures are rows of their own, never the paper comparison.
+        result["weights"] = entry["label"] + (changed["label"] if changed else "")
+        if changed:
+            result["study"] = changed
+        results.append(result)
+        compared.append((entry["label"], result.pop("disparity"), result.get("metrics")))
+        result.pop("confidence")
+        if len(entries) > 1:
+            own = [r for r in results if r["weights"] == result["weights"]]
+            evaluation.write_metrics(own, entry["out"] / "metrics.json",
+                                     weights=[entry["description"]])
+    if len(entries) > 1:
+        evaluation.comparison_figure(lf, compared, out / "figures" / f"compare_{lf.name}.png")
+
+
+def _write_submission(args, folder, results) -> None:
+    """Write and report ``--submission`` from the maps in ``folder``.
+
+    Raises:
+        LightFieldError: the maps do not form a valid submission.
+    """
+    from epi_orm_keras import formats, submission
+
+    scenes = [r["scene"] for r in results]
+    try:
+        lacking = submission.write_submission(folder, scenes, args.submission)
+    except submission.SubmissionError as exc:
+        raise formats.LightFieldError(f"--submission {args.submission}: {exc}") from None
+    print(f"submission {args.submission}: {', '.join(sorted(set(scenes)))} checked and zipped"
+          + (f"; the benchmark also scores {', '.join(lacking)}" if lacking else ""))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

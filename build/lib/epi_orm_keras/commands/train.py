@@ -1,0 +1,184 @@
+"""Train EPI-ORM with the paper's recipe (RMSprop 1e-4, MAE, batch 128,
+5,000 steps per epoch, EPIR x8) from the offline patch cache.
+
+Examples:
+    python train.py                                   # paper defaults, additional/ scenes
+    python train.py --synthetic 16 --precision bf16 --run-dir runs/hci
+    python train.py --run-dir runs/hci --resume       # continue an interrupted run
+    python train.py --run-dir runs/hci --resume --lr 1e-5   # continue at a lower rate
+    python train.py --run-dir runs/hci --overwrite    # delete the run there, start again
+    python train.py --filters 16 --steps 300 --steps-per-epoch 100 --synthetic 2
+
+The flags are the fields of TrainConfig, CacheSettings and ModelConfig
+(all in epi_orm_keras.config, which imports no Keras), whose defaults they show. With
+--resume the run's saved config.json is the starting point and only the flags
+given here change it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+from pathlib import Path
+
+def build_parser(prog: str | None = None, description: str | None = None
+                 ) -> argparse.ArgumentParser:
+    from epi_orm_keras import cli
+    from epi_orm_keras.config import CacheSettings, ModelConfig, TrainConfig
+
+    parser = argparse.ArgumentParser(prog=prog, description=description or __doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    cli.add_config_arguments(parser, TrainConfig, "training")
+    cli.add_config_arguments(parser, CacheSettings, "training data (the patch cache)")
+    cli.add_config_arguments(parser, ModelConfig, "model (the other fields are the paper's network)")
+    run = parser.add_argument_group("run folder")
+    run.add_argument("--resume", action="store_true",
+                     help="continue the run in --run-dir from its newest complete checkpoint")
+    run.add_argument("--overwrite", action="store_true",
+                     help="delete the run in --run-dir (not its cache) and start a new one")
+    run.add_argument("--cpu-devices", type=int, default=0, help=argparse.SUPPRESS)
+    return parser
+
+
+def parse_args(argv=None, parser=None):
+    from epi_orm_keras import cli
+    from epi_orm_keras.config import CacheSettings, ModelConfig, TrainConfig
+
+    parser = parser or build_parser()
+    args = parser.parse_args(argv)
+    cli.check_config_arguments(parser, args, TrainConfig)
+    cli.check_config_arguments(parser, args, CacheSettings)
+    cli.check_config_arguments(parser, args, ModelConfig)
+    if args.cpu_devices < 0:
+        parser.error(f"--cpu-devices must be >= 0, got {args.cpu_devices}")
+    if args.resume and args.overwrite:
+        parser.error("--resume and --overwrite exclude each other")
+    return args
+
+
+def resolve_config(args):
+    """The TrainConfig to run: the saved one of the run folder with --resume
+    (flags given override it), else the defaults with the flags given.
+
+    Raises:
+        RunFolderError: the run folder's config.json cannot be read.
+    """
+    from epi_orm_keras import cli, lightfield
+    from epi_orm_keras.config import CacheSettings, ModelConfig, TrainConfig
+    from epi_orm_keras.training import read_run_config
+
+    given = cli.given_values(args, TrainConfig)
+    data = cli.given_values(args, CacheSettings)
+    model = cli.given_values(args, ModelConfig)
+    run_dir = given.get("run_dir", TrainConfig.run_dir)
+    base = read_run_config(run_dir) if args.resume else None
+    if base is None:
+        data_dir = lightfield.resolve_data_dir(data.pop("data_dir", None))
+        base = TrainConfig(data=CacheSettings(data_dir=str(data_dir) if data_dir else None))
+    elif "data_dir" in data:
+        data["data_dir"] = str(lightfield.given_data_dir(data["data_dir"]))
+    given.setdefault("backend", None)          # the running one, whatever the run used before
+    return dataclasses.replace(base, **given,
+                               data=dataclasses.replace(base.data, **data),
+                               model=dataclasses.replace(base.model, **model))
+
+
+def _check_paths(args) -> str | None:
+    """An error message for a path that cannot work, before any heavy work."""
+    from epi_orm_keras import formats, lightfield
+    from epi_orm_keras.config import TrainConfig
+
+    cache = getattr(args, "cache", None)
+    if cache and Path(cache).is_dir():
+        return f"--cache {cache}: is a folder, expected a file path"
+    if cache:
+        try:
+            formats.check_output_dir(Path(cache).parent, f"--cache {cache}: its folder")
+        except OSError as exc:
+            return formats.os_error_line(exc)
+    try:
+        lightfield.given_data_dir(getattr(args, "data_dir", None))
+        formats.check_output_dir(getattr(args, "run_dir", TrainConfig.run_dir), "--run-dir")
+    except (formats.LightFieldError, OSError) as exc:
+        return str(exc)
+    from epi_orm_keras.presets import weights_file
+
+    init = getattr(args, "init_weights", None)
+    if init and not weights_file(init).is_file():
+        return f"--init-weights {init}: no such file or preset"
+    return None
+
+
+def _split_cpu(backend: str, count: int) -> None:
+    """Split the CPU into ``count`` logical devices (for --distribute tests)."""
+    if backend == "jax":
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                                   + f" --xla_force_host_platform_device_count={count}")
+    elif backend == "tensorflow":
+        import tensorflow as tf
+
+        cpu = tf.config.list_physical_devices("CPU")[0]
+        tf.config.set_logical_device_configuration(
+            cpu, [tf.config.LogicalDeviceConfiguration() for _ in range(count)])
+
+
+def main(argv=None, hooks=None, parser=None) -> int:
+    """Train as the command line says (module docstring).
+
+    Args:
+        argv: the flags (None: ``sys.argv``).
+        hooks: a factory ``hooks(args) -> training.TrainingHooks``: the seam
+            through which a study's CLI (``experiments/<study>/train.py``)
+            trains with its transform or loss; None: the paper's recipe.
+        parser: the study's parser (:func:`build_parser` plus its flags).
+
+    Returns:
+        The exit code: 0, 2 after a one-line error, 130 when interrupted.
+    """
+    from epi_orm_keras import runtime
+
+    args = parse_args(argv, parser)           # the config classes import no Keras
+    try:
+        backend = runtime.select_backend(getattr(args, "backend", None))
+    except runtime.RuntimeSettingError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    problem = _check_paths(args)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
+    if args.cpu_devices:
+        _split_cpu(backend, args.cpu_devices)
+    from epi_orm_keras import cache, formats
+    from epi_orm_keras.locks import LockError
+    from epi_orm_keras.training import (RunFolderError, TrainConfigError, TrainingHooks,
+                                        train)
+    from epi_orm_keras.weights import WeightsError
+
+    try:
+        cfg = resolve_config(args)
+        if cfg.precision == "auto":
+            chosen, reason = runtime.resolve_precision(cfg.precision)
+            print(f"--precision auto: {chosen} ({reason})")
+            cfg = dataclasses.replace(cfg, precision=chosen, precision_reason=reason)
+        # Keras' progress bar redraws a line per step: fine on a terminal,
+        # megabytes in a log file, where the validation's line is the only
+        # one per epoch.
+        result = train(cfg, resume=args.resume, overwrite=args.overwrite,
+                       verbose="auto" if sys.stdout.isatty() else 0,
+                       hooks=hooks(args) if hooks else TrainingHooks())
+    except (cache.CacheError, formats.LightFieldError, LockError, RunFolderError,
+            TrainConfigError, WeightsError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:           # a full disk, a read-only run folder: one line
+        print(f"error: {formats.os_error_line(exc)}", file=sys.stderr)
+        return 2
+    print(f"step {result['step']}, best val BadPix0.07 {result['best_badpix']}; run in {cfg.run_dir}")
+    return 130 if result["interrupted"] else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,413 @@
+"""Configuration dataclasses: every setting and every CLI default, in one
+Keras-free module, so that the CLIs parse their flags before the backend is
+chosen and nothing is copied.
+
+The defaults reproduce the original EPI-ORM (``define_epi(9, 29, 128)``,
+paper Sec. 3 and 4.1): 9 views per EPI, 29-pixel wide patches, 128 filters;
+the paper's training recipe (:class:`TrainConfig`) and patch cache
+(:class:`CacheSettings`); ``evaluate.py``'s settings (:class:`EvaluateConfig`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+from . import cli, runtime
+from .hci import EVAL_BORDER, NO_GT_SCENES
+
+INPUT_Y_ORDERS = {
+    "top-first": "the authors' training layout (load_LF.py): input_y[i] from view row i",
+    "bottom-first": "the authors' test-script layout (read_LF.py, np.rot90): input_y[i] from "
+                    "view row V-1-i",
+}
+"""View orders of the vertical EPI ``input_y`` and where each comes from.
+
+The original has both: its training code cuts the column views top view first,
+its test script (the only code that uses the released ``model.hdf5``) cuts a
+(29, 9) slice and rotates it, which reverses the view axis. Weights expect the
+order they were trained with, so the order travels with the weights
+(:attr:`ModelConfig.input_y_order`)."""
+
+MAX_SEED = 2**32 - 1
+"""The largest seed numpy's generators take."""
+
+MAX_BATCH = 65536
+"""The largest model batch a flag accepts (far above what fits in memory: the
+memory check before work says what does)."""
+
+TRAINING_ORDER = "top-first"
+"""Order of every patch this project trains on (and of its own weights)."""
+
+KERAS2_DEFAULT_ORDER = "bottom-first"
+"""Default order for an original Keras-2 file: its test script's layout."""
+
+
+def check_input_y_order(value: str, owner: str = "input_y_order") -> str:
+    """Return ``value`` if it is one of :data:`INPUT_Y_ORDERS`, else raise ValueError."""
+    if value not in INPUT_Y_ORDERS:
+        raise ValueError(f"{owner} must be one of {sorted(INPUT_Y_ORDERS)}, got {value!r}")
+    return value
+
+
+def _known_fields(cls, values: dict) -> dict:
+    """``values`` as a new dict; ValueError naming any key that is not a field of ``cls``."""
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} fields {unknown}; known: {sorted(known)}")
+    return dict(values)
+
+
+@dataclasses.dataclass(frozen=True)
+class PatchConfig:
+    """Geometry of one EPI patch pair (paper Sec. 3.1).
+
+    Attributes:
+        n_views: views per EPI (the patch height), 9 on the HCI benchmark.
+        width: patch width in pixels (29); odd so that a centre pixel exists.
+        channels: colour channels (3, RGB).
+        input_y_order: view order of the vertical patch, one of
+            :data:`INPUT_Y_ORDERS` ("top-first", the training layout).
+    """
+
+    n_views: int = 9
+    width: int = 29
+    channels: int = 3
+    input_y_order: str = TRAINING_ORDER
+
+    def __post_init__(self):
+        if self.width < 1 or self.width % 2 != 1:
+            raise ValueError(f"PatchConfig.width must be a positive odd number, got {self.width}")
+        if self.n_views < 1 or self.n_views % 2 != 1:
+            raise ValueError(f"PatchConfig.n_views must be a positive odd number, got {self.n_views}")
+        if self.channels < 1:
+            raise ValueError(f"PatchConfig.channels must be >= 1, got {self.channels}")
+        check_input_y_order(self.input_y_order, "PatchConfig.input_y_order")
+
+    @property
+    def margin(self) -> int:
+        """Pixels on each side of the centre inside a patch (14 for width 29)."""
+        return self.width // 2
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """Shape of one patch, (n_views, width, channels) = (9, 29, 3)."""
+        return (self.n_views, self.width, self.channels)
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Hyper-parameters of the EPI-ORM network (the authors' ``define_epi``, paper Sec. 3.2-3.3).
+
+    Attributes:
+        n_views: EPI patch height (9).
+        patch_width: EPI patch width (29).
+        channels: input colour channels (3).
+        filters: filters of every convolution (128); the merge block's 1x1
+            layer ``S3_c21`` uses ``2 * filters``.
+        use_orm: False gives the paper's Baseline (no Oriented Relation Module).
+        aux_heads: True adds the two auxiliary heads of the released
+            three-output model (outputs: aux_x, aux_y, disparity).
+        layer2_blocks: 2x2 convolutional blocks of ``layer2_*`` (4).
+        mid_blocks: 1x2 convolutional blocks of ``layer_mid`` (3).
+        res_blocks: residual blocks of the residual module (6).
+        input_y_order: the vertical patch's view order these weights expect
+            (:data:`INPUT_Y_ORDERS`); not part of the graph, saved with the
+            weights so that inference cuts patches the way training did.
+    """
+
+    n_views: int = 9
+    patch_width: int = 29
+    channels: int = 3
+    filters: int = dataclasses.field(default=128, metadata={
+        "help": "filters of every convolution", "min": 1})
+    use_orm: bool = dataclasses.field(default=True, metadata={
+        "help": "the paper's Baseline (no Oriented Relation Module)", "flags": ("--no-orm",)})
+    aux_heads: bool = False
+    layer2_blocks: int = 4
+    mid_blocks: int = 3
+    res_blocks: int = 6
+    input_y_order: str = dataclasses.field(default=TRAINING_ORDER, metadata={
+        "help": "view order of the vertical EPI patch input_y; with --init-weights "
+                "the default yields to the file's own order", "choices": tuple(INPUT_Y_ORDERS)})
+
+    def __post_init__(self):
+        for field in ("n_views", "patch_width", "channels", "filters"):
+            value = getattr(self, field)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"ModelConfig.{field} must be a positive integer, got {value!r}")
+        check_input_y_order(self.input_y_order, "ModelConfig.input_y_order")
+        # Each 2x2 block removes 2 rows and 2 columns, each 1x2 block 2 columns,
+        # the merge block 1 column: the network must end on exactly 1x1.
+        height = self.n_views - 2 * self.layer2_blocks
+        width = (self.patch_width - 2 * self.layer2_blocks - 2 * self.mid_blocks
+                 - 2 * self.res_blocks - 2)
+        if height != 1 or width != 1:
+            raise ValueError(
+                "ModelConfig does not reduce the patch to 1x1: n_views="
+                f"{self.n_views}, patch_width={self.patch_width}, layer2_blocks="
+                f"{self.layer2_blocks}, mid_blocks={self.mid_blocks}, res_blocks="
+                f"{self.res_blocks} end at {height}x{width} (need n_views = "
+                "2*layer2_blocks+1 and patch_width = 2*(layer2_blocks+mid_blocks+"
+                "res_blocks)+3)"
+            )
+
+    @property
+    def patch(self) -> PatchConfig:
+        """The matching :class:`PatchConfig`."""
+        return PatchConfig(n_views=self.n_views, width=self.patch_width, channels=self.channels,
+                           input_y_order=self.input_y_order)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "ModelConfig":
+        return cls(**_known_fields(cls, values))
+
+
+@dataclasses.dataclass(frozen=True)
+class CacheSettings:
+    """Everything that decides a cache's contents (part of the fingerprint).
+
+    Attributes:
+        data_dir: HCI root (training scenes: ``additional/*`` with GT).
+        refocus: EPIR levels per scene (0 = off; the paper's best, 8).
+        synthetic: number of synthetic training light fields.
+        synthetic_seed: seed of the first synthetic scene (scene i uses seed + i).
+        synthetic_size: (H, W) of synthetic scenes.
+        val_scenes: validation sources: ``synthetic`` (a held-out synthetic
+            scene, the default) or real scene names.
+        texture_scenes: no-GT scenes whose centre views texture synthetic
+            scenes (never test scenes); empty means procedural textures.
+        holdout_scenes: real training scenes whose bottom ``holdout_rows``
+            rows are kept out of training and validated on as
+            ``<scene>_holdout`` (training and validation patches never share
+            a pixel).
+        holdout_rows: image rows of each held-out region.
+        extra_scenes: further training scene folders in the HCI layout (the
+            seam through which a study adds data: rendered scenes, pseudo
+            labels). Each one's kind is decided here, once, from its files
+            (:func:`sources.source_kind`): with a GT finite everywhere, a
+            scene like ``additional/*``; with NaN at some pixels, a partial GT
+            (the sampler centres patches on labelled pixels only); without a
+            GT file, unlabelled (trained on only through an input loss,
+            ``training.TrainingHooks``). Never test scenes.
+        patch_width: patch width the cache is cut for; it must equal the
+            model's ``ModelConfig.patch_width`` (:class:`TrainConfig` refuses
+            a mismatch). The view order is the model's alone.
+    """
+
+    data_dir: str | None = dataclasses.field(default=None, metadata={
+        "help": "HCI root; training uses additional/* with GT ($EPI_ORM_DATA when not given)"})
+    refocus: int = dataclasses.field(default=8, metadata={
+        "help": "EPIR levels per scene (0 = off)", "min": 0})
+    synthetic: int = dataclasses.field(default=0, metadata={
+        "help": "synthetic training light fields", "min": 0})
+    synthetic_seed: int = dataclasses.field(default=1000, metadata={
+        "help": "seed of the first synthetic training scene", "min": 0})
+    synthetic_size: tuple = dataclasses.field(default=(512, 512), metadata={
+        "help": "H W of the synthetic scenes", "nargs": 2, "min": 2 * EVAL_BORDER + 1})
+    val_scenes: tuple = dataclasses.field(default=("synthetic",), metadata={
+        "help": "validation sources: 'synthetic' (a held-out synthetic scene) or scene names"})
+    texture_scenes: tuple = dataclasses.field(default=NO_GT_SCENES,
+                                              metadata={"help": "no-GT scenes whose centre "
+                                                        "views texture the synthetic scenes "
+                                                        "(none given: procedural textures)",
+                                                        "nargs": "*"})
+    holdout_scenes: tuple = dataclasses.field(default=(), metadata={
+        "help": "training scenes whose bottom --holdout-rows rows are validated on instead "
+                "(<scene>_holdout)", "nargs": "*"})
+    holdout_rows: int = dataclasses.field(default=128, metadata={
+        "help": "rows of each held-out region", "min": 1})
+    extra_scenes: tuple = dataclasses.field(default=(), metadata={
+        "help": "further training scene folders (HCI layout): with a GT like additional/*; "
+                "NaN in the GT marks unlabelled pixels, where no patch is centred",
+        "nargs": "*"})
+    patch_width: int = ModelConfig.patch_width
+
+    @property
+    def margin(self) -> int:
+        """Pixels each side of a patch's centre (14 for width 29)."""
+        return self.patch_width // 2
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "CacheSettings":
+        """Inverse of ``dataclasses.asdict`` (JSON lists back to tuples)."""
+        values = _known_fields(cls, values)
+        for name in ("synthetic_size", "val_scenes", "texture_scenes", "holdout_scenes",
+                     "extra_scenes"):
+            if name in values:
+                values[name] = tuple(values[name])
+        return cls(**values)
+
+
+class TrainConfigError(ValueError):
+    """A :class:`TrainConfig` that cannot run here (backend, monitor); names the field."""
+
+
+def _flag(default, help, **meta):
+    return dataclasses.field(default=default, metadata={"help": help, **meta})
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """Resolved training settings (saved as ``config.json`` in the run folder).
+
+    Defaults are the paper's: 150 epochs x 5,000 steps = 750k iterations,
+    batch 128, RMSprop lr 1e-4, MAE, EPIR with 8 refocus levels. Fields with
+    help text are train.py's flags (:mod:`epi_orm_keras.cli`); ``data`` and
+    ``model`` contribute theirs (:class:`CacheSettings`; ``filters`` and
+    ``use_orm`` of :class:`ModelConfig`).
+    """
+
+    run_dir: str = _flag("runs/epi_orm", "output folder of this run")
+    cache: str | None = _flag(None, "patch cache file (None: <run-dir>/cache.h5)")
+    epochs: int = _flag(150, "epochs", min=1)
+    steps_per_epoch: int = _flag(5000, "training steps per epoch", min=1)
+    total_steps: int | None = _flag(None, "total steps (None: epochs x steps per epoch)",
+                                    flags=("--steps",), type=int, min=0)
+    batch_size: int = _flag(128, "training batch", min=1)
+    lr: float = _flag(1e-4, "RMSprop learning rate (the cosine schedule's peak); with --resume "
+                            "a new value takes effect from the resumed step", positive=True)
+    lr_schedule: str = _flag("constant", "learning rate over the steps: constant (the original) "
+                                         "or cosine (linear warm-up to --lr over --lr-warmup "
+                                         "steps, then a cosine decay to --lr-final at the last "
+                                         "step)", choices=("constant", "cosine"))
+    lr_warmup: int = _flag(0, "warm-up steps of the cosine schedule", min=0)
+    lr_final: float = _flag(1e-6, "the cosine schedule's rate at the last step", min=0.0)
+    val_pixels: int = _flag(8192, "validation pixels per scene (0 = all)", min=0)
+    seed: int = _flag(0, "seed of the weights and of the batch stream")
+    precision: str = _flag("fp32", "compute precision: fp32 (the original's), bf16, or auto "
+                                   "(bf16 where the CPU or GPU has bf16 matrix units, else "
+                                   "fp32)", choices=runtime.PRECISIONS,
+                           flags=("--precision", "--mixed-precision"))
+    precision_reason: str = ""
+    """Why ``precision`` is what it is, when ``auto`` chose it (config.json)."""
+    backend: str | None = _flag(None, "Keras backend (None: KERAS_BACKEND, else tensorflow)",
+                                choices=runtime.BACKENDS, type=str)
+    distribute: bool = _flag(False, "all local devices: MirroredStrategy (TF) / DataParallel (JAX)")
+    checkpoint_every: int = _flag(500, "steps between checkpoints", min=1)
+    init_weights: str | None = _flag(None, "start from the weights of this preset (epi_orm_hci), "
+                                           "preset folder, .keras or Keras-2 .hdf5 file",
+                                     type=str)
+    bn_batches: int = _flag(100, "training batches over which BN statistics are recomputed "
+                                 "before each validation (0 = the original's moving averages)",
+                            min=0)
+    monitor: str = _flag("val_badpix_0.07", "the validation score that picks best.keras: "
+                                            "val_badpix_0.07 (all validation scenes pooled) "
+                                            "or val_<scene>_badpix_0.07")
+    ema_momentum: float = _flag(0.0, "weight averaging: the optimizer's exponential moving "
+                                     "average of the weights with this momentum (e.g. 0.999), "
+                                     "validated and saved in place of the raw weights (0 = "
+                                     "off, the original)", min=0.0)
+    freeze_bn: bool = _flag(False, "fine-tuning from --init-weights with every BN layer in "
+                                   "inference mode: its statistics, scale and offset stay the "
+                                   "file's (--bn-batches is then not used)")
+    data: CacheSettings = dataclasses.field(default_factory=CacheSettings)
+    model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
+
+    def __post_init__(self):
+        if isinstance(self.data, dict):
+            self.data = CacheSettings.from_dict(self.data)
+        if isinstance(self.model, dict):
+            self.model = ModelConfig.from_dict(self.model)
+        problems = cli.config_problems(self) + cli.config_problems(self.data)
+        if not problems and not 0.0 <= self.ema_momentum < 1.0:
+            problems.append(f"TrainConfig.ema_momentum must be in [0, 1), got {self.ema_momentum}")
+        if not problems and self.freeze_bn and self.init_weights is None:
+            problems.append("TrainConfig.freeze_bn keeps the BN statistics of init_weights while "
+                            "fine-tuning: it needs init_weights")
+        if not problems and self.lr_schedule == "cosine" and self.lr_final > self.lr:
+            problems.append(f"TrainConfig.lr_final ({self.lr_final:g}) must not exceed lr "
+                            f"({self.lr:g}): the cosine schedule decays from lr to lr_final")
+        if not problems and self.data.patch_width != self.model.patch_width:
+            problems.append(f"TrainConfig.data.patch_width ({self.data.patch_width}) must equal "
+                            f"model.patch_width ({self.model.patch_width}): the cache is cut "
+                            "for the patches the model reads")
+        if problems:
+            raise TrainConfigError("; ".join(problems))
+
+    @property
+    def steps(self) -> int:
+        return self.total_steps if self.total_steps is not None else self.epochs * self.steps_per_epoch
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "TrainConfig":
+        """Inverse of :meth:`to_dict` (a run's ``config.json`` less its ``run_id``
+        and ``study``).
+
+        Raises:
+            ValueError: unknown or invalid fields.
+        """
+        return cls(**_known_fields(cls, {k: v for k, v in values.items()
+                                            if k not in ("run_id", "study")}))
+
+
+DEFAULT_EVAL_OUT = Path("outputs/eval")
+"""Where evaluate.py writes when no --out is given."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluateConfig:
+    """Settings of ``evaluate.py``: its flags (generated by :mod:`epi_orm_keras.cli`),
+    each field described by its help text. With no ``scene`` and no ``lf_dir``
+    it evaluates cotton, or a synthetic scene when no dataset is found."""
+
+    scene: tuple = dataclasses.field(default=(), metadata={
+        "help": "scene names under --data-dir, or 'all' (none and no --lf-dir: cotton)"})
+    lf_dir: tuple = dataclasses.field(default=(), metadata={
+        "help": "light-field folders (HCI layout or NNNN_RR_CC.png captures)", "type": Path})
+    data_dir: Path | None = dataclasses.field(default=None, metadata={
+        "help": "HCI dataset root (default $EPI_ORM_DATA, ./hci_dataset or ../shared/hci_dataset)",
+        "type": Path})
+    weights: tuple = dataclasses.field(default=(), metadata={
+        "help": "a preset name or folder, a .keras model or the original Keras-2 .hdf5; several "
+                "are compared on the same scenes (none: the bundled preset epi_orm_hci)",
+        "type": Path})
+    input_y_order: str | None = dataclasses.field(default=None, metadata={
+        "help": "view order of the vertical EPI patch, for every weights file (default: each "
+                "file's own: top-first for this project's weights, the authors' training "
+                "layout; bottom-first for a Keras-2 file, the layout of the authors' test "
+                "script)", "choices": tuple(INPUT_Y_ORDERS), "type": str})
+    out: Path | None = dataclasses.field(default=None, metadata={
+        "help": f"output folder; a non-empty one is refused without --overwrite (default: "
+                f"{DEFAULT_EVAL_OUT}, or {DEFAULT_EVAL_OUT}_N, the first free, when it holds an "
+                "earlier evaluation)", "type": Path})
+    batch_size: int = dataclasses.field(default=512, metadata={
+        "help": "model batch (512 keeps a 512x512 scene under 2 GB peak RSS)", "min": 1,
+        "max": MAX_BATCH})
+    precision: str = dataclasses.field(default="auto", metadata={
+        "help": "compute precision: auto (bf16 where the CPU or GPU computes bf16 natively, "
+                "else fp32; said at start), fp32 (the original's) or bf16",
+        "choices": runtime.PRECISIONS, "flags": ("--precision", "--mixed-precision")})
+    backend: str | None = dataclasses.field(default=None, metadata={
+        "help": "Keras backend (default: KERAS_BACKEND, else tensorflow)",
+        "choices": runtime.BACKENDS, "type": str})
+    tta: bool = dataclasses.field(default=False, metadata={
+        "help": "test-time augmentation: the median of the predictions for the 8 "
+                "disparity-preserving symmetries of the light field (mirror, flip, transpose "
+                "and their products); 8x the time. Off: the original's single prediction"})
+    keep_batch_norm: bool = dataclasses.field(default=False, metadata={
+        "help": "predict with the BN layers as trained instead of folded into the convolutions "
+                "(same numbers to float rounding, slower)"})
+    synthetic: bool = dataclasses.field(default=False, metadata={
+        "help": "evaluate a generated synthetic scene with exact GT (also what runs when no "
+                "dataset is found and no scene is named)"})
+    synthetic_seed: int = dataclasses.field(default=0, metadata={
+        "help": "seed of the synthetic scene", "min": 0, "max": MAX_SEED})
+    no_progress: bool = dataclasses.field(default=False, metadata={"help": "no progress bar"})
+    overwrite: bool = dataclasses.field(default=False, metadata={
+        "help": "empty a non-empty --out first (without it such an --out is refused, so that "
+                "a folder never mixes two runs)"})
+    submission: Path | None = dataclasses.field(default=None, metadata={
+        "help": "also write the HCI benchmark's submission zip here (disp_maps/<scene>.pfm, "
+                "runtimes/<scene>.txt), checked before it is written", "type": Path})

@@ -1,0 +1,278 @@
+"""Full-resolution disparity maps, HCI submission files, metrics and figures.
+
+One patch pair per pixel and no post-processing, as the original's test, cut by
+:func:`epi.cut_patch_pairs` in chunks, so memory stays bounded; border pixels
+use edge padding, so the map is the full H x W (the original left the 14-pixel
+border out).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import keras
+import numpy as np
+
+from . import epi, hci, metrics, symmetry
+from .formats import write_atomic, write_pfm
+from .lightfield import LightField
+from .inference import DEFAULT_BATCH, predict_maps
+from .model import config_from_model
+
+def badpix_map(disp: np.ndarray, gt: np.ndarray, centre: np.ndarray,
+               threshold: float = 0.07, border: int = hci.EVAL_BORDER) -> np.ndarray:
+    """uint8 (H, W, 3) error map: the dimmed centre view, bad pixels red
+    (|d - gt| > threshold), the excluded border dark grey."""
+    grey = centre.astype(np.float32).mean(axis=2, keepdims=True) * 0.6
+    image = np.repeat(grey, 3, axis=2)
+    bad = ~(np.abs(disp - gt) <= threshold)     # NaN counts as bad
+    image[bad] = (230, 30, 30)
+    keep = metrics.evaluation_mask(gt.shape, border)
+    image[~keep] = 40
+    return image.round().astype(np.uint8)
+
+
+def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size: int = DEFAULT_BATCH,
+                         progress: bool = True, symmetries=None, extra_runtime_s: float = 0.0,
+                         title: str = "") -> dict:
+    """Predict one light field and write its outputs under ``out_dir``.
+
+    Writes ``disp_maps/<scene>.pfm`` (HCI submission format, full H x W),
+    ``runtimes/<scene>.txt`` (seconds), ``figures/<scene>.png``
+    (:func:`scene_figure`) and, with symmetries, ``confidence/<scene>.pfm``.
+
+    Args:
+        model: EPI-ORM model (see :func:`inference.inference_model`); its
+            config gives the patch geometry and ``input_y`` order.
+        lf: the light field.
+        out_dir: output folder.
+        batch_size: model batch.
+        progress: show a progress bar.
+        symmetries: test-time augmentation (:func:`inference.predict_maps`); None: off.
+        extra_runtime_s: seconds spent on this scene before the prediction
+            (test-time adaptation), counted in its runtime as the benchmark requires.
+        title: the figure's title (the weights' label).
+
+    Returns:
+        ``{"scene", "runtime_s", "shape", "input_y_order", "tta" (the symmetries'
+        names or None), "disparity", "confidence" (None without symmetries),
+        and with GT "metrics", "masks" and with symmetries "sparsification"}``.
+    """
+    out_dir = Path(out_dir)
+    patch = config_from_model(model).patch
+    start = time.perf_counter()
+    stacks = epi.stacks_from_light_field(lf, patch)
+    disp, confidence = predict_maps(model, stacks, batch_size=batch_size, progress=progress,
+                                    symmetries=symmetries)
+    runtime = time.perf_counter() - start + extra_runtime_s
+    write_pfm(out_dir / "disp_maps" / f"{lf.name}.pfm", disp)
+    write_atomic(out_dir / "runtimes" / f"{lf.name}.txt", f"{runtime:.6f}\n".encode())
+    if confidence is not None:
+        write_pfm(out_dir / "confidence" / f"{lf.name}.pfm", confidence)
+    names = None if symmetries is None else [symmetry.symmetry_name(s) for s in symmetries]
+    result = {"scene": lf.name, "runtime_s": runtime, "shape": list(disp.shape),
+              "input_y_order": patch.input_y_order, "tta": names}
+    if lf.gt_disp is not None and min(disp.shape) <= 2 * hci.EVAL_BORDER:
+        result["unscored"] = (f"{disp.shape[0]}x{disp.shape[1]} leaves no pixel inside the "
+                              f"benchmark's {hci.EVAL_BORDER}-pixel border")
+    elif lf.gt_disp is not None:
+        result["metrics"] = metrics.compute_metrics(disp, lf.gt_disp)
+        result["masks"] = {name: metrics.compute_metrics(disp, lf.gt_disp, mask=mask)
+                           for name, mask in sorted(lf.masks.items())}
+        if confidence is not None:
+            result["sparsification"] = metrics.sparsification(disp, lf.gt_disp, confidence)
+    figure = scene_figure(lf, disp, result.get("metrics"), confidence, title,
+                          scored="metrics" in result)
+    write_atomic(out_dir / "figures" / f"{lf.name}.png", figure_png(figure))
+    result["disparity"] = disp
+    result["confidence"] = confidence
+    return result
+
+
+def scene_figure(lf: LightField, disp: np.ndarray, scores: dict | None = None,
+                 confidence: np.ndarray | None = None, title: str = "", scored: bool = True):
+    """A scene's figure: the centre view, the disparity (colour bar in px), with
+    GT the BadPix 0.07 error map (legend; BadPix and MSE in its title), and
+    the confidence map (colour bar) when there is one.
+
+    Returns:
+        A matplotlib ``Figure`` (no pyplot state): one axes per panel, each
+        colour bar an axes of its own labelled with its quantity.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Patch
+
+    with_gt = lf.gt_disp is not None and scored
+    panels = 2 + with_gt + (confidence is not None)
+    fig = Figure(figsize=(4.2 * panels, 4.4), dpi=100)
+    FigureCanvasAgg(fig)
+    axes = list(fig.subplots(1, panels, squeeze=True))
+    fig.suptitle(f"{lf.name}" + (f" ({title})" if title else ""))
+    axes[0].imshow(lf.centre)
+    axes[0].set_title("centre view")
+    lo, hi = display_range(lf, disp)
+    image = axes[1].imshow(disp, cmap="viridis", vmin=lo, vmax=hi)
+    fig.colorbar(image, ax=axes[1], fraction=0.046, pad=0.04).set_label("disparity (px)")
+    axes[1].set_title("disparity" + (" (range of the GT)" if lf.gt_disp is not None else ""))
+    panel = 2
+    if with_gt:
+        axes[panel].imshow(badpix_map(disp, lf.gt_disp, lf.centre))
+        text = (f"BadPix 0.07 {scores['badpix_0.07']:.2f}, MSE*100 {scores['mse_x100']:.3f}"
+                if scores else "error")
+        axes[panel].set_title(text)
+        axes[panel].legend(handles=[Patch(color=(0.9, 0.12, 0.12), label="|error| > 0.07 px"),
+                                    Patch(color=(0.16, 0.16, 0.16), label="not scored (border)")],
+                           loc="lower right", fontsize=8, framealpha=0.85)
+        panel += 1
+    if confidence is not None:
+        image = axes[panel].imshow(confidence, cmap="magma", vmin=0, vmax=1)
+        fig.colorbar(image, ax=axes[panel], fraction=0.046, pad=0.04).set_label(
+            "confidence (1: the 8 copies agree)")
+        axes[panel].set_title("confidence (--tta)")
+    for ax in axes:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.tight_layout()
+    return fig
+
+
+def figure_png(fig) -> bytes:
+    """A matplotlib Figure as PNG bytes."""
+    import io as stdio
+
+    buffer = stdio.BytesIO()
+    fig.savefig(buffer, format="png")
+    return buffer.getvalue()
+
+
+def display_range(lf: LightField, disp: np.ndarray) -> tuple[float, float]:
+    """Colour range of a disparity figure: the GT's range, else the map's 1-99th percentile."""
+    if lf.gt_disp is not None:
+        return float(np.nanmin(lf.gt_disp)), float(np.nanmax(lf.gt_disp))
+    finite = disp[np.isfinite(disp)]
+    if not finite.size:
+        return -1.0, 1.0
+    lo, hi = np.percentile(finite, [1, 99])
+    return float(lo), float(hi)
+
+
+def comparison_figure(lf: LightField, entries: list, path) -> None:
+    """One PNG comparing several weights on one scene, written atomically.
+
+    Row 0: the centre view and, where there is one, the GT disparity. Then one
+    row per weights file: its disparity map (the GT's colour range, so rows
+    compare) and its BadPix 0.07 error map (bad pixels red).
+
+    Args:
+        lf: the scene.
+        entries: ``[(label, disparity (H, W), metrics dict or None), ...]``.
+        path: output PNG.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    lo, hi = display_range(lf, entries[0][1])
+    rows = 1 + len(entries)
+    fig = Figure(figsize=(7.0, 3.3 * rows), dpi=100)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(rows, 2, squeeze=False)
+    axes[0, 0].imshow(lf.centre)
+    axes[0, 0].set_title(f"{lf.name}: centre view")
+    if lf.gt_disp is not None:
+        image = axes[0, 1].imshow(lf.gt_disp, cmap="viridis", vmin=lo, vmax=hi)
+        fig.colorbar(image, ax=axes[0, 1], fraction=0.046, pad=0.04)
+        axes[0, 1].set_title("ground truth")
+    for row, (label, disp, scores) in enumerate(entries, start=1):
+        image = axes[row, 0].imshow(disp, cmap="viridis", vmin=lo, vmax=hi)
+        fig.colorbar(image, ax=axes[row, 0], fraction=0.046, pad=0.04)
+        axes[row, 0].set_title(label)
+        if lf.gt_disp is not None:
+            axes[row, 1].imshow(badpix_map(disp, lf.gt_disp, lf.centre))
+            text = f"BadPix 0.07 {scores['badpix_0.07']:.2f}" if scores else "BadPix 0.07"
+            axes[row, 1].set_title(f"{label}: {text}")
+    for ax in axes.ravel():
+        ax.set_axis_off()
+    fig.tight_layout()
+    write_atomic(Path(path), figure_png(fig))
+
+
+def _means_by_weights(results: list) -> dict:
+    """``{weights label (None if unlabelled): (scored scenes, {key: mean})}`` over
+    the results that have metrics, labels in order of appearance."""
+    means = {}
+    for label in dict.fromkeys(r.get("weights") for r in results):
+        scored = [r["metrics"] for r in results if "metrics" in r and r.get("weights") == label]
+        if scored:
+            means[label] = (len(scored), {key: float(np.mean([m[key] for m in scored]))
+                                          for key in metrics.HCI_KEYS})
+    return means
+
+
+def write_metrics(results: list, path, weights: list | None = None) -> None:
+    """All scenes' figures (no arrays) as JSON, atomically.
+
+    Args:
+        results: dicts from :func:`evaluate_light_field`, each optionally with
+            a ``"weights"`` label.
+        path: output file.
+        weights: optional descriptions of the weights files
+            (``{"label", "path", "input_y_order", ...}``), stored as is.
+
+    The file holds ``scenes`` (one entry per scene and weights file) and
+    ``mean`` over the scored scenes (per weights label when there are several).
+    Strict JSON: a figure that is not a number (an empty mask) is ``null``.
+    """
+    clean = [{k: v for k, v in r.items() if k != "disparity"} for r in results]
+    summary = {}
+    if weights is not None:
+        summary["weights"] = weights
+    summary["scenes"] = clean
+    labels = list(dict.fromkeys(r.get("weights") for r in clean))
+    means = {label: values for label, (_, values) in _means_by_weights(clean).items()}
+    if means:
+        summary["mean"] = means[labels[0]] if len(labels) == 1 else means
+    write_atomic(Path(path), json.dumps(_strict(summary), indent=2, allow_nan=False).encode())
+
+
+def _strict(value):
+    """``value`` with NaN/inf floats (a metric of an empty mask) as None: strict JSON."""
+    if isinstance(value, dict):
+        return {k: _strict(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_strict(v) for v in value]
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
+
+
+def format_table(results: list) -> str:
+    """Per-scene BadPix 0.07/0.03/0.01 and MSE*100, one row per scene and
+    weights file (``"weights"`` label), the paper's row after each scene, and
+    the mean per weights file over scored scenes."""
+    labels = list(dict.fromkeys(r.get("weights") or "-" for r in results))
+    wide = max([len("weights")] + [len(label) for label in labels])
+    header = (f"{'scene':<14}{'weights':<{wide + 2}}{'input_y':<14}{'BP0.07':>9}{'BP0.03':>9}"
+              f"{'BP0.01':>9}{'MSE*100':>9}{'time s':>9}")
+    lines = [header, "-" * len(header)]
+    scenes = list(dict.fromkeys(r["scene"] for r in results))
+    for scene in scenes:
+        for r in (r for r in results if r["scene"] == scene):
+            if "metrics" in r:
+                m = r["metrics"]
+                figures = "".join(f"{m[k]:>9.3f}" for k in metrics.HCI_KEYS)
+            else:
+                figures = f"{'no GT':>9}{'':>27}"
+            lines.append(f"{scene:<14}{r.get('weights') or '-':<{wide + 2}}"
+                         f"{r.get('input_y_order', '-'):<14}{figures}{r['runtime_s']:>9.1f}")
+        paper = hci.PAPER_RESULTS.get(scene, {}).get("EPI-ORM")
+        if paper:
+            lines.append(f"{scene:<14}{'paper EPI-ORM':<{wide + 2}}{'':<14}{paper[0]:>9.3f}"
+                         f"{'-':>9}{'-':>9}{paper[1]:>9.3f}")
+    for label, (count, means) in _means_by_weights(results).items():
+        if count > 1:
+            lines.append(f"{'mean':<14}{label or '-':<{wide + 2}}{'':<14}"
+                         + "".join(f"{means[k]:>9.3f}" for k in metrics.HCI_KEYS))
+    return "\n".join(lines)

@@ -1,0 +1,348 @@
+"""File formats of an HCI scene folder, and atomic writes.
+
+* PFM (``gt_disp_lowres.pfm``, the submission's ``disp_maps/<scene>.pfm``):
+  rows are stored bottom to top; :func:`read_pfm` and :func:`write_pfm` flip
+  them so that arrays are always top row first.
+* ``parameters.cfg``: the camera rig and the disparity range
+  (:class:`SceneParameters`, :func:`read_parameters`, :func:`write_parameters`),
+  and the depth/disparity conversion it defines.
+* Every output file is written to a temporary name and renamed into place
+  (:func:`write_atomic`).
+
+Which folders are scenes and where they are found is :mod:`epi_orm_keras.lightfield`'s.
+"""
+
+from __future__ import annotations
+
+import configparser
+import contextlib
+import dataclasses
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+class LightFieldError(ValueError):
+    """Bad input: a missing or malformed file, named in the message."""
+
+
+def read_pfm(path) -> np.ndarray:
+    """Read a PFM file.
+
+    Args:
+        path: file path.
+
+    Returns:
+        float32 array (H, W) for ``Pf`` or (H, W, 3) for ``PF``, top row first
+        (the file stores rows bottom to top), in native byte order.
+
+    Raises:
+        LightFieldError: the file is missing, not a PFM, or truncated.
+    """
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise LightFieldError(f"{path}: PFM file not found") from None
+    # Header: three whitespace-separated tokens, then exactly one whitespace byte.
+    tokens, pos = [], 0
+    while len(tokens) < 4 and pos < len(raw):
+        while pos < len(raw) and raw[pos : pos + 1].isspace():
+            pos += 1
+        start = pos
+        while pos < len(raw) and not raw[pos : pos + 1].isspace():
+            pos += 1
+        if pos > start:
+            tokens.append(raw[start:pos])
+        if len(tokens) == 1 and tokens[0] not in (b"PF", b"Pf"):
+            raise LightFieldError(
+                f"{path}: not a PFM file (header starts with {raw[:8]!r}, expected 'PF' or 'Pf')"
+            )
+    if len(tokens) < 4:
+        raise LightFieldError(f"{path}: truncated PFM header ({len(raw)} bytes)")
+    magic, width, height, scale = tokens
+    try:
+        width, height, scale = int(width), int(height), float(scale)
+    except ValueError:
+        raise LightFieldError(
+            f"{path}: malformed PFM header: width={width!r} height={height!r} scale={scale!r}"
+        ) from None
+    if width <= 0 or height <= 0 or scale == 0:
+        raise LightFieldError(f"{path}: invalid PFM header: {width}x{height}, scale {scale}")
+    pos += 1  # the single whitespace byte that ends the header
+    channels = 3 if magic == b"PF" else 1
+    dtype = np.dtype("<f4" if scale < 0 else ">f4")
+    expected = width * height * channels * 4
+    payload = raw[pos : pos + expected]
+    if len(payload) < expected:
+        raise LightFieldError(
+            f"{path}: truncated PFM: {width}x{height}x{channels} needs {expected} data bytes, "
+            f"found {len(payload)}"
+        )
+    data = np.frombuffer(payload, dtype=dtype).reshape(height, width, channels)
+    data = data[::-1].astype(np.float32)  # bottom-up on disk; native order in memory
+    return data[:, :, 0] if channels == 1 else data
+
+
+def write_pfm(path, data: np.ndarray, little_endian: bool = True) -> None:
+    """Write a PFM file atomically (HCI submission format for a (H, W) map).
+
+    Args:
+        path: destination; written to a temporary file in the same folder and
+            renamed, so a crash never leaves a partial file.
+        data: (H, W) or (H, W, 3) array, top row first; stored as float32.
+        little_endian: byte order on disk (scale -1 for little, +1 for big).
+    """
+    data = np.asarray(data)
+    if data.ndim == 3 and data.shape[2] == 1:
+        data = data[:, :, 0]
+    if data.ndim == 2:
+        magic = b"Pf"
+    elif data.ndim == 3 and data.shape[2] == 3:
+        magic = b"PF"
+    else:
+        raise ValueError(f"write_pfm({path}): expected (H, W) or (H, W, 3), got shape {data.shape}")
+    height, width = data.shape[:2]
+    dtype = "<f4" if little_endian else ">f4"
+    header = magic + b"\n%d %d\n%s\n" % (width, height, b"-1" if little_endian else b"1")
+    body = np.ascontiguousarray(data[::-1], dtype=dtype).tobytes()
+    write_atomic(path, header + body)
+
+
+def check_output_dir(path, flag: str) -> None:
+    """Create ``path`` and check that files can be written there, before any work.
+
+    Raises:
+        OSError: ``path`` is a file, or cannot be created or written; the
+            message starts with ``flag`` and the path.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OSError(f"{flag} {path}: exists and is not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".write-test-"):
+            pass
+    except OSError as exc:
+        raise OSError(f"{flag} {path}: cannot write there ({exc.strerror or exc})") from None
+
+
+def usual_file_mode(path) -> None:
+    """Give a file made by ``tempfile.mkstemp`` (mode 0600) the mode a plain
+    ``open`` would have given it (0666 less the umask)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)
+
+
+def temp_files(path) -> list:
+    """The temporary files :func:`atomic_path` makes for ``path`` (left behind
+    only by a process that was killed while writing)."""
+    path = Path(path)
+    return sorted(path.parent.glob(f".{path.name}.*.tmp"))
+
+
+def os_error_line(exc: OSError) -> str:
+    """One line for an OSError that names its file when it has one."""
+    text = exc.strerror or str(exc)
+    if exc.filename and str(exc.filename) not in text:
+        text = f"{exc.filename}: {text}"
+    return text
+
+
+@contextlib.contextmanager
+def atomic_path(path):
+    """The one atomic write of the project: yields a temporary path beside
+    ``path``; when the block ends without an exception the file written there
+    is flushed to disk and renamed onto ``path``.
+
+    Every file the project writes (outputs, checkpoints, ``.keras`` models,
+    caches, plots) goes through here, so a failed or interrupted write never
+    leaves a half-written file under the final name.
+
+    Raises:
+        OSError: the write failed (a full disk, a read-only folder, no
+            permission); its message (``strerror``) names ``path`` and the
+            cause; the temporary file is removed and an existing ``path`` is
+            unchanged.
+    """
+    path = Path(path)
+    tmp = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        os.close(fd)
+        yield Path(tmp)
+        with open(tmp, "rb") as handle:
+            os.fsync(handle.fileno())
+        usual_file_mode(tmp)
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise OSError(exc.errno, f"{path}: cannot write ({exc.strerror or exc}); an earlier "
+                                 "file of that name is unchanged") from None
+    finally:
+        if tmp is not None and os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def write_atomic(path, payload: bytes) -> None:
+    """Write bytes to ``path`` through :func:`atomic_path`.
+
+    Raises:
+        OSError: see :func:`atomic_path`.
+    """
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as handle:
+            handle.write(payload)
+
+
+# ---------------------------------------------------------------- parameters.cfg
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneParameters:
+    """Typed contents of an HCI ``parameters.cfg`` (all fields optional).
+
+    Lengths in the units the file uses: focal length and sensor size in mm,
+    baseline in mm, focus distance in m; disparities in pixels.
+    """
+
+    scene: str | None = None
+    category: str | None = None
+    focal_length_mm: float | None = None
+    sensor_size_mm: float | None = None
+    fstop: float | None = None
+    image_resolution_x_px: int | None = None
+    image_resolution_y_px: int | None = None
+    num_cams_x: int | None = None
+    num_cams_y: int | None = None
+    baseline_mm: float | None = None
+    focus_distance_m: float | None = None
+    disp_min: float | None = None
+    disp_max: float | None = None
+    frustum_disp_min: float | None = None
+    frustum_disp_max: float | None = None
+    depth_map_scale: float | None = None
+
+
+def read_parameters(path) -> SceneParameters:
+    """Parse an HCI ``parameters.cfg``.
+
+    Raises:
+        LightFieldError: the file cannot be parsed or a value has the wrong type.
+    """
+    path = Path(path)
+    # No interpolation: a '%' in a value is text, not a reference to another key.
+    parser = configparser.ConfigParser(interpolation=None)
+    try:
+        with open(path, encoding="utf-8") as handle:
+            parser.read_file(handle)
+    except FileNotFoundError:
+        raise LightFieldError(f"{path}: parameters file not found") from None
+    except UnicodeDecodeError as exc:
+        raise LightFieldError(f"{path}: not a text file (byte {exc.start} is not UTF-8); "
+                              "expected an HCI parameters.cfg") from None
+    except configparser.Error as exc:
+        raise LightFieldError(f"{path}: cannot parse scene parameters: {exc}") from None
+    values = {}
+    for section in parser.sections():
+        for key, text in parser.items(section):
+            values[key] = text.strip()
+    fields = {}
+    for field in dataclasses.fields(SceneParameters):
+        if field.name not in values:
+            continue
+        text = values[field.name]
+        kind = field.type.split(" |")[0]
+        try:
+            fields[field.name] = {"int": int, "float": float, "str": str}[kind](text)
+        except ValueError:
+            raise LightFieldError(
+                f"{path}: {field.name} = {text!r} is not a valid {kind}"
+            ) from None
+    params = SceneParameters(**fields)
+    problem = parameter_problem(params)
+    if problem:
+        raise LightFieldError(f"{path}: {problem}")
+    return params
+
+
+POSITIVE_PARAMETERS = ("focal_length_mm", "sensor_size_mm", "fstop", "image_resolution_x_px",
+                       "image_resolution_y_px", "num_cams_x", "num_cams_y", "baseline_mm",
+                       "focus_distance_m", "depth_map_scale")
+"""``parameters.cfg`` values that must be > 0 when present."""
+
+
+def parameter_problem(params: SceneParameters) -> str | None:
+    """What is wrong with a scene's parameters (None: nothing): a number that
+    is not finite, a size or length that is not positive, or a disparity range
+    whose minimum is not below its maximum."""
+    import math
+
+    for field in dataclasses.fields(SceneParameters):
+        value = getattr(params, field.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            return f"{field.name} = {value} is not a finite number"
+        if field.name in POSITIVE_PARAMETERS and value is not None and value <= 0:
+            return f"{field.name} = {value} must be positive"
+    for low, high in (("disp_min", "disp_max"), ("frustum_disp_min", "frustum_disp_max")):
+        lo, hi = getattr(params, low), getattr(params, high)
+        if lo is not None and hi is not None and not lo < hi:
+            return f"{low} = {lo} must be below {high} = {hi}"
+    return None
+
+
+def _rig_scale(params: SceneParameters, where: str) -> tuple[float, float]:
+    needed = ("baseline_mm", "focal_length_mm", "sensor_size_mm", "image_resolution_x_px",
+              "focus_distance_m")
+    missing = [name for name in needed if getattr(params, name) is None]
+    if missing:
+        raise LightFieldError(f"{where}: parameters lack {', '.join(missing)}")
+    scale = (params.baseline_mm * params.focal_length_mm * params.image_resolution_x_px
+             / (params.sensor_size_mm * 1000.0))
+    return scale, 1.0 / params.focus_distance_m
+
+
+def disparity_from_depth(depth_m: np.ndarray, params: SceneParameters) -> np.ndarray:
+    """The benchmark's disparity (pixels between adjacent views) of a depth
+    along the optical axis: ``d = b f R / s (1/Z - 1/Z_focus)`` (baseline b,
+    focal length f, sensor size s in mm, R pixels across, Z in mm), positive
+    in front of the focus plane.
+
+    Args:
+        depth_m: depth in metres, any shape.
+        params: the rig (baseline, focal length, sensor, resolution, focus distance).
+
+    Returns:
+        disparity, same shape (float64 for float64 input).
+
+    Raises:
+        LightFieldError: a rig value is missing.
+    """
+    scale, inv_focus = _rig_scale(params, "disparity_from_depth")
+    return scale * (1.0 / np.asarray(depth_m) - inv_focus)
+
+
+def depth_from_disparity(disparity: np.ndarray, params: SceneParameters) -> np.ndarray:
+    """Inverse of :func:`disparity_from_depth`: depth in metres."""
+    scale, inv_focus = _rig_scale(params, "depth_from_disparity")
+    return 1.0 / (np.asarray(disparity) / scale + inv_focus)
+
+
+def write_parameters(path, params: SceneParameters, meta: dict) -> None:
+    """Write an HCI-style parameters.cfg ([intrinsics], [extrinsics], [meta]),
+    atomically; ``meta`` adds lines to [meta]. :func:`read_parameters` reads it back."""
+    p = params
+    lines = ["[intrinsics]", f"focal_length_mm = {p.focal_length_mm}",
+             f"image_resolution_x_px = {p.image_resolution_x_px}",
+             f"image_resolution_y_px = {p.image_resolution_y_px}",
+             f"sensor_size_mm = {p.sensor_size_mm}", f"fstop = {p.fstop}", "",
+             "[extrinsics]", f"num_cams_x = {p.num_cams_x}", f"num_cams_y = {p.num_cams_y}",
+             f"baseline_mm = {p.baseline_mm}", f"focus_distance_m = {p.focus_distance_m}",
+             "center_cam_x_m = 0.0", "center_cam_y_m = 0.0", "center_cam_z_m = 0.0",
+             "center_cam_rx_rad = 0.0", "center_cam_ry_rad = 0.0", "center_cam_rz_rad = 0.0", "",
+             "[meta]", f"category = {p.category}", f"disp_min = {p.disp_min}",
+             f"disp_max = {p.disp_max}"] + [f"{k} = {v}" for k, v in meta.items()]
+    write_atomic(path, ("\n".join(lines) + "\n").encode())

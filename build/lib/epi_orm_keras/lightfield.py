@@ -1,0 +1,379 @@
+"""Reading and writing HCI 4D light fields, PFM files and real captures.
+
+Conventions (the HCI benchmark's; README "Conventions"):
+
+* A scene folder holds ``input_CamNNN.png`` (NNN = 9 * row + column, row-major,
+  centre view Cam040), optionally ``gt_disp_lowres.pfm``, ``parameters.cfg`` and
+  ``mask_*_lowres.png``.
+* A real capture folder (the Lytro sample) holds ``<id>_RR_CC.png`` with RR and
+  CC the 1-based view row and column.
+* PFM rows are stored bottom to top; :func:`read_pfm` and :func:`write_pfm` flip
+  them so that arrays are always top row first.
+
+Views are addressed by ``(row, col)`` with 0-based indices, centre ``(4, 4)``;
+images are ``uint8`` arrays of shape (H, W, 3).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import re
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+
+from .formats import LightFieldError, SceneParameters, read_parameters, read_pfm
+from .hci import BENCHMARK_SCENES, BENCHMARK_URL, CFG_FILE, GRID, GT_FILE
+
+DATA_ENV = "EPI_ORM_DATA"
+"""Environment variable naming the HCI dataset root."""
+
+_HCI_VIEW = re.compile(r"^input_Cam(\d{3})\.png$")
+_CAPTURE_VIEW = re.compile(r"^(.+)_(\d{2})_(\d{2})\.png$")
+_MASK = re.compile(r"^mask_(.+)_lowres\.png$")
+
+
+def is_view_file(name: str) -> bool:
+    """True for a view's file name: ``input_CamNNN.png`` or ``<id>_RR_CC.png``."""
+    return bool(_HCI_VIEW.match(name) or _CAPTURE_VIEW.match(name))
+
+
+def cross_views(grid: int = GRID) -> list[tuple[int, int]]:
+    """The views one EPI-ORM prediction needs: the centre row and centre column.
+
+    Returns:
+        ``[(c, 0) .. (c, grid-1)]`` (row views, left to right) followed by
+        ``[(0, c) .. (grid-1, c)]`` (column views, top to bottom), c = grid // 2;
+        the centre view appears twice. 18 entries (17 distinct) for grid 9.
+    """
+    centre = grid // 2
+    return [(centre, c) for c in range(grid)] + [(r, centre) for r in range(grid)]
+
+
+def all_views(grid: int = GRID) -> list[tuple[int, int]]:
+    """All ``grid * grid`` views in row-major order."""
+    return [(r, c) for r in range(grid) for c in range(grid)]
+
+
+# ------------------------------------------------------------------ light fields
+
+
+@dataclasses.dataclass
+class LightField:
+    """A light field read from disk or generated.
+
+    Attributes:
+        name: scene name (folder name).
+        views: ``{(row, col): uint8 array (H, W, 3)}``, 0-based view indices.
+        gt_disp: float32 (H, W) centre-view disparity, or None.
+        params: parsed ``parameters.cfg`` (empty when the file is missing).
+        masks: ``{name: bool array (H, W)}`` from ``mask_<name>_lowres.png``.
+        path: source folder, or None for generated light fields.
+        grid: angular resolution (9).
+    """
+
+    name: str
+    views: dict
+    gt_disp: np.ndarray | None = None
+    params: SceneParameters = dataclasses.field(default_factory=SceneParameters)
+    masks: dict = dataclasses.field(default_factory=dict)
+    path: Path | None = None
+    grid: int = GRID
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """Spatial size (H, W)."""
+        return next(iter(self.views.values())).shape[:2]
+
+    @property
+    def centre(self) -> np.ndarray:
+        """The centre view (H, W, 3)."""
+        c = self.grid // 2
+        return self.views[(c, c)]
+
+    def row_stack(self) -> np.ndarray:
+        """Centre-row views left to right, (grid, H, W, 3): the horizontal EPIs."""
+        c = self.grid // 2
+        return np.stack([self._view((c, col)) for col in range(self.grid)])
+
+    def col_stack(self) -> np.ndarray:
+        """Centre-column views top to bottom, (grid, H, W, 3): the vertical EPIs."""
+        c = self.grid // 2
+        return np.stack([self._view((row, c)) for row in range(self.grid)])
+
+    def disparity_range(self) -> tuple[float, float]:
+        """(disp_min, disp_max) from parameters.cfg, else from the GT.
+
+        Raises:
+            LightFieldError: neither is available.
+        """
+        if self.params.disp_min is not None and self.params.disp_max is not None:
+            return float(self.params.disp_min), float(self.params.disp_max)
+        if self.gt_disp is not None:
+            finite = self.gt_disp[np.isfinite(self.gt_disp)]
+            return float(finite.min()), float(finite.max())
+        raise LightFieldError(
+            f"{self.path or self.name}: no disparity range (no {CFG_FILE} disp_min/disp_max and no GT)"
+        )
+
+    def _view(self, key):
+        if key not in self.views:
+            raise LightFieldError(
+                f"{self.path or self.name}: view {key} (row, col) was not loaded; "
+                f"loaded: {sorted(self.views)}"
+            )
+        return self.views[key]
+
+
+def view_file_name(row: int, col: int, grid: int = GRID) -> str:
+    """The HCI file name of view (row, col): ``input_CamNNN.png``, N = row x grid + col."""
+    return f"input_Cam{row * grid + col:03d}.png"
+
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+"""The first 8 bytes of every PNG file."""
+
+
+def _imread(path: Path, what: str = "image") -> np.ndarray:
+    """``imageio.imread`` with its errors as :class:`LightFieldError` naming the file."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as handle:
+            head = handle.read(8)
+    except FileNotFoundError:
+        raise LightFieldError(f"{path}: {what} not found") from None
+    except OSError as exc:
+        raise LightFieldError(f"{path}: cannot read {what}: {exc.strerror or exc}") from None
+    if path.suffix.lower() == ".png" and head != PNG_SIGNATURE:
+        raise LightFieldError(f"{path}: cannot read {what}: not a PNG file (it starts with "
+                              f"{head[:8]!r}; a PNG starts with \\x89PNG); damaged or of "
+                              "another format")
+    try:
+        return iio.imread(path)
+    except Exception as exc:  # imageio raises plugin-specific errors
+        raise LightFieldError(f"{path}: cannot read {what}: {exc}") from None
+
+
+def _read_png(path: Path) -> np.ndarray:
+    image = _imread(path)
+    if image.ndim == 2 or (image.ndim == 3 and image.shape[2] in (1, 2)):
+        kind = "grayscale" if image.ndim == 2 or image.shape[2] == 1 else "grayscale + alpha"
+        raise LightFieldError(f"{path}: a {kind} image ({_channels(image)}); EPI-ORM needs RGB "
+                              "views (3 channels, or RGBA whose alpha is dropped)")
+    if image.ndim != 3 or image.shape[2] not in (3, 4):
+        raise LightFieldError(f"{path}: expected an RGB image, got shape {image.shape}")
+    if image.dtype != np.uint8:
+        raise LightFieldError(f"{path}: expected 8-bit pixels, got {image.dtype}")
+    return np.ascontiguousarray(image[:, :, :3])
+
+
+def _channels(image: np.ndarray) -> str:
+    count = 1 if image.ndim == 2 else image.shape[2]
+    return f"{count} channel{'s' if count != 1 else ''}, shape {image.shape}"
+
+
+def _read_mask(path: Path, expected) -> np.ndarray:
+    """An evaluation mask PNG as bool (H, W) (any channel layout; nonzero = inside)."""
+    mask = _imread(path, "mask image")
+    mask = mask[..., 0] if mask.ndim == 3 else mask
+    if mask.shape != tuple(expected):
+        raise LightFieldError(f"{path}: mask is {mask.shape}, views are {tuple(expected)}")
+    return mask > 0
+
+
+def read_light_field(path, views="cross", load_gt: bool = True) -> LightField:
+    """Read a light field folder: the HCI layout or a capture like the Lytro sample.
+
+    Args:
+        path: scene folder.
+        views: ``"cross"`` (the 17 views EPI-ORM needs), ``"all"`` (81), or an
+            iterable of ``(row, col)`` pairs.
+        load_gt: read ``gt_disp_lowres.pfm`` and the masks when present.
+
+    Returns:
+        :class:`LightField`.
+
+    Raises:
+        LightFieldError: the folder is missing, a requested view is missing
+            (all missing views are named), or the images differ in size or do
+            not match parameters.cfg.
+    """
+    path = Path(path)
+    if not path.is_dir():
+        raise LightFieldError(f"{path}: light-field folder not found")
+    names = sorted(os.listdir(path))
+    if views == "cross":
+        wanted = list(dict.fromkeys(cross_views()))
+    elif views == "all":
+        wanted = all_views()
+    else:
+        wanted = [tuple(int(i) for i in v) for v in views]
+    files = _locate_views(path, names, wanted)
+
+    params = SceneParameters()
+    if CFG_FILE in names:
+        params = read_parameters(path / CFG_FILE)
+    images = {key: _read_png(file) for key, file in files.items()}
+
+    expected = None
+    if params.image_resolution_x_px and params.image_resolution_y_px:
+        expected = (params.image_resolution_y_px, params.image_resolution_x_px)
+        source = f"{CFG_FILE} (image_resolution_y_px x image_resolution_x_px)"
+    else:
+        expected = images[wanted[0]].shape[:2]
+        source = files[wanted[0]].name
+    for key, image in images.items():
+        if image.shape[:2] != expected:
+            raise LightFieldError(
+                f"{files[key]}: image size {image.shape[1]}x{image.shape[0]} (WxH) differs from "
+                f"{expected[1]}x{expected[0]} given by {source}"
+            )
+
+    gt, masks = None, {}
+    if load_gt:
+        if GT_FILE in names:
+            gt = read_pfm(path / GT_FILE)
+            if gt.shape != expected:
+                raise LightFieldError(
+                    f"{path / GT_FILE}: disparity map is {gt.shape[1]}x{gt.shape[0]}, views are "
+                    f"{expected[1]}x{expected[0]}"
+                )
+        for name in names:
+            match = _MASK.match(name)
+            if match:
+                masks[match.group(1)] = _read_mask(path / name, expected)
+    return LightField(name=path.name, views=images, gt_disp=gt, params=params, masks=masks,
+                      path=path)
+
+
+def _locate_views(path: Path, names: list[str], wanted) -> dict:
+    """Map each wanted (row, col) to its file in an HCI or capture folder."""
+    hci = {int(m.group(1)): name for name in names if (m := _HCI_VIEW.match(name))}
+    capture = {}
+    for name in names:
+        m = _CAPTURE_VIEW.match(name)
+        if m:
+            capture[(int(m.group(2)) - 1, int(m.group(3)) - 1)] = name
+    if hci:
+        found = {key: path / hci[key[0] * GRID + key[1]] for key in wanted
+                 if key[0] * GRID + key[1] in hci}
+        describe = lambda key: view_file_name(*key)  # noqa: E731
+    elif capture:
+        found = {key: path / capture[key] for key in wanted if key in capture}
+        prefix = _CAPTURE_VIEW.match(next(iter(capture.values()))).group(1)
+        describe = lambda key: f"{prefix}_{key[0] + 1:02d}_{key[1] + 1:02d}.png"  # noqa: E731
+    else:
+        raise LightFieldError(
+            f"{path}: no light-field views found (expected input_CamNNN.png or <id>_RR_CC.png)"
+        )
+    missing = [key for key in wanted if key not in found]
+    if missing:
+        listed = ", ".join(describe(key) for key in missing)
+        raise LightFieldError(f"{path}: missing {len(missing)} view(s): {listed}")
+    return found
+
+
+# ------------------------------------------------------------------- scene lookup
+
+
+def _data_dir_candidates() -> tuple[Path, ...]:
+    return (Path("hci_dataset"), Path("..") / "shared" / "hci_dataset",
+            Path(__file__).resolve().parents[2] / "shared" / "hci_dataset")
+
+
+def default_data_dir() -> Path | None:
+    """The HCI dataset root: ``$EPI_ORM_DATA``, else ``./hci_dataset`` or a
+    ``shared/hci_dataset`` folder beside the checkout when they exist, else None."""
+    env = os.environ.get(DATA_ENV)
+    if env:
+        return Path(env)
+    return next((c for c in _data_dir_candidates() if c.is_dir()), None)
+
+
+def data_dir_hint() -> str:
+    """What to set when no dataset folder is found, and where it was looked for."""
+    looked = ", ".join(str(c) for c in dict.fromkeys(_data_dir_candidates()))
+    return (f"pass --data-dir or export {DATA_ENV}=<folder holding training/, additional/, "
+            f"stratified/>; {DATA_ENV} is not set and none of {looked} exists")
+
+
+def resolve_data_dir(data_dir=None) -> Path | None:
+    """The dataset root to use: the one named (:func:`given_data_dir`, checked),
+    else the one found (:func:`default_data_dir`), else None."""
+    return given_data_dir(data_dir) or default_data_dir()
+
+
+def given_data_dir(data_dir=None) -> Path | None:
+    """The dataset root a user named: ``data_dir`` (a ``--data-dir`` flag),
+    else ``$EPI_ORM_DATA``; None when neither is set (then
+    :func:`default_data_dir` may still find one).
+
+    Raises:
+        LightFieldError: the named folder does not exist; says which setting named it.
+    """
+    env = os.environ.get(DATA_ENV)
+    given = Path(data_dir) if data_dir else (Path(env) if env else None)
+    if given is not None and not given.is_dir():
+        source = "--data-dir" if data_dir else f"${DATA_ENV}"
+        raise LightFieldError(f"{source} {given}: dataset folder not found")
+    return given
+
+
+def list_scenes(data_dir) -> dict:
+    """All scene folders under an HCI root: ``{name: path}``.
+
+    A scene is a folder holding at least one ``input_CamNNN.png``; categories
+    (training, additional, stratified, test) are searched one level deep.
+    """
+    data_dir = Path(data_dir)
+    if not data_dir.is_dir():
+        raise LightFieldError(f"{data_dir}: dataset folder not found")
+    scenes = {}
+    for folder in sorted(data_dir.iterdir()):
+        candidates = [folder] + (sorted(folder.iterdir()) if folder.is_dir() else [])
+        for scene in candidates:
+            if scene.is_dir() and any(_HCI_VIEW.match(n) for n in os.listdir(scene)):
+                scenes.setdefault(scene.name, scene)
+    return scenes
+
+
+def find_scene(name: str, data_dir) -> Path:
+    """Find a scene folder by name (``boxes`` -> ``<root>/training/boxes``).
+
+    ``name`` may also be ``category/scene``.
+
+    Raises:
+        LightFieldError: no such scene. For a benchmark scene
+            (:data:`BENCHMARK_SCENES`) the message says where it belongs and
+            where to download it; otherwise it lists the scenes found.
+    """
+    data_dir = Path(data_dir)
+    direct = data_dir / name
+    if direct.is_dir() and any(_HCI_VIEW.match(n) for n in os.listdir(direct)):
+        return direct
+    scenes = list_scenes(data_dir)
+    if name in scenes:
+        return scenes[name]
+    base = name.split("/")[-1]
+    if "/" in name and base in scenes:
+        raise LightFieldError(f"scene {name!r}: {direct} does not exist; scene {base!r} is at "
+                              f"{scenes[base]} (pass --scene {base})")
+    listed = ", ".join(sorted(scenes)) or "none"
+    category = next((cat for cat, names in BENCHMARK_SCENES.items()
+                     if name.split("/")[-1] in names), None)
+    if category is not None:
+        expected = data_dir / category / name.split("/")[-1]
+        state = ("has no input_CamNNN.png views" if expected.is_dir() else "does not exist")
+        raise LightFieldError(
+            f"scene {name!r} is an HCI benchmark {category} scene that this data folder lacks: "
+            f"expected at {expected} ({state}). Download the benchmark from {BENCHMARK_URL} "
+            f"and unpack it so that {data_dir} holds {'/, '.join(BENCHMARK_SCENES)}/; "
+            f"scenes found under {data_dir}: {listed}")
+    raise LightFieldError(f"unknown scene {name!r} under {data_dir}; scenes found: {listed}")
+
+
+def load_scene(name: str, data_dir, views="cross") -> LightField:
+    """:func:`find_scene` then :func:`read_light_field`."""
+    return read_light_field(find_scene(name, data_dir), views=views)

@@ -1,0 +1,142 @@
+"""Presets: a model by name, in keras-hub's folder shape.
+
+A preset folder holds ``config.json`` (the model, serialised by Keras),
+``model.weights.h5`` (its weights) and ``metadata.json`` (what it was trained
+on, how, and its scores). The bundled preset ships inside the package.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+PRESET_DIR = Path(__file__).resolve().parent / "presets"
+BUNDLED_PRESET = "epi_orm_hci"
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "model.weights.h5"
+METADATA_FILE = "metadata.json"
+
+
+class PresetError(ValueError):
+    """A preset name that does not exist, or a folder that is not a preset."""
+
+
+def preset_names() -> list[str]:
+    """The names of the bundled presets."""
+    return sorted(p.name for p in PRESET_DIR.iterdir() if (p / CONFIG_FILE).is_file())
+
+
+def preset_folder(name_or_path) -> Path | None:
+    """The folder of a preset name or preset folder; None for anything else
+    (a model file).
+
+    An existing path wins over a preset of the same name.
+
+    Raises:
+        PresetError: a folder without ``config.json`` and ``model.weights.h5``.
+    """
+    path = Path(name_or_path)
+    if path.is_dir():
+        missing = [f for f in (CONFIG_FILE, WEIGHTS_FILE) if not (path / f).is_file()]
+        if missing:
+            raise PresetError(f"{path}: not a preset folder (no {' or '.join(missing)})")
+        return path
+    if not path.exists() and str(name_or_path) in preset_names():
+        return PRESET_DIR / str(name_or_path)
+    return None
+
+
+def read_metadata(name_or_path) -> dict:
+    """A preset's ``metadata.json`` ({} when the folder has none).
+
+    Raises:
+        PresetError: not a preset name or folder.
+    """
+    folder = preset_folder(name_or_path)
+    if folder is None:
+        raise PresetError(f"{name_or_path}: not a preset (bundled: {', '.join(preset_names())})")
+    path = folder / METADATA_FILE
+    return json.loads(path.read_text(encoding="utf-8")) if path.is_file() else {}
+
+
+def load_preset(folder, cls=None):
+    """The model of a preset folder (with its weights).
+
+    Args:
+        folder: the preset folder.
+        cls: the class the model must be (the caller's :class:`~epi_orm_keras.model.EPIORM`).
+
+    Raises:
+        PresetError: the config is not a model of ``cls``, or the weights do not fit it.
+    """
+    import keras
+
+    folder = Path(folder)
+    try:
+        config = json.loads((folder / CONFIG_FILE).read_text(encoding="utf-8"))
+        model = keras.saving.deserialize_keras_object(config)
+    except Exception as exc:
+        raise PresetError(f"{folder / CONFIG_FILE}: cannot build the model: {exc}") from None
+    if cls is not None and not isinstance(model, cls):
+        raise PresetError(f"{folder / CONFIG_FILE}: holds a {type(model).__name__}, "
+                          f"not an EPI-ORM model ({cls.__name__})")
+    try:
+        model.load_weights(folder / WEIGHTS_FILE)
+    except Exception as exc:
+        raise PresetError(f"{folder / WEIGHTS_FILE}: does not fit the model in "
+                          f"{CONFIG_FILE}: {exc}") from None
+    return model
+
+
+def save_preset(model, folder, metadata: dict | None = None) -> Path:
+    """Write ``model`` as a preset folder (all three files, or none).
+
+    Args:
+        model: an :class:`~epi_orm_keras.model.EPIORM`.
+        folder: a new folder (an existing non-empty one is refused).
+        metadata: facts stored in ``metadata.json`` beside the versions and date.
+
+    Returns:
+        ``folder``.
+
+    Raises:
+        FileExistsError: ``folder`` exists and is not empty.
+    """
+    import keras
+
+    from epi_orm_keras import __version__
+
+    folder = Path(folder)
+    if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
+        raise FileExistsError(f"{folder}: exists and is not an empty folder; a preset is "
+                              "never written over another")
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    try:
+        config = keras.saving.serialize_keras_object(model)
+        (tmp / CONFIG_FILE).write_text(json.dumps(config, indent=2) + "\n", encoding="utf-8")
+        model.save_weights(tmp / WEIGHTS_FILE)
+        facts = {"keras_version": keras.__version__, "epi_orm_keras_version": __version__,
+                 "date_saved": datetime.date.today().isoformat(), **(metadata or {})}
+        (tmp / METADATA_FILE).write_text(json.dumps(facts, indent=2) + "\n", encoding="utf-8")
+        if folder.exists():
+            folder.rmdir()
+        os.replace(tmp, folder)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return folder
+
+
+def weights_file(name_or_path) -> Path:
+    """The file whose bytes hold the weights: a preset's ``model.weights.h5``,
+    else the path itself (what a record's checksum is taken of)."""
+    try:
+        folder = preset_folder(name_or_path)
+    except PresetError:
+        folder = None
+    return folder / WEIGHTS_FILE if folder is not None else Path(name_or_path)

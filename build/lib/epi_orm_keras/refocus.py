@@ -1,0 +1,163 @@
+"""EPI refocusing (EPIR, paper Sec. 3.4, Eq. 3-4) and disparity warping.
+
+Convention, measured on cotton's GT (README "Conventions"): with d the
+centre-view disparity at (y, x), ``view[r, c](y - d*(r-4), x - d*(c-4)) == centre(y, x)``. Refocusing by alpha,
+``L'[r, c](y, x) = L[r, c](y - alpha*(r-4), x - alpha*(c-4))``, turns every
+disparity d into d - alpha. Sampling is bilinear with clamped edges, as in the
+original's MATLAB/C augmentation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .hci import CENTRE_VIEW, EVAL_BORDER
+from .lightfield import LightField
+
+
+def sample_bilinear(image: np.ndarray, ys: np.ndarray, xs: np.ndarray) -> np.ndarray:
+    """Sample an image at real-valued coordinates, bilinear, edges clamped.
+
+    Args:
+        image: (H, W) or (H, W, C).
+        ys, xs: float arrays of one shape S (row and column coordinates).
+
+    Returns:
+        float32 array S (+ (C,)).
+    """
+    height, width = image.shape[:2]
+    ys = np.clip(np.asarray(ys, dtype=np.float32), 0, height - 1)
+    xs = np.clip(np.asarray(xs, dtype=np.float32), 0, width - 1)
+    y0 = np.floor(ys).astype(np.intp)
+    x0 = np.floor(xs).astype(np.intp)
+    y1 = np.minimum(y0 + 1, height - 1)
+    x1 = np.minimum(x0 + 1, width - 1)
+    ty = ys - y0
+    tx = xs - x0
+    if image.ndim == 3:
+        ty, tx = ty[..., None], tx[..., None]
+    img = image.astype(np.float32, copy=False)
+    top = img[y0, x0] * (1 - tx) + img[y0, x1] * tx
+    bottom = img[y1, x0] * (1 - tx) + img[y1, x1] * tx
+    return top * (1 - ty) + bottom * ty
+
+
+def shift_view(image: np.ndarray, dy: float, dx: float) -> np.ndarray:
+    """``out(y, x) = image(y + dy, x + dx)``: a constant sub-pixel shift.
+
+    Separable bilinear interpolation with clamped edges (cheaper than
+    :func:`sample_bilinear` for a constant shift, same numbers).
+
+    Args:
+        image: (H, W, C) grey levels.
+        dy, dx: shift in pixels.
+
+    Returns:
+        float32 (H, W, C).
+    """
+    img = image.astype(np.float32, copy=False)
+    for axis, shift in ((0, dy), (1, dx)):
+        size = img.shape[axis]
+        coords = np.clip(np.arange(size, dtype=np.float64) + shift, 0, size - 1)
+        lo = np.floor(coords).astype(np.intp)
+        hi = np.minimum(lo + 1, size - 1)
+        frac = (coords - lo).astype(np.float32)
+        shape = [1] * img.ndim
+        shape[axis] = size
+        frac = frac.reshape(shape)
+        img = np.take(img, lo, axis=axis) * (1 - frac) + np.take(img, hi, axis=axis) * frac
+    return img
+
+
+def refocus_views(views: dict, alpha: float, centre: int = CENTRE_VIEW) -> dict:
+    """Refocus views by alpha (Eq. 4): disparity d becomes d - alpha.
+
+    Args:
+        views: ``{(row, col): (H, W, C) array}``.
+        alpha: refocus shift in pixels per view step.
+        centre: index of the centre view (4).
+
+    Returns:
+        ``{(row, col): float32 (H, W, C)}`` in grey levels (not rounded).
+    """
+    return {(r, c): shift_view(img, -alpha * (r - centre), -alpha * (c - centre))
+            for (r, c), img in views.items()}
+
+
+def refocus_light_field(lf: LightField, alpha: float) -> LightField:
+    """A refocused copy of a light field; its GT becomes ``gt - alpha``."""
+    gt = None if lf.gt_disp is None else (lf.gt_disp - np.float32(alpha)).astype(np.float32)
+    return LightField(name=f"{lf.name}@{alpha:+.4f}", views=refocus_views(lf.views, alpha,
+                                                                         lf.grid // 2),
+                      gt_disp=gt, params=lf.params, masks=lf.masks, path=lf.path, grid=lf.grid)
+
+
+def refocus_schedule(disp_min: float, disp_max: float, n_levels: int) -> np.ndarray:
+    """The paper's refocus levels: n alphas evenly spaced across the disparity range.
+
+    Args:
+        disp_min, disp_max: the scene's disparity range (parameters.cfg or GT).
+        n_levels: number of refocused copies (paper: 8); 0 turns EPIR off and
+            returns the single level alpha = 0 (the unrefocused scene); 1
+            gives alpha = 0 as well.
+
+    Returns:
+        float64 array (max(n_levels, 1),) of alphas.
+    """
+    if n_levels < 0:
+        raise ValueError(f"n_levels must be >= 0, got {n_levels}")
+    if disp_max < disp_min:
+        raise ValueError(f"disparity range is reversed: disp_min={disp_min}, disp_max={disp_max}")
+    if n_levels <= 1:
+        return np.zeros(1)
+    return np.linspace(disp_min, disp_max, n_levels)
+
+
+def warp_to_centre(view: np.ndarray, disparity: np.ndarray, row: int, col: int,
+                   centre: int = CENTRE_VIEW) -> np.ndarray:
+    """Warp a side view into the centre view with a centre-view disparity map.
+
+    ``out(y, x) = view(y - d(y, x)*(row-4), x - d(y, x)*(col-4))``, which equals
+    the centre view wherever the scene point is visible in both.
+
+    Args:
+        view: (H, W, C) view (row, col).
+        disparity: (H, W) centre-view disparity.
+        row, col: the view's angular position.
+
+    Returns:
+        float32 (H, W, C).
+    """
+    height, width = disparity.shape
+    yy, xx = np.meshgrid(np.arange(height, dtype=np.float32), np.arange(width, dtype=np.float32),
+                         indexing="ij")
+    return sample_bilinear(view, yy - disparity * (row - centre), xx - disparity * (col - centre))
+
+
+def warp_error(lf: LightField, disparity: np.ndarray, border: int = EVAL_BORDER,
+               mask=None) -> float:
+    """Mean absolute grey-level difference between the centre view and every
+    loaded side view warped into it with ``disparity``.
+
+    Args:
+        lf: the light field.
+        disparity: (H, W) centre-view disparity to test.
+        border: pixels excluded at each edge (views shift out of the frame).
+        mask: optional bool (H, W); only True pixels count.
+
+    Returns:
+        The mean over pixels, channels and side views.
+    """
+    c = lf.grid // 2
+    centre = lf.centre.astype(np.float32)
+    keep = np.zeros(disparity.shape, dtype=bool)
+    keep[border:disparity.shape[0] - border, border:disparity.shape[1] - border] = True
+    if mask is not None:
+        keep &= mask
+    errors = []
+    for (r, col), view in lf.views.items():
+        if (r, col) == (c, c):
+            continue
+        warped = warp_to_centre(view, disparity, r, col, c)
+        errors.append(np.abs(warped - centre)[keep].mean())
+    return float(np.mean(errors))

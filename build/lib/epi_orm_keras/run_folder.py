@@ -1,0 +1,285 @@
+"""A training run folder: its files, checkpoints, the resume point and log.csv
+(the callbacks that write them during ``fit``: :mod:`epi_orm_keras.callbacks`).
+
+A run folder holds: ``config.json`` (the resolved :class:`config.TrainConfig`,
+the run's id and, for a study's run, the study's name), ``.lock`` (held while
+a process trains there, :mod:`epi_orm_keras.locks`; it stays, empty), ``log.csv`` (``keras.callbacks.CSVLogger``: one row per
+epoch, Keras' 0-based epoch index), ``progress.png``, ``best.keras`` (best
+validation BadPix 0.07), ``last.keras`` and ``ckpt-<step>/`` (``model.keras``
+with the optimizer state, ``state.json`` with step, epoch, best score, run id
+and the running loss of a partial epoch), written every ``checkpoint_every``
+steps, at every epoch end and when SIGTERM/SIGINT stops the run.
+
+A run folder is never clobbered: starting in a folder that holds a run needs
+``resume=True`` (continue it) or ``overwrite=True`` (delete it first);
+resuming takes the newest complete checkpoint of the folder's run, falling
+back to older ones; only that run's checkpoints are pruned, by step number.
+Every file is written to a temporary name and renamed into place, except
+log.csv, which Keras appends to and a resume truncates to the checkpoint.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import re
+import shutil
+from pathlib import Path
+
+import keras
+
+from .config import TrainConfig, TrainConfigError
+from .formats import write_atomic
+
+RUN_FILES = ("config.json", "log.csv", "progress.png", "best.keras", "last.keras")
+"""The files of a run folder besides its checkpoints (the cache is not part of a run)."""
+
+LOCK_FILE = ".lock"
+"""The run folder's lock file (:mod:`epi_orm_keras.locks`): one train() per folder."""
+
+KEEP_CHECKPOINTS = 2
+"""Checkpoints kept per run: the newest and one to fall back on if it is damaged."""
+
+
+_CKPT = re.compile(r"^ckpt-(\d+)$")
+
+
+class RunFolderError(ValueError):
+    """A run folder that cannot be started or resumed as asked; names the folder."""
+
+
+class TrainingInterrupted(Exception):
+    """Raised from a callback after SIGTERM/SIGINT, once the checkpoint is written."""
+
+
+def learning_rate(model: keras.Model) -> float:
+    """The compiled optimizer's current learning rate."""
+    return float(keras.ops.convert_to_numpy(model.optimizer.learning_rate))
+
+
+def checkpoints_by_step(run_dir: Path) -> list:
+    """``ckpt-<step>`` folders of a run folder, sorted by step number (oldest first)."""
+    found = [(int(m.group(1)), p) for p in Path(run_dir).glob("ckpt-*")
+             if p.is_dir() and (m := _CKPT.match(p.name))]
+    return [p for _, p in sorted(found)]
+
+
+def read_checkpoint_state(ckpt: Path) -> dict:
+    """The run state of a checkpoint folder.
+
+    Raises:
+        RunFolderError: ``state.json`` or ``model.keras`` missing, or the state
+            unreadable; the message says which.
+    """
+    state_file, model_file = ckpt / "state.json", ckpt / "model.keras"
+    if not state_file.is_file():
+        raise RunFolderError(f"{ckpt.name}: no state.json")
+    if not model_file.is_file():
+        raise RunFolderError(f"{ckpt.name}: no model.keras")
+    try:
+        state = json.loads(state_file.read_text())
+        int(state["step"])
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
+        raise RunFolderError(f"{ckpt.name}: unreadable state.json ({exc})") from None
+    return state
+
+
+def run_contents(run_dir: Path) -> list:
+    """Names of the run artefacts (:data:`RUN_FILES`, checkpoints) in a folder."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        return []
+    names = [name for name in RUN_FILES if (run_dir / name).exists()]
+    return names + [p.name for p in checkpoints_by_step(run_dir)]
+
+
+def clear_run(run_dir: Path) -> list:
+    """Delete a run's artefacts (not the patch cache); returns what was removed."""
+    removed = run_contents(run_dir)
+    for name in removed:
+        target = Path(run_dir) / name
+        if target.is_dir():
+            shutil.rmtree(target)
+        else:
+            target.unlink()
+    remove_stale_temps(run_dir)
+    return removed
+
+
+def remove_stale_temps(run_dir: Path) -> None:
+    """Delete the temporary files and checkpoint folders a killed writer left
+    in a run folder; called with the folder's lock held, so no live writer
+    owns them."""
+    for tmp in Path(run_dir).glob(".*.tmp"):
+        if tmp.is_dir():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            tmp.unlink(missing_ok=True)
+
+
+def run_id_of_folder(run_dir: Path) -> str | None:
+    saved = run_dir / "config.json"
+    if not saved.is_file():
+        return None
+    try:
+        return json.loads(saved.read_text()).get("run_id")
+    except (ValueError, AttributeError, UnicodeDecodeError) as exc:
+        raise RunFolderError(f"{saved}: unreadable run config ({exc}); pass --overwrite to "
+                             "start a new run in this folder") from None
+
+
+def model_bytes(model: keras.Model, folder: Path) -> bytes:
+    """``model`` as the bytes of a ``.keras`` file (weights and optimizer
+    state), saved through a temporary folder in ``folder``.
+
+    Raises:
+        OSError: the save failed; the message names ``folder``.
+    """
+    import tempfile
+
+    try:
+        with tempfile.TemporaryDirectory(dir=folder, prefix=".model-", suffix=".tmp") as tmp:
+            model.save(Path(tmp) / "model.keras")
+            return (Path(tmp) / "model.keras").read_bytes()
+    except OSError as exc:
+        raise OSError(exc.errno, f"{folder}: cannot save the model there "
+                                 f"({exc.strerror or exc})") from None
+
+
+def save_checkpoint(run_dir: Path, model: keras.Model, state: dict,
+                    payload: bytes | None = None, keep: int = KEEP_CHECKPOINTS) -> Path:
+    """Model (weights + optimizer state) and run state, atomically (folder
+    rename); then prune this run's older checkpoints to the newest ``keep``
+    by step number. Checkpoints of another run id are never touched.
+
+    Args:
+        payload: :func:`model_bytes` of ``model`` made just now (saves a
+            second serialisation), or None.
+
+    Raises:
+        OSError: a write failed; the message names the checkpoint folder.
+    """
+    final = run_dir / f"ckpt-{state['step']:09d}"
+    tmp = run_dir / f".ckpt-{state['step']:09d}.tmp"
+    try:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir(parents=True)
+        with open(tmp / "model.keras", "wb") as handle:
+            handle.write(model_bytes(model, run_dir) if payload is None else payload)
+            os.fsync(handle.fileno())
+        (tmp / "state.json").write_text(json.dumps(state, indent=2))
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise OSError(exc.errno, f"{final}: cannot write the checkpoint ({exc.strerror or exc}); "
+                                 "the earlier checkpoints are unchanged") from None
+    own = []
+    for ckpt in checkpoints_by_step(run_dir):
+        try:
+            other = read_checkpoint_state(ckpt)
+        except RunFolderError:
+            continue                     # damaged: kept for the user to inspect
+        if other.get("run_id") == state.get("run_id") and other["step"] <= state["step"]:
+            own.append(ckpt)
+    for old in own[:-keep]:
+        shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def resume_point(run_dir: Path, log):
+    """The newest complete checkpoint of the folder's run: (path, state, model)
+    or None when the folder holds no run at all.
+
+    Raises:
+        RunFolderError: the folder holds a run but no checkpoint of it loads.
+    """
+    run_id = run_id_of_folder(run_dir)
+    problems = []
+    for ckpt in reversed(checkpoints_by_step(run_dir)):
+        try:
+            state = read_checkpoint_state(ckpt)
+            if run_id is not None and state.get("run_id", run_id) != run_id:
+                raise RunFolderError(f"{ckpt.name}: belongs to run {state.get('run_id')}, "
+                                     f"not this folder's run {run_id}")
+            model = keras.saving.load_model(ckpt / "model.keras", safe_mode=True)
+        except Exception as exc:  # a damaged .keras raises zipfile, JSON or Keras errors alike
+            reason = (str(exc) or type(exc).__name__).splitlines()[0][:300]
+            problems.append(reason if reason.startswith(ckpt.name) else f"{ckpt.name}: {reason}")
+            log(f"--resume: skipping {problems[-1]}")
+            continue
+        if problems:
+            log(f"--resume: falling back to {ckpt.name} (step {state['step']})")
+        return ckpt, state, model
+    if run_contents(run_dir):
+        listed = "; ".join(problems) or "no checkpoint"
+        raise RunFolderError(f"{run_dir}: --resume found no complete checkpoint ({listed}); "
+                             "pass --overwrite to delete this run and start again")
+    return None
+
+def swap_ema_weights(model: keras.Model) -> None:
+    """Exchange the model's weights with its optimizer's moving average
+    (through ``keras.callbacks.SwapEMAWeights``, which does it at test begin)."""
+    swap = keras.callbacks.SwapEMAWeights()
+    swap.set_model(model)
+    swap.on_test_begin()
+
+
+def save_model_atomic(model: keras.Model, path: Path) -> None:
+    """``model`` as a ``.keras`` file at ``path``, written atomically."""
+    write_atomic(path, model_bytes(model, Path(path).parent))
+
+
+def read_log(path: Path) -> list:
+    """Rows of a log.csv (dicts of strings); a truncated last line is dropped."""
+    if not Path(path).is_file():
+        return []
+    with open(path, newline="") as handle:
+        reader = csv.DictReader(handle)
+        return [row for row in reader
+                if None not in row.values() and None not in row and row.get("epoch")]
+
+
+def truncate_log(path: Path, epochs_done: int) -> None:
+    """Keep the rows of the epochs a checkpoint has seen (no duplicates after a crash)."""
+    path = Path(path)
+    if not path.is_file():
+        return
+    with open(path, newline="") as handle:
+        header = next(csv.reader(handle), None)
+    rows = [r for r in read_log(path) if int(r["epoch"]) < epochs_done]
+    if header is None:
+        path.unlink()
+        return
+    lines = [",".join(header)] + [",".join(r[k] for k in header) for r in rows]
+    write_atomic(path, ("\n".join(lines) + "\n").encode())
+
+
+def run_study(run_dir) -> str:
+    """The ``study`` a run folder's config.json names ("" for the paper's recipe)."""
+    saved = Path(run_dir) / "config.json"
+    try:
+        return str(json.loads(saved.read_text()).get("study", "")) if saved.is_file() else ""
+    except (ValueError, AttributeError, UnicodeDecodeError):
+        return ""
+
+
+def read_run_config(run_dir) -> TrainConfig | None:
+    """The :class:`TrainConfig` a run folder was last started with (None: no config.json).
+
+    Raises:
+        RunFolderError: config.json unreadable or from an incompatible version.
+    """
+    saved = Path(run_dir) / "config.json"
+    if not saved.is_file():
+        return None
+    try:
+        return TrainConfig.from_dict(json.loads(saved.read_text()))
+    except TrainConfigError as exc:
+        raise TrainConfigError(f"{saved}: {exc}") from None
+    except (ValueError, TypeError, AttributeError, UnicodeDecodeError) as exc:
+        raise RunFolderError(f"{saved}: not a run config of this version ({exc}); pass "
+                             "--overwrite to start a new run in this folder") from None

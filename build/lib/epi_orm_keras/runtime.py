@@ -1,0 +1,229 @@
+"""Execution settings shared by the CLIs: backend and precision.
+
+``KERAS_BACKEND`` must be set before Keras is first imported, so the CLIs
+call :func:`select_backend` right after parsing their arguments. It also
+imports Keras there, quietly (:func:`quiet_import`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+import sys
+import tempfile
+
+NOISE = re.compile(
+    r"WARNING: All log messages before absl::InitializeLog\(\) is called"
+    r"|oneDNN custom operations are on"
+    r"|failed call to cuInit"
+    r"|Unable to register cu(DNN|FFT|BLAS) factory"
+    r"|computation placer already registered"
+    r"|TF-TRT Warning"
+    r"|This TensorFlow binary is optimized to use available CPU instructions"
+    r"|To enable the following instructions"
+    r"|=== Source Location Trace: ==="
+    r"|^\S+/cuda_status\.cc:\d+"
+    r"|^\s*$")
+"""Start-up lines TensorFlow's C++ runtime prints on every CPU-only start
+(the CUDA probe, the oneDNN notice): not errors, and they bury real ones."""
+
+class RuntimeSettingError(ValueError):
+    """A backend or precision that cannot be used in this process; the CLIs print it."""
+
+
+BACKENDS = ("tensorflow", "jax", "torch")
+PRECISIONS = ("fp32", "bf16", "auto")
+"""Compute precisions: fp32 (the original's), bf16 (``mixed_bfloat16``), or
+auto (:func:`resolve_precision`: bf16 where the machine has bf16 matrix units)."""
+
+
+def _cpu_flags() -> set:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as handle:
+            for line in handle:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def _gpu_bf16() -> str | None:
+    """The name of a GPU of the running backend with native bf16 (compute
+    capability 8.0 or later), or None."""
+    import keras
+
+    backend = keras.backend.backend()
+    try:
+        if backend == "tensorflow":
+            import tensorflow as tf
+
+            for gpu in tf.config.list_physical_devices("GPU"):
+                details = tf.config.experimental.get_device_details(gpu)
+                if tuple(details.get("compute_capability", (0, 0))) >= (8, 0):
+                    return details.get("device_name", gpu.name)
+        elif backend == "jax":
+            import jax
+
+            for device in jax.devices():
+                if device.platform == "gpu" and float(getattr(device, "compute_capability",
+                                                              "0")) >= 8.0:
+                    return device.device_kind
+        elif backend == "torch":
+            import torch
+
+            if torch.cuda.is_available() and torch.cuda.get_device_capability() >= (8, 0):
+                return torch.cuda.get_device_name()
+    except Exception:  # a probe that fails means no usable GPU, never a failed run
+        return None
+    return None
+
+
+def resolve_precision(precision: str) -> tuple[str, str]:
+    """The precision to compute in, and why.
+
+    ``auto`` is bf16 where matrix units compute bf16 natively (a GPU of
+    compute capability >= 8.0, or a CPU with AMX-BF16 or AVX512-BF16), fp32
+    elsewhere: without them bf16 is emulated and training runs an order of
+    magnitude slower than fp32 (benchmarks/RESULTS.md). Call it after
+    :func:`select_backend`.
+
+    Returns:
+        (``"fp32"`` or ``"bf16"``, the reason in words).
+
+    Raises:
+        RuntimeSettingError: an unknown precision.
+    """
+    if precision not in PRECISIONS:
+        raise RuntimeSettingError(f"unknown precision {precision!r}; choose from "
+                                  f"{', '.join(PRECISIONS)}")
+    if precision != "auto":
+        return precision, "as asked"
+    gpu = _gpu_bf16()
+    if gpu:
+        return "bf16", f"auto: the GPU {gpu} computes bf16 natively"
+    native = sorted(_cpu_flags() & {"amx_bf16", "avx512_bf16"})
+    if native:
+        return "bf16", f"auto: the CPU has bf16 matrix units ({', '.join(native)})"
+    return "fp32", ("auto: no bf16 matrix units (no GPU of compute capability 8+, no AMX-BF16 "
+                    "or AVX512-BF16 on the CPU), where bf16 is emulated and slower")
+
+
+def select_backend(name: str | None) -> str:
+    """Set ``KERAS_BACKEND`` (None keeps the environment's, default tensorflow).
+
+    Raises:
+        RuntimeSettingError: an unknown backend, or Keras already imported
+            with another one.
+    """
+    name = name or os.environ.get("KERAS_BACKEND", "tensorflow")
+    if name not in BACKENDS:
+        raise RuntimeSettingError(f"unknown backend {name!r}; choose from {', '.join(BACKENDS)}")
+    if "keras" in sys.modules:
+        import keras
+
+        if keras.backend.backend() != name:
+            raise RuntimeSettingError(f"Keras is already running with backend "
+                                      f"{keras.backend.backend()!r}; "
+                             f"cannot switch to {name!r} in this process")
+    os.environ["KERAS_BACKEND"] = name
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    if "keras" not in sys.modules:
+        quiet_import(name)
+    return name
+
+
+@contextlib.contextmanager
+def _filtered_stderr():
+    """Collect what C++ code writes to file descriptor 2 meanwhile, then write
+    back every line that is not :data:`NOISE`."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as sink:
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            kept = [line for line in sink.read().decode("utf-8", "replace").splitlines()
+                    if not NOISE.search(line)]
+            if kept:
+                print("\n".join(kept), file=sys.stderr)
+
+
+def quiet_import(backend: str) -> None:
+    """Import Keras (and, for TensorFlow, probe its devices) with the C++
+    start-up noise filtered out; anything else TensorFlow prints is shown."""
+    with _filtered_stderr():
+        import keras  # noqa: F401
+
+        if backend == "tensorflow":
+            import tensorflow as tf
+
+            tf.config.list_physical_devices()
+
+
+def dtype_policy_name(precision: str) -> str:
+    """The Keras dtype policy of a precision: ``fp32`` -> "float32", ``bf16`` ->
+    "mixed_bfloat16" (bf16 compute, fp32 weights; the model's output layer
+    stays float32). Models take it as their ``dtype``
+    (:class:`~epi_orm_keras.model.EPIORM`); no global policy is changed.
+
+    Raises:
+        RuntimeSettingError: an unknown precision, or "auto" (resolve it
+            first: :func:`resolve_precision`).
+    """
+    if precision not in ("fp32", "bf16"):
+        raise RuntimeSettingError(f"precision {precision!r} has no dtype policy; give fp32 or "
+                                  "bf16 (auto is resolved first, runtime.resolve_precision)")
+    return "mixed_bfloat16" if precision == "bf16" else "float32"
+
+
+@contextlib.contextmanager
+def dtype_policy_scope(name: str | None):
+    """Keras' global dtype policy set to ``name`` inside the block and restored
+    after it (None: unchanged): how a model is built, or a file written
+    without its own policy is loaded, in a given precision."""
+    import keras
+
+    previous = keras.config.dtype_policy()
+    if name is not None:
+        keras.config.set_dtype_policy(name)
+    try:
+        yield
+    finally:
+        keras.config.set_dtype_policy(previous)
+
+
+def distribution_scope(distribute: bool):
+    """Context in which to build a model: MirroredStrategy (TensorFlow) or a
+    DataParallel distribution (JAX) over all local devices when
+    ``distribute`` (train.py --distribute), else a no-op.
+
+    Raises:
+        RuntimeSettingError: ``distribute`` under another backend.
+    """
+    import keras
+
+    if not distribute:
+        return contextlib.nullcontext()
+    backend = keras.backend.backend()
+    if backend == "tensorflow":
+        import tensorflow as tf
+
+        gpus = tf.config.list_logical_devices("GPU")
+        devices = [d.name for d in (gpus or tf.config.list_logical_devices("CPU"))]
+        print(f"distribute: MirroredStrategy over {len(devices)} devices")
+        return tf.distribute.MirroredStrategy(devices=devices).scope()
+    if backend == "jax":
+        distribution = keras.distribution.DataParallel()
+        keras.distribution.set_distribution(distribution)
+        print(f"distribute: DataParallel over {len(distribution.device_mesh.devices.reshape(-1))} "
+              "devices")
+        return contextlib.nullcontext()
+    raise RuntimeSettingError(f"TrainConfig.distribute supports the tensorflow and jax backends, "
+                           f"not {backend}")

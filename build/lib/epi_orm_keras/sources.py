@@ -1,0 +1,233 @@
+"""Where a patch cache's data come from: the training, validation and texture
+sources of :class:`config.CacheSettings`, the kind of each training source
+(decided once, here), the guards on them (no held-out benchmark scene, no
+name taken twice), and the fingerprint's file list. The h5 format is
+:mod:`epi_orm_keras.cache`'s.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from . import formats, hci, lightfield
+from .config import CacheSettings
+from .hci import CFG_FILE, GT_FILE, TRAINING_SCENES
+
+SOURCE_KINDS = {
+    "gt": "a GT finite at every pixel (the paper's training scenes)",
+    "partial": "a GT with NaN at unlabelled pixels: patches are centred on labelled pixels only",
+    "none": "no GT: trained on only through an input loss (training.TrainingHooks.input_loss)",
+}
+"""What a training source's labels are; stored with each scene in the cache."""
+
+
+class CacheError(ValueError):
+    """A missing, stale, truncated or corrupt cache, or a source that cannot be
+    used; the message names the file."""
+
+
+def source_kind(scene: Path) -> str:
+    """The kind (:data:`SOURCE_KINDS`) of a training scene folder, from its GT
+    file; its parameters, its centre view and the GT's size are checked on
+    the way, so that a bad scene is refused before a cache is built.
+
+    Raises:
+        CacheError: bad scene parameters, a missing or unreadable view, a GT
+            that cannot be read, is not the views' size, or holds no finite value.
+    """
+    scene = Path(scene)
+    gt_file = scene / GT_FILE
+    try:
+        params = (formats.read_parameters(scene / CFG_FILE) if (scene / CFG_FILE).is_file()
+                  else formats.SceneParameters())
+        if not gt_file.is_file():
+            return "none"
+        gt = formats.read_pfm(gt_file)
+    except formats.LightFieldError as exc:
+        raise CacheError(str(exc)) from None
+    size = (params.image_resolution_y_px, params.image_resolution_x_px)
+    if None in size:                      # no size in parameters.cfg: the centre view's header
+        import imageio.v3 as iio
+
+        view = scene / lightfield.view_file_name(hci.CENTRE_VIEW, hci.CENTRE_VIEW)
+        size = iio.improps(view).shape[:2] if view.is_file() else gt.shape
+    if gt.shape != tuple(size):
+        raise CacheError(f"{gt_file}: disparity map is {gt.shape[1]}x{gt.shape[0]}, views are "
+                         f"{size[1]}x{size[0]}")
+    finite = np.isfinite(gt)
+    if not finite.any():
+        raise CacheError(f"{gt_file}: no finite disparity; a scene without labels has no "
+                         f"{GT_FILE} at all")
+    return "gt" if finite.all() else "partial"
+
+
+def training_scenes(settings: CacheSettings, warn: bool = False) -> dict:
+    """Training scene folders and their kinds: ``additional/*`` folders with a
+    GT, then ``settings.extra_scenes`` in the order given.
+
+    With ``warn`` (the cache build: once per build), warns how many of the
+    benchmark's training scenes are absent or lack GT.
+
+    Returns:
+        ``{folder (Path): kind}`` (:data:`SOURCE_KINDS`).
+
+    Raises:
+        CacheError: a test scene among them; an extra scene folder that is
+            missing or has no views; a name taken twice (both folders named).
+    """
+    scenes = {scene: source_kind(scene) for scene in _additional_scenes(settings, warn)}
+    for scene in map(Path, settings.extra_scenes):
+        if not scene.is_dir():
+            raise CacheError(f"--extra-scenes {scene}: scene folder not found")
+        if not any(lightfield.is_view_file(n) for n in (p.name for p in scene.iterdir())):
+            raise CacheError(f"--extra-scenes {scene}: no light-field views in it (expected "
+                             "input_CamNNN.png or <id>_RR_CC.png)")
+        check_source(scene.name, "training scene", scene)
+        scenes[scene] = source_kind(scene)
+    seen = {}
+    for scene in scenes:
+        if scene.name in seen:
+            raise CacheError(f"training scene name {scene.name!r} is taken twice: {seen[scene.name]} "
+                             f"and {scene}; each scene is stored under its name, rename one")
+        seen[scene.name] = scene
+    return scenes
+
+
+def _additional_scenes(settings: CacheSettings, warn: bool = False) -> list:
+    if not settings.data_dir:
+        return []
+    root = Path(settings.data_dir) / "additional"
+    found = []
+    if root.is_dir():
+        for scene in sorted(root.iterdir()):
+            if (scene / GT_FILE).is_file():
+                check_source(scene.name, "training scene", scene)
+                found.append(scene)
+    missing = [name for name in TRAINING_SCENES if name not in {p.name for p in found}]
+    if missing and warn:
+        have = ", ".join(p.name for p in found) or "none"
+        warnings.warn(f"training scenes without GT or not found under {root}: {len(missing)} of "
+                      f"the paper's {len(TRAINING_SCENES)} (with GT: {have})", stacklevel=3)
+    return found
+
+
+def texture_images(settings: CacheSettings) -> list:
+    """Centre views of ``settings.texture_scenes`` found under the data folder."""
+    textures = []
+    for name in settings.texture_scenes:
+        check_source(name, "texture scene")
+        if settings.data_dir is None:
+            continue
+        try:
+            lf = lightfield.read_light_field(lightfield.find_scene(name, settings.data_dir),
+                                             views=[(4, 4)], load_gt=False)
+        except formats.LightFieldError:
+            continue
+        textures.append(lf.centre)
+    return textures
+
+
+def check_source(name: str, role: str, path=None) -> None:
+    """:func:`hci.check_source_scene` as a :class:`CacheError`."""
+    try:
+        hci.check_source_scene(name, role, path)
+    except hci.HeldOutSceneError as exc:
+        raise CacheError(str(exc)) from None
+
+
+def validation_scenes(settings: CacheSettings) -> list:
+    """The real validation scene folders of ``settings.val_scenes`` (not
+    ``synthetic``); test scenes refused.
+
+    Raises:
+        CacheError: a test scene, or one that is not found.
+    """
+    found = []
+    for name in settings.val_scenes:
+        if name == "synthetic":
+            continue
+        check_source(name.split("/")[-1], "validation scene")
+        if settings.data_dir is None:
+            raise CacheError(f"validation scene {name!r} needs a dataset folder (data_dir)")
+        try:
+            found.append(lightfield.find_scene(name, settings.data_dir))
+        except formats.LightFieldError as exc:
+            raise CacheError(f"validation scene: {exc}") from None
+    return found
+
+
+def source_names(settings: CacheSettings, scenes: dict | None = None) -> tuple[list, list]:
+    """The training and validation source names a cache of ``settings`` holds,
+    found without building it (so that flags naming them are checked before
+    the build); ``scenes``: :func:`training_scenes` of ``settings`` when the
+    caller has it (each call reads every scene's GT).
+
+    Returns:
+        (training names, validation names), each sorted as the cache stores them.
+
+    Raises:
+        CacheError: see :func:`training_scenes` and :func:`validation_scenes`.
+    """
+    train = [p.name for p in (training_scenes(settings) if scenes is None else scenes)]
+    train += [f"synthetic_{settings.synthetic_seed + i}" for i in range(settings.synthetic)]
+    val = [f"{name}_holdout" for name in settings.holdout_scenes]
+    val += ["synthetic_val" for name in settings.val_scenes if name == "synthetic"]
+    val += [p.name for p in validation_scenes(settings)]
+    return sorted(train), sorted(val)
+
+
+FORMAT_VERSION = 3
+"""3: each training scene's kind stored with it; Fletcher-32 checksums on
+every dataset. Caches of other versions are stale (rebuilt)."""
+
+
+def _file_digest(paths) -> str:
+    digest = hashlib.sha256()
+    for path in sorted(paths):
+        digest.update(str(Path(path).name).encode())
+        digest.update(Path(path).read_bytes())
+    return digest.hexdigest()
+
+
+def fingerprint(settings: CacheSettings) -> str:
+    """SHA-256 of the settings and of every input file's bytes."""
+    digest = hashlib.sha256(f"v{FORMAT_VERSION}".encode())
+    digest.update(settings.to_json().encode())
+    sources = list(training_scenes(settings)) + validation_scenes(settings)
+    for name in settings.texture_scenes:
+        try:
+            sources.append(lightfield.find_scene(name, settings.data_dir))
+        except (formats.LightFieldError, TypeError):
+            pass
+    # The files a build reads: the 17 cross views, the GT and the cfg (not all 81 views).
+    read = {lightfield.view_file_name(r, c) for r, c in lightfield.cross_views()}
+    read |= {GT_FILE, CFG_FILE}
+    for scene in sources:
+        digest.update(_file_digest([p for p in Path(scene).iterdir() if p.name in read]).encode())
+    return digest.hexdigest()
+
+
+def holdout_split(height: int, holdout_rows: int, margin: int, scene="scene"):
+    """Centre rows of the training part and of the held-out bottom part of a
+    scene, so that no patch of one touches a row of the other.
+
+    A patch centred on row y reads rows y - margin .. y + margin (the vertical
+    EPI), so training centres stop ``margin`` rows above the split and
+    held-out centres start ``margin`` rows below it.
+
+    Returns:
+        ((lo, hi) training centre rows, (lo, hi) held-out centre rows), half-open.
+
+    Raises:
+        CacheError: either part would hold no patch centre.
+    """
+    split = height - holdout_rows
+    train_rows, held_rows = (margin, split - margin), (split + margin, height - margin)
+    if train_rows[1] <= train_rows[0] or held_rows[1] <= held_rows[0]:
+        raise CacheError(f"{scene}: holdout_rows {holdout_rows} of {height} rows leaves no patch "
+                         f"centre in the training or the held-out part (margin {margin})")
+    return train_rows, held_rows

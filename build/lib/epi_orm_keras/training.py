@@ -1,0 +1,405 @@
+"""The paper's training recipe through ``model.fit`` (the authors' training
+script; paper Sec. 4.1).
+
+RMSprop (lr 1e-4), MAE loss, batch 128, 5,000 steps per epoch, a fresh random
+batch per step from the offline cache (:mod:`epi_orm_keras.cache`,
+:class:`sampling.PatchDataset`), validation after every epoch
+(:mod:`epi_orm_keras.validation`), the best-by-BadPix-0.07 model kept, in a
+run folder (:mod:`epi_orm_keras.run_folder`). One deviation: before each
+validation the BN statistics are recomputed over ``bn_batches`` training
+batches with the weights fixed (0 keeps the original's moving averages).
+
+The loop is Keras' own: :func:`train` builds the callbacks and calls
+``model.fit``; a caller adds its own ``keras.callbacks.Callback`` objects
+(TensorBoard, ...) through ``train(..., callbacks=[...])``. They see the
+validation figures as ``val_*`` in the epoch logs. A study changes training
+only from above, through :class:`TrainingHooks` (a batch transform, an input
+loss) and the cache's ``extra_scenes`` (sources with a partial or no GT).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+
+import keras
+
+from . import cache as cache_lib
+from . import hci, locks, runtime
+from .config import CacheSettings, ModelConfig, TrainConfig, TrainConfigError
+from .formats import write_atomic
+from .locks import LockError
+from .model import build_model
+from .optimizer import compile_model, learning_rate_of
+from .callbacks import ProgressPlot, RunCheckpoint, StopOnSignal
+from .run_folder import (LOCK_FILE, RunFolderError, TrainingInterrupted, checkpoints_by_step,
+                         clear_run, learning_rate,
+                         read_run_config, remove_stale_temps, resume_point, run_contents,
+                         run_study, swap_ema_weights, truncate_log)
+from .sampling import TRAIN_STREAM, PatchDataset
+from .sources import source_names, training_scenes
+from .validation import HCIValidation, PreciseBatchNorm, monitor_choices, validation_pixels
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainingHooks:
+    """The one seam through which a study changes training from above
+    (``experiments/<study>``); the paper's recipe is ``TrainingHooks()``.
+
+    Attributes:
+        name: the study's name, written to ``config.json`` as ``"study"``; a
+            run resumes only with the hooks of the same name.
+        transform: ``transform(px, py, rng) -> (px, py)`` applied to every
+            training batch (:class:`sampling.PatchDataset`), or None.
+        input_loss: a loss of the inputs, ``input_loss(x, y, y_pred) -> (B,)``,
+            that replaces the MAE (:meth:`model.EPIORM.compute_loss`); needed
+            for training sources without labels (kind "none"), or None.
+    """
+
+    name: str = ""
+    transform: Callable | None = None
+    input_loss: Callable | None = None
+
+
+def epoch_segments(step: int, total: int, steps_per_epoch: int) -> list:
+    """The ``model.fit`` calls that take a run from ``step`` to ``total``.
+
+    ``fit`` runs whole epochs of one length, so a run resumed mid-epoch, and a
+    total that is not a multiple of the epoch, need more than one call.
+
+    Returns:
+        [(first_epoch, epochs, steps_per_epoch)]: each a fit over epochs
+        ``first_epoch .. first_epoch + epochs - 1`` of ``steps_per_epoch`` steps.
+    """
+    segments = []
+    while step < total:
+        epoch, into = divmod(step, steps_per_epoch)
+        length = min(steps_per_epoch - into, total - step)
+        if into == 0 and length == steps_per_epoch:
+            whole = (total - step) // steps_per_epoch
+            segments.append((epoch, whole, steps_per_epoch))
+            step += whole * steps_per_epoch
+        else:
+            segments.append((epoch, 1, length))
+            step += length
+    return segments
+
+
+def initial_weights(cfg: TrainConfig, log=print):
+    """The model file of ``cfg.init_weights`` and ``cfg`` with its view order.
+
+    Weights expect ``input_y`` in the order they were trained with, so a run
+    from them trains on patches cut that way: the default order (top-first)
+    yields to the file's own (bottom-first for the authors' Keras-2 file);
+    any other order in ``cfg`` that differs from the file's is refused.
+
+    Returns:
+        (cfg, source): ``cfg`` with ``model.input_y_order`` (and so the
+        cache's patch order) set to the file's; ``source`` the loaded model.
+
+    Raises:
+        TrainConfigError: a non-default ``cfg.model.input_y_order`` that
+            differs from the file's.
+        WeightsError: the file cannot be loaded.
+    """
+    from .config import TRAINING_ORDER
+    from .weights import load_model_file
+
+    source = load_model_file(cfg.init_weights)
+    order = source.model_config.input_y_order
+    if cfg.model.input_y_order != order:
+        if cfg.model.input_y_order != TRAINING_ORDER:
+            raise TrainConfigError(
+                f"--init-weights {cfg.init_weights} expects input_y {order}, but the run asks "
+                f"for {cfg.model.input_y_order}; drop --input-y-order to train in the file's order")
+        log(f"--init-weights {cfg.init_weights}: input_y {order}, the file's order, for the "
+            "patches of this run and the models it saves")
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, input_y_order=order))
+    return cfg, source
+
+
+def _copy_weights(model: keras.Model, source: keras.Model, path) -> None:
+    """Weights of ``source`` (loaded from ``path``) into ``model``, by layer name."""
+    from .weights import WeightsError
+
+    for layer in model.layers:
+        if layer.weights:
+            try:
+                layer.set_weights(source.get_layer(layer.name).get_weights())
+            except ValueError as exc:
+                raise WeightsError(f"{path}: layer {layer.name} does not fit: {exc}") from None
+
+
+def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = False,
+          callbacks=(), verbose="auto", hooks: TrainingHooks = TrainingHooks()) -> dict:
+    """Run (or resume) training with ``model.fit``.
+
+    The steps, each a function below: check the request (:func:`_check_request`),
+    take the run folder's lock, prepare the folder, find the resume point,
+    load the data (:func:`_load_data`), build or restore the model
+    (:func:`_new_model`, :func:`_resumed_model`), the callbacks
+    (:func:`_callbacks`) and fit (:func:`_fit`).
+
+    Args:
+        cfg: :class:`TrainConfig`; its precision becomes the model's dtype
+            policy (Keras' global policy is left as it is); its backend must
+            be the one Keras runs on.
+        resume: continue from the newest complete ``ckpt-*`` of the run in
+            ``cfg.run_dir`` (same step, optimizer state and batch stream),
+            falling back to older ones. A ``cfg.lr`` other than the
+            checkpoint's replaces the optimizer's rate from that step on (a
+            step decay; log.csv's ``lr`` column records it).
+        log: where progress lines go.
+        overwrite: delete the run already in ``cfg.run_dir`` (not its cache)
+            and start a new one.
+        callbacks: more ``keras.callbacks.Callback`` objects, run after this
+            module's (they see ``val_*``, ``step``, ``seconds``, ``lr``).
+        verbose: ``model.fit``'s progress bar setting.
+        hooks: a study's :class:`TrainingHooks` (default: none, the paper's).
+
+    Returns:
+        ``{"step", "best_badpix", "interrupted", "run_id", "history"}``
+        (``history``: the epoch logs of this call, oldest first).
+
+    Raises:
+        RunFolderError: the folder holds a run and neither ``resume`` nor
+            ``overwrite`` is set, both are set, nothing of the run resumes, or
+            it holds checkpoints but no config.json.
+        TrainConfigError: ``cfg.backend`` is not the backend Keras runs on,
+            ``cfg.monitor`` names no source of this run, a training source
+            without labels and no input loss, or a resume that changes the
+            architecture, the data or the study, or asks for fewer steps than
+            its checkpoint has done.
+        LockError: another process is training in ``cfg.run_dir``.
+        CacheError: see :func:`cache.ensure_cache`.
+    """
+    cfg = _check_request(cfg, resume, overwrite, hooks)
+    run_dir = Path(cfg.run_dir)
+    with contextlib.ExitStack() as held:
+        try:
+            held.enter_context(locks.exclusive(run_dir / LOCK_FILE, f"run folder {run_dir}", log))
+        except LockError:
+            raise
+        except OSError as exc:
+            raise RunFolderError(f"{run_dir}: cannot write there ({exc.strerror or exc})") from None
+        _prepare_folder(cfg, resume, overwrite, hooks, log)
+        point = _resume_point(cfg, log) if resume else None
+        source = None
+        if point is None and cfg.init_weights:
+            cfg, source = initial_weights(cfg, log)
+        data = _load_data(cfg, log)
+        if point is not None:
+            model, state = _resumed_model(cfg, point, hooks, log)
+        else:
+            if resume:
+                log(f"--resume: {run_dir} holds no run yet, starting fresh")
+            model, state = _new_model(cfg, source, hooks)
+        config = {"run_id": state["run_id"], **({"study": hooks.name} if hooks.name else {}),
+                  **cfg.to_dict()}
+        write_atomic(run_dir / "config.json", json.dumps(config, indent=2).encode())
+        truncate_log(run_dir / "log.csv", state["epochs_done"])
+        checkpoint, ours = _callbacks(cfg, state, data, log)
+        return _fit(cfg, model, state, data, checkpoint, ours + list(callbacks), verbose, hooks)
+
+
+def _check_request(cfg: TrainConfig, resume: bool, overwrite: bool,
+                   hooks: TrainingHooks) -> TrainConfig:
+    """``cfg`` with the running backend, once every check that needs no model
+    and no cache has passed (nothing is written before them)."""
+    running = keras.backend.backend()
+    if cfg.backend is not None and cfg.backend != running:
+        raise TrainConfigError(f"TrainConfig.backend is {cfg.backend!r} but Keras runs on "
+                               f"{running!r}; the backend is chosen before Keras is imported "
+                               "(KERAS_BACKEND, or train.py --backend)")
+    if resume and overwrite:
+        raise RunFolderError(f"{cfg.run_dir}: --resume and --overwrite exclude each other")
+    scenes = training_scenes(cfg.data)
+    _, val_names = source_names(cfg.data, scenes)
+    unlabelled = [p.name for p, kind in scenes.items() if kind == "none"]
+    if unlabelled and hooks.input_loss is None:
+        raise TrainConfigError(f"training scenes {unlabelled} have no GT, and the MAE needs "
+                               "labels: give them a GT, or train them through a study with an "
+                               "input loss (experiments/photometric)")
+    if cfg.monitor not in monitor_choices(val_names):
+        raise TrainConfigError(f"TrainConfig.monitor {cfg.monitor!r} is not a validation score of "
+                               f"this run; choose from {monitor_choices(val_names)}")
+    return dataclasses.replace(cfg, backend=running)
+
+
+def _prepare_folder(cfg: TrainConfig, resume: bool, overwrite: bool, hooks: TrainingHooks,
+                    log) -> None:
+    """Refuse what the folder cannot do; clear it with ``overwrite``; remove
+    the temporary files a killed run left (the lock is held)."""
+    run_dir = Path(cfg.run_dir)
+    if resume:
+        _check_resume(run_dir, cfg, hooks)
+    existing = run_contents(run_dir)
+    if existing and not (resume or overwrite):
+        raise RunFolderError(
+            f"{run_dir} already holds a run ({', '.join(existing[:6])}"
+            f"{', ...' if len(existing) > 6 else ''}); pass --resume to continue it or "
+            "--overwrite to delete it and start again")
+    if overwrite and existing:
+        clear_run(run_dir)
+        log(f"--overwrite: removed {len(existing)} item(s) of the previous run in {run_dir}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(run_dir)
+
+
+def _check_resume(run_dir: Path, cfg: TrainConfig, hooks: TrainingHooks) -> None:
+    """Refuse a resume whose folder lacks its config, or that changes what a
+    resumed run cannot change (the architecture, the training data, the study).
+
+    Raises:
+        RunFolderError: checkpoints without config.json.
+        TrainConfigError: the model, data or study differ from config.json's.
+    """
+    saved = read_run_config(run_dir)
+    if saved is None:
+        if checkpoints_by_step(run_dir):
+            raise RunFolderError(f"{run_dir}: holds checkpoints but no config.json, so the run's "
+                                 "settings are unknown; restore config.json, or pass --overwrite "
+                                 "to delete the run and start again")
+        return
+    changed = [f"model.{f.name}" for f in dataclasses.fields(ModelConfig)
+               if getattr(saved.model, f.name) != getattr(cfg.model, f.name)]
+    changed += [f"data.{f.name}" for f in dataclasses.fields(CacheSettings)
+                if f.name != "data_dir" and getattr(saved.data, f.name) != getattr(cfg.data, f.name)]
+    if changed:
+        raise TrainConfigError(f"{run_dir}: a resumed run keeps its architecture and training "
+                               f"data; these differ from its config.json: {', '.join(changed)} "
+                               "(start a new run with --run-dir, or --overwrite)")
+    study = run_study(run_dir)
+    if study != hooks.name:
+        made = f"the study {study!r}" if study else "the paper's recipe (train.py)"
+        asked = f"the study {hooks.name!r}" if hooks.name else "train.py"
+        raise TrainConfigError(f"{run_dir}: the run was made with {made}; resume it with the "
+                               f"same command, not {asked}")
+
+
+def _resume_point(cfg: TrainConfig, log):
+    """The newest complete checkpoint ``(path, state, model)``, checked
+    against ``cfg``, or None when the folder holds no run."""
+    run_dir = Path(cfg.run_dir)
+    policy = runtime.dtype_policy_name(cfg.precision)
+    with runtime.distribution_scope(cfg.distribute):
+        point = resume_point(run_dir, log)
+    if point is None:
+        return None
+    _, state, model = point
+    if model.policy != policy:
+        raise TrainConfigError(f"{run_dir}: the run's checkpoints compute in {model.policy}; "
+                               f"resume it with the precision it was trained in, not "
+                               f"{cfg.precision}")
+    if cfg.steps < state["step"]:
+        raise TrainConfigError(f"{run_dir}: the run's checkpoint is at step {state['step']}; "
+                               f"--steps {cfg.steps} would train nothing (give more steps)")
+    if model.model_config != cfg.model:
+        raise TrainConfigError(f"{run_dir}: the checkpoint's model ({model.model_config}) "
+                               f"is not the one config.json describes ({cfg.model})")
+    return point
+
+
+def _load_data(cfg: TrainConfig, log):
+    """The run's :class:`cache.Cache` (built or rebuilt when needed) and its
+    fixed validation pixels: ``(cache, picks)``."""
+    cache_path = Path(cfg.cache) if cfg.cache else Path(cfg.run_dir) / "cache.h5"
+    expected = cache_lib.fingerprint(cfg.data)            # reads every source file: once
+    cache_lib.ensure_cache(cache_path, cfg.data, log=log, expected=expected)
+    data = cache_lib.load_cache(cache_path, expected, cfg.model.input_y_order)
+    picks = validation_pixels(data.val, cfg.val_pixels, hci.EVAL_BORDER, cfg.seed)
+    return data, picks
+
+
+def _new_model(cfg: TrainConfig, source, hooks: TrainingHooks):
+    """A compiled model (the file's weights when ``source``) and a fresh run state."""
+    keras.utils.set_random_seed(cfg.seed)
+    with runtime.distribution_scope(cfg.distribute):
+        model = build_model(cfg.model, batch_norm="frozen" if cfg.freeze_bn else "layer",
+                            dtype=runtime.dtype_policy_name(cfg.precision))
+        if source is not None:
+            _copy_weights(model, source, cfg.init_weights)
+        compile_model(model, learning_rate_of(cfg), cfg.ema_momentum, hooks.input_loss)
+    state = {"step": 0, "epochs_done": 0, "epoch_loss_sum": 0.0, "epoch_loss_count": 0,
+             "best": None, "elapsed": 0.0, "run_id": uuid.uuid4().hex[:12]}
+    return model, state
+
+
+def _resumed_model(cfg: TrainConfig, point, hooks: TrainingHooks, log):
+    """The checkpoint's model and state, set up to continue under ``cfg``:
+    the input loss attached again, the EMA average swapped out, and the
+    learning rate of ``cfg`` from the resumed step on."""
+    ckpt, state, model = point
+    log(f"resuming from {ckpt.name} (step {state['step']})")
+    model.input_loss = hooks.input_loss
+    trained_ema = model.optimizer.ema_momentum if model.optimizer.use_ema else 0.0
+    if not math.isclose(trained_ema, cfg.ema_momentum):
+        raise TrainConfigError(f"{cfg.run_dir}: the run was made with ema_momentum "
+                               f"{trained_ema:g}; it resumes with the same --ema-momentum, "
+                               f"not {cfg.ema_momentum:g}")
+    if state.get("ema_in_model"):
+        swap_ema_weights(model)   # an epoch-end checkpoint holds the average in the model
+    trained_lr = learning_rate(model)
+    # A schedule serialises as a dict in the optimizer's config, a constant as a float.
+    scheduled = isinstance(model.optimizer.get_config()["learning_rate"], dict)
+    if cfg.lr_schedule == "cosine":
+        # Rebuilt from cfg, so a changed --steps/--lr/--lr-final takes effect;
+        # the optimizer's iteration count carries the position.
+        model.optimizer.learning_rate = learning_rate_of(cfg)
+        if not math.isclose(trained_lr, learning_rate(model), rel_tol=1e-6):
+            log(f"learning rate {trained_lr:g} -> {learning_rate(model):g} (cosine schedule) "
+                f"from step {state['step']}")
+    elif scheduled:
+        raise TrainConfigError(f"{cfg.run_dir}: the run was made with a learning-rate schedule; "
+                               "it resumes with --lr-schedule cosine")
+    elif not math.isclose(trained_lr, cfg.lr, rel_tol=1e-6):
+        # A step decay by hand: the optimizer's accumulators are kept.
+        model.optimizer.learning_rate = cfg.lr
+        log(f"learning rate {trained_lr:g} -> {cfg.lr:g} from step {state['step']}")
+    return model, state
+
+
+def _callbacks(cfg: TrainConfig, state: dict, data, log):
+    """This module's callbacks, in the order they must run: the EMA swap
+    first (so that BN statistics, validation and the saved files see the
+    average), precise BN, validation, the checkpoint, the logs."""
+    cache, picks = data
+    run_dir = Path(cfg.run_dir)
+    checkpoint = RunCheckpoint(run_dir, state, cfg.checkpoint_every, log, cfg.monitor,
+                               ema=bool(cfg.ema_momentum))
+    ours = [keras.callbacks.SwapEMAWeights(swap_on_epoch=True)] if cfg.ema_momentum else []
+    if cfg.bn_batches and not cfg.freeze_bn:
+        ours.append(PreciseBatchNorm(cache.train, cfg.bn_batches, cfg.batch_size, cfg.seed))
+    ours += [HCIValidation(picks, log), checkpoint,
+             keras.callbacks.CSVLogger(str(run_dir / "log.csv"), append=True),
+             ProgressPlot(run_dir / "log.csv", run_dir / "progress.png"),
+             keras.callbacks.TerminateOnNaN(), StopOnSignal(checkpoint, log)]
+    return checkpoint, ours
+
+
+def _fit(cfg: TrainConfig, model, state: dict, data, checkpoint, callbacks, verbose,
+         hooks: TrainingHooks) -> dict:
+    """``model.fit`` over the run's remaining steps (:func:`epoch_segments`)."""
+    cache, _ = data
+    history, interrupted = [], False
+    try:
+        for first_epoch, epochs, steps in epoch_segments(state["step"], cfg.steps,
+                                                         cfg.steps_per_epoch):
+            batches = PatchDataset(cache.train, cfg.batch_size, epochs * steps, cfg.seed,
+                                   state["step"], TRAIN_STREAM, transform=hooks.transform)
+            fitted = model.fit(batches, epochs=first_epoch + epochs, initial_epoch=first_epoch,
+                               steps_per_epoch=steps, shuffle=False, verbose=verbose,
+                               callbacks=callbacks)
+            history += [{k: v[i] for k, v in fitted.history.items()}
+                        for i in range(len(fitted.epoch))]
+            if model.stop_training:          # TerminateOnNaN (or a user's callback)
+                break
+    except TrainingInterrupted:
+        interrupted = True
+    return {"step": state["step"], "best_badpix": state["best"], "interrupted": interrupted,
+            "run_id": state["run_id"], "history": history}

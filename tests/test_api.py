@@ -1,0 +1,242 @@
+"""The package's public face: load, predict, presets, registration on import,
+the confidence map and its sparsification, the submission zip, and the wheel
+installed outside the repository."""
+
+import json
+import os
+import re
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from epi_orm_keras import formats, metrics, submission
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# ------------------------------------------------------------- sparsification
+
+def test_sparsification_against_hand_computed_figures():
+    """Four scored pixels (no border): errors 0.01, 0.5, 0.02, 0.3 with
+    confidences ranking them 0.5 first: the curve and the oracle's by hand."""
+    gt = np.zeros((2, 2))
+    disp = np.array([[0.01, 0.5], [0.02, 0.3]])
+    confidence = np.array([[0.1, 0.9], [0.2, 0.8]])      # ranks 0.5, 0.3, 0.02, 0.01
+    got = metrics.sparsification(disp, gt, confidence, border=0, steps=4)
+    assert got["fractions"] == [0.25, 0.5, 0.75, 0.9, 1.0]
+    # Shares 25/50/75/90/100 % keep 1, 2, 3, 4 (ceil 3.6), 4 pixels.
+    assert got["badpix_0.07"] == pytest.approx([100, 100, 200 / 3, 50, 50])
+    assert got["oracle_badpix_0.07"] == pytest.approx([0, 0, 100 / 3, 50, 50])
+    sq = [0.25, 0.09, 0.0004, 0.0001]
+    want = [100 * np.mean(sq[:n]) for n in (1, 2, 3, 4, 4)]
+    assert got["mse_x100"] == pytest.approx(want)
+    # AUSE over shares 1/4 .. 4/4: the mean gap of the curves at 1, 2, 3, 4 pixels.
+    assert got["ause_badpix_0.07"] == pytest.approx(np.mean([100, 100, 100 / 3, 0]))
+    oracle_sq = sorted(sq)
+    gaps = [100 * (np.mean(sq[:n]) - np.mean(oracle_sq[:n])) for n in (1, 2, 3, 4)]
+    assert got["ause_mse_x100"] == pytest.approx(np.mean(gaps))
+    perfect = metrics.sparsification(disp, gt, -np.abs(disp), border=0)
+    assert perfect["ause_badpix_0.07"] == pytest.approx(0) and perfect["ause_mse_x100"] == \
+        pytest.approx(0)
+
+
+def test_sparsification_refuses_mismatched_or_empty_maps():
+    with pytest.raises(ValueError, match="shapes differ"):
+        metrics.sparsification(np.zeros((4, 4)), np.zeros((4, 4)), np.zeros((4, 3)), border=0)
+    with pytest.raises(ValueError, match="no pixel to rank"):
+        metrics.sparsification(np.full((4, 4), np.nan), np.zeros((4, 4)), np.zeros((4, 4)),
+                               border=0)
+
+
+def test_confidence_is_one_where_copies_agree_and_half_at_the_threshold():
+    from epi_orm_keras.inference import CONFIDENCE_SCALE, tta_confidence
+
+    preds = np.array([[0.2, 1.0, -0.5], [0.2, 1.07, 0.5], [0.2, 1.03, 0.0]], np.float32)
+    np.testing.assert_allclose(tta_confidence(preds),
+                               [1.0, 0.5, CONFIDENCE_SCALE / (CONFIDENCE_SCALE + 1.0)],
+                               rtol=1e-5)
+
+
+# ------------------------------------------------------------- submission
+
+def _submission_folder(tmp_path, scenes, shape=(512, 512), runtime="12.5\n"):
+    for scene in scenes:
+        disp = np.random.default_rng(0).normal(size=shape).astype(np.float32)
+        formats.write_pfm(tmp_path / "disp_maps" / f"{scene}.pfm", disp)
+        formats.write_atomic(tmp_path / "runtimes" / f"{scene}.txt", runtime.encode())
+    return tmp_path
+
+
+def test_submission_zip_holds_exactly_the_scenes_and_names_the_rest(tmp_path):
+    folder = _submission_folder(tmp_path / "eval", ["cotton"])
+    (folder / "figures").mkdir()
+    (folder / "metrics.json").write_text("{}")            # not part of a submission
+    lacking = submission.write_submission(folder, ["cotton"], tmp_path / "s.zip")
+    with zipfile.ZipFile(tmp_path / "s.zip") as archive:
+        assert sorted(archive.namelist()) == ["disp_maps/cotton.pfm", "runtimes/cotton.txt"]
+        assert archive.read("runtimes/cotton.txt") == b"12.5\n"
+        archive.extractall(tmp_path / "back")
+    np.testing.assert_array_equal(formats.read_pfm(tmp_path / "back/disp_maps/cotton.pfm"),
+                                  formats.read_pfm(folder / "disp_maps/cotton.pfm"))
+    assert len(lacking) == 11 and "cotton" not in lacking and "origami" in lacking
+
+
+@pytest.mark.parametrize("case, message", [
+    ("size", "a 64x64 float32 map; the benchmark takes 512x512"),
+    ("nan", "1 pixels are not finite"),
+    ("runtime", "'-3' is not a positive number of seconds"),
+    ("scene", "'antinous' is not one the benchmark scores"),
+    ("missing", "runtimes/cotton.txt: missing"),
+])
+def test_submission_check_refuses_what_the_benchmark_would(tmp_path, case, message):
+    scene = "antinous" if case == "scene" else "cotton"
+    folder = _submission_folder(tmp_path, [scene], shape=(64, 64) if case == "size" else
+                                (512, 512), runtime="-3" if case == "runtime" else "1.0")
+    if case == "nan":
+        disp = formats.read_pfm(folder / "disp_maps/cotton.pfm")
+        disp[3, 4] = np.nan
+        formats.write_pfm(folder / "disp_maps/cotton.pfm", disp)
+    if case == "missing":
+        (folder / "runtimes/cotton.txt").unlink()
+    with pytest.raises(submission.SubmissionError, match=re.escape(message)):
+        submission.write_submission(folder, [scene], tmp_path / "s.zip")
+    assert not (tmp_path / "s.zip").exists()
+
+
+# ------------------------------------------------------------- load and presets
+
+def test_load_opens_each_kind_of_file(small_weights, tmp_path, data_dir):
+    import keras
+
+    import epi_orm_keras
+    from epi_orm_keras.model import EPIORM
+    from epi_orm_keras.presets import PresetError, read_metadata
+
+    bundled = epi_orm_keras.load("epi_orm_hci")
+    assert isinstance(bundled, EPIORM) and bundled.count_params() == 2_387_201
+    assert bundled.model_config.input_y_order == "top-first"
+    assert read_metadata("epi_orm_hci")["steps"] == 35000
+    tiny = epi_orm_keras.load(small_weights)                       # a .keras file
+    preset = tiny.save_to_preset(tmp_path / "tiny_preset", metadata={"note": "test"})
+    assert sorted(p.name for p in preset.iterdir()) == ["config.json", "metadata.json",
+                                                        "model.weights.h5"]
+    assert json.loads((preset / "metadata.json").read_text())["note"] == "test"
+    for again in (epi_orm_keras.load(preset), EPIORM.from_preset(str(preset))):
+        for a, b in zip(tiny.get_weights(), again.get_weights()):
+            np.testing.assert_array_equal(a, b)
+        assert again.model_config == tiny.model_config
+    with pytest.raises(FileExistsError, match="never written over"):
+        tiny.save_to_preset(preset)
+    reference = data_dir.parent / "keras2_reference" / "original_define_epi_3out.hdf5"
+    if reference.is_file():
+        keras2 = epi_orm_keras.load(reference)                     # the authors' layout
+        assert keras2.model_config.input_y_order == "bottom-first"
+    with pytest.raises(PresetError, match="no such preset"):
+        EPIORM.from_preset("no_such_preset")
+    from epi_orm_keras.weights import WeightsError
+
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(WeightsError, match="not a preset folder"):
+        epi_orm_keras.load(tmp_path / "empty")
+    assert keras.backend.backend() == "tensorflow"
+
+
+@pytest.mark.slow
+def test_import_registers_the_classes_for_keras_load_model(small_weights, tmp_path):
+    """In a fresh interpreter: importing the package starts no Keras, and
+    keras.saving.load_model opens a .keras file of this project afterwards."""
+    script = ("import sys, epi_orm_keras\n"
+              "assert 'keras' not in sys.modules\n"
+              "import keras\n"
+              f"m = keras.saving.load_model({str(small_weights)!r})\n"
+              "print(type(m).__name__, m.model_config.filters)\n")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          env=env, cwd=tmp_path, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split()[-2:] == ["EPIORM", "4"]
+
+
+# ------------------------------------------------------------- predict
+
+@pytest.mark.slow
+def test_predict_confidence_ranks_pixels_on_a_synthetic_scene():
+    """The bundled preset on a 40x40 synthetic scene with exact GT: with tta
+    the most confident half has a lower BadPix 0.07 than all pixels, and the
+    disparity is the same map evaluate's path gives."""
+    import epi_orm_keras
+    from epi_orm_keras import synthetic
+
+    lf = synthetic.generate_light_field(5, synthetic.SyntheticConfig(
+        height=40, width=40, n_planes=3, min_size=10, max_size=30, disp_min=-1.5, disp_max=1.5))
+    model = epi_orm_keras.load("epi_orm_hci")
+    result = epi_orm_keras.predict(model, lf, tta=True, precision="fp32")
+    assert result.precision == "fp32" and result.seconds > 0
+    assert result.disparity.shape == result.confidence.shape == (40, 40)
+    assert ((result.confidence > 0) & (result.confidence <= 1)).all()
+    err = np.abs(result.disparity - lf.gt_disp)
+    confident = result.confidence >= np.median(result.confidence)
+    assert np.mean(err[confident] > 0.07) < np.mean(err > 0.07) - 0.05
+    curve = metrics.sparsification(result.disparity, lf.gt_disp, result.confidence, border=0)
+    assert curve["badpix_0.07"][0] < curve["badpix_0.07"][-1]
+    single = epi_orm_keras.predict(model, lf, precision="fp32")
+    assert single.confidence is None and np.isfinite(single.disparity).all()
+
+
+@pytest.mark.slow
+def test_wheel_outside_the_repository_evaluates_like_the_api(tmp_path, data_dir):
+    """The wheel installed into a fresh environment (its dependencies seen from
+    this one) evaluates a cropped cotton with `epi-orm-evaluate` and with
+    `epi_orm_keras.predict`, to the same numbers, from outside the clone."""
+    import sysconfig
+
+    wheels = tmp_path / "wheels"
+    proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps",
+                           "--no-build-isolation", "-q", "-w", str(wheels), str(ROOT)],
+                          capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    wheel = next(wheels.glob("epi_orm_keras-*.whl"))
+    with zipfile.ZipFile(wheel) as archive:
+        names = archive.namelist()
+    assert "epi_orm_keras/presets/epi_orm_hci/model.weights.h5" in names
+    assert not any(n.startswith(("tests/", "experiments/", "benchmarks/")) for n in names)
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
+    python = venv / "bin" / "python"
+    site = Path(subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig."
+                                "get_paths()['purelib'])"], capture_output=True, text=True,
+                               check=True).stdout.strip())
+    (site / "outer.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    proc = subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install",
+                           "--no-deps", "-q", str(wheel)], capture_output=True, text=True,
+                          timeout=300)
+    if proc.returncode != 0 and "no such option: --python" in proc.stderr:
+        pytest.skip("pip too old for --python")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    scene = tmp_path / "cotton40"
+    from test_evaluate import _cropped_copy
+
+    _cropped_copy(data_dir / "training" / "cotton", scene, 40)
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "EPI_ORM_DATA")}
+    proc = subprocess.run([str(venv / "bin" / "epi-orm-evaluate"), "--lf-dir", str(scene),
+                           "--precision", "fp32", "--no-progress", "--out", "out"],
+                          capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "precision fp32 (as asked)" in proc.stdout
+    script = ("import epi_orm_keras, numpy as np\n"
+              f"r = epi_orm_keras.predict(epi_orm_keras.load('epi_orm_hci'), {str(scene)!r}, "
+              "precision='fp32')\n"
+              "np.save('api.npy', r.disparity)\n"
+              "print(epi_orm_keras.__file__)\n")
+    proc = subprocess.run([str(python), "-c", script], capture_output=True, text=True,
+                          timeout=600, cwd=tmp_path, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert Path(proc.stdout.split()[-1]).is_relative_to(venv)       # not the clone's copy
+    cli = formats.read_pfm(tmp_path / "out" / "disp_maps" / "cotton40.pfm")
+    api = np.load(tmp_path / "api.npy")
+    np.testing.assert_allclose(api, cli, atol=1e-6)
+    assert cli.shape == (40, 40) and np.isfinite(cli).all() and np.unique(cli).size > 100
