@@ -25,45 +25,55 @@ import numpy as np  # noqa: E402
 import psutil  # noqa: E402
 
 
-GEMMS = ((4096, 4096, 4096), (2048, 16384, 2048), (16384, 1152, 1024))
-"""(m, k, n) of the ceiling's matrix products: square, a long inner dimension
-(little output to copy back per FLOP), and the tall-skinny shape of the
-network's convolutions as GEMMs (a batch of patch positions times kernel taps
-x 128 channels)."""
+CEILING_SIZES = (2048, 4096)
+"""Square matrix products (n x n times n x n) the ceilings are measured on."""
 
 
-def matmul_ceiling(dtype: str, gemms=GEMMS, repeats: int = 7, warmup: int = 2) -> float:
-    """Best GFLOP/s of matrix products on this machine: numpy for fp32; for
-    bf16 a compiled Keras ``Dense`` layer (``predict_on_batch``, the path the
-    network's inference takes, so that the ceiling is measured the way the
-    model runs). Each shape is warmed up (tracing, oneDNN kernel selection)
-    before ``repeats`` timings; the best single timing over all shapes is the
-    ceiling, as this VM's speed varies by ~15% between runs."""
+def matmul_ceilings(dtype: str, sizes=CEILING_SIZES, repeats: int = 5, warmup: int = 2) -> dict:
+    """GFLOP/s of square matrix products in ``dtype`` ("fp32" or "bf16"), each
+    way measured: TensorFlow's ``tf.linalg.matmul`` (eager) and a compiled
+    Keras ``Dense`` layer through ``predict_on_batch`` (the path the network's
+    inference takes). Each is warmed up before ``repeats`` timings; the best
+    timing counts, as this VM's speed varies by ~15% between runs.
+
+    Returns:
+        ``{(way, n): GFLOP/s}``; the ceiling is their maximum.
+    """
     import keras
+    import tensorflow as tf
 
-    best = 0.0
+    tf_dtype = tf.bfloat16 if dtype == "bf16" else tf.float32
+    found = {}
     rng = np.random.default_rng(0)
-    for m, k, n in gemms:
-        if dtype == "fp32":
-            a = rng.random((m, k), np.float32)
-            b = rng.random((k, n), np.float32)
+    for n in sizes:
+        a = tf.constant(rng.random((n, n), np.float32), dtype=tf_dtype)
+        b = tf.constant(rng.random((n, n), np.float32), dtype=tf_dtype)
+        layer = keras.Sequential([keras.Input((n,)), keras.layers.Dense(
+            n, use_bias=False, dtype="bfloat16" if dtype == "bf16" else "float32")])
+        x = rng.random((n, n), np.float32)
+        ways = {"TensorFlow matmul": lambda: tf.linalg.matmul(a, b).numpy(),
+                "compiled Dense": lambda: layer.predict_on_batch(x)}
+        for way, run in ways.items():
+            for _ in range(warmup):
+                run()
+            best = 0.0
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                run()
+                best = max(best, 2 * n ** 3 / (time.perf_counter() - t0) / 1e9)
+            found[way, n] = best
+    return found
 
-            def run():
-                a @ b
-        else:
-            layer = keras.Sequential([keras.Input((k,)),
-                                      keras.layers.Dense(n, use_bias=False, dtype="bfloat16")])
-            x = rng.random((m, k), np.float32)
 
-            def run():
-                layer.predict_on_batch(x)
-        for _ in range(warmup):
-            run()
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            run()
-            best = max(best, 2 * m * k * n / (time.perf_counter() - t0) / 1e9)
-    return best
+def inference_models(trained, fold: bool) -> dict:
+    """``{precision: the network evaluate.py predicts with}`` for fp32 and bf16:
+    each built in its own dtype policy, as evaluate.py builds it."""
+    from epi_orm_keras import runtime
+    from epi_orm_keras.inference import inference_model
+
+    return {precision: inference_model(trained, fold=fold,
+                                       dtype=runtime.dtype_policy_name(precision))
+            for precision in ("fp32", "bf16")}
 
 
 def model_flops(model) -> float:
@@ -133,13 +143,17 @@ def main(argv=None):
 
     from epi_orm_keras import cache, epi, sampling, synthetic
     from epi_orm_keras.config import ModelConfig
-    from epi_orm_keras.inference import inference_model
     from epi_orm_keras.model import build_model
     from epi_orm_keras.optimizer import compile_model
 
     print(f"machine: {platform.machine()}, {psutil.cpu_count()} cores; backend "
           f"{keras.backend.backend()}; keras {keras.__version__}; date {time.strftime('%Y-%m-%d')}")
-    ceiling = {p: matmul_ceiling(p) for p in ("fp32", "bf16")}
+    ceiling = {}
+    for precision in ("fp32", "bf16"):
+        found = matmul_ceilings(precision)
+        for (way, n), rate in found.items():
+            print(f"matmul {precision} {way} {n}^2: {rate:,.0f} GFLOP/s")
+        ceiling[precision] = max(found.values())
     print(f"matmul ceiling: fp32 {ceiling['fp32']:.0f} GFLOP/s, bf16 {ceiling['bf16']:.0f} GFLOP/s")
 
     lf = synthetic.generate_light_field(0)
@@ -160,10 +174,7 @@ def main(argv=None):
     results = {}
     for fold in (() if args.skip_inference else (False, True)):
         label = "BN folded (evaluate.py)" if fold else "BN kept"
-        for precision in ("fp32", "bf16"):
-            keras.mixed_precision.set_dtype_policy(
-                "mixed_bfloat16" if precision == "bf16" else "float32")
-            model = inference_model(trained, fold=fold)
+        for precision, model in inference_models(trained, fold).items():
             rate = time_inference(model, px, py, args.batch, args.repeats)
             achieved = rate * flops / 1e9
             results[fold, precision] = rate
@@ -173,7 +184,6 @@ def main(argv=None):
         print(f"bf16 / fp32 inference, {label}: "
               f"{results[fold, 'bf16'] / results[fold, 'fp32']:.2f}x")
 
-    keras.mixed_precision.set_dtype_policy("float32")
     source = cache.CachedSource("synthetic_0", 0.0, stacks, lf.gt_disp)
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()

@@ -33,8 +33,8 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
-import io
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -42,6 +42,8 @@ import h5py
 import numpy as np
 
 from . import epi, formats, lightfield, locks, refocus, synthetic
+from .hci import CFG_FILE
+from .progress import Progress
 from .config import TRAINING_ORDER, CacheSettings
 from .sources import (FORMAT_VERSION, CacheError, fingerprint, holdout_split, texture_images,
                       training_scenes, validation_scenes)
@@ -139,16 +141,21 @@ def _write_locked(path: Path, settings: CacheSettings, real: dict, log, expected
         for stale in formats.temp_files(path):     # the lock is ours: their writer is gone
             log(f"cache: removing {stale.name}, left by a build that was stopped")
             stale.unlink(missing_ok=True)
-        # HDF5 writes into memory; the disk sees one plain write of the finished
-        # file. Why: an HDF5 write that fails on a full disk leaves h5py objects
-        # that fail again when they are finalised, and the process then dies
-        # with a segmentation fault; a Python write fails cleanly.
-        buffer = io.BytesIO()
-        _write_cache(buffer, settings, real, log, expected or fingerprint(settings))
+        # The free space is checked first: an HDF5 write that fails on a full
+        # disk leaves h5py objects that fail again when they are finalised,
+        # and the process then dies with a segmentation fault.
+        need = expected_bytes(settings, real)
+        free = shutil.disk_usage(path.parent).free
+        if need > free:
+            raise OSError(28, f"No space left for the cache: it needs about "
+                              f"{need / 2**20:,.1f} MiB and {path.parent} has "
+                              f"{free / 2**20:,.1f} MiB free (fewer --synthetic, --refocus or "
+                              "a smaller --synthetic-size)", str(path))
+        count = len(real) + settings.synthetic + len(settings.val_scenes)
+        log(f"cache: building {path}: {count} scenes x up to {max(settings.refocus, 1)} "
+            f"refocus levels, about {need / 2**20:,.0f} MiB ({free / 2**20:,.0f} MiB free)")
         with formats.atomic_path(path) as tmp:
-            with open(tmp, "wb") as handle:
-                handle.write(buffer.getbuffer())
-            del buffer
+            _write_cache(tmp, settings, real, log, expected or fingerprint(settings))
             _check_written(tmp)
     except OSError as exc:
         raise CacheError(f"{path}: cannot write the cache ({formats.os_error_line(exc)}); "
@@ -168,11 +175,39 @@ def _check_written(path: Path) -> None:
             raise CacheError(f"{path}: incomplete after writing")
 
 
+def expected_bytes(settings: CacheSettings, real: dict) -> int:
+    """About how many bytes the cache of ``settings`` takes: per level two
+    uint8 EPI stacks (padded by the patch margin) and a float32 label map."""
+    margin = settings.margin
+    levels = max(settings.refocus, 1)
+
+    def level(height, width):
+        return 2 * 9 * (height + 2 * margin) * (width + 2 * margin) * 3 + 4 * height * width
+
+    def size_of(folder):
+        params = (formats.read_parameters(folder / CFG_FILE)
+                  if (folder / CFG_FILE).is_file() else formats.SceneParameters())
+        return (params.image_resolution_y_px or 512, params.image_resolution_x_px or 512)
+
+    synthetic_size = tuple(settings.synthetic_size)
+    total = sum(levels * level(*size_of(Path(scene))) for scene in real)
+    total += settings.synthetic * levels * level(*synthetic_size)
+    total += sum(level(*synthetic_size) for name in settings.val_scenes if name == "synthetic")
+    total += sum(level(512, 512) for name in settings.val_scenes if name != "synthetic")
+    total += sum(level(*size_of(Path(scene))) for scene in real
+                 if Path(scene).name in settings.holdout_scenes)
+    return int(total * 1.02) + 2**20                 # HDF5's chunk index and attributes
+
+
 def _write_cache(target, settings: CacheSettings, real: dict, log, digest: str) -> None:
-    """Every group of the cache into ``target`` (a file object); ``real``:
-    the training scene folders and their kinds (:func:`sources.training_scenes`)."""
+    """Every group of the cache into the file ``target``, a scene at a time
+    (memory holds one scene's levels); ``real``: the training scene folders
+    and their kinds (:func:`sources.training_scenes`)."""
     textures = texture_images(settings)
     margin = settings.margin
+    bar = Progress(len(real) + settings.synthetic + len(settings.val_scenes), "cache: scene",
+                   log)
+    done = 0
     with h5py.File(target, "w", libver="latest") as f:
         f.attrs["fingerprint"] = digest
         f.attrs["settings"] = settings.to_json()
@@ -184,18 +219,20 @@ def _write_cache(target, settings: CacheSettings, real: dict, log, digest: str) 
             alphas = refocus.refocus_schedule(*lf.disparity_range(), settings.refocus)
             labelled = (f", GT on {100 * np.isfinite(lf.gt_disp).mean():.1f}% of the pixels"
                         if kind == "partial" else ", no GT" if kind == "none" else "")
-            log(f"cache: {scene.name}: {len(alphas)} refocus level(s){labelled}")
             rows = None
             if scene.name in settings.holdout_scenes:
                 rows, held = holdout_split(lf.shape[0], settings.holdout_rows, margin, scene)
                 _write_levels(val.create_group(f"{scene.name}_holdout"), lf, [0.0], margin, held)
             _write_levels(train.create_group(scene.name), lf, alphas, margin, rows, kind)
+            done += 1
+            bar.update(done, f"{scene.name} ({len(alphas)} levels{labelled})")
         for i in range(settings.synthetic):
             lf = synthetic.generate_light_field(settings.synthetic_seed + i,
                                                 _synthetic_config(settings), textures or None)
             alphas = refocus.refocus_schedule(*lf.disparity_range(), settings.refocus)
-            log(f"cache: {lf.name}: {len(alphas)} refocus level(s)")
             _write_levels(train.create_group(lf.name), lf, alphas, margin)
+            done += 1
+            bar.update(done, f"{lf.name} ({len(alphas)} levels)")
         for name in settings.val_scenes:
             if name == "synthetic":
                 lf = synthetic.generate_light_field(VAL_SYNTHETIC_SEED, _synthetic_config(settings),
@@ -203,6 +240,8 @@ def _write_cache(target, settings: CacheSettings, real: dict, log, digest: str) 
             else:
                 lf = lightfield.load_scene(name, settings.data_dir)
             _write_levels(val.create_group(lf.name), lf, [0.0], margin)
+            done += 1
+            bar.update(done, f"{lf.name} (validation)")
 
 
 @dataclasses.dataclass

@@ -17,6 +17,7 @@ import keras
 
 from .formats import atomic_path, write_atomic
 from .metrics import finite
+from .progress import duration
 from .run_folder import (TrainingInterrupted, learning_rate, model_bytes, read_log,
                          save_checkpoint, save_model_atomic)
 
@@ -24,8 +25,9 @@ DIVERGENCE_FACTOR = 10.0
 """A running epoch loss above this multiple of the run's lowest epoch loss is
 divergence: the run stops without saving, so the last good checkpoints stay."""
 
-def plot_progress(rows: list, path: Path) -> None:
-    """PNG of training loss and validation BadPix 0.07 per epoch (rows of log.csv)."""
+def plot_progress(rows: list, path: Path, monitor: str = "val_badpix_0.07") -> None:
+    """PNG of training loss and the monitored validation score (the one that
+    picks ``best.keras``) per epoch (rows of log.csv)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -38,9 +40,14 @@ def plot_progress(rows: list, path: Path) -> None:
     ax1.set_xlabel("epoch")
     ax1.set_ylabel("MAE (px)")
     ax1.legend()
-    ax2.plot(epochs, [float(r["val_badpix_0.07"]) for r in rows], "o-", color="C3")
+    scores = [float(r[monitor]) for r in rows]
+    ax2.plot(epochs, scores, "o-", color="C3")
+    best = scores.index(min(scores))
+    ax2.plot([epochs[best]], [scores[best]], "*", color="k", markersize=12, label="best.keras")
+    ax2.legend()
     ax2.set_xlabel("epoch")
-    ax2.set_ylabel("val BadPix 0.07 (%)")
+    ax2.set_ylabel(f"{monitor} (%)")
+    ax2.set_title(f"{monitor}: picks best.keras")
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=90)
@@ -74,6 +81,7 @@ class RunCheckpoint(keras.callbacks.Callback):
 
     def on_epoch_begin(self, epoch, logs=None):
         self._segment_start = self.state["step"]
+        self._epoch = epoch
 
     def _running_loss(self, logs) -> tuple[float, int]:
         """(sum, count) of the batch losses of the current epoch so far."""
@@ -98,9 +106,21 @@ class RunCheckpoint(keras.callbacks.Callback):
         if not finite((logs or {}).get("loss")):
             return
         last_of_epoch = batch + 1 == self.params.get("steps")
-        if not last_of_epoch and self.state["step"] % self.every == 0:
+        if last_of_epoch:
+            self.save_boundary(logs)
+        elif self.state["step"] % self.every == 0:
             if not self._diverged(float(logs["loss"])):
                 self.save(logs)
+
+    def save_boundary(self, logs=None) -> None:
+        """Checkpoint the epoch's last step as a finished epoch before its
+        validation (minutes on the full network), so that a stop during that
+        work resumes at the next epoch (:class:`StopOnSignal`)."""
+        state = dict(self.state, epochs_done=self._epoch + 1, epoch_loss_sum=0.0,
+                     epoch_loss_count=0, elapsed=time.perf_counter() - self._started,
+                     ema_in_model=False)
+        save_checkpoint(self.run_dir, self.model, state)
+        self.saved_step = self.state["step"]
 
     def save(self, logs=None) -> None:
         """Checkpoint now (mid-epoch: with the epoch's running loss)."""
@@ -141,28 +161,42 @@ class RunCheckpoint(keras.callbacks.Callback):
 
 
 class StopOnSignal(keras.callbacks.Callback):
-    """SIGTERM or SIGINT (Ctrl-C) stops the run at the end of the current step,
-    after ``checkpoint.save()``, by raising :class:`TrainingInterrupted`. A
-    second SIGINT raises KeyboardInterrupt at once. Installed for the duration
-    of ``fit`` (a process started in the background inherits SIGINT ignored;
-    this handler takes it anyway)."""
+    """SIGTERM or SIGINT (Ctrl-C) stops the run by raising
+    :class:`TrainingInterrupted`: during the steps at the end of the current
+    step, after ``checkpoint.save()``; during an epoch's end work (precise BN,
+    validation) at once, the epoch's last step being checkpointed already
+    (:meth:`RunCheckpoint.save_boundary`). A second SIGINT raises
+    KeyboardInterrupt at once. Installed for the duration of ``fit`` (a
+    process started in the background inherits SIGINT ignored; this handler
+    takes it anyway)."""
 
     def __init__(self, checkpoint: RunCheckpoint, log=print):
         super().__init__()
         self.checkpoint, self.log = checkpoint, log
         self.received = None
         self._previous = {}
+        self._epoch_end = False
 
     def _handle(self, signum, frame):
         if self.received is not None and signum == signal.SIGINT:
             raise KeyboardInterrupt
         self.received = signum
+        if self._epoch_end:
+            step = self.checkpoint.state["step"]
+            self.log(f"\n{signal.Signals(signum).name} during the epoch-end validation: "
+                     f"stopping; the checkpoint of step {step} resumes at the next epoch")
+            self.on_train_end()
+            raise TrainingInterrupted(step)
+
+    def on_epoch_begin(self, epoch, logs=None):
+        self._epoch_end = False
 
     def on_train_begin(self, logs=None):
         for signum in (signal.SIGTERM, signal.SIGINT):
             self._previous[signum] = signal.signal(signum, self._handle)
 
     def on_train_end(self, logs=None):
+        self._epoch_end = False
         for signum, handler in self._previous.items():
             signal.signal(signum, handler)
         self._previous = {}
@@ -175,16 +209,70 @@ class StopOnSignal(keras.callbacks.Callback):
             save_model_atomic(self.model, self.checkpoint.run_dir / "last.keras")
             self.on_train_end()
             raise TrainingInterrupted(self.checkpoint.state["step"])
+        self._epoch_end = batch + 1 == self.params.get("steps")
 
 
 class ProgressPlot(keras.callbacks.Callback):
     """After each epoch, ``progress.png`` from log.csv (after CSVLogger)."""
 
-    def __init__(self, log_path: Path, png_path: Path):
+    def __init__(self, log_path: Path, png_path: Path, monitor: str = "val_badpix_0.07"):
         super().__init__()
-        self.log_path, self.png_path = Path(log_path), Path(png_path)
+        self.log_path, self.png_path, self.monitor = Path(log_path), Path(png_path), monitor
 
     def on_epoch_end(self, epoch, logs=None):
-        rows = [r for r in read_log(self.log_path) if r.get("val_mae") not in (None, "", "NA")]
+        rows = [r for r in read_log(self.log_path)
+                if r.get(self.monitor) not in (None, "", "NA") and r.get("val_mae") not in
+                (None, "", "NA")]
         if rows:
-            plot_progress(rows, self.png_path)
+            plot_progress(rows, self.png_path, self.monitor)
+
+
+class EpochLine(keras.callbacks.Callback):
+    """One line per epoch (after :class:`RunCheckpoint`):
+    ``epoch k/N  step s/S  loss L  <monitor> M  elapsed E  left T``, and once,
+    after the first steps of this process, the measured rate and the time
+    the run will take.
+
+    Args:
+        epochs, steps: the run's totals.
+        monitor: the score that picks ``best.keras``, shown under its name.
+        start_step: the step this process starts from.
+        log: where lines go.
+    """
+
+    RATE_AFTER = 20
+    """Steps after which the rate is measured (the first ones include tracing)."""
+
+    def __init__(self, epochs: int, steps: int, monitor: str, start_step: int, log=print):
+        super().__init__()
+        self.epochs, self.steps, self.monitor, self.log = epochs, steps, monitor, log
+        self.step = self.start_step = start_step
+        self._begin = self._timed = None
+
+    def on_train_begin(self, logs=None):
+        self._begin = time.perf_counter()
+
+    def on_train_batch_end(self, batch, logs=None):
+        self.step += 1
+        done = self.step - self.start_step
+        if done == 1:
+            self._timed = (time.perf_counter(), self.step)
+        elif self._timed and done == self.RATE_AFTER:
+            since, first = self._timed
+            rate = (self.step - first) / max(time.perf_counter() - since, 1e-9)
+            self.log(f"training: {rate:.2f} steps/s measured over steps {first + 1}-{self.step}; "
+                     f"{self.steps - self.step:,} steps left: about "
+                     f"{duration((self.steps - self.step) / rate)} (plus validation at each "
+                     "epoch end)")
+            self._timed = None
+
+    def on_epoch_end(self, epoch, logs=None):
+        logs = logs or {}
+        if not finite(logs.get("loss")) or self.monitor not in logs:
+            return
+        elapsed = time.perf_counter() - self._begin
+        done = max(self.step - self.start_step, 1)
+        left = elapsed / done * (self.steps - self.step)
+        self.log(f"epoch {epoch + 1}/{self.epochs}  step {self.step}/{self.steps}  "
+                 f"loss {logs['loss']:.4f}  {self.monitor} {logs[self.monitor]:.2f}  "
+                 f"elapsed {duration(logs.get('seconds', elapsed))}  left ~{duration(left)}")

@@ -33,6 +33,9 @@ order they were trained with, so the order travels with the weights
 MAX_SEED = 2**32 - 1
 """The largest seed numpy's generators take."""
 
+MAX_STEPS = 10**9
+"""The largest step count a flag accepts (the paper's 750k is 0.075 % of it)."""
+
 MAX_BATCH = 65536
 """The largest model batch a flag accepts (far above what fits in memory: the
 memory check before work says what does)."""
@@ -122,7 +125,7 @@ class ModelConfig:
     patch_width: int = 29
     channels: int = 3
     filters: int = dataclasses.field(default=128, metadata={
-        "help": "filters of every convolution", "min": 1})
+        "help": "filters of every convolution", "min": 1, "max": 1024})
     use_orm: bool = dataclasses.field(default=True, metadata={
         "help": "the paper's Baseline (no Oriented Relation Module)", "flags": ("--no-orm",)})
     aux_heads: bool = False
@@ -203,13 +206,14 @@ class CacheSettings:
     data_dir: str | None = dataclasses.field(default=None, metadata={
         "help": "HCI root; training uses additional/* with GT ($EPI_ORM_DATA when not given)"})
     refocus: int = dataclasses.field(default=8, metadata={
-        "help": "EPIR levels per scene (0 = off)", "min": 0})
+        "help": "EPIR levels per scene (0 = off)", "min": 0, "max": 64})
     synthetic: int = dataclasses.field(default=0, metadata={
-        "help": "synthetic training light fields", "min": 0})
+        "help": "synthetic training light fields", "min": 0, "max": 1000})
     synthetic_seed: int = dataclasses.field(default=1000, metadata={
-        "help": "seed of the first synthetic training scene", "min": 0})
+        "help": "seed of the first synthetic training scene", "min": 0, "max": MAX_SEED - 2000})
     synthetic_size: tuple = dataclasses.field(default=(512, 512), metadata={
-        "help": "H W of the synthetic scenes", "nargs": 2, "min": 2 * EVAL_BORDER + 1})
+        "help": "H W of the synthetic scenes", "nargs": 2, "min": 2 * EVAL_BORDER + 1,
+        "max": 4096})
     val_scenes: tuple = dataclasses.field(default=("synthetic",), metadata={
         "help": "validation sources: 'synthetic' (a held-out synthetic scene) or scene names"})
     texture_scenes: tuple = dataclasses.field(default=NO_GT_SCENES,
@@ -221,7 +225,7 @@ class CacheSettings:
         "help": "training scenes whose bottom --holdout-rows rows are validated on instead "
                 "(<scene>_holdout)", "nargs": "*"})
     holdout_rows: int = dataclasses.field(default=128, metadata={
-        "help": "rows of each held-out region", "min": 1})
+        "help": "rows of each held-out region", "min": 1, "max": 4096})
     extra_scenes: tuple = dataclasses.field(default=(), metadata={
         "help": "further training scene folders (HCI layout): with a GT like additional/*; "
                 "NaN in the GT marks unlabelled pixels, where no patch is centred",
@@ -268,21 +272,24 @@ class TrainConfig:
 
     run_dir: str = _flag("runs/epi_orm", "output folder of this run")
     cache: str | None = _flag(None, "patch cache file (None: <run-dir>/cache.h5)")
-    epochs: int = _flag(150, "epochs", min=1)
-    steps_per_epoch: int = _flag(5000, "training steps per epoch", min=1)
+    epochs: int = _flag(150, "epochs", min=1, max=MAX_STEPS)
+    steps_per_epoch: int = _flag(5000, "training steps per epoch", min=1, max=MAX_STEPS)
     total_steps: int | None = _flag(None, "total steps (None: epochs x steps per epoch)",
-                                    flags=("--steps",), type=int, min=0)
-    batch_size: int = _flag(128, "training batch", min=1)
+                                    flags=("--steps",), type=int, min=0, max=MAX_STEPS)
+    batch_size: int = _flag(128, "training batch", min=1, max=MAX_BATCH)
     lr: float = _flag(1e-4, "RMSprop learning rate (the cosine schedule's peak); with --resume "
-                            "a new value takes effect from the resumed step", positive=True)
+                            "a new value takes effect from the resumed step", positive=True,
+                  max=1.0)
     lr_schedule: str = _flag("constant", "learning rate over the steps: constant (the original) "
                                          "or cosine (linear warm-up to --lr over --lr-warmup "
                                          "steps, then a cosine decay to --lr-final at the last "
                                          "step)", choices=("constant", "cosine"))
-    lr_warmup: int = _flag(0, "warm-up steps of the cosine schedule", min=0)
-    lr_final: float = _flag(1e-6, "the cosine schedule's rate at the last step", min=0.0)
-    val_pixels: int = _flag(8192, "validation pixels per scene (0 = all)", min=0)
-    seed: int = _flag(0, "seed of the weights and of the batch stream")
+    lr_warmup: int = _flag(0, "warm-up steps of the cosine schedule", min=0, max=MAX_STEPS)
+    lr_final: float = _flag(1e-6, "the cosine schedule's rate at the last step", min=0.0,
+                            max=1.0)
+    val_pixels: int = _flag(8192, "validation pixels per scene (0 = all)", min=0,
+                            max=10_000_000)
+    seed: int = _flag(0, "seed of the weights and of the batch stream", min=0, max=MAX_SEED)
     precision: str = _flag("fp32", "compute precision: fp32 (the original's), bf16, or auto "
                                    "(bf16 where the CPU or GPU has bf16 matrix units, else "
                                    "fp32)", choices=runtime.PRECISIONS,
@@ -292,20 +299,20 @@ class TrainConfig:
     backend: str | None = _flag(None, "Keras backend (None: KERAS_BACKEND, else tensorflow)",
                                 choices=runtime.BACKENDS, type=str)
     distribute: bool = _flag(False, "all local devices: MirroredStrategy (TF) / DataParallel (JAX)")
-    checkpoint_every: int = _flag(500, "steps between checkpoints", min=1)
+    checkpoint_every: int = _flag(500, "steps between checkpoints", min=1, max=MAX_STEPS)
     init_weights: str | None = _flag(None, "start from the weights of this preset (epi_orm_hci), "
                                            "preset folder, .keras or Keras-2 .hdf5 file",
                                      type=str)
     bn_batches: int = _flag(100, "training batches over which BN statistics are recomputed "
                                  "before each validation (0 = the original's moving averages)",
-                            min=0)
+                            min=0, max=100_000)
     monitor: str = _flag("val_badpix_0.07", "the validation score that picks best.keras: "
                                             "val_badpix_0.07 (all validation scenes pooled) "
                                             "or val_<scene>_badpix_0.07")
     ema_momentum: float = _flag(0.0, "weight averaging: the optimizer's exponential moving "
                                      "average of the weights with this momentum (e.g. 0.999), "
                                      "validated and saved in place of the raw weights (0 = "
-                                     "off, the original)", min=0.0)
+                                     "off, the original)", min=0.0, max=0.999999)
     freeze_bn: bool = _flag(False, "fine-tuning from --init-weights with every BN layer in "
                                    "inference mode: its statistics, scale and offset stay the "
                                    "file's (--bn-batches is then not used)")

@@ -183,6 +183,33 @@ def _read_mask(path: Path, expected) -> np.ndarray:
     return mask > 0
 
 
+GT_RANGE_MARGIN = 1.0
+"""How far (px) a GT value may lie outside its scene's disp_min..disp_max
+(every scene's GT here lies inside it)."""
+
+
+def check_gt_range(gt: np.ndarray, params: SceneParameters, path) -> None:
+    """Refuse a GT map that contradicts its scene's disparity range.
+
+    Raises:
+        LightFieldError: a finite value more than :data:`GT_RANGE_MARGIN`
+            outside ``disp_min..disp_max``; names the file, the range and the values.
+    """
+    if params.disp_min is None or params.disp_max is None:
+        return
+    finite = gt[np.isfinite(gt)]
+    if not finite.size:
+        return
+    lo, hi = float(finite.min()), float(finite.max())
+    if lo < params.disp_min - GT_RANGE_MARGIN or hi > params.disp_max + GT_RANGE_MARGIN:
+        outside = int(((finite < params.disp_min - GT_RANGE_MARGIN)
+                       | (finite > params.disp_max + GT_RANGE_MARGIN)).sum())
+        raise LightFieldError(
+            f"{path}: values {lo:.3g} to {hi:.3g} px, but {CFG_FILE} gives the range "
+            f"{params.disp_min:g} to {params.disp_max:g} (+-{GT_RANGE_MARGIN:g} allowed; "
+            f"{outside} pixels outside): the file is damaged or belongs to another scene")
+
+
 def read_light_field(path, views="cross", load_gt: bool = True) -> LightField:
     """Read a light field folder: the HCI layout or a capture like the Lytro sample.
 
@@ -240,6 +267,7 @@ def read_light_field(path, views="cross", load_gt: bool = True) -> LightField:
                     f"{path / GT_FILE}: disparity map is {gt.shape[1]}x{gt.shape[0]}, views are "
                     f"{expected[1]}x{expected[0]}"
                 )
+            check_gt_range(gt, params, path / GT_FILE)
         for name in names:
             match = _MASK.match(name)
             if match:

@@ -267,6 +267,16 @@ def run_study(run_dir) -> str:
         return ""
 
 
+def run_study_settings(run_dir) -> dict:
+    """The ``study_settings`` a run folder's config.json holds ({} for none)."""
+    saved = Path(run_dir) / "config.json"
+    try:
+        found = json.loads(saved.read_text()).get("study_settings", {}) if saved.is_file() else {}
+    except (ValueError, AttributeError, UnicodeDecodeError):
+        return {}
+    return found if isinstance(found, dict) else {}
+
+
 def read_run_config(run_dir) -> TrainConfig | None:
     """The :class:`TrainConfig` a run folder was last started with (None: no config.json).
 

@@ -62,6 +62,10 @@ def source_kind(scene: Path) -> str:
     if not finite.any():
         raise CacheError(f"{gt_file}: no finite disparity; a scene without labels has no "
                          f"{GT_FILE} at all")
+    try:
+        lightfield.check_gt_range(gt, params, gt_file)
+    except formats.LightFieldError as exc:
+        raise CacheError(str(exc)) from None
     return "gt" if finite.all() else "partial"
 
 

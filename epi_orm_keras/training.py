@@ -28,6 +28,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import keras
+import numpy as np
 
 from . import cache as cache_lib
 from . import hci, locks, runtime
@@ -36,11 +37,12 @@ from .formats import write_atomic
 from .locks import LockError
 from .model import build_model
 from .optimizer import compile_model, learning_rate_of
-from .callbacks import ProgressPlot, RunCheckpoint, StopOnSignal
+from .callbacks import EpochLine, ProgressPlot, RunCheckpoint, StopOnSignal
 from .run_folder import (LOCK_FILE, RunFolderError, TrainingInterrupted, checkpoints_by_step,
                          clear_run, learning_rate,
                          read_run_config, remove_stale_temps, resume_point, run_contents,
-                         run_study, swap_ema_weights, truncate_log)
+                         run_study, run_study_settings, swap_ema_weights,
+                         truncate_log)
 from .sampling import TRAIN_STREAM, PatchDataset
 from .sources import source_names, training_scenes
 from .validation import HCIValidation, PreciseBatchNorm, monitor_choices, validation_pixels
@@ -59,11 +61,16 @@ class TrainingHooks:
         input_loss: a loss of the inputs, ``input_loss(x, y, y_pred) -> (B,)``,
             that replaces the MAE (:meth:`model.EPIORM.compute_loss`); needed
             for training sources without labels (kind "none"), or None.
+        settings: the study's own settings (JSON values), written to
+            ``config.json`` as ``"study_settings"`` by :func:`train` once it
+            holds the run folder's lock; a resume with other settings is
+            refused naming both. A study writes nothing itself.
     """
 
     name: str = ""
     transform: Callable | None = None
     input_loss: Callable | None = None
+    settings: dict = dataclasses.field(default_factory=dict)
 
 
 def epoch_segments(step: int, total: int, steps_per_epoch: int) -> list:
@@ -123,16 +130,22 @@ def initial_weights(cfg: TrainConfig, log=print):
     return cfg, source
 
 
-def _copy_weights(model: keras.Model, source: keras.Model, path) -> None:
-    """Weights of ``source`` (loaded from ``path``) into ``model``, by layer name."""
+def _copy_weights(model: keras.Model, source: keras.Model, path, log=print) -> None:
+    """Weights of ``source`` (loaded from ``path``) into ``model``, by layer
+    name; says how many layers and values were loaded."""
     from .weights import WeightsError
 
+    layers = values = 0
     for layer in model.layers:
         if layer.weights:
             try:
                 layer.set_weights(source.get_layer(layer.name).get_weights())
             except ValueError as exc:
                 raise WeightsError(f"{path}: layer {layer.name} does not fit: {exc}") from None
+            layers += 1
+            values += sum(int(np.prod(w.shape)) for w in layer.weights)
+    log(f"--init-weights {path}: loaded all {layers} weighted layers ({values:,} values, BN "
+        "statistics included)")
 
 
 def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = False,
@@ -198,8 +211,9 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
         else:
             if resume:
                 log(f"--resume: {run_dir} holds no run yet, starting fresh")
-            model, state = _new_model(cfg, source, hooks)
+            model, state = _new_model(cfg, source, hooks, log)
         config = {"run_id": state["run_id"], **({"study": hooks.name} if hooks.name else {}),
+                  **({"study_settings": hooks.settings} if hooks.settings else {}),
                   **cfg.to_dict()}
         write_atomic(run_dir / "config.json", json.dumps(config, indent=2).encode())
         truncate_log(run_dir / "log.csv", state["epochs_done"])
@@ -280,6 +294,11 @@ def _check_resume(run_dir: Path, cfg: TrainConfig, hooks: TrainingHooks) -> None
         asked = f"the study {hooks.name!r}" if hooks.name else "train.py"
         raise TrainConfigError(f"{run_dir}: the run was made with {made}; resume it with the "
                                f"same command, not {asked}")
+    settings = run_study_settings(run_dir)
+    if settings != hooks.settings:
+        raise TrainConfigError(f"{run_dir}: the run was made with the study settings "
+                               f"{json.dumps(settings, sort_keys=True)}; it resumes with the "
+                               f"same, not {json.dumps(hooks.settings, sort_keys=True)}")
 
 
 def _resume_point(cfg: TrainConfig, log):
@@ -316,14 +335,14 @@ def _load_data(cfg: TrainConfig, log):
     return data, picks
 
 
-def _new_model(cfg: TrainConfig, source, hooks: TrainingHooks):
+def _new_model(cfg: TrainConfig, source, hooks: TrainingHooks, log=print):
     """A compiled model (the file's weights when ``source``) and a fresh run state."""
     keras.utils.set_random_seed(cfg.seed)
     with runtime.distribution_scope(cfg.distribute):
         model = build_model(cfg.model, batch_norm="frozen" if cfg.freeze_bn else "layer",
                             dtype=runtime.dtype_policy_name(cfg.precision))
         if source is not None:
-            _copy_weights(model, source, cfg.init_weights)
+            _copy_weights(model, source, cfg.init_weights, log)
         compile_model(model, learning_rate_of(cfg), cfg.ema_momentum, hooks.input_loss)
     state = {"step": 0, "epochs_done": 0, "epoch_loss_sum": 0.0, "epoch_loss_count": 0,
              "best": None, "elapsed": 0.0, "run_id": uuid.uuid4().hex[:12]}
@@ -376,8 +395,10 @@ def _callbacks(cfg: TrainConfig, state: dict, data, log):
     if cfg.bn_batches and not cfg.freeze_bn:
         ours.append(PreciseBatchNorm(cache.train, cfg.bn_batches, cfg.batch_size, cfg.seed))
     ours += [HCIValidation(picks, log), checkpoint,
+             EpochLine(-(-cfg.steps // cfg.steps_per_epoch), cfg.steps, cfg.monitor,
+                       state["step"], log),
              keras.callbacks.CSVLogger(str(run_dir / "log.csv"), append=True),
-             ProgressPlot(run_dir / "log.csv", run_dir / "progress.png"),
+             ProgressPlot(run_dir / "log.csv", run_dir / "progress.png", cfg.monitor),
              keras.callbacks.TerminateOnNaN(), StopOnSignal(checkpoint, log)]
     return checkpoint, ours
 

@@ -182,8 +182,8 @@ class HCIValidation(keras.callbacks.Callback):
         if logs is None or not finite(logs.get("loss")):
             return
         logs.update(validation_logs(self.model, self.picks))
-        line = (f"epoch {epoch + 1}: loss {logs['loss']:.4f}  val MAE {logs['val_mae']:.4f}  "
-                f"BadPix0.07 {logs['val_badpix_0.07']:.2f}  MSE*100 {logs['val_mse_x100']:.3f}")
+        line = (f"  validation: MAE {logs['val_mae']:.4f}  BadPix0.07 "
+                f"{logs['val_badpix_0.07']:.2f}  MSE*100 {logs['val_mse_x100']:.3f}")
         if len(self.picks) > 1:
             line += "  (" + ", ".join(f"{s.name} {logs[f'val_{s.name}_badpix_0.07']:.2f}"
                                       for s, _, _ in self.picks) + ")"

@@ -194,9 +194,16 @@ def test_wheel_outside_the_repository_evaluates_like_the_api(tmp_path, data_dir)
     `epi_orm_keras.predict`, to the same numbers, from outside the clone."""
     import sysconfig
 
+    import shutil
+
+    source = tmp_path / "source"                  # built from a copy: no build/ in the clone
+    shutil.copytree(ROOT / "epi_orm_keras", source / "epi_orm_keras",
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
+        shutil.copy(ROOT / name, source / name)
     wheels = tmp_path / "wheels"
     proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps",
-                           "--no-build-isolation", "-q", "-w", str(wheels), str(ROOT)],
+                           "--no-build-isolation", "-q", "-w", str(wheels), str(source)],
                           capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-2000:]
     wheel = next(wheels.glob("epi_orm_keras-*.whl"))
@@ -240,3 +247,24 @@ def test_wheel_outside_the_repository_evaluates_like_the_api(tmp_path, data_dir)
     api = np.load(tmp_path / "api.npy")
     np.testing.assert_allclose(api, cli, atol=1e-6)
     assert cli.shape == (40, 40) and np.isfinite(cli).all() and np.unique(cli).size > 100
+
+
+@pytest.mark.slow
+def test_readme_python_example_runs_as_written(data_dir, tmp_path):
+    """The README's first Python block, on a 40x40 crop of cotton in place of
+    the full scene (the only change)."""
+    from test_evaluate import _cropped_copy
+
+    readme = (ROOT / "README.md").read_text()
+    section = readme[readme.index("## Python"):]
+    code = section.split("```python\n", 1)[1].split("```", 1)[0]
+    assert 'epi_orm_keras.predict(model, "hci_dataset/training/cotton", tta=True)' in code
+    scene = tmp_path / "cotton40"
+    _cropped_copy(data_dir / "training" / "cotton", scene, 40)
+    code = code.replace("hci_dataset/training/cotton", str(scene))
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=600, cwd=tmp_path,
+                          env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    shape, conf_shape, *_ = proc.stdout.strip().splitlines()[-1].split(") ")
+    assert shape == "(40, 40" and conf_shape == "(40, 40"

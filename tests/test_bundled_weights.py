@@ -78,7 +78,7 @@ def test_readme_status_table_quotes_the_record():
 
     record = json.loads(RECORD.read_text())
     readme = (ROOT / "README.md").read_text()
-    table = readme[:readme.index("## Set up and test")]
+    table = readme[:readme.index("## Install and run")]
     for key in ("cotton", "cotton_tta"):
         figures = record[key]
         assert f"{figures['badpix_0.07']:.2f} / {figures['mse_x100']:.3f}" in table, key

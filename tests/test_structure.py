@@ -6,7 +6,7 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "epi_orm_keras"
 
 LAYERS = (
-    ("hci", "runtime", "cli", "layers", "locks"),    # facts, process set-up, flags, locks
+    ("hci", "runtime", "cli", "layers", "locks", "progress"),   # facts, set-up, flags, locks
     ("config",),                                      # every setting and CLI default (no Keras)
     ("formats", "presets"),                           # PFM, parameters.cfg, atomic writes; presets
     ("lightfield", "metrics", "submission"),          # files, scores, the benchmark's zip

@@ -168,8 +168,9 @@ def test_sigkill_mid_epoch_and_resume_equals_an_uninterrupted_run(tmp_path):
     assert f"resuming from ckpt-{killed_at:09d}" in done.stdout
     # Redirected, train.py prints one line per epoch (the validation's) and no
     # Keras progress lines: epochs 2 and 3 here.
-    assert [line.split(":")[0] for line in done.stdout.splitlines()
-            if line.startswith("epoch ")] == ["epoch 2", "epoch 3"]
+    assert [line.split()[:4] for line in done.stdout.splitlines()
+            if line.startswith("epoch ")] == [["epoch", "2/3", "step", "40/60"],
+                                              ["epoch", "3/3", "step", "60/60"]]
     assert "Epoch 3/" not in done.stdout and "━" not in done.stdout
     rows = read_log(run / "log.csv")
     assert [int(r["epoch"]) for r in rows] == [0, 1, 2]

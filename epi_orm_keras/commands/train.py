@@ -176,7 +176,10 @@ def main(argv=None, hooks=None, parser=None) -> int:
     except OSError as exc:           # a full disk, a read-only run folder: one line
         print(f"error: {formats.os_error_line(exc)}", file=sys.stderr)
         return 2
-    print(f"step {result['step']}, best val BadPix0.07 {result['best_badpix']}; run in {cfg.run_dir}")
+    best = result["best_badpix"]
+    best = "none yet (no epoch finished)" if best is None else f"{best:.2f} (best.keras)"
+    print(f"step {result['step']}/{cfg.steps}; best {cfg.monitor} {best}; run in {cfg.run_dir}"
+          + ("; interrupted: --resume continues it" if result["interrupted"] else ""))
     return 130 if result["interrupted"] else 0
 
 

@@ -60,3 +60,33 @@ def test_scene_without_gt_trains_with_the_photometric_loss(data_dir, tmp_path, t
     shutil.copytree(data_dir / "training" / "cotton", cotton)
     with pytest.raises(cache.CacheError, match="'cotton' is one of the paper's reported scenes"):
         sources.fingerprint(tiny_data(extra_scenes=(str(cotton),)))
+
+
+@pytest.mark.slow
+def test_a_refused_study_command_changes_nothing_and_a_resume_keeps_its_weight(tmp_path,
+                                                                             capsys):
+    """The study's CLI on a folder that holds a run, without --resume: refused,
+    every file byte-identical; --resume with another weight: refused naming
+    both; the weight lives in config.json's study_settings."""
+    import json
+
+    from experiments.photometric import train as study
+
+    run = tmp_path / "run"
+    flags = ["--run-dir", str(run), "--synthetic", "1", "--synthetic-size", "64", "64",
+             "--refocus", "1", "--filters", "4", "--steps", "2", "--steps-per-epoch", "2",
+             "--batch-size", "8", "--val-pixels", "20", "--bn-batches", "1",
+             "--data-dir", str(tmp_path / "no_data_here"), "--texture-scenes"]
+    (tmp_path / "no_data_here").mkdir()
+    assert study.main(flags + ["--photometric-weight", "1.0"]) == 0
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["study"] == "photometric" and saved["study_settings"] == {
+        "photometric_weight": 1.0}
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    assert study.main(flags + ["--photometric-weight", "5.0"]) == 2
+    assert "already holds a run" in capsys.readouterr().err
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
+    assert study.main(flags + ["--resume", "--steps", "4", "--photometric-weight", "5.0"]) == 2
+    err = capsys.readouterr().err
+    assert '{"photometric_weight": 1.0}' in err and '{"photometric_weight": 5.0}' in err
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before

@@ -6,17 +6,16 @@ scenes are given as scene folders, e.g.
         --extra-scenes $EPI_ORM_DATA/additional/{greek,kitchen,rosemary,vinyl}
 
 A run made here resumes only from here, with the same weight (config.json
-names the study; photometric.json holds the weight).
+names the study and holds the weight as its study_settings).
 """
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
 STUDY = "photometric"
-SETTINGS_FILE = "photometric.json"
+SETTING = "photometric_weight"
 
 
 def build_parser():
@@ -32,27 +31,22 @@ def build_parser():
 
 
 def hooks(args):
-    """The study's hooks; the weight is the run's own on --resume, checked."""
+    """The study's hooks; the weight defaults to the run's own on --resume
+    (read, never written here: the core writes it to config.json once it
+    holds the run folder, and refuses a resume with another weight)."""
+    from epi_orm_keras.run_folder import run_study_settings
     from epi_orm_keras.training import TrainingHooks, TrainConfigError
 
     from .loss import PhotometricWhereUnlabelled
 
     run_dir = Path(getattr(args, "run_dir", "runs/epi_orm"))
-    saved_file = run_dir / SETTINGS_FILE
-    saved = json.loads(saved_file.read_text())["weight"] if saved_file.is_file() else None
+    saved = run_study_settings(run_dir).get(SETTING) if args.resume else None
     weight = args.photometric_weight
-    if args.resume and saved is not None:
-        if weight is not None and weight != saved:
-            raise TrainConfigError(f"{run_dir}: the run was made with --photometric-weight "
-                                   f"{saved:g}; it resumes with the same, not {weight:g}")
-        weight = saved
-    weight = 1.0 if weight is None else weight
+    weight = (saved if saved is not None else 1.0) if weight is None else weight
     if not weight >= 0:
         raise TrainConfigError(f"--photometric-weight must be >= 0, got {weight}")
-    from epi_orm_keras.formats import write_atomic
-
-    write_atomic(saved_file, json.dumps({"weight": weight}).encode())
-    return TrainingHooks(name=STUDY, input_loss=PhotometricWhereUnlabelled(weight))
+    return TrainingHooks(name=STUDY, input_loss=PhotometricWhereUnlabelled(weight),
+                         settings={SETTING: weight})
 
 
 def main(argv=None) -> int:

@@ -1,0 +1,95 @@
+"""How well the --tta confidence ranks pixels on a scene with GT: the
+sparsification curve of the median of 8 and of the single prediction, both
+ranked by the confidence of the 8 copies, and their AUSE.
+
+    python benchmarks/confidence.py --scene cotton --stride 5 --out results/confidence_cotton.json
+
+Predicts every ``stride``-th row and column of the scored region (stride 1:
+the full map, 8x a single evaluation's time) and writes the figures as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+FRACTIONS = (0.25, 0.5, 0.75, 0.8, 0.9, 1.0)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scene", default="cotton", help="a scene with GT (default: cotton)")
+    parser.add_argument("--weights", default="epi_orm_hci", help="preset or model file")
+    parser.add_argument("--data-dir", default=None, help="HCI root (default $EPI_ORM_DATA)")
+    parser.add_argument("--stride", type=int, default=5, help="pixel grid step (default: 5)")
+    parser.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "auto"))
+    parser.add_argument("--out", type=Path, required=True, help="JSON file to write")
+    args = parser.parse_args(argv)
+    if args.stride < 1:
+        parser.error(f"--stride must be >= 1, got {args.stride}")
+    from epi_orm_keras import lightfield
+
+    try:
+        data_dir = lightfield.resolve_data_dir(args.data_dir)
+        if data_dir is None:
+            raise lightfield.LightFieldError(lightfield.data_dir_hint())
+        scene = lightfield.find_scene(args.scene, data_dir)
+    except lightfield.LightFieldError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    import numpy as np
+
+    from epi_orm_keras import epi, formats, hci, inference, metrics, runtime, symmetry, weights
+
+    lf = lightfield.read_light_field(scene)
+    if lf.gt_disp is None:
+        print(f"error: {scene}: no GT to rank against", file=sys.stderr)
+        return 2
+    precision, reason = runtime.resolve_precision(args.precision)
+    trained = weights.load_model_file(args.weights)
+    model = inference.inference_model(trained, dtype=runtime.dtype_policy_name(precision))
+    height, width = lf.shape
+    grid_y = np.arange(hci.EVAL_BORDER, height - hci.EVAL_BORDER, args.stride)
+    grid_x = np.arange(hci.EVAL_BORDER, width - hci.EVAL_BORDER, args.stride)
+    ys, xs = (a.ravel() for a in np.meshgrid(grid_y, grid_x, indexing="ij"))
+    print(f"{lf.name}: {len(ys):,} pixels x {len(symmetry.SYMMETRIES)} copies, {precision}")
+    start = time.perf_counter()
+    px, py = epi.cut_patch_pairs(epi.stacks_from_light_field(lf, trained.model_config.patch),
+                                 ys, xs)
+    copies = inference.symmetric_predictions(model, px, py, 512, symmetry.SYMMETRIES,
+                                             trained.model_config.input_y_order)
+    seconds = time.perf_counter() - start
+    gt = lf.gt_disp[ys, xs][None]
+    confidence = inference.tta_confidence(copies)[None]
+    record = {"scene": lf.name, "weights": args.weights, "pixels": int(len(ys)),
+              "stride": args.stride, "precision": precision, "precision_reason": reason,
+              "seconds": round(seconds, 1), "machine": platform.processor() or platform.machine(),
+              "date": time.strftime("%Y-%m-%d"), "fractions": list(FRACTIONS),
+              "confidence": "spread / (spread + 0.07) of the 8 symmetric copies"}
+    for name, disp in (("median_of_8", np.median(copies, axis=0)), ("single", copies[0])):
+        curve = metrics.sparsification(disp[None], gt, confidence, border=0)
+        order = np.argsort(-confidence.ravel(), kind="stable")
+        err = np.abs(disp - gt[0])[order]
+        record[name] = {
+            "badpix_0.07": [float(100 * np.mean(err[:max(1, int(np.ceil(f * err.size)))] > 0.07))
+                            for f in FRACTIONS],
+            "mse_x100": [float(100 * np.mean(err[:max(1, int(np.ceil(f * err.size)))] ** 2))
+                         for f in FRACTIONS],
+            "ause_badpix_0.07": curve["ause_badpix_0.07"], "ause_mse_x100": curve["ause_mse_x100"]}
+    formats.write_atomic(args.out, (json.dumps(record, indent=2) + "\n").encode())
+    for name in ("median_of_8", "single"):
+        r = record[name]
+        print(f"{name}: BadPix 0.07 of the most confident "
+              + ", ".join(f"{round(100 * f)}% {v:.2f}" for f, v in zip(FRACTIONS, r["badpix_0.07"]))
+              + f"; AUSE {r['ause_badpix_0.07']:.2f}")
+    print(f"{seconds:.0f} s; written to {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

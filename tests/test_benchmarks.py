@@ -1,0 +1,31 @@
+"""The benchmarks measure what they say: the speed benchmark's two
+inference precisions are two different networks, built as evaluate.py builds them."""
+
+import importlib.util
+from pathlib import Path
+
+_SPEC = importlib.util.spec_from_file_location(
+    "speed", Path(__file__).resolve().parents[1] / "benchmarks" / "speed.py")
+speed = importlib.util.module_from_spec(_SPEC)
+_SPEC.loader.exec_module(speed)
+
+
+def test_speed_builds_bf16_inference_in_bf16():
+    from epi_orm_keras.config import ModelConfig
+    from epi_orm_keras.model import build_model
+
+    trained = build_model(ModelConfig(filters=4))
+    for fold in (False, True):
+        models = speed.inference_models(trained, fold)
+        assert models["fp32"].policy == "float32"
+        assert models["bf16"].policy == "mixed_bfloat16"
+        conv = [layer for layer in models["bf16"].layers if layer.name == "S3_c21"][0]
+        assert conv.compute_dtype == "bfloat16"
+        assert [layer for layer in models["fp32"].layers
+                if layer.name == "S3_c21"][0].compute_dtype == "float32"
+
+
+def test_matmul_ceilings_name_each_way_and_size():
+    found = speed.matmul_ceilings("bf16", sizes=(64,), repeats=1, warmup=1)
+    assert set(found) == {("TensorFlow matmul", 64), ("compiled Dense", 64)}
+    assert all(rate > 0 for rate in found.values())
