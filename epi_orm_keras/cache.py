@@ -41,7 +41,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from . import epi, formats, lightfield, locks, refocus, synthetic
+from . import epi, formats, lightfield, locks, refocus, runtime, synthetic
 from .hci import CFG_FILE
 from .progress import Progress
 from .config import TRAINING_ORDER, CacheSettings
@@ -151,6 +151,12 @@ def _write_locked(path: Path, settings: CacheSettings, real: dict, log, expected
                               f"{need / 2**20:,.1f} MiB and {path.parent} has "
                               f"{free / 2**20:,.1f} MiB free (fewer --synthetic, --refocus or "
                               "a smaller --synthetic-size)", str(path))
+        try:
+            runtime.check_memory(need, f"the cache {path} (loaded whole for training)",
+                                 "fewer --synthetic or --refocus levels, or a smaller "
+                                 "--synthetic-size")
+        except runtime.RuntimeSettingError as exc:
+            raise CacheError(str(exc)) from None
         count = len(real) + settings.synthetic + len(settings.val_scenes)
         log(f"cache: building {path}: {count} scenes x up to {max(settings.refocus, 1)} "
             f"refocus levels, about {need / 2**20:,.0f} MiB ({free / 2**20:,.0f} MiB free)")

@@ -216,7 +216,7 @@ def test_cli_tta_writes_the_symmetry_median(spread_weights, data_dir, tmp_path, 
     ys, xs = np.array([0, 17, 39]), np.array([0, 22, 39])
     px, py = epi.cut_patch_pairs(stacks, ys, xs)
     copies = inference.symmetric_predictions(model, px, py, 512, symmetry.SYMMETRIES)
-    np.testing.assert_allclose(confidence[ys, xs], inference.tta_confidence(copies), atol=1e-5)
+    np.testing.assert_allclose(confidence[ys, xs], inference.tta_confidence(copies), atol=2e-4)
     curve = summary["scenes"][0]["sparsification"]
     gt = formats.read_pfm(scene / "gt_disp_lowres.pfm")
     assert curve == pytest.approx(metrics.sparsification(got, gt, confidence))

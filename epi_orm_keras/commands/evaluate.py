@@ -206,7 +206,7 @@ def main(argv=None, scene_model=None) -> int:
     print(f"precision {precision} ({reason}); backend {backend}")
     try:
         entries = _load_entries(args, paths, out, precision, reason)
-    except weights.WeightsError as exc:
+    except (weights.WeightsError, runtime.RuntimeSettingError) as exc:
         return error_exit(exc)
     symmetries = symmetry.SYMMETRIES if args.tta else None
     if symmetries:
@@ -256,6 +256,8 @@ def _load_entries(args, paths, out, precision, reason) -> list:
         reports = []
         trained = weights.load_model_file(path, input_y_order=args.input_y_order,
                                           report=reports.append)
+        runtime.check_batch_memory(args.batch_size, trained.model_config.filters, False,
+                                   "--batch-size")
         model = inference.inference_model(trained, fold=not args.keep_batch_norm,
                                           dtype=runtime.dtype_policy_name(precision))
         report = reports[0] if reports else None

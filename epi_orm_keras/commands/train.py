@@ -159,6 +159,7 @@ def main(argv=None, hooks=None, parser=None) -> int:
 
     try:
         cfg = resolve_config(args)
+        runtime.check_batch_memory(cfg.batch_size, cfg.model.filters, True, "--batch-size")
         if cfg.precision == "auto":
             chosen, reason = runtime.resolve_precision(cfg.precision)
             print(f"--precision auto: {chosen} ({reason})")
@@ -170,7 +171,7 @@ def main(argv=None, hooks=None, parser=None) -> int:
                        verbose="auto" if sys.stdout.isatty() else 0,
                        hooks=hooks(args) if hooks else TrainingHooks())
     except (cache.CacheError, formats.LightFieldError, LockError, RunFolderError,
-            TrainConfigError, WeightsError) as exc:
+            TrainConfigError, WeightsError, runtime.RuntimeSettingError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:           # a full disk, a read-only run folder: one line
