@@ -44,7 +44,10 @@ def main(argv=None) -> int:
         return 2
     import numpy as np
 
-    from epi_orm_keras import epi, formats, hci, inference, metrics, runtime, symmetry, weights
+    from epi_orm_keras import runtime
+
+    runtime.select_backend(None)
+    from epi_orm_keras import epi, formats, hci, inference, metrics, symmetry, weights
 
     lf = lightfield.read_light_field(scene)
     if lf.gt_disp is None:

@@ -12,10 +12,12 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 
-WEIGHTS_LABELS = {"weights/epi_orm_hci.keras": "bundled",   # the bundled preset, as the records name it
-                  "runs/long17/best.keras": "long17 best.keras",
-                  "runs/long17/last.keras": "long17 last.keras"}
-"""Row labels of the weights files the records name."""
+WEIGHTS_LABELS = {"weights/epi_orm_hci.keras": "bundled"}
+"""Row labels of the weights the records name that the repository holds (the
+bundled preset, under the path the records were written with); rows of other
+weights are left out."""
+
+PRESET = HERE.parent / "epi_orm_keras" / "presets" / "epi_orm_hci" / "metadata.json"
 
 TTA_COLUMNS = ("identity", "mean of 8", "median of 8", "mean of 4 (no transpose)")
 COTTON = "cotton (every 5th pixel; reported only)"
@@ -47,6 +49,8 @@ def tta_table(validation: dict, holdout_all: dict) -> str:
         return f"| {WEIGHTS_LABELS.get(weights, weights)} | {where}, {pixels:,} px{note} | {cells} |"
 
     for weights, sets in validation.items():
+        if weights not in WEIGHTS_LABELS:
+            continue
         for name in ("antinous_holdout", "all", "synthetic_val", COTTON):
             if name == "all":
                 if weights in holdout_all:
@@ -58,10 +62,44 @@ def tta_table(validation: dict, holdout_all: dict) -> str:
     return "\n".join(lines)
 
 
+def headline_table(metadata: dict, paper: dict) -> str:
+    """Cotton's full-map figures of the bundled preset (its metadata.json) beside the paper's."""
+    lines = ["| weights | prediction | BadPix 0.07 | 0.03 | 0.01 | MSE*100 |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for key, what in (("cotton", "single (the paper's), fp32"),
+                      ("cotton_tta", "`--tta` (median of 8 symmetric copies), fp32")):
+        m = metadata[key]
+        lines.append(f"| bundled `epi_orm_hci` ({metadata['steps']:,} steps) | {what} | "
+                     f"{m['badpix_0.07']:.2f} | {m['badpix_0.03']:.2f} | {m['badpix_0.01']:.2f} | "
+                     f"{m['mse_x100']:.3f} |")
+    for name, (badpix, mse) in paper.items():
+        lines.append(f"| {name} (as in the paper's table; 750k steps, 16 scenes) | single | "
+                     f"{badpix:.3f} | - | - | {mse:.3f} |")
+    return "\n".join(lines)
+
+
+def confidence_table(record: dict) -> str:
+    """The sparsification curve (benchmarks/confidence.py's JSON)."""
+    shares = [f"{round(100 * f)} %" for f in record["fractions"]]
+    lines = ["| prediction, ranked by the confidence | " + " | ".join(shares) + " | AUSE |",
+             "| --- | " + " | ".join("---" for _ in shares) + " | --- |"]
+    for key, name in (("median_of_8", "median of 8 (`--tta`)"), ("single", "single prediction")):
+        r = record[key]
+        lines.append(f"| {name} | " + " | ".join(f"{v:.2f}" for v in r["badpix_0.07"])
+                     + f" | {r['ause_badpix_0.07']:.2f} |")
+    return "\n".join(lines)
+
+
 def tables() -> dict:
-    """``{title: Markdown table}`` from the records in this folder."""
+    """``{title: Markdown table}`` from the records in this folder and the preset's."""
     read = lambda name: json.loads((HERE / name).read_text())  # noqa: E731
-    return {"ablation": ablation_table(read("ablation.json")),
+    from epi_orm_keras.hci import PAPER_RESULTS
+
+    paper = {name: PAPER_RESULTS["cotton"][name] for name in ("EPI-ORM", "EPINET")
+             if name in PAPER_RESULTS["cotton"]}
+    return {"headline": headline_table(json.loads(PRESET.read_text()), paper),
+            "confidence": confidence_table(read("confidence_cotton.json")),
+            "ablation": ablation_table(read("ablation.json")),
             "tta": tta_table(read("tta_validation.json"), read("tta_holdout_all.json"))}
 
 

@@ -12,10 +12,15 @@ def test_results_page_holds_the_generated_tables():
     spec.loader.exec_module(tables)
     page = (ROOT / "RESULTS.md").read_text()
     generated = tables.tables()
-    assert set(generated) == {"ablation", "tta"}
+    assert set(generated) == {"headline", "confidence", "ablation", "tta"}
     for title, table in generated.items():
         assert table in page, title
     # The numbers come from the records: the bundled weights' median of 8 on
     # antinous' 8,192 held-out pixels.
     assert "| bundled | antinous_holdout, 8,192 px | 28.78 / 1.798 | 24.00 / 1.415 | 23.68 / 1.399" \
         in generated["tta"]
+    # The headline quotes the preset's record; the confidence table its JSON.
+    assert "| bundled `epi_orm_hci` (35,000 steps) | single (the paper's), fp32 | 12.96 | 42.65 " \
+        in generated["headline"]
+    assert "| median of 8 (`--tta`) | 0.64 | 1.17 | 2.14 | 2.36 |" in generated["confidence"]
+    assert "long17" not in generated["tta"]                 # weights the repository lacks

@@ -265,7 +265,12 @@ def test_freeze_bn_keeps_the_file_statistics_and_resumes(tiny_run, tmp_path, tin
     run = tmp_path / "frozen"
     cfg = tiny_config(run, 5, init_weights=str(start), freeze_bn=True,
                       cache=str(tiny_run[0] / "cache.h5"))
-    train(cfg, log=lambda *a: None, verbose=0)
+    lines = []
+    train(cfg, log=lines.append, verbose=0)
+    weighted = [layer for layer in source.layers if layer.weights]
+    values = sum(int(np.prod(w.shape)) for layer in weighted for w in layer.weights)
+    assert (f"--init-weights {start}: loaded all {len(weighted)} weighted layers "
+            f"({values:,} values, BN statistics included)") in lines
     train(tiny_config(run, 10, init_weights=str(start), freeze_bn=True,
                       cache=str(tiny_run[0] / "cache.h5")),
           resume=True, log=lambda *a: None, verbose=0)
@@ -465,3 +470,36 @@ def test_readme_python_example_runs_shrunk(tmp_path, tiny_data):
     exec(compile(code, "README.md", "exec"), scope)
     assert scope["result"]["step"] == 4
     assert all("val_badpix_0.07" in logs for logs in scope["result"]["history"])
+
+
+@pytest.mark.slow
+def test_sigint_during_the_epoch_end_work_stops_at_once_and_resumes(tmp_path):
+    """Ctrl-C while the epoch's BN statistics are recomputed (made long here):
+    the process ends within seconds, exit code 130, and --resume continues
+    from the epoch's last step to the end."""
+    run = tmp_path / "run"
+    cmd = _train_cmd(run, "--bn-batches", "5000")
+    cmd[cmd.index("--steps") + 1] = "40"
+    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    boundary = run / "ckpt-000000020" / "state.json"
+    deadline = time.time() + 240
+    while time.time() < deadline and not boundary.is_file() and proc.poll() is None:
+        time.sleep(0.05)
+    assert boundary.is_file(), proc.communicate()[1][-2000:]
+    time.sleep(1.0)                                   # inside the 5,000 BN batches
+    sent = time.time()
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert time.time() - sent < 10, "not answered within 10 s"
+    assert proc.returncode == 130, stderr[-2000:]
+    assert "SIGINT during the epoch-end validation: stopping" in stdout
+    assert "interrupted: --resume continues it" in stdout
+    state = json.loads(boundary.read_text())
+    assert state["step"] == 20 and state["epochs_done"] == 1 and state["epoch_loss_count"] == 0
+    cmd = _train_cmd(run, "--resume", "--bn-batches", "2")
+    cmd[cmd.index("--steps") + 1] = "40"
+    done = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "resuming from ckpt-000000020 (step 20)" in done.stdout
+    assert "step 40/40; best val_badpix_0.07" in done.stdout

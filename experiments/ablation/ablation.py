@@ -13,7 +13,7 @@ The rendered variants take the scene folders of ``--render-dir`` (written by
 the first 8 (as many as the synthetic planes), ``rendered`` all of them, both
 in place of the planes; ``rendered+synthetic`` all of them beside the 8
 planes. (The photometric, augmentation and scene-share variants of the
-recorded tables ran at tag ``options-before-core-split``.)
+recorded tables ran at commit ``259cb70``.)
 
 ``--init-weights weights/epi_orm_hci.keras --lr 1e-5`` fine-tunes trained
 weights instead of training from scratch; the table then starts with a row
@@ -52,7 +52,7 @@ VARIANTS = {
                            dict(use_orm=True, refocus=8, synthetic=8, rendered="all")),
 }
 """The variants (the photometric, augmentation and scene-share variants of the
-recorded tables were run at tag options-before-core-split; their options now
+recorded tables were run at commit 259cb70; their options now
 live in experiments/ or were deleted, RESULTS.md "Options tried")."""
 
 
