@@ -13,6 +13,8 @@ it folds are those the weights file holds (recomputed during training by
 from __future__ import annotations
 
 import concurrent.futures
+import sys
+import time
 from collections.abc import Mapping
 
 import keras
@@ -91,7 +93,9 @@ def predict_maps(model: keras.Model, stacks: epi.EPIStacks, batch_size: int = DE
     out = np.full((height, width), np.nan, dtype=np.float32)
     confidence = None if symmetries is None else np.full_like(out, np.nan)
     chunks = list(epi.iter_pixel_chunks((height, width), chunk_size, region))
-    bar = keras.utils.Progbar(sum(len(c[0]) for c in chunks)) if progress else None
+    total = sum(len(c[0]) for c in chunks)
+    bar = keras.utils.Progbar(total) if progress and sys.stdout.isatty() else None
+    start = time.perf_counter()
     with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
         pending = pool.submit(epi.cut_patch_pairs, stacks, *chunks[0]) if chunks else None
         for i, (ys, xs) in enumerate(chunks):
@@ -107,6 +111,10 @@ def predict_maps(model: keras.Model, stacks: epi.EPIStacks, batch_size: int = DE
                 confidence[ys, xs] = tta_confidence(preds)
             if bar is not None:
                 bar.add(len(ys))
+            elif progress and i == 0 and len(chunks) > 1:   # redirected: one estimate
+                rate = len(ys) / (time.perf_counter() - start)
+                print(f"  {rate:,.0f} pixels/s on the first {len(ys):,}: about "
+                      f"{(total - len(ys)) / rate:,.0f} s left for this map", flush=True)
     return out, confidence
 
 

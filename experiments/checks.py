@@ -9,9 +9,29 @@ import sys
 import tempfile
 from pathlib import Path
 
+from epi_orm_keras.config import MAX_BATCH, MAX_SEED, MAX_STEPS
+
 
 class ScriptError(ValueError):
     """Bad input to a study's script; printed as one line."""
+
+
+def bounded(kind, low, high):
+    """An argparse ``type`` that parses ``kind`` and refuses values outside
+    ``low..high`` (argparse then names the flag in its one-line error)."""
+    import argparse
+
+    def parse(text):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a {kind.__name__}: {text!r}") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"must be in {low}..{high}, got {text}")
+        return value
+
+    parse.__name__ = kind.__name__
+    return parse
 
 
 def data_folder(given):
@@ -94,7 +114,8 @@ def add_pixel_set_arguments(parser) -> None:
                         help="keep the pixel-set cache here (default: a temporary folder)")
     parser.add_argument("--precision", choices=("fp32", "bf16"), default="bf16",
                         help="compute precision (default: bf16)")
-    parser.add_argument("--batch-size", type=int, default=1024, help="model batch (default: 1024)")
+    parser.add_argument("--batch-size", type=bounded(int, 1, MAX_BATCH), default=1024,
+                        help="model batch (default: 1024)")
 
 
 def run(main_body) -> int:

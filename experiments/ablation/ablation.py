@@ -33,6 +33,9 @@ import os
 import time
 from pathlib import Path
 
+from epi_orm_keras.config import MAX_SEED, MAX_STEPS
+from experiments import checks
+
 os.environ.setdefault("KERAS_BACKEND", "tensorflow")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
@@ -110,11 +113,11 @@ def score_weights(weights: Path, cfg, px, py, gt) -> dict:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=1500)
-    parser.add_argument("--filters", type=int, default=128,
+    parser.add_argument("--steps", type=checks.bounded(int, 1, MAX_STEPS), default=1500)
+    parser.add_argument("--filters", type=checks.bounded(int, 1, 1024), default=128,
                         help="128 is the paper's network; 16 filters learned too little in 2,000 steps "
                              "to tell the variants apart")
-    parser.add_argument("--pixels", type=int, default=8192)
+    parser.add_argument("--pixels", type=checks.bounded(int, 1, 10_000_000), default=8192)
     parser.add_argument("--precision", choices=("fp32", "bf16"), default="bf16")
     parser.add_argument("--out", type=Path, default=Path("runs/ablation"))
     parser.add_argument("--data-dir", default=None)
@@ -123,10 +126,10 @@ def main(argv=None) -> int:
                         help="variants to run (default: those without rendered scenes)")
     parser.add_argument("--render-dir", type=Path, default=None,
                         help="rendered scene folders for the rendered variants")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the weights and the batch stream")
+    parser.add_argument("--seed", type=checks.bounded(int, 0, MAX_SEED), default=0, help="seed of the weights and the batch stream")
     parser.add_argument("--init-weights", type=Path, default=None,
                         help="start every variant from these weights (.keras) instead of from scratch")
-    parser.add_argument("--lr", type=float, default=1e-4, help="RMSprop learning rate")
+    parser.add_argument("--lr", type=checks.bounded(float, 1e-12, 1.0), default=1e-4, help="RMSprop learning rate")
     args = parser.parse_args(argv)
     if args.render_dir is None and any("rendered" in VARIANTS[k][1] for k in args.variants):
         parser.error("the rendered variants need --render-dir")

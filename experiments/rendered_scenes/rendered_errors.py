@@ -27,6 +27,9 @@ import os
 import sys
 from pathlib import Path
 
+from epi_orm_keras.config import MAX_BATCH
+from experiments import checks
+
 os.environ.setdefault("KERAS_BACKEND", "tensorflow")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))  # tta.py's pixel sets
@@ -91,15 +94,13 @@ def main(argv=None) -> int:
     parser.add_argument("--weights", type=Path, nargs="+", required=True)
     parser.add_argument("--out", type=Path, required=True,
                         help="JSON record (e.g. experiments/rendered_scenes/rendered_errors.json)")
-    parser.add_argument("--batch-size", type=int, default=1024)
+    parser.add_argument("--batch-size", type=checks.bounded(int, 1, MAX_BATCH), default=1024)
     args = parser.parse_args(argv)
-    from experiments import checks
 
     return checks.run(lambda: _errors(args))
 
 
 def _errors(args) -> int:
-    from experiments import checks
 
     checks.positive(args.batch_size, "--batch-size")
     checks.folders([args.render_dir], "--render-dir")

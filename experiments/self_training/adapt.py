@@ -13,6 +13,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from experiments.checks import bounded
+
 from .config import MAX_STEPS, AdaptSettings
 
 
@@ -21,12 +23,13 @@ def split_args(argv=None):
     parser = argparse.ArgumentParser(prog="python -m experiments.self_training.adapt",
                                      description=__doc__, add_help=False,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--adapt", type=int, default=300,
+    parser.add_argument("--adapt", type=bounded(int, 1, MAX_STEPS), default=300,
                         help=f"fine-tuning steps per scene, 1..{MAX_STEPS} (default: 300)")
-    parser.add_argument("--adapt-threshold", type=float, default=AdaptSettings.threshold,
+    parser.add_argument("--adapt-threshold", type=bounded(float, 1e-6, 10.0),
+                        default=AdaptSettings.threshold,
                         help="pseudo-label spread threshold in px (default: "
                              f"{AdaptSettings.threshold})")
-    parser.add_argument("--adapt-stride", type=int, default=AdaptSettings.stride,
+    parser.add_argument("--adapt-stride", type=bounded(int, 1, 512), default=AdaptSettings.stride,
                         help=f"label every ADAPT_STRIDE-th pixel (default: {AdaptSettings.stride})")
     args, rest = parser.parse_known_args(argv)
     if "-h" in rest or "--help" in rest:

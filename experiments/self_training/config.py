@@ -34,8 +34,9 @@ class PseudoLabelConfig:
         "help": "largest spread (max - min, px) of the 8 symmetric predictions that is "
                 "labelled", "positive": True})
     stride: int = dataclasses.field(default=1, metadata={
-        "help": "label every STRIDE-th pixel along both axes", "min": 1})
-    batch_size: int = dataclasses.field(default=512, metadata={"help": "model batch", "min": 1})
+        "help": "label every STRIDE-th pixel along both axes", "min": 1, "max": 512})
+    batch_size: int = dataclasses.field(default=512, metadata={"help": "model batch", "min": 1,
+                                                               "max": 65536})
     precision: str = dataclasses.field(default="fp32", metadata={
         "help": "teacher compute precision", "choices": ("fp32", "bf16")})
 

@@ -24,6 +24,8 @@ import os
 import sys
 from pathlib import Path
 
+from experiments import checks
+
 os.environ.setdefault("KERAS_BACKEND", "tensorflow")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))  # tta.py's pixel sets
@@ -59,13 +61,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m experiments.self_training.pseudo_threshold",
                                      description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    from experiments import checks
 
     parser.add_argument("--weights", type=Path, required=True)
     parser.add_argument("--out", type=Path, required=True,
                         help="JSON record (e.g. experiments/self_training/results/"
                              "pseudo_threshold.json)")
-    parser.add_argument("--pixels", type=int, default=16384, help="pixels per set (0: all)")
+    parser.add_argument("--pixels", type=checks.bounded(int, 0, 10_000_000), default=16384, help="pixels per set (0: all)")
     checks.add_pixel_set_arguments(parser)
     args = parser.parse_args(argv)
 
@@ -73,7 +74,6 @@ def main(argv=None) -> int:
 
 
 def _curves(args) -> int:
-    from experiments import checks
 
     checks.positive(args.batch_size, "--batch-size")
     if args.pixels < 0:
