@@ -109,6 +109,7 @@ def test_submission_check_refuses_what_the_benchmark_would(tmp_path, case, messa
 
 # ------------------------------------------------------------- load and presets
 
+@pytest.mark.slow
 def test_load_opens_each_kind_of_file(small_weights, tmp_path, data_dir):
     import keras
 

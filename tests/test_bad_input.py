@@ -135,6 +135,7 @@ def test_start_up_noise_is_filtered_and_the_rest_kept(capfd):
     assert err == "a real problem\n"
 
 
+@pytest.mark.slow
 def test_cli_start_is_quiet(tmp_path):
     """No CUDA probe or oneDNN lines on a plain start of the evaluate CLI."""
     import subprocess

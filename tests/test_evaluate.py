@@ -298,6 +298,7 @@ def test_cli_keras2_file_uses_the_test_script_layout(data_dir, tmp_path, capsys)
         assert summary["scenes"][0]["input_y_order"] == order
 
 
+@pytest.mark.slow
 def test_cli_never_mixes_two_runs_in_one_folder(small_weights, tmp_path, capsys):
     """A second run into an explicit --out is refused and leaves the first's
     files byte-identical; --overwrite empties it first; with no --out a run

@@ -59,7 +59,7 @@ def template(tmp_path_factory):
     for row, col in dict.fromkeys(lightfield.cross_views()):
         iio.imwrite(folder / f"input_Cam{9 * row + col:03d}.png",
                     rng.integers(0, 256, (8, 8, 3), dtype=np.uint8))
-    formats.write_pfm(folder / hci.GT_FILE, rng.normal(size=(8, 8)).astype(np.float32))
+    formats.write_pfm(folder / hci.GT_FILE, rng.uniform(-1, 1, size=(8, 8)).astype(np.float32))
     (folder / hci.CFG_FILE).write_text("[meta]\ndisp_min = -1.0\ndisp_max = 1.0\n"
                                       "image_resolution_x_px = 8\nimage_resolution_y_px = 8\n")
     iio.imwrite(folder / "mask_planes_lowres.png", np.full((8, 8), 255, np.uint8))

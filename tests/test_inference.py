@@ -43,6 +43,7 @@ def test_prediction_equals_direct_patches(small_weights, synthetic_small, tmp_pa
     assert text == f"{result['runtime_s']:.6f}\n" and 0 < result["runtime_s"] <= elapsed
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fold", [True, False])
 def test_bf16_inference_model_keeps_weights(small_weights, synthetic_small, fold):
     import keras
@@ -80,6 +81,7 @@ def test_predict_batches_pads_the_last_batch(small_weights, synthetic_small):
     np.testing.assert_allclose(got, want, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_tta_is_the_median_over_the_symmetries_in_either_view_order(spread_weights,
                                                                      synthetic_small):
     """predict_batches(symmetries=...) against a numpy median of the model's

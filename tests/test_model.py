@@ -113,6 +113,7 @@ def test_baseline_without_orm():
     assert model.count_params() == 2_387_201 - 2 * (1024 + 33024) - 2 * (4 * 29 * 128 + 15 * 128)
 
 
+@pytest.mark.slow
 def test_three_output_variant():
     model = build_model(ModelConfig(aux_heads=True))
     assert [tuple(o.shape[1:]) for o in model.outputs] == [(9, 25, 1), (9, 25, 1), (1, 1, 1)]
@@ -194,6 +195,7 @@ def source_model():
     return model
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("full_model", [True, False])
 def test_legacy_file_loads_and_reproduces(tmp_path, source_model, full_model):
     path = tmp_path / "model.hdf5"
