@@ -99,3 +99,29 @@ def test_a_gt_outside_its_scenes_range_is_refused(data_dir, tmp_path):
     gt[100:104, 200:230] = 2.4                                            # inside the margin
     formats.write_pfm(scene / "gt_disp_lowres.pfm", gt)
     assert np.nanmax(lightfield.read_light_field(scene).gt_disp) == pytest.approx(2.4)
+
+
+def test_durations_and_progress_lines():
+    from epi_orm_keras import progress
+
+    assert [progress.duration(s) for s in (0, 59.4, 61, 3725, 2 * 86400 + 3 * 3600 + 60)] == [
+        "0s", "59s", "1m01s", "1h02m", "2d03h"]
+    lines = []
+    bar = progress.Progress(4, "cache: scene", log=lines.append)
+    bar.update(1, "antinous (8 levels)")
+    bar.update(4, "synthetic_val (validation)")
+    assert re.fullmatch(r"cache: scene 1/4 antinous \(8 levels\)  elapsed \d+s  left ~\d+s",
+                        lines[0])
+    assert re.fullmatch(r"cache: scene 4/4 synthetic_val \(validation\)  elapsed \d+s", lines[1])
+
+
+def test_evaluate_defaults_to_auto_precision_under_one_flag_name():
+    from epi_orm_keras.commands import evaluate
+    from epi_orm_keras.config import EvaluateConfig
+
+    assert EvaluateConfig().precision == "auto" == evaluate.parse_args([]).precision
+    assert evaluate.parse_args(["--mixed-precision", "fp32"]).precision == "fp32"
+    assert evaluate.parse_args(["--precision", "bf16"]).precision == "bf16"
+    from epi_orm_keras.commands import train
+
+    assert train.parse_args(["--mixed-precision", "bf16"]).precision == "bf16"
