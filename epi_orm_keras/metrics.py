@@ -47,18 +47,6 @@ def _errors(disp, gt, border, mask):
     return (disp - gt)[keep]
 
 
-def badpix(disp, gt, threshold: float = 0.07, border: int = EVAL_BORDER, mask=None) -> float:
-    """Percentage of pixels with |disp - gt| > threshold (NaN if none evaluated)."""
-    err = _errors(disp, gt, border, mask)
-    return float(100.0 * np.mean(np.abs(err) > threshold)) if err.size else float("nan")
-
-
-def mse100(disp, gt, border: int = EVAL_BORDER, mask=None) -> float:
-    """100 * mean squared error (NaN if no pixel is evaluated)."""
-    err = _errors(disp, gt, border, mask)
-    return float(100.0 * np.mean(err ** 2)) if err.size else float("nan")
-
-
 def compute_metrics(disp, gt, border: int = EVAL_BORDER, mask=None) -> dict:
     """All HCI figures: ``{"badpix_0.07", "badpix_0.03", "badpix_0.01", "mse_x100",
     "mae", "pixels"}``."""

@@ -132,32 +132,3 @@ def warp_to_centre(view: np.ndarray, disparity: np.ndarray, row: int, col: int,
     yy, xx = np.meshgrid(np.arange(height, dtype=np.float32), np.arange(width, dtype=np.float32),
                          indexing="ij")
     return sample_bilinear(view, yy - disparity * (row - centre), xx - disparity * (col - centre))
-
-
-def warp_error(lf: LightField, disparity: np.ndarray, border: int = EVAL_BORDER,
-               mask=None) -> float:
-    """Mean absolute grey-level difference between the centre view and every
-    loaded side view warped into it with ``disparity``.
-
-    Args:
-        lf: the light field.
-        disparity: (H, W) centre-view disparity to test.
-        border: pixels excluded at each edge (views shift out of the frame).
-        mask: optional bool (H, W); only True pixels count.
-
-    Returns:
-        The mean over pixels, channels and side views.
-    """
-    c = lf.grid // 2
-    centre = lf.centre.astype(np.float32)
-    keep = np.zeros(disparity.shape, dtype=bool)
-    keep[border:disparity.shape[0] - border, border:disparity.shape[1] - border] = True
-    if mask is not None:
-        keep &= mask
-    errors = []
-    for (r, col), view in lf.views.items():
-        if (r, col) == (c, c):
-            continue
-        warped = warp_to_centre(view, disparity, r, col, c)
-        errors.append(np.abs(warped - centre)[keep].mean())
-    return float(np.mean(errors))

@@ -19,9 +19,6 @@ from .inference import predict_batches
 from .model import batch_norm_layers
 from .sampling import BN_STREAM, PatchDataset
 
-VAL_KEYS = tuple(f"val_{key}" for key in metrics.METRIC_KEYS)
-"""What :class:`HCIValidation` adds to the epoch logs (and so to log.csv)."""
-
 
 def validation_pixels(val_sources: list, n_pixels: int, border: int, seed: int):
     """Fixed validation pixels: per validation scene, ``n_pixels`` (or all)
@@ -66,11 +63,6 @@ def validation_errors(model: keras.Model, picks, batch_size: int = 1024) -> np.n
     """Prediction minus label at the fixed validation pixels, all scenes
     concatenated, shape (pixels,)."""
     return np.concatenate(list(source_errors(model, picks, batch_size).values()))
-
-
-def validate(model: keras.Model, picks, batch_size: int = 1024) -> dict:
-    """BadPix / MSE*100 / MAE over the fixed validation pixels (all scenes pooled)."""
-    return metrics.summarise_errors(validation_errors(model, picks, batch_size))
 
 
 def validation_logs(model: keras.Model, picks, batch_size: int = 1024) -> dict:
@@ -171,7 +163,7 @@ class PreciseBatchNorm(keras.callbacks.Callback):
 class HCIValidation(keras.callbacks.Callback):
     """At each epoch end: BadPix 0.07/0.03/0.01, MSE*100 and MAE on the fixed
     validation pixels (:func:`validation_pixels`), written into the epoch logs
-    (:func:`validation_logs`: :data:`VAL_KEYS` pooled, and per scene when there
+    (:func:`validation_logs`: ``val_<metric>`` pooled, and per scene when there
     are several), so that later callbacks (CSVLogger, a user's) see them."""
 
     def __init__(self, picks, log=print):

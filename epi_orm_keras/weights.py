@@ -6,7 +6,7 @@ Name mapping between the original Keras-2 file and :func:`model.build_model`
 * Weighted layers keep their original names (``S3_c21``, ``ORM_1x1_1_input_x``,
   ``S2_1_c10_new`` ...), so most weights map by name.
 * The original nests ``layer2_*`` and ``layer_mid`` in Sequential models that
-  Keras 2 auto-names (:data:`LEGACY_GROUPS`: ``sequential_1..4`` in Keras
+  Keras 2 auto-names (``sequential_1..4`` in Keras
   2.2/2.3, ``sequential``, ``sequential_1..3`` in tf.keras; any other group name
   works too). Their weights sit one group deeper
   (``model_weights/sequential_1/S2_1_c10_new/kernel:0``) and carry the inner
@@ -43,15 +43,6 @@ import keras
 import numpy as np
 
 from .config import KERAS2_DEFAULT_ORDER, ModelConfig, check_input_y_order
-
-LEGACY_GROUPS = {
-    "layer2 of branch x (S2_1_*)": ("sequential_1", "sequential"),
-    "layer2 of branch y (S2_2_*)": ("sequential_2", "sequential_1"),
-    "layer_mid of branch x (input_xcov_mid_*, input_xBN_mid_*)": ("sequential_3", "sequential_2"),
-    "layer_mid of branch y (input_ycov_mid_*, input_yBN_mid_*)": ("sequential_4", "sequential_3"),
-}
-"""The original's Sequential groups: (Keras 2.2/2.3 name, tf.keras name). For
-the reader; the loader does not depend on group names."""
 
 _AUTO_BN = re.compile(r"^batch_normalization(?:_(\d+))?$")
 

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
+import oracles
 import pytest
 
 from epi_orm_keras import epi, formats, hci, lightfield
@@ -170,11 +171,11 @@ def test_cli_boxes_stand_in_compares_two_weights(small_weights, make_tiny_weight
         assert runtime == f"{scene['runtime_s']:.6f}\n" and scene["runtime_s"] > 0
         assert iio.imread(out / label / "figures" / "boxes.png").ndim == 3
         assert set(scene["masks"]) == {"discontinuities", "planes", "smooth_surfaces"}
-        assert scene["metrics"]["mse_x100"] == pytest.approx(metrics.mse100(maps[label], gt))
-        assert scene["metrics"]["badpix_0.07"] == pytest.approx(metrics.badpix(maps[label], gt, 0.07))
+        assert scene["metrics"]["mse_x100"] == pytest.approx(oracles.mse100(maps[label], gt))
+        assert scene["metrics"]["badpix_0.07"] == pytest.approx(oracles.badpix(maps[label], gt, 0.07))
         own = json.loads((out / label / "metrics.json").read_text())
         assert own["scenes"][0]["metrics"] == scene["metrics"]
-        assert summary["mean"][label]["mse_x100"] == pytest.approx(metrics.mse100(maps[label], gt))
+        assert summary["mean"][label]["mse_x100"] == pytest.approx(oracles.mse100(maps[label], gt))
     assert np.abs(maps["tiny"] - maps["other"]).mean() > 1e-3      # two different networks
     figure = iio.imread(out / "figures" / "compare_boxes.png")
     assert figure.ndim == 3 and figure.shape[0] > figure.shape[1]   # three rows of two panels

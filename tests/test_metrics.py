@@ -35,16 +35,15 @@ def test_nan_and_inf_are_skipped():
     disp[16, 16] = 1.0
     m = metrics.compute_metrics(disp, gt, border=15)
     assert m["pixels"] == 1 and m["badpix_0.07"] == 100.0 and m["mse_x100"] == 100.0
-    assert metrics.badpix(disp, gt, 0.07, border=15) == 100.0
 
 
 def test_gt_against_itself(cotton):
     m = metrics.compute_metrics(cotton.gt_disp, cotton.gt_disp)
     assert m["badpix_0.07"] == 0.0 and m["mse_x100"] == 0.0 and m["pixels"] == 482 * 482
     shifted = cotton.gt_disp + 0.05
-    assert metrics.badpix(shifted, cotton.gt_disp, 0.07) == 0.0
-    assert metrics.badpix(shifted, cotton.gt_disp, 0.03) == 100.0
-    assert metrics.mse100(shifted, cotton.gt_disp) == pytest.approx(0.25, rel=1e-4)
+    m = metrics.compute_metrics(shifted, cotton.gt_disp)
+    assert m["badpix_0.07"] == 0.0 and m["badpix_0.03"] == 100.0
+    assert m["mse_x100"] == pytest.approx(0.25, rel=1e-4)
 
 
 def test_mask_restricts_pixels():

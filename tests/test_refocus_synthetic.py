@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from oracles import warp_error
 
 from epi_orm_keras import refocus, synthetic
 from epi_orm_keras.lightfield import cross_views
@@ -17,8 +18,8 @@ def test_cotton_warp_pins_disparity_sign(cotton):
         warped = refocus.warp_to_centre(cotton.views[key], cotton.gt_disp, *key)
         per_view[key] = np.abs(warped - centre)[inner].mean()
     assert max(per_view.values()) < 1.5, per_view
-    assert refocus.warp_error(cotton, cotton.gt_disp) < 1.0           # measured 0.73
-    assert refocus.warp_error(cotton, -cotton.gt_disp) > 4.0          # measured 4.01
+    assert warp_error(cotton, cotton.gt_disp) < 1.0           # measured 0.73
+    assert warp_error(cotton, -cotton.gt_disp) > 4.0          # measured 4.01
     outer = [(0, 4), (8, 4), (4, 0), (4, 8)]
     wrong_outer = np.mean([np.abs(refocus.warp_to_centre(cotton.views[k], -cotton.gt_disp, *k)
                                   - centre)[inner].mean() for k in outer])
@@ -29,8 +30,8 @@ def test_refocused_cotton_keeps_warp_low(cotton):
     for alpha in (-0.9, 0.6):
         lf = refocus.refocus_light_field(cotton, alpha)
         np.testing.assert_allclose(lf.gt_disp, cotton.gt_disp - np.float32(alpha))
-        assert refocus.warp_error(lf, lf.gt_disp, border=20) < 1.5
-        assert refocus.warp_error(lf, cotton.gt_disp, border=20) > 2.0
+        assert warp_error(lf, lf.gt_disp, border=20) < 1.5
+        assert warp_error(lf, cotton.gt_disp, border=20) > 2.0
 
 
 def test_shift_view_matches_sample_bilinear(rng):
@@ -72,10 +73,10 @@ def test_synthetic_warp_like_cotton(synthetic_small):
     lf = synthetic_small
     visible = ~lf.masks["occlusion"]
     assert 0.5 < visible.mean() < 0.99
-    assert refocus.warp_error(lf, lf.gt_disp, border=0, mask=visible) < 1.5
-    assert refocus.warp_error(lf, -lf.gt_disp, border=0, mask=visible) > 4.0
+    assert warp_error(lf, lf.gt_disp, border=0, mask=visible) < 1.5
+    assert warp_error(lf, -lf.gt_disp, border=0, mask=visible) > 4.0
     # Occluded pixels really are worse: the mask is not arbitrary.
-    assert refocus.warp_error(lf, lf.gt_disp, border=0, mask=~visible) > 2.0
+    assert warp_error(lf, lf.gt_disp, border=0, mask=~visible) > 2.0
 
 
 def test_synthetic_properties():
@@ -102,7 +103,7 @@ def test_synthetic_textures_from_images(cotton):
     values = set(np.unique(lf.views[(4, 4)]).tolist())
     assert values <= set(range(256)) and len(values) > 30
     visible = ~lf.masks["occlusion"]
-    assert refocus.warp_error(lf, lf.gt_disp, border=0, mask=visible) < 1.5
+    assert warp_error(lf, lf.gt_disp, border=0, mask=visible) < 1.5
 
 
 def test_slanted_plane_gt_is_planar():

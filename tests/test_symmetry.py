@@ -4,8 +4,9 @@ transformed label) and equal the patches of the transformed light field."""
 
 import numpy as np
 import pytest
+from oracles import warp_error
 
-from epi_orm_keras import epi, refocus, symmetry
+from epi_orm_keras import epi, symmetry
 
 
 @pytest.mark.parametrize("name", ["mirror", "flip", "transpose"])
@@ -13,9 +14,9 @@ def test_geometric_augmentations_keep_the_warp_convention(cotton, name):
     """cotton transformed with its GT transformed alike: the warp error stays
     low with the right sign and high with the wrong one, as on cotton itself."""
     lf = getattr(symmetry, name)(cotton)
-    assert refocus.warp_error(lf, lf.gt_disp) < 1.0
-    assert refocus.warp_error(lf, -lf.gt_disp) > 4.0
-    assert refocus.warp_error(lf, cotton.gt_disp) > 1.5      # the label must move with it
+    assert warp_error(lf, lf.gt_disp) < 1.0
+    assert warp_error(lf, -lf.gt_disp) > 4.0
+    assert warp_error(lf, cotton.gt_disp) > 1.5      # the label must move with it
 
 
 def test_patch_augmentations_equal_the_transformed_light_field(synthetic_small):

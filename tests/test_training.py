@@ -17,6 +17,7 @@ from epi_orm_keras import cache
 from epi_orm_keras.config import ModelConfig
 
 ROOT = Path(__file__).resolve().parents[1]
+HERE = Path(__file__).resolve().parent
 def test_epoch_segments():
     from epi_orm_keras.training import epoch_segments
 
@@ -230,7 +231,8 @@ def test_distribute_matches_single_device(tmp_path):
 
     runs = {name: tmp_path / name / "run" for name in ("one", "two")}
     cmds = {name: _train_cmd(run, *extra) for (name, run), extra in
-            zip(runs.items(), ((), ("--distribute", "--cpu-devices", "2")))}
+            zip(runs.items(), ((), ("--distribute",)))}
+    cmds["two"][1:2] = [str(HERE / "split_cpu_train.py"), "2"]
     for cmd in cmds.values():
         cmd[cmd.index("--steps") + 1] = "10"
         cmd[cmd.index("--steps-per-epoch") + 1] = "10"

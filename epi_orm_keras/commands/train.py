@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import sys
 from pathlib import Path
 
@@ -38,7 +37,6 @@ def build_parser(prog: str | None = None, description: str | None = None
                      help="continue the run in --run-dir from its newest complete checkpoint")
     run.add_argument("--overwrite", action="store_true",
                      help="delete the run in --run-dir (not its cache) and start a new one")
-    run.add_argument("--cpu-devices", type=int, default=0, help=argparse.SUPPRESS)
     return parser
 
 
@@ -51,8 +49,6 @@ def parse_args(argv=None, parser=None):
     cli.check_config_arguments(parser, args, TrainConfig)
     cli.check_config_arguments(parser, args, CacheSettings)
     cli.check_config_arguments(parser, args, ModelConfig)
-    if args.cpu_devices < 0:
-        parser.error(f"--cpu-devices must be >= 0, got {args.cpu_devices}")
     if args.resume and args.overwrite:
         parser.error("--resume and --overwrite exclude each other")
     return args
@@ -111,19 +107,6 @@ def _check_paths(args) -> str | None:
     return None
 
 
-def _split_cpu(backend: str, count: int) -> None:
-    """Split the CPU into ``count`` logical devices (for --distribute tests)."""
-    if backend == "jax":
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                                   + f" --xla_force_host_platform_device_count={count}")
-    elif backend == "tensorflow":
-        import tensorflow as tf
-
-        cpu = tf.config.list_physical_devices("CPU")[0]
-        tf.config.set_logical_device_configuration(
-            cpu, [tf.config.LogicalDeviceConfiguration() for _ in range(count)])
-
-
 def main(argv=None, hooks=None, parser=None) -> int:
     """Train as the command line says (module docstring).
 
@@ -141,7 +124,7 @@ def main(argv=None, hooks=None, parser=None) -> int:
 
     args = parse_args(argv, parser)           # the config classes import no Keras
     try:
-        backend = runtime.select_backend(getattr(args, "backend", None))
+        runtime.select_backend(getattr(args, "backend", None))
     except runtime.RuntimeSettingError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -149,8 +132,6 @@ def main(argv=None, hooks=None, parser=None) -> int:
     if problem:
         print(f"error: {problem}", file=sys.stderr)
         return 2
-    if args.cpu_devices:
-        _split_cpu(backend, args.cpu_devices)
     from epi_orm_keras import cache, formats
     from epi_orm_keras.locks import LockError
     from epi_orm_keras.training import (RunFolderError, TrainConfigError, TrainingHooks,

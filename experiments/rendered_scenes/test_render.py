@@ -10,9 +10,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from tests.oracles import warp_error
 import pytest
 
-from epi_orm_keras import formats, lightfield, refocus
+from epi_orm_keras import formats, lightfield
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = Path(__file__).resolve().parent / "render" / "render_lightfields.py"
@@ -114,7 +115,7 @@ def test_tiny_render_obeys_the_disparity_convention(data_dir, tmp_path):
     assert params.category == "rendered" and params.image_resolution_x_px == 64
     assert params.disp_min <= lf.gt_disp.min() and lf.gt_disp.max() <= params.disp_max
     assert params.disp_max - params.disp_min > 2.0
-    errors = {name: refocus.warp_error(lf, d, border=6)
+    errors = {name: warp_error(lf, d, border=6)
               for name, d in (("gt", lf.gt_disp), ("minus", -lf.gt_disp),
                               ("zero", np.zeros_like(lf.gt_disp)))}
     assert errors["gt"] < 0.6 * errors["minus"] and errors["gt"] < 0.8 * errors["zero"], errors
