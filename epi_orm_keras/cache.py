@@ -446,6 +446,7 @@ def _read_fingerprint(path: Path) -> str:
 def main(argv=None) -> int:
     from . import cli
 
+    runtime.plain_warnings()
     parser = argparse.ArgumentParser(prog="python -m epi_orm_keras.cache",
                                      description="Build the offline patch cache.")
     sub = parser.add_subparsers(dest="command", required=True)

@@ -271,3 +271,11 @@ def check_batch_memory(batch: int, filters: int, training: bool, flag: str) -> N
     per = TRAINING_BYTES_PER_SAMPLE if training else INFERENCE_BYTES_PER_PIXEL
     check_memory(batch * per * filters / 128, f"{flag} {batch} with {filters} filters",
                  f"lower {flag}")
+
+
+def plain_warnings() -> None:
+    """Show Python warnings as one ``warning: ...`` line (the CLIs' form),
+    without the source line Python prints by default."""
+    import warnings
+
+    warnings.formatwarning = lambda message, *args, **kwargs: f"warning: {message}\n"

@@ -187,6 +187,7 @@ def main(argv=None, scene_model=None) -> int:
     """
     from epi_orm_keras import formats, runtime
 
+    runtime.plain_warnings()
     args = parse_args(argv)
     paths = list(args.weights) or [Path(BUNDLED_PRESET)]
     try:

@@ -122,6 +122,7 @@ def main(argv=None, hooks=None, parser=None) -> int:
     """
     from epi_orm_keras import runtime
 
+    runtime.plain_warnings()
     args = parse_args(argv, parser)           # the config classes import no Keras
     try:
         runtime.select_backend(getattr(args, "backend", None))
