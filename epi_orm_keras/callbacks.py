@@ -75,6 +75,7 @@ class RunCheckpoint(keras.callbacks.Callback):
         self.monitor, self.ema = monitor, ema
         self._segment_start = self._started = None
         self.saved_step = None
+        self.diverged = False
 
     def on_train_begin(self, logs=None):
         self._started = time.perf_counter() - self.state["elapsed"]
@@ -93,8 +94,11 @@ class RunCheckpoint(keras.callbacks.Callback):
     def _diverged(self, loss) -> bool:
         """Stop the run (no save) when ``loss`` is far above the run's lowest epoch loss."""
         lowest = self.state.get("lowest_loss")
+        if self.diverged:
+            return True
         if lowest is None or loss <= DIVERGENCE_FACTOR * lowest:
             return False
+        self.diverged = True
         self.log(f"step {self.state['step']}: loss {loss:.4g} is over {DIVERGENCE_FACTOR:g}x the "
                  f"run's lowest epoch loss ({lowest:.4g}): diverged; stopping without saving "
                  "(lower --lr and --resume from the last checkpoint)")
@@ -107,7 +111,9 @@ class RunCheckpoint(keras.callbacks.Callback):
             return
         last_of_epoch = batch + 1 == self.params.get("steps")
         if last_of_epoch:
-            self.save_boundary(logs)
+            total, count = self._running_loss(logs)
+            if not self._diverged(total / max(count, 1)):
+                self.save_boundary(logs)
         elif self.state["step"] % self.every == 0:
             if not self._diverged(float(logs["loss"])):
                 self.save(logs)
@@ -190,6 +196,9 @@ class StopOnSignal(keras.callbacks.Callback):
 
     def on_epoch_begin(self, epoch, logs=None):
         self._epoch_end = False
+
+    def on_epoch_end(self, epoch, logs=None):
+        self._epoch_end = False        # the last callback: the epoch-end work is done
 
     def on_train_begin(self, logs=None):
         for signum in (signal.SIGTERM, signal.SIGINT):

@@ -279,14 +279,14 @@ class TrainConfig:
     batch_size: int = _flag(128, "training batch", min=1, max=MAX_BATCH)
     lr: float = _flag(1e-4, "RMSprop learning rate (the cosine schedule's peak); with --resume "
                             "a new value takes effect from the resumed step", positive=True,
-                  max=1.0)
+                  max=100.0)
     lr_schedule: str = _flag("constant", "learning rate over the steps: constant (the original) "
                                          "or cosine (linear warm-up to --lr over --lr-warmup "
                                          "steps, then a cosine decay to --lr-final at the last "
                                          "step)", choices=("constant", "cosine"))
     lr_warmup: int = _flag(0, "warm-up steps of the cosine schedule", min=0, max=MAX_STEPS)
     lr_final: float = _flag(1e-6, "the cosine schedule's rate at the last step", min=0.0,
-                            max=1.0)
+                            max=100.0)
     val_pixels: int = _flag(8192, "validation pixels per scene (0 = all)", min=0,
                             max=10_000_000)
     seed: int = _flag(0, "seed of the weights and of the batch stream", min=0, max=MAX_SEED)
@@ -325,8 +325,6 @@ class TrainConfig:
         if isinstance(self.model, dict):
             self.model = ModelConfig.from_dict(self.model)
         problems = cli.config_problems(self) + cli.config_problems(self.data)
-        if not problems and not 0.0 <= self.ema_momentum < 1.0:
-            problems.append(f"TrainConfig.ema_momentum must be in [0, 1), got {self.ema_momentum}")
         if not problems and self.freeze_bn and self.init_weights is None:
             problems.append("TrainConfig.freeze_bn keeps the BN statistics of init_weights while "
                             "fine-tuning: it needs init_weights")
@@ -356,7 +354,7 @@ class TrainConfig:
             ValueError: unknown or invalid fields.
         """
         return cls(**_known_fields(cls, {k: v for k, v in values.items()
-                                            if k not in ("run_id", "study")}))
+                                            if k not in ("run_id", "study", "study_settings")}))
 
 
 DEFAULT_EVAL_OUT = Path("outputs/eval")

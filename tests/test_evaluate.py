@@ -220,7 +220,10 @@ def test_cli_tta_writes_the_symmetry_median(spread_weights, data_dir, tmp_path, 
     np.testing.assert_allclose(confidence[ys, xs], inference.tta_confidence(copies), atol=2e-4)
     curve = summary["scenes"][0]["sparsification"]
     gt = formats.read_pfm(scene / "gt_disp_lowres.pfm")
-    assert curve == pytest.approx(metrics.sparsification(got, gt, confidence))
+    want = metrics.sparsification(got, gt, confidence)
+    assert set(curve) == set(want)
+    for key, value in want.items():
+        assert curve[key] == pytest.approx(value), key
     assert curve["badpix_0.07"][-1] == pytest.approx(summary["scenes"][0]["metrics"]["badpix_0.07"])
     table = (out / "table.txt").read_text()
     assert "most confident 25 / 50 / 75 / 90 / 100 % of pixels:" in table

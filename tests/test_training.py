@@ -205,8 +205,10 @@ def test_sigint_stops_with_a_checkpoint_at_that_step(tmp_path, capsys):
 
     def interrupt():
         deadline = time.time() + 240
-        while time.time() < deadline and not (run / "ckpt-000000020" / "state.json").exists():
+        # Epoch 1 finished (progress.png is its last file), then into epoch 2's steps.
+        while time.time() < deadline and not (run / "progress.png").is_file():
             time.sleep(0.01)
+        time.sleep(0.2)
         os.kill(os.getpid(), signal.SIGINT)
 
     sender = threading.Thread(target=interrupt, daemon=True)
@@ -448,7 +450,7 @@ def test_weight_averaging_saves_the_average_and_resumes_exactly(tmp_path, tiny_c
                                                "same --ema-momentum, not 0"):
         train(tiny_config(resumed, 15, bn_batches=0), resume=True, log=lambda *a: None,
               verbose=0)
-    with pytest.raises(TrainConfigError, match=r"ema_momentum must be in \[0, 1\), got 1.0"):
+    with pytest.raises(TrainConfigError, match=r"ema_momentum must be <= 0.999999, got 1.0"):
         tiny_config(run, 10, ema_momentum=1.0)
 
 
@@ -460,7 +462,8 @@ def test_readme_python_example_runs_shrunk(tmp_path, tiny_data):
     import re
 
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    code = re.search(r"```python\n(.*?)```", readme, re.S).group(1)
+    code = next(block for block in re.findall(r"```python\n(.*?)```", readme, re.S)
+                if "TrainConfig(" in block)
     code = code.replace('TrainConfig(run_dir="runs/mine", total_steps=2000, steps_per_epoch=500,',
                         f'TrainConfig(run_dir={str(tmp_path / "mine")!r}, total_steps=4, '
                         'steps_per_epoch=2, batch_size=8, val_pixels=50, bn_batches=1,')
@@ -490,12 +493,25 @@ def test_sigint_during_the_epoch_end_work_stops_at_once_and_resumes(tmp_path):
         time.sleep(0.05)
     assert boundary.is_file(), proc.communicate()[1][-2000:]
     time.sleep(1.0)                                   # inside the 5,000 BN batches
+    import threading
+
+    answered = {}
+
+    def read():
+        for line in proc.stdout:
+            answered.setdefault("lines", []).append(line)
+            if "SIGINT during the epoch-end validation: stopping" in line:
+                answered["at"] = time.time()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
     sent = time.time()
     proc.send_signal(signal.SIGINT)
-    stdout, stderr = proc.communicate(timeout=60)
-    assert time.time() - sent < 10, "not answered within 10 s"
-    assert proc.returncode == 130, stderr[-2000:]
-    assert "SIGINT during the epoch-end validation: stopping" in stdout
+    proc.wait(timeout=60)
+    reader.join(timeout=10)
+    stdout = "".join(answered.get("lines", []))
+    assert proc.returncode == 130, proc.stderr.read()[-2000:]
+    assert "at" in answered and answered["at"] - sent < 10, "not answered within 10 s"
     assert "interrupted: --resume continues it" in stdout
     state = json.loads(boundary.read_text())
     assert state["step"] == 20 and state["epochs_done"] == 1 and state["epoch_loss_count"] == 0

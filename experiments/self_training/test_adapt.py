@@ -58,4 +58,4 @@ def test_adapt_fine_tunes_a_copy_on_the_scenes_own_pseudo_labels(small_weights, 
     assert student is None and record["steps"] == 0 and record["label"] == " (not adapted)"
     with pytest.raises(SystemExit):
         adapt_cli.main(["--adapt", str(config.MAX_STEPS + 1), "--lf-dir", str(crop)])
-    assert "--adapt must be in 1.." in capsys.readouterr().err
+    assert "argument --adapt: must be in 1..20000" in capsys.readouterr().err
