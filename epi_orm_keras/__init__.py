@@ -58,7 +58,14 @@ class _RegisterOnKerasImport(importlib.abc.MetaPathFinder):
         execute = spec.loader.exec_module
 
         def exec_module(module):
-            execute(module)
+            from .runtime import _filtered_stderr
+
+            with _filtered_stderr():        # TensorFlow's start-up lines, as the CLIs do
+                execute(module)
+                if module.backend.backend() == "tensorflow":
+                    import tensorflow as tf
+
+                    tf.config.list_physical_devices()      # the CUDA probe's lines
             _register_classes()
 
         spec.loader.exec_module = exec_module

@@ -12,7 +12,7 @@ import numpy as np
 from . import epi, runtime, symmetry
 from .inference import DEFAULT_BATCH, inference_model, predict_maps
 from .lightfield import LightField, read_light_field
-from .model import config_from_model
+from .model import EPIORM, config_from_model
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,6 +58,9 @@ def predict(model: keras.Model, light_field, tta: bool = False, precision: str =
         RuntimeSettingError: an unknown precision.
         TypeError: ``model`` is not an EPI-ORM model.
     """
+    if not isinstance(model, EPIORM):
+        raise TypeError(f"model must be an EPI-ORM model (epi_orm_keras.load), got a "
+                        f"{type(model).__name__}")
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
     chosen, reason = runtime.resolve_precision(precision)

@@ -193,7 +193,11 @@ def main(argv=None, scene_model=None) -> int:
     try:
         generated, scene_paths = _scene_sources(args)     # names checked before Keras starts
         for path in paths:
-            if preset_folder(path) is None and not path.is_file():
+            try:
+                found = preset_folder(path)
+            except PresetError as exc:
+                raise formats.LightFieldError(f"--weights {exc}") from None
+            if found is None and not path.is_file():
                 raise formats.LightFieldError(f"--weights {path}: no such file or preset")
         backend = runtime.select_backend(args.backend)
         out = _output_folder(args)
