@@ -17,6 +17,8 @@ import sys
 import time
 from pathlib import Path
 
+from epi_orm_keras.cli import error_exit
+
 FRACTIONS = (0.25, 0.5, 0.75, 0.8, 0.9, 1.0)
 
 
@@ -40,8 +42,7 @@ def main(argv=None) -> int:
             raise lightfield.LightFieldError(lightfield.data_dir_hint())
         scene = lightfield.find_scene(args.scene, data_dir)
     except lightfield.LightFieldError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return error_exit(exc)
     import numpy as np
 
     from epi_orm_keras import runtime
@@ -51,8 +52,7 @@ def main(argv=None) -> int:
 
     lf = lightfield.read_light_field(scene)
     if lf.gt_disp is None:
-        print(f"error: {scene}: no GT to rank against", file=sys.stderr)
-        return 2
+        return error_exit(f"{scene}: no GT to rank against")
     precision, reason = runtime.resolve_precision(args.precision)
     trained = weights.load_model_file(args.weights)
     model = inference.inference_model(trained, dtype=runtime.dtype_policy_name(precision))

@@ -42,6 +42,7 @@ import h5py
 import numpy as np
 
 from . import epi, formats, lightfield, locks, refocus, runtime, synthetic
+from .cli import error_exit
 from .hci import CFG_FILE
 from .progress import Progress
 from .config import TRAINING_ORDER, CacheSettings
@@ -462,8 +463,7 @@ def main(argv=None) -> int:
         settings = CacheSettings(data_dir=str(data_dir) if data_dir else None, **given)
         build_cache(args.out, settings)
     except (CacheError, formats.LightFieldError, locks.LockError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return error_exit(exc)
     print(f"wrote {args.out}")
     return 0
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 
 
 def _default(field: dataclasses.Field):
@@ -149,3 +150,9 @@ def _is_a(value, kind) -> bool:
     if kind is float:
         return isinstance(value, (int, float))
     return isinstance(value, kind)
+
+
+def error_exit(problem) -> int:
+    """Print ``problem`` as a CLI's one-line error on stderr; returns the exit code 2."""
+    print(f"error: {problem}", file=sys.stderr)
+    return 2

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .hci import CENTRE_VIEW, EVAL_BORDER
+from .hci import CENTRE_VIEW
 from .lightfield import LightField
 
 

@@ -5,11 +5,11 @@ standard). The core's CLIs have their own in train.py and evaluate.py."""
 from __future__ import annotations
 
 import contextlib
-import sys
 import tempfile
 from pathlib import Path
 
-from epi_orm_keras.config import MAX_BATCH, MAX_SEED, MAX_STEPS
+from epi_orm_keras.config import MAX_BATCH
+from epi_orm_keras.cli import error_exit
 
 
 class ScriptError(ValueError):
@@ -127,7 +127,6 @@ def run(main_body) -> int:
     try:
         return main_body()
     except (ScriptError, formats.LightFieldError, WeightsError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        return error_exit(exc)
     except OSError as exc:
-        print(f"error: {formats.os_error_line(exc)}", file=sys.stderr)
-    return 2
+        return error_exit(formats.os_error_line(exc))

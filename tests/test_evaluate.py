@@ -155,8 +155,6 @@ def test_cli_boxes_stand_in_compares_two_weights(small_weights, make_tiny_weight
                               "2048", "--no-progress")
     assert code == 0, err[-3000:]
     assert "input_y view order top-first (recorded with the weights" in stdout
-    from epi_orm_keras import metrics
-
     gt = formats.read_pfm(root / "training" / "boxes" / "gt_disp_lowres.pfm")
     summary = json.loads((out / "metrics.json").read_text())
     assert [w["label"] for w in summary["weights"]] == ["tiny", "other"]

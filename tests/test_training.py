@@ -56,7 +56,7 @@ def test_small_model_learns_and_user_callbacks_see_validation(tmp_path, tiny_dat
     from epi_orm_keras.model import build_model
     from epi_orm_keras.run_folder import read_log
     from epi_orm_keras.training import TrainConfig, train
-    from epi_orm_keras.validation import validate, validation_pixels
+    from epi_orm_keras.validation import validation_logs, validation_pixels
 
     class Record(keras.callbacks.Callback):
         def __init__(self):
@@ -78,7 +78,7 @@ def test_small_model_learns_and_user_callbacks_see_validation(tmp_path, tiny_dat
     loaded = cache.load_cache(tmp_path / "run" / "cache.h5")
     val = loaded.val
     picks = validation_pixels(val, cfg.val_pixels, 15, cfg.seed)
-    before = validate(initial, picks)["mae"]
+    before = validation_logs(initial, picks)["val_mae"]
     after = result["history"][-1]["val_mae"]
     assert after <= 0.7 * before, (before, after)
     assert [e for e, _ in record.epochs] == [0, 1]
@@ -94,7 +94,7 @@ def test_small_model_learns_and_user_callbacks_see_validation(tmp_path, tiny_dat
     assert saved["backend"] == keras.backend.backend()
     best = keras.saving.load_model(run / "best.keras")
     assert type(best).__name__ == "EPIORM" and best.model_config == model_cfg
-    assert validate(best, picks)["badpix_0.07"] == pytest.approx(result["best_badpix"])
+    assert validation_logs(best, picks)["val_badpix_0.07"] == pytest.approx(result["best_badpix"])
 
 
 def _train_cmd(run_dir, *extra):

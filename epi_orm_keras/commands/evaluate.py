@@ -20,11 +20,11 @@ the table has a row per weights file beside the paper's row.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import shutil
 import sys
 from pathlib import Path
 
+from epi_orm_keras.cli import error_exit
 from epi_orm_keras.config import DEFAULT_EVAL_OUT, EvaluateConfig
 from epi_orm_keras.presets import BUNDLED_PRESET, PresetError, preset_folder
 
@@ -239,12 +239,6 @@ def main(argv=None, scene_model=None) -> int:
     print(table)
     print(f"outputs in {out}")
     return 0
-
-
-def error_exit(problem) -> int:
-    """Print ``problem`` as the one-line error of a CLI; the exit code 2."""
-    print(f"error: {problem}", file=sys.stderr)
-    return 2
 
 
 def _load_entries(args, paths, out, precision, reason) -> list:

@@ -22,6 +22,8 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from epi_orm_keras.cli import error_exit
+
 def build_parser(prog: str | None = None, description: str | None = None
                  ) -> argparse.ArgumentParser:
     from epi_orm_keras import cli
@@ -127,12 +129,10 @@ def main(argv=None, hooks=None, parser=None) -> int:
     try:
         runtime.select_backend(getattr(args, "backend", None))
     except runtime.RuntimeSettingError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return error_exit(exc)
     problem = _check_paths(args)
     if problem:
-        print(f"error: {problem}", file=sys.stderr)
-        return 2
+        return error_exit(problem)
     from epi_orm_keras import cache, formats
     from epi_orm_keras.locks import LockError
     from epi_orm_keras.training import (RunFolderError, TrainConfigError, TrainingHooks,
@@ -154,11 +154,9 @@ def main(argv=None, hooks=None, parser=None) -> int:
                        hooks=hooks(args) if hooks else TrainingHooks())
     except (cache.CacheError, formats.LightFieldError, LockError, RunFolderError,
             TrainConfigError, WeightsError, runtime.RuntimeSettingError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return error_exit(exc)
     except OSError as exc:           # a full disk, a read-only run folder: one line
-        print(f"error: {formats.os_error_line(exc)}", file=sys.stderr)
-        return 2
+        return error_exit(formats.os_error_line(exc))
     best = result["best_badpix"]
     best = "none yet (no epoch finished)" if best is None else f"{best:.2f} (best.keras)"
     print(f"step {result['step']}/{cfg.steps}; best {cfg.monitor} {best}; run in {cfg.run_dir}"

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from epi_orm_keras import formats, lightfield
+from epi_orm_keras.cli import error_exit
 from epi_orm_keras.formats import LightFieldError
 from epi_orm_keras.hci import GT_FILE
 
@@ -201,23 +202,19 @@ def main(argv=None) -> int:
     from epi_orm_keras.presets import weights_file
 
     if not weights_file(cfg.weights).is_file():
-        print(f"error: --weights {cfg.weights}: no such file or preset", file=sys.stderr)
-        return 2
+        return error_exit(f"--weights {cfg.weights}: no such file or preset")
     try:
         runtime.select_backend(args.backend)
     except runtime.RuntimeSettingError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return error_exit(exc)
     from epi_orm_keras.weights import WeightsError
 
     try:
         label_scenes(cfg)
     except (PseudoLabelError, LightFieldError, WeightsError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return error_exit(exc)
     except OSError as exc:
-        print(f"error: {formats.os_error_line(exc)}", file=sys.stderr)
-        return 2
+        return error_exit(formats.os_error_line(exc))
     return 0
 
 
