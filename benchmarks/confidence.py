@@ -37,9 +37,7 @@ def main(argv=None) -> int:
     from epi_orm_keras import lightfield
 
     try:
-        data_dir = lightfield.resolve_data_dir(args.data_dir)
-        if data_dir is None:
-            raise lightfield.LightFieldError(lightfield.data_dir_hint())
+        data_dir = lightfield.require_data_dir(args.data_dir)
         scene = lightfield.find_scene(args.scene, data_dir)
     except lightfield.LightFieldError as exc:
         return error_exit(exc)

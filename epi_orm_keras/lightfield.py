@@ -333,6 +333,18 @@ def resolve_data_dir(data_dir=None) -> Path | None:
     return given_data_dir(data_dir) or default_data_dir()
 
 
+def require_data_dir(data_dir=None) -> Path:
+    """:func:`resolve_data_dir`, which must find one.
+
+    Raises:
+        LightFieldError: none named or found (:func:`data_dir_hint` says what to set).
+    """
+    found = resolve_data_dir(data_dir)
+    if found is None:
+        raise LightFieldError(f"no dataset folder: {data_dir_hint()}")
+    return found
+
+
 def given_data_dir(data_dir=None) -> Path | None:
     """The dataset root a user named: ``data_dir`` (a ``--data-dir`` flag),
     else ``$EPI_ORM_DATA``; None when neither is set (then

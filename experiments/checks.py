@@ -39,12 +39,9 @@ def data_folder(given):
     from epi_orm_keras import formats, lightfield
 
     try:
-        data_dir = lightfield.resolve_data_dir(given)
+        return lightfield.require_data_dir(given)
     except formats.LightFieldError as exc:
         raise ScriptError(str(exc)) from None
-    if data_dir is None:
-        raise ScriptError("no dataset folder: pass --data-dir or set $EPI_ORM_DATA")
-    return data_dir
 
 
 def model_files(paths, flag: str = "--weights") -> None:
