@@ -194,9 +194,6 @@ class StopOnSignal(keras.callbacks.Callback):
             self.on_train_end()
             raise TrainingInterrupted(step)
 
-    def on_epoch_begin(self, epoch, logs=None):
-        self._epoch_end = False
-
     def on_epoch_end(self, epoch, logs=None):
         self._epoch_end = False        # the last callback: the epoch-end work is done
 
@@ -245,33 +242,34 @@ class EpochLine(keras.callbacks.Callback):
     Args:
         epochs, steps: the run's totals.
         monitor: the score that picks ``best.keras``, shown under its name.
-        start_step: the step this process starts from.
+        state: the run state :class:`RunCheckpoint` counts ``step`` in
+            (read here, after it).
         log: where lines go.
     """
 
     RATE_AFTER = 20
     """Steps after which the rate is measured (the first ones include tracing)."""
 
-    def __init__(self, epochs: int, steps: int, monitor: str, start_step: int, log=print):
+    def __init__(self, epochs: int, steps: int, monitor: str, state: dict, log=print):
         super().__init__()
         self.epochs, self.steps, self.monitor, self.log = epochs, steps, monitor, log
-        self.step = self.start_step = start_step
+        self.state, self.start_step = state, state["step"]
         self._begin = self._timed = None
 
     def on_train_begin(self, logs=None):
         self._begin = time.perf_counter()
 
     def on_train_batch_end(self, batch, logs=None):
-        self.step += 1
-        done = self.step - self.start_step
+        step = self.state["step"]
+        done = step - self.start_step
         if done == 1:
-            self._timed = (time.perf_counter(), self.step)
+            self._timed = (time.perf_counter(), step)
         elif self._timed and done == self.RATE_AFTER:
             since, first = self._timed
-            rate = (self.step - first) / max(time.perf_counter() - since, 1e-9)
-            self.log(f"training: {rate:.2f} steps/s measured over steps {first + 1}-{self.step}; "
-                     f"{self.steps - self.step:,} steps left: about "
-                     f"{duration((self.steps - self.step) / rate)} (plus validation at each "
+            rate = (step - first) / max(time.perf_counter() - since, 1e-9)
+            self.log(f"training: {rate:.2f} steps/s measured over steps {first + 1}-{step}; "
+                     f"{self.steps - step:,} steps left: about "
+                     f"{duration((self.steps - step) / rate)} (plus validation at each "
                      "epoch end)")
             self._timed = None
 
@@ -279,9 +277,9 @@ class EpochLine(keras.callbacks.Callback):
         logs = logs or {}
         if not finite(logs.get("loss")) or self.monitor not in logs:
             return
+        step = self.state["step"]
         elapsed = time.perf_counter() - self._begin
-        done = max(self.step - self.start_step, 1)
-        left = elapsed / done * (self.steps - self.step)
-        self.log(f"epoch {epoch + 1}/{self.epochs}  step {self.step}/{self.steps}  "
+        left = elapsed / max(step - self.start_step, 1) * (self.steps - step)
+        self.log(f"epoch {epoch + 1}/{self.epochs}  step {step}/{self.steps}  "
                  f"loss {logs['loss']:.4f}  {self.monitor} {logs[self.monitor]:.2f}  "
                  f"elapsed {duration(logs.get('seconds', elapsed))}  left ~{duration(left)}")

@@ -350,12 +350,9 @@ class EPIORM(keras.Model):
         Raises:
             PresetError: an unknown name, or a folder that is not a preset.
         """
-        from .presets import PresetError, load_preset, preset_folder, preset_names
+        from .presets import find_preset, load_preset
 
-        folder = preset_folder(preset)
-        if folder is None:
-            raise PresetError(f"{preset}: no such preset (bundled: {', '.join(preset_names())})")
-        return load_preset(folder, cls)
+        return load_preset(find_preset(preset), cls)
 
     def save_to_preset(self, preset_dir, metadata: dict | None = None):
         """Write this model as a preset folder (:func:`presets.save_preset`)."""

@@ -12,7 +12,7 @@ import numpy as np
 from . import epi, runtime, symmetry
 from .inference import DEFAULT_BATCH, inference_model, predict_maps
 from .lightfield import LightField, read_light_field
-from .model import EPIORM, config_from_model
+from .model import EPIORM
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,12 +64,11 @@ def predict(model: keras.Model, light_field, tta: bool = False, precision: str =
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
     chosen, reason = runtime.resolve_precision(precision)
-    cfg = config_from_model(model)
     lf = light_field if isinstance(light_field, LightField) else read_light_field(
         Path(light_field), load_gt=False)
     fast = inference_model(model, dtype=runtime.dtype_policy_name(chosen))
     start = time.perf_counter()
-    stacks = epi.stacks_from_light_field(lf, cfg.patch)
+    stacks = epi.stacks_from_light_field(lf, model.model_config.patch)
     disparity, confidence = predict_maps(fast, stacks, batch_size=batch_size, progress=progress,
                                          symmetries=symmetry.SYMMETRIES if tta else None)
     return Prediction(disparity, confidence, time.perf_counter() - start, chosen, reason)

@@ -50,16 +50,25 @@ def preset_folder(name_or_path) -> Path | None:
     return None
 
 
+def find_preset(name_or_path) -> Path:
+    """:func:`preset_folder`, which must find one.
+
+    Raises:
+        PresetError: neither a bundled preset's name nor a preset folder.
+    """
+    folder = preset_folder(name_or_path)
+    if folder is None:
+        raise PresetError(f"{name_or_path}: no such preset (bundled: {', '.join(preset_names())})")
+    return folder
+
+
 def read_metadata(name_or_path) -> dict:
     """A preset's ``metadata.json`` ({} when the folder has none).
 
     Raises:
         PresetError: not a preset name or folder.
     """
-    folder = preset_folder(name_or_path)
-    if folder is None:
-        raise PresetError(f"{name_or_path}: not a preset (bundled: {', '.join(preset_names())})")
-    path = folder / METADATA_FILE
+    path = find_preset(name_or_path) / METADATA_FILE
     return json.loads(path.read_text(encoding="utf-8")) if path.is_file() else {}
 
 

@@ -395,8 +395,7 @@ def _callbacks(cfg: TrainConfig, state: dict, data, log):
     if cfg.bn_batches and not cfg.freeze_bn:
         ours.append(PreciseBatchNorm(cache.train, cfg.bn_batches, cfg.batch_size, cfg.seed))
     ours += [HCIValidation(picks, log), checkpoint,
-             EpochLine(-(-cfg.steps // cfg.steps_per_epoch), cfg.steps, cfg.monitor,
-                       state["step"], log),
+             EpochLine(-(-cfg.steps // cfg.steps_per_epoch), cfg.steps, cfg.monitor, state, log),
              keras.callbacks.CSVLogger(str(run_dir / "log.csv"), append=True),
              ProgressPlot(run_dir / "log.csv", run_dir / "progress.png", cfg.monitor),
              keras.callbacks.TerminateOnNaN(), StopOnSignal(checkpoint, log)]
