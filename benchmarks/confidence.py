@@ -2,7 +2,7 @@
 sparsification curve of the median of 8 and of the single prediction, both
 ranked by the confidence of the 8 copies, and their AUSE.
 
-    python benchmarks/confidence.py --scene cotton --stride 5 --out results/confidence_cotton.json
+    python -m benchmarks.confidence --scene cotton --stride 5 --out results/confidence_cotton.json
 
 Predicts every ``stride``-th row and column of the scored region (stride 1:
 the full map, 8x a single evaluation's time) and writes the figures as JSON.

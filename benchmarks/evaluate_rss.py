@@ -1,6 +1,6 @@
 """Peak resident memory of a full evaluate.py run (issue: < 2 GB per 512x512 scene).
 
-    python benchmarks/evaluate_rss.py --scene cotton --weights W [other evaluate.py flags]
+    python -m benchmarks.evaluate_rss --scene cotton --weights W [other evaluate.py flags]
 
 Runs evaluate.main in this process and prints its wall time and peak RSS
 (``ru_maxrss``, which covers the whole process: Python, TensorFlow, the model,
@@ -13,11 +13,8 @@ import platform
 import resource
 import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from epi_orm_keras.commands import evaluate  # noqa: E402
+from epi_orm_keras.commands import evaluate
 
 
 def main(argv=None) -> int:

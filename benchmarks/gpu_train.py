@@ -4,7 +4,7 @@ The GPU machine this is meant for has JAX (with CUDA) but neither TensorFlow
 nor Keras nor a network. So the work is split in two:
 
     # here: a machine with the dataset and pip (writes a git-ignored folder)
-    python benchmarks/gpu_train.py pack --bundle gpu_bundle
+    python -m benchmarks.gpu_train pack --bundle gpu_bundle
     # there: from the repository root, the bundle beside the code
     python3 benchmarks/gpu_train.py run --bundle gpu_bundle --out $OUT --minutes 9
 
@@ -81,7 +81,6 @@ def copy_scenes(data_dir: Path, bundle: Path) -> list:
     Returns:
         the copied source paths.
     """
-    sys.path.insert(0, str(ROOT))
     from epi_orm_keras import hci, lightfield
     from epi_orm_keras.cache import CacheSettings
 
@@ -111,7 +110,6 @@ def copy_scenes(data_dir: Path, bundle: Path) -> list:
 
 
 def _pack(args) -> int:
-    sys.path.insert(0, str(ROOT))
     from epi_orm_keras import lightfield
 
     bundle = args.bundle
@@ -169,7 +167,6 @@ def _run(args) -> int:
     started = time.monotonic()
     deadline = started + args.minutes * 60
     _ensure_keras(args)
-    sys.path.insert(0, str(ROOT))
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     import keras
     import numpy as np
@@ -270,7 +267,6 @@ def _run(args) -> int:
 
 
 def main(argv=None) -> int:
-    sys.path.insert(0, str(ROOT))
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)

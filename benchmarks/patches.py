@@ -1,7 +1,7 @@
 """Time cutting every interior patch pair of a scene (482x482 for HCI) and
 report peak memory, against a re-creation of the original's per-pixel loop.
 
-    python benchmarks/patches.py --scene cotton [--chunk 8192] [--loop-rows 8]
+    python -m benchmarks.patches --scene cotton [--chunk 8192] [--loop-rows 8]
 
 The original (epi_train.py / test script) slices one pixel at a time:
 ``row_views[:, y, x-14:x+15, :]`` and ``col_views[:, y-14:y+15, x, :]`` in a

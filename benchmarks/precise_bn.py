@@ -2,7 +2,7 @@
 recomputing the BN statistics over training batches ("precise BN",
 ``inference.recompute_batch_norm``; README, deviations).
 
-    python benchmarks/precise_bn.py --weights runs/hci/last.keras --cache runs/hci/cache.h5
+    python -m benchmarks.precise_bn --weights runs/hci/last.keras --cache runs/hci/cache.h5
 
 Scores the same validation pixels as train.py (``training.validation_pixels``
 with the run's --val-pixels and --seed) and prints, for each batch count,
@@ -16,9 +16,6 @@ import os
 import platform
 import sys
 import time
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def parse_args(argv=None):

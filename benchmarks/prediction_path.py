@@ -1,7 +1,7 @@
 """evaluate.py's prediction path against the network alone, in fp32 and bf16,
 on a band of rows of a real scene:
 
-    python benchmarks/prediction_path.py --scene cotton --rows 100 196
+    python -m benchmarks.prediction_path --scene cotton --rows 100 196
 
 Prints, per precision, the pixels/s of ``inference.predict_maps`` (patches
 cut in a worker thread while the network runs, as evaluate.py predicts) and

@@ -1,8 +1,8 @@
 """One-run speed benchmark: matmul ceilings, model FLOPs, inference and
 training throughput in fp32 and bf16, patch cutting and sampling rates, peak RSS.
 
-    python benchmarks/speed.py [--pixels 8192] [--train-steps 10] [--repeats 3]
-    python benchmarks/speed.py --skip-inference      # training figures only
+    python -m benchmarks.speed [--pixels 8192] [--train-steps 10] [--repeats 3]
+    python -m benchmarks.speed --skip-inference      # training figures only
 
 Each figure is also printed as a ratio to this machine's matmul ceiling.
 Inference is timed the way evaluate.py predicts (BN folded into the
@@ -184,11 +184,11 @@ def main(argv=None):
         print(f"bf16 / fp32 inference, {label}: "
               f"{results[fold, 'bf16'] / results[fold, 'fp32']:.2f}x")
 
-    source = cache.CachedSource("synthetic_0", 0.0, stacks, lf.gt_disp)
+    source = cache.CachedScene.from_stacks("synthetic_0", stacks, lf.gt_disp)
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()
     for _ in range(50):
-        sampling.sample_batch([[source]], rng, args.train_batch)
+        sampling.sample_batch([source], rng, args.train_batch)
     sample_rate = 50 / (time.perf_counter() - t0)
     print(f"sampler: {sample_rate:,.0f} batches/s of {args.train_batch}")
     train_rates = {}
@@ -196,7 +196,7 @@ def main(argv=None):
         keras.utils.set_random_seed(0)
         model = build_model(cfg, dtype=runtime.dtype_policy_name(precision))
         compile_model(model, 1e-4)
-        rate = time_training(model, lambda b: sampling.sample_batch([[source]], rng, b),
+        rate = time_training(model, lambda b: sampling.sample_batch([source], rng, b),
                              args.train_steps, args.train_batch, args.repeats)
         train_rates[precision] = rate
         # forward + backward ~ 3x the forward FLOPs

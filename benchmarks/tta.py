@@ -8,9 +8,9 @@ and, reported only, on cotton's every-5th pixel sample of the suite (9,409
 pixels). For every weights file: each symmetry alone, the mean and the median
 of all 8, and the mean of the 4 without the transpose.
 
-    python benchmarks/tta.py --weights weights/epi_orm_hci.keras runs/long17/last.keras \
+    python -m benchmarks.tta --weights weights/epi_orm_hci.keras runs/long17/last.keras \
         --out runs/tta
-    python benchmarks/tta.py --weights weights/epi_orm_hci.keras --pixels 0 \
+    python -m benchmarks.tta --weights weights/epi_orm_hci.keras --pixels 0 \
         --only antinous_holdout --out runs/tta_holdout_all     # every held-out pixel
 
 Results: ``<out>/tta.json`` (written after every weights file) and a Markdown
@@ -20,7 +20,6 @@ table on stdout.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import time
@@ -32,77 +31,7 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 COMBINATIONS = ("identity", "mean of 8", "median of 8", "mean of 4 (no transpose)")
 
 
-PIXEL_SETS = ("antinous_holdout", "synthetic_val", "cotton (every 5th pixel; reported only)")
-"""The pixel sets of :func:`pixel_sets`, in its order."""
-
-
-def pixel_sets(data_dir: Path, out: Path, n_pixels: int, seed: int) -> dict:
-    """``{name: (stacks, labels (N,), ys (N,), xs (N,))}``: the validation
-    pixels of ``synthetic_val`` and ``antinous_holdout`` (as training draws
-    them with ``--seed``) and cotton's every-5th pixel sample."""
-    import numpy as np
-
-    from epi_orm_keras import cache, epi, hci, lightfield, sources
-    from epi_orm_keras.validation import validation_pixels
-
-    settings = cache.CacheSettings(data_dir=str(data_dir), refocus=0, synthetic=0,
-                                   holdout_scenes=("antinous",))
-    path = cache.ensure_cache(out / f"cache_{sources.fingerprint(settings)[:12]}.h5", settings)
-    loaded = cache.load_cache(path)
-    val_sources = loaded.val
-    sets = {}
-    for source, ys, xs in validation_pixels(val_sources, n_pixels, hci.EVAL_BORDER, seed):
-        sets[source.name] = (source.stacks, source.label[ys, xs], ys, xs)
-    lf = lightfield.load_scene("cotton", data_dir)
-    border = hci.EVAL_BORDER
-    grid = np.arange(border, lf.shape[0] - border, 5)
-    ys, xs = (a.ravel() for a in np.meshgrid(grid, grid, indexing="ij"))
-    stacks = epi.stacks_from_light_field(lf)
-    sets["cotton (every 5th pixel; reported only)"] = (stacks, lf.gt_disp[ys, xs], ys, xs)
-    return sets
-
-
-def rendered_sets(render_dir: Path, n_per_scene: int, seed: int = 0) -> dict:
-    """``{scene: (stacks, labels, ys, xs)}``: ``n_per_scene`` pixels of each
-    rendered scene folder (with GT) under ``render_dir``, drawn with numpy's
-    ``seed`` from the HCI evaluation region (border excluded)."""
-    import numpy as np
-
-    from epi_orm_keras import epi, hci, lightfield
-    from epi_orm_keras.hci import GT_FILE
-
-    folders = sorted(p for p in Path(render_dir).iterdir() if (p / GT_FILE).is_file())
-    if not folders:
-        raise lightfield.LightFieldError(f"{render_dir}: no scene folder with {GT_FILE} in it")
-    rng = np.random.default_rng(seed)
-    sets = {}
-    for folder in folders:
-        lf = lightfield.read_light_field(folder)
-        border = hci.EVAL_BORDER
-        ys, xs = np.mgrid[border:lf.shape[0] - border, border:lf.shape[1] - border]
-        ys, xs = ys.ravel(), xs.ravel()
-        keep = np.isfinite(lf.gt_disp[ys, xs])
-        pick = rng.choice(int(keep.sum()), n_per_scene, replace=False)
-        ys, xs = ys[keep][pick], xs[keep][pick]
-        sets[folder.name] = (epi.stacks_from_light_field(lf), lf.gt_disp[ys, xs], ys, xs)
-    return sets
-
-
-def symmetric_set_predictions(model, input_y_order: str, pixel_set, batch_size: int):
-    """The model's predictions for the 8 symmetric copies of every pixel of a
-    :func:`pixel_sets` entry, cut in ``input_y_order``.
-
-    Returns:
-        ((8, N) predictions, identity first; (N,) labels).
-    """
-    from epi_orm_keras import epi, symmetry
-    from epi_orm_keras.inference import symmetric_predictions
-
-    stacks, labels, ys, xs = pixel_set
-    stacks = dataclasses.replace(stacks, input_y_order=input_y_order)
-    px, py = epi.cut_patch_pairs(stacks, ys, xs)
-    return symmetric_predictions(model, px, py, batch_size, symmetry.SYMMETRIES,
-                                 input_y_order), labels
+from experiments.pixel_sets import PIXEL_SETS, in_model_order, pixel_sets  # noqa: E402
 
 
 def score(model, sets: dict, batch_size: int) -> dict:
@@ -111,15 +40,11 @@ def score(model, sets: dict, batch_size: int) -> dict:
 
     from epi_orm_keras import epi, metrics, symmetry
     from epi_orm_keras.inference import predict_batches
-    from epi_orm_keras.model import config_from_model
 
-    order = config_from_model(model).input_y_order
     result = {}
     for name, (stacks, labels, ys, xs) in sets.items():
-        stacks = dataclasses.replace(stacks, input_y_order=order)   # as the weights expect
-        px, py = epi.cut_patch_pairs(stacks, ys, xs)
-        preds = {symmetry.symmetry_name(s): predict_batches(model, px, py, batch_size, (s,),
-                                                           stacks.input_y_order)
+        px, py = epi.cut_patch_pairs(in_model_order(model, stacks), ys, xs)
+        preds = {symmetry.symmetry_name(s): predict_batches(model, px, py, batch_size, (s,))
                  for s in symmetry.SYMMETRIES}
         stack = np.stack(list(preds.values()))
         no_transpose = np.stack([preds[symmetry.symmetry_name(s)] for s in symmetry.SYMMETRIES

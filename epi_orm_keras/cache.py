@@ -1,31 +1,21 @@
 """Offline h5 patch cache: refocused cross-view stacks and labels per scene.
 
-The original did EPIR offline in MATLAB and read PNGs while training; here one
-h5 file holds what the sampler needs, built once:
+The original refocused offline in MATLAB and saved images; here one h5 file
+holds what the sampler needs:
 
-    /attrs: fingerprint, settings (JSON), format version
-    /train/<source>                attrs: kind (sources.SOURCE_KINDS), centre_rows
-    /train/<source>/<level>/rows   uint8 (H, V, W + 2m, C)   (EPIStacks layout)
-    /train/<source>/<level>/cols   uint8 (W, V, H + 2m, C)
-    /train/<source>/<level>/label  float32 (H, W) = gt - alpha;  attrs: alpha
-    /val/<source>/...              same, alpha = 0
+    /attrs: fingerprint, settings (JSON), format_version
+    /train/<scene>                attrs: kind (sources.SourceKind), centre_rows
+    /train/<scene>/<level>/rows   uint8 (H, V, W + 2m, C)   (epi.gather_layout)
+    /train/<scene>/<level>/cols   uint8 (W, V, H + 2m, C)
+    /train/<scene>/<level>/label  float32 (H, W) = gt - alpha;  attrs: alpha
+    /val/<scene>/...              the same, one level, alpha = 0
 
-Refocused views are rounded to uint8 grey levels, as the original's MATLAB
-augmentation saved them as images. The fingerprint hashes every input file's
-bytes and the settings; a cache whose fingerprint differs is stale. Every
-dataset is stored with HDF5's Fletcher-32 checksum per chunk and the file with
-checksummed metadata (``libver="latest"``), so damage anywhere in the file is
-found when the cache is loaded, not trained on.
+Views are rounded to uint8 as the original's saved images were. The
+fingerprint (:func:`sources.fingerprint`) hashes the settings and every input
+file, so a changed input makes the cache stale. Every dataset carries
+Fletcher-32 checksums, so damage is found at load time, not trained on.
 
-A build holds ``.<cache name>.lock`` beside the cache (:mod:`epi_orm_keras.locks`;
-the small file stays, empty, when no build runs) and writes the finished file
-through :func:`formats.atomic_path`; a build finds and removes the temporary
-files of builds that were killed.
-
-Build from the command line:
     python -m epi_orm_keras.cache build --out cache/hci.h5 [--refocus 8] [--synthetic 8]
-
-(its flags are :class:`CacheSettings`' fields, the same as train.py's).
 """
 
 from __future__ import annotations
@@ -36,6 +26,7 @@ import dataclasses
 import json
 import shutil
 import sys
+import warnings
 from pathlib import Path
 
 import h5py
@@ -43,41 +34,37 @@ import numpy as np
 
 from . import epi, formats, lightfield, locks, refocus, runtime, synthetic
 from .cli import error_exit
-from .hci import CFG_FILE
+from .config import CacheSettings
+from .hci import CFG_FILE, TRAINING_SCENES
 from .progress import Progress
-from .config import TRAINING_ORDER, CacheSettings
-from .sources import (FORMAT_VERSION, CacheError, fingerprint, holdout_split, texture_images,
-                      training_scenes, validation_scenes)
+from .sources import (FORMAT_VERSION, CacheError, SourceKind, fingerprint, holdout_split,
+                      texture_images, training_scenes, validation_scenes)
 
 VAL_SYNTHETIC_SEED = 999_999
 """Seed of the held-out synthetic validation scene (never a training seed)."""
 
+CHECKSUMMED = {"chunks": True, "fletcher32": True}
+"""h5py options of every dataset: chunks checked by HDF5 on every read."""
+
 
 def _write_levels(group: h5py.Group, lf: lightfield.LightField, alphas, margin: int,
-                  centre_rows=None, kind: str = "gt") -> None:
-    """One h5 group per refocus level; ``centre_rows`` (lo, hi): the rows the
-    sampler may centre patches on (default: all rows a patch fits around);
-    ``kind``: the source's :data:`sources.SOURCE_KINDS` entry."""
-    group.attrs["kind"] = kind
+                  centre_rows=None, kind: SourceKind = SourceKind.GT) -> None:
+    """One h5 group per refocus level of ``lf`` under ``group``."""
+    group.attrs["kind"] = kind.value
     if centre_rows is not None:
         group.attrs["centre_rows"] = np.asarray(centre_rows, np.int64)
     for k, alpha in enumerate(alphas):
         shifted = refocus.refocus_light_field(lf, float(alpha)) if alpha != 0 else lf
-        rows = np.clip(np.rint(shifted.row_stack()), 0, 255).astype(np.uint8)
-        cols = np.clip(np.rint(shifted.col_stack()), 0, 255).astype(np.uint8)
-        stacks = epi.make_stacks(rows, cols, margin)
+        rows, cols = epi.gather_layout(
+            *(np.clip(np.rint(views), 0, 255).astype(np.uint8)
+              for views in (shifted.row_stack(), shifted.col_stack())), margin)
         level = group.create_group(f"{k:02d}")
         level.attrs["alpha"] = float(alpha)
-        level.create_dataset("rows", data=stacks.rows, **CHECKSUMMED)
-        level.create_dataset("cols", data=stacks.cols, **CHECKSUMMED)
+        level.create_dataset("rows", data=rows, **CHECKSUMMED)
+        level.create_dataset("cols", data=cols, **CHECKSUMMED)
         label = (np.full(shifted.shape, np.nan, np.float32) if shifted.gt_disp is None
                  else shifted.gt_disp.astype(np.float32))
         level.create_dataset("label", data=label, **CHECKSUMMED)
-
-
-CHECKSUMMED = {"chunks": True, "fletcher32": True}
-"""h5py dataset options: chunked storage with a Fletcher-32 checksum per chunk,
-verified by HDF5 on every read."""
 
 
 def _synthetic_config(settings: CacheSettings) -> synthetic.SyntheticConfig:
@@ -85,28 +72,32 @@ def _synthetic_config(settings: CacheSettings) -> synthetic.SyntheticConfig:
     return synthetic.SyntheticConfig(height=height, width=width)
 
 
-def build_cache(path, settings: CacheSettings, log=print, expected: str | None = None) -> Path:
-    """Write the cache atomically: under a temporary name of its own, renamed
-    into place only when complete and checked, while holding the cache's lock
-    (:mod:`epi_orm_keras.locks`), so that two builders never share a file.
+def build_cache(path, settings: CacheSettings, log=print, expected: str | None = None,
+                scenes: dict | None = None) -> Path:
+    """Write the cache atomically, holding ``.<name>.lock`` beside it.
 
     Args:
         path: the cache file.
         settings: what goes in it.
         log: progress lines.
-        expected: the settings' :func:`fingerprint` when the caller has it
-            (each computation reads every source file).
+        expected: the settings' :func:`sources.fingerprint`, when the caller has it.
+        scenes: :func:`sources.training_scenes` of ``settings``, when the
+            caller has it (each call reads every training scene's GT).
 
     Raises:
-        CacheError: no training source at all; ``path`` is a folder; the
-            file cannot be written (full disk, read-only, no permission: the
-            temporary file is removed and an existing cache is left as it was).
+        CacheError: no training source; a bad holdout scene; ``path`` is a
+            folder or cannot be written (an existing cache is left as it was).
         LockError: another process is building this cache.
     """
     path = Path(path)
     if path.is_dir():
         raise CacheError(f"{path}: is a folder; the cache is a file path (e.g. {path / 'cache.h5'})")
-    real = training_scenes(settings, warn=True)
+    real = training_scenes(settings) if scenes is None else scenes
+    missing = [name for name in TRAINING_SCENES if name not in {p.name for p in real}]
+    if missing and settings.data_dir:
+        warnings.warn(f"training scenes without GT or not found under {settings.data_dir}/"
+                      f"additional: {len(missing)} of the paper's {len(TRAINING_SCENES)} "
+                      f"(with GT: {', '.join(p.name for p in real) or 'none'})", stacklevel=2)
     validation_scenes(settings)       # refuses a held-out or missing validation scene now
     if not real and settings.synthetic == 0:
         raise CacheError(f"no training data: no scene with GT under {settings.data_dir}/additional, "
@@ -116,7 +107,7 @@ def build_cache(path, settings: CacheSettings, log=print, expected: str | None =
     if unknown:
         raise CacheError(f"holdout scenes {unknown} are not training scenes with GT under "
                          f"{settings.data_dir}/additional or --extra-scenes")
-    partial = [name for name in settings.holdout_scenes if kinds[name] != "gt"]
+    partial = [name for name in settings.holdout_scenes if kinds[name] is not SourceKind.GT]
     if partial:
         raise CacheError(f"holdout scenes {partial}: validation needs a GT at every pixel; "
                          "theirs is partial or absent")
@@ -132,19 +123,18 @@ def build_cache(path, settings: CacheSettings, log=print, expected: str | None =
             raise
         except OSError as exc:
             raise CacheError(f"{path}: cannot write there ({formats.os_error_line(exc)})") from None
-        _write_locked(path, settings, real, log, expected)
+        _write_locked(path, settings, real, log, expected or fingerprint(settings, real))
     return path
 
 
-def _write_locked(path: Path, settings: CacheSettings, real: dict, log, expected) -> None:
+def _write_locked(path: Path, settings: CacheSettings, real: dict, log, digest: str) -> None:
     """:func:`build_cache` once the cache's lock is held."""
     try:
         for stale in formats.temp_files(path):     # the lock is ours: their writer is gone
             log(f"cache: removing {stale.name}, left by a build that was stopped")
             stale.unlink(missing_ok=True)
-        # The free space is checked first: an HDF5 write that fails on a full
-        # disk leaves h5py objects that fail again when they are finalised,
-        # and the process then dies with a segmentation fault.
+        # An HDF5 write that fails on a full disk leaves h5py objects that
+        # segfault when finalised: the space is checked before writing.
         need = expected_bytes(settings, real)
         free = shutil.disk_usage(path.parent).free
         if need > free:
@@ -162,7 +152,7 @@ def _write_locked(path: Path, settings: CacheSettings, real: dict, log, expected
         log(f"cache: building {path}: {count} scenes x up to {max(settings.refocus, 1)} "
             f"refocus levels, about {need / 2**20:,.0f} MiB ({free / 2**20:,.0f} MiB free)")
         with formats.atomic_path(path) as tmp:
-            _write_cache(tmp, settings, real, log, expected or fingerprint(settings))
+            _write_cache(tmp, settings, real, log, digest)
             _check_written(tmp)
     except OSError as exc:
         raise CacheError(f"{path}: cannot write the cache ({formats.os_error_line(exc)}); "
@@ -170,11 +160,7 @@ def _write_locked(path: Path, settings: CacheSettings, real: dict, log, expected
 
 
 def _check_written(path: Path) -> None:
-    """A finished cache file opens and holds a training scene with all three arrays.
-
-    Raises:
-        CacheError: it does not.
-    """
+    """Raise CacheError unless the written file holds a training scene with all three arrays."""
     with h5py.File(path, "r") as f:
         scenes = list(f["train"].values())
         if not scenes or any({"rows", "cols", "label"} - set(level) for scene in scenes
@@ -183,8 +169,7 @@ def _check_written(path: Path) -> None:
 
 
 def expected_bytes(settings: CacheSettings, real: dict) -> int:
-    """About how many bytes the cache of ``settings`` takes: per level two
-    uint8 EPI stacks (padded by the patch margin) and a float32 label map."""
+    """About how many bytes the cache of ``settings`` and training scenes ``real`` takes."""
     margin = settings.margin
     levels = max(settings.refocus, 1)
 
@@ -207,9 +192,7 @@ def expected_bytes(settings: CacheSettings, real: dict) -> int:
 
 
 def _write_cache(target, settings: CacheSettings, real: dict, log, digest: str) -> None:
-    """Every group of the cache into the file ``target``, a scene at a time
-    (memory holds one scene's levels); ``real``: the training scene folders
-    and their kinds (:func:`sources.training_scenes`)."""
+    """Every group of the cache into ``target``, one scene in memory at a time."""
     textures = texture_images(settings)
     margin = settings.margin
     bar = Progress(len(real) + settings.synthetic + len(settings.val_scenes), "cache: scene",
@@ -225,7 +208,8 @@ def _write_cache(target, settings: CacheSettings, real: dict, log, digest: str) 
             lf = lightfield.read_light_field(scene)
             alphas = refocus.refocus_schedule(*lf.disparity_range(), settings.refocus)
             labelled = (f", GT on {100 * np.isfinite(lf.gt_disp).mean():.1f}% of the pixels"
-                        if kind == "partial" else ", no GT" if kind == "none" else "")
+                        if kind is SourceKind.PARTIAL else ", no GT" if kind is SourceKind.NONE
+                        else "")
             rows = None
             if scene.name in settings.holdout_scenes:
                 rows, held = holdout_split(lf.shape[0], settings.holdout_rows, margin, scene)
@@ -252,40 +236,51 @@ def _write_cache(target, settings: CacheSettings, real: dict, log, digest: str) 
 
 
 @dataclasses.dataclass
-class CachedSource:
-    """One (scene, refocus level) in memory.
+class CachedLevel:
+    """One refocus level of a cached scene: shift ``alpha`` (px), its
+    :class:`epi.EPIStacks` and float32 (H, W) ``label`` = gt - alpha (NaN unlabelled)."""
 
-    Attributes:
-        name: the scene's name.
-        alpha: the level's refocus shift (px); ``label`` is ``gt - alpha``.
-        stacks: the level's :class:`epi.EPIStacks`.
-        label: float32 (H, W); NaN where the scene has no label.
-        kind: the scene's :data:`sources.SOURCE_KINDS` entry ("gt",
-            "partial", "none"), decided when the cache was built.
-        centre_rows: (lo, hi), the rows patches may be centred on (a scene
-            with a held-out region), or None for every row a patch fits around.
-        centres: for a "partial" scene, the flat indices (y * W + x) of the
-            labelled pixels a patch may be centred on; else None.
-    """
-
-    name: str
     alpha: float
     stacks: epi.EPIStacks
     label: np.ndarray
-    kind: str = "gt"
+
+
+@dataclasses.dataclass
+class CachedScene:
+    """One cached scene in memory.
+
+    Attributes:
+        name: the scene's name.
+        kind: its :class:`sources.SourceKind`, decided when the cache was built.
+        levels: its :class:`CachedLevel` s (one for a validation scene).
+        shape: (H, W) of its views.
+        margin: the patch margin its stacks are padded by.
+        centre_rows: (lo, hi) rows patches may be centred on (a scene with a
+            held-out region), or None for every row a patch fits around.
+        centres: for a partial GT, the flat indices (y * W + x) of the
+            labelled pixels patches may be centred on; else None.
+    """
+
+    name: str
+    kind: SourceKind
+    levels: list
+    shape: tuple
+    margin: int
     centre_rows: tuple | None = None
     centres: np.ndarray | None = None
+
+    @classmethod
+    def from_stacks(cls, name: str, stacks: epi.EPIStacks, label: np.ndarray,
+                    kind: SourceKind = SourceKind.GT, centres=None) -> "CachedScene":
+        """A one-level, unrefocused scene (for data made in memory, not cached)."""
+        return cls(name, kind, [CachedLevel(0.0, stacks, label)], stacks.shape, stacks.margin,
+                   None, centres)
 
 
 @dataclasses.dataclass
 class Cache:
-    """A patch cache in memory (:func:`load_cache`).
-
-    Attributes:
-        train: per training scene, the list of its :class:`CachedSource` levels.
-        val: per validation scene, its one level.
-        attrs: the file's attributes (fingerprint, settings, format_version).
-    """
+    """A patch cache in memory (:func:`load_cache`): ``train`` and ``val``
+    lists of :class:`CachedScene`, and the file's ``attrs``."""
 
     train: list
     val: list
@@ -293,22 +288,19 @@ class Cache:
 
     @property
     def train_names(self) -> list:
-        return [levels[0].name for levels in self.train]
+        return [scene.name for scene in self.train]
 
     def kinds(self) -> dict:
         """``{training scene name: kind}``."""
-        return {levels[0].name: levels[0].kind for levels in self.train}
+        return {scene.name: scene.kind for scene in self.train}
 
 
 def labelled_centres(label: np.ndarray, margin: int, centre_rows=None) -> np.ndarray:
-    """Flat indices of the pixels the sampler may centre a patch on: inside
-    ``margin`` of every edge, within ``centre_rows``, and labelled (finite).
-
-    Returns:
-        int64 (n,) sorted.
+    """Sorted int64 flat indices of the labelled pixels inside ``margin`` of
+    every edge and within ``centre_rows``.
 
     Raises:
-        CacheError: no usable centre.
+        CacheError: there is none.
     """
     finite = np.isfinite(label)
     height, width = label.shape
@@ -322,21 +314,16 @@ def labelled_centres(label: np.ndarray, margin: int, centre_rows=None) -> np.nda
     return centres
 
 
-def load_cache(path, expected_fingerprint: str | None = None,
-               input_y_order: str = TRAINING_ORDER) -> Cache:
+def load_cache(path, input_y_order: str, expected_fingerprint: str | None = None) -> Cache:
     """Read the whole cache into memory.
 
     Args:
         path: the cache file.
-        expected_fingerprint: refuse a cache whose fingerprint differs (stale).
-        input_y_order: the view order of the model that reads the patches
-            (:attr:`ModelConfig.input_y_order`); the stacks cut ``input_y`` so.
-
-    Returns:
-        :class:`Cache`.
+        input_y_order: the reading model's view order (``ModelConfig.input_y_order``).
+        expected_fingerprint: refuse a cache whose fingerprint differs.
 
     Raises:
-        CacheError: missing, truncated, corrupt, or stale (fingerprint differs).
+        CacheError: missing, truncated, corrupt, of another format, or stale.
     """
     path = Path(path)
     if not path.is_file():
@@ -355,38 +342,35 @@ def load_cache(path, expected_fingerprint: str | None = None,
                                  f"does not match the current data and settings "
                                  f"({expected_fingerprint[:12]}); rebuild it")
             margin = CacheSettings.from_dict(json.loads(attrs["settings"])).margin
-            groups = []
-            for split in ("train", "val"):
-                scenes = []
-                for scene_name, scene in f[split].items():
-                    rows = scene.attrs.get("centre_rows")
-                    rows = None if rows is None else tuple(int(r) for r in rows)
-                    kind = str(scene.attrs["kind"])
-                    levels = [CachedSource(scene_name, float(level.attrs["alpha"]),
-                                           epi.EPIStacks(_verified(level, "rows"),
-                                                         _verified(level, "cols"), margin,
-                                                         input_y_order),
-                                           _verified(level, "label"), kind, rows)
-                              for _, level in sorted(scene.items())]
-                    _refuse_degenerate(path, split, scene_name, levels)
-                    if kind == "partial":     # every level's label is gt - alpha: same pixels
-                        centres = labelled_centres(levels[0].label, margin, rows)
-                        levels = [dataclasses.replace(level, centres=centres) for level in levels]
-                    scenes.append(levels)
-                groups.append(scenes)
+            train, val = ([_read_scene(path, split, name, group, margin, input_y_order)
+                           for name, group in f[split].items()] for split in ("train", "val"))
     except CacheError:
         raise
     except (OSError, KeyError, ValueError, TypeError) as exc:
         raise CacheError(f"{path}: truncated or corrupt cache file ({exc}); delete it to rebuild") from None
-    if not groups[0]:
+    if not train:
         raise CacheError(f"{path}: cache holds no training scene")
-    return Cache(groups[0], [levels[0] for levels in groups[1]], attrs)
+    return Cache(train, val, attrs)
 
 
-def _refuse_degenerate(path: Path, split: str, scene: str, levels: list) -> None:
-    """Refuse arrays that no build writes, whatever their checksums say (all
-    zeros checksum to zero): constant views, or no finite label in a scene
-    whose kind says it has labels.
+def _read_scene(path: Path, split: str, name: str, group: h5py.Group, margin: int,
+                order: str) -> CachedScene:
+    rows = group.attrs.get("centre_rows")
+    rows = None if rows is None else tuple(int(r) for r in rows)
+    kind = SourceKind(str(group.attrs["kind"]))
+    levels = [CachedLevel(float(level.attrs["alpha"]),
+                          epi.EPIStacks(_verified(level, "rows"), _verified(level, "cols"),
+                                        margin, order), _verified(level, "label"))
+              for _, level in sorted(group.items())]
+    _refuse_degenerate(path, f"{split}/{name}", kind, levels)
+    label = levels[-1].label            # every level's label is gt - alpha: the same pixels
+    centres = labelled_centres(label, margin, rows) if kind is SourceKind.PARTIAL else None
+    return CachedScene(name, kind, levels, label.shape, margin, rows, centres)
+
+
+def _refuse_degenerate(path: Path, where: str, kind: SourceKind, levels: list) -> None:
+    """Refuse what no build writes, whatever the checksums say (all zeros sum
+    to zero): constant views, or no finite label where ``kind`` has labels.
 
     Raises:
         CacheError: naming the file, the scene and what is wrong.
@@ -395,25 +379,25 @@ def _refuse_degenerate(path: Path, split: str, scene: str, levels: list) -> None
         for name in ("rows", "cols"):
             array = getattr(level.stacks, name)
             if array.size and array.min() == array.max():
-                raise CacheError(f"{path}: {split}/{scene}: every value of {name} is "
+                raise CacheError(f"{path}: {where}: every value of {name} is "
                                  f"{array.flat[0]} (a damaged or unfinished build); delete it "
                                  "to rebuild")
-        finite = np.isfinite(level.label)
-        if not finite.any() and level.kind != "none":
-            raise CacheError(f"{path}: {split}/{scene}: no finite label in a scene with GT; "
+        if kind is not SourceKind.NONE and not np.isfinite(level.label).any():
+            raise CacheError(f"{path}: {where}: no finite label in a scene with GT; "
                              "delete it to rebuild")
 
 
 def _verified(group: h5py.Group, name: str) -> np.ndarray:
-    """Read a dataset whose chunks HDF5 checks against their Fletcher-32 sums.
+    """A dataset read with HDF5's Fletcher-32 check of every chunk.
 
     Raises:
-        CacheError: the dataset has no checksum, or a chunk fails its check.
+        CacheError: the dataset has no checksum (a file this project did not
+            write), or a chunk fails its check.
     """
     dataset = group[name]
     if not dataset.fletcher32:
-        raise CacheError(f"{group.file.filename}: {dataset.name} carries no checksum (written "
-                         "by an older version); delete the cache to rebuild it")
+        raise CacheError(f"{group.file.filename}: {dataset.name} carries no checksum; delete "
+                         "the cache to rebuild it")
     try:
         return dataset[...]
     except OSError as exc:
@@ -421,16 +405,19 @@ def _verified(group: h5py.Group, name: str) -> np.ndarray:
                          f"damaged ({exc}); delete it to rebuild") from None
 
 
-def ensure_cache(path, settings: CacheSettings, log=print, expected: str | None = None) -> Path:
-    """Build the cache if missing; rebuild it if its fingerprint is stale
-    (``expected``: the settings' fingerprint, when the caller has it)."""
+def ensure_cache(path, settings: CacheSettings, log=print, expected: str | None = None,
+                 scenes: dict | None = None) -> Path:
+    """:func:`build_cache` unless ``path`` holds a cache of fingerprint ``expected``
+    (default: the settings')."""
     path = Path(path)
-    expected = expected or fingerprint(settings)
+    if expected is None:
+        scenes = training_scenes(settings) if scenes is None else scenes
+        expected = fingerprint(settings, scenes)
     if path.is_file():
         if _read_fingerprint(path) == expected:
             return path
         log(f"cache: {path} is stale (settings or data changed): rebuilding")
-    return build_cache(path, settings, log=log, expected=expected)
+    return build_cache(path, settings, log=log, expected=expected, scenes=scenes)
 
 
 def _read_fingerprint(path: Path) -> str:
@@ -445,6 +432,7 @@ def _read_fingerprint(path: Path) -> str:
 
 
 def main(argv=None) -> int:
+    """``python -m epi_orm_keras.cache build``: flags from :class:`CacheSettings`."""
     from . import cli
 
     runtime.plain_warnings()

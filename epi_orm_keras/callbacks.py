@@ -16,6 +16,7 @@ from pathlib import Path
 import keras
 
 from .formats import atomic_path, write_atomic
+from .config import MONITOR
 from .metrics import finite
 from .progress import duration
 from .run_folder import (TrainingInterrupted, learning_rate, model_bytes, read_log,
@@ -25,7 +26,7 @@ DIVERGENCE_FACTOR = 10.0
 """A running epoch loss above this multiple of the run's lowest epoch loss is
 divergence: the run stops without saving, so the last good checkpoints stay."""
 
-def plot_progress(rows: list, path: Path, monitor: str = "val_badpix_0.07") -> None:
+def plot_progress(rows: list, path: Path, monitor: str = MONITOR) -> None:
     """PNG of training loss and the monitored validation score (the one that
     picks ``best.keras``) per epoch (rows of log.csv)."""
     import matplotlib
@@ -69,7 +70,7 @@ class RunCheckpoint(keras.callbacks.Callback):
     """
 
     def __init__(self, run_dir: Path, state: dict, checkpoint_every: int, log=print,
-                 monitor: str = "val_badpix_0.07", ema: bool = False):
+                 monitor: str = MONITOR, ema: bool = False):
         super().__init__()
         self.run_dir, self.state, self.every, self.log = Path(run_dir), state, checkpoint_every, log
         self.monitor, self.ema = monitor, ema
@@ -221,7 +222,7 @@ class StopOnSignal(keras.callbacks.Callback):
 class ProgressPlot(keras.callbacks.Callback):
     """After each epoch, ``progress.png`` from log.csv (after CSVLogger)."""
 
-    def __init__(self, log_path: Path, png_path: Path, monitor: str = "val_badpix_0.07"):
+    def __init__(self, log_path: Path, png_path: Path, monitor: str = MONITOR):
         super().__init__()
         self.log_path, self.png_path, self.monitor = Path(log_path), Path(png_path), monitor
 

@@ -21,21 +21,9 @@ keeps its saved settings unless a flag overrides them).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 
-
-def _default(field: dataclasses.Field):
-    if field.default is not dataclasses.MISSING:
-        return field.default
-    if field.default_factory is not dataclasses.MISSING:
-        return field.default_factory()
-    return None
-
-
-def flag_fields(cls) -> list:
-    """The fields of dataclass ``cls`` that are command-line flags."""
-    return [f for f in dataclasses.fields(cls) if "help" in f.metadata]
+from .fields import default_of, flag_fields, range_rules
 
 
 def add_config_arguments(parser: argparse.ArgumentParser, cls, title: str | None = None) -> None:
@@ -43,7 +31,7 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls, title: str | None
     group = parser.add_argument_group(title or cls.__name__)
     for field in flag_fields(cls):
         meta = field.metadata
-        default = _default(field)
+        default = default_of(field)
         flags = meta.get("flags", (f"--{field.name.replace('_', '-')}",))
         kwargs = {"dest": field.name, "default": argparse.SUPPRESS}
         shown = (" ".join(map(str, default)) or "none") if isinstance(default, tuple) else default
@@ -74,21 +62,9 @@ def check_config_arguments(parser: argparse.ArgumentParser, args: argparse.Names
         value = getattr(args, field.name)
         flag = field.metadata.get("flags", (f"--{field.name.replace('_', '-')}",))[0]
         values = value if isinstance(value, (list, tuple)) else [value]
-        for rule, holds in _range_rules(field.metadata):
+        for rule, holds in range_rules(field.metadata):
             if not all(holds(v) for v in values):
                 parser.error(f"{flag} {rule}, got {' '.join(map(str, values))}")
-
-
-def _range_rules(meta) -> list:
-    """``[(rule text, predicate)]`` of a field's ``min`` and ``positive`` metadata."""
-    rules = []
-    if meta.get("min") is not None:
-        rules.append((f"must be >= {meta['min']}", lambda v, m=meta["min"]: v >= m))
-    if meta.get("max") is not None:
-        rules.append((f"must be <= {meta['max']}", lambda v, m=meta["max"]: v <= m))
-    if meta.get("positive"):
-        rules.append(("must be > 0", lambda v: v > 0))
-    return rules
 
 
 def given_values(args: argparse.Namespace, cls) -> dict:
@@ -100,56 +76,6 @@ def given_values(args: argparse.Namespace, cls) -> dict:
             value = getattr(args, field.name)
             given[field.name] = tuple(value) if isinstance(value, list) else value
     return given
-
-
-def config_problems(instance) -> list[str]:
-    """What is wrong with a config dataclass instance's flag fields, checked
-    as the flags are (type, ``min``, ``positive``, ``choices``), so that a
-    config read from a file (a run's config.json) is held to the CLI's rules.
-
-    Returns:
-        Messages such as ``"TrainConfig.lr must be > 0, got -1.0"``; empty when valid.
-    """
-    owner = type(instance).__name__
-    problems = []
-    for field in flag_fields(type(instance)):
-        meta = field.metadata
-        value, default = getattr(instance, field.name), _default(field)
-        where = f"{owner}.{field.name}"
-        if value is None and default is None:
-            continue
-        if isinstance(default, tuple):
-            if not isinstance(value, (tuple, list)):
-                problems.append(f"{where} must be a list, got {value!r}")
-                continue
-            kind = meta.get("type", type(default[0]) if default else None)
-            values = list(value)
-        else:
-            kind = meta.get("type", type(default) if default is not None else None)
-            values = [value]
-        for item in values:
-            if kind is not None and not _is_a(item, kind):
-                problems.append(f"{where} must be {kind.__name__}, got {item!r}")
-                break
-            if "choices" in meta and item not in meta["choices"]:
-                problems.append(f"{where} must be one of {list(meta['choices'])}, got {item!r}")
-                break
-            broken = [rule for rule, holds in _range_rules(meta) if not holds(item)]
-            if broken:
-                problems.append(f"{where} {broken[0]}, got {item!r}")
-                break
-    return problems
-
-
-def _is_a(value, kind) -> bool:
-    """``isinstance`` as JSON values need it: bools are not numbers, ints are floats."""
-    if kind is bool:
-        return isinstance(value, bool)
-    if isinstance(value, bool):
-        return False
-    if kind is float:
-        return isinstance(value, (int, float))
-    return isinstance(value, kind)
 
 
 def error_exit(problem) -> int:

@@ -14,7 +14,8 @@ import dataclasses
 import json
 from pathlib import Path
 
-from . import cli, runtime
+from . import runtime
+from .fields import config_problems
 from .hci import EVAL_BORDER, NO_GT_SCENES
 
 INPUT_Y_ORDERS = {
@@ -39,6 +40,21 @@ MAX_STEPS = 10**9
 MAX_BATCH = 65536
 """The largest model batch a flag accepts (far above what fits in memory: the
 memory check before work says what does)."""
+
+MONITOR_METRIC = "badpix_0.07"
+"""The metric whose validation score picks ``best.keras`` (the paper's headline)."""
+
+
+def val_key(metric: str, scene: str | None = None) -> str:
+    """The epoch-log key of a validation ``metric``, pooled or of one ``scene``."""
+    return f"val_{metric}" if scene is None else f"val_{scene}_{metric}"
+
+
+MONITOR = val_key(MONITOR_METRIC)
+"""The default score that picks ``best.keras``: BadPix 0.07 over every validation pixel."""
+
+VAL_BATCH = 1024
+"""Model batch of validation and benchmark predictions on cut patches."""
 
 TRAINING_ORDER = "top-first"
 """Order of every patch this project trains on (and of its own weights)."""
@@ -306,7 +322,7 @@ class TrainConfig:
     bn_batches: int = _flag(100, "training batches over which BN statistics are recomputed "
                                  "before each validation (0 = the original's moving averages)",
                             min=0, max=100_000)
-    monitor: str = _flag("val_badpix_0.07", "the validation score that picks best.keras: "
+    monitor: str = _flag(MONITOR, "the validation score that picks best.keras: "
                                             "val_badpix_0.07 (all validation scenes pooled) "
                                             "or val_<scene>_badpix_0.07")
     ema_momentum: float = _flag(0.0, "weight averaging: the optimizer's exponential moving "
@@ -324,7 +340,7 @@ class TrainConfig:
             self.data = CacheSettings.from_dict(self.data)
         if isinstance(self.model, dict):
             self.model = ModelConfig.from_dict(self.model)
-        problems = cli.config_problems(self) + cli.config_problems(self.data)
+        problems = config_problems(self) + config_problems(self.data)
         if not problems and self.freeze_bn and self.init_weights is None:
             problems.append("TrainConfig.freeze_bn keeps the BN statistics of init_weights while "
                             "fine-tuning: it needs init_weights")

@@ -1,13 +1,7 @@
-"""Inference: the network to predict with and the one prediction path.
-
-Training, validation, pseudo-labelling, test-time adaptation, evaluate.py and
-the benchmarks predict through :func:`predict_batches` (patch pairs) or
-:func:`predict_disparity` (a full map), optionally with test-time symmetries
-(the median of the 8 symmetric copies, ``--tta``). The network they run is
-:func:`inference_model`: BN folded into the convolution before it
-(:func:`fold_batch_norm`). It imports nothing of training: the BN statistics
-it folds are those the weights file holds (recomputed during training by
-:mod:`epi_orm_keras.validation`).
+"""Inference: the network to predict with (:func:`inference_model`, BN folded)
+and the one prediction path, of patch pairs (:func:`predict_batches`) or of a
+whole map (:func:`predict_maps`), optionally with test-time symmetries.
+Patches are cut in the model's own view order (``ModelConfig.input_y_order``).
 """
 
 from __future__ import annotations
@@ -21,17 +15,14 @@ import keras
 import numpy as np
 
 from . import epi, symmetry
-from .config import TRAINING_ORDER, EvaluateConfig, check_input_y_order
+from .config import TRAINING_ORDER, EvaluateConfig
 from .model import EPIORM, batch_norm_layers, config_from_model, has_batch_norm
 
 OUTPUT_BN_NAMES = ("S3_BN_last_3", "S_3_BN_last", "S_3_BN_last_")
-"""The BN nearest each output (merge block; auxiliary heads). Under bf16
-:func:`fold_batch_norm` keeps them by default: their folded bias, rounded to
-bf16, would shift every pixel of the output by the same error."""
-
+"""The BN nearest each output, kept unfolded under bf16: its folded bias,
+rounded to bf16, would shift every pixel of the output by the same error."""
 
 DEFAULT_BATCH = EvaluateConfig.batch_size
-"""Model batch for full-map prediction (its home and reason: :class:`config.EvaluateConfig`)."""
 
 
 CONFIDENCE_SCALE = 0.07
@@ -39,15 +30,9 @@ CONFIDENCE_SCALE = 0.07
 
 
 def tta_confidence(predictions: np.ndarray) -> np.ndarray:
-    """Per-pixel confidence from the spread of the symmetric predictions.
-
-    ``c = s / (s + spread)`` with ``spread = max - min`` over the copies and
-    ``s`` = :data:`CONFIDENCE_SCALE`: 1 where the copies agree, 0.5 where they
-    span one BadPix threshold. Where the copies agree their median is
-    accurate (the ranking measured in RESULTS.md, "Confidence").
-
-    Args:
-        predictions: (K, ...) the predictions of the K symmetric copies.
+    """Per-pixel confidence ``s / (s + max - min)`` of (K, ...) symmetric
+    predictions, ``s`` = :data:`CONFIDENCE_SCALE`: 1 where the copies agree,
+    where their median is accurate (RESULTS.md, "Confidence").
 
     Returns:
         float32 of ``predictions.shape[1:]``, in (0, 1].
@@ -66,28 +51,30 @@ def predict_disparity(model: keras.Model, stacks: epi.EPIStacks, batch_size: int
 def predict_maps(model: keras.Model, stacks: epi.EPIStacks, batch_size: int = DEFAULT_BATCH,
                  chunk_size: int | None = None, progress: bool = True,
                  region=None, symmetries=None) -> tuple[np.ndarray, np.ndarray | None]:
-    """Predict the disparity of every pixel, and with symmetries its confidence.
+    """The disparity of every pixel and, with symmetries, its confidence.
 
-    The next chunk's patches are cut in a worker thread while the model runs
-    on the current one, keeping the data pipeline off the critical path.
-    Batches go through ``predict_on_batch`` (``predict`` rebuilds a dataset
-    pipeline per call, slower: benchmarks/RESULTS.md); a short last
-    batch is padded to ``batch_size`` so that the model is traced only once.
-    Pass the model through :func:`inference_model` first for speed.
+    The next chunk's patches are cut in a thread while the model runs.
 
     Args:
-        model: EPI-ORM model (single or three outputs; the last is used).
-        stacks: :class:`epi.EPIStacks` of the light field.
-        batch_size: model batch size.
+        model: an :class:`EPIORM` (the last output is used), best through
+            :func:`inference_model`.
+        stacks: :class:`epi.EPIStacks` of the light field, in the model's order.
+        batch_size: model batch.
         chunk_size: pixels per chunk (default ``8 * batch_size``).
-        progress: show a Keras progress bar.
+        progress: a progress bar on a terminal, an estimate otherwise.
         region: optional (y0, y1, x0, x1); pixels outside stay NaN.
-        symmetries: test-time augmentation (:func:`predict_batches`); None: off.
+        symmetries: None, or test-time symmetries (:func:`predict_batches`).
 
     Returns:
-        (disparity, confidence): float32 (H, W) maps; confidence
-        (:func:`tta_confidence`) only with ``symmetries``, else None.
+        (disparity, confidence): float32 (H, W); confidence
+        (:func:`tta_confidence`) None without symmetries.
+
+    Raises:
+        ValueError: the stacks' view order is not the model's.
     """
+    order = config_from_model(model).input_y_order
+    if stacks.input_y_order != order:
+        raise ValueError(f"the stacks are cut {stacks.input_y_order}, the model reads {order}")
     chunk_size = chunk_size or 8 * batch_size
     height, width = stacks.shape
     out = np.full((height, width), np.nan, dtype=np.float32)
@@ -105,8 +92,7 @@ def predict_maps(model: keras.Model, stacks: epi.EPIStacks, batch_size: int = DE
             if symmetries is None:
                 out[ys, xs] = _predict_padded(model, px, py, batch_size)
             else:
-                preds = symmetric_predictions(model, px, py, batch_size, symmetries,
-                                              stacks.input_y_order)
+                preds = symmetric_predictions(model, px, py, batch_size, symmetries)
                 out[ys, xs] = np.median(preds, axis=0)
                 confidence[ys, xs] = tta_confidence(preds)
             if bar is not None:
@@ -119,51 +105,43 @@ def predict_maps(model: keras.Model, stacks: epi.EPIStacks, batch_size: int = DE
 
 
 def predict_batches(model: keras.Model, px: np.ndarray, py: np.ndarray, batch_size: int,
-                    symmetries=None, input_y_order: str = TRAINING_ORDER) -> np.ndarray:
+                    symmetries=None) -> np.ndarray:
     """Disparities of patch pairs, ``batch_size`` at a time.
 
     Args:
-        model: EPI-ORM model (single or three outputs; the last is used).
-        px, py: float32 (N, n_views, width, C) horizontal / vertical patches.
-        batch_size: model batch; a shorter last batch is edge-padded to it.
-        symmetries: None for the patches as given (the original's test); else
-            test-time augmentation: the median of the predictions for these
-            symmetric copies of every pair (a sequence of
-            :data:`symmetry.SYMMETRIES` entries), each with the pixel's
-            disparity (the median: the lower BadPix 0.07 of the two on the
-            validation scenes, RESULTS.md).
-        input_y_order: ``py``'s view order (the symmetries act on the
-            training order; only used with ``symmetries``).
+        model: an EPI-ORM model (the last output is used).
+        px, py: float32 (N, V, width, C) patches, ``py`` in the model's view order.
+        batch_size: model batch; a short last batch is edge-padded to it, so
+            that the model is traced once.
+        symmetries: None (the original's test), or :data:`symmetry.SYMMETRIES`
+            entries: the median of the copies' predictions (``--tta``; the
+            median, not the mean: RESULTS.md).
 
     Returns:
-        float32 (N,) disparities.
+        float32 (N,).
     """
     if symmetries is None:
         return _predict_padded(model, px, py, batch_size)
-    preds = symmetric_predictions(model, px, py, batch_size, symmetries, input_y_order)
+    preds = symmetric_predictions(model, px, py, batch_size, symmetries)
     return np.median(preds, axis=0).astype(np.float32)
 
 
 def symmetric_predictions(model: keras.Model, px: np.ndarray, py: np.ndarray, batch_size: int,
-                          symmetries, input_y_order: str = TRAINING_ORDER) -> np.ndarray:
-    """The model's disparity for each symmetric copy of each patch pair.
+                          symmetries) -> np.ndarray:
+    """float32 (len(symmetries), N): the model's disparity for each symmetric
+    copy (:data:`symmetry.SYMMETRIES` entries) of each pair (:func:`predict_batches`).
 
-    Args:
-        model, px, py, batch_size: as :func:`predict_batches`.
-        symmetries: a non-empty sequence of :data:`symmetry.SYMMETRIES` entries.
-        input_y_order: ``py``'s view order (the symmetries act on the training order).
-
-    Returns:
-        float32 (len(symmetries), N): row k the predictions for symmetry k.
+    Raises:
+        ValueError: no symmetry, or one that is not a SYMMETRIES entry.
     """
     symmetries = [tuple(bool(flag) for flag in s) for s in symmetries]
     unknown = [s for s in symmetries if s not in symmetry.SYMMETRIES]
     if not symmetries or unknown:
         raise ValueError(f"symmetries must be a non-empty sequence of symmetry.SYMMETRIES "
                          f"entries (mirror, flip, transpose), got {symmetries}")
-    check_input_y_order(input_y_order)
-    # Reversing the view axis converts between the two input_y orders both ways.
-    reverse = input_y_order != TRAINING_ORDER
+    # The symmetries act on the training order; reversing the view axis
+    # converts between the two orders both ways.
+    reverse = config_from_model(model).input_y_order != TRAINING_ORDER
     py = py[:, ::-1] if reverse else py
     preds = np.empty((len(symmetries), len(px)), np.float32)
     for k, flags in enumerate(symmetries):
@@ -176,7 +154,8 @@ def symmetric_predictions(model: keras.Model, px: np.ndarray, py: np.ndarray, ba
 
 def _predict_padded(model: keras.Model, px: np.ndarray, py: np.ndarray,
                     batch_size: int) -> np.ndarray:
-    """:func:`predict_batches` of the pairs as given."""
+    """:func:`predict_batches` of the pairs as given (``predict_on_batch``:
+    ``predict`` builds a dataset per call, slower)."""
     out = np.empty(len(px), dtype=np.float32)
     for start in range(0, len(px), batch_size):
         bx, by = px[start:start + batch_size], py[start:start + batch_size]
@@ -192,21 +171,9 @@ def _predict_padded(model: keras.Model, px: np.ndarray, py: np.ndarray,
 
 
 def inference_model(model: keras.Model, fold: bool = True, dtype: str | None = None) -> keras.Model:
-    """The network to predict with.
-
-    Args:
-        model: an :class:`~epi_orm_keras.model.EPIORM` (trained weights; any policy).
-        fold: fold BN into the convolution before it
-            (:func:`fold_batch_norm`; under bf16 the merge block's BN is
-            kept): the same outputs to float rounding, faster, most of all
-            in bf16 (benchmarks/RESULTS.md).
-            False: the same graph, weights copied.
-        dtype: the dtype policy to compute in (:func:`runtime.dtype_policy_name`,
-            e.g. "mixed_bfloat16"); None: ``model``'s own.
-
-    Returns:
-        A new model; ``model`` is left as it is.
-    """
+    """A copy of an :class:`EPIORM` to predict with: BN folded
+    (:func:`fold_batch_norm`; the same outputs to rounding, faster) unless
+    ``fold`` is False, computing in the policy ``dtype`` (None: the model's)."""
     if fold and has_batch_norm(model):
         return fold_batch_norm(model, dtype=dtype)
     rebuilt = type(model).from_config({**model.get_config(), "dtype": dtype or model.policy})
@@ -215,9 +182,8 @@ def inference_model(model: keras.Model, fold: bool = True, dtype: str | None = N
 
 
 def batch_norm_mode(model: EPIORM) -> dict:
-    """``{BN name: mode}`` (:data:`model.BN_MODES`) that ``model`` was built
-    with, read from the model itself: its BN layers, and the names its
-    ``batch_norm`` mapping lists as folded."""
+    """``{BN name: mode}`` (:data:`model.BN_MODES`) of ``model``'s BN layers
+    and of those its ``batch_norm`` lists as folded."""
     modes = model.batch_norm
     found = dict(modes) if isinstance(modes, Mapping) else {}
     for layer in batch_norm_layers(model):
@@ -226,26 +192,22 @@ def batch_norm_mode(model: EPIORM) -> dict:
 
 
 def fold_batch_norm(model: keras.Model, keep=None, dtype: str | None = None) -> keras.Model:
-    """An inference-only copy of ``model`` with BN folded into the convolution
-    before it.
-
-    At inference BN is the per-channel affine map
-    ``y = gamma * (z - mean) / sqrt(var + eps) + beta`` of the convolution's
-    output ``z = W * x + b``, so it equals one convolution with
-    ``W' = W * s`` and ``b' = (b - mean) * s + beta``, ``s = gamma / sqrt(var + eps)``
-    (computed in float64). This removes two memory-bound passes per block
-    (and, under ``mixed_bfloat16``, the BN's casts to float32 and back).
+    """An inference-only copy of ``model`` with each BN folded into the
+    convolution before it: ``W' = W * s``, ``b' = (b - mean) * s + beta``,
+    ``s = gamma / sqrt(var + eps)`` in float64, two memory-bound passes per
+    block fewer.
 
     Args:
-        model: a model from :func:`build_model` with BN layers (any dtype policy).
-        keep: names of BN layers to keep as they are. None: none under a
-            float32 policy; :data:`OUTPUT_BN_NAMES` under a 16-bit one (why:
-            :data:`OUTPUT_BN_NAMES`; the cotton figures are in benchmarks/RESULTS.md).
+        model: an :class:`EPIORM` with BN layers.
+        keep: BN layer names left as they are; None: :data:`OUTPUT_BN_NAMES`
+            under a 16-bit policy, none under float32.
         dtype: the copy's dtype policy; None: ``model``'s.
 
     Returns:
-        A model of the same inputs, outputs and layer names, less the folded
-        BN layers. Not for training.
+        A model of the same inputs, outputs and layer names, less the folded BN.
+
+    Raises:
+        ValueError: no BN; ``keep`` names a missing layer; a BN not after a Conv2D.
     """
     if not has_batch_norm(model):
         raise ValueError(f"model {model.name!r} has no BatchNormalization layers to fold")

@@ -1,23 +1,11 @@
-"""Training batches from the patch cache, as the original's training generator
-draws them (paper Sec. 4.1), and the seeded ``keras.utils.PyDataset`` that
-feeds ``model.fit``.
+"""Training batches drawn as the original's generator draws them (paper
+Sec. 4.1), and the seeded ``keras.utils.PyDataset`` that feeds ``model.fit``.
 
-One batch: for each sample a scene uniformly at random, a refocus level
-uniformly, and a centre (y, x) uniform in [m, H - m) x [m, W - m) with m the
-patch margin (14), or within the scene's ``centre_rows`` when part of it is
-held out for validation, or uniform over the labelled pixels of a partial GT
-(so that no NaN label reaches the loss); the patch pair is cut by
-:func:`epi.cut_patch_pairs` (the one cutter of training, validation and
-inference) and labelled with the level's ``gt - alpha``.
-
-A study changes the batches from above through one seam,
-``PatchDataset(transform=...)``: a function of the patch pair and the
-batch's own generator (the symmetric augmentation study's).
-
-Batch ``k`` of a run is a pure function of ``(stream, seed, k)``: its generator
-is ``np.random.default_rng([stream, seed, k])``. So a resumed run continues
-the same sample stream from any step without saving generator state, and the
-order in which a prefetching pipeline computes batches does not matter.
+Per sample: a scene and a refocus level uniformly, a centre uniform in
+[m, H - m) x [m, W - m) (within ``centre_rows`` for a scene with a held-out
+part, over the labelled pixels of a partial GT), labelled ``gt - alpha``.
+Batch ``k`` is a pure function of ``(stream, seed, k)``, so a resumed run
+continues the same stream without saved generator state.
 """
 
 from __future__ import annotations
@@ -35,34 +23,24 @@ BN_STREAM = 1
 
 
 def draw_indices(scenes: list, rng: np.random.Generator, batch_size: int):
-    """Random (scene, level, y, x) indices of one batch.
-
-    Args:
-        scenes: ``cache.load_cache(...).train``: per scene, its list of
-            :class:`~epi_orm_keras.cache.CachedSource` levels.
-        rng: the batch's generator.
-        batch_size: B.
-
-    Returns:
-        (scene_ids, level_ids, ys, xs), each int64 (B,).
-    """
+    """(scene_ids, level_ids, ys, xs), each int64 (B,), of one batch drawn
+    from ``scenes`` (:attr:`cache.Cache.train`) with ``rng``."""
     scene_ids = rng.integers(len(scenes), size=batch_size)
     level_ids = np.empty(batch_size, dtype=np.int64)
     ys = np.empty(batch_size, dtype=np.int64)
     xs = np.empty(batch_size, dtype=np.int64)
     for scene_id in np.unique(scene_ids):
         sel = np.flatnonzero(scene_ids == scene_id)
-        level_ids[sel] = rng.integers(len(scenes[scene_id]), size=sel.size)
-        first = scenes[scene_id][0]
-        height, width = first.stacks.shape
-        if first.centres is not None:         # a partial GT: labelled centres only
-            ys[sel], xs[sel] = np.divmod(first.centres[rng.integers(first.centres.size,
+        scene = scenes[scene_id]
+        level_ids[sel] = rng.integers(len(scene.levels), size=sel.size)
+        height, width = scene.shape
+        if scene.centres is not None:         # a partial GT: labelled centres only
+            ys[sel], xs[sel] = np.divmod(scene.centres[rng.integers(scene.centres.size,
                                                                     size=sel.size)], width)
             continue
-        margin = first.stacks.margin
-        low, high = first.centre_rows or (margin, height - margin)
+        low, high = scene.centre_rows or (scene.margin, height - scene.margin)
         ys[sel] = rng.integers(low, high, size=sel.size)
-        xs[sel] = rng.integers(margin, width - margin, size=sel.size)
+        xs[sel] = rng.integers(scene.margin, width - scene.margin, size=sel.size)
     return scene_ids, level_ids, ys, xs
 
 
@@ -70,19 +48,21 @@ def sample_batch(scenes: list, rng: np.random.Generator, batch_size: int):
     """One training batch (:func:`draw_indices`).
 
     Returns:
-        (input_x, input_y, labels): float32 (B, n_views, width, C) twice, in
+        (input_x, input_y, labels): float32 (B, V, 2m + 1, C) twice, in
         [0, 1], and float32 (B, 1, 1, 1) disparities.
     """
     scene_ids, level_ids, ys, xs = draw_indices(scenes, rng, batch_size)
-    first = scenes[0][0].stacks
-    shape = (batch_size, first.n_views, 2 * first.margin + 1, first.rows.shape[-1])
-    px, py = np.empty(shape, np.float32), np.empty(shape, np.float32)
+    px = py = None
     labels = np.empty(batch_size, np.float32)
     for scene_id, level_id in set(zip(scene_ids.tolist(), level_ids.tolist())):
         idx = np.flatnonzero((scene_ids == scene_id) & (level_ids == level_id))
-        source = scenes[scene_id][level_id]
-        px[idx], py[idx] = epi.cut_patch_pairs(source.stacks, ys[idx], xs[idx])
-        labels[idx] = source.label[ys[idx], xs[idx]]
+        level = scenes[scene_id].levels[level_id]
+        cut_x, cut_y = epi.cut_patch_pairs(level.stacks, ys[idx], xs[idx])
+        if px is None:
+            px = np.empty((batch_size,) + cut_x.shape[1:], np.float32)
+            py = np.empty_like(px)
+        px[idx], py[idx] = cut_x, cut_y
+        labels[idx] = level.label[ys[idx], xs[idx]]
     return px, py, labels.reshape(-1, 1, 1, 1)
 
 
@@ -92,25 +72,22 @@ def batch_generator(stream: int, seed: int, step: int) -> np.random.Generator:
 
 
 class PatchDataset(keras.utils.PyDataset):
-    """``steps`` training batches starting at global step ``first_step``.
-
-    Item ``i`` is batch ``first_step + i`` of the stream: a pure function of
-    (stream, seed, step), whatever was drawn before.
+    """``steps`` batches; item ``i`` is batch ``first_step + i`` of the stream.
 
     Args:
-        scenes: ``cache.load_cache(...).train``.
+        scenes: :attr:`cache.Cache.train`.
         batch_size: B (the paper's 128).
-        steps: number of batches (``len(self)``).
+        steps: ``len(self)``.
         seed: the run's seed.
         first_step: global step of item 0 (a resumed run's step).
         stream: :data:`TRAIN_STREAM` or :data:`BN_STREAM`.
-        transform: ``transform(px, py, rng) -> (px, py)``, applied to each
-            batch with the batch's own generator (after the draw, so the
-            draw is the same with or without it), or None (the paper's).
-        **kwargs: ``keras.utils.PyDataset`` options (workers, ...).
+        transform: None (the paper's), or ``transform(px, py, rng) -> (px, py)``
+            applied after the draw with the batch's generator: the seam
+            through which a study changes the batches.
+        **kwargs: ``keras.utils.PyDataset`` options.
 
     Items: ``({"input_x": (B, 9, 29, 3), "input_y": (B, 9, 29, 3)}, labels (B, 1, 1, 1))``;
-    a label is NaN only for a sample of a scene without GT (kind "none").
+    NaN labels only for scenes of kind ``none``.
     """
 
     def __init__(self, scenes: list, batch_size: int, steps: int, seed: int = 0,
@@ -133,7 +110,7 @@ class PatchDataset(keras.utils.PyDataset):
         return self.steps
 
     def batch_at(self, step: int):
-        """(input_x, input_y, labels) of global step ``step`` (see :func:`sample_batch`)."""
+        """:func:`sample_batch` of global step ``step``, transformed."""
         rng = batch_generator(self.stream, self.seed, step)
         px, py, labels = sample_batch(self.scenes, rng, self.batch_size)
         if self.transform is not None:

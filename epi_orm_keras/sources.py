@@ -1,28 +1,26 @@
 """Where a patch cache's data come from: the training, validation and texture
-sources of :class:`config.CacheSettings`, the kind of each training source
-(decided once, here), the guards on them (no held-out benchmark scene, no
-name taken twice), and the fingerprint's file list. The h5 format is
-:mod:`epi_orm_keras.cache`'s.
+sources of :class:`config.CacheSettings`, each training source's
+:class:`SourceKind`, the guards on them, and the cache's fingerprint.
 """
 
 from __future__ import annotations
 
+import enum
 import hashlib
-import warnings
 from pathlib import Path
 
 import numpy as np
 
 from . import formats, hci, lightfield
 from .config import CacheSettings
-from .hci import CFG_FILE, GT_FILE, TRAINING_SCENES
+from .hci import CFG_FILE, GT_FILE
 
-SOURCE_KINDS = {
-    "gt": "a GT finite at every pixel (the paper's training scenes)",
-    "partial": "a GT with NaN at unlabelled pixels: patches are centred on labelled pixels only",
-    "none": "no GT: trained on only through an input loss (training.TrainingHooks.input_loss)",
-}
-"""What a training source's labels are; stored with each scene in the cache."""
+class SourceKind(enum.StrEnum):
+    """What a training source's labels are, stored with each cached scene."""
+
+    GT = "gt"                 # finite at every pixel (the paper's training scenes)
+    PARTIAL = "partial"       # NaN at unlabelled pixels, where no patch is centred
+    NONE = "none"             # no GT file: trained on only through an input loss
 
 
 class CacheError(ValueError):
@@ -30,14 +28,13 @@ class CacheError(ValueError):
     used; the message names the file."""
 
 
-def source_kind(scene: Path) -> str:
-    """The kind (:data:`SOURCE_KINDS`) of a training scene folder, from its GT
-    file; its parameters, its centre view and the GT's size are checked on
-    the way, so that a bad scene is refused before a cache is built.
+def source_kind(scene: Path) -> SourceKind:
+    """The kind of a training scene folder, from its GT file (checked against
+    its parameters and views' size on the way).
 
     Raises:
-        CacheError: bad scene parameters, a missing or unreadable view, a GT
-            that cannot be read, is not the views' size, or holds no finite value.
+        CacheError: bad parameters, an unreadable GT, a GT of another size,
+            with no finite value, or outside the scene's disparity range.
     """
     scene = Path(scene)
     gt_file = scene / GT_FILE
@@ -45,7 +42,7 @@ def source_kind(scene: Path) -> str:
         params = (formats.read_parameters(scene / CFG_FILE) if (scene / CFG_FILE).is_file()
                   else formats.SceneParameters())
         if not gt_file.is_file():
-            return "none"
+            return SourceKind.NONE
         gt = formats.read_pfm(gt_file)
     except formats.LightFieldError as exc:
         raise CacheError(str(exc)) from None
@@ -66,24 +63,19 @@ def source_kind(scene: Path) -> str:
         lightfield.check_gt_range(gt, params, gt_file)
     except formats.LightFieldError as exc:
         raise CacheError(str(exc)) from None
-    return "gt" if finite.all() else "partial"
+    return SourceKind.GT if finite.all() else SourceKind.PARTIAL
 
 
-def training_scenes(settings: CacheSettings, warn: bool = False) -> dict:
-    """Training scene folders and their kinds: ``additional/*`` folders with a
-    GT, then ``settings.extra_scenes`` in the order given.
-
-    With ``warn`` (the cache build: once per build), warns how many of the
-    benchmark's training scenes are absent or lack GT.
-
-    Returns:
-        ``{folder (Path): kind}`` (:data:`SOURCE_KINDS`).
+def training_scenes(settings: CacheSettings) -> dict:
+    """``{folder: SourceKind}`` of the training scenes: ``additional/*`` with a
+    GT, then ``settings.extra_scenes`` in the order given. Decided once per
+    start and passed on (each call reads every scene's GT).
 
     Raises:
         CacheError: a test scene among them; an extra scene folder that is
             missing or has no views; a name taken twice (both folders named).
     """
-    scenes = {scene: source_kind(scene) for scene in _additional_scenes(settings, warn)}
+    scenes = {scene: source_kind(scene) for scene in _additional_scenes(settings)}
     for scene in map(Path, settings.extra_scenes):
         if not scene.is_dir():
             raise CacheError(f"--extra-scenes {scene}: scene folder not found")
@@ -101,21 +93,13 @@ def training_scenes(settings: CacheSettings, warn: bool = False) -> dict:
     return scenes
 
 
-def _additional_scenes(settings: CacheSettings, warn: bool = False) -> list:
-    if not settings.data_dir:
+def _additional_scenes(settings: CacheSettings) -> list:
+    root = Path(settings.data_dir or "") / "additional"
+    if not settings.data_dir or not root.is_dir():
         return []
-    root = Path(settings.data_dir) / "additional"
-    found = []
-    if root.is_dir():
-        for scene in sorted(root.iterdir()):
-            if (scene / GT_FILE).is_file():
-                check_source(scene.name, "training scene", scene)
-                found.append(scene)
-    missing = [name for name in TRAINING_SCENES if name not in {p.name for p in found}]
-    if missing and warn:
-        have = ", ".join(p.name for p in found) or "none"
-        warnings.warn(f"training scenes without GT or not found under {root}: {len(missing)} of "
-                      f"the paper's {len(TRAINING_SCENES)} (with GT: {have})", stacklevel=3)
+    found = [scene for scene in sorted(root.iterdir()) if (scene / GT_FILE).is_file()]
+    for scene in found:
+        check_source(scene.name, "training scene", scene)
     return found
 
 
@@ -144,8 +128,7 @@ def check_source(name: str, role: str, path=None) -> None:
 
 
 def validation_scenes(settings: CacheSettings) -> list:
-    """The real validation scene folders of ``settings.val_scenes`` (not
-    ``synthetic``); test scenes refused.
+    """The real scene folders of ``settings.val_scenes``.
 
     Raises:
         CacheError: a test scene, or one that is not found.
@@ -165,13 +148,8 @@ def validation_scenes(settings: CacheSettings) -> list:
 
 
 def source_names(settings: CacheSettings, scenes: dict | None = None) -> tuple[list, list]:
-    """The training and validation source names a cache of ``settings`` holds,
-    found without building it (so that flags naming them are checked before
-    the build); ``scenes``: :func:`training_scenes` of ``settings`` when the
-    caller has it (each call reads every scene's GT).
-
-    Returns:
-        (training names, validation names), each sorted as the cache stores them.
+    """(training names, validation names), sorted as a cache of ``settings``
+    stores them, without building it; ``scenes``: :func:`training_scenes`.
 
     Raises:
         CacheError: see :func:`training_scenes` and :func:`validation_scenes`.
@@ -185,8 +163,7 @@ def source_names(settings: CacheSettings, scenes: dict | None = None) -> tuple[l
 
 
 FORMAT_VERSION = 3
-"""3: each training scene's kind stored with it; Fletcher-32 checksums on
-every dataset. Caches of other versions are stale (rebuilt)."""
+"""The cache layout's version; a cache of another is refused."""
 
 
 def _file_digest(paths) -> str:
@@ -197,17 +174,19 @@ def _file_digest(paths) -> str:
     return digest.hexdigest()
 
 
-def fingerprint(settings: CacheSettings) -> str:
-    """SHA-256 of the settings and of every input file's bytes."""
+def fingerprint(settings: CacheSettings, scenes: dict | None = None) -> str:
+    """SHA-256 of the settings and of every file a build reads;
+    ``scenes``: :func:`training_scenes` of ``settings``, when the caller has it."""
     digest = hashlib.sha256(f"v{FORMAT_VERSION}".encode())
     digest.update(settings.to_json().encode())
-    sources = list(training_scenes(settings)) + validation_scenes(settings)
+    sources = list(training_scenes(settings) if scenes is None else scenes)
+    sources += validation_scenes(settings)
     for name in settings.texture_scenes:
         try:
             sources.append(lightfield.find_scene(name, settings.data_dir))
         except (formats.LightFieldError, TypeError):
             pass
-    # The files a build reads: the 17 cross views, the GT and the cfg (not all 81 views).
+    # A build reads the 17 cross views, the GT and the cfg, not all 81 views.
     read = {lightfield.view_file_name(r, c) for r, c in lightfield.cross_views()}
     read |= {GT_FILE, CFG_FILE}
     for scene in sources:
@@ -216,15 +195,9 @@ def fingerprint(settings: CacheSettings) -> str:
 
 
 def holdout_split(height: int, holdout_rows: int, margin: int, scene="scene"):
-    """Centre rows of the training part and of the held-out bottom part of a
-    scene, so that no patch of one touches a row of the other.
-
-    A patch centred on row y reads rows y - margin .. y + margin (the vertical
-    EPI), so training centres stop ``margin`` rows above the split and
-    held-out centres start ``margin`` rows below it.
-
-    Returns:
-        ((lo, hi) training centre rows, (lo, hi) held-out centre rows), half-open.
+    """((lo, hi) training, (lo, hi) held-out) half-open centre rows of a scene
+    whose bottom ``holdout_rows`` are held out, ``margin`` rows apart from the
+    split on each side so that no patch of one part reads a row of the other.
 
     Raises:
         CacheError: either part would hold no patch centre.

@@ -44,7 +44,7 @@ from .run_folder import (LOCK_FILE, RunFolderError, TrainingInterrupted, checkpo
                          run_study, run_study_settings, swap_ema_weights,
                          truncate_log)
 from .sampling import TRAIN_STREAM, PatchDataset
-from .sources import source_names, training_scenes
+from .sources import SourceKind, source_names, training_scenes
 from .validation import HCIValidation, PreciseBatchNorm, monitor_choices, validation_pixels
 
 
@@ -191,7 +191,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
         LockError: another process is training in ``cfg.run_dir``.
         CacheError: see :func:`cache.ensure_cache`.
     """
-    cfg = _check_request(cfg, resume, overwrite, hooks)
+    cfg, scenes = _check_request(cfg, resume, overwrite, hooks)
     run_dir = Path(cfg.run_dir)
     with contextlib.ExitStack() as held:
         try:
@@ -205,7 +205,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
         source = None
         if point is None and cfg.init_weights:
             cfg, source = initial_weights(cfg, log)
-        data = _load_data(cfg, log)
+        data = _load_data(cfg, scenes, log)
         if point is not None:
             model, state = _resumed_model(cfg, point, hooks, log)
         else:
@@ -222,9 +222,9 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
 
 
 def _check_request(cfg: TrainConfig, resume: bool, overwrite: bool,
-                   hooks: TrainingHooks) -> TrainConfig:
-    """``cfg`` with the running backend, once every check that needs no model
-    and no cache has passed (nothing is written before them)."""
+                   hooks: TrainingHooks) -> tuple[TrainConfig, dict]:
+    """(``cfg`` with the running backend, :func:`sources.training_scenes`),
+    once every check that needs no model and no cache has passed."""
     running = keras.backend.backend()
     if cfg.backend is not None and cfg.backend != running:
         raise TrainConfigError(f"TrainConfig.backend is {cfg.backend!r} but Keras runs on "
@@ -234,7 +234,7 @@ def _check_request(cfg: TrainConfig, resume: bool, overwrite: bool,
         raise RunFolderError(f"{cfg.run_dir}: --resume and --overwrite exclude each other")
     scenes = training_scenes(cfg.data)
     _, val_names = source_names(cfg.data, scenes)
-    unlabelled = [p.name for p, kind in scenes.items() if kind == "none"]
+    unlabelled = [p.name for p, kind in scenes.items() if kind is SourceKind.NONE]
     if unlabelled and hooks.input_loss is None:
         raise TrainConfigError(f"training scenes {unlabelled} have no GT, and the MAE needs "
                                "labels: give them a GT, or train them through a study with an "
@@ -242,7 +242,7 @@ def _check_request(cfg: TrainConfig, resume: bool, overwrite: bool,
     if cfg.monitor not in monitor_choices(val_names):
         raise TrainConfigError(f"TrainConfig.monitor {cfg.monitor!r} is not a validation score of "
                                f"this run; choose from {monitor_choices(val_names)}")
-    return dataclasses.replace(cfg, backend=running)
+    return dataclasses.replace(cfg, backend=running), scenes
 
 
 def _prepare_folder(cfg: TrainConfig, resume: bool, overwrite: bool, hooks: TrainingHooks,
@@ -324,13 +324,13 @@ def _resume_point(cfg: TrainConfig, log):
     return point
 
 
-def _load_data(cfg: TrainConfig, log):
-    """The run's :class:`cache.Cache` (built or rebuilt when needed) and its
-    fixed validation pixels: ``(cache, picks)``."""
+def _load_data(cfg: TrainConfig, scenes: dict, log):
+    """(the run's :class:`cache.Cache`, built when missing or stale, its fixed
+    validation pixels); ``scenes``: :func:`sources.training_scenes`."""
     cache_path = Path(cfg.cache) if cfg.cache else Path(cfg.run_dir) / "cache.h5"
-    expected = cache_lib.fingerprint(cfg.data)            # reads every source file: once
-    cache_lib.ensure_cache(cache_path, cfg.data, log=log, expected=expected)
-    data = cache_lib.load_cache(cache_path, expected, cfg.model.input_y_order)
+    expected = cache_lib.fingerprint(cfg.data, scenes)    # reads every source file: once
+    cache_lib.ensure_cache(cache_path, cfg.data, log, expected, scenes)
+    data = cache_lib.load_cache(cache_path, cfg.model.input_y_order, expected)
     picks = validation_pixels(data.val, cfg.val_pixels, hci.EVAL_BORDER, cfg.seed)
     return data, picks
 

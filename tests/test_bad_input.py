@@ -56,14 +56,14 @@ def test_damaged_cache_is_refused(tmp_path, tiny_data):
         rows = f["train/synthetic_1000/01/rows"]
         assert rows.fletcher32 and rows.chunks
         offset = rows.id.get_chunk_info(0).byte_offset
-    cache.load_cache(path, sources.fingerprint(settings))       # intact: loads
+    cache.load_cache(path, "top-first", sources.fingerprint(settings))       # intact: loads
     for where in (offset + 100, path.stat().st_size // 2):
         damaged = tmp_path / f"damaged{where}.h5"
         raw = bytearray(path.read_bytes())
         raw[where:where + 16] = bytes(255 - b for b in raw[where:where + 16])
         damaged.write_bytes(bytes(raw))
         with pytest.raises(cache.CacheError, match=rf"damaged{where}\.h5: .*delete it to rebuild"):
-            cache.load_cache(damaged)
+            cache.load_cache(damaged, "top-first")
     with h5py.File(tmp_path / "old.h5", "w") as f:                # a cache without checksums
         f.attrs["fingerprint"] = "x"
         f.attrs["format_version"] = sources.FORMAT_VERSION
@@ -72,12 +72,12 @@ def test_damaged_cache_is_refused(tmp_path, tiny_data):
         f["train/s"].attrs["kind"] = "gt"
         f["train/s/00"].attrs["alpha"] = 0.0
     with pytest.raises(cache.CacheError, match=r"carries no checksum.*delete the cache"):
-        cache.load_cache(tmp_path / "old.h5")
+        cache.load_cache(tmp_path / "old.h5", "top-first")
     with h5py.File(tmp_path / "old.h5", "a") as f:                # an earlier format
         f.attrs["format_version"] = 2
     with pytest.raises(cache.CacheError, match=r"old\.h5: written by another version of this "
                                                r"project \(format 2, this one reads 3\)"):
-        cache.load_cache(tmp_path / "old.h5")
+        cache.load_cache(tmp_path / "old.h5", "top-first")
 
 
 # ----------------------------------------------------------------- images

@@ -17,7 +17,7 @@ def _hand_patch_y(cols_views, y, x, m=14):
 
 
 def test_patches_equal_hand_slices_on_cotton(cotton):
-    stacks = epi.stacks_from_light_field(cotton)
+    stacks = epi.stacks_from_light_field(cotton, PatchConfig())
     rows, cols = cotton.row_stack(), cotton.col_stack()
     ys = np.array([14, 300, 497, 0, 5, 511, 511, 0])
     xs = np.array([14, 123, 497, 0, 511, 3, 511, 250])
@@ -38,7 +38,7 @@ def test_patches_equal_hand_slices_on_cotton(cotton):
 def test_float_stacks_are_clipped():
     views = np.full((9, 40, 40, 3), 300.0, dtype=np.float32)
     views[:, :, :20] = -5.0
-    stacks = epi.make_stacks(views, views, 14)
+    stacks = epi.make_stacks(views, views, 14, "top-first")
     px, py = epi.cut_patch_pairs(stacks, [20], [20])
     assert px.min() == 0.0 and px.max() == 1.0
     np.testing.assert_array_equal(px[0, :, :14], 0.0)
@@ -55,7 +55,7 @@ def test_patch_layout_axes():
         cols[k] = 10 * k
     rows[..., 1] = np.arange(w)[None, None, :]
     cols[..., 1] = np.arange(h)[None, :, None]
-    stacks = epi.make_stacks(rows, cols, 14)
+    stacks = epi.make_stacks(rows, cols, 14, "top-first")
     px, py = epi.cut_patch_pairs(stacks, [20], [25])
     np.testing.assert_array_equal(np.rint(px[0, :, 0, 0] * 255), np.arange(9))
     np.testing.assert_array_equal(np.rint(px[0, 0, :, 1] * 255), np.arange(11, 40))
@@ -64,7 +64,7 @@ def test_patch_layout_axes():
 
 
 def test_iterator_covers_every_pixel_in_bounded_chunks(synthetic_small):
-    stacks = epi.stacks_from_light_field(synthetic_small)
+    stacks = epi.stacks_from_light_field(synthetic_small, PatchConfig())
     seen = np.zeros(stacks.shape, dtype=int)
     direct = {}
     for ys, xs, px, py in epi.iter_patch_pairs(stacks, chunk_size=1000):
@@ -87,7 +87,7 @@ def test_region_iterator():
 
 
 def test_out_of_range_centres_rejected():
-    stacks = epi.make_stacks(np.zeros((9, 30, 30, 3), np.uint8), np.zeros((9, 30, 30, 3), np.uint8), 14)
+    stacks = epi.make_stacks(np.zeros((9, 30, 30, 3), np.uint8), np.zeros((9, 30, 30, 3), np.uint8), 14, "top-first")
     with pytest.raises(ValueError, match=r"x in \[30, 30\] for a 30x30"):
         epi.cut_patch_pairs(stacks, [1], [30])
 

@@ -12,6 +12,7 @@ import numpy as np
 import oracles
 import pytest
 
+from epi_orm_keras.config import PatchConfig
 from epi_orm_keras import epi, formats, hci, lightfield
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -202,7 +203,7 @@ def test_cli_tta_writes_the_symmetry_median(spread_weights, data_dir, tmp_path, 
     assert "--tta: each pixel the median over 8 symmetric copies" in stdout
     got = formats.read_pfm(out / "disp_maps" / "cotton40.pfm")
     model = load_model_file(spread_weights)
-    stacks = epi.stacks_from_light_field(lightfield.read_light_field(scene))
+    stacks = epi.stacks_from_light_field(lightfield.read_light_field(scene), PatchConfig())
     want = inference.predict_disparity(model, stacks, progress=False,
                                         symmetries=symmetry.SYMMETRIES)
     np.testing.assert_allclose(got, want, atol=1e-5)

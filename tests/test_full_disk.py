@@ -95,7 +95,7 @@ def test_a_killed_builds_temporary_file_is_removed_by_the_next(tmp_path, tiny_da
     cache.build_cache(path, tiny_data(), log=lines.append)
     assert not left.exists() and formats.temp_files(path) == []
     assert any("removing .c.h5.abc123.tmp" in line for line in lines), lines
-    cache.load_cache(path)
+    cache.load_cache(path, "top-first")
 
 
 def test_atomic_path_keeps_the_earlier_file_on_a_failed_write(tmp_path, monkeypatch):

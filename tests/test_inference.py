@@ -10,6 +10,7 @@ from model_inputs import randomise_bn as _randomise_bn
 import numpy as np
 import pytest
 
+from epi_orm_keras.config import PatchConfig
 from epi_orm_keras import epi, formats
 from epi_orm_keras.config import ModelConfig
 from epi_orm_keras.model import build_model, weighted_layer_names
@@ -29,7 +30,7 @@ def test_prediction_equals_direct_patches(small_weights, synthetic_small, tmp_pa
     elapsed = time.perf_counter() - start
     disp = result["disparity"]
     assert disp.shape == (96, 128) and np.isfinite(disp).all()
-    stacks = epi.stacks_from_light_field(synthetic_small)
+    stacks = epi.stacks_from_light_field(synthetic_small, PatchConfig())
     ys = np.array([0, 0, 95, 50, 13, 95])
     xs = np.array([0, 127, 0, 64, 2, 127])
     px, py = epi.cut_patch_pairs(stacks, ys, xs)
@@ -59,7 +60,7 @@ def test_bf16_inference_model_keeps_weights(small_weights, synthetic_small, fold
     assert bn == (["S3_BN_last_3"] if fold else [
         layer.name for layer in model.layers if isinstance(layer, keras.layers.BatchNormalization)])
     assert len(bn) == (1 if fold else 27)
-    stacks = epi.stacks_from_light_field(synthetic_small)
+    stacks = epi.stacks_from_light_field(synthetic_small, PatchConfig())
     px, py = epi.cut_patch_pairs(stacks, np.arange(40, 60), np.arange(50, 70))
     a = model.predict([px, py], verbose=0)
     b = fast.predict([px, py], verbose=0)
@@ -72,7 +73,7 @@ def test_predict_batches_pads_the_last_batch(small_weights, synthetic_small):
     from epi_orm_keras.weights import load_model_file
 
     model = load_model_file(small_weights)
-    stacks = epi.stacks_from_light_field(synthetic_small)
+    stacks = epi.stacks_from_light_field(synthetic_small, PatchConfig())
     ys, xs = np.arange(7, 30), np.arange(11, 34)          # 23 pixels: batches 8, 8, 7
     px, py = epi.cut_patch_pairs(stacks, ys, xs)
     got = inference.predict_batches(model, px, py, batch_size=8)
@@ -91,7 +92,7 @@ def test_tta_is_the_median_over_the_symmetries_in_either_view_order(spread_weigh
     from epi_orm_keras.weights import load_model_file
 
     model = load_model_file(spread_weights)
-    stacks = epi.stacks_from_light_field(synthetic_small)
+    stacks = epi.stacks_from_light_field(synthetic_small, PatchConfig())
     ys, xs = np.arange(5, 28), np.arange(40, 63)          # 23 pixels: batches 16, 7
     px, py = epi.cut_patch_pairs(stacks, ys, xs)
 
@@ -111,7 +112,9 @@ def test_tta_is_the_median_over_the_symmetries_in_either_view_order(spread_weigh
     np.testing.assert_array_equal(by, py[:, ::-1])
     want = np.median([plain(a, b[:, ::-1]) for a, b in
                     (symmetry.apply_symmetry(px, py, s) for s in symmetry.SYMMETRIES)], axis=0)
-    got = inference.predict_batches(model, bx, by, 16, symmetry.SYMMETRIES, "bottom-first")
+    bottom_model = type(model).from_config({**model.get_config(), "input_y_order": "bottom-first"})
+    bottom_model.set_weights(model.get_weights())
+    got = inference.predict_batches(bottom_model, bx, by, 16, symmetry.SYMMETRIES)
     np.testing.assert_allclose(got, want, atol=1e-5)
     with pytest.raises(ValueError, match=r"got \[\(True, True\)\]"):
         inference.predict_batches(model, px, py, 16, [(True, True)])

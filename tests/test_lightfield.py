@@ -180,19 +180,3 @@ def test_capture_missing_view_named(tmp_path, lytro_dir):
 def test_cross_view_order():
     views = lightfield.cross_views()
     assert views[:9] == [(4, c) for c in range(9)] and views[9:] == [(r, 4) for r in range(9)]
-
-
-def test_parameters_writer_round_trips_through_the_reader(tmp_path):
-    """formats.write_parameters (the renderer's cfg writer) writes what
-    read_parameters reads back, field by field, plus the extra [meta] lines."""
-    from epi_orm_keras import formats
-
-    params = formats.SceneParameters(category="rendered", focal_length_mm=100.0,
-                                     sensor_size_mm=35.0, fstop=100.0, image_resolution_x_px=512,
-                                     image_resolution_y_px=512, num_cams_x=9, num_cams_y=9,
-                                     baseline_mm=20.0, focus_distance_m=5.5, disp_min=-1.5,
-                                     disp_max=2.25)
-    path = tmp_path / "parameters.cfg"
-    formats.write_parameters(path, params, {"seed": 7})
-    assert formats.read_parameters(path) == params
-    assert "seed = 7" in path.read_text().split("[meta]")[1]

@@ -72,14 +72,14 @@ def test_a_second_writer_is_refused_with_the_holders_pid(tmp_path, holder, tiny_
 def test_a_cache_with_constant_arrays_is_refused_whatever_its_checksums(tmp_path, tiny_config):
     settings = tiny_config(tmp_path / "run", 5).data
     path = cache.build_cache(tmp_path / "c.h5", settings, log=lambda *a: None)
-    cache.load_cache(path)
+    cache.load_cache(path, "top-first")
     with h5py.File(path, "r+") as f:
         level = f["train/synthetic_1000/00"]
         data = np.zeros(level["rows"].shape, np.uint8)
         del level["rows"]
         level.create_dataset("rows", data=data, **cache.CHECKSUMMED)
     with pytest.raises(cache.CacheError, match=r"train/synthetic_1000: every value of rows is 0"):
-        cache.load_cache(path)
+        cache.load_cache(path, "top-first")
 
 
 def test_a_full_disk_leaves_no_temp_file_and_the_old_cache(tmp_path, monkeypatch, tiny_config):

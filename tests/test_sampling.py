@@ -8,10 +8,10 @@ from epi_orm_keras import cache, refocus, sampling, synthetic
 
 
 def test_sampled_patches_equal_refocused_slices(small_cache):
-    loaded = cache.load_cache(small_cache)
+    loaded = cache.load_cache(small_cache, "top-first")
     train = loaded.train
     lf = synthetic.generate_light_field(1000, synthetic.SyntheticConfig(height=64, width=64))
-    alphas = [s.alpha for s in train[0]]
+    alphas = [level.alpha for level in train[0].levels]
     px, py, labels = sampling.sample_batch(train, np.random.default_rng(5), 32)
     _, level_ids, ys, xs = sampling.draw_indices(train, np.random.default_rng(5), 32)
     assert ys.min() >= 14 and ys.max() < 50 and xs.min() >= 14 and xs.max() < 50
@@ -30,7 +30,7 @@ def test_sampled_patches_equal_refocused_slices(small_cache):
 def test_patch_dataset_is_a_function_of_seed_and_step(small_cache):
     """Item i of a dataset starting at step k is batch k + i of the stream, in
     any order of access; another seed or stream gives other batches."""
-    loaded = cache.load_cache(small_cache)
+    loaded = cache.load_cache(small_cache, "top-first")
     train = loaded.train
     whole = sampling.PatchDataset(train, batch_size=8, steps=6, seed=3)
     tail = sampling.PatchDataset(train, batch_size=8, steps=2, seed=3, first_step=4)

@@ -62,12 +62,12 @@ def test_holdout_region_never_shares_a_pixel_with_training(data_dir, tmp_path, s
     path = tmp_path / "h.h5"
     with pytest.warns(UserWarning, match="training scenes without GT or not found"):
         cache.build_cache(path, held, log=lambda *a: None)
-    loaded = cache.load_cache(path)
+    loaded = cache.load_cache(path, "top-first")
     train = loaded.train
     val = loaded.val
-    assert [levels[0].name for levels in train] == ["antinous"]
+    assert [scene.name for scene in train] == ["antinous"]
     assert [source.name for source in val] == ["antinous_holdout", "synthetic_val"]
-    assert train[0][0].centre_rows == (14, 370) and len(train[0]) == 2
+    assert train[0].centre_rows == (14, 370) and len(train[0].levels) == 2
     assert val[0].centre_rows == (398, 498)
     _, _, ys, _ = sampling.draw_indices(train, np.random.default_rng(0), 20000)
     picks = validation_pixels(val, 0, 15, 0)

@@ -6,8 +6,8 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "epi_orm_keras"
 
 LAYERS = (
-    ("hci", "runtime", "cli", "layers", "locks", "progress"),   # facts, set-up, flags, locks
-    ("config",),                                      # every setting and CLI default (no Keras)
+    ("hci", "runtime", "fields", "layers", "locks", "progress"),  # facts, set-up, field rules
+    ("config", "cli"),                                # every setting and default; the flags
     ("formats", "presets"),                           # PFM, parameters.cfg, atomic writes; presets
     ("lightfield", "metrics", "submission"),          # files, scores, the benchmark's zip
     ("epi", "refocus", "symmetry"),                   # patches, EPIR, the 8 symmetries

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from oracles import warp_error
 
+from epi_orm_keras.config import PatchConfig
 from epi_orm_keras import epi, symmetry
 
 
@@ -24,13 +25,13 @@ def test_patch_augmentations_equal_the_transformed_light_field(synthetic_small):
     height, width = lf.shape
     ys, xs = np.mgrid[20:height - 20:7, 20:width - 20:5]
     ys, xs = ys.ravel(), xs.ravel()
-    px, py = epi.cut_patch_pairs(epi.stacks_from_light_field(lf), ys, xs)
+    px, py = epi.cut_patch_pairs(epi.stacks_from_light_field(lf, PatchConfig()), ys, xs)
     cases = {"mirror": (symmetry.mirror_patches, ys, width - 1 - xs),
              "flip": (symmetry.flip_patches, height - 1 - ys, xs),
              "transpose": (symmetry.transpose_patches, xs, ys)}
     for name, (on_patches, ty, tx) in cases.items():
         moved = getattr(symmetry, name)(lf)
-        want_x, want_y = epi.cut_patch_pairs(epi.stacks_from_light_field(moved), ty, tx)
+        want_x, want_y = epi.cut_patch_pairs(epi.stacks_from_light_field(moved, PatchConfig()), ty, tx)
         got_x, got_y = on_patches(px, py)
         np.testing.assert_array_equal(got_x, want_x, err_msg=name)
         np.testing.assert_array_equal(got_y, want_y, err_msg=name)
@@ -46,7 +47,7 @@ def test_symmetries_equal_the_transformed_light_fields(synthetic_small):
     height, width = lf.shape
     ys, xs = np.mgrid[20:height - 20:9, 20:width - 20:6]
     ys, xs = ys.ravel(), xs.ravel()
-    px, py = epi.cut_patch_pairs(epi.stacks_from_light_field(lf), ys, xs)
+    px, py = epi.cut_patch_pairs(epi.stacks_from_light_field(lf, PatchConfig()), ys, xs)
     assert len(set(symmetry.SYMMETRIES)) == 8 and symmetry.SYMMETRIES[0] == (False,) * 3
     assert symmetry.symmetry_name((True, False, True)) == "mirror+transpose"
     seen = []
@@ -58,7 +59,7 @@ def test_symmetries_equal_the_transformed_light_fields(synthetic_small):
             moved, ty = symmetry.flip(moved), height - 1 - ty
         if flags[2]:
             moved, ty, tx = symmetry.transpose(moved), tx, ty
-        want_x, want_y = epi.cut_patch_pairs(epi.stacks_from_light_field(moved), ty, tx)
+        want_x, want_y = epi.cut_patch_pairs(epi.stacks_from_light_field(moved, PatchConfig()), ty, tx)
         got_x, got_y = symmetry.apply_symmetry(px, py, flags)
         name = symmetry.symmetry_name(flags)
         np.testing.assert_array_equal(got_x, want_x, err_msg=name)

@@ -75,7 +75,7 @@ def test_small_model_learns_and_user_callbacks_see_validation(tmp_path, tiny_dat
     # The untrained model of the same seed, on the same validation pixels.
     keras.utils.set_random_seed(cfg.seed)
     initial = build_model(model_cfg)
-    loaded = cache.load_cache(tmp_path / "run" / "cache.h5")
+    loaded = cache.load_cache(tmp_path / "run" / "cache.h5", "top-first")
     val = loaded.val
     picks = validation_pixels(val, cfg.val_pixels, 15, cfg.seed)
     before = validation_logs(initial, picks)["val_mae"]
@@ -181,7 +181,7 @@ def test_sigkill_mid_epoch_and_resume_equals_an_uninterrupted_run(tmp_path):
 
     _, err = reference.communicate(timeout=300)
     assert reference.returncode == 0, err[-2000:]
-    cache.load_cache(whole / "cache.h5")                 # the first writer's cache is intact
+    cache.load_cache(whole / "cache.h5", "top-first")                 # the first writer's cache is intact
     resumed, uninterrupted = _weights(run / "last.keras"), _weights(whole / "last.keras")
     for a, b in zip(resumed, uninterrupted):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)

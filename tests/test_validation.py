@@ -73,7 +73,7 @@ def test_resume_with_new_learning_rate_and_precise_bn(tiny_run, tmp_path, tiny_c
     assert lrs == pytest.approx([1e-3, 1e-3, 2e-4], rel=1e-6)
     model = keras.saving.load_model(max(run.glob("ckpt-*")) / "model.keras")
     assert float(keras.ops.convert_to_numpy(model.optimizer.learning_rate)) == pytest.approx(2e-4)
-    loaded = cache.load_cache(run / "cache.h5")
+    loaded = cache.load_cache(run / "cache.h5", "top-first")
     train_sources = loaded.train
     bn = batch_norm_layers(model)
     saved = [keras.ops.convert_to_numpy(layer.moving_variance) for layer in bn]

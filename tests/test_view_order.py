@@ -91,7 +91,7 @@ def test_init_weights_from_a_keras2_file_trains_and_saves_bottom_first(data_dir,
 def _one_scene(tmp_path):
     from epi_orm_keras import cache
 
-    return cache.load_cache(tmp_path / "run" / "cache.h5").train
+    return cache.load_cache(tmp_path / "run" / "cache.h5", "top-first").train
 
 
 def test_a_conflicting_order_with_init_weights_is_refused(tmp_path):
@@ -127,23 +127,25 @@ def test_a_bottom_first_model_trains_and_validates_on_bottom_first_patches(tmp_p
                                          synthetic_size=(64, 64), texture_scenes=()))
     _Recorder.install(monkeypatch)
     train(cfg, log=lambda *a: None, verbose=0)
-    loaded = cache.load_cache(tmp_path / "run" / "cache.h5", input_y_order="bottom-first")
+    loaded = cache.load_cache(tmp_path / "run" / "cache.h5", "bottom-first")
     train_sources = loaded.train
     val_sources = loaded.val
-    assert {s.stacks.input_y_order for levels in train_sources + [val_sources] for s in levels} \
+    assert {level.stacks.input_y_order for scene in train_sources + val_sources
+            for level in scene.levels} \
         == {"bottom-first"}
     for step, (inputs, _) in _Recorder.batches:
         rng = sampling.batch_generator(sampling.TRAIN_STREAM, cfg.seed, step)
         scene_ids, level_ids, ys, xs = sampling.draw_indices(train_sources, rng, cfg.batch_size)
         for i in range(cfg.batch_size):
-            stacks = train_sources[scene_ids[i]][level_ids[i]].stacks
+            stacks = train_sources[scene_ids[i]].levels[level_ids[i]].stacks
             top = epi.EPIStacks(stacks.rows, stacks.cols, stacks.margin, "top-first")
             _, py = epi.cut_patch_pairs(top, ys[i:i + 1], xs[i:i + 1])
             np.testing.assert_array_equal(inputs["input_y"][i], py[0, ::-1])
 
     model = keras.saving.load_model(tmp_path / "run" / "last.keras")
     assert model.model_config.input_y_order == "bottom-first"
-    (source, ys, xs), = validation_pixels(val_sources, cfg.val_pixels, hci.EVAL_BORDER, cfg.seed)
+    (scene, ys, xs), = validation_pixels(val_sources, cfg.val_pixels, hci.EVAL_BORDER, cfg.seed)
+    (source,) = scene.levels
     top = epi.EPIStacks(source.stacks.rows, source.stacks.cols, source.stacks.margin, "top-first")
     px, py = epi.cut_patch_pairs(top, ys, xs)
     pred = np.asarray(model.predict_on_batch([px, np.ascontiguousarray(py[:, ::-1])])).reshape(-1)

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from epi_orm_keras.config import PatchConfig
 from epi_orm_keras import epi, synthetic
 from experiments.photometric import loss as losses
 
@@ -12,7 +13,7 @@ def textured_patches():
     """Patch pairs of a synthetic light field (exact GT): a grid of pixels and
     every pixel the generator marks as occluded in some view."""
     lf = synthetic.generate_light_field(3, synthetic.SyntheticConfig(height=96, width=96))
-    stacks = epi.stacks_from_light_field(lf)
+    stacks = epi.stacks_from_light_field(lf, PatchConfig())
     ys, xs = np.mgrid[20:76:3, 20:76:3]
     near = np.zeros(lf.shape, bool)
     near[20:76, 20:76] = lf.masks["occlusion"][20:76, 20:76]

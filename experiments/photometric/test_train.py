@@ -34,10 +34,10 @@ def test_scene_without_gt_trains_with_the_photometric_loss(data_dir, tmp_path, t
     result = train(cfg, log=lambda *a: None, verbose=0, hooks=hooks)
     assert result["step"] == 4
     assert np.isfinite(float(read_log(tmp_path / "run2" / "log.csv")[0]["loss"]))
-    data_cache = cache.load_cache(tmp_path / "run2" / "cache.h5")
+    data_cache = cache.load_cache(tmp_path / "run2" / "cache.h5", "top-first")
     assert data_cache.train_names == ["greek", "synthetic_1000"]
     assert data_cache.kinds() == {"greek": "none", "synthetic_1000": "gt"}
-    assert np.isnan(data_cache.train[0][0].label).all()
+    assert np.isnan(data_cache.train[0].levels[0].label).all()
     x, labels = sampling.PatchDataset(data_cache.train, 64, 1, seed=0)[0]
     unlabelled = np.isnan(labels.reshape(-1))
     assert 0 < unlabelled.sum() < 64

@@ -3,8 +3,8 @@ OpenImageDenoise, for the renderer's default scenes (render/render_lightfields.p
 
 Runs in the renderer's environment:
 
-    bash render/render.sh            # once: sets up .venv-render
-    .venv-render/bin/python benchmarks/render_noise.py --size 128 --seeds 0 1
+    bash experiments/rendered_scenes/render/render.sh      # once: sets up .venv-render
+    .venv-render/bin/python -m experiments.rendered_scenes.render_noise --size 128 --seeds 0 1
 
 Each setting renders the centre view of each seed's scene; the error is the
 RMS difference (8-bit grey levels, all channels) from a --reference-samples
@@ -16,17 +16,13 @@ reference). Prints a Markdown table.
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent
-sys.path.insert(0, str(ROOT / "render"))
-
-import render_lightfields as render  # noqa: E402
+from experiments.rendered_scenes.render import render_lightfields as render
 
 
 def main(argv=None) -> int:

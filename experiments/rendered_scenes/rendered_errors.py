@@ -24,7 +24,6 @@ import argparse
 import dataclasses
 import json
 import os
-import sys
 from pathlib import Path
 
 from epi_orm_keras.config import MAX_BATCH
@@ -32,7 +31,6 @@ from experiments import checks
 
 os.environ.setdefault("KERAS_BACKEND", "tensorflow")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))  # tta.py's pixel sets
 
 GLOSSY_ROUGHNESS = 0.3
 CLASSES = ("backdrop", "stripes", "glossy", "matte")
@@ -112,7 +110,7 @@ def _errors(args) -> int:
 
     import numpy as np
     from experiments.self_training.score_validation import RENDERED_PIXELS
-    from tta import rendered_sets
+    from experiments.pixel_sets import rendered_sets
 
     from epi_orm_keras import epi, formats
     from epi_orm_keras.inference import inference_model, predict_batches
@@ -142,7 +140,7 @@ def _errors(args) -> int:
         for stacks, labels, ys, xs in sets.values():
             stacks = dataclasses.replace(stacks, input_y_order=cfg.input_y_order)
             px, py = epi.cut_patch_pairs(stacks, ys, xs)
-            pred = predict_batches(model, px, py, args.batch_size, None, cfg.input_y_order)
+            pred = predict_batches(model, px, py, args.batch_size)
             errors.append(pred - labels)
         results[str(path)] = group_figures(np.concatenate(errors), groups)
     formats.write_atomic(args.out, json.dumps(results, indent=2).encode())

@@ -43,12 +43,12 @@ def test_disparity_formula_reproduces_cotton_from_its_depth(data_dir):
     depth = formats.read_pfm(scene / "gt_depth_lowres.pfm")
     disparity = formats.read_pfm(scene / "gt_disp_lowres.pfm")
     params = formats.read_parameters(scene / "parameters.cfg")
-    error = np.abs(formats.disparity_from_depth(depth, params) - disparity)
+    error = np.abs(_module().disparity_from_depth(depth, params) - disparity)
     assert np.median(error) < 1e-4 and (error > 0.01).mean() < 1e-3, np.percentile(error, [50, 99.9])
-    back = formats.depth_from_disparity(disparity, params)
+    back = _module().depth_from_disparity(disparity, params)
     assert np.percentile(np.abs(back - depth), 99) < 1e-3
     with pytest.raises(formats.LightFieldError, match="lack baseline_mm"):
-        formats.disparity_from_depth(depth, formats.SceneParameters())
+        _module().disparity_from_depth(depth, formats.SceneParameters())
 
 
 def test_rig_shifts_put_the_focus_plane_at_zero_disparity():
@@ -60,7 +60,7 @@ def test_rig_shifts_put_the_focus_plane_at_zero_disparity():
     rig = render.RigConfig(size=128)
     params = rig.params(0.0, 0.0)
     for depth in (rig.focus_distance_m, 3.2, 6.0):
-        d = float(formats.disparity_from_depth(np.float64(depth), params))
+        d = float(_module().disparity_from_depth(np.float64(depth), params))
         point = np.array([0.11, -0.07])
         centre = None
         for row, col in [(4, 4), (0, 4), (8, 4), (4, 0), (4, 8), (2, 7)]:
@@ -138,3 +138,16 @@ def test_tiny_render_obeys_the_disparity_convention(data_dir, tmp_path):
     done = subprocess.run(args + ["--scenes", "1", "--seed", "3"], capture_output=True, text=True,
                           timeout=600)
     assert done.returncode == 0 and (scene / "gt_disp_lowres.pfm").stat().st_mtime_ns == stamp
+
+
+def test_parameters_writer_round_trips_through_the_reader(tmp_path):
+    """The renderer's cfg writer writes what read_parameters reads back, plus [meta] lines."""
+    params = formats.SceneParameters(category="rendered", focal_length_mm=100.0,
+                                     sensor_size_mm=35.0, fstop=100.0, image_resolution_x_px=512,
+                                     image_resolution_y_px=512, num_cams_x=9, num_cams_y=9,
+                                     baseline_mm=20.0, focus_distance_m=5.5, disp_min=-1.5,
+                                     disp_max=2.25)
+    path = tmp_path / "parameters.cfg"
+    _module().write_parameters(path, params, {"seed": 7})
+    assert formats.read_parameters(path) == params
+    assert "seed = 7" in path.read_text().split("[meta]")[1]

@@ -20,7 +20,8 @@ import keras
 import numpy as np
 
 from epi_orm_keras import epi
-from epi_orm_keras.cache import CachedSource, labelled_centres
+from epi_orm_keras.cache import CachedScene, labelled_centres
+from epi_orm_keras.sources import SourceKind
 from epi_orm_keras.inference import inference_model
 from epi_orm_keras.model import config_from_model
 from epi_orm_keras.sampling import PatchDataset
@@ -71,10 +72,10 @@ def adapt(model: keras.Model, lf, settings: AdaptSettings, batch_size: int = 512
             "they are (0 steps)")
         return None, record
     if settings.steps:
-        source = CachedSource(lf.name, 0.0, stacks, label, "partial", None,
-                              labelled_centres(label, patch.margin))
+        scene = CachedScene.from_stacks(lf.name, stacks, label, SourceKind.PARTIAL,
+                                        labelled_centres(label, patch.margin))
         compile_model(student, settings.lr)
-        batches = PatchDataset([[source]], settings.batch_size, settings.steps, settings.seed)
+        batches = PatchDataset([scene], settings.batch_size, settings.steps, settings.seed)
         student.fit(batches, epochs=1, shuffle=False, verbose="auto" if progress else 0)
         record["steps"] = settings.steps
     record.update(seconds=time.perf_counter() - start, label=f" +adapt {record['steps']}")

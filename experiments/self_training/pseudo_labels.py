@@ -66,7 +66,7 @@ def teacher_maps(model, stacks, stride: int = 1, batch_size: int = 512, symmetri
     for start in range(0, ys.size, chunk):
         y, x = ys[start:start + chunk], xs[start:start + chunk]
         px, py = cut_patch_pairs(stacks, y, x)
-        preds = symmetric_predictions(model, px, py, batch_size, symmetries, stacks.input_y_order)
+        preds = symmetric_predictions(model, px, py, batch_size, symmetries)
         median[y, x] = np.median(preds, axis=0)
         spread[y, x] = preds.max(axis=0) - preds.min(axis=0)
         if bar is not None:

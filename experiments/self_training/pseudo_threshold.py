@@ -28,7 +28,6 @@ from experiments import checks
 
 os.environ.setdefault("KERAS_BACKEND", "tensorflow")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))  # tta.py's pixel sets
 
 THRESHOLDS = (0.02, 0.04, 0.06, 0.08, 0.10, 0.12, 0.15, 0.20, 0.30, 0.50)
 SETS = ("synthetic_val", "antinous_holdout")
@@ -84,8 +83,7 @@ def _curves(args) -> int:
 
     runtime.select_backend(None)
     model, = checks.loaded_models([args.weights])
-    cfg = model.model_config
-    from tta import pixel_sets, symmetric_set_predictions
+    from experiments.pixel_sets import pixel_sets, symmetric_set_predictions
 
     from epi_orm_keras import formats
     from epi_orm_keras.inference import inference_model
@@ -97,7 +95,7 @@ def _curves(args) -> int:
     result = {"weights": str(args.weights), "sha256": file_sha256(args.weights),
               "precision": args.precision, "sets": {}}
     for name in SETS:
-        preds, labels = symmetric_set_predictions(model, cfg.input_y_order, sets[name],
+        preds, labels = symmetric_set_predictions(model, sets[name],
                                                   args.batch_size)
         result["sets"][name] = curve(preds, labels)
         print(f"| {name} | threshold | coverage | pseudo BadPix 0.07 / MSE*100 | "

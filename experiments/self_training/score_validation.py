@@ -22,7 +22,6 @@ from pathlib import Path
 
 os.environ.setdefault("KERAS_BACKEND", "tensorflow")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))  # tta.py's pixel sets
 
 SETS = ("synthetic_val", "antinous_holdout")
 COTTON = "cotton (every 5th pixel; reported only)"
@@ -76,7 +75,7 @@ def _score(args, labels) -> int:
     results = json.loads(args.out.read_text()) if args.out.is_file() else {}
 
     import numpy as np
-    from tta import pixel_sets, rendered_sets, symmetric_set_predictions
+    from experiments.pixel_sets import pixel_sets, rendered_sets, symmetric_set_predictions
 
     from epi_orm_keras import formats, metrics
     from epi_orm_keras.inference import inference_model
@@ -92,17 +91,16 @@ def _score(args, labels) -> int:
     if rendered:
         names.append(RENDERED)
     for label, path, model in zip(labels, args.weights, loaded):
-        cfg = model.model_config
         model = inference_model(model, dtype=policy)
         entry = {"path": str(path), "sha256": file_sha256(path), "precision": args.precision}
         for name in names:
             if name == RENDERED:           # the rendered scenes' pixels, pooled
-                parts = [symmetric_set_predictions(model, cfg.input_y_order, one,
+                parts = [symmetric_set_predictions(model, one,
                                                    args.batch_size) for one in rendered.values()]
                 preds = np.concatenate([p for p, _ in parts], axis=1)
                 truth = np.concatenate([t for _, t in parts])
             else:
-                preds, truth = symmetric_set_predictions(model, cfg.input_y_order, sets[name],
+                preds, truth = symmetric_set_predictions(model, sets[name],
                                                          args.batch_size)
             for kind, pred in (("single", preds[0]), ("tta", np.median(preds, axis=0))):
                 figures = metrics.summarise_errors(pred - truth)

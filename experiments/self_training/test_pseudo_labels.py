@@ -7,6 +7,7 @@ import shutil
 import numpy as np
 import pytest
 
+from epi_orm_keras.config import PatchConfig
 from epi_orm_keras import cache, formats, lightfield
 from epi_orm_keras.cache import CacheSettings
 from epi_orm_keras.config import ModelConfig
@@ -62,7 +63,7 @@ def test_pseudo_gt_is_the_median_where_the_copies_agree(labelled):
     lf = lightfield.read_light_field(crop)
     ys, xs = np.mgrid[1:SIZE:2, 1:SIZE:2]
     ys, xs = ys.ravel(), xs.ravel()
-    px, py = epi.cut_patch_pairs(epi.stacks_from_light_field(lf), ys, xs)
+    px, py = epi.cut_patch_pairs(epi.stacks_from_light_field(lf, PatchConfig()), ys, xs)
     preds = np.stack([_predict_padded(model, *map(np.ascontiguousarray,
                                                   symmetry.apply_symmetry(px, py, s)), 256)
                       for s in symmetry.SYMMETRIES])
@@ -104,23 +105,24 @@ def test_epir_of_a_pseudo_gt_equals_it_as_gt_and_no_nan_reaches_the_loss(labelle
     with pytest.warns(UserWarning, match="training scenes without GT"):
         plain = cache.build_cache(tmp_path / "gt.h5", CacheSettings(
             data_dir=str(tmp_path / "hci"), **common), log=lambda *a: None)
-    (levels,) = cache.load_cache(pseudo).train
-    (reference,) = cache.load_cache(plain).train
-    assert levels[0].kind == "partial" and reference[0].kind == "partial"
+    (scene,) = cache.load_cache(pseudo, "top-first").train
+    (reference,) = cache.load_cache(plain, "top-first").train
+    assert scene.kind == "partial" and reference.kind == "partial"
+    levels = scene.levels
     assert len(levels) == 3 and len({s.alpha for s in levels}) == 3
-    for a, b in zip(levels, reference):
+    for a, b in zip(levels, reference.levels):
         assert a.alpha == b.alpha
         np.testing.assert_array_equal(a.stacks.rows, b.stacks.rows)
         np.testing.assert_array_equal(a.stacks.cols, b.stacks.cols)
         np.testing.assert_array_equal(a.label, b.label)          # NaN where NaN
-        np.testing.assert_array_equal(a.centres, b.centres)
+    np.testing.assert_array_equal(scene.centres, reference.centres)
 
     label = levels[0].label
     assert np.isnan(label).mean() > 0.5
-    data = sampling.PatchDataset([levels], 64, 30, seed=4)
+    data = sampling.PatchDataset([scene], 64, 30, seed=4)
     for step in range(30):
         rng = sampling.batch_generator(sampling.TRAIN_STREAM, 4, step)
-        _, level_ids, ys, xs = sampling.draw_indices([levels], rng, 64)
+        _, level_ids, ys, xs = sampling.draw_indices([scene], rng, 64)
         assert np.isfinite(label[ys, xs]).all()
         _, labels = data[step]
         assert np.isfinite(labels).all()

@@ -4,13 +4,14 @@ batch is a function of (seed, step)."""
 
 import numpy as np
 
+from epi_orm_keras.config import PatchConfig
 from epi_orm_keras import cache, epi, sampling, symmetry
 from experiments.symmetric_augmentation.transform import symmetric_copies
 
 
 def test_each_sample_is_one_of_its_symmetric_copies(synthetic_small):
     ys, xs = np.mgrid[8:56:3, 8:56:3]
-    px, py = epi.cut_patch_pairs(epi.stacks_from_light_field(synthetic_small), ys.ravel(),
+    px, py = epi.cut_patch_pairs(epi.stacks_from_light_field(synthetic_small, PatchConfig()), ys.ravel(),
                                  xs.ravel())
     gx, gy = symmetric_copies(px, py, np.random.default_rng(3))
     used = set()
@@ -27,8 +28,8 @@ def test_each_sample_is_one_of_its_symmetric_copies(synthetic_small):
 
 
 def test_patch_dataset_transforms_as_a_function_of_the_step(synthetic_small):
-    stacks = epi.stacks_from_light_field(synthetic_small)
-    scenes = [[cache.CachedSource("s", 0.0, stacks, synthetic_small.gt_disp)]]
+    stacks = epi.stacks_from_light_field(synthetic_small, PatchConfig())
+    scenes = [cache.CachedScene.from_stacks("s", stacks, synthetic_small.gt_disp)]
     plain = sampling.PatchDataset(scenes, 16, 4, seed=2)
     augmented = sampling.PatchDataset(scenes, 16, 4, seed=2, transform=symmetric_copies)
     late = sampling.PatchDataset(scenes, 16, 1, seed=2, first_step=3, transform=symmetric_copies)

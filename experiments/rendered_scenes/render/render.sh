@@ -18,7 +18,7 @@ case " $* " in
         echo "then renders with render/render_lightfields.py (full help once it is set up)."
         exit 0;;
 esac
-if [ ! -x "$env/bin/python" ] || ! "$env/bin/python" -c "import bpy, imageio" 2>/dev/null; then
+if [ ! -x "$env/bin/python" ] || ! "$env/bin/python" -c "import bpy, imageio, epi_orm_keras" 2>/dev/null; then
     if ! command -v "$base" >/dev/null; then
         echo "error: $base not found; bpy needs CPython 3.11 (set EPI_ORM_RENDER_BASE_PYTHON)" >&2
         exit 2
@@ -27,6 +27,8 @@ if [ ! -x "$env/bin/python" ] || ! "$env/bin/python" -c "import bpy, imageio" 2>
     "$base" -m venv "$env"
     "$env/bin/python" -m pip install --quiet --upgrade pip
     "$env/bin/python" -m pip install --quiet -r "$root/render/requirements.txt"
+    # The package itself, without its deep-learning dependencies (the renderer needs numpy and imageio).
+    "$env/bin/python" -m pip install --quiet --no-deps -e "$repo"
 fi
 if [ "$#" -gt 0 ]; then
     exec "$env/bin/python" "$root/render/render_lightfields.py" "$@"

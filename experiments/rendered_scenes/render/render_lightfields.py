@@ -21,7 +21,7 @@ x - d (c-4)) = centre(y, x)``, near points having positive disparity. The GT com
 centre camera, found by casting one ray through each pixel's centre against
 the scene's geometry (no pixel filter, so no pixel's GT is a blend of two
 surfaces), with the benchmark's formula
-(:func:`epi_orm_keras.formats.disparity_from_depth`).
+(:func:`disparity_from_depth`).
 
 Scenes are a seeded draw (:func:`sample_scene`, numpy only): a tilted
 background card, then curved (spheres, tori, cylinders, cones, Suzanne),
@@ -49,16 +49,67 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[3]      # the repository (epi_orm_keras)
-sys.path.insert(0, str(ROOT))
-
-from epi_orm_keras import formats, hci, lightfield  # noqa: E402
+from epi_orm_keras import formats, hci, lightfield
 
 CATEGORY = "rendered"
 """``category`` in the rendered scenes' parameters.cfg."""
 
 TEXTURE_SCENES = ("greek", "kitchen", "rosemary", "vinyl")
 """No-GT training scenes whose centre views texture rendered objects by default."""
+
+
+def _rig_scale(params: formats.SceneParameters, where: str) -> tuple[float, float]:
+    needed = ("baseline_mm", "focal_length_mm", "sensor_size_mm", "image_resolution_x_px",
+              "focus_distance_m")
+    missing = [name for name in needed if getattr(params, name) is None]
+    if missing:
+        raise formats.LightFieldError(f"{where}: parameters lack {', '.join(missing)}")
+    scale = (params.baseline_mm * params.focal_length_mm * params.image_resolution_x_px
+             / (params.sensor_size_mm * 1000.0))
+    return scale, 1.0 / params.focus_distance_m
+
+
+def disparity_from_depth(depth_m: np.ndarray, params: formats.SceneParameters) -> np.ndarray:
+    """The benchmark's disparity (pixels between adjacent views) of a depth
+    along the optical axis: ``d = b f R / s (1/Z - 1/Z_focus)`` (baseline b,
+    focal length f, sensor size s in mm, R pixels across, Z in mm), positive
+    in front of the focus plane.
+
+    Args:
+        depth_m: depth in metres, any shape.
+        params: the rig (baseline, focal length, sensor, resolution, focus distance).
+
+    Returns:
+        disparity, same shape (float64 for float64 input).
+
+    Raises:
+        formats.LightFieldError: a rig value is missing.
+    """
+    scale, inv_focus = _rig_scale(params, "disparity_from_depth")
+    return scale * (1.0 / np.asarray(depth_m) - inv_focus)
+
+
+def depth_from_disparity(disparity: np.ndarray, params: formats.SceneParameters) -> np.ndarray:
+    """Inverse of :func:`disparity_from_depth`: depth in metres."""
+    scale, inv_focus = _rig_scale(params, "depth_from_disparity")
+    return 1.0 / (np.asarray(disparity) / scale + inv_focus)
+
+
+def write_parameters(path, params: formats.SceneParameters, meta: dict) -> None:
+    """Write an HCI-style parameters.cfg ([intrinsics], [extrinsics], [meta]),
+    atomically; ``meta`` adds lines to [meta]. :func:`read_parameters` reads it back."""
+    p = params
+    lines = ["[intrinsics]", f"focal_length_mm = {p.focal_length_mm}",
+             f"image_resolution_x_px = {p.image_resolution_x_px}",
+             f"image_resolution_y_px = {p.image_resolution_y_px}",
+             f"sensor_size_mm = {p.sensor_size_mm}", f"fstop = {p.fstop}", "",
+             "[extrinsics]", f"num_cams_x = {p.num_cams_x}", f"num_cams_y = {p.num_cams_y}",
+             f"baseline_mm = {p.baseline_mm}", f"focus_distance_m = {p.focus_distance_m}",
+             "center_cam_x_m = 0.0", "center_cam_y_m = 0.0", "center_cam_z_m = 0.0",
+             "center_cam_rx_rad = 0.0", "center_cam_ry_rad = 0.0", "center_cam_rz_rad = 0.0", "",
+             "[meta]", f"category = {p.category}", f"disp_min = {p.disp_min}",
+             f"disp_max = {p.disp_max}"] + [f"{k} = {v}" for k, v in meta.items()]
+    formats.write_atomic(path, ("\n".join(lines) + "\n").encode())
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,7 +149,7 @@ class RigConfig:
 
     def depth_for_disparity(self, disparity):
         """Depth (m) along the optical axis at which a point has ``disparity`` (px)."""
-        return formats.depth_from_disparity(np.asarray(disparity, np.float64),
+        return depth_from_disparity(np.asarray(disparity, np.float64),
                                                self.params(self.disp_min, self.disp_max))
 
     def camera(self, row: int, col: int) -> tuple[float, float, float, float]:
@@ -421,7 +472,7 @@ def render_scene(seed: int, out: Path, rig: RigConfig, textures: list, samples: 
     if not np.isfinite(depth).all():
         raise RuntimeError(f"{name}: {int((~np.isfinite(depth)).sum())} pixels see no surface")
     params = rig.params(0.0, 0.0)
-    disparity = formats.disparity_from_depth(depth, params).astype(np.float32)
+    disparity = disparity_from_depth(depth, params).astype(np.float32)
     formats.write_pfm(tmp / hci.GT_FILE, disparity)
     views = lightfield.all_views(rig.grid) if all_views else list(dict.fromkeys(
         lightfield.cross_views(rig.grid)))
@@ -430,7 +481,7 @@ def render_scene(seed: int, out: Path, rig: RigConfig, textures: list, samples: 
         log(f"{name}: view {k + 1}/{len(views)} ({time.monotonic() - start:.0f} s)")
     disp_min = math.floor(float(disparity.min()) * 10) / 10
     disp_max = math.ceil(float(disparity.max()) * 10) / 10
-    formats.write_parameters(tmp / hci.CFG_FILE, rig.params(disp_min, disp_max),
+    write_parameters(tmp / hci.CFG_FILE, rig.params(disp_min, disp_max),
                              dict(scene=name, seed=seed,
                                   renderer=f"Blender {_bpy().app.version_string} Cycles",
                                   samples=samples, denoise=denoise, objects=len(objects)))

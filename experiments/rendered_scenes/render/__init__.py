@@ -1,0 +1,1 @@
+"""The renderer of the rendered-scenes study (its own environment: render.sh)."""
