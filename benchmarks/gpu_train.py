@@ -6,7 +6,7 @@ nor Keras nor a network. So the work is split in two:
     # here: a machine with the dataset and pip (writes a git-ignored folder)
     python -m benchmarks.gpu_train pack --bundle gpu_bundle
     # there: from the repository root, the bundle beside the code
-    python3 benchmarks/gpu_train.py run --bundle gpu_bundle --out $OUT --minutes 9
+    python3 -m benchmarks.gpu_train run --bundle gpu_bundle --out $OUT --minutes 9
 
 ``pack`` copies what the cache needs (the training scenes with GT: their 17
 cross views, GT and parameters.cfg; the centre views of the texture scenes;
@@ -147,7 +147,7 @@ def _ensure_keras(args) -> None:
         wheels = sorted((args.bundle / "wheels").glob("*.whl"))
         if not wheels or env.get("EPI_ORM_SITE_INSTALLED"):
             raise SystemExit(f"error: Keras is not installed and {args.bundle / 'wheels'} holds "
-                             "no usable wheels; run `gpu_train.py pack` on a machine with pip")
+                             "no usable wheels; run `python -m benchmarks.gpu_train pack` on a machine with pip")
         installed = subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-index",
                                     "--no-deps", "--no-compile", "--upgrade", "--target", str(SITE),
                                     *map(str, wheels)])
@@ -155,12 +155,14 @@ def _ensure_keras(args) -> None:
             raise SystemExit(f"error: pip could not install {args.bundle / 'wheels'} for this Python "
                              f"{sys.version_info.major}.{sys.version_info.minor} (see above); pack "
                              "again with --python-version set to it")
-        env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(SITE), env.get("PYTHONPATH")]))
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(SITE), str(ROOT),
+                                                          env.get("PYTHONPATH")]))
         env["EPI_ORM_SITE_INSTALLED"] = "1"
         restart = True
     if restart:
         sys.stdout.flush()
-        os.execve(sys.executable, [sys.executable, *sys.argv], env)
+        os.execve(sys.executable, [sys.executable, "-m", "benchmarks.gpu_train", *sys.argv[1:]],
+                  env)
 
 
 def _run(args) -> int:

@@ -3,6 +3,14 @@ training throughput in fp32 and bf16, patch cutting and sampling rates, peak RSS
 
     python -m benchmarks.speed [--pixels 8192] [--train-steps 10] [--repeats 3]
     python -m benchmarks.speed --skip-inference      # training figures only
+    python -m benchmarks.speed --skip-inference --backends tensorflow torch
+
+Training is also timed under every backend that loads (``--backends``), each
+in a process of its own (the backend is fixed at Keras' import), compiled
+(``jit_compile=True``: XLA, ``torch.compile``, ``jax.jit``) and not (Keras'
+default: a TensorFlow graph, PyTorch eager), one line each:
+``training <backend> <precision> <compiled|default>: X steps/s``, the first
+step's compile time apart.
 
 Each figure is also printed as a ratio to this machine's matmul ceiling.
 Inference is timed the way evaluate.py predicts (BN folded into the
@@ -17,6 +25,7 @@ import argparse
 import os
 import platform
 import time
+from pathlib import Path
 
 os.environ.setdefault("KERAS_BACKEND", "tensorflow")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
@@ -125,6 +134,68 @@ def time_training(model, sample, steps: int, batch: int, repeats: int) -> float:
     return float(np.median(rates))
 
 
+TRAIN_MODES = {"default": "auto", "compiled": True}
+"""``jit_compile`` of each timed training mode."""
+
+
+def backend_training(backend: str, steps: int, batch: int, repeats: int, filters: int,
+                     modes=tuple(TRAIN_MODES)) -> list:
+    """Training lines of ``backend`` from a process of its own (one backend per process).
+
+    Returns:
+        The child's ``training ...`` lines, or one line saying why it did not run.
+    """
+    import subprocess
+    import sys
+
+    command = [sys.executable, "-m", "benchmarks.speed", "--train-child", backend,
+               "--train-steps", str(steps), "--train-batch", str(batch), "--repeats",
+               str(repeats), "--filters", str(filters), "--modes", *modes]
+    done = subprocess.run(command, capture_output=True, text=True,
+                          cwd=Path(__file__).resolve().parents[1],
+                          env={**os.environ, "KERAS_BACKEND": backend})
+    lines = [line for line in done.stdout.splitlines() if line.startswith("training ")]
+    if done.returncode or not lines:
+        tail = (done.stderr.strip().splitlines() or ["no output"])[-1]
+        return [f"training {backend}: not timed ({tail[:200]})"]
+    return lines
+
+
+def _train_child(args) -> int:
+    """``--train-child``: time training in this process's backend, each
+    precision and mode, and print one line each."""
+    from epi_orm_keras import runtime
+
+    runtime.select_backend(args.train_child)
+    import keras
+
+    from epi_orm_keras import cache, epi, sampling, synthetic
+    from epi_orm_keras.config import ModelConfig, PatchConfig
+    from epi_orm_keras.model import build_model
+    from epi_orm_keras.optimizer import compile_model
+
+    lf = synthetic.generate_light_field(0, synthetic.SyntheticConfig(height=128, width=128))
+    stacks = epi.stacks_from_light_field(lf, PatchConfig())
+    scene = cache.CachedScene.from_stacks("synthetic_0", stacks, lf.gt_disp)
+    rng = np.random.default_rng(0)
+    for precision in ("fp32", "bf16"):
+        for mode in args.modes:
+            keras.utils.set_random_seed(0)
+            model = build_model(ModelConfig(filters=args.filters),
+                                dtype=runtime.dtype_policy_name(precision))
+            compile_model(model, 1e-4, jit_compile=TRAIN_MODES[mode])
+            px, py, y = sampling.sample_batch([scene], rng, args.train_batch)
+            t0 = time.perf_counter()
+            model.train_on_batch([px, py], y)
+            first = time.perf_counter() - t0
+            rate = time_training(model, lambda b: sampling.sample_batch([scene], rng, b),
+                                 args.train_steps, args.train_batch, args.repeats)
+            print(f"training {args.train_child} {precision} {mode}: {rate:.2f} steps/s at "
+                  f"batch {args.train_batch} (first step {first:.1f} s: compile "
+                  f"{max(first - 1 / rate, 0):.1f} s)", flush=True)
+    return 0
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--pixels", type=int, default=8192, help="pixels per inference timing")
@@ -135,14 +206,22 @@ def main(argv=None):
     parser.add_argument("--train-batch", type=int, default=128)
     parser.add_argument("--filters", type=int, default=128)
     parser.add_argument("--skip-inference", action="store_true", help="time training only")
+    parser.add_argument("--backends", nargs="*", default=["tensorflow", "torch", "jax"],
+                        help="backends whose training is timed, each in its own process "
+                             "(none: skip)")
+    parser.add_argument("--modes", nargs="+", default=list(TRAIN_MODES), choices=TRAIN_MODES,
+                        help="training modes timed per backend")
+    parser.add_argument("--train-child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.train_child:
+        return _train_child(args)
     from epi_orm_keras import runtime
 
     runtime.select_backend(None)
     import keras
 
     from epi_orm_keras import cache, epi, sampling, synthetic
-    from epi_orm_keras.config import ModelConfig
+    from epi_orm_keras.config import ModelConfig, PatchConfig
     from epi_orm_keras.model import build_model
     from epi_orm_keras.optimizer import compile_model
 
@@ -157,7 +236,7 @@ def main(argv=None):
     print(f"matmul ceiling: fp32 {ceiling['fp32']:.0f} GFLOP/s, bf16 {ceiling['bf16']:.0f} GFLOP/s")
 
     lf = synthetic.generate_light_field(0)
-    stacks = epi.stacks_from_light_field(lf)
+    stacks = epi.stacks_from_light_field(lf, PatchConfig())
     rng = np.random.default_rng(0)
     ys = rng.integers(0, 512, args.pixels)
     xs = rng.integers(0, 512, args.pixels)
@@ -205,6 +284,10 @@ def main(argv=None):
               f"(~{achieved:.0f} GFLOP/s = {achieved / ceiling[precision]:.0%} of the "
               f"ceiling); sampler is {sample_rate / rate:.0f}x faster than a step")
     print(f"bf16 / fp32 training: {train_rates['bf16'] / train_rates['fp32']:.2f}x")
+    for backend in args.backends:
+        for line in backend_training(backend, args.train_steps, args.train_batch,
+                                     args.repeats, args.filters, args.modes):
+            print(line, flush=True)
     peak = psutil.Process().memory_info().rss
     try:
         import resource
@@ -216,4 +299,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

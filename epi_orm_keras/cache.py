@@ -15,17 +15,15 @@ fingerprint (:func:`sources.fingerprint`) hashes the settings and every input
 file, so a changed input makes the cache stale. Every dataset carries
 Fletcher-32 checksums, so damage is found at load time, not trained on.
 
-    python -m epi_orm_keras.cache build --out cache/hci.h5 [--refocus 8] [--synthetic 8]
+Built by training, or ahead of it by ``epi-orm-cache build --out cache/hci.h5``.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import json
 import shutil
-import sys
 import warnings
 from pathlib import Path
 
@@ -33,12 +31,11 @@ import h5py
 import numpy as np
 
 from . import epi, formats, lightfield, locks, refocus, runtime, synthetic
-from .cli import error_exit
 from .config import CacheSettings
-from .hci import CFG_FILE, TRAINING_SCENES
+from .hci import TRAINING_SCENES
 from .progress import Progress
-from .sources import (FORMAT_VERSION, CacheError, SourceKind, fingerprint, holdout_split,
-                      texture_images, training_scenes, validation_scenes)
+from .sources import (FORMAT_VERSION, CacheError, SourceKind, expected_bytes, fingerprint,
+                      holdout_split, texture_images, training_scenes, validation_scenes)
 
 VAL_SYNTHETIC_SEED = 999_999
 """Seed of the held-out synthetic validation scene (never a training seed)."""
@@ -166,29 +163,6 @@ def _check_written(path: Path) -> None:
         if not scenes or any({"rows", "cols", "label"} - set(level) for scene in scenes
                              for level in scene.values()):
             raise CacheError(f"{path}: incomplete after writing")
-
-
-def expected_bytes(settings: CacheSettings, real: dict) -> int:
-    """About how many bytes the cache of ``settings`` and training scenes ``real`` takes."""
-    margin = settings.margin
-    levels = max(settings.refocus, 1)
-
-    def level(height, width):
-        return 2 * 9 * (height + 2 * margin) * (width + 2 * margin) * 3 + 4 * height * width
-
-    def size_of(folder):
-        params = (formats.read_parameters(folder / CFG_FILE)
-                  if (folder / CFG_FILE).is_file() else formats.SceneParameters())
-        return (params.image_resolution_y_px or 512, params.image_resolution_x_px or 512)
-
-    synthetic_size = tuple(settings.synthetic_size)
-    total = sum(levels * level(*size_of(Path(scene))) for scene in real)
-    total += settings.synthetic * levels * level(*synthetic_size)
-    total += sum(level(*synthetic_size) for name in settings.val_scenes if name == "synthetic")
-    total += sum(level(512, 512) for name in settings.val_scenes if name != "synthetic")
-    total += sum(level(*size_of(Path(scene))) for scene in real
-                 if Path(scene).name in settings.holdout_scenes)
-    return int(total * 1.02) + 2**20                 # HDF5's chunk index and attributes
 
 
 def _write_cache(target, settings: CacheSettings, real: dict, log, digest: str) -> None:
@@ -429,32 +403,3 @@ def _read_fingerprint(path: Path) -> str:
     if value is None:
         raise CacheError(f"{path}: not an EPI-ORM patch cache (no fingerprint)")
     return value.decode() if isinstance(value, bytes) else str(value)
-
-
-def main(argv=None) -> int:
-    """``python -m epi_orm_keras.cache build``: flags from :class:`CacheSettings`."""
-    from . import cli
-
-    runtime.plain_warnings()
-    parser = argparse.ArgumentParser(prog="python -m epi_orm_keras.cache",
-                                     description="Build the offline patch cache.")
-    sub = parser.add_subparsers(dest="command", required=True)
-    build = sub.add_parser("build", help="build (or rebuild) a cache file")
-    build.add_argument("--out", type=Path, default=Path("cache/hci.h5"),
-                       help="cache file to write (default: cache/hci.h5)")
-    cli.add_config_arguments(build, CacheSettings, "cache settings")
-    args = parser.parse_args(argv)
-    cli.check_config_arguments(build, args, CacheSettings)
-    given = cli.given_values(args, CacheSettings)
-    try:
-        data_dir = lightfield.resolve_data_dir(given.pop("data_dir", None))
-        settings = CacheSettings(data_dir=str(data_dir) if data_dir else None, **given)
-        build_cache(args.out, settings)
-    except (CacheError, formats.LightFieldError, locks.LockError) as exc:
-        return error_exit(exc)
-    print(f"wrote {args.out}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

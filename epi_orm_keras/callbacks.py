@@ -168,14 +168,10 @@ class RunCheckpoint(keras.callbacks.Callback):
 
 
 class StopOnSignal(keras.callbacks.Callback):
-    """SIGTERM or SIGINT (Ctrl-C) stops the run by raising
-    :class:`TrainingInterrupted`: during the steps at the end of the current
-    step, after ``checkpoint.save()``; during an epoch's end work (precise BN,
-    validation) at once, the epoch's last step being checkpointed already
-    (:meth:`RunCheckpoint.save_boundary`). A second SIGINT raises
-    KeyboardInterrupt at once. Installed for the duration of ``fit`` (a
-    process started in the background inherits SIGINT ignored; this handler
-    takes it anyway)."""
+    """SIGTERM or SIGINT stops the run with :class:`TrainingInterrupted`: after
+    the current step, checkpointed; during the epoch-end work at once (its
+    last step is checkpointed already). A second SIGINT raises
+    KeyboardInterrupt. Installed for the duration of ``fit``."""
 
     def __init__(self, checkpoint: RunCheckpoint, log=print):
         super().__init__()
@@ -235,18 +231,9 @@ class ProgressPlot(keras.callbacks.Callback):
 
 
 class EpochLine(keras.callbacks.Callback):
-    """One line per epoch (after :class:`RunCheckpoint`):
-    ``epoch k/N  step s/S  loss L  <monitor> M  elapsed E  left T``, and once,
-    after the first steps of this process, the measured rate and the time
-    the run will take.
-
-    Args:
-        epochs, steps: the run's totals.
-        monitor: the score that picks ``best.keras``, shown under its name.
-        state: the run state :class:`RunCheckpoint` counts ``step`` in
-            (read here, after it).
-        log: where lines go.
-    """
+    """``epoch k/N  step s/S  loss L  <monitor> M  elapsed E  left T`` per
+    epoch and, once after the first steps, the measured rate and time left;
+    reads ``state["step"]`` after :class:`RunCheckpoint` counts it."""
 
     RATE_AFTER = 20
     """Steps after which the rate is measured (the first ones include tracing)."""

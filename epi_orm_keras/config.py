@@ -1,11 +1,7 @@
-"""Configuration dataclasses: every setting and every CLI default, in one
-Keras-free module, so that the CLIs parse their flags before the backend is
-chosen and nothing is copied.
-
-The defaults reproduce the original EPI-ORM (``define_epi(9, 29, 128)``,
-paper Sec. 3 and 4.1): 9 views per EPI, 29-pixel wide patches, 128 filters;
-the paper's training recipe (:class:`TrainConfig`) and patch cache
-(:class:`CacheSettings`); ``evaluate.py``'s settings (:class:`EvaluateConfig`).
+"""Every setting and CLI default, Keras-free so that flags parse before the
+backend is chosen. The defaults are the paper's (Sec. 3, 4.1): the network
+``define_epi(9, 29, 128)``, its training recipe and patch cache. A field with
+``help`` metadata is a flag (:mod:`epi_orm_keras.cli`); its help is its doc.
 """
 
 from __future__ import annotations
@@ -53,6 +49,9 @@ def val_key(metric: str, scene: str | None = None) -> str:
 MONITOR = val_key(MONITOR_METRIC)
 """The default score that picks ``best.keras``: BadPix 0.07 over every validation pixel."""
 
+JIT_COMPILE = {"auto": "auto", "on": True, "off": False}
+"""``model.compile``'s ``jit_compile`` for each ``--jit-compile`` value."""
+
 VAL_BATCH = 1024
 """Model batch of validation and benchmark predictions on cut patches."""
 
@@ -81,15 +80,8 @@ def _known_fields(cls, values: dict) -> dict:
 
 @dataclasses.dataclass(frozen=True)
 class PatchConfig:
-    """Geometry of one EPI patch pair (paper Sec. 3.1).
-
-    Attributes:
-        n_views: views per EPI (the patch height), 9 on the HCI benchmark.
-        width: patch width in pixels (29); odd so that a centre pixel exists.
-        channels: colour channels (3, RGB).
-        input_y_order: view order of the vertical patch, one of
-            :data:`INPUT_Y_ORDERS` ("top-first", the training layout).
-    """
+    """Geometry of one EPI patch pair (paper Sec. 3.1): ``n_views`` (9) by an
+    odd ``width`` (29) by ``channels`` (3), ``input_y`` in ``input_y_order``."""
 
     n_views: int = 9
     width: int = 29
@@ -118,23 +110,17 @@ class PatchConfig:
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
-    """Hyper-parameters of the EPI-ORM network (the authors' ``define_epi``, paper Sec. 3.2-3.3).
+    """Hyper-parameters of the EPI-ORM network (``define_epi``, Sec. 3.2-3.3).
 
     Attributes:
-        n_views: EPI patch height (9).
-        patch_width: EPI patch width (29).
-        channels: input colour channels (3).
-        filters: filters of every convolution (128); the merge block's 1x1
-            layer ``S3_c21`` uses ``2 * filters``.
-        use_orm: False gives the paper's Baseline (no Oriented Relation Module).
-        aux_heads: True adds the two auxiliary heads of the released
-            three-output model (outputs: aux_x, aux_y, disparity).
-        layer2_blocks: 2x2 convolutional blocks of ``layer2_*`` (4).
-        mid_blocks: 1x2 convolutional blocks of ``layer_mid`` (3).
-        res_blocks: residual blocks of the residual module (6).
-        input_y_order: the vertical patch's view order these weights expect
-            (:data:`INPUT_Y_ORDERS`); not part of the graph, saved with the
-            weights so that inference cuts patches the way training did.
+        n_views, patch_width, channels: the input patch (9, 29, 3).
+        filters: of every convolution (``S3_c21``: twice as many).
+        use_orm: False is the paper's Baseline.
+        aux_heads: the released three-output model's two auxiliary heads.
+        layer2_blocks, mid_blocks, res_blocks: blocks of ``layer2_*`` (4),
+            ``layer_mid`` (3) and the residual module (6).
+        input_y_order: the view order the weights expect; not in the graph,
+            saved with the weights so inference cuts patches as training did.
     """
 
     n_views: int = 9
@@ -189,34 +175,11 @@ class ModelConfig:
 
 @dataclasses.dataclass(frozen=True)
 class CacheSettings:
-    """Everything that decides a cache's contents (part of the fingerprint).
+    """Everything that decides a cache's contents (hashed into its fingerprint).
 
-    Attributes:
-        data_dir: HCI root (training scenes: ``additional/*`` with GT).
-        refocus: EPIR levels per scene (0 = off; the paper's best, 8).
-        synthetic: number of synthetic training light fields.
-        synthetic_seed: seed of the first synthetic scene (scene i uses seed + i).
-        synthetic_size: (H, W) of synthetic scenes.
-        val_scenes: validation sources: ``synthetic`` (a held-out synthetic
-            scene, the default) or real scene names.
-        texture_scenes: no-GT scenes whose centre views texture synthetic
-            scenes (never test scenes); empty means procedural textures.
-        holdout_scenes: real training scenes whose bottom ``holdout_rows``
-            rows are kept out of training and validated on as
-            ``<scene>_holdout`` (training and validation patches never share
-            a pixel).
-        holdout_rows: image rows of each held-out region.
-        extra_scenes: further training scene folders in the HCI layout (the
-            seam through which a study adds data: rendered scenes, pseudo
-            labels). Each one's kind is decided here, once, from its files
-            (:func:`sources.source_kind`): with a GT finite everywhere, a
-            scene like ``additional/*``; with NaN at some pixels, a partial GT
-            (the sampler centres patches on labelled pixels only); without a
-            GT file, unlabelled (trained on only through an input loss,
-            ``training.TrainingHooks``). Never test scenes.
-        patch_width: patch width the cache is cut for; it must equal the
-            model's ``ModelConfig.patch_width`` (:class:`TrainConfig` refuses
-            a mismatch). The view order is the model's alone.
+    ``extra_scenes`` is the seam through which a study adds training data;
+    each scene's :class:`sources.SourceKind` comes from its files.
+    ``patch_width`` must be the model's; the view order is the model's alone.
     """
 
     data_dir: str | None = dataclasses.field(default=None, metadata={
@@ -277,14 +240,8 @@ def _flag(default, help, **meta):
 
 @dataclasses.dataclass
 class TrainConfig:
-    """Resolved training settings (saved as ``config.json`` in the run folder).
-
-    Defaults are the paper's: 150 epochs x 5,000 steps = 750k iterations,
-    batch 128, RMSprop lr 1e-4, MAE, EPIR with 8 refocus levels. Fields with
-    help text are train.py's flags (:mod:`epi_orm_keras.cli`); ``data`` and
-    ``model`` contribute theirs (:class:`CacheSettings`; ``filters`` and
-    ``use_orm`` of :class:`ModelConfig`).
-    """
+    """Training settings, saved as the run's config.json; the defaults are
+    the paper's 150 x 5,000 = 750k steps of batch 128, RMSprop lr 1e-4, MAE."""
 
     run_dir: str = _flag("runs/epi_orm", "output folder of this run")
     cache: str | None = _flag(None, "patch cache file (None: <run-dir>/cache.h5)")
@@ -315,6 +272,9 @@ class TrainConfig:
     backend: str | None = _flag(None, "Keras backend (None: KERAS_BACKEND, else tensorflow)",
                                 choices=runtime.BACKENDS, type=str)
     distribute: bool = _flag(False, "all local devices: MirroredStrategy (TF) / DataParallel (JAX)")
+    jit_compile: str = _flag("auto", "compile the training step: auto (Keras' choice: a "
+                                     "TensorFlow graph, PyTorch eager, jax.jit), on (XLA, "
+                                     "torch.compile, jax.jit) or off", choices=JIT_COMPILE)
     checkpoint_every: int = _flag(500, "steps between checkpoints", min=1, max=MAX_STEPS)
     init_weights: str | None = _flag(None, "start from the weights of this preset (epi_orm_hci), "
                                            "preset folder, .keras or Keras-2 .hdf5 file",
@@ -363,8 +323,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> "TrainConfig":
-        """Inverse of :meth:`to_dict` (a run's ``config.json`` less its ``run_id``
-        and ``study``).
+        """Inverse of :meth:`to_dict`.
 
         Raises:
             ValueError: unknown or invalid fields.

@@ -37,23 +37,20 @@ def badpix_map(disp: np.ndarray, gt: np.ndarray, centre: np.ndarray,
 def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size: int = DEFAULT_BATCH,
                          progress: bool = True, symmetries=None, extra_runtime_s: float = 0.0,
                          title: str = "") -> dict:
-    """Predict one light field and write its outputs under ``out_dir``.
-
-    Writes ``disp_maps/<scene>.pfm`` (HCI submission format, full H x W),
-    ``runtimes/<scene>.txt`` (seconds), ``figures/<scene>.png``
-    (:func:`scene_figure`) and, with symmetries, ``confidence/<scene>.pfm``.
+    """Predict one light field and write ``disp_maps/<scene>.pfm``,
+    ``runtimes/<scene>.txt``, ``figures/<scene>.png`` and, with symmetries,
+    ``confidence/<scene>.pfm`` under ``out_dir``.
 
     Args:
-        model: EPI-ORM model (see :func:`inference.inference_model`); its
-            config gives the patch geometry and ``input_y`` order.
+        model: an EPI-ORM model (best through :func:`inference.inference_model`).
         lf: the light field.
         out_dir: output folder.
         batch_size: model batch.
-        progress: show a progress bar.
-        symmetries: test-time augmentation (:func:`inference.predict_maps`); None: off.
-        extra_runtime_s: seconds spent on this scene before the prediction
-            (test-time adaptation), counted in its runtime as the benchmark requires.
-        title: the figure's title (the weights' label).
+        progress: a progress bar.
+        symmetries: None, or test-time symmetries (:func:`inference.predict_maps`).
+        extra_runtime_s: seconds spent on the scene before (test-time
+            adaptation), counted in its runtime as the benchmark requires.
+        title: the figure's title.
 
     Returns:
         ``{"scene", "runtime_s", "shape", "input_y_order", "tta" (the symmetries'
@@ -160,17 +157,9 @@ def display_range(lf: LightField, disp: np.ndarray) -> tuple[float, float]:
 
 
 def comparison_figure(lf: LightField, entries: list, path) -> None:
-    """One PNG comparing several weights on one scene, written atomically.
-
-    Row 0: the centre view and, where there is one, the GT disparity. Then one
-    row per weights file: its disparity map (the GT's colour range, so rows
-    compare) and its BadPix 0.07 error map (bad pixels red).
-
-    Args:
-        lf: the scene.
-        entries: ``[(label, disparity (H, W), metrics dict or None), ...]``.
-        path: output PNG.
-    """
+    """A PNG comparing ``entries`` ``[(label, disparity, metrics or None)]`` on
+    one scene: the centre view and GT, then per weights its map (the GT's
+    colour range) and BadPix 0.07 error map."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -212,19 +201,9 @@ def _means_by_weights(results: list) -> dict:
 
 
 def write_metrics(results: list, path, weights: list | None = None) -> None:
-    """All scenes' figures (no arrays) as JSON, atomically.
-
-    Args:
-        results: dicts from :func:`evaluate_light_field`, each optionally with
-            a ``"weights"`` label.
-        path: output file.
-        weights: optional descriptions of the weights files
-            (``{"label", "path", "input_y_order", ...}``), stored as is.
-
-    The file holds ``scenes`` (one entry per scene and weights file) and
-    ``mean`` over the scored scenes (per weights label when there are several).
-    Strict JSON: a figure that is not a number (an empty mask) is ``null``.
-    """
+    """Write strict JSON (NaN as null) of :func:`evaluate_light_field` results
+    (``scenes``), their ``mean`` over scored scenes per weights label, and
+    the ``weights`` descriptions, atomically."""
     clean = [{k: v for k, v in r.items() if k != "disparity"} for r in results]
     summary = {}
     if weights is not None:

@@ -1,15 +1,6 @@
-"""File formats of an HCI scene folder, and atomic writes.
-
-* PFM (``gt_disp_lowres.pfm``, the submission's ``disp_maps/<scene>.pfm``):
-  rows are stored bottom to top; :func:`read_pfm` and :func:`write_pfm` flip
-  them so that arrays are always top row first.
-* ``parameters.cfg``: the camera rig and the disparity range
-  (:class:`SceneParameters`, :func:`read_parameters`, :func:`write_parameters`),
-  and the depth/disparity conversion it defines.
-* Every output file is written to a temporary name and renamed into place
-  (:func:`write_atomic`).
-
-Which folders are scenes and where they are found is :mod:`epi_orm_keras.lightfield`'s.
+"""File formats of an HCI scene folder (PFM, ``parameters.cfg``) and the
+project's one atomic write. PFM stores rows bottom to top; arrays here are
+always top row first.
 """
 
 from __future__ import annotations
@@ -29,14 +20,7 @@ class LightFieldError(ValueError):
 
 
 def read_pfm(path) -> np.ndarray:
-    """Read a PFM file.
-
-    Args:
-        path: file path.
-
-    Returns:
-        float32 array (H, W) for ``Pf`` or (H, W, 3) for ``PF``, top row first
-        (the file stores rows bottom to top), in native byte order.
+    """A PFM file as float32 (H, W) (``Pf``) or (H, W, 3) (``PF``), top row first.
 
     Raises:
         LightFieldError: the file is missing, not a PFM, or truncated.
@@ -87,14 +71,7 @@ def read_pfm(path) -> np.ndarray:
 
 
 def write_pfm(path, data: np.ndarray, little_endian: bool = True) -> None:
-    """Write a PFM file atomically (HCI submission format for a (H, W) map).
-
-    Args:
-        path: destination; written to a temporary file in the same folder and
-            renamed, so a crash never leaves a partial file.
-        data: (H, W) or (H, W, 3) array, top row first; stored as float32.
-        little_endian: byte order on disk (scale -1 for little, +1 for big).
-    """
+    """Write (H, W) or (H, W, 3) ``data``, top row first, as a float32 PFM, atomically."""
     data = np.asarray(data)
     if data.ndim == 3 and data.shape[2] == 1:
         data = data[:, :, 0]
@@ -112,11 +89,10 @@ def write_pfm(path, data: np.ndarray, little_endian: bool = True) -> None:
 
 
 def check_output_dir(path, flag: str) -> None:
-    """Create ``path`` and check that files can be written there, before any work.
+    """Create ``path`` and check that it takes files, before any work.
 
     Raises:
-        OSError: ``path`` is a file, or cannot be created or written; the
-            message starts with ``flag`` and the path.
+        OSError: it is a file, or cannot be created or written (``flag`` named).
     """
     path = Path(path)
     if path.exists() and not path.is_dir():
@@ -154,19 +130,13 @@ def os_error_line(exc: OSError) -> str:
 
 @contextlib.contextmanager
 def atomic_path(path):
-    """The one atomic write of the project: yields a temporary path beside
-    ``path``; when the block ends without an exception the file written there
-    is flushed to disk and renamed onto ``path``.
-
-    Every file the project writes (outputs, checkpoints, ``.keras`` models,
-    caches, plots) goes through here, so a failed or interrupted write never
-    leaves a half-written file under the final name.
+    """Yield a temporary path beside ``path``, flushed and renamed onto it when
+    the block succeeds: every file the project writes goes through here, so
+    no half-written file ever has the final name.
 
     Raises:
-        OSError: the write failed (a full disk, a read-only folder, no
-            permission); its message (``strerror``) names ``path`` and the
-            cause; the temporary file is removed and an existing ``path`` is
-            unchanged.
+        OSError: the write failed (naming ``path``); the temporary file is
+            removed and an existing ``path`` is unchanged.
     """
     path = Path(path)
     tmp = None
@@ -188,11 +158,7 @@ def atomic_path(path):
 
 
 def write_atomic(path, payload: bytes) -> None:
-    """Write bytes to ``path`` through :func:`atomic_path`.
-
-    Raises:
-        OSError: see :func:`atomic_path`.
-    """
+    """Write bytes to ``path`` through :func:`atomic_path`."""
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as handle:
             handle.write(payload)
@@ -203,11 +169,7 @@ def write_atomic(path, payload: bytes) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class SceneParameters:
-    """Typed contents of an HCI ``parameters.cfg`` (all fields optional).
-
-    Lengths in the units the file uses: focal length and sensor size in mm,
-    baseline in mm, focus distance in m; disparities in pixels.
-    """
+    """An HCI ``parameters.cfg`` (fields optional; mm, focus distance m, disparities px)."""
 
     scene: str | None = None
     category: str | None = None

@@ -1,10 +1,6 @@
-"""Facts of the HCI 4D Light Field Benchmark (Honauer et al., ACCV 2016) and of
-the EPI-ORM paper's use of it, in one place.
-
-Everything here is a property of the benchmark or of the paper, not a setting:
-the angular grid, the file names of a scene folder, the scene lists, the
-evaluation border, the paper's test scenes and their published numbers
-(paper Tables 3-4).
+"""Facts of the HCI 4D Light Field Benchmark (Honauer et al., ACCV 2016) and
+of the paper's use of it (Tables 3-4): the grid, file names, scene lists,
+evaluation border and published numbers. Not settings.
 """
 
 from __future__ import annotations
@@ -82,17 +78,9 @@ class HeldOutSceneError(ValueError):
 
 
 def check_source_scene(name: str, role: str, path=None) -> None:
-    """Refuse a held-out benchmark scene as a ``role`` source.
-
-    Args:
-        name: the scene's name (its folder name).
-        role: what it was offered as ("training scene", "pseudo-label source", ...).
-        path: its folder, when known: a folder inside one of
-            :data:`HELD_OUT_CATEGORIES` is refused whatever its name.
-
-    Raises:
-        HeldOutSceneError: naming the scene, the role and why.
-    """
+    """Raise HeldOutSceneError for a held-out benchmark scene offered as a
+    ``role`` source ("training scene", ...), by ``name`` or by a ``path``
+    inside :data:`HELD_OUT_CATEGORIES`."""
     category = next((c for c in HELD_OUT_CATEGORIES if name in BENCHMARK_SCENES[c]), None)
     if category is None and path is not None and Path(path).parent.name in HELD_OUT_CATEGORIES:
         category = Path(path).parent.name

@@ -1,9 +1,5 @@
-"""The Oriented Relation Module's relation layer (paper Sec. 3.3, Fig. 3).
-
-The ORM's two 1x1 projections are ordinary ``Conv2D`` layers (so they keep the
-original names ``ORM_1x1_1_<name>`` / ``ORM_1x1_2_<name>`` and their weights);
-:class:`OrientedRelation` takes the patch and both projections and produces
-F5 = concat(x, ReLU(F4)).
+"""The Oriented Relation Module's relation layer (paper Sec. 3.3, Fig. 3); its
+two 1x1 projections are plain ``Conv2D`` layers with the original names.
 """
 
 from __future__ import annotations
@@ -16,21 +12,16 @@ from keras import ops
 class OrientedRelation(keras.layers.Layer):
     """Relation features between EPI positions, ReLU, concatenated to the input.
 
-    With u, v the two 1x1 projections of x, flattened to (h*w, f):
-    R = u v^T, R[p, q] = <u[p], v[q]> (the paper's F3).
-
-    * ``crop_centre_row=True`` (first ORM, on the 9x29 patch): only the centre
-      EPI row's relations, F4[hh, ww, i] = <u[h//2, i], v[hh, ww]>: shape
-      (h, w, w). Computed directly from the centre row of u, so the (h*w)^2
-      product is never formed (same numbers, fewer FLOPs).
-    * ``crop_centre_row=False`` (second ORM, on 1x15 features): all relations
-      reshaped, F4[hh, ww, q] = R[hh*w + ww, q]: shape (h, w, h*w).
+    With u, v the projections flattened to (h w, f), R = u v^T (the paper's
+    F3). ``crop_centre_row`` (the first ORM) keeps the centre row's relations,
+    F4[hh, ww, i] = <u[h//2, i], v[hh, ww]>, computed from that row alone;
+    else F4[hh, ww, q] = R[hh w + ww, q]. Output F5 = concat(x, ReLU(F4)).
 
     Call args:
-        inputs: list [x (B, h, w, C), u (B, h, w, f), v (B, h, w, f)].
+        inputs: [x (B, h, w, C), u (B, h, w, f), v (B, h, w, f)].
 
     Returns:
-        (B, h, w, C + w) when cropping, else (B, h, w, C + h*w).
+        (B, h, w, C + w) when cropping, else (B, h, w, C + h w).
     """
 
     def __init__(self, crop_centre_row: bool = True, **kwargs):

@@ -1,17 +1,9 @@
-"""Reading and writing HCI 4D light fields, PFM files and real captures.
+"""Reading HCI 4D light fields and real captures, and finding the dataset.
 
-Conventions (the HCI benchmark's; README "Conventions"):
-
-* A scene folder holds ``input_CamNNN.png`` (NNN = 9 * row + column, row-major,
-  centre view Cam040), optionally ``gt_disp_lowres.pfm``, ``parameters.cfg`` and
-  ``mask_*_lowres.png``.
-* A real capture folder (the Lytro sample) holds ``<id>_RR_CC.png`` with RR and
-  CC the 1-based view row and column.
-* PFM rows are stored bottom to top; :func:`read_pfm` and :func:`write_pfm` flip
-  them so that arrays are always top row first.
-
-Views are addressed by ``(row, col)`` with 0-based indices, centre ``(4, 4)``;
-images are ``uint8`` arrays of shape (H, W, 3).
+A scene folder holds ``input_CamNNN.png`` (NNN = 9 row + column), optionally
+``gt_disp_lowres.pfm``, ``parameters.cfg`` and ``mask_*_lowres.png``; a
+capture (the Lytro sample) ``<id>_RR_CC.png`` (1-based). Views are addressed
+``(row, col)`` from 0, centre (4, 4), as uint8 (H, W, 3) (README "Conventions").
 """
 
 from __future__ import annotations
@@ -41,13 +33,8 @@ def is_view_file(name: str) -> bool:
 
 
 def cross_views(grid: int = GRID) -> list[tuple[int, int]]:
-    """The views one EPI-ORM prediction needs: the centre row and centre column.
-
-    Returns:
-        ``[(c, 0) .. (c, grid-1)]`` (row views, left to right) followed by
-        ``[(0, c) .. (grid-1, c)]`` (column views, top to bottom), c = grid // 2;
-        the centre view appears twice. 18 entries (17 distinct) for grid 9.
-    """
+    """The centre row's views left to right, then the centre column's top to
+    bottom: 18 ``(row, col)`` (17 distinct) for grid 9."""
     centre = grid // 2
     return [(centre, c) for c in range(grid)] + [(r, centre) for r in range(grid)]
 
@@ -62,17 +49,10 @@ def all_views(grid: int = GRID) -> list[tuple[int, int]]:
 
 @dataclasses.dataclass
 class LightField:
-    """A light field read from disk or generated.
-
-    Attributes:
-        name: scene name (folder name).
-        views: ``{(row, col): uint8 array (H, W, 3)}``, 0-based view indices.
-        gt_disp: float32 (H, W) centre-view disparity, or None.
-        params: parsed ``parameters.cfg`` (empty when the file is missing).
-        masks: ``{name: bool array (H, W)}`` from ``mask_<name>_lowres.png``.
-        path: source folder, or None for generated light fields.
-        grid: angular resolution (9).
-    """
+    """A light field: ``views`` ``{(row, col): uint8 (H, W, 3)}``, the centre
+    view's float32 (H, W) ``gt_disp`` or None, ``params`` (parameters.cfg),
+    ``masks`` ``{name: bool (H, W)}``, the source ``path`` (None when
+    generated) and the ``grid`` (9)."""
 
     name: str
     views: dict
@@ -189,12 +169,8 @@ GT_RANGE_MARGIN = 1.0
 
 
 def check_gt_range(gt: np.ndarray, params: SceneParameters, path) -> None:
-    """Refuse a GT map that contradicts its scene's disparity range.
-
-    Raises:
-        LightFieldError: a finite value more than :data:`GT_RANGE_MARGIN`
-            outside ``disp_min..disp_max``; names the file, the range and the values.
-    """
+    """Raise LightFieldError for finite GT values more than
+    :data:`GT_RANGE_MARGIN` outside the scene's ``disp_min..disp_max``."""
     if params.disp_min is None or params.disp_max is None:
         return
     finite = gt[np.isfinite(gt)]
@@ -211,21 +187,16 @@ def check_gt_range(gt: np.ndarray, params: SceneParameters, path) -> None:
 
 
 def read_light_field(path, views="cross", load_gt: bool = True) -> LightField:
-    """Read a light field folder: the HCI layout or a capture like the Lytro sample.
+    """A :class:`LightField` from a scene folder (HCI layout or capture).
 
     Args:
         path: scene folder.
-        views: ``"cross"`` (the 17 views EPI-ORM needs), ``"all"`` (81), or an
-            iterable of ``(row, col)`` pairs.
-        load_gt: read ``gt_disp_lowres.pfm`` and the masks when present.
-
-    Returns:
-        :class:`LightField`.
+        views: "cross" (the 17 EPI-ORM needs), "all", or ``(row, col)`` pairs.
+        load_gt: read the GT and masks when present.
 
     Raises:
-        LightFieldError: the folder is missing, a requested view is missing
-            (all missing views are named), or the images differ in size or do
-            not match parameters.cfg.
+        LightFieldError: a missing folder or view (all named), or images of
+            different sizes or not parameters.cfg's.
     """
     path = Path(path)
     if not path.is_dir():
@@ -334,11 +305,7 @@ def resolve_data_dir(data_dir=None) -> Path | None:
 
 
 def require_data_dir(data_dir=None) -> Path:
-    """:func:`resolve_data_dir`, which must find one.
-
-    Raises:
-        LightFieldError: none named or found (:func:`data_dir_hint` says what to set).
-    """
+    """:func:`resolve_data_dir`, raising LightFieldError when none is named or found."""
     found = resolve_data_dir(data_dir)
     if found is None:
         raise LightFieldError(f"no dataset folder: {data_dir_hint()}")
@@ -346,12 +313,10 @@ def require_data_dir(data_dir=None) -> Path:
 
 
 def given_data_dir(data_dir=None) -> Path | None:
-    """The dataset root a user named: ``data_dir`` (a ``--data-dir`` flag),
-    else ``$EPI_ORM_DATA``; None when neither is set (then
-    :func:`default_data_dir` may still find one).
+    """``data_dir`` (``--data-dir``), else ``$EPI_ORM_DATA``, else None.
 
     Raises:
-        LightFieldError: the named folder does not exist; says which setting named it.
+        LightFieldError: the named folder does not exist (naming the setting).
     """
     env = os.environ.get(DATA_ENV)
     given = Path(data_dir) if data_dir else (Path(env) if env else None)
@@ -362,11 +327,7 @@ def given_data_dir(data_dir=None) -> Path | None:
 
 
 def list_scenes(data_dir) -> dict:
-    """All scene folders under an HCI root: ``{name: path}``.
-
-    A scene is a folder holding at least one ``input_CamNNN.png``; categories
-    (training, additional, stratified, test) are searched one level deep.
-    """
+    """``{name: folder}`` of the scenes (folders with views) one level under each category."""
     data_dir = Path(data_dir)
     if not data_dir.is_dir():
         raise LightFieldError(f"{data_dir}: dataset folder not found")
@@ -380,14 +341,11 @@ def list_scenes(data_dir) -> dict:
 
 
 def find_scene(name: str, data_dir) -> Path:
-    """Find a scene folder by name (``boxes`` -> ``<root>/training/boxes``).
-
-    ``name`` may also be ``category/scene``.
+    """The folder of scene ``name`` or ``category/name`` under ``root``.
 
     Raises:
-        LightFieldError: no such scene. For a benchmark scene
-            (:data:`BENCHMARK_SCENES`) the message says where it belongs and
-            where to download it; otherwise it lists the scenes found.
+        LightFieldError: no such scene (naming where a benchmark scene belongs,
+            or listing the scenes found).
     """
     data_dir = Path(data_dir)
     direct = data_dir / name

@@ -1,11 +1,6 @@
-"""HCI 4D Light Field Benchmark metrics (the benchmark's evaluation toolkit; paper Eq. 5-6).
-
-BadPix(t) = 100 * share of evaluated pixels with |d - gt| > t (strict);
-MSE*100 = 100 * mean((d - gt)^2). Evaluated pixels: the centre region without a
-15-pixel border (482x482 of 512x512), intersected with an optional mask, minus
-pixels where the estimate or the GT is NaN or infinite.
-
-The paper's numbers for comparison are in :mod:`epi_orm_keras.hci`.
+"""The HCI benchmark's metrics (paper Eq. 5-6): BadPix(t) = 100 x share of
+pixels with |d - gt| > t, MSE*100 = 100 mean((d - gt)^2), over the map less a
+15-pixel border, within an optional mask, where both are finite.
 """
 
 from __future__ import annotations
@@ -79,23 +74,13 @@ SPARSIFICATION_KEYS = ("badpix_0.07", "mse_x100")
 
 def sparsification(disp, gt, confidence, border: int = EVAL_BORDER, mask=None,
                    steps: int = 100) -> dict:
-    """The sparsification curve of a confidence map and its area against the oracle's.
-
-    Pixels are ranked by confidence (most confident first) and each figure is
-    computed on the most confident share; the oracle ranks them by their true
-    error. AUSE (area under the sparsification error) is the mean gap between
-    the two curves over the shares 1/steps, 2/steps, ..., 1, in the figure's
-    units: 0 for a confidence that ranks as the error does.
-
-    Args:
-        disp, gt, border, mask: as :func:`compute_metrics`.
-        confidence: (H, W), higher where the estimate is trusted more.
-        steps: shares on which the area is computed.
+    """A confidence map's sparsification curve: each figure on the most
+    confident shares of the pixels, against the oracle's ranking by true
+    error; AUSE is the mean gap over ``steps`` shares (0: ranks as the error).
 
     Returns:
-        ``{"fractions": SPARSIFICATION_FRACTIONS, key: [figure per fraction],
-        "oracle_" + key: [...], "ause_" + key: float}`` for each of
-        :data:`SPARSIFICATION_KEYS`.
+        ``{"fractions", key: [per fraction], "oracle_" + key: [...],
+        "ause_" + key: float}`` for each of :data:`SPARSIFICATION_KEYS`.
     """
     disp, gt, confidence = (np.asarray(a, dtype=np.float64) for a in (disp, gt, confidence))
     if not disp.shape == gt.shape == confidence.shape:

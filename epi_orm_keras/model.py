@@ -1,13 +1,8 @@
 """The EPI-ORM network (paper Sec. 3.2-3.3, Fig. 2) as a registered Keras model.
 
-:class:`EPIORM` is a functional ``keras.Model`` whose constructor arguments are
-every hyper-parameter (:class:`~epi_orm_keras.config.ModelConfig`'s fields plus
-how BN is built) and whose ``get_config`` returns them, so a ``.keras`` file
-rebuilds the same network under ``safe_mode``. Two branches (horizontal EPI
-``input_x``, vertical EPI ``input_y``, each (B, 9, 29, 3)) meet in a merge
-block that predicts the centre pixel's disparity, (B, 1, 1, 1).
-
-The authors' Keras-2 code, function by function, and where it lives here:
+Two branches (``input_x``, ``input_y``, each (B, 9, 29, 3)) meet in a merge
+block that predicts the centre pixel's disparity (B, 1, 1, 1). The authors'
+Keras-2 code, function by function:
 
 ================================  ==============================================
 original (define_epi and helpers)  this module
@@ -34,12 +29,8 @@ commented-out auxiliary heads     :func:`apply_aux_head` (``aux_heads=True``, th
                                   released three-output file)
 ================================  ==============================================
 
-Every conv block is Conv-ReLU-Conv-BN-ReLU (:func:`apply_conv_block`). Every
-weighted layer carries its original name, so the authors' weights load by name
-(:mod:`epi_orm_keras.weights`). The original's Sequential groups are flattened
-into one functional graph; what differs from the Keras-2 file layout (group
-nesting, the residual BN layers' auto-names) is written down once, in the
-docstring of :mod:`epi_orm_keras.weights`.
+Every weighted layer carries its original name, so the authors' weights load
+by name; how the Keras-2 file's layout differs is :mod:`epi_orm_keras.weights`'.
 """
 
 from __future__ import annotations
@@ -86,32 +77,26 @@ BN_MOMENTUM = 0.99
 """Keras-2 ``BatchNormalization`` defaults, which the original uses."""
 
 BN_MODES = ("layer", "frozen", "folded")
-"""How :func:`build_model` builds a block's BN: "layer", Keras'
-``BatchNormalization`` (the default); "frozen", the same layer not trainable,
-so that it runs in inference mode in training too and its statistics, scale
-and offset stay as loaded (fine-tuning: ``train.py --freeze-bn``, test-time
-adaptation); or "folded", left out (folded into the convolution
-before it by :func:`fold_batch_norm`)."""
+"""How a block's BN is built: "layer", Keras' BN; "frozen", the same not
+trainable, so inference mode in training too (fine-tuning, ``--freeze-bn``);
+"folded", absent (:func:`inference.fold_batch_norm` fills the convolution)."""
+
 
 def apply_conv_block(x, filters: int, kernel, names, initializer="glorot_uniform",
                      batch_norm="layer"):
-    """Conv-ReLU-Conv-BN-ReLU (the paper's convolutional block).
+    """Conv-ReLU-Conv-BN-ReLU, 'valid' padding (the paper's convolutional block).
 
     Args:
-        x: (B, h, w, C) tensor.
+        x: (B, h, w, C).
         filters: output channels.
-        kernel: (kh, kw), (2, 2) or (1, 2); 'valid' padding, stride 1.
+        kernel: (kh, kw), (2, 2) or (1, 2).
         names: (conv1, relu1, conv2, bn, relu2) layer names.
-        initializer: kernel and bias initialiser of both convolutions
-            (default: Keras' glorot_uniform kernels, zero biases).
-        batch_norm: one of :data:`BN_MODES`, or a mapping from BN layer name
-            to mode (names not in it: "layer"): "layer" (the trained network,
-            Keras' BN layer), "frozen" (the same, not trainable) or
-            "folded" (no BN layer: an inference graph whose BN is folded into
-            ``conv2`` by :func:`fold_batch_norm`).
+        initializer: None-argument initialiser factory of both convolutions'
+            kernels and biases; "glorot_uniform": Keras' defaults.
+        batch_norm: a :data:`BN_MODES` entry, or ``{BN name: mode}`` ("layer" elsewhere).
 
     Returns:
-        (B, h - kh*2 + 2, w - kw*2 + 2, filters).
+        (B, h - 2 kh + 2, w - 2 kw + 2, filters).
     """
     conv1, relu1, conv2, bn, relu2 = names
     mode = batch_norm.get(bn, "layer") if isinstance(batch_norm, Mapping) else batch_norm
@@ -129,16 +114,11 @@ def apply_conv_block(x, filters: int, kernel, names, initializer="glorot_uniform
 
 
 def apply_orm(x, filters: int, name: str, crop_centre_row: bool):
-    """Oriented Relation Module (Sec. 3.3): two 1x1 projections and the relation.
-
-    Args:
-        x: (B, h, w, C).
-        filters: channels of the 1x1 projections.
-        name: original name suffix (``input_x``, ``input_x_mid``, ...).
-        crop_centre_row: True for the first ORM (centre-row relations).
+    """Oriented Relation Module (Sec. 3.3) on (B, h, w, C): two 1x1 projections
+    and :class:`layers.OrientedRelation`, named ``ORM_*_<name>``.
 
     Returns:
-        (B, h, w, C + w) if cropping else (B, h, w, C + h*w).
+        (B, h, w, C + w) with ``crop_centre_row`` (the first ORM), else (B, h, w, C + h w).
     """
     u = keras.layers.Conv2D(filters, 1, kernel_initializer=_orm_init(),
                             bias_initializer=_orm_init(), name=f"ORM_1x1_1_{name}")(x)
@@ -182,8 +162,7 @@ def apply_residual_module(x, filters: int, blocks: int, prefix: str, batch_norm=
 
 
 def apply_aux_head(x, filters: int, names, batch_norm="layer"):
-    """Auxiliary head of the released three-output model, on the first ORM output:
-    two 1x2 conv blocks' worth of layers ending in one channel, (B, h, w-4, 1)."""
+    """Auxiliary head of the released three-output model on the first ORM output: (B, h, w - 4, 1)."""
     conv1, relu1, conv2, bn, relu2, conv3, relu3, out = names
     x = apply_conv_block(x, filters, (1, 2), (conv1, relu1, conv2, bn, relu2),
                          initializer=_orm_init, batch_norm=batch_norm)
@@ -195,11 +174,7 @@ def apply_aux_head(x, filters: int, names, batch_norm="layer"):
 
 
 def apply_branch(x, cfg: ModelConfig, names: BranchNames, batch_norm="layer"):
-    """One branch from its input patch to the residual module's output (B, 1, 3, f).
-
-    Returns:
-        (features, first ORM output or None).
-    """
+    """(features (B, 1, 3, f), first ORM output or None) of one branch."""
     first = None
     if cfg.use_orm:
         x = first = apply_orm(x, cfg.filters, names.input, crop_centre_row=True)
@@ -224,32 +199,21 @@ def _normalise_batch_norm(batch_norm):
 
 @keras.saving.register_keras_serializable(package="epi_orm")
 class EPIORM(keras.Model):
-    """EPI-ORM (the authors' ``define_epi``), a functional model configured by its arguments.
+    """EPI-ORM (the authors' ``define_epi``); ``get_config`` holds every argument.
 
     Args:
         n_views, patch_width, channels, filters, use_orm, aux_heads,
-        layer2_blocks, mid_blocks, res_blocks, input_y_order: the fields of
-            :class:`~epi_orm_keras.config.ModelConfig` (validated there); the
-            defaults are the paper's network (2,387,201 parameters).
-        batch_norm: how each block's BN is built, one of :data:`BN_MODES` or a
-            mapping from BN layer name to mode (names not in it: "layer"):
-            "layer" (Keras' BN, the trained network), "frozen" (the same, not
-            trainable: inference mode in training) or "folded" (no BN layer: an inference graph
-            that :func:`fold_batch_norm` fills).
-        dtype: the Keras dtype policy of its layers, e.g. "mixed_bfloat16"
-            (:func:`runtime.dtype_policy_name`); None: the global policy at
-            construction. Saved in ``get_config``; files written before it was
-            hold none and load in the global policy.
+        layer2_blocks, mid_blocks, res_blocks, input_y_order:
+            :class:`~epi_orm_keras.config.ModelConfig`'s fields; the defaults
+            are the paper's network (2,387,201 parameters).
+        batch_norm: a :data:`BN_MODES` entry, or ``{BN name: mode}``.
+        dtype: the layers' dtype policy (e.g. "mixed_bfloat16"); None: the
+            global policy.
         **kwargs: ``name`` (default "epi_orm"), ``trainable``.
 
     Inputs ``input_x``, ``input_y``: (B, n_views, patch_width, channels).
-    Output ``loss_output``: (B, 1, 1, 1), float32 under any dtype policy; with
-    ``aux_heads`` the outputs are [aux_x (B, 9, 25, 1), aux_y (B, 9, 25, 1),
-    disparity (B, 1, 1, 1)].
-
-    ``get_config()`` holds every argument, so ``keras.saving.load_model``
-    rebuilds the same graph; :attr:`model_config` is the same as a
-    :class:`ModelConfig`.
+    Output: (B, 1, 1, 1) float32 under any policy; with ``aux_heads``
+    [aux_x (B, 9, 25, 1), aux_y (B, 9, 25, 1), disparity].
     """
 
     # Defaults are ModelConfig's (a dataclass field's default is its class attribute).
@@ -300,11 +264,9 @@ class EPIORM(keras.Model):
         return inputs, outputs
 
     input_loss = None
-    """A loss of the inputs as well as the labels, ``input_loss(x, y, y_pred) -> (B,)``
-    (a study's, e.g. the photometric loss of ``experiments/photometric``, set by
-    ``optimizer.compile_model`` from ``training.TrainingHooks``), which
-    :meth:`compute_loss` uses in place of the compiled loss; None (the
-    default): the compiled loss. Not saved."""
+    """``input_loss(x, y, y_pred) -> (B,)``, a study's loss of the inputs used
+    by :meth:`compute_loss` in place of the compiled one (set by
+    ``optimizer.compile_model``); not saved."""
 
     def compute_loss(self, x=None, y=None, y_pred=None, sample_weight=None, training=True):
         """Keras' ``compute_loss``, or the mean of :attr:`input_loss` when one is set."""
@@ -323,8 +285,7 @@ class EPIORM(keras.Model):
 
     @property
     def policy(self) -> str:
-        """The dtype policy its layers compute in ("float32", "mixed_bfloat16"; the
-        output layer float32 in any)."""
+        """The layers' dtype policy (the output layer is float32 in any)."""
         return self._policy
 
     @property
@@ -344,8 +305,7 @@ class EPIORM(keras.Model):
 
     @classmethod
     def from_preset(cls, preset: str = "epi_orm_hci") -> "EPIORM":
-        """The model of a bundled preset name or a preset folder (:mod:`presets`),
-        as keras-hub's ``from_preset``.
+        """The model of a bundled preset name or a preset folder, as keras-hub's.
 
         Raises:
             PresetError: an unknown name, or a folder that is not a preset.
@@ -372,11 +332,10 @@ def weighted_layer_names(model: keras.Model) -> list[str]:
 
 
 def config_from_model(model: keras.Model) -> ModelConfig:
-    """The :class:`ModelConfig` of an :class:`EPIORM` model.
+    """The :class:`ModelConfig` of an :class:`EPIORM`.
 
     Raises:
-        TypeError: ``model`` is not an :class:`EPIORM` (e.g. a plain functional
-            model); the message names its class.
+        TypeError: ``model`` is not an :class:`EPIORM`.
     """
     if not isinstance(model, EPIORM):
         raise TypeError(f"model {model.name!r} is a {type(model).__name__}, not an EPIORM; "

@@ -17,16 +17,9 @@ from .model import EPIORM
 
 @dataclasses.dataclass(frozen=True)
 class Prediction:
-    """What :func:`predict` returns.
-
-    Attributes:
-        disparity: float32 (H, W), pixels of the centre view (HCI sign convention).
-        confidence: float32 (H, W) in (0, 1] with ``tta``
-            (:func:`inference.tta_confidence`), else None.
-        seconds: the prediction's wall time (patches and network).
-        precision: "fp32" or "bf16", as computed.
-        precision_reason: why that precision.
-    """
+    """:func:`predict`'s result: the centre view's float32 (H, W) ``disparity``
+    (px, HCI sign), its ``confidence`` in (0, 1] under ``tta`` (else None),
+    the wall ``seconds``, and the ``precision`` computed in and why."""
 
     disparity: np.ndarray
     confidence: np.ndarray | None
@@ -40,18 +33,13 @@ def predict(model: keras.Model, light_field, tta: bool = False, precision: str =
     """Predict the disparity map of one light field.
 
     Args:
-        model: an :class:`~epi_orm_keras.model.EPIORM`, e.g. from
-            :func:`epi_orm_keras.load`; it carries its ``input_y`` view order.
-        light_field: a :class:`~epi_orm_keras.lightfield.LightField`, or the
-            path of an HCI scene folder or a capture folder (``NNNN_RR_CC.png``).
-        tta: the median of the 8 symmetric copies (8x the time) and a confidence map.
-        precision: "auto" (bf16 where the machine computes it natively,
-            :func:`runtime.resolve_precision`), "fp32" or "bf16".
+        model: an :class:`~epi_orm_keras.model.EPIORM` (:func:`epi_orm_keras.load`).
+        light_field: a :class:`~epi_orm_keras.lightfield.LightField`, or an
+            HCI scene or capture folder.
+        tta: the median of the 8 symmetric copies (8x the time) and a confidence.
+        precision: "auto" (:func:`runtime.resolve_precision`), "fp32" or "bf16".
         batch_size: model batch.
-        progress: show a progress bar.
-
-    Returns:
-        A :class:`Prediction`.
+        progress: a progress bar.
 
     Raises:
         LightFieldError: the folder is missing or malformed.

@@ -31,10 +31,7 @@ def preset_names() -> list[str]:
 
 
 def preset_folder(name_or_path) -> Path | None:
-    """The folder of a preset name or preset folder; None for anything else
-    (a model file).
-
-    An existing path wins over a preset of the same name.
+    """The folder of a preset name or folder (an existing path wins), else None.
 
     Raises:
         PresetError: a folder without ``config.json`` and ``model.weights.h5``.
@@ -73,14 +70,10 @@ def read_metadata(name_or_path) -> dict:
 
 
 def load_preset(folder, cls=None):
-    """The model of a preset folder (with its weights).
-
-    Args:
-        folder: the preset folder.
-        cls: the class the model must be (the caller's :class:`~epi_orm_keras.model.EPIORM`).
+    """The ``cls`` model of a preset folder, with its weights.
 
     Raises:
-        PresetError: the config is not a model of ``cls``, or the weights do not fit it.
+        PresetError: the config is not a ``cls``, or the weights do not fit it.
     """
     import keras
 
@@ -102,15 +95,8 @@ def load_preset(folder, cls=None):
 
 
 def save_preset(model, folder, metadata: dict | None = None) -> Path:
-    """Write ``model`` as a preset folder (all three files, or none).
-
-    Args:
-        model: an :class:`~epi_orm_keras.model.EPIORM`.
-        folder: a new folder (an existing non-empty one is refused).
-        metadata: facts stored in ``metadata.json`` beside the versions and date.
-
-    Returns:
-        ``folder``.
+    """Write ``model`` as the new preset ``folder`` (all three files or none),
+    ``metadata`` stored beside the versions and date; returns ``folder``.
 
     Raises:
         FileExistsError: ``folder`` exists and is not empty.

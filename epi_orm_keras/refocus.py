@@ -1,10 +1,7 @@
-"""EPI refocusing (EPIR, paper Sec. 3.4, Eq. 3-4) and disparity warping.
-
-Convention, measured on cotton's GT (README "Conventions"): with d the
-centre-view disparity at (y, x), ``view[r, c](y - d*(r-4), x - d*(c-4)) == centre(y, x)``. Refocusing by alpha,
-``L'[r, c](y, x) = L[r, c](y - alpha*(r-4), x - alpha*(c-4))``, turns every
-disparity d into d - alpha. Sampling is bilinear with clamped edges, as in the
-original's MATLAB/C augmentation.
+"""EPI refocusing (EPIR, paper Sec. 3.4, Eq. 3-4):
+``L'[r, c](y, x) = L[r, c](y - alpha (r-4), x - alpha (c-4))`` turns every
+disparity d into d - alpha (README "Conventions"); bilinear with clamped
+edges, as the original's MATLAB augmentation.
 """
 
 from __future__ import annotations
@@ -16,15 +13,8 @@ from .lightfield import LightField
 
 
 def sample_bilinear(image: np.ndarray, ys: np.ndarray, xs: np.ndarray) -> np.ndarray:
-    """Sample an image at real-valued coordinates, bilinear, edges clamped.
-
-    Args:
-        image: (H, W) or (H, W, C).
-        ys, xs: float arrays of one shape S (row and column coordinates).
-
-    Returns:
-        float32 array S (+ (C,)).
-    """
+    """(H, W[, C]) ``image`` sampled bilinearly, edges clamped, at float
+    coordinates of shape S: float32 S (+ (C,))."""
     height, width = image.shape[:2]
     ys = np.clip(np.asarray(ys, dtype=np.float32), 0, height - 1)
     xs = np.clip(np.asarray(xs, dtype=np.float32), 0, width - 1)
@@ -43,18 +33,8 @@ def sample_bilinear(image: np.ndarray, ys: np.ndarray, xs: np.ndarray) -> np.nda
 
 
 def shift_view(image: np.ndarray, dy: float, dx: float) -> np.ndarray:
-    """``out(y, x) = image(y + dy, x + dx)``: a constant sub-pixel shift.
-
-    Separable bilinear interpolation with clamped edges (cheaper than
-    :func:`sample_bilinear` for a constant shift, same numbers).
-
-    Args:
-        image: (H, W, C) grey levels.
-        dy, dx: shift in pixels.
-
-    Returns:
-        float32 (H, W, C).
-    """
+    """float32 ``out(y, x) = image(y + dy, x + dx)``: :func:`sample_bilinear`'s
+    numbers for a constant shift, separably and cheaper."""
     img = image.astype(np.float32, copy=False)
     for axis, shift in ((0, dy), (1, dx)):
         size = img.shape[axis]
@@ -70,16 +50,8 @@ def shift_view(image: np.ndarray, dy: float, dx: float) -> np.ndarray:
 
 
 def refocus_views(views: dict, alpha: float, centre: int = CENTRE_VIEW) -> dict:
-    """Refocus views by alpha (Eq. 4): disparity d becomes d - alpha.
-
-    Args:
-        views: ``{(row, col): (H, W, C) array}``.
-        alpha: refocus shift in pixels per view step.
-        centre: index of the centre view (4).
-
-    Returns:
-        ``{(row, col): float32 (H, W, C)}`` in grey levels (not rounded).
-    """
+    """``{(row, col): float32 (H, W, C)}``, the views refocused by ``alpha``
+    px per view step (Eq. 4), not rounded."""
     return {(r, c): shift_view(img, -alpha * (r - centre), -alpha * (c - centre))
             for (r, c), img in views.items()}
 
@@ -93,17 +65,8 @@ def refocus_light_field(lf: LightField, alpha: float) -> LightField:
 
 
 def refocus_schedule(disp_min: float, disp_max: float, n_levels: int) -> np.ndarray:
-    """The paper's refocus levels: n alphas evenly spaced across the disparity range.
-
-    Args:
-        disp_min, disp_max: the scene's disparity range (parameters.cfg or GT).
-        n_levels: number of refocused copies (paper: 8); 0 turns EPIR off and
-            returns the single level alpha = 0 (the unrefocused scene); 1
-            gives alpha = 0 as well.
-
-    Returns:
-        float64 array (max(n_levels, 1),) of alphas.
-    """
+    """float64 (max(n_levels, 1),): ``n_levels`` alphas evenly across the
+    disparity range (the paper's 8); 0 or 1 level: alpha 0 alone (EPIR off)."""
     if n_levels < 0:
         raise ValueError(f"n_levels must be >= 0, got {n_levels}")
     if disp_max < disp_min:
@@ -115,19 +78,8 @@ def refocus_schedule(disp_min: float, disp_max: float, n_levels: int) -> np.ndar
 
 def warp_to_centre(view: np.ndarray, disparity: np.ndarray, row: int, col: int,
                    centre: int = CENTRE_VIEW) -> np.ndarray:
-    """Warp a side view into the centre view with a centre-view disparity map.
-
-    ``out(y, x) = view(y - d(y, x)*(row-4), x - d(y, x)*(col-4))``, which equals
-    the centre view wherever the scene point is visible in both.
-
-    Args:
-        view: (H, W, C) view (row, col).
-        disparity: (H, W) centre-view disparity.
-        row, col: the view's angular position.
-
-    Returns:
-        float32 (H, W, C).
-    """
+    """float32 ``view(y - d (row-4), x - d (col-4))`` for a centre-view
+    disparity map d: the centre view wherever the point is visible in both."""
     height, width = disparity.shape
     yy, xx = np.meshgrid(np.arange(height, dtype=np.float32), np.arange(width, dtype=np.float32),
                          indexing="ij")

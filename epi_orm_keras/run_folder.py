@@ -1,21 +1,10 @@
-"""A training run folder: its files, checkpoints, the resume point and log.csv
-(the callbacks that write them during ``fit``: :mod:`epi_orm_keras.callbacks`).
-
-A run folder holds: ``config.json`` (the resolved :class:`config.TrainConfig`,
-the run's id and, for a study's run, the study's name), ``.lock`` (held while
-a process trains there, :mod:`epi_orm_keras.locks`; it stays, empty), ``log.csv`` (``keras.callbacks.CSVLogger``: one row per
-epoch, Keras' 0-based epoch index), ``progress.png``, ``best.keras`` (best
-validation BadPix 0.07), ``last.keras`` and ``ckpt-<step>/`` (``model.keras``
-with the optimizer state, ``state.json`` with step, epoch, best score, run id
-and the running loss of a partial epoch), written every ``checkpoint_every``
-steps, at every epoch end and when SIGTERM/SIGINT stops the run.
-
-A run folder is never clobbered: starting in a folder that holds a run needs
-``resume=True`` (continue it) or ``overwrite=True`` (delete it first);
-resuming takes the newest complete checkpoint of the folder's run, falling
-back to older ones; only that run's checkpoints are pruned, by step number.
-Every file is written to a temporary name and renamed into place, except
-log.csv, which Keras appends to and a resume truncates to the checkpoint.
+"""A training run folder: ``config.json`` (the :class:`config.TrainConfig`, run
+id, study), ``.lock``, ``log.csv`` (one row per epoch), ``progress.png``,
+``best.keras``, ``last.keras`` and ``ckpt-<step>/`` (``model.keras`` with the
+optimizer state, ``state.json``). A folder holding a run is never clobbered:
+it is resumed or, on request, overwritten; only its own run's checkpoints are
+pruned. Every file is written atomically but log.csv, which Keras appends to
+and a resume truncates.
 """
 
 from __future__ import annotations
@@ -69,8 +58,7 @@ def read_checkpoint_state(ckpt: Path) -> dict:
     """The run state of a checkpoint folder.
 
     Raises:
-        RunFolderError: ``state.json`` or ``model.keras`` missing, or the state
-            unreadable; the message says which.
+        RunFolderError: ``state.json`` or ``model.keras`` missing, or unreadable.
     """
     state_file, model_file = ckpt / "state.json", ckpt / "model.keras"
     if not state_file.is_file():
@@ -130,12 +118,7 @@ def run_id_of_folder(run_dir: Path) -> str | None:
 
 
 def model_bytes(model: keras.Model, folder: Path) -> bytes:
-    """``model`` as the bytes of a ``.keras`` file (weights and optimizer
-    state), saved through a temporary folder in ``folder``.
-
-    Raises:
-        OSError: the save failed; the message names ``folder``.
-    """
+    """``model`` as ``.keras`` bytes (with the optimizer state), saved through ``folder``."""
     import tempfile
 
     try:
@@ -149,16 +132,12 @@ def model_bytes(model: keras.Model, folder: Path) -> bytes:
 
 def save_checkpoint(run_dir: Path, model: keras.Model, state: dict,
                     payload: bytes | None = None, keep: int = KEEP_CHECKPOINTS) -> Path:
-    """Model (weights + optimizer state) and run state, atomically (folder
-    rename); then prune this run's older checkpoints to the newest ``keep``
-    by step number. Checkpoints of another run id are never touched.
-
-    Args:
-        payload: :func:`model_bytes` of ``model`` made just now (saves a
-            second serialisation), or None.
+    """Write the model (optimizer included) and run state as one checkpoint
+    folder, atomically, then prune this run's checkpoints to the newest
+    ``keep``; ``payload``: :func:`model_bytes` of ``model`` when already made.
 
     Raises:
-        OSError: a write failed; the message names the checkpoint folder.
+        OSError: a write failed (naming the checkpoint folder).
     """
     final = run_dir / f"ckpt-{state['step']:09d}"
     tmp = run_dir / f".ckpt-{state['step']:09d}.tmp"
@@ -191,8 +170,8 @@ def save_checkpoint(run_dir: Path, model: keras.Model, state: dict,
 
 
 def resume_point(run_dir: Path, log):
-    """The newest complete checkpoint of the folder's run: (path, state, model)
-    or None when the folder holds no run at all.
+    """(path, state, model) of the run's newest checkpoint that loads, or None
+    without a run.
 
     Raises:
         RunFolderError: the folder holds a run but no checkpoint of it loads.

@@ -81,16 +81,11 @@ def _gpu_bf16() -> str | None:
 
 
 def resolve_precision(precision: str) -> tuple[str, str]:
-    """The precision to compute in, and why.
+    """(``"fp32"`` or ``"bf16"``, the reason in words) for ``precision``.
 
-    ``auto`` is bf16 where matrix units compute bf16 natively (a GPU of
-    compute capability >= 8.0, or a CPU with AMX-BF16 or AVX512-BF16), fp32
-    elsewhere: without them bf16 is emulated and training runs an order of
-    magnitude slower than fp32 (benchmarks/RESULTS.md). Call it after
-    :func:`select_backend`.
-
-    Returns:
-        (``"fp32"`` or ``"bf16"``, the reason in words).
+    ``auto`` is bf16 where matrix units compute it natively (a GPU of compute
+    capability >= 8.0, AMX-BF16 or AVX512-BF16), fp32 elsewhere, where bf16
+    is emulated an order of magnitude slower (benchmarks/RESULTS.md).
 
     Raises:
         RuntimeSettingError: an unknown precision.
@@ -168,14 +163,10 @@ def quiet_import(backend: str) -> None:
 
 
 def dtype_policy_name(precision: str) -> str:
-    """The Keras dtype policy of a precision: ``fp32`` -> "float32", ``bf16`` ->
-    "mixed_bfloat16" (bf16 compute, fp32 weights; the model's output layer
-    stays float32). Models take it as their ``dtype``
-    (:class:`~epi_orm_keras.model.EPIORM`); no global policy is changed.
+    """A model's ``dtype`` policy: "float32" for fp32, "mixed_bfloat16" for bf16.
 
     Raises:
-        RuntimeSettingError: an unknown precision, or "auto" (resolve it
-            first: :func:`resolve_precision`).
+        RuntimeSettingError: an unknown precision, or an unresolved "auto".
     """
     if precision not in ("fp32", "bf16"):
         raise RuntimeSettingError(f"precision {precision!r} has no dtype policy; give fp32 or "
@@ -200,9 +191,8 @@ def dtype_policy_scope(name: str | None):
 
 
 def distribution_scope(distribute: bool):
-    """Context in which to build a model: MirroredStrategy (TensorFlow) or a
-    DataParallel distribution (JAX) over all local devices when
-    ``distribute`` (train.py --distribute), else a no-op.
+    """With ``distribute``, MirroredStrategy (TensorFlow) or DataParallel
+    (JAX) over all local devices; else nothing.
 
     Raises:
         RuntimeSettingError: ``distribute`` under another backend.
@@ -253,12 +243,8 @@ def available_memory() -> int | None:
 
 
 def check_memory(need: float, what: str, advice: str) -> None:
-    """Refuse work whose estimated memory exceeds what is available.
-
-    Raises:
-        RuntimeSettingError: ``need`` bytes over the available memory; the
-            message gives both, ``what`` needs them, and ``advice``.
-    """
+    """Raise RuntimeSettingError, naming ``what`` and ``advice``, when ``need``
+    bytes exceed the available memory."""
     free = available_memory()
     if free is not None and need > free:
         raise RuntimeSettingError(f"{what} needs about {need / 2**30:,.1f} GiB of memory and "

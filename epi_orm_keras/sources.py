@@ -208,3 +208,26 @@ def holdout_split(height: int, holdout_rows: int, margin: int, scene="scene"):
         raise CacheError(f"{scene}: holdout_rows {holdout_rows} of {height} rows leaves no patch "
                          f"centre in the training or the held-out part (margin {margin})")
     return train_rows, held_rows
+
+
+def expected_bytes(settings: CacheSettings, real: dict) -> int:
+    """About how many bytes the cache of ``settings`` and training scenes ``real`` takes."""
+    margin = settings.margin
+    levels = max(settings.refocus, 1)
+
+    def level(height, width):
+        return 2 * 9 * (height + 2 * margin) * (width + 2 * margin) * 3 + 4 * height * width
+
+    def size_of(folder):
+        params = (formats.read_parameters(folder / CFG_FILE)
+                  if (folder / CFG_FILE).is_file() else formats.SceneParameters())
+        return (params.image_resolution_y_px or 512, params.image_resolution_x_px or 512)
+
+    synthetic_size = tuple(settings.synthetic_size)
+    total = sum(levels * level(*size_of(Path(scene))) for scene in real)
+    total += settings.synthetic * levels * level(*synthetic_size)
+    total += sum(level(*synthetic_size) for name in settings.val_scenes if name == "synthetic")
+    total += sum(level(512, 512) for name in settings.val_scenes if name != "synthetic")
+    total += sum(level(*size_of(Path(scene))) for scene in real
+                 if Path(scene).name in settings.holdout_scenes)
+    return int(total * 1.02) + 2**20                 # HDF5's chunk index and attributes

@@ -1,21 +1,8 @@
-"""The 8 disparity-preserving symmetries of a light field and of EPI patch
-pairs (test-time symmetries, ``evaluate.py --tta``; a deviation from the
-paper, which predicts once).
-
-Geometric ones change the light field in a way that keeps every centre-view
-disparity (with the benchmark's convention
-``view[r, c](y - d (r - c0), x - d (c - c0)) == centre(y, x)``):
-
-* :func:`mirror`: left-right flip of every view with the view columns
-  reversed, ``L'[r, c](y, x) = L[r, G-1-c](y, W-1-x)``;
-* :func:`flip`: the same upside down, ``L'[r, c](y, x) = L[G-1-r, c](H-1-y, x)``;
-* :func:`transpose`: ``L'[r, c](y, x) = L[c, r](x, y)``.
-
-On patch pairs (``input_x`` left view first, ``input_y`` top view first) each
-is a re-indexing (:func:`mirror_patches` ...): the patch pair of the
-transformed light field at the transformed pixel equals the transformed patch
-pair. Their products are the 8 symmetries of :data:`SYMMETRIES`
-(:func:`apply_symmetry`), over which inference takes the median.
+"""The 8 disparity-preserving symmetries of a light field and of its patch
+pairs (``--tta``, a deviation: the paper predicts once): products of
+:func:`mirror` ``L[r, G-1-c](y, W-1-x)``, :func:`flip` ``L[G-1-r, c](H-1-y, x)``
+and :func:`transpose` ``L[c, r](x, y)``. On patch pairs (training order) each
+is a re-indexing equal to the pair of the transformed light field.
 """
 
 from __future__ import annotations
@@ -79,17 +66,9 @@ def symmetry_name(symmetry) -> str:
 
 
 def apply_symmetry(px, py, symmetry):
-    """The patch pair of a symmetric copy of the light field at the image of
-    the pixel (:func:`mirror_patches`, :func:`flip_patches`,
-    :func:`transpose_patches`): it has the same disparity as (px, py).
-
-    Args:
-        px, py: (B, V, W, C) patches, ``input_y`` top view first.
-        symmetry: (mirror, flip, transpose) flags, one of :data:`SYMMETRIES`.
-
-    Returns:
-        (px, py) of the transformed light field, views of the inputs.
-    """
+    """(px, py) of the symmetric copy ``symmetry`` (mirror, flip, transpose
+    flags) at the pixel's image: the same disparity; views of the (B, V, W, C)
+    inputs, ``py`` top view first."""
     do_mirror, do_flip, do_transpose = symmetry
     if do_mirror:
         px, py = mirror_patches(px, py)

@@ -1,19 +1,12 @@
-"""Synthetic light fields with exactly known disparity.
+"""Synthetic light fields with exactly known disparity: textured planes
+``d(y0, x0) = a + b y0 + c x0`` over centre-view supports in front of a
+background plane, the nearest (largest d) visible.
 
-A scene is a stack of textured planes in *disparity space*: plane k has
-centre-view disparity ``d_k(y0, x0) = a_k + b_k*y0 + c_k*x0`` over a support
-region (ellipse or rotated rectangle) of the centre view; a background plane
-covers everything. Larger disparity is nearer (the HCI convention, README "Conventions"), so each
-view pixel shows the plane of largest disparity that covers it.
-
-Views are rendered by exact backward ray casting with the HCI convention
-``view[r, c](y - d*(r-4), x - d*(c-4)) == centre(y, x)``: for view pixel (y, x),
-``d = (a + b*y + c*x) / (1 - b*(r-4) - c*(c_-4))`` solves the plane equation
-at the centre-view position ``(y0, x0) = (y + d*(r-4), x + d*(c-4))``, where the
-plane's texture is looked up. The GT is the centre view's disparity; the
-``occlusion`` mask marks centre pixels whose correspondence in some view is
-hidden by another plane, falls out of the frame, or lies within one pixel
-(bilinear reach) of another plane there.
+Views are ray cast backwards under the HCI convention (README "Conventions"):
+for view pixel (y, x) of view (r, c), ``d = (a + b y + c x) / (1 - b (r-4) -
+c (c_-4))`` solves the plane at the centre-view point where its texture is
+read. The ``occlusion`` mask marks centre pixels hidden, out of frame, or
+within a pixel of another plane in some view.
 """
 
 from __future__ import annotations
@@ -30,19 +23,10 @@ from .refocus import sample_bilinear
 
 @dataclasses.dataclass(frozen=True)
 class SyntheticConfig:
-    """Settings of :func:`generate_light_field`.
-
-    Attributes:
-        height, width: view size in pixels (512 x 512 like HCI).
-        n_planes: foreground planes in front of the background.
-        disp_min, disp_max: every GT disparity lies inside this range.
-        slanted_fraction: share of planes with a disparity gradient.
-        max_slope: largest |disparity change| across the whole view per
-            slanted plane, in pixels.
-        min_size, max_size: support sizes (pixels) of foreground planes.
-        views: ``"cross"`` (17 views) or ``"all"`` (81).
-        texture_octaves: value-noise scales (pixels) of procedural textures.
-    """
+    """Settings of :func:`generate_light_field`: view size, foreground planes,
+    the GT's range, the share of slanted planes and their largest disparity
+    change across the view, support sizes, "cross" or "all" views, and the
+    procedural textures' noise scales (px)."""
 
     height: int = 512
     width: int = 512
@@ -67,15 +51,9 @@ class SyntheticConfig:
 
 @dataclasses.dataclass(frozen=True)
 class Plane:
-    """One textured plane. ``d = a + b*y0 + c*x0`` in centre-view pixels.
-
-    Attributes:
-        a, b, c: disparity plane coefficients.
-        shape: ``"all"``, ``"ellipse"`` or ``"rect"``.
-        cy, cx, ry, rx, angle: support centre, half sizes and rotation (rad).
-        texture: float32 (Ht, Wt, 3) grey levels.
-        tex_scale, tex_oy, tex_ox: texture coordinate = (y0*scale + oy, x0*scale + ox).
-    """
+    """One plane ``d = a + b y0 + c x0``: its support (``shape`` "all",
+    "ellipse" or "rect", centre, half sizes, rotation) and float32 (Ht, Wt, 3)
+    ``texture`` read at (y0 scale + oy, x0 scale + ox)."""
 
     a: float
     b: float
@@ -105,11 +83,8 @@ class Plane:
 
 def procedural_texture(rng: np.random.Generator, height: int, width: int,
                        octaves=(2, 4, 8, 16, 32, 64)) -> np.ndarray:
-    """Coloured multi-scale value noise, float32 (height, width, 3) in [0, 255].
-
-    Each octave is a random grid with the given cell size, upsampled
-    bilinearly; coarser octaves weigh more (1/f-like), as natural images do.
-    """
+    """Coloured value noise, float32 (height, width, 3) in [0, 255]; coarser
+    octaves weigh more (1/f-like, as natural images)."""
     out = np.zeros((height, width, 3), dtype=np.float32)
     yy, xx = np.meshgrid(np.arange(height, dtype=np.float32), np.arange(width, dtype=np.float32),
                          indexing="ij")
@@ -159,11 +134,7 @@ def _random_plane(rng, cfg: SyntheticConfig, textures, disp_low: float, backgrou
 
 
 def random_planes(rng: np.random.Generator, cfg: SyntheticConfig, textures=None) -> list:
-    """A background plane and ``cfg.n_planes`` foreground planes.
-
-    The background takes the lower part of the range so that foreground
-    planes are mostly in front of it; slanted planes may still intersect.
-    """
+    """A background plane (low in the range, so mostly behind) and ``cfg.n_planes`` foreground planes."""
     split = cfg.disp_min + 0.35 * (cfg.disp_max - cfg.disp_min)
     bg_cfg = dataclasses.replace(cfg, disp_max=split)
     planes = [_random_plane(rng, bg_cfg, textures, cfg.disp_min, background=True)]
@@ -210,20 +181,9 @@ def render_view(planes, height: int, width: int, dr: int, dc: int):
 
 def generate_light_field(seed=0, cfg: SyntheticConfig = SyntheticConfig(), textures=None,
                          name: str | None = None) -> LightField:
-    """Render a seeded synthetic light field with exact GT disparity.
-
-    Args:
-        seed: int seed or an ``np.random.Generator``.
-        cfg: :class:`SyntheticConfig`.
-        textures: optional list of (H, W, 3) images (e.g. centre views of the
-            no-GT scenes) used instead of procedural textures.
-        name: scene name (default ``synthetic_<seed>``).
-
-    Returns:
-        :class:`~epi_orm_keras.lightfield.LightField` with the 17 cross views (or 81),
-        ``gt_disp`` float32 (H, W), ``masks["occlusion"]`` bool (H, W) and
-        ``params.disp_min/disp_max`` set to the GT's range.
-    """
+    """A seeded synthetic :class:`~epi_orm_keras.lightfield.LightField` with
+    exact float32 ``gt_disp``, ``masks["occlusion"]`` and the GT's range in
+    ``params``; ``textures``: (H, W, 3) images to use instead of procedural ones."""
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     planes = random_planes(rng, cfg, textures)
     centre = GRID // 2

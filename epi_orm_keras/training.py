@@ -1,20 +1,7 @@
-"""The paper's training recipe through ``model.fit`` (the authors' training
-script; paper Sec. 4.1).
-
-RMSprop (lr 1e-4), MAE loss, batch 128, 5,000 steps per epoch, a fresh random
-batch per step from the offline cache (:mod:`epi_orm_keras.cache`,
-:class:`sampling.PatchDataset`), validation after every epoch
-(:mod:`epi_orm_keras.validation`), the best-by-BadPix-0.07 model kept, in a
-run folder (:mod:`epi_orm_keras.run_folder`). One deviation: before each
-validation the BN statistics are recomputed over ``bn_batches`` training
-batches with the weights fixed (0 keeps the original's moving averages).
-
-The loop is Keras' own: :func:`train` builds the callbacks and calls
-``model.fit``; a caller adds its own ``keras.callbacks.Callback`` objects
-(TensorBoard, ...) through ``train(..., callbacks=[...])``. They see the
-validation figures as ``val_*`` in the epoch logs. A study changes training
-only from above, through :class:`TrainingHooks` (a batch transform, an input
-loss) and the cache's ``extra_scenes`` (sources with a partial or no GT).
+"""The paper's training recipe (Sec. 4.1) through ``model.fit``: RMSprop,
+MAE, batch 128, fresh batches from the patch cache, validation after every
+epoch, the best model by BadPix 0.07 kept in a run folder. A study changes
+it only from above, through :class:`TrainingHooks`.
 """
 
 from __future__ import annotations
@@ -32,7 +19,7 @@ import numpy as np
 
 from . import cache as cache_lib
 from . import hci, locks, runtime
-from .config import CacheSettings, ModelConfig, TrainConfig, TrainConfigError
+from .config import JIT_COMPILE, CacheSettings, ModelConfig, TrainConfig, TrainConfigError
 from .formats import write_atomic
 from .locks import LockError
 from .model import build_model
@@ -50,21 +37,18 @@ from .validation import HCIValidation, PreciseBatchNorm, monitor_choices, valida
 
 @dataclasses.dataclass(frozen=True)
 class TrainingHooks:
-    """The one seam through which a study changes training from above
-    (``experiments/<study>``); the paper's recipe is ``TrainingHooks()``.
+    """The one seam through which a study changes training; ``TrainingHooks()``
+    is the paper's recipe.
 
     Attributes:
-        name: the study's name, written to ``config.json`` as ``"study"``; a
-            run resumes only with the hooks of the same name.
-        transform: ``transform(px, py, rng) -> (px, py)`` applied to every
-            training batch (:class:`sampling.PatchDataset`), or None.
-        input_loss: a loss of the inputs, ``input_loss(x, y, y_pred) -> (B,)``,
-            that replaces the MAE (:meth:`model.EPIORM.compute_loss`); needed
-            for training sources without labels (kind "none"), or None.
-        settings: the study's own settings (JSON values), written to
-            ``config.json`` as ``"study_settings"`` by :func:`train` once it
-            holds the run folder's lock; a resume with other settings is
-            refused naming both. A study writes nothing itself.
+        name: the study's name, saved as config.json's ``"study"``; a run
+            resumes only under the same.
+        transform: None, or a batch transform (:class:`sampling.PatchDataset`).
+        input_loss: None, or ``input_loss(x, y, y_pred) -> (B,)`` in place of
+            the MAE (:meth:`model.EPIORM.compute_loss`); needed for sources
+            of kind ``none``.
+        settings: the study's settings (JSON), saved by :func:`train` as
+            ``"study_settings"``; a resume under others is refused.
     """
 
     name: str = ""
@@ -74,15 +58,9 @@ class TrainingHooks:
 
 
 def epoch_segments(step: int, total: int, steps_per_epoch: int) -> list:
-    """The ``model.fit`` calls that take a run from ``step`` to ``total``.
-
-    ``fit`` runs whole epochs of one length, so a run resumed mid-epoch, and a
-    total that is not a multiple of the epoch, need more than one call.
-
-    Returns:
-        [(first_epoch, epochs, steps_per_epoch)]: each a fit over epochs
-        ``first_epoch .. first_epoch + epochs - 1`` of ``steps_per_epoch`` steps.
-    """
+    """[(first_epoch, epochs, steps_per_epoch)] of the ``model.fit`` calls from
+    ``step`` to ``total`` (``fit`` runs whole epochs of one length, so a
+    mid-epoch resume or a ragged total needs several)."""
     segments = []
     while step < total:
         epoch, into = divmod(step, steps_per_epoch)
@@ -98,20 +76,12 @@ def epoch_segments(step: int, total: int, steps_per_epoch: int) -> list:
 
 
 def initial_weights(cfg: TrainConfig, log=print):
-    """The model file of ``cfg.init_weights`` and ``cfg`` with its view order.
-
-    Weights expect ``input_y`` in the order they were trained with, so a run
-    from them trains on patches cut that way: the default order (top-first)
-    yields to the file's own (bottom-first for the authors' Keras-2 file);
-    any other order in ``cfg`` that differs from the file's is refused.
-
-    Returns:
-        (cfg, source): ``cfg`` with ``model.input_y_order`` (and so the
-        cache's patch order) set to the file's; ``source`` the loaded model.
+    """(``cfg`` in the view order of ``cfg.init_weights``, the loaded model):
+    weights expect the order they were trained in, so the default order
+    yields to the file's.
 
     Raises:
-        TrainConfigError: a non-default ``cfg.model.input_y_order`` that
-            differs from the file's.
+        TrainConfigError: a non-default order that differs from the file's.
         WeightsError: the file cannot be loaded.
     """
     from .config import TRAINING_ORDER
@@ -131,8 +101,7 @@ def initial_weights(cfg: TrainConfig, log=print):
 
 
 def _copy_weights(model: keras.Model, source: keras.Model, path, log=print) -> None:
-    """Weights of ``source`` (loaded from ``path``) into ``model``, by layer
-    name; says how many layers and values were loaded."""
+    """``source``'s weights into ``model`` by layer name, saying how many."""
     from .weights import WeightsError
 
     layers = values = 0
@@ -152,42 +121,28 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
           callbacks=(), verbose="auto", hooks: TrainingHooks = TrainingHooks()) -> dict:
     """Run (or resume) training with ``model.fit``.
 
-    The steps, each a function below: check the request (:func:`_check_request`),
-    take the run folder's lock, prepare the folder, find the resume point,
-    load the data (:func:`_load_data`), build or restore the model
-    (:func:`_new_model`, :func:`_resumed_model`), the callbacks
-    (:func:`_callbacks`) and fit (:func:`_fit`).
-
     Args:
-        cfg: :class:`TrainConfig`; its precision becomes the model's dtype
-            policy (Keras' global policy is left as it is); its backend must
-            be the one Keras runs on.
-        resume: continue from the newest complete ``ckpt-*`` of the run in
-            ``cfg.run_dir`` (same step, optimizer state and batch stream),
-            falling back to older ones. A ``cfg.lr`` other than the
-            checkpoint's replaces the optimizer's rate from that step on (a
-            step decay; log.csv's ``lr`` column records it).
+        cfg: :class:`TrainConfig`; its precision is the model's dtype policy,
+            its backend must be the one Keras runs on.
+        resume: continue from the newest complete checkpoint (step, optimizer
+            state, batch stream); a new ``cfg.lr`` applies from there.
         log: where progress lines go.
-        overwrite: delete the run already in ``cfg.run_dir`` (not its cache)
-            and start a new one.
-        callbacks: more ``keras.callbacks.Callback`` objects, run after this
-            module's (they see ``val_*``, ``step``, ``seconds``, ``lr``).
+        overwrite: delete the run in ``cfg.run_dir`` (not its cache) first.
+        callbacks: more ``keras.callbacks.Callback`` s, run after ours (they
+            see ``val_*``, ``step``, ``seconds``, ``lr``).
         verbose: ``model.fit``'s progress bar setting.
-        hooks: a study's :class:`TrainingHooks` (default: none, the paper's).
+        hooks: a study's :class:`TrainingHooks`.
 
     Returns:
         ``{"step", "best_badpix", "interrupted", "run_id", "history"}``
         (``history``: the epoch logs of this call, oldest first).
 
     Raises:
-        RunFolderError: the folder holds a run and neither ``resume`` nor
-            ``overwrite`` is set, both are set, nothing of the run resumes, or
-            it holds checkpoints but no config.json.
-        TrainConfigError: ``cfg.backend`` is not the backend Keras runs on,
-            ``cfg.monitor`` names no source of this run, a training source
-            without labels and no input loss, or a resume that changes the
-            architecture, the data or the study, or asks for fewer steps than
-            its checkpoint has done.
+        RunFolderError: the folder holds a run and neither or both of
+            ``resume`` and ``overwrite`` are set, or checkpoints without config.json.
+        TrainConfigError: another backend, a monitor that names no source, an
+            unlabelled source without an input loss, or a resume that changes
+            the architecture, data or study, or asks for fewer steps.
         LockError: another process is training in ``cfg.run_dir``.
         CacheError: see :func:`cache.ensure_cache`.
     """
@@ -247,8 +202,8 @@ def _check_request(cfg: TrainConfig, resume: bool, overwrite: bool,
 
 def _prepare_folder(cfg: TrainConfig, resume: bool, overwrite: bool, hooks: TrainingHooks,
                     log) -> None:
-    """Refuse what the folder cannot do; clear it with ``overwrite``; remove
-    the temporary files a killed run left (the lock is held)."""
+    """Refuse what the folder cannot do, clear it under ``overwrite``, remove
+    a killed run's temporary files (the lock is held)."""
     run_dir = Path(cfg.run_dir)
     if resume:
         _check_resume(run_dir, cfg, hooks)
@@ -266,13 +221,8 @@ def _prepare_folder(cfg: TrainConfig, resume: bool, overwrite: bool, hooks: Trai
 
 
 def _check_resume(run_dir: Path, cfg: TrainConfig, hooks: TrainingHooks) -> None:
-    """Refuse a resume whose folder lacks its config, or that changes what a
-    resumed run cannot change (the architecture, the training data, the study).
-
-    Raises:
-        RunFolderError: checkpoints without config.json.
-        TrainConfigError: the model, data or study differ from config.json's.
-    """
+    """Refuse a resume without config.json, or one that changes the model,
+    the data or the study (:func:`train`'s Raises)."""
     saved = read_run_config(run_dir)
     if saved is None:
         if checkpoints_by_step(run_dir):
@@ -343,7 +293,8 @@ def _new_model(cfg: TrainConfig, source, hooks: TrainingHooks, log=print):
                             dtype=runtime.dtype_policy_name(cfg.precision))
         if source is not None:
             _copy_weights(model, source, cfg.init_weights, log)
-        compile_model(model, learning_rate_of(cfg), cfg.ema_momentum, hooks.input_loss)
+        compile_model(model, learning_rate_of(cfg), cfg.ema_momentum, hooks.input_loss,
+                      JIT_COMPILE[cfg.jit_compile])
     state = {"step": 0, "epochs_done": 0, "epoch_loss_sum": 0.0, "epoch_loss_count": 0,
              "best": None, "elapsed": 0.0, "run_id": uuid.uuid4().hex[:12]}
     return model, state
@@ -356,6 +307,8 @@ def _resumed_model(cfg: TrainConfig, point, hooks: TrainingHooks, log):
     ckpt, state, model = point
     log(f"resuming from {ckpt.name} (step {state['step']})")
     model.input_loss = hooks.input_loss
+    if cfg.jit_compile != "auto":          # "auto" keeps the compile the run was made with
+        model.jit_compile = JIT_COMPILE[cfg.jit_compile]
     trained_ema = model.optimizer.ema_momentum if model.optimizer.use_ema else 0.0
     if not math.isclose(trained_ema, cfg.ema_momentum):
         raise TrainConfigError(f"{cfg.run_dir}: the run was made with ema_momentum "

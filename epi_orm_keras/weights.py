@@ -1,32 +1,20 @@
-"""Loading models: this project's ``.keras`` files and the original's Keras-2 HDF5.
+"""Loading models: this project's ``.keras`` files, presets and the original's Keras-2 HDF5.
 
-Name mapping between the original Keras-2 file and :func:`model.build_model`
-(the one place it is written down):
+How a Keras-2 file maps onto :class:`model.EPIORM` (its one home):
 
-* Weighted layers keep their original names (``S3_c21``, ``ORM_1x1_1_input_x``,
-  ``S2_1_c10_new`` ...), so most weights map by name.
-* The original nests ``layer2_*`` and ``layer_mid`` in Sequential models that
-  Keras 2 auto-names (``sequential_1..4`` in Keras
-  2.2/2.3, ``sequential``, ``sequential_1..3`` in tf.keras; any other group name
-  works too). Their weights sit one group deeper
-  (``model_weights/sequential_1/S2_1_c10_new/kernel:0``) and carry the inner
-  layer's name, which is what the loader reads. Our model is flat.
-* The residual modules' twelve BatchNormalization layers are unnamed in the
-  original. Keras 2.2/2.3 auto-names them ``batch_normalization_1..12``,
-  tf.keras ``batch_normalization``, ``batch_normalization_1..11`` (both in
-  creation order: branch x's six, then branch y's). We name them
-  ``res1_BN1..6`` / ``res2_BN1..6``; ``resK_BNi`` follows the convolution
-  ``resK_c{2i}``. A full-model file's ``model_config`` names each BN's input
-  layer, so the loader matches them by that convolution; a weights-only file
-  has no graph, so they are matched by the auto-name's number
-  (:func:`legacy_bn_order`).
-* The auxiliary heads of the released three-output file (:data:`model.AUX_HEAD_NAMES`)
-  load into a model built with ``aux_heads=True`` and are reported as unused
-  otherwise.
-
-The released file also implies a patch layout: the authors' test script feeds
-it ``input_y`` bottom view first (:data:`config.KERAS2_DEFAULT_ORDER`), so
-:func:`load_model_file` returns that order for a Keras-2 file.
+* Weighted layers keep their original names, so most weights map by name.
+* ``layer2_*`` and ``layer_mid`` sit in auto-named Sequential groups
+  (``sequential_1..4``, or tf.keras' ``sequential``, ``sequential_1..3``; any
+  name works): their weights are one group deeper, under the inner layer's name.
+* The residual modules' twelve BN layers are unnamed in the original
+  (``batch_normalization_1..12``, or tf.keras' ``batch_normalization``,
+  ``_1..11``, in creation order); ours are ``res1_BN1..6`` / ``res2_BN1..6``,
+  ``resK_BNi`` after ``resK_c{2i}``. They are matched by the convolution
+  before each (a full-model file's graph) or by the auto-name's number
+  (weights only: :func:`legacy_bn_order`).
+* The released file's auxiliary heads load into ``aux_heads=True`` models.
+* The authors' test script feeds ``input_y`` bottom view first, so a Keras-2
+  file loads in :data:`config.KERAS2_DEFAULT_ORDER`.
 """
 
 from __future__ import annotations
@@ -56,15 +44,13 @@ def _auto_bn_number(name: str) -> int:
 
 
 def legacy_bn_order(cfg: ModelConfig = ModelConfig()) -> list[str]:
-    """Our names of the residual BN layers in Keras-2 creation order (the order
-    of the auto-names' numbers)."""
+    """Our residual BN names in Keras-2 creation order (the auto-names' numbers')."""
     return ([f"res1_BN{i}" for i in range(1, cfg.res_blocks + 1)]
             + [f"res2_BN{i}" for i in range(1, cfg.res_blocks + 1)])
 
 
 def residual_bn_inputs(cfg: ModelConfig = ModelConfig()) -> dict[str, str]:
-    """``{our residual BN name: the convolution it follows}``, e.g.
-    ``res1_BN1 -> res1_c2`` (:func:`model.apply_residual_module`)."""
+    """``{our residual BN name: the convolution it follows}`` (``res1_BN1 -> res1_c2``)."""
     return {name: f"{name.split('_BN')[0]}_c{2 * int(name.split('_BN')[1])}"
             for name in legacy_bn_order(cfg)}
 
@@ -75,18 +61,9 @@ class WeightsError(ValueError):
 
 @dataclasses.dataclass
 class LegacyLoadReport:
-    """What :func:`load_legacy_weights` did.
-
-    Attributes:
-        path: the file.
-        loaded: model layer names that received weights.
-        unused: file layers not used by the model (e.g. the auxiliary heads),
-            with their group path.
-        keras_version: the file's ``keras_version`` attribute, if any.
-        bn_matching: how the auto-named residual BN layers were matched:
-            "graph" (by the convolution before each, from ``model_config``) or
-            "auto-name order" (weights-only files).
-    """
+    """What :func:`load_legacy_weights` did: the ``loaded`` layer names, the
+    file's ``unused`` layers (group paths), its ``keras_version`` and the
+    residual BNs' ``bn_matching`` ("graph" or "auto-name order")."""
 
     path: Path
     loaded: list
@@ -163,13 +140,11 @@ def _bn_inputs_from_config(handle) -> dict[str, str] | None:
 
 
 def read_legacy_weights(path) -> tuple[dict, dict, str | None, dict | None]:
-    """Read every weight of a Keras-2 HDF5 file (full model or weights only).
+    """Every weight of a Keras-2 HDF5 file (full model or weights only).
 
     Returns:
-        (weights, groups, keras_version, bn_inputs): ``weights[layer][var] =
-        ndarray`` with ``var`` like ``kernel`` or ``moving_mean``;
-        ``groups[layer]`` the top-level group that held it; ``bn_inputs`` the
-        input layer of each auto-named BN layer from ``model_config``, or None.
+        (weights[layer][var] ndarray, groups[layer] its top-level group,
+        keras_version, bn_inputs (:func:`_bn_inputs_from_config`)).
 
     Raises:
         WeightsError: empty, not HDF5, or not in the Keras-2 layout.
@@ -232,25 +207,15 @@ def _match_residual_bn(weights: dict, bn_inputs: dict | None, cfg: ModelConfig, 
 
 
 def load_legacy_weights(model: keras.Model, path, cfg: ModelConfig = ModelConfig()) -> LegacyLoadReport:
-    """Load the original Keras-2 HDF5 weights into a model from :func:`build_model`.
-
-    Maps by original layer name (Sequential groups of any name included), the
-    residual BN layers by the convolution before each (full-model files) or by
-    auto-name number (weights-only files), checks every shape, and reports
-    the file's layers the model did not use.
-
-    Args:
-        model: the target model (built with ``cfg``).
-        path: ``model.hdf5`` (full model) or a weights-only file.
-        cfg: the model's config (for the residual BN count).
+    """Load a Keras-2 HDF5 file (full model or weights only) into ``model``
+    (built with ``cfg``) by the module's mapping, every shape checked.
 
     Returns:
         :class:`LegacyLoadReport`.
 
     Raises:
-        WeightsError: listing the first :data:`MAX_LISTED_PROBLEMS` missing
-            layers or variables and shape mismatches and a count of the rest;
-            nothing is assigned in that case.
+        WeightsError: missing layers or variables, or shape mismatches (the
+            first :data:`MAX_LISTED_PROBLEMS` listed); nothing is assigned.
     """
     path = Path(path)
     weights, groups, version, bn_inputs = read_legacy_weights(path)
@@ -300,33 +265,18 @@ def is_legacy_file(path) -> bool:
 
 def load_model_file(path, input_y_order: str | None = None, aux_heads: bool = False,
                     report=None):
-    """A ready :class:`~epi_orm_keras.model.EPIORM` from a preset or a model file.
-
-    * a preset name (``"epi_orm_hci"``) or preset folder (:mod:`presets`).
-    * ``.keras``: this project's models (training checkpoints, ``best.keras``,
-      the bundled weights), loaded with ``safe_mode=True``; the file's config
-      holds the architecture and the ``input_y`` order.
-    * an HDF5 file in the Keras-2 layout (the authors' ``model.hdf5``, full
-      model or weights only): the paper's architecture with their weights
-      (:func:`load_legacy_weights`).
+    """An :class:`~epi_orm_keras.model.EPIORM` whose config holds its view order.
 
     Args:
-        path: the preset name, preset folder or model file.
-        input_y_order: override of the ``input_y`` view order
-            (:data:`config.INPUT_Y_ORDERS`). None: the file's own; "bottom-first"
-            for a Keras-2 file, the way the authors' test script feeds it.
-        aux_heads: Keras-2 files only: build the released three-output model
-            (else its auxiliary heads are reported as unused).
-        report: called with the :class:`LegacyLoadReport` of a Keras-2 file
-            (what was loaded, what the file holds beyond the model), or None.
-
-    Returns:
-        The :class:`~epi_orm_keras.model.EPIORM`; its ``model_config`` holds
-        the architecture and the ``input_y`` order to cut patches in.
+        path: a preset name or folder, a ``.keras`` file (``safe_mode``), or
+            a Keras-2 HDF5 file (the authors' ``model.hdf5``, or weights only).
+        input_y_order: None (the file's own), or an order to override it.
+        aux_heads: Keras-2 files only: build the released three-output model.
+        report: None, or called with a Keras-2 file's :class:`LegacyLoadReport`.
 
     Raises:
-        WeightsError: the file is missing, empty, not a ``.keras`` / Keras-2
-            file, not an EPI-ORM model, or does not fit the architecture.
+        WeightsError: the file is missing, empty, of another kind, not an
+            EPI-ORM model, or does not fit the architecture.
     """
     from . import layers  # noqa: F401  (registers the project's layers for .keras files)
     from .model import EPIORM, build_model
@@ -379,7 +329,6 @@ def _with_order(model, input_y_order: str | None):
 
 
 def _short(exc: Exception, limit: int = 600) -> str:
-    """An exception's message cut to ``limit`` characters (Keras' can run to
-    kilobytes: it prints the target variable's values)."""
+    """An exception's message cut to ``limit`` characters (Keras' prints whole tensors)."""
     text = " ".join(str(exc).split("Target variable:")[0].split())   # one paragraph
     return text if len(text) <= limit else text[:limit] + f" ... [{len(text) - limit} more characters]"

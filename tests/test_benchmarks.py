@@ -4,6 +4,8 @@ inference precisions are two different networks, built as evaluate.py builds the
 import importlib.util
 from pathlib import Path
 
+import pytest
+
 _SPEC = importlib.util.spec_from_file_location(
     "speed", Path(__file__).resolve().parents[1] / "benchmarks" / "speed.py")
 speed = importlib.util.module_from_spec(_SPEC)
@@ -29,3 +31,20 @@ def test_matmul_ceilings_name_each_way_and_size():
     found = speed.matmul_ceilings("bf16", sizes=(64,), repeats=1, warmup=1)
     assert set(found) == {("TensorFlow matmul", 64), ("compiled Dense", 64)}
     assert all(rate > 0 for rate in found.values())
+
+
+@pytest.mark.slow
+def test_speed_times_training_per_backend_in_its_own_process():
+    """One ``training <backend> <precision> <mode>`` line per precision and mode,
+    from a child process of that backend, with a positive rate and compile time."""
+    import re
+
+    lines = speed.backend_training("tensorflow", steps=2, batch=8, repeats=1, filters=4,
+                                   modes=("default",))
+    assert len(lines) == 2, lines
+    for precision, line in zip(("fp32", "bf16"), lines):
+        found = re.fullmatch(rf"training tensorflow {precision} default: ([0-9.]+) steps/s at "
+                             r"batch 8 \(first step ([0-9.]+) s: compile ([0-9.]+) s\)", line)
+        assert found and float(found[1]) > 0, line
+    missing = speed.backend_training("nonexistent", 1, 8, 1, 4)
+    assert len(missing) == 1 and missing[0].startswith("training nonexistent: not timed ("), missing

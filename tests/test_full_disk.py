@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from epi_orm_keras.commands import cache as cache_command
 from epi_orm_keras import cache, formats
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -77,7 +78,7 @@ def test_unwritable_paths_are_refused_naming_the_path(tmp_path, capsys):
     before anything is written."""
     from epi_orm_keras.commands import train
 
-    assert cache.main(["build", "--out", "/proc/c16.h5", "--data-dir", str(tmp_path), *TINY]) == 2
+    assert cache_command.main(["build", "--out", "/proc/c16.h5", "--data-dir", str(tmp_path), *TINY]) == 2
     err = capsys.readouterr().err
     assert "/proc/c16.h5" in err and len(err.strip().splitlines()) == 1, err
     assert train.main(["--run-dir", str(tmp_path / "run"), "--cache", "/proc/c.h5",
