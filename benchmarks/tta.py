@@ -31,6 +31,7 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 COMBINATIONS = ("identity", "mean of 8", "median of 8", "mean of 4 (no transpose)")
 
 
+from epi_orm_keras.config import VAL_BATCH  # noqa: E402
 from experiments.pixel_sets import PIXEL_SETS, in_model_order, pixel_sets  # noqa: E402
 
 
@@ -84,7 +85,7 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="training's --seed (picks the pixels)")
     parser.add_argument("--only", nargs="+", default=None,
                         help="score only these pixel sets (e.g. antinous_holdout)")
-    parser.add_argument("--batch-size", type=int, default=1024)
+    parser.add_argument("--batch-size", type=int, default=VAL_BATCH)
     args = parser.parse_args(argv)
 
     if args.batch_size < 1 or args.pixels < 0:

@@ -8,7 +8,7 @@ import contextlib
 import tempfile
 from pathlib import Path
 
-from epi_orm_keras.config import MAX_BATCH
+from epi_orm_keras.config import MAX_BATCH, VAL_BATCH
 from epi_orm_keras.cli import error_exit
 
 
@@ -109,10 +109,29 @@ def add_pixel_set_arguments(parser) -> None:
                         help="HCI root (default: $EPI_ORM_DATA)")
     parser.add_argument("--cache-dir", type=Path, default=None,
                         help="keep the pixel-set cache here (default: a temporary folder)")
-    parser.add_argument("--precision", choices=("fp32", "bf16"), default="bf16",
-                        help="compute precision (default: bf16)")
-    parser.add_argument("--batch-size", type=bounded(int, 1, MAX_BATCH), default=1024,
-                        help="model batch (default: 1024)")
+    add_precision_argument(parser)
+    parser.add_argument("--batch-size", type=bounded(int, 1, MAX_BATCH), default=VAL_BATCH,
+                        help=f"model batch (default: {VAL_BATCH})")
+
+
+def add_precision_argument(parser, default: str = "auto") -> None:
+    """``--precision`` with the core's choices (:data:`runtime.PRECISIONS`)."""
+    from epi_orm_keras import runtime
+
+    parser.add_argument("--precision", choices=runtime.PRECISIONS, default=default,
+                        help=f"compute precision; auto: bf16 where the machine computes it "
+                             f"natively (default: {default})")
+
+
+def resolve_precision(value: str, log=print) -> str:
+    """"fp32" or "bf16" for a ``--precision`` value, once the backend is chosen;
+    an "auto" choice is said with its reason."""
+    from epi_orm_keras import runtime
+
+    chosen, reason = runtime.resolve_precision(value)
+    if value == "auto":
+        log(f"precision: {chosen} ({reason})")
+    return chosen
 
 
 def run(main_body) -> int:

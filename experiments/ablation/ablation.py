@@ -33,7 +33,7 @@ import os
 import time
 from pathlib import Path
 
-from epi_orm_keras.config import MAX_SEED, MAX_STEPS
+from epi_orm_keras.config import MAX_SEED, MAX_STEPS, VAL_BATCH
 from experiments import checks
 
 os.environ.setdefault("KERAS_BACKEND", "tensorflow")
@@ -107,7 +107,7 @@ def score_weights(weights: Path, cfg, px, py, gt) -> dict:
     logs = validation_logs(model, validation_pixels(val_sources, cfg.val_pixels, hci.EVAL_BORDER,
                                                     cfg.seed))
     holdout = {k: logs[f"val_antinous_holdout_{k}"] for k in HOLDOUT_KEYS}
-    pred = predict_batches(model, px, py, batch_size=1024)
+    pred = predict_batches(model, px, py, batch_size=VAL_BATCH)
     return {**metrics.summarise_errors(pred - gt), "holdout": holdout, "steps": 0}
 
 
@@ -118,7 +118,7 @@ def main(argv=None) -> int:
                         help="128 is the paper's network; 16 filters learned too little in 2,000 steps "
                              "to tell the variants apart")
     parser.add_argument("--pixels", type=checks.bounded(int, 1, 10_000_000), default=8192)
-    parser.add_argument("--precision", choices=("fp32", "bf16"), default="bf16")
+    checks.add_precision_argument(parser)
     parser.add_argument("--out", type=Path, default=Path("runs/ablation"))
     parser.add_argument("--data-dir", default=None)
     parser.add_argument("--variants", nargs="+", choices=sorted(VARIANTS),
@@ -145,7 +145,10 @@ def main(argv=None) -> int:
     from epi_orm_keras.training import TrainConfig, train
     from epi_orm_keras.weights import load_model_file
 
-    keras.mixed_precision.set_dtype_policy("mixed_bfloat16" if args.precision == "bf16" else "float32")
+    from epi_orm_keras import runtime
+
+    args.precision = checks.resolve_precision(args.precision)
+    keras.mixed_precision.set_dtype_policy(runtime.dtype_policy_name(args.precision))
     data_dir = args.data_dir or lightfield.default_data_dir()
     cotton = lightfield.load_scene("cotton", data_dir)
     stacks = epi.stacks_from_light_field(cotton)
@@ -185,7 +188,7 @@ def main(argv=None) -> int:
         train(cfg, resume=True, log=lambda *a: None)
         minutes = (time.perf_counter() - start) / 60
         model = load_model_file(run_dir / "last.keras")
-        pred = predict_batches(model, px, py, batch_size=1024)
+        pred = predict_batches(model, px, py, batch_size=VAL_BATCH)
         last = read_log(run_dir / "log.csv")[-1]
         holdout = {k: float(last[f"val_antinous_holdout_{k}"]) for k in HOLDOUT_KEYS}
         if args.seed:

@@ -26,7 +26,7 @@ import json
 import os
 from pathlib import Path
 
-from epi_orm_keras.config import MAX_BATCH
+from epi_orm_keras.config import MAX_BATCH, VAL_BATCH
 from experiments import checks
 
 os.environ.setdefault("KERAS_BACKEND", "tensorflow")
@@ -92,7 +92,8 @@ def main(argv=None) -> int:
     parser.add_argument("--weights", type=Path, nargs="+", required=True)
     parser.add_argument("--out", type=Path, required=True,
                         help="JSON record (e.g. experiments/rendered_scenes/rendered_errors.json)")
-    parser.add_argument("--batch-size", type=checks.bounded(int, 1, MAX_BATCH), default=1024)
+    parser.add_argument("--batch-size", type=checks.bounded(int, 1, MAX_BATCH), default=VAL_BATCH)
+    checks.add_precision_argument(parser)
     args = parser.parse_args(argv)
 
     return checks.run(lambda: _errors(args))
@@ -106,6 +107,7 @@ def _errors(args) -> int:
     from epi_orm_keras import runtime
 
     runtime.select_backend(None)
+    args.precision = checks.resolve_precision(args.precision)
     loaded = checks.loaded_models(args.weights)
 
     import numpy as np
@@ -135,7 +137,7 @@ def _errors(args) -> int:
     results = {}
     for path, model in zip(args.weights, loaded):
         cfg = model.model_config
-        model = inference_model(model, dtype=runtime.dtype_policy_name("bf16"))
+        model = inference_model(model, dtype=runtime.dtype_policy_name(args.precision))
         errors = []
         for stacks, labels, ys, xs in sets.values():
             stacks = dataclasses.replace(stacks, input_y_order=cfg.input_y_order)

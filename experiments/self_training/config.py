@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from epi_orm_keras import runtime
 from epi_orm_keras.presets import BUNDLED_PRESET
 from epi_orm_keras.hci import NO_GT_SCENES
 
@@ -38,7 +39,8 @@ class PseudoLabelConfig:
     batch_size: int = dataclasses.field(default=512, metadata={"help": "model batch", "min": 1,
                                                                "max": 65536})
     precision: str = dataclasses.field(default="fp32", metadata={
-        "help": "teacher compute precision", "choices": ("fp32", "bf16")})
+        "help": "teacher compute precision (auto: bf16 where native)",
+        "choices": runtime.PRECISIONS})
 
 
 MAX_STEPS = 20_000

@@ -20,6 +20,7 @@ again (an interrupted run resumes; a new ``--threshold`` only re-thresholds).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -205,6 +206,7 @@ def main(argv=None) -> int:
         return error_exit(f"--weights {cfg.weights}: no such file or preset")
     try:
         runtime.select_backend(args.backend)
+        cfg = dataclasses.replace(cfg, precision=runtime.resolve_precision(cfg.precision)[0])
     except runtime.RuntimeSettingError as exc:
         return error_exit(exc)
     from epi_orm_keras.weights import WeightsError

@@ -82,6 +82,7 @@ def _curves(args) -> int:
     from epi_orm_keras import runtime
 
     runtime.select_backend(None)
+    args.precision = checks.resolve_precision(args.precision)
     model, = checks.loaded_models([args.weights])
     from experiments.pixel_sets import pixel_sets, symmetric_set_predictions
 

@@ -71,6 +71,7 @@ def _score(args, labels) -> int:
     from epi_orm_keras import runtime
 
     runtime.select_backend(None)
+    args.precision = checks.resolve_precision(args.precision)
     loaded = checks.loaded_models(args.weights)
     results = json.loads(args.out.read_text()) if args.out.is_file() else {}
 
