@@ -306,6 +306,10 @@ def _resumed_model(cfg: TrainConfig, point, hooks: TrainingHooks, log):
     learning rate of ``cfg`` from the resumed step on."""
     ckpt, state, model = point
     log(f"resuming from {ckpt.name} (step {state['step']})")
+    saved = read_run_config(cfg.run_dir)
+    if saved is not None and saved.backend not in (None, cfg.backend):
+        # A .keras checkpoint (weights and optimizer state) is backend-neutral.
+        log(f"--resume: the run was trained on {saved.backend}; it continues on {cfg.backend}")
     model.input_loss = hooks.input_loss
     if cfg.jit_compile != "auto":          # "auto" keeps the compile the run was made with
         model.jit_compile = JIT_COMPILE[cfg.jit_compile]

@@ -521,3 +521,32 @@ def test_sigint_during_the_epoch_end_work_stops_at_once_and_resumes(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     assert "resuming from ckpt-000000020 (step 20)" in done.stdout
     assert "step 40/40; best val_badpix_0.07" in done.stdout
+
+
+@pytest.mark.slow
+def test_a_run_resumes_on_another_backend(tmp_path):
+    """A run trained under TensorFlow resumes under PyTorch from its checkpoint
+    (a .keras file is backend-neutral), says so, and records the new backend."""
+    import importlib.util
+
+    from epi_orm_keras.run_folder import read_log
+
+    if importlib.util.find_spec("torch") is None:
+        pytest.skip("torch is not installed (pip install torch --index-url "
+                    "https://download.pytorch.org/whl/cpu)")
+    run = tmp_path / "run"
+    command = [sys.executable, "-c", "from epi_orm_keras.commands.train import main; "
+               "raise SystemExit(main())", "--run-dir", str(run)]
+    first = ["--backend", "tensorflow", "--filters", "4", "--steps", "4", "--steps-per-epoch",
+             "2", "--synthetic", "1", "--synthetic-size", "64", "64", "--refocus", "2",
+             "--texture-scenes", "--data-dir", str(tmp_path), "--val-pixels", "200",
+             "--bn-batches", "2", "--batch-size", "16"]
+    done = subprocess.run(command + first, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    done = subprocess.run(command + ["--backend", "torch", "--resume", "--steps", "6"],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "resuming from ckpt-000000004 (step 4)" in done.stdout, done.stdout
+    assert "the run was trained on tensorflow; it continues on torch" in done.stdout
+    assert json.loads((run / "config.json").read_text())["backend"] == "torch"
+    assert [int(float(row["step"])) for row in read_log(run / "log.csv")] == [2, 4, 6]
