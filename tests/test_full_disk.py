@@ -44,7 +44,7 @@ def test_a_cache_build_on_a_full_disk_fails_cleanly(small_fs, tmp_path):
     cache of that name unchanged."""
     out = small_fs / "c.h5"
     out.write_bytes(b"earlier")
-    done = _cli("-m", "epi_orm_keras.cache", "build", "--out", str(out), "--data-dir",
+    done = _cli("-m", "epi_orm_keras.commands.cache", "build", "--out", str(out), "--data-dir",
                 str(tmp_path), *TINY)
     assert done.returncode == 2, (done.returncode, done.stderr[-2000:])
     lines = [line for line in done.stderr.splitlines() if line.startswith("error:")]
