@@ -12,6 +12,11 @@ a process of the path's backend, resumed where it stopped.
         --paths tensorflow:fp32 tensorflow:bf16 torch:bf16:on torch:fp32:on
     python -m benchmarks.equal_learning --out runs/equal --report
 
+Each finished run's log.csv and config.json are copied into
+``benchmarks/equal_learning/<run>/`` (committed), which later calls read as
+done, so the measurement can be finished over several sessions; the initial
+weights are rebuilt from their seed and checked against :data:`INIT_DIGEST`.
+
 A path is ``backend:precision[:jit_compile]`` (train.py's ``--jit-compile``,
 default auto). Rule (fixed before the runs): TensorFlow fp32 is the
 reference; a path is exact when its mean over seeds of the last epoch's
@@ -25,6 +30,7 @@ import argparse
 import csv
 import json
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -34,6 +40,10 @@ ROOT = Path(__file__).resolve().parents[1]
 REFERENCE = "tensorflow:fp32"
 HELD_OUT = "val_antinous_holdout_badpix_0.07"
 INIT_SEED = 20261219
+INIT_DIGEST = "0848e762554aeb1edb0c548e7ed7c226e64a79ced339cf530e794a3499c2c43a"
+"""SHA-256 of the initial weights' bytes (TensorFlow 2.22, Keras 3.16, seed :data:`INIT_SEED`)."""
+RECORD = ROOT / "benchmarks" / "equal_learning"
+"""Where finished runs' logs are kept (committed)."""
 
 
 def parse_path(path: str) -> tuple[str, str, str]:
@@ -55,15 +65,28 @@ def run_folder(out: Path, path: str, seed: int) -> Path:
 
 
 def make_init(target: Path) -> None:
-    """Write the shared initial weights (TensorFlow, seed :data:`INIT_SEED`)."""
+    """Write the shared initial weights (TensorFlow, seed :data:`INIT_SEED`).
+
+    Raises:
+        SystemExit: their digest is not :data:`INIT_DIGEST` (another TensorFlow
+            or Keras draws other weights: runs would not be comparable).
+    """
     if target.is_file():
         return
-    code = ("import sys, keras; from epi_orm_keras.model import build_model; "
-            f"keras.utils.set_random_seed({INIT_SEED}); build_model().save(sys.argv[1])")
+    code = ("import hashlib, sys, keras, numpy as np; from epi_orm_keras.model import "
+            f"build_model; keras.utils.set_random_seed({INIT_SEED}); m = build_model(); "
+            "h = hashlib.sha256(); [h.update(np.ascontiguousarray(w).tobytes()) "
+            "for w in m.get_weights()]; m.save(sys.argv[1]); print(h.hexdigest())")
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = target.with_name(f".{target.name}.tmp.keras")
-    subprocess.run([sys.executable, "-c", code, str(tmp)], check=True, cwd=ROOT,
-                   env={**os.environ, "KERAS_BACKEND": "tensorflow"})
+    done = subprocess.run([sys.executable, "-c", code, str(tmp)], check=True, cwd=ROOT,
+                          capture_output=True, text=True,
+                          env={**os.environ, "KERAS_BACKEND": "tensorflow"})
+    digest = done.stdout.strip().splitlines()[-1]
+    if digest != INIT_DIGEST:
+        tmp.unlink(missing_ok=True)
+        raise SystemExit(f"error: the initial weights drawn here ({digest[:12]}) are not the "
+                         f"recorded ones ({INIT_DIGEST[:12]}); runs would not be comparable")
     os.replace(tmp, target)
 
 
@@ -81,9 +104,21 @@ def train_command(out: Path, path: str, seed: int, steps: int, data_dir: str | N
     return command + (["--resume"] if (folder / "config.json").is_file() else [])
 
 
+def keep_record(folder: Path, steps: int) -> None:
+    """Copy a finished run's log.csv and config.json into :data:`RECORD`."""
+    done = read_run(folder)
+    if done is None or done["step"] < steps or folder.parent == RECORD:
+        return
+    (RECORD / folder.name).mkdir(parents=True, exist_ok=True)
+    for name in ("log.csv", "config.json"):
+        shutil.copyfile(folder / name, RECORD / folder.name / name)
+
+
 def read_run(folder: Path) -> dict | None:
-    """The last epoch of a finished run's log.csv, or None if it has none."""
+    """The last epoch of a run's log.csv (here, else in :data:`RECORD`), or None."""
     log = folder / "log.csv"
+    if not log.is_file():
+        log = RECORD / folder.name / "log.csv"
     if not log.is_file():
         return None
     rows = list(csv.DictReader(log.open()))
@@ -150,12 +185,17 @@ def main(argv=None) -> int:
                 print(f"equal learning: {path} seed {seed}", flush=True)
                 code = subprocess.run(train_command(args.out, path, seed, args.steps,
                                                     args.data_dir), cwd=ROOT).returncode
+                keep_record(run_folder(args.out, path, seed), args.steps)
                 if code:
                     print(f"equal learning: {path} seed {seed} ended with {code}", flush=True)
                     if code == 130:
                         return code
+    for seed in args.seeds:
+        for path in args.paths:
+            keep_record(run_folder(args.out, path, seed), args.steps)
     table = report(args.out, args.paths, args.seeds, args.steps)
-    (args.out / "report.md").write_text(table + "\n")
+    RECORD.mkdir(parents=True, exist_ok=True)
+    (RECORD / "report.md").write_text(table + "\n")
     print(table)
     print(json.dumps({"out": str(args.out), "steps": args.steps, "seeds": args.seeds}))
     return 0
