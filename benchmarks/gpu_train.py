@@ -207,7 +207,7 @@ def _run(args) -> int:
     log(f"cache ready in {cache_s:.0f} s")
 
     # Size the run: time training steps of the same network on real batches.
-    loaded = cache_lib.load_cache(cache_path, cache_lib.fingerprint(data))
+    loaded = cache_lib.load_cache(cache_path, model_cfg.input_y_order, cache_lib.fingerprint(data))
     train_sources = loaded.train
     probe = build_model(model_cfg, dtype=runtime.dtype_policy_name(cfg.precision))
     compile_model(probe, cfg.lr)

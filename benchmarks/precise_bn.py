@@ -42,12 +42,11 @@ def main(argv=None) -> int:
 
     # A script's own setting: the models it builds and loads compute in this precision.
     keras.config.set_dtype_policy(runtime.dtype_policy_name(args.mixed_precision))
-    from epi_orm_keras.inference import precise_batch_norm
-    from epi_orm_keras.validation import validation_errors, validation_pixels
+    from epi_orm_keras.validation import precise_batch_norm, validation_errors, validation_pixels
     from epi_orm_keras.weights import load_model_file
 
-    loaded = cache.load_cache(args.cache)
-
+    order = load_model_file(args.weights).model_config.input_y_order
+    loaded = cache.load_cache(args.cache, order)
     train_sources = loaded.train
 
     val_sources = loaded.val

@@ -102,7 +102,7 @@ def score_weights(weights: Path, cfg, px, py, gt) -> dict:
     from epi_orm_keras.weights import load_model_file
 
     model = load_model_file(weights)
-    loaded = cache.load_cache(cfg.cache)
+    loaded = cache.load_cache(cfg.cache, model.model_config.input_y_order)
     val_sources = loaded.val
     logs = validation_logs(model, validation_pixels(val_sources, cfg.val_pixels, hci.EVAL_BORDER,
                                                     cfg.seed))
