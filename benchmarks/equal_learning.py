@@ -21,7 +21,8 @@ A path is ``backend:precision[:jit_compile]`` (train.py's ``--jit-compile``,
 default auto). Rule (fixed before the runs): TensorFlow fp32 is the
 reference; a path is exact when its mean over seeds of the last epoch's
 training loss and of the held-out BadPix 0.07 both lie inside the
-reference's seed-to-seed range (min..max over its seeds).
+reference's seed-to-seed range (min..max over its seeds). Speed is
+speed.py's to measure (a run's wall time here includes its validation).
 """
 
 from __future__ import annotations
@@ -127,8 +128,7 @@ def read_run(folder: Path) -> dict | None:
     last = rows[-1]
     steps = int(float(last["step"]))
     return {"step": steps, "loss": float(last["loss"]), "held_out": float(last[HELD_OUT]),
-            "pooled": float(last["val_badpix_0.07"]),
-            "steps_per_s": steps / float(last["seconds"]) if float(last["seconds"]) else None}
+            "pooled": float(last["val_badpix_0.07"])}
 
 
 def report(out: Path, paths: list, seeds: list, steps: int) -> str:
@@ -137,23 +137,22 @@ def report(out: Path, paths: list, seeds: list, steps: int) -> str:
                    and r["step"] >= steps] for path in paths}
     ref = runs.get(REFERENCE, [])
     lines = ["| path | seeds done | last-epoch loss mean (min-max) | held-out BadPix 0.07 "
-             "mean (min-max) | steps/s | exact by the rule |",
-             "| --- | --- | --- | --- | --- | --- |"]
+             "mean (min-max) | exact by the rule |",
+             "| --- | --- | --- | --- | --- |"]
     for path, done in runs.items():
         if not done:
-            lines.append(f"| {path} | 0 | - | - | - | - |")
+            lines.append(f"| {path} | 0 | - | - | - |")
             continue
         cells = []
         for key in ("loss", "held_out"):
             values = [r[key] for r in done]
             cells.append(f"{statistics.mean(values):.4f} ({min(values):.4f}-{max(values):.4f})")
-        rate = statistics.median(r["steps_per_s"] for r in done if r["steps_per_s"])
         verdict = "reference" if path == REFERENCE else "-"
         if path != REFERENCE and len(ref) >= 2 and len(done) == len(seeds):
             inside = all(min(r[k] for r in ref) <= statistics.mean(x[k] for x in done)
                          <= max(r[k] for r in ref) for k in ("loss", "held_out"))
             verdict = "yes" if inside else "no"
-        lines.append(f"| {path} | {len(done)} | {cells[0]} | {cells[1]} | {rate:.2f} | {verdict} |")
+        lines.append(f"| {path} | {len(done)} | {cells[0]} | {cells[1]} | {verdict} |")
     return "\n".join(lines)
 
 

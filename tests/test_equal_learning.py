@@ -53,7 +53,7 @@ def test_the_rule_on_hand_made_logs(tmp_path, monkeypatch):
     assert "0.3100 (0.3000-0.3200)" in rows["tensorflow:fp32"]
     assert rows["tensorflow:bf16"].endswith("| yes |")
     assert rows["torch:bf16:on"].endswith("| no |")
-    assert rows["torch:fp32:on"] == "| torch:fp32:on | 0 | - | - | - | - |"
+    assert rows["torch:fp32:on"] == "| torch:fp32:on | 0 | - | - | - |"
     equal.keep_record(tmp_path / "tensorflow-bf16-s1", 2000)
     equal.keep_record(tmp_path / "torch-fp32-on-s0", 2000)               # unfinished: not kept
     kept = tmp_path / "record" / "tensorflow-bf16-s1"
