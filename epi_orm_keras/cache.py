@@ -1,7 +1,4 @@
-"""Offline h5 patch cache: refocused cross-view stacks and labels per scene.
-
-The original refocused offline in MATLAB and saved images; here one h5 file
-holds what the sampler needs:
+"""Offline h5 patch cache (the original refocused in MATLAB and saved images):
 
     /attrs: fingerprint, settings (JSON), format_version
     /train/<scene>                attrs: kind (sources.SourceKind), centre_rows
@@ -10,12 +7,9 @@ holds what the sampler needs:
     /train/<scene>/<level>/label  float32 (H, W) = gt - alpha;  attrs: alpha
     /val/<scene>/...              the same, one level, alpha = 0
 
-Views are rounded to uint8 as the original's saved images were. The
-fingerprint (:func:`sources.fingerprint`) hashes the settings and every input
-file, so a changed input makes the cache stale. Every dataset carries
-Fletcher-32 checksums, so damage is found at load time, not trained on.
-
-Built by training, or ahead of it by ``epi-orm-cache build --out cache/hci.h5``.
+Views are rounded to uint8 as the original's images were. A changed input
+makes the cache stale (:func:`sources.fingerprint`); Fletcher-32 checksums
+find damage at load time. Built by training, or by ``epi-orm-cache build``.
 """
 
 from __future__ import annotations
