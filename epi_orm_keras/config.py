@@ -49,8 +49,6 @@ def val_key(metric: str, scene: str | None = None) -> str:
 MONITOR = val_key(MONITOR_METRIC)
 """The default score that picks ``best.keras``: BadPix 0.07 over every validation pixel."""
 
-JIT_COMPILE = {"auto": "auto", "on": True, "off": False}
-"""``model.compile``'s ``jit_compile`` for each ``--jit-compile`` value."""
 
 VAL_BATCH = 1024
 """Model batch of validation and benchmark predictions on cut patches."""
@@ -269,12 +267,18 @@ class TrainConfig:
                            flags=("--precision", "--mixed-precision"))
     precision_reason: str = ""
     """Why ``precision`` is what it is, when ``auto`` chose it (config.json)."""
-    backend: str | None = _flag(None, "Keras backend (None: KERAS_BACKEND, else tensorflow)",
-                                choices=runtime.BACKENDS, type=str)
+    backend: str | None = _flag(runtime.AUTO, "Keras backend, or auto: KERAS_BACKEND if set, "
+                                              "else torch with torch.compile where that trains "
+                                              "fastest and learns the same, else tensorflow",
+                                choices=(*runtime.BACKENDS, runtime.AUTO), type=str)
+    backend_reason: str = ""
+    """Why ``backend`` is what it is, when ``auto`` chose it (config.json)."""
     distribute: bool = _flag(False, "all local devices: MirroredStrategy (TF) / DataParallel (JAX)")
-    jit_compile: str = _flag("auto", "compile the training step: auto (Keras' choice: a "
-                                     "TensorFlow graph, PyTorch eager, jax.jit), on (XLA, "
-                                     "torch.compile, jax.jit) or off", choices=JIT_COMPILE)
+    jit_compile: str = _flag("auto", "compile the training step: auto (torch.compile under "
+                                     "torch when at least runtime.AUTO_COMPILE_STEPS steps "
+                                     "are left, else Keras' choice: a TensorFlow graph, "
+                                     "PyTorch eager, jax.jit), on (XLA, torch.compile, "
+                                     "jax.jit) or off", choices=runtime.JIT_COMPILE_CHOICES)
     checkpoint_every: int = _flag(500, "steps between checkpoints", min=1, max=MAX_STEPS)
     init_weights: str | None = _flag(None, "start from the weights of this preset (epi_orm_hci), "
                                            "preset folder, .keras or Keras-2 .hdf5 file",

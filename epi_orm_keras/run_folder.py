@@ -5,6 +5,9 @@ optimizer state, ``state.json``). A folder holding a run is never clobbered:
 it is resumed or, on request, overwritten; only its own run's checkpoints are
 pruned. Every file is written atomically but log.csv, which Keras appends to
 and a resume truncates.
+
+Keras is imported only by the functions that touch a model, so the CLIs can
+read a run folder before they choose the backend.
 """
 
 from __future__ import annotations
@@ -15,8 +18,6 @@ import os
 import re
 import shutil
 from pathlib import Path
-
-import keras
 
 from .config import TrainConfig, TrainConfigError
 from .formats import write_atomic
@@ -44,6 +45,8 @@ class TrainingInterrupted(Exception):
 
 def learning_rate(model: keras.Model) -> float:
     """The compiled optimizer's current learning rate."""
+    import keras
+
     return float(keras.ops.convert_to_numpy(model.optimizer.learning_rate))
 
 
@@ -52,6 +55,12 @@ def checkpoints_by_step(run_dir: Path) -> list:
     found = [(int(m.group(1)), p) for p in Path(run_dir).glob("ckpt-*")
              if p.is_dir() and (m := _CKPT.match(p.name))]
     return [p for _, p in sorted(found)]
+
+
+def newest_step(run_dir: Path) -> int:
+    """The step of the newest ``ckpt-<step>`` folder (0 without one)."""
+    found = checkpoints_by_step(run_dir)
+    return int(_CKPT.match(found[-1].name).group(1)) if found else 0
 
 
 def read_checkpoint_state(ckpt: Path) -> dict:
@@ -176,6 +185,8 @@ def resume_point(run_dir: Path, log):
     Raises:
         RunFolderError: the folder holds a run but no checkpoint of it loads.
     """
+    import keras
+
     run_id = run_id_of_folder(run_dir)
     problems = []
     for ckpt in reversed(checkpoints_by_step(run_dir)):
@@ -202,6 +213,8 @@ def resume_point(run_dir: Path, log):
 def swap_ema_weights(model: keras.Model) -> None:
     """Exchange the model's weights with its optimizer's moving average
     (through ``keras.callbacks.SwapEMAWeights``, which does it at test begin)."""
+    import keras
+
     swap = keras.callbacks.SwapEMAWeights()
     swap.set_model(model)
     swap.on_test_begin()

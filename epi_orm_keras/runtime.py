@@ -8,10 +8,12 @@ imports Keras there, quietly (:func:`quiet_import`).
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import os
 import re
 import sys
 import tempfile
+from pathlib import Path
 
 NOISE = re.compile(
     r"WARNING: All log messages before absl::InitializeLog\(\) is called"
@@ -33,6 +35,20 @@ class RuntimeSettingError(ValueError):
 
 
 BACKENDS = ("tensorflow", "jax", "torch")
+AUTO = "auto"
+"""train.py's default ``--backend``: :func:`auto_training_backend` chooses."""
+
+AUTO_COMPILE_STEPS = 3_000
+"""Fewest steps left in a run for which ``--backend auto`` pays torch.compile's
+minutes of compilation: about the steps its faster bf16 step takes to win
+them back on a CPU with AMX (benchmarks/RESULTS.md, "Training per backend")."""
+
+JIT_COMPILE_CHOICES = ("auto", "on", "off")
+"""``--jit-compile``'s values (:func:`jit_compile_setting`)."""
+
+TORCH_COMPILE_BF16_EXACT = False
+"""Whether torch.compile in bf16 learns as TensorFlow fp32 does, by the rule
+of ``benchmarks/equal_learning.py`` (benchmarks/RESULTS.md, "Equal learning")."""
 PRECISIONS = ("fp32", "bf16", "auto")
 """Compute precisions: fp32 (the original's), bf16 (``mixed_bfloat16``), or
 auto (:func:`resolve_precision`: bf16 where the machine has bf16 matrix units)."""
@@ -103,6 +119,71 @@ def resolve_precision(precision: str) -> tuple[str, str]:
         return "bf16", f"auto: the CPU has bf16 matrix units ({', '.join(native)})"
     return "fp32", ("auto: no bf16 matrix units (no GPU of compute capability 8+, no AMX-BF16 "
                     "or AVX512-BF16 on the CPU), where bf16 is emulated and slower")
+
+
+def _cuda_visible() -> bool:
+    """Whether an NVIDIA driver shows a GPU, asked without importing a framework."""
+    try:
+        return any(Path("/proc/driver/nvidia/gpus").iterdir())
+    except OSError:
+        return False
+
+
+def auto_training_backend(precision: str, steps_left: int) -> tuple[str, str]:
+    """(backend, reason in words) that ``train.py --backend auto`` trains on.
+
+    PyTorch with torch.compile where it is the fastest path that learns as
+    TensorFlow fp32 does: bf16 (or auto) precision, a CPU with AMX-BF16 and no
+    GPU (where it was measured), torch installed, :data:`TORCH_COMPILE_BF16_EXACT`,
+    and at least :data:`AUTO_COMPILE_STEPS` steps left to win its compile
+    time back. TensorFlow otherwise; a set ``KERAS_BACKEND``, or Keras already
+    imported, is kept. The reason names the first condition that decided.
+    """
+    if "keras" in sys.modules:
+        import keras
+
+        return keras.backend.backend(), "Keras is already imported with it"
+    if os.environ.get("KERAS_BACKEND"):
+        return os.environ["KERAS_BACKEND"], "KERAS_BACKEND is set"
+    if precision == "fp32":
+        return "tensorflow", "fp32, where TensorFlow's step is the fastest measured"
+    if not TORCH_COMPILE_BF16_EXACT:
+        return "tensorflow", ("torch.compile bf16 is not counted as learning as TensorFlow fp32 "
+                              "does (benchmarks/RESULTS.md, Equal learning)")
+    if _cuda_visible():
+        return "tensorflow", "a GPU, where torch.compile's training has not been measured"
+    if "amx_bf16" not in _cpu_flags():
+        return "tensorflow", ("no AMX-BF16 on the CPU, where torch.compile's bf16 step measured "
+                              "no clear gain over TensorFlow's")
+    if importlib.util.find_spec("torch") is None:
+        return "tensorflow", ("torch is not installed (its CPU build: pip install torch "
+                              "--index-url https://download.pytorch.org/whl/cpu)")
+    if steps_left < AUTO_COMPILE_STEPS:
+        return "tensorflow", (f"{steps_left:,} steps left, fewer than the {AUTO_COMPILE_STEPS:,} "
+                              "that win torch.compile's compile time back")
+    return "torch", ("torch.compile bf16 on a CPU with AMX-BF16: the fastest training path "
+                     "measured, learning as TensorFlow fp32 does")
+
+
+def jit_compile_setting(choice: str, backend: str, steps_left: int) -> bool | str:
+    """``model.compile``'s ``jit_compile`` for ``--jit-compile choice``.
+
+    ``auto`` is torch.compile under torch when at least :data:`AUTO_COMPILE_STEPS`
+    steps are left (its compile minutes are then won back; a short run or a
+    test stays eager), Keras' own ``"auto"`` elsewhere.
+    """
+    if choice != "auto":
+        return choice == "on"
+    return True if backend == "torch" and steps_left >= AUTO_COMPILE_STEPS else "auto"
+
+
+def select_inference_backend(name: str | None) -> tuple[str, str]:
+    """:func:`select_backend` for prediction, with the reason in words:
+    ``name`` as asked, else ``KERAS_BACKEND``, else TensorFlow, the fastest
+    inference path measured (benchmarks/RESULTS.md, "Training per backend")."""
+    reason = ("as asked" if name else "KERAS_BACKEND is set" if os.environ.get("KERAS_BACKEND")
+              else "the default: the fastest inference path measured")
+    return select_backend(name), reason
 
 
 def select_backend(name: str | None) -> str:

@@ -19,7 +19,7 @@ import numpy as np
 
 from . import cache as cache_lib
 from . import hci, locks, runtime
-from .config import JIT_COMPILE, CacheSettings, ModelConfig, TrainConfig, TrainConfigError
+from .config import CacheSettings, ModelConfig, TrainConfig, TrainConfigError
 from .formats import write_atomic
 from .locks import LockError
 from .model import build_model
@@ -181,7 +181,7 @@ def _check_request(cfg: TrainConfig, resume: bool, overwrite: bool,
     """(``cfg`` with the running backend, :func:`sources.training_scenes`),
     once every check that needs no model and no cache has passed."""
     running = keras.backend.backend()
-    if cfg.backend is not None and cfg.backend != running:
+    if cfg.backend not in (None, runtime.AUTO, running):
         raise TrainConfigError(f"TrainConfig.backend is {cfg.backend!r} but Keras runs on "
                                f"{running!r}; the backend is chosen before Keras is imported "
                                "(KERAS_BACKEND, or train.py --backend)")
@@ -285,6 +285,15 @@ def _load_data(cfg: TrainConfig, scenes: dict, log):
     return data, picks
 
 
+def _jit_compile(cfg: TrainConfig, steps_left: int, log):
+    """:func:`runtime.jit_compile_setting` of ``cfg``, said when it compiles under torch."""
+    setting = runtime.jit_compile_setting(cfg.jit_compile, cfg.backend, steps_left)
+    if setting is True and cfg.backend == "torch":
+        log(f"--jit-compile {cfg.jit_compile}: torch.compile (its first step compiles for "
+            "several minutes)")
+    return setting
+
+
 def _new_model(cfg: TrainConfig, source, hooks: TrainingHooks, log=print):
     """A compiled model (the file's weights when ``source``) and a fresh run state."""
     keras.utils.set_random_seed(cfg.seed)
@@ -294,7 +303,7 @@ def _new_model(cfg: TrainConfig, source, hooks: TrainingHooks, log=print):
         if source is not None:
             _copy_weights(model, source, cfg.init_weights, log)
         compile_model(model, learning_rate_of(cfg), cfg.ema_momentum, hooks.input_loss,
-                      JIT_COMPILE[cfg.jit_compile])
+                      _jit_compile(cfg, cfg.steps, log))
     state = {"step": 0, "epochs_done": 0, "epoch_loss_sum": 0.0, "epoch_loss_count": 0,
              "best": None, "elapsed": 0.0, "run_id": uuid.uuid4().hex[:12]}
     return model, state
@@ -311,8 +320,10 @@ def _resumed_model(cfg: TrainConfig, point, hooks: TrainingHooks, log):
         # A .keras checkpoint (weights and optimizer state) is backend-neutral.
         log(f"--resume: the run was trained on {saved.backend}; it continues on {cfg.backend}")
     model.input_loss = hooks.input_loss
-    if cfg.jit_compile != "auto":          # "auto" keeps the compile the run was made with
-        model.jit_compile = JIT_COMPILE[cfg.jit_compile]
+    setting = _jit_compile(cfg, cfg.steps - state["step"], log)
+    # The checkpoint holds the compile of its own process; Keras' "auto" rule
+    # has no public entry point once a model is compiled.
+    model.jit_compile = model._resolve_auto_jit_compile() if setting == "auto" else setting
     trained_ema = model.optimizer.ema_momentum if model.optimizer.use_ema else 0.0
     if not math.isclose(trained_ema, cfg.ema_momentum):
         raise TrainConfigError(f"{cfg.run_dir}: the run was made with ema_momentum "

@@ -235,3 +235,5 @@ def test_train_py_precision_auto_is_printed_and_recorded(tmp_path, capsys, monke
     cfg = seen["cfg"]
     assert cfg.precision == "fp32" and cfg.precision_reason.startswith("auto: no bf16")
     assert cfg.to_dict()["precision_reason"] == cfg.precision_reason
+    assert "--backend auto: tensorflow (Keras is already imported with it)" in out
+    assert cfg.to_dict()["backend_reason"] == "Keras is already imported with it"

@@ -199,7 +199,7 @@ def main(argv=None, scene_model=None) -> int:
                 raise formats.LightFieldError(f"--weights {exc}") from None
             if found is None and not path.is_file():
                 raise formats.LightFieldError(f"--weights {path}: no such file or preset")
-        backend = runtime.select_backend(args.backend)
+        backend, backend_reason = runtime.select_inference_backend(args.backend)
         out = _output_folder(args)
     except (formats.LightFieldError, PresetError, runtime.RuntimeSettingError) as exc:
         return error_exit(exc)
@@ -208,7 +208,7 @@ def main(argv=None, scene_model=None) -> int:
     from epi_orm_keras import evaluation, symmetry, weights
 
     precision, reason = runtime.resolve_precision(args.precision)
-    print(f"precision {precision} ({reason}); backend {backend}")
+    print(f"precision {precision} ({reason}); backend {backend} ({backend_reason})")
     try:
         entries = _load_entries(args, paths, out, precision, reason)
     except (weights.WeightsError, runtime.RuntimeSettingError) as exc:

@@ -63,9 +63,9 @@ def resolve_config(args):
     Raises:
         RunFolderError: the run folder's config.json cannot be read.
     """
-    from epi_orm_keras import cli, lightfield
+    from epi_orm_keras import cli, lightfield, runtime
     from epi_orm_keras.config import CacheSettings, ModelConfig, TrainConfig
-    from epi_orm_keras.training import read_run_config
+    from epi_orm_keras.run_folder import read_run_config
 
     given = cli.given_values(args, TrainConfig)
     data = cli.given_values(args, CacheSettings)
@@ -77,10 +77,24 @@ def resolve_config(args):
         base = TrainConfig(data=CacheSettings(data_dir=str(data_dir) if data_dir else None))
     elif "data_dir" in data:
         data["data_dir"] = str(lightfield.given_data_dir(data["data_dir"]))
-    given.setdefault("backend", None)          # the running one, whatever the run used before
+    given.setdefault("backend", runtime.AUTO)   # decided again, whatever the run used before
     return dataclasses.replace(base, **given,
                                data=dataclasses.replace(base.data, **data),
                                model=dataclasses.replace(base.model, **model))
+
+
+def choose_backend(cfg, resume: bool):
+    """``cfg`` with ``--backend auto`` decided (:func:`runtime.auto_training_backend`
+    on the steps this run has left) and said, before Keras is imported."""
+    from epi_orm_keras import runtime
+    from epi_orm_keras.run_folder import newest_step
+
+    if cfg.backend != runtime.AUTO:
+        return dataclasses.replace(cfg, backend_reason="as asked")
+    done = newest_step(cfg.run_dir) if resume else 0
+    backend, reason = runtime.auto_training_backend(cfg.precision, cfg.steps - done)
+    print(f"--backend auto: {backend} ({reason})")
+    return dataclasses.replace(cfg, backend=backend, backend_reason=reason)
 
 
 def _check_paths(args) -> str | None:
@@ -124,23 +138,27 @@ def main(argv=None, hooks=None, parser=None) -> int:
     """
     from epi_orm_keras import runtime
 
+    from epi_orm_keras import formats
+    from epi_orm_keras.config import TrainConfigError
+    from epi_orm_keras.run_folder import RunFolderError
+
     runtime.plain_warnings()
-    args = parse_args(argv, parser)           # the config classes import no Keras
-    try:
-        runtime.select_backend(getattr(args, "backend", None))
-    except runtime.RuntimeSettingError as exc:
-        return error_exit(exc)
+    args = parse_args(argv, parser)           # nothing up to select_backend imports Keras
     problem = _check_paths(args)
     if problem:
         return error_exit(problem)
-    from epi_orm_keras import cache, formats
+    try:
+        cfg = choose_backend(resolve_config(args), args.resume)
+        runtime.select_backend(cfg.backend)
+    except (formats.LightFieldError, RunFolderError, TrainConfigError,
+            runtime.RuntimeSettingError) as exc:
+        return error_exit(exc)
+    from epi_orm_keras import cache
     from epi_orm_keras.locks import LockError
-    from epi_orm_keras.training import (RunFolderError, TrainConfigError, TrainingHooks,
-                                        train)
+    from epi_orm_keras.training import TrainingHooks, train
     from epi_orm_keras.weights import WeightsError
 
     try:
-        cfg = resolve_config(args)
         runtime.check_batch_memory(cfg.batch_size, cfg.model.filters, True, "--batch-size")
         if cfg.precision == "auto":
             chosen, reason = runtime.resolve_precision(cfg.precision)

@@ -1,0 +1,88 @@
+"""train.py's backend and compile choice: the rule of ``--backend auto`` and
+``--jit-compile auto``, decided before Keras is imported."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from epi_orm_keras import runtime
+
+
+@pytest.fixture
+def machine(monkeypatch):
+    """A machine where every condition for torch.compile holds; a test
+    breaks one at a time."""
+    monkeypatch.delitem(sys.modules, "keras", raising=False)   # only looked up, never imported
+    monkeypatch.delenv("KERAS_BACKEND", raising=False)
+    monkeypatch.setattr(runtime, "TORCH_COMPILE_BF16_EXACT", True)
+    monkeypatch.setattr(runtime, "_cuda_visible", lambda: False)
+    monkeypatch.setattr(runtime, "_cpu_flags", lambda: {"avx512f", "amx_bf16", "amx_tile"})
+    monkeypatch.setattr(runtime.importlib.util, "find_spec",
+                        lambda name: object() if name == "torch" else None)
+    return monkeypatch
+
+
+def test_auto_backend_takes_torch_compile_only_where_every_condition_holds(machine):
+    choose = runtime.auto_training_backend
+    steps = runtime.AUTO_COMPILE_STEPS
+    assert choose("bf16", steps)[0] == "torch"
+    assert choose("auto", steps)[0] == "torch"
+    backend, reason = choose("bf16", steps - 1)
+    assert backend == "tensorflow" and f"{steps - 1:,} steps left" in reason
+    assert choose("fp32", 10**6) == ("tensorflow",
+                                     "fp32, where TensorFlow's step is the fastest measured")
+    machine.setattr(runtime.importlib.util, "find_spec", lambda name: None)
+    backend, reason = choose("bf16", steps)
+    assert backend == "tensorflow" and "torch is not installed" in reason
+    machine.setattr(runtime, "_cpu_flags", lambda: {"avx512f", "avx512_bf16"})
+    backend, reason = choose("bf16", steps)
+    assert backend == "tensorflow" and "no AMX-BF16" in reason
+    machine.setattr(runtime, "_cuda_visible", lambda: True)
+    assert "a GPU" in choose("bf16", steps)[1]
+    machine.setattr(runtime, "TORCH_COMPILE_BF16_EXACT", False)
+    assert "Equal learning" in choose("bf16", steps)[1]
+    machine.setenv("KERAS_BACKEND", "jax")
+    assert choose("bf16", steps) == ("jax", "KERAS_BACKEND is set")
+
+
+def test_jit_compile_auto_compiles_torch_only_for_a_long_run():
+    steps = runtime.AUTO_COMPILE_STEPS
+    setting = runtime.jit_compile_setting
+    assert setting("auto", "torch", steps) is True
+    assert setting("auto", "torch", steps - 1) == "auto"
+    assert setting("auto", "tensorflow", 10**6) == "auto"
+    assert setting("on", "tensorflow", 1) is True
+    assert setting("off", "torch", 10**6) is False
+
+
+def test_train_py_decides_the_backend_before_keras_is_imported(tmp_path):
+    """A resume's steps left (its newest checkpoint's step) go into the rule;
+    the choice and its reason are printed and kept in the config; Keras is
+    still not imported then."""
+    run = tmp_path / "run"
+    (run / "ckpt-000004000").mkdir(parents=True)
+    code = ("import sys; from epi_orm_keras.commands import train; "
+            "args = train.parse_args(sys.argv[1:]); "
+            "cfg = train.choose_backend(train.resolve_config(args), args.resume); "
+            "print(cfg.backend, cfg.backend_reason, 'keras' in sys.modules, sep='|')")
+    env = {k: v for k, v in os.environ.items() if k != "KERAS_BACKEND"}
+    done = subprocess.run([sys.executable, "-c", code, "--run-dir", str(run), "--resume",
+                           "--steps", "5000", "--precision", "bf16", "--data-dir", str(tmp_path)],
+                          env=env, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr[-2000:]
+    said, result = done.stdout.strip().splitlines()
+    backend, reason, imported = result.split("|")
+    assert said == f"--backend auto: {backend} ({reason})"
+    assert backend == "tensorflow" and imported == "False"
+    if runtime.TORCH_COMPILE_BF16_EXACT and "amx_bf16" in runtime._cpu_flags():
+        assert "1,000 steps left" in reason
+    done = subprocess.run([sys.executable, "-c", code, "--run-dir", str(run), "--backend",
+                           "torch", "--data-dir", str(tmp_path)],
+                          env=env, capture_output=True, text=True, timeout=60)
+    assert done.stdout.strip() == "torch|as asked|False"
+
