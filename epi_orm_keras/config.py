@@ -275,8 +275,8 @@ class TrainConfig:
     """Why ``backend`` is what it is, when ``auto`` chose it (config.json)."""
     distribute: bool = _flag(False, "all local devices: MirroredStrategy (TF) / DataParallel (JAX)")
     jit_compile: str = _flag("auto", "compile the training step: auto (torch.compile under "
-                                     "torch when at least runtime.AUTO_COMPILE_STEPS steps "
-                                     "are left, else Keras' choice: a TensorFlow graph, "
+                                     f"torch when at least {runtime.AUTO_COMPILE_STEPS:,} "
+                                     "steps are left, else Keras' choice: a TensorFlow graph, "
                                      "PyTorch eager, jax.jit), on (XLA, torch.compile, "
                                      "jax.jit) or off", choices=runtime.JIT_COMPILE_CHOICES)
     checkpoint_every: int = _flag(500, "steps between checkpoints", min=1, max=MAX_STEPS)
