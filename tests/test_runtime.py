@@ -86,3 +86,29 @@ def test_train_py_decides_the_backend_before_keras_is_imported(tmp_path):
                           env=env, capture_output=True, text=True, timeout=60)
     assert done.stdout.strip() == "torch|as asked|False"
 
+
+
+def test_a_resume_recompiles_as_its_own_process_decides(tmp_path):
+    """The checkpoint keeps the compile of the process that wrote it (here
+    XLA); a resume with --jit-compile auto under TensorFlow on a CPU goes
+    back to Keras' choice (no XLA), and on asks for it again."""
+    import dataclasses
+
+    from epi_orm_keras import training
+    from epi_orm_keras.config import ModelConfig, TrainConfig
+    from epi_orm_keras.model import build_model
+    from epi_orm_keras.optimizer import compile_model
+    from epi_orm_keras.run_folder import resume_point, save_checkpoint
+
+    model = build_model(ModelConfig(filters=2))
+    compile_model(model, 1e-4, jit_compile=True)
+    save_checkpoint(tmp_path, model, {"step": 10, "run_id": "r"})
+    cfg = TrainConfig(run_dir=str(tmp_path), total_steps=20, backend="tensorflow",
+                      model=ModelConfig(filters=2))
+    model, _ = training._resumed_model(cfg, resume_point(tmp_path, print),
+                                       training.TrainingHooks(), print)
+    assert model.jit_compile is False
+    cfg = dataclasses.replace(cfg, jit_compile="on")
+    model, _ = training._resumed_model(cfg, resume_point(tmp_path, print),
+                                       training.TrainingHooks(), print)
+    assert model.jit_compile is True
