@@ -37,6 +37,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from epi_orm_keras.run_folder import checkpoints_by_step
+
 ROOT = Path(__file__).resolve().parents[1]
 REFERENCE = "tensorflow:fp32"
 HELD_OUT = "val_antinous_holdout_badpix_0.07"
@@ -102,7 +104,10 @@ def train_command(out: Path, path: str, seed: int, steps: int, data_dir: str | N
                "--run-dir", str(folder)]
     if data_dir:
         command += ["--data-dir", data_dir]
-    return command + (["--resume"] if (folder / "config.json").is_file() else [])
+    if checkpoints_by_step(folder):
+        return command + ["--resume"]
+    # Stopped before its first checkpoint: nothing trained is lost by starting again.
+    return command + (["--overwrite"] if (folder / "config.json").is_file() else [])
 
 
 def keep_record(folder: Path, steps: int) -> None:

@@ -34,6 +34,9 @@ def test_paths_and_the_train_command(tmp_path):
     assert "--resume" not in command
     (tmp_path / "torch-bf16-on-s2").mkdir()
     (tmp_path / "torch-bf16-on-s2" / "config.json").write_text("{}")
+    # Stopped before its first checkpoint: started again, not resumed.
+    assert equal.train_command(tmp_path, "torch:bf16:on", 2, 2000, None)[-1] == "--overwrite"
+    (tmp_path / "torch-bf16-on-s2" / "ckpt-000000500").mkdir()
     assert equal.train_command(tmp_path, "torch:bf16:on", 2, 2000, None)[-1] == "--resume"
 
 
