@@ -261,9 +261,11 @@ class TrainConfig:
     val_pixels: int = _flag(8192, "validation pixels per scene (0 = all)", min=0,
                             max=10_000_000)
     seed: int = _flag(0, "seed of the weights and of the batch stream", min=0, max=MAX_SEED)
-    precision: str = _flag("fp32", "compute precision: fp32 (the original's), bf16, or auto "
-                                   "(bf16 where the CPU or GPU has bf16 matrix units, else "
-                                   "fp32)", choices=runtime.PRECISIONS,
+    precision: str = _flag("auto", "compute precision: fp32 (the original's), bf16, or auto "
+                                   "(bf16 where the CPU or GPU has bf16 matrix units and "
+                                   "bf16 training on the backend learns as fp32 does, "
+                                   "runtime.BF16_TRAINING_EXACT; else fp32)",
+                           choices=runtime.PRECISIONS,
                            flags=("--precision", "--mixed-precision"))
     precision_reason: str = ""
     """Why ``precision`` is what it is, when ``auto`` chose it (config.json)."""

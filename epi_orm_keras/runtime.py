@@ -46,9 +46,10 @@ them back on a CPU with AMX (benchmarks/RESULTS.md, "Training per backend")."""
 JIT_COMPILE_CHOICES = ("auto", "on", "off")
 """``--jit-compile``'s values (:func:`jit_compile_setting`)."""
 
-TORCH_COMPILE_BF16_EXACT = False
-"""Whether torch.compile in bf16 learns as TensorFlow fp32 does, by the rule
-of ``benchmarks/equal_learning.py`` (benchmarks/RESULTS.md, "Equal learning")."""
+BF16_TRAINING_EXACT = {"tensorflow": False, "torch": False, "jax": False}
+"""Per backend, whether bf16 training (under torch: with torch.compile) learns
+as TensorFlow fp32 does, by the rule of ``benchmarks/equal_learning.py``
+(benchmarks/RESULTS.md, "Equal learning"); jax is not measured."""
 PRECISIONS = ("fp32", "bf16", "auto")
 """Compute precisions: fp32 (the original's), bf16 (``mixed_bfloat16``), or
 auto (:func:`resolve_precision`: bf16 where the machine has bf16 matrix units)."""
@@ -134,7 +135,7 @@ def auto_training_backend(precision: str, steps_left: int) -> tuple[str, str]:
 
     PyTorch with torch.compile where it is the fastest path that learns as
     TensorFlow fp32 does: bf16 (or auto) precision, a CPU with AMX-BF16 and no
-    GPU (where it was measured), torch installed, :data:`TORCH_COMPILE_BF16_EXACT`,
+    GPU (where it was measured), torch installed, :data:`BF16_TRAINING_EXACT`,
     and at least :data:`AUTO_COMPILE_STEPS` steps left to win its compile
     time back. TensorFlow otherwise; a set ``KERAS_BACKEND``, or Keras already
     imported, is kept. The reason names the first condition that decided.
@@ -147,9 +148,9 @@ def auto_training_backend(precision: str, steps_left: int) -> tuple[str, str]:
         return os.environ["KERAS_BACKEND"], "KERAS_BACKEND is set"
     if precision == "fp32":
         return "tensorflow", "fp32, where TensorFlow's step is the fastest measured"
-    if not TORCH_COMPILE_BF16_EXACT:
-        return "tensorflow", ("torch.compile bf16 is not counted as learning as TensorFlow fp32 "
-                              "does (benchmarks/RESULTS.md, Equal learning)")
+    if not BF16_TRAINING_EXACT["torch"]:
+        return "tensorflow", ("torch.compile bf16 is not shown to learn as TensorFlow fp32 does "
+                              "(benchmarks/RESULTS.md, Equal learning)")
     if _cuda_visible():
         return "tensorflow", "a GPU, where torch.compile's training has not been measured"
     if "amx_bf16" not in _cpu_flags():
@@ -175,6 +176,17 @@ def jit_compile_setting(choice: str, backend: str, steps_left: int) -> bool | st
     if choice != "auto":
         return choice == "on"
     return True if backend == "torch" and steps_left >= AUTO_COMPILE_STEPS else "auto"
+
+
+def resolve_training_precision(precision: str, backend: str) -> tuple[str, str]:
+    """:func:`resolve_precision` for training on ``backend``: ``auto`` takes
+    bf16 only where it is native and :data:`BF16_TRAINING_EXACT` for the
+    backend, so the default trains as the original's fp32 does."""
+    chosen, reason = resolve_precision(precision)
+    if precision == "auto" and chosen == "bf16" and not BF16_TRAINING_EXACT.get(backend):
+        return "fp32", (f"auto: bf16 training on {backend} is not shown to learn as fp32 does "
+                        "(benchmarks/RESULTS.md, Equal learning)")
+    return chosen, reason
 
 
 def select_inference_backend(name: str | None) -> tuple[str, str]:

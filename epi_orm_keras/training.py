@@ -146,7 +146,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
         LockError: another process is training in ``cfg.run_dir``.
         CacheError: see :func:`cache.ensure_cache`.
     """
-    cfg, scenes = _check_request(cfg, resume, overwrite, hooks)
+    cfg, scenes = _check_request(cfg, resume, overwrite, hooks, log)
     run_dir = Path(cfg.run_dir)
     with contextlib.ExitStack() as held:
         try:
@@ -177,9 +177,10 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
 
 
 def _check_request(cfg: TrainConfig, resume: bool, overwrite: bool,
-                   hooks: TrainingHooks) -> tuple[TrainConfig, dict]:
-    """(``cfg`` with the running backend, :func:`sources.training_scenes`),
-    once every check that needs no model and no cache has passed."""
+                   hooks: TrainingHooks, log=print) -> tuple[TrainConfig, dict]:
+    """(``cfg`` with the running backend and its precision resolved,
+    :func:`sources.training_scenes`), once every check that needs no model and
+    no cache has passed."""
     running = keras.backend.backend()
     if cfg.backend not in (None, runtime.AUTO, running):
         raise TrainConfigError(f"TrainConfig.backend is {cfg.backend!r} but Keras runs on "
@@ -197,7 +198,17 @@ def _check_request(cfg: TrainConfig, resume: bool, overwrite: bool,
     if cfg.monitor not in monitor_choices(val_names):
         raise TrainConfigError(f"TrainConfig.monitor {cfg.monitor!r} is not a validation score of "
                                f"this run; choose from {monitor_choices(val_names)}")
-    return dataclasses.replace(cfg, backend=running), scenes
+    return with_precision(dataclasses.replace(cfg, backend=running), log), scenes
+
+
+def with_precision(cfg: TrainConfig, log=print) -> TrainConfig:
+    """``cfg`` with precision ``auto`` resolved for its backend
+    (:func:`runtime.resolve_training_precision`) and the choice said."""
+    if cfg.precision != "auto":
+        return cfg
+    chosen, reason = runtime.resolve_training_precision("auto", cfg.backend)
+    log(f"--precision auto: {chosen} ({reason})")
+    return dataclasses.replace(cfg, precision=chosen, precision_reason=reason)
 
 
 def _prepare_folder(cfg: TrainConfig, resume: bool, overwrite: bool, hooks: TrainingHooks,

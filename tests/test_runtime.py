@@ -19,7 +19,7 @@ def machine(monkeypatch):
     breaks one at a time."""
     monkeypatch.delitem(sys.modules, "keras", raising=False)   # only looked up, never imported
     monkeypatch.delenv("KERAS_BACKEND", raising=False)
-    monkeypatch.setattr(runtime, "TORCH_COMPILE_BF16_EXACT", True)
+    monkeypatch.setitem(runtime.BF16_TRAINING_EXACT, "torch", True)
     monkeypatch.setattr(runtime, "_cuda_visible", lambda: False)
     monkeypatch.setattr(runtime, "_cpu_flags", lambda: {"avx512f", "amx_bf16", "amx_tile"})
     monkeypatch.setattr(runtime.importlib.util, "find_spec",
@@ -44,10 +44,22 @@ def test_auto_backend_takes_torch_compile_only_where_every_condition_holds(machi
     assert backend == "tensorflow" and "no AMX-BF16" in reason
     machine.setattr(runtime, "_cuda_visible", lambda: True)
     assert "a GPU" in choose("bf16", steps)[1]
-    machine.setattr(runtime, "TORCH_COMPILE_BF16_EXACT", False)
+    machine.setitem(runtime.BF16_TRAINING_EXACT, "torch", False)
     assert "Equal learning" in choose("bf16", steps)[1]
     machine.setenv("KERAS_BACKEND", "jax")
     assert choose("bf16", steps) == ("jax", "KERAS_BACKEND is set")
+
+
+def test_training_precision_auto_takes_bf16_only_where_it_learns_the_same(machine):
+    machine.setattr(runtime, "_gpu_bf16", lambda: None)
+    machine.setitem(runtime.BF16_TRAINING_EXACT, "tensorflow", False)
+    assert runtime.resolve_training_precision("auto", "torch") == (
+        "bf16", "auto: the CPU has bf16 matrix units (amx_bf16)")
+    chosen, reason = runtime.resolve_training_precision("auto", "tensorflow")
+    assert chosen == "fp32" and "bf16 training on tensorflow is not shown" in reason
+    assert runtime.resolve_training_precision("bf16", "tensorflow") == ("bf16", "as asked")
+    machine.setattr(runtime, "_cpu_flags", lambda: {"avx2"})
+    assert runtime.resolve_training_precision("auto", "torch")[0] == "fp32"
 
 
 def test_jit_compile_auto_compiles_torch_only_for_a_long_run():
@@ -79,7 +91,7 @@ def test_train_py_decides_the_backend_before_keras_is_imported(tmp_path):
     backend, reason, imported = result.split("|")
     assert said == f"--backend auto: {backend} ({reason})"
     assert backend == "tensorflow" and imported == "False"
-    if runtime.TORCH_COMPILE_BF16_EXACT and "amx_bf16" in runtime._cpu_flags():
+    if runtime.BF16_TRAINING_EXACT["torch"] and "amx_bf16" in runtime._cpu_flags():
         assert "1,000 steps left" in reason
     done = subprocess.run([sys.executable, "-c", code, "--run-dir", str(run), "--backend",
                            "torch", "--data-dir", str(tmp_path)],

@@ -155,15 +155,12 @@ def main(argv=None, hooks=None, parser=None) -> int:
         return error_exit(exc)
     from epi_orm_keras import cache
     from epi_orm_keras.locks import LockError
-    from epi_orm_keras.training import TrainingHooks, train
+    from epi_orm_keras.training import TrainingHooks, train, with_precision
     from epi_orm_keras.weights import WeightsError
 
     try:
         runtime.check_batch_memory(cfg.batch_size, cfg.model.filters, True, "--batch-size")
-        if cfg.precision == "auto":
-            chosen, reason = runtime.resolve_precision(cfg.precision)
-            print(f"--precision auto: {chosen} ({reason})")
-            cfg = dataclasses.replace(cfg, precision=chosen, precision_reason=reason)
+        cfg = with_precision(cfg)
         # Keras' progress bar redraws a line per step: fine on a terminal,
         # megabytes in a log file, where the validation's line is the only
         # one per epoch.
