@@ -112,15 +112,16 @@ def test_a_resume_recompiles_as_its_own_process_decides(tmp_path):
     from epi_orm_keras.optimizer import compile_model
     from epi_orm_keras.run_folder import resume_point, save_checkpoint
 
-    model = build_model(ModelConfig(filters=2))
+    small = ModelConfig(filters=2)
+    model = build_model(small)
     compile_model(model, 1e-4, jit_compile=True)
     save_checkpoint(tmp_path, model, {"step": 10, "run_id": "r"})
     cfg = TrainConfig(run_dir=str(tmp_path), total_steps=20, backend="tensorflow",
-                      model=ModelConfig(filters=2))
-    model, _ = training._resumed_model(cfg, resume_point(tmp_path, print),
-                                       training.TrainingHooks(), print)
+                      model=small)
+    point = resume_point(tmp_path, print)
+    assert point[2].jit_compile is True
+    model, _ = training._resumed_model(cfg, point, training.TrainingHooks(), print)
     assert model.jit_compile is False
     cfg = dataclasses.replace(cfg, jit_compile="on")
-    model, _ = training._resumed_model(cfg, resume_point(tmp_path, print),
-                                       training.TrainingHooks(), print)
+    model, _ = training._resumed_model(cfg, point, training.TrainingHooks(), print)
     assert model.jit_compile is True
