@@ -11,6 +11,7 @@ import dataclasses
 import json
 import math
 import uuid
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -302,6 +303,10 @@ def _jit_compile(cfg: TrainConfig, steps_left: int, log):
     if setting is True and cfg.backend == "torch":
         log(f"--jit-compile {cfg.jit_compile}: torch.compile (its first step compiles for "
             "several minutes)")
+        # Keras' dtype lattice is a pure lru_cache'd function: Dynamo's notice
+        # about tracing through it is noise, once per call site.
+        warnings.filterwarnings("ignore", message=r"Dynamo detected a call to a "
+                                r"`functools\.lru_cache`-wrapped function at 'dtypes\.py")
     return setting
 
 
