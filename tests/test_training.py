@@ -399,7 +399,7 @@ def test_init_weights_bf16_and_a_nan_loss_stop(tmp_path, tiny_data):
     assert all(np.isfinite(np.asarray(w)).all() for w in saved.weights)
     assert not (tmp_path / "run" / "last.keras").exists()
     with pytest.raises(TrainConfigError, match=r"TrainConfig.backend must be one of \['tensorflow', "
-                                               r"'jax', 'torch'\], got 'not-this-one'"):
+                                               r"'jax', 'torch', 'auto'\], got 'not-this-one'"):
         TrainConfig(run_dir=str(tmp_path / "r2"), backend="not-this-one")
     other = "jax" if keras.backend.backend() != "jax" else "tensorflow"
     with pytest.raises(TrainConfigError, match=f"TrainConfig.backend is '{other}' but Keras"):
