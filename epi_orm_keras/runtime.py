@@ -244,14 +244,15 @@ def _filtered_stderr():
 
 
 def quiet_import(backend: str) -> None:
-    """Import Keras (and, for TensorFlow, probe its devices) with the C++
-    start-up noise filtered out; anything else TensorFlow prints is shown."""
+    """Import Keras and TensorFlow (and, for TensorFlow, probe its devices)
+    with the C++ start-up noise filtered out; anything else TensorFlow prints
+    is shown. TensorFlow is imported under every backend because Keras'
+    ``model.save`` imports it anyway (its file utilities), later and unfiltered."""
     with _filtered_stderr():
         import keras  # noqa: F401
+        import tensorflow as tf
 
         if backend == "tensorflow":
-            import tensorflow as tf
-
             tf.config.list_physical_devices()
 
 

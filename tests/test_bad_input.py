@@ -154,6 +154,28 @@ def test_cli_start_is_quiet(tmp_path):
                                    "a zip archive; this one is truncated or damaged)")
 
 
+@pytest.mark.slow
+def test_a_torch_run_saving_a_model_is_quiet(tmp_path):
+    """Under PyTorch, Keras' model.save imports TensorFlow; its start-up lines
+    are filtered there too."""
+    import importlib.util
+    import subprocess
+    import sys
+
+    if importlib.util.find_spec("torch") is None:
+        pytest.skip("torch is not installed")
+    env = {k: v for k, v in os.environ.items() if k not in ("TF_CPP_MIN_LOG_LEVEL",
+                                                            "KERAS_BACKEND")}
+    code = ("import sys; from epi_orm_keras import runtime; runtime.select_backend('torch'); "
+            "from epi_orm_keras.config import ModelConfig; "
+            "from epi_orm_keras.model import build_model; "
+            "build_model(ModelConfig(filters=2)).save(sys.argv[1]); print('saved')")
+    proc = subprocess.run([sys.executable, "-c", code, str(tmp_path / "m.keras")],
+                          capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0 and proc.stdout == "saved\n", proc.stderr[-2000:]
+    assert proc.stderr == ""
+
+
 # ------------------------------------------------------------ scene metadata
 
 @pytest.mark.parametrize("edit, message", [
