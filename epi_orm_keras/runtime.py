@@ -46,10 +46,11 @@ them back on a CPU with AMX (benchmarks/RESULTS.md, "Training per backend")."""
 JIT_COMPILE_CHOICES = ("auto", "on", "off")
 """``--jit-compile``'s values (:func:`jit_compile_setting`)."""
 
-BF16_TRAINING_EXACT = {"tensorflow": False, "torch": False, "jax": False}
+BF16_TRAINING_EXACT = {"tensorflow": False, "torch": True, "jax": False}
 """Per backend, whether bf16 training (under torch: with torch.compile) learns
 as TensorFlow fp32 does, by the rule of ``benchmarks/equal_learning.py``
-(benchmarks/RESULTS.md, "Equal learning"); jax is not measured."""
+(benchmarks/RESULTS.md, "Equal learning"): torch's three seeds passed;
+tensorflow's bf16 has one seed of three; jax is not measured."""
 PRECISIONS = ("fp32", "bf16", "auto")
 """Compute precisions: fp32 (the original's), bf16 (``mixed_bfloat16``), or
 auto (:func:`resolve_precision`: bf16 where the machine has bf16 matrix units)."""
