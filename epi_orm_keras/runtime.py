@@ -8,6 +8,7 @@ imports Keras there, quietly (:func:`quiet_import`).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import importlib.util
 import os
 import re
@@ -188,6 +189,16 @@ def resolve_training_precision(precision: str, backend: str) -> tuple[str, str]:
         return "fp32", (f"auto: bf16 training on {backend} is not shown to learn as fp32 does "
                         "(benchmarks/RESULTS.md, Equal learning)")
     return chosen, reason
+
+
+def with_training_precision(cfg, log=print):
+    """A :class:`config.TrainConfig` with precision ``auto`` resolved for its
+    backend (:func:`resolve_training_precision`) and the choice said."""
+    if cfg.precision != "auto":
+        return cfg
+    chosen, reason = resolve_training_precision("auto", cfg.backend)
+    log(f"--precision auto: {chosen} ({reason})")
+    return dataclasses.replace(cfg, precision=chosen, precision_reason=reason)
 
 
 def select_inference_backend(name: str | None) -> tuple[str, str]:

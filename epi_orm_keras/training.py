@@ -199,17 +199,8 @@ def _check_request(cfg: TrainConfig, resume: bool, overwrite: bool,
     if cfg.monitor not in monitor_choices(val_names):
         raise TrainConfigError(f"TrainConfig.monitor {cfg.monitor!r} is not a validation score of "
                                f"this run; choose from {monitor_choices(val_names)}")
-    return with_precision(dataclasses.replace(cfg, backend=running), log), scenes
-
-
-def with_precision(cfg: TrainConfig, log=print) -> TrainConfig:
-    """``cfg`` with precision ``auto`` resolved for its backend
-    (:func:`runtime.resolve_training_precision`) and the choice said."""
-    if cfg.precision != "auto":
-        return cfg
-    chosen, reason = runtime.resolve_training_precision("auto", cfg.backend)
-    log(f"--precision auto: {chosen} ({reason})")
-    return dataclasses.replace(cfg, precision=chosen, precision_reason=reason)
+    cfg = dataclasses.replace(cfg, backend=running)
+    return runtime.with_training_precision(cfg, log), scenes
 
 
 def _prepare_folder(cfg: TrainConfig, resume: bool, overwrite: bool, hooks: TrainingHooks,

@@ -136,9 +136,7 @@ def main(argv=None, hooks=None, parser=None) -> int:
     Returns:
         The exit code: 0, 2 after a one-line error, 130 when interrupted.
     """
-    from epi_orm_keras import runtime
-
-    from epi_orm_keras import formats
+    from epi_orm_keras import formats, runtime
     from epi_orm_keras.config import TrainConfigError
     from epi_orm_keras.run_folder import RunFolderError
 
@@ -155,12 +153,12 @@ def main(argv=None, hooks=None, parser=None) -> int:
         return error_exit(exc)
     from epi_orm_keras import cache
     from epi_orm_keras.locks import LockError
-    from epi_orm_keras.training import TrainingHooks, train, with_precision
+    from epi_orm_keras.training import TrainingHooks, train
     from epi_orm_keras.weights import WeightsError
 
     try:
         runtime.check_batch_memory(cfg.batch_size, cfg.model.filters, True, "--batch-size")
-        cfg = with_precision(cfg)
+        cfg = runtime.with_training_precision(cfg)
         # Keras' progress bar redraws a line per step: fine on a terminal,
         # megabytes in a log file, where the validation's line is the only
         # one per epoch.
