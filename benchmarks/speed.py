@@ -12,6 +12,10 @@ default: a TensorFlow graph, PyTorch eager), one line each:
 ``training <backend> <precision> <compiled|default>: X steps/s``, the first
 step's compile time apart.
 
+Training is also timed for a naive port of the original (its first ORM
+forms the whole (h w) x (h w) relation and keeps the centre row's block, as
+the authors' code does), the yardstick the backend lines are given against.
+
 Each figure is also printed as a ratio to this machine's matmul ceiling.
 Inference is timed the way evaluate.py predicts (BN folded into the
 convolutions, ``predict_on_batch``), and also with the BN layers kept, as
@@ -134,6 +138,48 @@ def time_training(model, sample, steps: int, batch: int, repeats: int) -> float:
     return float(np.median(rates))
 
 
+def naive_port(cfg, dtype=None):
+    """The network as the original computes it (:class:`FullRelation` in the
+    first ORM) with this project's layer names, so weights copy across.
+
+    Returns:
+        An uncompiled :class:`epi_orm_keras.model.EPIORM`.
+    """
+    from epi_orm_keras import model as model_module
+
+    plain = model_module.OrientedRelation
+    model_module.OrientedRelation = full_relation_class()
+    try:
+        return model_module.build_model(cfg, dtype=dtype)
+    finally:
+        model_module.OrientedRelation = plain
+
+
+def full_relation_class():
+    """:class:`~epi_orm_keras.layers.OrientedRelation` computed the original's
+    way: R = u v^T over all h w positions, then the centre row's w rows of R
+    transposed to (h, w, w); the same numbers with about h times the FLOPs."""
+    from keras import ops
+
+    from epi_orm_keras.layers import OrientedRelation
+
+    class FullRelation(OrientedRelation):
+        def call(self, inputs):
+            if not self.crop_centre_row:
+                return super().call(inputs)
+            x, u, v = inputs
+            _, height, width, filters = ops.shape(u)
+            u_flat = ops.reshape(u, (-1, height * width, filters))
+            v_flat = ops.reshape(v, (-1, height * width, filters))
+            relation = ops.einsum("bpf,bqf->bpq", u_flat, v_flat)            # (B, hw, hw)
+            centre = (height // 2) * width
+            rows = ops.transpose(relation[:, centre:centre + width], (0, 2, 1))  # (B, hw, w)
+            relation = ops.reshape(rows, (-1, height, width, width))
+            return ops.concatenate([x, ops.cast(ops.relu(relation), x.dtype)], axis=-1)
+
+    return FullRelation
+
+
 TRAIN_MODES = {"default": "auto", "compiled": True}
 """``jit_compile`` of each timed training mode."""
 
@@ -159,6 +205,17 @@ def backend_training(backend: str, steps: int, batch: int, repeats: int, filters
         tail = (done.stderr.strip().splitlines() or ["no output"])[-1]
         return [f"training {backend}: not timed ({tail[:200]})"]
     return lines
+
+
+def against_naive(line: str, naive_rates: dict) -> str:
+    """A ``training <backend> <precision> <mode>: X steps/s ...`` line with its
+    ratio to the naive port's steps/s in the same precision appended."""
+    import re
+
+    found = re.match(r"training \S+ (fp32|bf16) \S+: ([0-9.]+) steps/s", line)
+    if not found or not naive_rates.get(found[1]):
+        return line
+    return f"{line}; {float(found[2]) / naive_rates[found[1]]:.2f}x the naive port"
 
 
 def _train_child(args) -> int:
@@ -284,10 +341,21 @@ def main(argv=None):
               f"(~{achieved:.0f} GFLOP/s = {achieved / ceiling[precision]:.0%} of the "
               f"ceiling); sampler is {sample_rate / rate:.0f}x faster than a step")
     print(f"bf16 / fp32 training: {train_rates['bf16'] / train_rates['fp32']:.2f}x")
+    naive_rates = {}
+    for precision in ("fp32", "bf16"):
+        keras.utils.set_random_seed(0)
+        model = naive_port(cfg, dtype=runtime.dtype_policy_name(precision))
+        compile_model(model, 1e-4)
+        naive_rates[precision] = time_training(
+            model, lambda b: sampling.sample_batch([source], rng, b), args.train_steps,
+            args.train_batch, args.repeats)
+        print(f"training naive port {precision}: {naive_rates[precision]:.2f} steps/s at batch "
+              f"{args.train_batch}; this project's TensorFlow step is "
+              f"{train_rates[precision] / naive_rates[precision]:.2f}x")
     for backend in args.backends:
         for line in backend_training(backend, args.train_steps, args.train_batch,
                                      args.repeats, args.filters, args.modes):
-            print(line, flush=True)
+            print(against_naive(line, naive_rates), flush=True)
     peak = psutil.Process().memory_info().rss
     try:
         import resource

@@ -41,8 +41,8 @@ AUTO = "auto"
 
 AUTO_COMPILE_STEPS = 3_000
 """Fewest steps left in a run for which ``--backend auto`` pays torch.compile's
-minutes of compilation: about the steps its faster bf16 step takes to win
-them back on a CPU with AMX (benchmarks/RESULTS.md, "Training per backend")."""
+minutes of compilation: above the steps its faster bf16 step takes to win
+them back on the CPUs measured (benchmarks/RESULTS.md, "Training per backend")."""
 
 JIT_COMPILE_CHOICES = ("auto", "on", "off")
 """``--jit-compile``'s values (:func:`jit_compile_setting`)."""
@@ -66,6 +66,11 @@ def _cpu_flags() -> set:
     except OSError:
         pass
     return set()
+
+
+def _cpu_bf16_units() -> list:
+    """The CPU's bf16 matrix-unit flags (``amx_bf16``, ``avx512_bf16``) it has, sorted."""
+    return sorted(_cpu_flags() & {"amx_bf16", "avx512_bf16"})
 
 
 def _gpu_bf16() -> str | None:
@@ -117,7 +122,7 @@ def resolve_precision(precision: str) -> tuple[str, str]:
     gpu = _gpu_bf16()
     if gpu:
         return "bf16", f"auto: the GPU {gpu} computes bf16 natively"
-    native = sorted(_cpu_flags() & {"amx_bf16", "avx512_bf16"})
+    native = _cpu_bf16_units()
     if native:
         return "bf16", f"auto: the CPU has bf16 matrix units ({', '.join(native)})"
     return "fp32", ("auto: no bf16 matrix units (no GPU of compute capability 8+, no AMX-BF16 "
@@ -136,10 +141,10 @@ def auto_training_backend(precision: str, steps_left: int) -> tuple[str, str]:
     """(backend, reason in words) that ``train.py --backend auto`` trains on.
 
     PyTorch with torch.compile where it is the fastest path that learns as
-    TensorFlow fp32 does: bf16 (or auto) precision, a CPU with AMX-BF16 and no
-    GPU (where it was measured), torch installed, :data:`BF16_TRAINING_EXACT`,
-    and at least :data:`AUTO_COMPILE_STEPS` steps left to win its compile
-    time back. TensorFlow otherwise; a set ``KERAS_BACKEND``, or Keras already
+    TensorFlow fp32 does: bf16 (or auto) precision, a CPU with bf16 units
+    (AMX-BF16 or AVX512-BF16) and no GPU (where it was measured), torch
+    installed, :data:`BF16_TRAINING_EXACT`, and at least
+    :data:`AUTO_COMPILE_STEPS` steps left to win its compile time back. TensorFlow otherwise; a set ``KERAS_BACKEND``, or Keras already
     imported, is kept. The reason names the first condition that decided.
     """
     if "keras" in sys.modules:
@@ -155,17 +160,18 @@ def auto_training_backend(precision: str, steps_left: int) -> tuple[str, str]:
                               "(benchmarks/RESULTS.md, Equal learning)")
     if _cuda_visible():
         return "tensorflow", "a GPU, where torch.compile's training has not been measured"
-    if "amx_bf16" not in _cpu_flags():
-        return "tensorflow", ("no AMX-BF16 on the CPU, where torch.compile's bf16 step measured "
-                              "no clear gain over TensorFlow's")
+    units = _cpu_bf16_units()
+    if not units:
+        return "tensorflow", ("no bf16 units on the CPU (AMX-BF16 or AVX512-BF16), where bf16 "
+                              "is emulated and slower")
     if importlib.util.find_spec("torch") is None:
         return "tensorflow", ("torch is not installed (its CPU build: pip install torch "
                               "--index-url https://download.pytorch.org/whl/cpu)")
     if steps_left < AUTO_COMPILE_STEPS:
         return "tensorflow", (f"{steps_left:,} steps left, fewer than the {AUTO_COMPILE_STEPS:,} "
                               "that win torch.compile's compile time back")
-    return "torch", ("torch.compile bf16 on a CPU with AMX-BF16: the fastest training path "
-                     "measured, learning as TensorFlow fp32 does")
+    return "torch", (f"torch.compile bf16 on a CPU with {', '.join(units)}: the fastest "
+                     "training path measured, learning as TensorFlow fp32 does")
 
 
 def jit_compile_setting(choice: str, backend: str, steps_left: int) -> bool | str:

@@ -48,3 +48,26 @@ def test_speed_times_training_per_backend_in_its_own_process():
         assert found and float(found[1]) > 0, line
     missing = speed.backend_training("nonexistent", 1, 8, 1, 4)
     assert len(missing) == 1 and missing[0].startswith("training nonexistent: not timed ("), missing
+
+
+def test_the_naive_port_computes_the_same_network_the_original_way():
+    """The naive port (the original's whole relation, then the centre row)
+    predicts what the project's network predicts from the same weights,
+    and a backend line gets its ratio to it."""
+    import numpy as np
+
+    from epi_orm_keras.config import ModelConfig
+    from epi_orm_keras.model import build_model
+
+    cfg = ModelConfig(filters=4)
+    ours, naive = build_model(cfg), speed.naive_port(cfg)
+    assert type(naive.get_layer("ORM_input_x")).__name__ == "FullRelation"
+    assert type(ours.get_layer("ORM_input_x")).__name__ == "OrientedRelation"
+    naive.set_weights(ours.get_weights())
+    rng = np.random.default_rng(0)
+    inputs = [rng.random((16, 9, 29, 3), np.float32) for _ in range(2)]
+    np.testing.assert_allclose(naive.predict_on_batch(inputs), ours.predict_on_batch(inputs),
+                               rtol=1e-5, atol=1e-6)
+    line = "training torch bf16 compiled: 2.46 steps/s at batch 128 (first step 67.2 s)"
+    assert speed.against_naive(line, {"bf16": 1.64}) == line + "; 1.50x the naive port"
+    assert speed.against_naive("training jax: not timed (x)", {"bf16": 1.0}).endswith("(x)")

@@ -39,9 +39,15 @@ def test_auto_backend_takes_torch_compile_only_where_every_condition_holds(machi
     machine.setattr(runtime.importlib.util, "find_spec", lambda name: None)
     backend, reason = choose("bf16", steps)
     assert backend == "tensorflow" and "torch is not installed" in reason
+    machine.setattr(runtime.importlib.util, "find_spec",
+                    lambda name: object() if name == "torch" else None)
     machine.setattr(runtime, "_cpu_flags", lambda: {"avx512f", "avx512_bf16"})
+    assert choose("bf16", steps) == ("torch", "torch.compile bf16 on a CPU with avx512_bf16: "
+                                     "the fastest training path measured, learning as "
+                                     "TensorFlow fp32 does")
+    machine.setattr(runtime, "_cpu_flags", lambda: {"avx512f", "avx2"})
     backend, reason = choose("bf16", steps)
-    assert backend == "tensorflow" and "no AMX-BF16" in reason
+    assert backend == "tensorflow" and "no bf16 units on the CPU" in reason
     machine.setattr(runtime, "_cuda_visible", lambda: True)
     assert "a GPU" in choose("bf16", steps)[1]
     machine.setitem(runtime.BF16_TRAINING_EXACT, "torch", False)
@@ -91,7 +97,8 @@ def test_train_py_decides_the_backend_before_keras_is_imported(tmp_path):
     backend, reason, imported = result.split("|")
     assert said == f"--backend auto: {backend} ({reason})"
     assert backend == "tensorflow" and imported == "False"
-    if runtime.BF16_TRAINING_EXACT["torch"] and "amx_bf16" in runtime._cpu_flags():
+    if (runtime.BF16_TRAINING_EXACT["torch"] and runtime._cpu_bf16_units()
+            and not runtime._cuda_visible() and runtime.importlib.util.find_spec("torch")):
         assert "1,000 steps left" in reason
     done = subprocess.run([sys.executable, "-c", code, "--run-dir", str(run), "--backend",
                            "torch", "--data-dir", str(tmp_path)],
