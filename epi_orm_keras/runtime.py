@@ -39,19 +39,20 @@ BACKENDS = ("tensorflow", "jax", "torch")
 AUTO = "auto"
 """train.py's default ``--backend``: :func:`auto_training_backend` chooses."""
 
-AUTO_COMPILE_STEPS = 3_000
+AUTO_COMPILE_STEPS = 5_000
 """Fewest steps left in a run for which ``--backend auto`` pays torch.compile's
-minutes of compilation: above the steps its faster bf16 step takes to win
-them back on the CPUs measured (benchmarks/RESULTS.md, "Training per backend")."""
+minutes of compilation (one epoch of the paper's recipe): above the steps its
+faster bf16 step takes to win a first compile back on the CPUs measured
+(benchmarks/RESULTS.md, "Training per backend")."""
 
 JIT_COMPILE_CHOICES = ("auto", "on", "off")
 """``--jit-compile``'s values (:func:`jit_compile_setting`)."""
 
-BF16_TRAINING_EXACT = {"tensorflow": False, "torch": True, "jax": False}
+BF16_TRAINING_EXACT = {"tensorflow": True, "torch": True, "jax": False}
 """Per backend, whether bf16 training (under torch: with torch.compile) learns
 as TensorFlow fp32 does, by the rule of ``benchmarks/equal_learning.py``
-(benchmarks/RESULTS.md, "Equal learning"): torch's three seeds passed;
-tensorflow's bf16 has one seed of three; jax is not measured."""
+(benchmarks/RESULTS.md, "Equal learning"): tensorflow's and torch's three
+seeds passed; jax is not measured."""
 PRECISIONS = ("fp32", "bf16", "auto")
 """Compute precisions: fp32 (the original's), bf16 (``mixed_bfloat16``), or
 auto (:func:`resolve_precision`: bf16 where the machine has bf16 matrix units)."""

@@ -238,6 +238,7 @@ def test_distribute_matches_single_device(tmp_path):
     for cmd in cmds.values():
         cmd[cmd.index("--steps") + 1] = "10"
         cmd[cmd.index("--steps-per-epoch") + 1] = "10"
+        cmd += ["--precision", "fp32"]   # bf16's rounding, not the replicas, would set the gap
     # The two-replica run in a subprocess, beside the single-device one in this process.
     # One thread per op: the replicas' collectives wait on each other, and with
     # the cores shared (the other test worker) oversubscribed pools stall them.
