@@ -1,7 +1,8 @@
 """Offline h5 patch cache (the original refocused in MATLAB and saved images):
 
     /attrs: fingerprint, settings (JSON), format_version
-    /train/<scene>                attrs: kind (sources.SourceKind), centre_rows
+    /train/<scene>                attrs: kind (sources.SourceKind), centre_rows, labels
+                                  (their provenance: GT or a teacher's map, teacher.py)
     /train/<scene>/<level>/rows   uint8 (H, V, W + 2m, C)   (epi.gather_layout)
     /train/<scene>/<level>/cols   uint8 (W, V, H + 2m, C)
     /train/<scene>/<level>/label  float32 (H, W) = gt - alpha;  attrs: alpha
@@ -24,7 +25,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from . import epi, formats, lightfield, locks, refocus, runtime, synthetic
+from . import epi, formats, lightfield, locks, refocus, runtime, synthetic, teacher
+from .hci import GT_FILE
 from .config import CacheSettings
 from .hci import TRAINING_SCENES
 from .progress import Progress
@@ -98,10 +100,10 @@ def build_cache(path, settings: CacheSettings, log=print, expected: str | None =
     if unknown:
         raise CacheError(f"holdout scenes {unknown} are not training scenes with GT under "
                          f"{settings.data_dir}/additional or --extra-scenes")
-    partial = [name for name in settings.holdout_scenes if kinds[name] is not SourceKind.GT]
-    if partial:
-        raise CacheError(f"holdout scenes {partial}: validation needs a GT at every pixel; "
-                         "theirs is partial or absent")
+    unlabelled = [name for name in settings.holdout_scenes if kinds[name] is SourceKind.NONE]
+    if unlabelled:
+        raise CacheError(f"holdout scenes {unlabelled}: validation needs labels; these scenes "
+                         "have none")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -172,17 +174,28 @@ def _write_cache(target, settings: CacheSettings, real: dict, log, digest: str) 
         f.attrs["format_version"] = FORMAT_VERSION
         train = f.create_group("train")
         val = f.create_group("val")
+        teachers = teacher.teacher_maps(settings)
         for scene, kind in real.items():
             lf = lightfield.read_light_field(scene)
+            labels = teachers.get(Path(scene))
+            if labels is not None:
+                lf = dataclasses.replace(lf, gt_disp=teacher.teacher_label(labels,
+                                                                           settings.label_edge_px))
             alphas = refocus.refocus_schedule(*lf.disparity_range(), settings.refocus)
-            labelled = (f", GT on {100 * np.isfinite(lf.gt_disp).mean():.1f}% of the pixels"
+            what = labels.provenance if labels is not None else "GT"
+            labelled = (f", {what} on {100 * np.isfinite(lf.gt_disp).mean():.1f}% of the pixels"
                         if kind is SourceKind.PARTIAL else ", no GT" if kind is SourceKind.NONE
                         else "")
             rows = None
+            provenance = labels.provenance if labels is not None else f"ground truth ({GT_FILE})"
             if scene.name in settings.holdout_scenes:
                 rows, held = holdout_split(lf.shape[0], settings.holdout_rows, margin, scene)
-                _write_levels(val.create_group(f"{scene.name}_holdout"), lf, [0.0], margin, held)
-            _write_levels(train.create_group(scene.name), lf, alphas, margin, rows, kind)
+                group = val.create_group(f"{scene.name}_holdout")
+                _write_levels(group, lf, [0.0], margin, held)
+                group.attrs["labels"] = provenance
+            group = train.create_group(scene.name)
+            _write_levels(group, lf, alphas, margin, rows, kind)
+            group.attrs["labels"] = provenance
             done += 1
             bar.update(done, f"{scene.name} ({len(alphas)} levels{labelled})")
         for i in range(settings.synthetic):

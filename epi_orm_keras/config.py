@@ -171,6 +171,10 @@ class ModelConfig:
         return cls(**_known_fields(cls, values))
 
 
+_FINGERPRINT_NEUTRAL_DEFAULTS = ("label_maps", "label_edge_px")
+"""Fields left out of :meth:`CacheSettings.to_json` at their defaults."""
+
+
 @dataclasses.dataclass(frozen=True)
 class CacheSettings:
     """Everything that decides a cache's contents (hashed into its fingerprint).
@@ -207,6 +211,13 @@ class CacheSettings:
         "help": "further training scene folders (HCI layout): with a GT like additional/*; "
                 "NaN in the GT marks unlabelled pixels, where no patch is centred",
         "nargs": "*"})
+    label_maps: tuple = dataclasses.field(default=(), metadata={
+        "help": "teacher labels: another method's published disparity maps <scene>.pfm (files or "
+                "folders of them) labelling training scenes without GT under --data-dir; a map "
+                "smaller than the views is centred (teacher.py)", "nargs": "*"})
+    label_edge_px: int = dataclasses.field(default=0, metadata={
+        "help": "teacher labels: pixels within this many px of a depth edge of the teacher's "
+                "own map are unlabelled (0 = every pixel it gives)", "min": 0, "max": 32})
     patch_width: int = ModelConfig.patch_width
 
     @property
@@ -215,14 +226,18 @@ class CacheSettings:
         return self.patch_width // 2
 
     def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+        values = dataclasses.asdict(self)
+        for name in _FINGERPRINT_NEUTRAL_DEFAULTS:        # caches built before they existed stay valid
+            if values[name] == getattr(CacheSettings, name):
+                del values[name]
+        return json.dumps(values, sort_keys=True)
 
     @classmethod
     def from_dict(cls, values: dict) -> "CacheSettings":
         """Inverse of ``dataclasses.asdict`` (JSON lists back to tuples)."""
         values = _known_fields(cls, values)
         for name in ("synthetic_size", "val_scenes", "texture_scenes", "holdout_scenes",
-                     "extra_scenes"):
+                     "extra_scenes", "label_maps"):
             if name in values:
                 values[name] = tuple(values[name])
         return cls(**values)
@@ -365,7 +380,8 @@ class EvaluateConfig:
                 "layout; bottom-first for a Keras-2 file, the layout of the authors' test "
                 "script)", "choices": tuple(INPUT_Y_ORDERS), "type": str})
     out: Path | None = dataclasses.field(default=None, metadata={
-        "help": f"output folder; a non-empty one is refused without --overwrite (default: "
+        "help": f"output folder of evaluate's own: one holding other files, an input, the "
+                f"working directory, a repository or home folder is refused (default: "
                 f"{DEFAULT_EVAL_OUT}, or {DEFAULT_EVAL_OUT}_N, the first free, when it holds an "
                 "earlier evaluation)", "type": Path})
     batch_size: int = dataclasses.field(default=512, metadata={
@@ -392,8 +408,9 @@ class EvaluateConfig:
         "help": "seed of the synthetic scene", "min": 0, "max": MAX_SEED})
     no_progress: bool = dataclasses.field(default=False, metadata={"help": "no progress bar"})
     overwrite: bool = dataclasses.field(default=False, metadata={
-        "help": "empty a non-empty --out first (without it such an --out is refused, so that "
-                "a folder never mixes two runs)"})
+        "help": "remove the files an earlier evaluation wrote in --out first (its marker "
+                "lists them; nothing else is ever removed); without it such an --out is "
+                "refused, so that a folder never mixes two runs"})
     submission: Path | None = dataclasses.field(default=None, metadata={
         "help": "also write the HCI benchmark's submission zip here (disp_maps/<scene>.pfm, "
                 "runtimes/<scene>.txt), checked before it is written", "type": Path})

@@ -116,7 +116,7 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 """The first 8 bytes of every PNG file."""
 
 
-def _imread(path: Path, what: str = "image") -> np.ndarray:
+def read_image(path: Path, what: str = "image") -> np.ndarray:
     """``imageio.imread`` with its errors as :class:`LightFieldError` naming the file."""
     path = Path(path)
     try:
@@ -137,7 +137,7 @@ def _imread(path: Path, what: str = "image") -> np.ndarray:
 
 
 def _read_png(path: Path) -> np.ndarray:
-    image = _imread(path)
+    image = read_image(path)
     if image.ndim == 2 or (image.ndim == 3 and image.shape[2] in (1, 2)):
         kind = "grayscale" if image.ndim == 2 or image.shape[2] == 1 else "grayscale + alpha"
         raise LightFieldError(f"{path}: a {kind} image ({_channels(image)}); EPI-ORM needs RGB "
@@ -156,7 +156,7 @@ def _channels(image: np.ndarray) -> str:
 
 def _read_mask(path: Path, expected) -> np.ndarray:
     """An evaluation mask PNG as bool (H, W) (any channel layout; nonzero = inside)."""
-    mask = _imread(path, "mask image")
+    mask = read_image(path, "mask image")
     mask = mask[..., 0] if mask.ndim == 3 else mask
     if mask.shape != tuple(expected):
         raise LightFieldError(f"{path}: mask is {mask.shape}, views are {tuple(expected)}")

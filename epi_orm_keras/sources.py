@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import formats, hci, lightfield
+from . import formats, hci, lightfield, teacher
 from .config import CacheSettings
 from .hci import CFG_FILE, GT_FILE
 
@@ -68,14 +68,22 @@ def source_kind(scene: Path) -> SourceKind:
 
 def training_scenes(settings: CacheSettings) -> dict:
     """``{folder: SourceKind}`` of the training scenes: ``additional/*`` with a
-    GT, then ``settings.extra_scenes`` in the order given. Decided once per
-    start and passed on (each call reads every scene's GT).
+    GT, the scenes of ``settings.label_maps`` (partial: :mod:`teacher`), then
+    ``settings.extra_scenes`` in the order given. Decided once per start and
+    passed on (each call reads every scene's GT).
 
     Raises:
         CacheError: a test scene among them; an extra scene folder that is
-            missing or has no views; a name taken twice (both folders named).
+            missing or has no views; a name taken twice (both folders named);
+            a teacher map that cannot label its scene.
     """
     scenes = {scene: source_kind(scene) for scene in _additional_scenes(settings)}
+    try:
+        for scene, labels in teacher.teacher_maps(settings).items():
+            teacher.teacher_label(labels, settings.label_edge_px)    # refused now, not mid-build
+            scenes[scene] = SourceKind.PARTIAL
+    except teacher.TeacherLabelError as exc:
+        raise CacheError(str(exc)) from None
     for scene in map(Path, settings.extra_scenes):
         if not scene.is_dir():
             raise CacheError(f"--extra-scenes {scene}: scene folder not found")
@@ -191,6 +199,10 @@ def fingerprint(settings: CacheSettings, scenes: dict | None = None) -> str:
     read |= {GT_FILE, CFG_FILE}
     for scene in sources:
         digest.update(_file_digest([p for p in Path(scene).iterdir() if p.name in read]).encode())
+    for labels in teacher.teacher_maps(settings).values():
+        digest.update(labels.sha256.encode())
+        if labels.mask is not None:
+            digest.update(_file_digest([labels.mask]).encode())
     return digest.hexdigest()
 
 

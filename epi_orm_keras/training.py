@@ -19,7 +19,7 @@ import keras
 import numpy as np
 
 from . import cache as cache_lib
-from . import hci, locks, runtime
+from . import hci, locks, runtime, teacher
 from .config import CacheSettings, ModelConfig, TrainConfig, TrainConfigError
 from .formats import write_atomic
 from .locks import LockError
@@ -190,6 +190,8 @@ def _check_request(cfg: TrainConfig, resume: bool, overwrite: bool,
     if resume and overwrite:
         raise RunFolderError(f"{cfg.run_dir}: --resume and --overwrite exclude each other")
     scenes = training_scenes(cfg.data)
+    for labels in teacher.teacher_maps(cfg.data).values():
+        log(f"training scene {labels.scene.name}: {labels.provenance}")
     _, val_names = source_names(cfg.data, scenes)
     unlabelled = [p.name for p, kind in scenes.items() if kind is SourceKind.NONE]
     if unlabelled and hooks.input_loss is None:

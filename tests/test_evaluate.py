@@ -304,8 +304,9 @@ def test_cli_keras2_file_uses_the_test_script_layout(data_dir, tmp_path, capsys)
 @pytest.mark.slow
 def test_cli_never_mixes_two_runs_in_one_folder(small_weights, tmp_path, capsys):
     """A second run into an explicit --out is refused and leaves the first's
-    files byte-identical; --overwrite empties it first; with no --out a run
-    beside an earlier one writes the next free folder."""
+    files byte-identical; --overwrite removes the first's files only, and
+    refuses a folder where the user added one; with no --out a run beside an
+    earlier one writes the next free folder."""
     scene = tmp_path / "s"
     from epi_orm_keras import synthetic
 
@@ -320,12 +321,15 @@ def test_cli_never_mixes_two_runs_in_one_folder(small_weights, tmp_path, capsys)
     assert _main(capsys, *args, "--out", str(out))[0] == 0
     before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
     code, _, err = _main(capsys, *args, "--out", str(out))
-    assert code == 2 and f"--out {out}: already holds an evaluation" in err and "--overwrite" in err
+    assert code == 2 and f"--out {out}: holds an earlier evaluation" in err and "--overwrite" in err
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
-    (out / "stray.txt").write_text("from another run")
     code, stdout, _ = _main(capsys, *args, "--out", str(out), "--overwrite")
-    assert code == 0 and f"--overwrite: emptying {out}" in stdout
-    assert not (out / "stray.txt").exists() and (out / "disp_maps" / "s.pfm").is_file()
+    assert code == 0 and "--overwrite: removing the 5 files an earlier evaluation wrote" in stdout
+    assert (out / "disp_maps" / "s.pfm").is_file()
+    (out / "notes.txt").write_text("the user's")
+    code, _, err = _main(capsys, *args, "--out", str(out), "--overwrite")
+    assert code == 2 and "holds files evaluate did not write (notes.txt)" in err
+    assert (out / "notes.txt").read_text() == "the user's" and (out / "disp_maps" / "s.pfm").is_file()
     cwd = os.getcwd()
     os.chdir(tmp_path)
     try:

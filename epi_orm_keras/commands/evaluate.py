@@ -20,7 +20,6 @@ the table has a row per weights file beside the paper's row.
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
 from pathlib import Path
 
@@ -130,35 +129,26 @@ def _light_fields(generated, paths):
 
 
 def _output_folder(args) -> Path:
-    """The folder this run writes: ``--out``, emptied with ``--overwrite``;
-    an explicit non-empty ``--out`` is refused; the default, when it holds an
-    earlier run, becomes the first free ``<out>_2``, ``<out>_3``, ...
+    """The folder this run writes: ``--out``, or the default, which becomes
+    the first free ``<out>_2``, ``<out>_3``, ... when it holds anything
+    (:mod:`output_folder` decides what may be written and emptied)."""
+    from epi_orm_keras import output_folder
 
-    Raises:
-        OSError: a non-empty ``--out`` without ``--overwrite``, or a folder
-            that cannot be written.
-    """
-    from epi_orm_keras import formats
-
-    out = args.out or DEFAULT_EVAL_OUT
-    explicit = args.out is not None
-    if out.is_dir() and any(out.iterdir()):
-        if args.overwrite:
-            print(f"--overwrite: emptying {out}")
-            for child in out.iterdir():
-                shutil.rmtree(child) if child.is_dir() and not child.is_symlink() else child.unlink()
-        elif explicit:
-            held = ", ".join(sorted(p.name for p in out.iterdir())[:5])
-            raise OSError(f"--out {out}: already holds an evaluation ({held}); pass --overwrite "
-                          "to empty it first, or another --out")
-        else:
-            number = 2
-            while (out.parent / f"{out.name}_{number}").exists():
-                number += 1
-            print(f"{out} holds an earlier evaluation: writing {out.name}_{number} beside it")
-            out = out.parent / f"{out.name}_{number}"
-    formats.check_output_dir(out, "--out")
+    if args.out is not None:
+        return args.out
+    out = output_folder.free_default(DEFAULT_EVAL_OUT)
+    if out != DEFAULT_EVAL_OUT:
+        print(f"{DEFAULT_EVAL_OUT} holds an earlier evaluation: writing {out.name} beside it")
     return out
+
+
+def _inputs(args, scene_paths, paths) -> list:
+    """Every path this run reads, which ``--out`` must neither be nor hold."""
+    from epi_orm_keras import lightfield
+
+    inputs = list(scene_paths) + [p for p in paths if p.exists()]
+    data_dir = lightfield.resolve_data_dir(args.data_dir)
+    return inputs + ([data_dir] if data_dir is not None else [])
 
 
 def _order_source(args, report) -> str:
@@ -185,7 +175,7 @@ def main(argv=None, scene_model=None) -> int:
     Returns:
         The exit code: 0, or 2 after a one-line error.
     """
-    from epi_orm_keras import formats, runtime
+    from epi_orm_keras import formats, output_folder, runtime
 
     runtime.plain_warnings()
     args = parse_args(argv)
@@ -201,11 +191,22 @@ def main(argv=None, scene_model=None) -> int:
                 raise formats.LightFieldError(f"--weights {path}: no such file or preset")
         backend, backend_reason = runtime.select_inference_backend(args.backend)
         out = _output_folder(args)
+        output_folder.check_out(out, _inputs(args, scene_paths, paths))
     except (formats.LightFieldError, PresetError, runtime.RuntimeSettingError) as exc:
         return error_exit(exc)
     except OSError as exc:
         return error_exit(formats.os_error_line(exc))
-    from epi_orm_keras import evaluation, symmetry, weights
+    try:
+        with output_folder.claim(out, args.overwrite, _inputs(args, scene_paths, paths)) as out:
+            return _run(args, paths, generated, scene_paths, out, backend, backend_reason,
+                        scene_model)
+    except OSError as exc:           # a refused --out, a full disk, a read-only --out
+        return error_exit(formats.os_error_line(exc))
+
+
+def _run(args, paths, generated, scene_paths, out, backend, backend_reason, scene_model) -> int:
+    """:func:`main` once ``out`` is held."""
+    from epi_orm_keras import evaluation, formats, runtime, symmetry, weights
 
     precision, reason = runtime.resolve_precision(args.precision)
     print(f"precision {precision} ({reason}); backend {backend} ({backend_reason})")
@@ -234,8 +235,6 @@ def main(argv=None, scene_model=None) -> int:
             _write_submission(args, entries[0]["out"], results)
     except formats.LightFieldError as exc:
         return error_exit(exc)
-    except OSError as exc:           # a full disk, a read-only --out: one line, no traceback
-        return error_exit(formats.os_error_line(exc))
     print(table)
     print(f"outputs in {out}")
     return 0
