@@ -90,7 +90,7 @@ def build_cache(path, settings: CacheSettings, log=print, expected: str | None =
     if missing and settings.data_dir:
         warnings.warn(f"training scenes without GT or not found under {settings.data_dir}/"
                       f"additional: {len(missing)} of the paper's {len(TRAINING_SCENES)} "
-                      f"(with GT: {', '.join(p.name for p in real) or 'none'})", stacklevel=2)
+                      f"(labelled: {_labelled(settings, real) or 'none'})", stacklevel=2)
     validation_scenes(settings)       # refuses a held-out or missing validation scene now
     if not real and settings.synthetic == 0:
         raise CacheError(f"no training data: no scene with GT under {settings.data_dir}/additional, "
@@ -118,6 +118,13 @@ def build_cache(path, settings: CacheSettings, log=print, expected: str | None =
             raise CacheError(f"{path}: cannot write there ({formats.os_error_line(exc)})") from None
         _write_locked(path, settings, real, log, expected or fingerprint(settings, real))
     return path
+
+
+def _labelled(settings: CacheSettings, real: dict) -> str:
+    """The labelled training scenes, each with where its labels come from."""
+    teachers = teacher.teacher_maps(settings)
+    return ", ".join(f"{p.name} ({'teacher labels' if Path(p) in teachers else 'GT'})"
+                     for p, kind in real.items() if kind is not SourceKind.NONE)
 
 
 def _write_locked(path: Path, settings: CacheSettings, real: dict, log, digest: str) -> None:
@@ -191,7 +198,7 @@ def _write_cache(target, settings: CacheSettings, real: dict, log, digest: str) 
             if scene.name in settings.holdout_scenes:
                 rows, held = holdout_split(lf.shape[0], settings.holdout_rows, margin, scene)
                 group = val.create_group(f"{scene.name}_holdout")
-                _write_levels(group, lf, [0.0], margin, held)
+                _write_levels(group, lf, [0.0], margin, held, kind)
                 group.attrs["labels"] = provenance
             group = train.create_group(scene.name)
             _write_levels(group, lf, alphas, margin, rows, kind)
