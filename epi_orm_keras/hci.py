@@ -79,15 +79,25 @@ class HeldOutSceneError(ValueError):
 
 def check_source_scene(name: str, role: str, path=None) -> None:
     """Raise HeldOutSceneError for a held-out benchmark scene offered as a
-    ``role`` source ("training scene", ...), by ``name`` or by a ``path``
-    inside :data:`HELD_OUT_CATEGORIES`."""
-    category = next((c for c in HELD_OUT_CATEGORIES if name in BENCHMARK_SCENES[c]), None)
-    if category is None and path is not None and Path(path).parent.name in HELD_OUT_CATEGORIES:
-        category = Path(path).parent.name
-    if category is not None or name in TEST_SCENES:
-        where = f"{path}: " if path is not None else ""
-        what = "one of the paper's reported scenes" if name in TEST_SCENES else "a benchmark scene"
-        folder = f" (benchmark folder {category}/)" if category else ""
-        raise HeldOutSceneError(
-            f"{where}{name!r} is {what}{folder}, held out from every training, pseudo-labelling "
-            f"and validation source; it cannot be a {role}")
+    ``role`` source ("training scene", ...), by name or inside
+    :data:`HELD_OUT_CATEGORIES`, judged on every spelling: ``name`` and
+    ``path`` as given (``training/cotton``, ``a/../training/cotton``) and
+    ``path`` with its symlinks resolved."""
+    spellings = [Path(str(name))]
+    if path is not None:
+        spellings += [Path(path), Path(path).resolve()]
+    for spelled in spellings:
+        scene, folder = spelled.name, spelled.parent.name
+        category = next((c for c in HELD_OUT_CATEGORIES if scene in BENCHMARK_SCENES[c]), None)
+        if category is None and folder in HELD_OUT_CATEGORIES and (path is not None
+                                                                  or "/" in str(name)):
+            category = folder
+        if category is not None or scene in TEST_SCENES:
+            where = f"{path}: " if path is not None else ""
+            what = ("one of the paper's reported scenes" if scene in TEST_SCENES
+                    else "a benchmark scene")
+            real = f" ({spelled})" if spelled.name != Path(str(name)).name else ""
+            in_folder = f" (benchmark folder {category}/)" if category else ""
+            raise HeldOutSceneError(
+                f"{where}{scene!r}{real} is {what}{in_folder}, held out from every training, "
+                f"pseudo-labelling and validation source; it cannot be a {role}")

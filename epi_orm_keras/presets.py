@@ -8,6 +8,7 @@ on, how, and its scores). The bundled preset ships inside the package.
 from __future__ import annotations
 
 import datetime
+import hashlib
 import json
 import os
 import shutil
@@ -30,21 +31,65 @@ def preset_names() -> list[str]:
     return sorted(p.name for p in PRESET_DIR.iterdir() if (p / CONFIG_FILE).is_file())
 
 
+def is_explicit_path(name_or_path) -> bool:
+    """Whether ``name_or_path`` is written as a path (a separator, ``.``, ``~``
+    or absolute) rather than a bare name that may be a bundled preset's."""
+    text = str(name_or_path)
+    return os.sep in text or "/" in text or text.startswith((".", "~"))
+
+
 def preset_folder(name_or_path) -> Path | None:
-    """The folder of a preset name or folder (an existing path wins), else None.
+    """The folder of a preset: a bundled preset's name means the bundled
+    preset, whatever the working directory holds (``./name`` is the folder);
+    any other existing folder must be a preset. None: not a preset.
 
     Raises:
         PresetError: a folder without ``config.json`` and ``model.weights.h5``.
     """
-    path = Path(name_or_path)
+    if not is_explicit_path(name_or_path) and str(name_or_path) in preset_names():
+        return PRESET_DIR / str(name_or_path)
+    path = Path(name_or_path).expanduser()
     if path.is_dir():
         missing = [f for f in (CONFIG_FILE, WEIGHTS_FILE) if not (path / f).is_file()]
         if missing:
             raise PresetError(f"{path}: not a preset folder (no {' or '.join(missing)})")
         return path
-    if not path.exists() and str(name_or_path) in preset_names():
-        return PRESET_DIR / str(name_or_path)
     return None
+
+
+def describe(name_or_path) -> str:
+    """Where a weights argument comes from, for the outputs' labels."""
+    folder = preset_folder(name_or_path)
+    if folder is not None and folder.parent == PRESET_DIR:
+        return f"bundled preset {folder.name}"
+    return f"preset folder {folder.resolve()}" if folder is not None else str(
+        Path(name_or_path).expanduser().resolve())
+
+
+def verify_weights(folder) -> None:
+    """Check a preset's weights against the ``weights_sha256`` its metadata
+    records (a preset without one is not checked).
+
+    Raises:
+        PresetError: the weights' bytes differ from what was recorded.
+    """
+    folder = Path(folder)
+    meta = folder / METADATA_FILE
+    try:
+        recorded = json.loads(meta.read_text(encoding="utf-8")).get("weights_sha256") \
+            if meta.is_file() else None
+    except (OSError, ValueError) as exc:
+        raise PresetError(f"{meta}: unreadable metadata ({exc})") from None
+    if not recorded:
+        return
+    digest = hashlib.sha256()
+    with open(folder / WEIGHTS_FILE, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    if digest.hexdigest() != recorded:
+        raise PresetError(f"{folder / WEIGHTS_FILE}: its SHA-256 {digest.hexdigest()[:12]}... "
+                          f"is not the {recorded[:12]}... that {METADATA_FILE} records: the "
+                          "weights were changed or damaged; reinstall or re-save the preset")
 
 
 def find_preset(name_or_path) -> Path:
@@ -73,11 +118,13 @@ def load_preset(folder, cls=None):
     """The ``cls`` model of a preset folder, with its weights.
 
     Raises:
-        PresetError: the config is not a ``cls``, or the weights do not fit it.
+        PresetError: the weights differ from the checksum the metadata
+            records, the config is not a ``cls``, or the weights do not fit it.
     """
     import keras
 
     folder = Path(folder)
+    verify_weights(folder)
     try:
         config = json.loads((folder / CONFIG_FILE).read_text(encoding="utf-8"))
         model = keras.saving.deserialize_keras_object(config)
@@ -116,7 +163,8 @@ def save_preset(model, folder, metadata: dict | None = None) -> Path:
         (tmp / CONFIG_FILE).write_text(json.dumps(config, indent=2) + "\n", encoding="utf-8")
         model.save_weights(tmp / WEIGHTS_FILE)
         facts = {"keras_version": keras.__version__, "epi_orm_keras_version": __version__,
-                 "date_saved": datetime.date.today().isoformat(), **(metadata or {})}
+                 "date_saved": datetime.date.today().isoformat(), **(metadata or {}),
+                 "weights_sha256": hashlib.sha256((tmp / WEIGHTS_FILE).read_bytes()).hexdigest()}
         (tmp / METADATA_FILE).write_text(json.dumps(facts, indent=2) + "\n", encoding="utf-8")
         if folder.exists():
             folder.rmdir()

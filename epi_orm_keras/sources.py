@@ -119,8 +119,12 @@ def texture_images(settings: CacheSettings) -> list:
         if settings.data_dir is None:
             continue
         try:
-            lf = lightfield.read_light_field(lightfield.find_scene(name, settings.data_dir),
-                                             views=[(4, 4)], load_gt=False)
+            found = lightfield.find_scene(name, settings.data_dir)
+        except formats.LightFieldError:
+            continue
+        check_source(name, "texture scene", found)        # a spelling that reaches a held-out scene
+        try:
+            lf = lightfield.read_light_field(found, views=[(4, 4)], load_gt=False)
         except formats.LightFieldError:
             continue
         textures.append(lf.centre)
@@ -149,9 +153,11 @@ def validation_scenes(settings: CacheSettings) -> list:
         if settings.data_dir is None:
             raise CacheError(f"validation scene {name!r} needs a dataset folder (data_dir)")
         try:
-            found.append(lightfield.find_scene(name, settings.data_dir))
+            scene = lightfield.find_scene(name, settings.data_dir)
         except formats.LightFieldError as exc:
             raise CacheError(f"validation scene: {exc}") from None
+        check_source(name, "validation scene", scene)
+        found.append(scene)
     return found
 
 

@@ -127,3 +127,22 @@ def test_source_kinds_come_from_the_files(data_dir, tmp_path, tiny_data):
     formats.write_pfm(base / "part" / "gt_disp_lowres.pfm", np.full((512, 512), np.nan, np.float32))
     with pytest.raises(cache.CacheError, match=r"part/gt_disp_lowres.pfm: no finite disparity"):
         sources.training_scenes(tiny_data(extra_scenes=(str(base / "part"),)))
+
+
+def test_held_out_rule_sees_every_spelling(data_dir, tmp_path):
+    """A benchmark scene reached by a category prefix, `..` or a symlink is
+    refused as a texture, validation or training source."""
+    from epi_orm_keras.config import CacheSettings
+
+    for spelled in ("training/cotton", "additional/../training/cotton", "./training/dino"):
+        with pytest.raises(sources.CacheError, match=r"'(cotton|dino)'.*cannot be a texture"):
+            sources.texture_images(CacheSettings(data_dir=str(data_dir),
+                                                 texture_scenes=(spelled,)))
+    link = tmp_path / "my_scene"
+    link.symlink_to(data_dir / "training" / "cotton", target_is_directory=True)
+    with pytest.raises(sources.CacheError, match=r"my_scene: 'cotton' \(.*training/cotton\) is "
+                                                 r"one of the paper's reported scenes"):
+        sources.training_scenes(CacheSettings(data_dir=None, extra_scenes=(str(link),)))
+    with pytest.raises(sources.CacheError, match="cannot be a validation scene"):
+        sources.validation_scenes(CacheSettings(data_dir=str(data_dir),
+                                                val_scenes=("stratified/../training/dino",)))

@@ -247,7 +247,7 @@ def _load_entries(args, paths, out, precision, reason) -> list:
     Raises:
         WeightsError: a file that cannot be loaded.
     """
-    from epi_orm_keras import inference, runtime, weights
+    from epi_orm_keras import inference, presets, runtime, weights
 
     entries = []
     for label, path in zip(weights_labels(paths), paths):
@@ -263,11 +263,13 @@ def _load_entries(args, paths, out, precision, reason) -> list:
         if report is not None:
             print(report.summary())
         source = _order_source(args, report)
-        print(f"{label}: input_y view order {cfg.input_y_order} ({source})")
+        print(f"{label}: {presets.describe(path)}; input_y view order {cfg.input_y_order} "
+              f"({source})")
         target = out / label if len(paths) > 1 else out
         entries.append({"label": label, "model": model, "trained": trained, "out": target,
                         "description": {
-                            "label": label, "path": str(path), "out": str(target),
+                            "label": label, "path": str(path), "source": presets.describe(path),
+                            "out": str(target),
                             "input_y_order": cfg.input_y_order, "input_y_order_source": source,
                             "format": "keras2" if report is not None else "keras3",
                             "precision": precision, "precision_reason": reason}})
