@@ -107,6 +107,44 @@ class LightField:
         return self.views[key]
 
 
+VIEW_CONVENTION = "grey levels 0-255 as uint8, or float with values in [0, 255]"
+"""What a view's pixels are (the network was trained on 8-bit images)."""
+
+
+def check_views(lf: LightField) -> None:
+    """Refuse views the network cannot read as :data:`VIEW_CONVENTION`.
+
+    Raises:
+        LightFieldError: a view that is not (H, W, 3) of one size, of another
+            dtype, with NaN or inf, outside [0, 255], or float in [0, 1]
+            (the other common convention: multiply by 255 first).
+    """
+    where = lf.path or lf.name
+    shape, float_max = None, None
+    for key, view in lf.views.items():
+        view = np.asarray(view)
+        what = f"{where}: view {key}"
+        if view.ndim != 3 or view.shape[2] != 3:
+            raise LightFieldError(f"{what} has shape {view.shape}; views are (H, W, 3) RGB")
+        if shape is not None and view.shape != shape:
+            raise LightFieldError(f"{what} is {view.shape}, another view is {shape}")
+        shape = view.shape
+        if view.dtype == np.uint8:
+            continue
+        if not np.issubdtype(view.dtype, np.floating):
+            raise LightFieldError(f"{what} is {view.dtype}; views are {VIEW_CONVENTION} "
+                                  "(a 16-bit image: divide by 257 first)")
+        if not np.isfinite(view).all():
+            raise LightFieldError(f"{what} holds NaN or inf values")
+        low, high = float(view.min()), float(view.max())
+        if low < 0 or high > 255:
+            raise LightFieldError(f"{what} spans {low:g} to {high:g}; views are {VIEW_CONVENTION}")
+        float_max = max(high, float_max or 0.0)
+    if float_max is not None and float_max <= 1.0:
+        raise LightFieldError(f"{where}: float views in [0, 1]; views are {VIEW_CONVENTION}: "
+                              "multiply them by 255 first")
+
+
 def view_file_name(row: int, col: int, grid: int = GRID) -> str:
     """The HCI file name of view (row, col): ``input_CamNNN.png``, N = row x grid + col."""
     return f"input_Cam{row * grid + col:03d}.png"

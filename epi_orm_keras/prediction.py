@@ -11,7 +11,8 @@ import numpy as np
 
 from . import epi, runtime, symmetry
 from .inference import DEFAULT_BATCH, inference_model, predict_maps
-from .lightfield import LightField, read_light_field
+from .config import MAX_BATCH
+from .lightfield import LightField, check_views, read_light_field
 from .model import EPIORM
 
 
@@ -42,18 +43,24 @@ def predict(model: keras.Model, light_field, tta: bool = False, precision: str =
         progress: a progress bar.
 
     Raises:
-        LightFieldError: the folder is missing or malformed.
-        RuntimeSettingError: an unknown precision.
+        LightFieldError: the folder is missing or malformed; views that are
+            not :data:`lightfield.VIEW_CONVENTION` (NaN, float in [0, 1], uint16).
+        RuntimeSettingError: an unknown precision; a batch that does not fit in memory.
+        ValueError: a batch outside 1..:data:`config.MAX_BATCH`.
         TypeError: ``model`` is not an EPI-ORM model.
     """
     if not isinstance(model, EPIORM):
         raise TypeError(f"model must be an EPI-ORM model (epi_orm_keras.load), got a "
                         f"{type(model).__name__}")
-    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-        raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+    if (isinstance(batch_size, bool) or not isinstance(batch_size, int)
+            or not 1 <= batch_size <= MAX_BATCH):
+        raise ValueError(f"batch_size must be an integer from 1 to {MAX_BATCH:,}, got "
+                         f"{batch_size!r}")
+    runtime.check_batch_memory(batch_size, model.model_config.filters, False, "batch_size")
     chosen, reason = runtime.resolve_precision(precision)
     lf = light_field if isinstance(light_field, LightField) else read_light_field(
         Path(light_field), load_gt=False)
+    check_views(lf)
     fast = inference_model(model, dtype=runtime.dtype_policy_name(chosen))
     start = time.perf_counter()
     stacks = epi.stacks_from_light_field(lf, model.model_config.patch)

@@ -269,3 +269,40 @@ def test_readme_python_example_runs_as_written(data_dir, tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     shape, conf_shape, *_ = proc.stdout.strip().splitlines()[-1].split(") ")
     assert shape == "(40, 40" and conf_shape == "(40, 40"
+
+
+def test_predict_checks_its_views_and_batch_as_the_cli_does(small_weights):
+    """Views that are not grey levels 0-255 and impossible batches are refused
+    in one line before any prediction."""
+    import dataclasses
+
+    import epi_orm_keras
+    from epi_orm_keras import formats, runtime, synthetic
+    from epi_orm_keras.config import MAX_BATCH
+
+    model = epi_orm_keras.load(small_weights)
+    lf = synthetic.generate_light_field(3, synthetic.SyntheticConfig(height=32, width=32,
+                                                                     min_size=8, max_size=16))
+
+    def with_views(change):
+        return dataclasses.replace(lf, views={k: change(v) for k, v in lf.views.items()})
+
+    cases = [(lambda v: v.astype(np.float32) / 255, r"float views in \[0, 1\].*multiply them "
+                                                    r"by 255"),
+             (lambda v: np.where(v > 100, np.nan, v.astype(np.float32)), "NaN or inf"),
+             (lambda v: v.astype(np.uint16) * 257, "is uint16.*divide by 257"),
+             (lambda v: v.astype(np.float32) * 2, r"spans \d+ to \d+; views are grey levels"),
+             (lambda v: v[..., 0], r"has shape \(32, 32\); views are \(H, W, 3\)")]
+    for change, message in cases:
+        with pytest.raises(formats.LightFieldError, match=message):
+            epi_orm_keras.predict(model, with_views(change), precision="fp32")
+    with pytest.raises(ValueError, match=f"from 1 to {MAX_BATCH:,}"):
+        epi_orm_keras.predict(model, lf, batch_size=10**9, precision="fp32")
+    per_pixel = runtime.INFERENCE_BYTES_PER_PIXEL * model.model_config.filters / 128
+    if MAX_BATCH * per_pixel > (runtime.available_memory() or 0):
+        with pytest.raises(runtime.RuntimeSettingError, match="batch_size"):
+            epi_orm_keras.predict(model, lf, batch_size=MAX_BATCH, precision="fp32")
+    as_float = epi_orm_keras.predict(model, with_views(lambda v: v.astype(np.float32)),
+                                     precision="fp32")
+    as_uint8 = epi_orm_keras.predict(model, lf, precision="fp32")
+    np.testing.assert_array_equal(as_float.disparity, as_uint8.disparity)
