@@ -14,13 +14,15 @@ from __future__ import annotations
 
 import argparse
 import platform
+import sys
 import time
 import tracemalloc
 
 import numpy as np
 import psutil
 
-from epi_orm_keras import epi, hci, lightfield
+from epi_orm_keras import epi, formats, hci, lightfield
+from epi_orm_keras.cli import error_exit
 from epi_orm_keras.config import PatchConfig
 
 
@@ -44,7 +46,10 @@ def main(argv=None):
     parser.add_argument("--loop-rows", type=int, default=8)
     args = parser.parse_args(argv)
     patch = PatchConfig()
-    lf = lightfield.load_scene(args.scene, args.data_dir or lightfield.default_data_dir())
+    try:
+        lf = lightfield.load_scene(args.scene, lightfield.require_data_dir(args.data_dir))
+    except formats.LightFieldError as exc:
+        return error_exit(exc)
     rows, cols = lf.row_stack(), lf.col_stack()
     height, width = lf.shape
     m = patch.margin
@@ -88,4 +93,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -36,6 +36,16 @@ class RuntimeSettingError(ValueError):
 
 
 BACKENDS = ("tensorflow", "jax", "torch")
+
+BACKEND_MODULES = {"tensorflow": "tensorflow", "jax": "jax", "torch": "torch"}
+"""The package each backend imports."""
+
+BACKEND_INSTALL = {
+    "tensorflow": "pip install tensorflow",
+    "jax": "pip install jax",
+    "torch": "pip install torch --index-url https://download.pytorch.org/whl/cpu (its CPU build)",
+}
+"""How a missing backend is installed."""
 AUTO = "auto"
 """train.py's default ``--backend``: :func:`auto_training_backend` chooses."""
 
@@ -227,6 +237,8 @@ def select_backend(name: str | None) -> str:
     name = name or os.environ.get("KERAS_BACKEND", "tensorflow")
     if name not in BACKENDS:
         raise RuntimeSettingError(f"unknown backend {name!r}; choose from {', '.join(BACKENDS)}")
+    if importlib.util.find_spec(BACKEND_MODULES[name]) is None:
+        raise RuntimeSettingError(f"backend {name!r} is not installed: {BACKEND_INSTALL[name]}")
     if "keras" in sys.modules:
         import keras
 

@@ -109,6 +109,13 @@ class PatchDataset(keras.utils.PyDataset):
     def __len__(self) -> int:
         return self.steps
 
+    @property
+    def num_batches(self):
+        """None: Keras streams the batches (``itertools.count``) instead of
+        listing every index of a run of up to ``MAX_STEPS`` batches; ``fit``'s
+        ``steps_per_epoch`` ends each epoch."""
+        return None
+
     def batch_at(self, step: int):
         """:func:`sample_batch` of global step ``step``, transformed."""
         rng = batch_generator(self.stream, self.seed, step)

@@ -145,6 +145,10 @@ def validation_scenes(settings: CacheSettings) -> list:
     Raises:
         CacheError: a test scene, or one that is not found.
     """
+    twice = sorted({name for name in settings.val_scenes if settings.val_scenes.count(name) > 1})
+    if twice:
+        raise CacheError(f"--val-scenes names {', '.join(twice)} twice; each validation scene "
+                         "is stored once under its name")
     found = []
     for name in settings.val_scenes:
         if name == "synthetic":

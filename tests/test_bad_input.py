@@ -259,3 +259,67 @@ def test_train_py_precision_auto_is_printed_and_recorded(tmp_path, capsys, monke
     assert cfg.to_dict()["precision_reason"] == cfg.precision_reason
     assert "--backend auto: tensorflow (Keras is already imported with it)" in out
     assert cfg.to_dict()["backend_reason"] == "Keras is already imported with it"
+
+
+# ----------------------------------------------------------------- one-line refusals
+
+def test_a_backend_that_is_not_installed_is_refused_in_one_line(monkeypatch, capsys, tmp_path):
+    from epi_orm_keras import runtime
+    from epi_orm_keras.commands import evaluate, train
+
+    monkeypatch.setitem(runtime.BACKEND_MODULES, "jax", "no_such_module_for_the_test")
+    monkeypatch.delenv("KERAS_BACKEND", raising=False)
+    assert evaluate.main(["--backend", "jax", "--synthetic", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err == "error: backend 'jax' is not installed: pip install jax\n"
+    assert train.main(["--backend", "jax", "--run-dir", str(tmp_path / "r"), "--steps", "1"]) == 2
+    assert capsys.readouterr().err == err
+    assert not (tmp_path / "o").exists()
+
+
+def test_duplicate_validation_scenes_are_refused_before_work(tmp_path, capsys):
+    from epi_orm_keras.commands import cache as cache_command
+
+    code = cache_command.main(["build", "--out", str(tmp_path / "c.h5"), "--synthetic", "1",
+                               "--val-scenes", "synthetic", "synthetic", "--texture-scenes"])
+    assert code == 2
+    assert capsys.readouterr().err == ("error: --val-scenes names synthetic twice; each "
+                                       "validation scene is stored once under its name\n")
+    assert not (tmp_path / "c.h5").exists()
+
+
+def test_benchmark_scripts_refuse_an_unknown_scene_in_one_line(capsys, data_dir):
+    from benchmarks import patches
+
+    assert patches.main(["--scene", "nosuch", "--data-dir", str(data_dir)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: unknown scene 'nosuch'") and err.count("\n") == 1
+
+
+def test_patch_stream_is_not_listed_by_keras(small_cache):
+    """A run of 10^9 steps is streamed: Keras sees no batch count to list,
+    and its adapter yields the same batches in the same order."""
+    from keras.src.trainers.data_adapters.py_dataset_adapter import PyDatasetAdapter
+
+    from epi_orm_keras import cache
+    from epi_orm_keras.config import MAX_STEPS
+    from epi_orm_keras.sampling import PatchDataset
+
+    batches = PatchDataset(cache.load_cache(small_cache, "top-first").train, 4, MAX_STEPS)
+    assert batches.num_batches is None and len(batches) == MAX_STEPS
+    stream = PyDatasetAdapter(batches, shuffle=False).get_numpy_iterator()
+    for step in range(3):
+        (x, y), label = next(stream)
+        np.testing.assert_array_equal(label, batches[step][1])
+
+
+def test_lf_dir_dot_is_named_by_its_real_folder(tmp_path, monkeypatch, small_weights, capsys):
+    from epi_orm_keras.commands import evaluate
+
+    scene = _tiny_scene(tmp_path / "my_capture", size=32)
+    monkeypatch.chdir(scene)
+    code = evaluate.main(["--lf-dir", ".", "--weights", str(small_weights), "--precision",
+                          "fp32", "--no-progress", "--out", str(tmp_path / "o")])
+    assert code == 0, capsys.readouterr().err
+    assert (tmp_path / "o" / "disp_maps" / "my_capture.pfm").is_file()
+    assert not (tmp_path / "o" / "disp_maps" / ".pfm").exists()

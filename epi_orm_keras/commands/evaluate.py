@@ -102,7 +102,8 @@ def _scene_sources(args):
                                           f"{' '.join(scenes)}: {lightfield.data_dir_hint()}")
         names = sorted(lightfield.list_scenes(data_dir)) if tuple(scenes) == ("all",) else scenes
         paths = [lightfield.find_scene(name, data_dir) for name in names]
-    paths += list(args.lf_dir)
+    # "." and ".." name no scene: outputs are named by the folder's real name.
+    paths += [p.resolve() if p.name in ("", ".", "..") else p for p in args.lf_dir]
     # Outputs are named by the folder's name: two folders of one name would overwrite each other.
     by_name = {}
     for path in paths:
