@@ -155,8 +155,9 @@ def _write_locked(path: Path, settings: CacheSettings, real: dict, log, digest: 
             _write_cache(tmp, settings, real, log, digest)
             _check_written(tmp)
     except OSError as exc:
-        raise CacheError(f"{path}: cannot write the cache ({formats.os_error_line(exc)}); "
-                         "nothing was replaced") from None
+        line = formats.os_error_line(exc)
+        raise CacheError(line if line.startswith(f"{path}: ") else
+                         f"{path}: cannot write the cache ({line}); nothing was replaced") from None
 
 
 def _check_written(path: Path) -> None:
@@ -175,7 +176,7 @@ def _write_cache(target, settings: CacheSettings, real: dict, log, digest: str) 
     bar = Progress(len(real) + settings.synthetic + len(settings.val_scenes), "cache: scene",
                    log)
     done = 0
-    with h5py.File(target, "w", libver="latest") as f:
+    with formats.guarded_h5(target, libver="latest") as (f, guard):
         f.attrs["fingerprint"] = digest
         f.attrs["settings"] = settings.to_json()
         f.attrs["format_version"] = FORMAT_VERSION
@@ -205,6 +206,7 @@ def _write_cache(target, settings: CacheSettings, real: dict, log, digest: str) 
             group.attrs["labels"] = provenance
             done += 1
             bar.update(done, f"{scene.name} ({len(alphas)} levels{labelled})")
+            guard.raise_error()            # a full disk stops the build here
         for i in range(settings.synthetic):
             lf = synthetic.generate_light_field(settings.synthetic_seed + i,
                                                 _synthetic_config(settings), textures or None)
@@ -212,6 +214,7 @@ def _write_cache(target, settings: CacheSettings, real: dict, log, digest: str) 
             _write_levels(train.create_group(lf.name), lf, alphas, margin)
             done += 1
             bar.update(done, f"{lf.name} ({len(alphas)} levels)")
+            guard.raise_error()
         for name in settings.val_scenes:
             if name == "synthetic":
                 lf = synthetic.generate_light_field(VAL_SYNTHETIC_SEED, _synthetic_config(settings),
@@ -221,6 +224,7 @@ def _write_cache(target, settings: CacheSettings, real: dict, log, digest: str) 
             _write_levels(val.create_group(lf.name), lf, [0.0], margin)
             done += 1
             bar.update(done, f"{lf.name} (validation)")
+            guard.raise_error()
 
 
 @dataclasses.dataclass

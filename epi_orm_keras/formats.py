@@ -8,6 +8,7 @@ from __future__ import annotations
 import configparser
 import contextlib
 import dataclasses
+import io
 import os
 import tempfile
 from pathlib import Path
@@ -118,6 +119,96 @@ def temp_files(path) -> list:
     only by a process that was killed while writing)."""
     path = Path(path)
     return sorted(path.parent.glob(f".{path.name}.*.tmp"))
+
+
+class GuardedFile(io.RawIOBase):
+    """A file for h5py's ``fileobj`` driver that never shows HDF5 a failed
+    write: HDF5 left holding one (a full disk) crashes the process when its
+    objects are freed. The first failure is kept in :attr:`error`, later
+    writes are dropped (HDF5 finishes and closes cleanly), and the caller
+    raises :attr:`error` once the file is closed, then deletes it."""
+
+    def __init__(self, path):
+        super().__init__()
+        self.path = Path(path)
+        self._file = open(path, "w+b")
+        self.error: OSError | None = None
+
+    def readable(self):
+        return True
+
+    def writable(self):
+        return True
+
+    def seekable(self):
+        return True
+
+    def readinto(self, buffer):
+        return self._file.readinto(buffer)
+
+    def write(self, data):
+        size = memoryview(data).nbytes
+        if self.error is None:
+            try:
+                self._file.write(data)
+                return size
+            except OSError as exc:
+                self.error = exc
+        self._file.seek(size, os.SEEK_CUR)           # dropped: the file is discarded
+        return size
+
+    def seek(self, offset, whence=os.SEEK_SET):
+        return self._file.seek(offset, whence)
+
+    def tell(self):
+        return self._file.tell()
+
+    def truncate(self, size=None):
+        if self.error is None:
+            try:
+                return self._file.truncate(size)
+            except OSError as exc:
+                self.error = exc
+        return size
+
+    def flush(self):
+        if self.error is None and not self._file.closed:
+            try:
+                self._file.flush()
+                os.fsync(self._file.fileno())
+            except OSError as exc:
+                self.error = exc
+
+    def close(self):
+        if not self.closed:
+            self.flush()
+            self._file.close()
+        super().close()
+
+    def raise_error(self) -> None:
+        """Raise the kept write error as an OSError naming the file."""
+        if self.error is not None:
+            raise OSError(self.error.errno, self.error.strerror or str(self.error), str(self.path))
+
+
+@contextlib.contextmanager
+def guarded_h5(path, **options):
+    """``h5py.File(path, "w")`` through a :class:`GuardedFile`: a write that
+    fails (a full disk) raises one OSError once HDF5 has closed the file, never
+    an HDF5 crash. ``options``: h5py.File's (``libver``).
+
+    Raises:
+        OSError: a write failed (``errno`` ENOSPC on a full disk).
+    """
+    import h5py
+
+    guard = GuardedFile(path)
+    try:
+        with h5py.File(guard, "w", **options) as handle:
+            yield handle, guard
+    finally:
+        guard.close()
+    guard.raise_error()
 
 
 def os_error_line(exc: OSError) -> str:

@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import datetime
 import hashlib
+import io
 import json
 import os
 import shutil
 import tempfile
+import zipfile
 from pathlib import Path
 
 PRESET_DIR = Path(__file__).resolve().parent / "presets"
@@ -161,7 +163,13 @@ def save_preset(model, folder, metadata: dict | None = None) -> Path:
     try:
         config = keras.saving.serialize_keras_object(model)
         (tmp / CONFIG_FILE).write_text(json.dumps(config, indent=2) + "\n", encoding="utf-8")
-        model.save_weights(tmp / WEIGHTS_FILE)
+        # Keras' .keras writer keeps HDF5 in memory (a save_weights onto a full
+        # disk crashes in HDF5); its weights file is a .weights.h5 as save_weights writes.
+        from .formats import write_atomic
+        from .run_folder import model_bytes
+
+        with zipfile.ZipFile(io.BytesIO(model_bytes(model, tmp))) as archive:
+            write_atomic(tmp / WEIGHTS_FILE, archive.read(WEIGHTS_FILE))
         facts = {"keras_version": keras.__version__, "epi_orm_keras_version": __version__,
                  "date_saved": datetime.date.today().isoformat(), **(metadata or {}),
                  "weights_sha256": hashlib.sha256((tmp / WEIGHTS_FILE).read_bytes()).hexdigest()}

@@ -110,3 +110,49 @@ def test_atomic_path_keeps_the_earlier_file_on_a_failed_write(tmp_path, monkeypa
     with pytest.raises(OSError, match=r"out\.bin: cannot write \(No space left on device\)"):
         formats.write_atomic(target, b"new")
     assert target.read_bytes() == b"old" and formats.temp_files(target) == []
+
+
+_FILLS_DURING_WRITE = """
+import collections, shutil, sys
+shutil.disk_usage = lambda p: collections.namedtuple("U", "total used free")(1e12, 0, 1e12)
+from epi_orm_keras.commands import cache
+sys.exit(cache.main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.slow
+def test_a_disk_that_fills_during_the_hdf5_write_is_a_clean_error(small_fs, tmp_path):
+    """The start-up check passes (it is told the disk is empty), then HDF5's
+    writes fail: rc 2, one line with 'No space left', no segfault, no
+    temporary file, the earlier cache unchanged."""
+    out = small_fs / "c.h5"
+    out.write_bytes(b"earlier")
+    done = _cli("-c", _FILLS_DURING_WRITE, "build", "--out", str(out), "--data-dir",
+                str(tmp_path), *TINY)
+    assert done.returncode == 2, (done.returncode, done.stderr[-2000:])
+    assert done.stderr.splitlines()[-1] == (f"error: {out}: cannot write (No space left on "
+                                            "device); an earlier file of that name is unchanged")
+    assert "HDF5" not in done.stderr and "Traceback" not in done.stderr
+    assert out.read_bytes() == b"earlier" and formats.temp_files(out) == []
+
+
+_PRESET_ON_FULL_DISK = """
+import sys
+import epi_orm_keras
+model = epi_orm_keras.load("epi_orm_hci")
+try:
+    model.save_to_preset(sys.argv[1])
+except OSError as exc:
+    print("OSError", exc.errno)
+"""
+
+
+@pytest.mark.slow
+def test_a_preset_saved_onto_a_full_disk_raises_oserror_only(small_fs):
+    """save_to_preset onto 1 MiB (the weights are 9.6 MB): an OSError, exit 0
+    after it is caught (no HDF5 crash at exit), nothing left behind."""
+    done = _cli("-c", _PRESET_ON_FULL_DISK, str(small_fs / "preset"))
+    assert done.returncode == 0, (done.returncode, done.stderr[-2000:])
+    assert done.stdout.strip().splitlines()[-1] == "OSError 28"
+    assert "decrement" not in done.stderr and "HDF5" not in done.stderr
+    assert list(small_fs.iterdir()) == []
