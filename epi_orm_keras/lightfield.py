@@ -165,9 +165,10 @@ def read_image(path: Path, what: str = "image") -> np.ndarray:
     except OSError as exc:
         raise LightFieldError(f"{path}: cannot read {what}: {exc.strerror or exc}") from None
     if path.suffix.lower() == ".png" and head != PNG_SIGNATURE:
-        raise LightFieldError(f"{path}: cannot read {what}: not a PNG file (it starts with "
-                              f"{head[:8]!r}; a PNG starts with \\x89PNG); damaged or of "
-                              "another format")
+        real = path.resolve()
+        link = f" (a link to {real})" if real != path.absolute() else ""
+        raise LightFieldError(f"{path}{link}: cannot read {what}: not a PNG file (a PNG starts "
+                              "with the bytes \\x89PNG); damaged or of another format")
     try:
         return iio.imread(path)
     except Exception as exc:  # imageio raises plugin-specific errors
