@@ -171,6 +171,9 @@ class ModelConfig:
         return cls(**_known_fields(cls, values))
 
 
+EXPORTS = ("depth", "pointcloud")
+"""What ``evaluate.py --export`` writes beside each disparity map."""
+
 _FINGERPRINT_NEUTRAL_DEFAULTS = ("label_maps", "label_edge_px")
 """Fields left out of :meth:`CacheSettings.to_json` at their defaults."""
 
@@ -411,6 +414,15 @@ class EvaluateConfig:
         "help": "remove the files an earlier evaluation wrote in --out first (its marker "
                 "lists them; nothing else is ever removed); without it such an --out is "
                 "refused, so that a folder never mixes two runs"})
+    maps: tuple = dataclasses.field(default=(), metadata={
+        "help": "other methods' published maps, scored beside the weights in the same table, "
+                "JSON and figures: a benchmark submission (folder or zip of "
+                "disp_maps/<scene>.pfm) or a folder of <scene>.pfm (a smaller map is centred)",
+        "type": Path})
+    export: tuple = dataclasses.field(default=(), metadata={
+        "help": "also write each predicted map as depth/<scene>.pfm (metres, from "
+                "parameters.cfg) and/or pointclouds/<scene>.ply (coloured by the centre view)",
+        "choices": EXPORTS})
     submission: Path | None = dataclasses.field(default=None, metadata={
         "help": "also write the HCI benchmark's submission zip here (disp_maps/<scene>.pfm, "
                 "runtimes/<scene>.txt), checked before it is written", "type": Path})

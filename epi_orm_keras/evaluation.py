@@ -15,7 +15,7 @@ from pathlib import Path
 import keras
 import numpy as np
 
-from . import epi, hci, metrics, symmetry
+from . import epi, hci, metrics, symmetry, toolkit
 from .formats import write_atomic, write_pfm
 from .lightfield import LightField
 from .inference import DEFAULT_BATCH, predict_maps
@@ -75,9 +75,7 @@ def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size
         result["unscored"] = (f"{disp.shape[0]}x{disp.shape[1]} leaves no pixel inside the "
                               f"benchmark's {hci.EVAL_BORDER}-pixel border")
     elif lf.gt_disp is not None:
-        result["metrics"] = metrics.compute_metrics(disp, lf.gt_disp)
-        result["masks"] = {name: metrics.compute_metrics(disp, lf.gt_disp, mask=mask)
-                           for name, mask in sorted(lf.masks.items())}
+        result.update(score_map(disp, lf))
         if confidence is not None:
             result["sparsification"] = metrics.sparsification(disp, lf.gt_disp, confidence)
     figure = scene_figure(lf, disp, result.get("metrics"), confidence, title,
@@ -156,6 +154,21 @@ def display_range(lf: LightField, disp: np.ndarray) -> tuple[float, float]:
     return float(lo), float(hi)
 
 
+def score_map(disp: np.ndarray, lf: LightField) -> dict:
+    """A map's figures against ``lf``'s GT: ``{"metrics"`` (the paper's),
+    ``"masks"`` (the paper's inside each mask), ``"toolkit"`` ({id: value},
+    :mod:`toolkit`), ``"toolkit_scores"`` ([toolkit.Score], for figures;
+    not written to JSON)}``."""
+    scores = toolkit.scene_scores(disp, lf.gt_disp, lf.name, lf.params,
+                                  toolkit.read_masks(lf.path) if lf.path else {})
+    return {"metrics": metrics.compute_metrics(disp, lf.gt_disp),
+            "masks": {name: metrics.compute_metrics(disp, lf.gt_disp, mask=mask)
+                      for name, mask in sorted(lf.masks.items())},
+            "toolkit": {score.id: score.value for score in scores},
+            "toolkit_names": {score.id: score.name for score in scores},
+            "toolkit_scores": scores}
+
+
 def comparison_figure(lf: LightField, entries: list, path) -> None:
     """A PNG comparing ``entries`` ``[(label, disparity, metrics or None)]`` on
     one scene: the centre view and GT, then per weights its map (the GT's
@@ -188,6 +201,74 @@ def comparison_figure(lf: LightField, entries: list, path) -> None:
     write_atomic(Path(path), figure_png(fig))
 
 
+def toolkit_overview(lf: LightField, entries: list, path) -> None:
+    """The toolkit's per-scene overview as a PNG: the centre view and each
+    method's map (px), then per applicable metric its region mask and each
+    method's visualisation over it, the score in the title, a colour bar with
+    units. ``entries``: ``[(label, disparity, [toolkit.Score])]``, scores in one order."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    metrics_rows = entries[0][2]
+    rows, cols = 1 + len(metrics_rows), 1 + len(entries)
+    fig = Figure(figsize=(2.6 * cols + 0.6, 2.4 * rows), dpi=90)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(rows, cols, squeeze=False)
+    lo, hi = display_range(lf, entries[0][1])
+    axes[0, 0].imshow(lf.centre)
+    axes[0, 0].set_title(f"{lf.name}: centre view", fontsize=8)
+    for col, (label, disp, _) in enumerate(entries, start=1):
+        image = axes[0, col].imshow(disp, cmap="viridis", vmin=lo, vmax=hi, interpolation="none")
+        axes[0, col].set_title(label, fontsize=8)
+        fig.colorbar(image, ax=axes[0, col], fraction=0.046, pad=0.03).set_label("px", fontsize=7)
+    grey = lf.centre.astype(np.float32).mean(axis=2) / 255.0
+    for row, first in enumerate(metrics_rows, start=1):
+        region = np.isfinite(first.vis)
+        axes[row, 0].imshow(grey, cmap="gray", vmin=0, vmax=1)
+        axes[row, 0].imshow(np.ma.masked_array(region, ~region), cmap="cool", alpha=0.6,
+                            vmin=0, vmax=1)
+        axes[row, 0].set_title(f"{first.name}: region", fontsize=8)
+        for col, (label, disp, scores) in enumerate(entries, start=1):
+            score = scores[row - 1]
+            axes[row, col].imshow(disp, cmap="gray", vmin=lo, vmax=hi, interpolation="none")
+            image = axes[row, col].imshow(np.ma.masked_invalid(score.vis), cmap=score.cmap,
+                                          vmin=score.vmin, vmax=score.vmax, interpolation="none")
+            value = f"{score.value:.2f}" + ("%" if score.unit == "%" else "")
+            axes[row, col].set_title(f"{score.name}: {value}", fontsize=7)
+            bar = fig.colorbar(image, ax=axes[row, col], fraction=0.046, pad=0.03)
+            bar.set_label("bad (1) / good (0)" if score.unit == "%" else score.unit, fontsize=6)
+            bar.ax.tick_params(labelsize=6)
+    for ax in axes.ravel():
+        ax.set_axis_off()
+    fig.tight_layout()
+    write_atomic(Path(path), figure_png(fig))
+
+
+def badpix_curve(lf: LightField, entries: list, path) -> None:
+    """The toolkit's BadPix series as a PNG: the share of pixels within each
+    threshold (0-0.1 px) of the GT, a line per method. ``entries``: ``[(label, disparity)]``."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7.5, 4.2), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    for label, disp in entries:
+        ax.plot(toolkit.BAD_PIX_SERIES, toolkit.bad_pix_series(disp, lf.gt_disp), "-D",
+                markersize=2.5, lw=1.3, label=label)
+    for t in (0.01, 0.03, 0.07):
+        ax.axvline(t, color="k", lw=0.8, ls=":")
+    ax.axhline(25, color="k", lw=0.8, ls=":")            # Q25: 25 % of the pixels within it
+    ax.set_xlabel("threshold on the absolute disparity error (px)")
+    ax.set_ylabel("pixels within the threshold (%)")
+    ax.set_ylim(0, 103)
+    ax.set_xlim(0, float(toolkit.BAD_PIX_SERIES[-1]))
+    ax.set_title(f"{lf.name}: BadPix(t) (the evaluation toolkit's bad_pix_series)")
+    ax.legend(frameon=False, loc="lower right")
+    fig.tight_layout()
+    write_atomic(Path(path), figure_png(fig))
+
+
 def _means_by_weights(results: list) -> dict:
     """``{weights label (None if unlabelled): (scored scenes, {key: mean})}`` over
     the results that have metrics, labels in order of appearance."""
@@ -204,7 +285,8 @@ def write_metrics(results: list, path, weights: list | None = None) -> None:
     """Write strict JSON (NaN as null) of :func:`evaluate_light_field` results
     (``scenes``), their ``mean`` over scored scenes per weights label, and
     the ``weights`` descriptions, atomically."""
-    clean = [{k: v for k, v in r.items() if k != "disparity"} for r in results]
+    clean = [{k: v for k, v in r.items() if k not in ("disparity", "toolkit_scores")}
+             for r in results]
     summary = {}
     if weights is not None:
         summary["weights"] = weights
@@ -257,6 +339,29 @@ def format_table(results: list) -> str:
             lines.append(f"{'mean':<14}{label or '-':<{wide + 2}}{'':<14}"
                          + "".join(f"{means[k]:>9.3f}" for k in metrics.HCI_KEYS))
     return "\n".join(lines)
+
+
+def toolkit_table(results: list) -> str:
+    """Per scene with GT, every toolkit metric (a row each, under its
+    toolkit name and id) for every method (a column each); "" when none."""
+    blocks = []
+    for scene in dict.fromkeys(r["scene"] for r in results):
+        rows = [r for r in results if r["scene"] == scene and r.get("toolkit")]
+        if not rows:
+            continue
+        names = {}
+        for r in rows:
+            names.update(r["toolkit_names"])
+        labels = [r.get("weights") or "-" for r in rows]
+        wide = max(len(n) + len(i) + 3 for i, n in names.items())
+        col = max(12, *(len(label) + 2 for label in labels))
+        lines = [f"{scene}: the evaluation toolkit's metrics",
+                 f"{'metric (id)':<{wide}}" + "".join(f"{label:>{col}}" for label in labels)]
+        for key, name in names.items():
+            cells = "".join(f"{r['toolkit'].get(key, float('nan')):>{col}.3f}" for r in rows)
+            lines.append(f"{f'{name} ({key})':<{wide}}{cells}")
+        blocks.append("\n".join(lines))
+    return "\n\n".join(blocks)
 
 
 def _sparsification_lines(curve: dict) -> list[str]:

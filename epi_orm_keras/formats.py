@@ -31,6 +31,15 @@ def read_pfm(path) -> np.ndarray:
         raw = path.read_bytes()
     except FileNotFoundError:
         raise LightFieldError(f"{path}: PFM file not found") from None
+    return parse_pfm(raw, path)
+
+
+def parse_pfm(raw: bytes, path) -> np.ndarray:
+    """:func:`read_pfm` of bytes already read (a zip member); ``path`` names them.
+
+    Raises:
+        LightFieldError: not a PFM, or truncated.
+    """
     # Header: three whitespace-separated tokens, then exactly one whitespace byte.
     tokens, pos = [], 0
     while len(tokens) < 4 and pos < len(raw):

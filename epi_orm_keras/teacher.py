@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import formats, hci, lightfield
+from . import formats, hci, lightfield, published
 from .config import CacheSettings
 from .hci import CFG_FILE, GT_FILE
 
@@ -171,16 +171,12 @@ def teacher_label(teacher: TeacherMap, edge_px: int = 0) -> np.ndarray:
     except formats.LightFieldError as exc:
         raise TeacherLabelError(f"{teacher.path}: {exc}") from None
     height, width = centre.shape
-    (h, w) = values.shape
-    oy, ox = (height - h) // 2, (width - w) // 2
-    if h > height or w > width or (height - h) % 2 or (width - w) % 2:
-        raise TeacherLabelError(f"{teacher.path}: map is {w}x{h}, the views are {width}x{height}; "
-                                "a teacher map is the views' size or smaller by an even margin "
-                                "(centred)")
+    try:
+        label = published.place(values, (height, width), teacher.path)
+    except published.MapError as exc:
+        raise TeacherLabelError(str(exc)) from None
     if not np.isfinite(values).any():
         raise TeacherLabelError(f"{teacher.path}: no finite disparity")
-    label = np.full((height, width), np.nan, np.float32)
-    label[oy:oy + h, ox:ox + w] = values
     label[edge_band(label, edge_px)] = np.nan
     if teacher.mask is not None:
         try:

@@ -411,3 +411,80 @@ def test_cli_submission_checks_before_zipping(small_weights, data_dir, tmp_path,
     assert not (tmp_path / "s.zip").exists()
     code, _, err = _main(capsys, "--submission", str(tmp_path / "s.tar"))
     assert code == 2 and "expected a .zip file name" in err
+
+
+def _scored_scene(folder, size=48, seed=4):
+    """A synthetic scene folder with GT, a rig and one region mask."""
+    from epi_orm_keras import synthetic
+
+    lf = synthetic.generate_light_field(seed, synthetic.SyntheticConfig(height=size, width=size,
+                                                                        min_size=8, max_size=20))
+    folder.mkdir(parents=True)
+    for (row, col), view in lf.views.items():
+        iio.imwrite(folder / lightfield.view_file_name(row, col), view)
+    formats.write_pfm(folder / "gt_disp_lowres.pfm", lf.gt_disp)
+    (folder / "parameters.cfg").write_text(
+        "[intrinsics]\nfocal_length_mm = 100.0\nsensor_size_mm = 35.0\n"
+        f"image_resolution_x_px = {size}\nimage_resolution_y_px = {size}\n"
+        "[extrinsics]\nbaseline_mm = 25.0\nfocus_distance_m = 4.25\n"
+        f"[meta]\ndisp_min = {np.nanmin(lf.gt_disp) - 0.5}\ndisp_max = {np.nanmax(lf.gt_disp) + 0.5}\n")
+    mask = np.zeros((size, size), np.uint8)
+    mask[:, : size // 2] = 255
+    iio.imwrite(folder / "mask_planes_lowres.png", mask)
+    return lf
+
+
+@pytest.mark.slow
+def test_cli_scores_published_maps_beside_the_weights(small_weights, tmp_path, capsys):
+    """--maps: a folder of smaller maps (centred) and a submission zip, scored
+    in the same table, JSON and figures; --export writes depth and a PLY; a
+    bad map is refused before any model loads."""
+    import zipfile
+
+    from epi_orm_keras import geometry, toolkit
+
+    scene = tmp_path / "s"
+    lf = _scored_scene(scene)
+    folder = tmp_path / "teacherish"
+    folder.mkdir()
+    formats.write_pfm(folder / "s.pfm", lf.gt_disp[4:-4, 4:-4])        # 40x40, centred at 4
+    zipped = tmp_path / "peer.zip"
+    formats.write_pfm(tmp_path / "peer_s.pfm", lf.gt_disp + 0.1)
+    with zipfile.ZipFile(zipped, "w") as archive:
+        archive.write(tmp_path / "peer_s.pfm", "disp_maps/s.pfm")
+        archive.writestr("runtimes/s.txt", "1.5\n")
+    out = tmp_path / "out"
+    code, stdout, err = _main(capsys, "--lf-dir", str(scene), "--weights", str(small_weights),
+                              "--maps", str(folder), str(zipped), "--export", "depth",
+                              "pointcloud", "--no-progress", "--out", str(out))
+    assert code == 0, err
+    summary = json.loads((out / "metrics.json").read_text())
+    rows = {r["weights"]: r for r in summary["scenes"]}
+    assert set(rows) == {small_weights.stem, "teacherish", "peer"}
+    assert rows["teacherish"]["toolkit"]["mse_100"] == pytest.approx(0.0)
+    assert rows["peer"]["toolkit"]["badpix_0070"] == pytest.approx(100.0)
+    assert rows["peer"]["runtime_s"] == 1.5
+    expected = toolkit.scene_scores(lf.gt_disp + np.float32(0.1), lf.gt_disp, "s",
+                                    formats.read_parameters(scene / "parameters.cfg"),
+                                    toolkit.read_masks(scene))
+    assert {s.id: s.value for s in expected} == pytest.approx(rows["peer"]["toolkit"])
+    assert "bumpiness_planes_100_0050" in rows["peer"]["toolkit"]
+    table = (out / "table.txt").read_text()
+    assert "s: the evaluation toolkit's metrics" in table and "Bumpiness Planes" in table
+    for name in ("compare_s.png", "overview_s.png", "badpix_curve_s.png"):
+        assert iio.imread(out / "figures" / name).shape[0] > 300, name
+    disp = formats.read_pfm(out / "disp_maps" / "s.pfm")
+    params = formats.read_parameters(scene / "parameters.cfg")
+    np.testing.assert_allclose(formats.read_pfm(out / "depth" / "s.pfm"),
+                               geometry.disparity_to_depth(disp, params), rtol=1e-6)
+    assert geometry.read_ply(out / "pointclouds" / "s.ply").shape == (48 * 48, 6)
+    # a map of the wrong size: refused, naming the file, before Keras loads a model
+    formats.write_pfm(folder / "s.pfm", np.zeros((41, 40), np.float32))
+    code, stdout, err = _main(capsys, "--lf-dir", str(scene), "--weights", str(small_weights),
+                              "--maps", str(folder), "--out", str(tmp_path / "o2"))
+    assert code == 2 and f"{folder / 's.pfm'}: map is 40x41, the views are 48x48" in err
+    assert "precision" not in stdout and not (tmp_path / "o2").exists()
+    formats.write_pfm(folder / "s.pfm", np.full((48, 48), np.nan, np.float32))
+    code, _, err = _main(capsys, "--lf-dir", str(scene), "--maps", str(folder), "--out",
+                         str(tmp_path / "o3"))
+    assert code == 2 and "no finite disparity" in err

@@ -23,6 +23,8 @@ import argparse
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from epi_orm_keras.cli import error_exit
 from epi_orm_keras.config import DEFAULT_EVAL_OUT, EvaluateConfig
 from epi_orm_keras.presets import BUNDLED_PRESET, PresetError, preset_folder
@@ -190,6 +192,7 @@ def main(argv=None, scene_model=None) -> int:
                 raise formats.LightFieldError(f"--weights {exc}") from None
             if found is None and not path.is_file():
                 raise formats.LightFieldError(f"--weights {path}: no such file or preset")
+        sources = _map_sources(args, generated, scene_paths)     # refused before any model
         backend, backend_reason = runtime.select_inference_backend(args.backend)
         out = _output_folder(args)
         output_folder.check_out(out, _inputs(args, scene_paths, paths))
@@ -199,13 +202,37 @@ def main(argv=None, scene_model=None) -> int:
         return error_exit(formats.os_error_line(exc))
     try:
         with output_folder.claim(out, args.overwrite, _inputs(args, scene_paths, paths)) as out:
-            return _run(args, paths, generated, scene_paths, out, backend, backend_reason,
-                        scene_model)
+            return _run(args, paths, sources, generated, scene_paths, out, backend,
+                        backend_reason, scene_model)
     except OSError as exc:           # a refused --out, a full disk, a read-only --out
         return error_exit(formats.os_error_line(exc))
 
 
-def _run(args, paths, generated, scene_paths, out, backend, backend_reason, scene_model) -> int:
+def _map_sources(args, generated, scene_paths) -> list:
+    """The ``--maps`` sources, each map of each scene read and checked now.
+
+    Raises:
+        LightFieldError: a source or map that cannot be scored (named).
+    """
+    from epi_orm_keras import lightfield, published
+
+    sources = [published.open_source(path) for path in args.maps]
+    labels = set(weights_labels(list(args.weights) or [Path(BUNDLED_PRESET)]))
+    for source in sources:
+        if source.label in labels:
+            raise published.MapError(f"--maps {source.path}: its label {source.label!r} is "
+                                     "taken by another weights file or map; rename one")
+        labels.add(source.label)
+        for path in scene_paths:
+            shape = lightfield.read_light_field(path, views=[(4, 4)], load_gt=False).shape
+            source.read(path.name, shape)
+    if sources and generated is not None:
+        print("--maps: the generated synthetic scene has no published maps")
+    return sources
+
+
+def _run(args, paths, sources, generated, scene_paths, out, backend, backend_reason,
+         scene_model) -> int:
     """:func:`main` once ``out`` is held."""
     from epi_orm_keras import evaluation, formats, runtime, symmetry, weights
 
@@ -219,7 +246,9 @@ def _run(args, paths, generated, scene_paths, out, backend, backend_reason, scen
     if symmetries:
         print(f"--tta: each pixel the median over {len(symmetries)} symmetric copies of its "
               "patches; their spread gives confidence/<scene>.pfm")
-    described = [e["description"] for e in entries]
+    described = [e["description"] for e in entries] + [
+        {"label": source.label, "path": str(source.path), "source": "published maps",
+         "format": "submission" if source.submission else "maps"} for source in sources]
     results = []
     table = evaluation.format_table(results)
     try:
@@ -227,10 +256,12 @@ def _run(args, paths, generated, scene_paths, out, backend, backend_reason, scen
             copies = f" x {len(symmetries)} copies" if symmetries else ""
             print(f"{lf.name}: {lf.shape[0]}x{lf.shape[1]}, {len(lf.views)} views, "
                   f"{lf.shape[0] * lf.shape[1]:,} pixels{copies}")
-            _evaluate_scene(args, lf, entries, results, out, symmetries, scene_model)
+            _evaluate_scene(args, lf, entries, sources, results, out, symmetries, scene_model)
             # After every scene, so that an interrupted run keeps the scenes it finished.
             evaluation.write_metrics(results, out / "metrics.json", weights=described)
             table = evaluation.format_table(results)
+            regions = evaluation.toolkit_table(results)
+            table += f"\n\n{regions}" if regions else ""
             formats.write_atomic(out / "table.txt", (table + "\n").encode())
         if args.submission is not None:
             _write_submission(args, entries[0]["out"], results)
@@ -277,8 +308,9 @@ def _load_entries(args, paths, out, precision, reason) -> list:
     return entries
 
 
-def _evaluate_scene(args, lf, entries, results, out, symmetries, scene_model) -> None:
-    """Predict and score ``lf`` with every entry, appending to ``results``."""
+def _evaluate_scene(args, lf, entries, sources, results, out, symmetries, scene_model) -> None:
+    """Predict and score ``lf`` with every entry and score each published
+    map of it, appending to ``results``; the figures comparing them."""
     from epi_orm_keras import evaluation, inference, runtime
 
     policy = runtime.dtype_policy_name(entries[0]["description"]["precision"])
@@ -298,14 +330,50 @@ def _evaluate_scene(args, lf, entries, results, out, symmetries, scene_model) ->
         if changed:
             result["study"] = changed
         results.append(result)
-        compared.append((entry["label"], result.pop("disparity"), result.get("metrics")))
+        _export(args, lf, result["disparity"], entry["out"])
+        compared.append((result["weights"], result.pop("disparity"), result))
         result.pop("confidence")
         if len(entries) > 1:
             own = [r for r in results if r["weights"] == result["weights"]]
             evaluation.write_metrics(own, entry["out"] / "metrics.json",
                                      weights=[entry["description"]])
-    if len(entries) > 1:
-        evaluation.comparison_figure(lf, compared, out / "figures" / f"compare_{lf.name}.png")
+    for source in sources:
+        disp = source.read(lf.name, lf.shape)
+        result = {"scene": lf.name, "weights": source.label, "published": str(source.path),
+                  "runtime_s": source.runtime(lf.name) or float("nan")}
+        if disp is None:
+            result["unscored"] = f"{source.label} has no map of {lf.name}"
+            print(f"  {source.label}: no map of {lf.name}")
+        elif lf.gt_disp is not None:
+            result.update(evaluation.score_map(disp, lf))
+            compared.append((source.label, disp, result))
+        else:
+            compared.append((source.label, disp, result))
+        results.append(result)
+    if len(compared) > 1:
+        evaluation.comparison_figure(lf, [(label, disp, r.get("metrics"))
+                                          for label, disp, r in compared],
+                                     out / "figures" / f"compare_{lf.name}.png")
+    scored = [(label, disp, r["toolkit_scores"]) for label, disp, r in compared
+              if r.get("toolkit_scores")]
+    if scored:
+        evaluation.toolkit_overview(lf, scored, out / "figures" / f"overview_{lf.name}.png")
+        evaluation.badpix_curve(lf, [(label, disp) for label, disp, _ in scored],
+                                out / "figures" / f"badpix_curve_{lf.name}.png")
+    for _, _, r in compared:
+        r.pop("toolkit_scores", None)            # full-size arrays: only the figures need them
+
+
+def _export(args, lf, disparity, folder) -> None:
+    """``--export``: the map as depth (metres) and as a coloured point cloud."""
+    from epi_orm_keras import formats, geometry
+
+    if "depth" in args.export:
+        formats.write_pfm(folder / "depth" / f"{lf.name}.pfm",
+                          geometry.disparity_to_depth(disparity, lf.params).astype(np.float32))
+    if "pointcloud" in args.export:
+        geometry.write_ply(folder / "pointclouds" / f"{lf.name}.ply",
+                           geometry.point_cloud(disparity, lf.params, lf.centre))
 
 
 def _write_submission(args, folder, results) -> None:
