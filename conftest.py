@@ -15,6 +15,11 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 from epi_orm_keras import lightfield  # noqa: E402
 
+# A relative data path is resolved once, from where pytest was started: tests
+# that change the working directory or start subprocesses elsewhere see the same folder.
+if os.environ.get(lightfield.DATA_ENV):
+    os.environ[lightfield.DATA_ENV] = os.path.abspath(os.environ[lightfield.DATA_ENV])
+
 
 def _data_root() -> Path | None:
     env = os.environ.get(lightfield.DATA_ENV)

@@ -61,6 +61,8 @@ class LightField:
     masks: dict = dataclasses.field(default_factory=dict)
     path: Path | None = None
     grid: int = GRID
+    files: dict = dataclasses.field(default_factory=dict)
+    """``{(row, col): Path}`` the views were read from (empty when generated)."""
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -283,7 +285,28 @@ def read_light_field(path, views="cross", load_gt: bool = True) -> LightField:
             if match:
                 masks[match.group(1)] = _read_mask(path / name, expected)
     return LightField(name=path.name, views=images, gt_disp=gt, params=params, masks=masks,
-                      path=path)
+                      path=path, files=files)
+
+
+def _capture_shift(path: Path, capture: dict) -> int:
+    """How far the network's 9x9 grid sits inside a capture's square grid:
+    its centre view is the grid's (an 11x11 capture's is RR_CC = 06_06).
+
+    Raises:
+        LightFieldError: a grid smaller than 9 views per direction, or of even
+            size (no centre view).
+    """
+    rows = 1 + max(r for r, _ in capture)
+    cols = 1 + max(c for _, c in capture)
+    size = max(rows, cols)
+    if min(rows, cols) < GRID:
+        raise LightFieldError(f"{path}: a {rows}x{cols} grid of views; the network reads "
+                              f"{GRID} views per direction (the {GRID}x{GRID} cross around the "
+                              "centre view), so a capture needs at least that many")
+    if rows != cols or size % 2 == 0:
+        raise LightFieldError(f"{path}: a {rows}x{cols} grid of views has no centre view; "
+                              "captures are read from an odd square grid (9x9, 11x11, ...)")
+    return size // 2 - GRID // 2
 
 
 def _locate_views(path: Path, names: list[str], wanted) -> dict:
@@ -299,9 +322,12 @@ def _locate_views(path: Path, names: list[str], wanted) -> dict:
                  if key[0] * GRID + key[1] in hci}
         describe = lambda key: view_file_name(*key)  # noqa: E731
     elif capture:
-        found = {key: path / capture[key] for key in wanted if key in capture}
+        shift = _capture_shift(path, capture)
+        found = {key: path / capture[(key[0] + shift, key[1] + shift)] for key in wanted
+                 if (key[0] + shift, key[1] + shift) in capture}
         prefix = _CAPTURE_VIEW.match(next(iter(capture.values()))).group(1)
-        describe = lambda key: f"{prefix}_{key[0] + 1:02d}_{key[1] + 1:02d}.png"  # noqa: E731
+        describe = lambda key: (f"{prefix}_{key[0] + shift + 1:02d}_"  # noqa: E731
+                                f"{key[1] + shift + 1:02d}.png")
     else:
         raise LightFieldError(
             f"{path}: no light-field views found (expected input_CamNNN.png or <id>_RR_CC.png)"

@@ -488,3 +488,37 @@ def test_cli_scores_published_maps_beside_the_weights(small_weights, tmp_path, c
     code, _, err = _main(capsys, "--lf-dir", str(scene), "--maps", str(folder), "--out",
                          str(tmp_path / "o3"))
     assert code == 2 and "no finite disparity" in err
+
+
+@pytest.mark.slow
+def test_ctrl_c_during_an_evaluation_is_one_line_and_keeps_finished_scenes(small_weights,
+                                                                             tmp_path):
+    """SIGINT while the second of two scenes is predicted: exit 130 within
+    seconds, one line, the first scene's files kept; SIGINT before any scene
+    finished leaves no folder."""
+    import signal
+    import time
+
+    scenes = []
+    for name in ("first", "second"):
+        scenes.append(tmp_path / name)
+        _scored_scene(tmp_path / name, size=160, seed=len(scenes))
+    env = dict(os.environ, KERAS_BACKEND="tensorflow", TF_CPP_MIN_LOG_LEVEL="2")
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "epi_orm_keras.commands.evaluate",
+                             "--lf-dir", *map(str, scenes), "--weights", str(small_weights),
+                             "--precision", "fp32", "--batch-size", "64", "--out", str(out)],
+                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and not (out / "metrics.json").exists():
+        time.sleep(0.2)
+    time.sleep(1.0)
+    sent = time.time()
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and time.time() - sent < 10, err[-2000:]
+    assert err.strip().splitlines()[-1] == f"interrupted: scenes kept in {out}: first"
+    assert "Traceback" not in err
+    assert (out / "disp_maps" / "first.pfm").is_file() and json.loads(
+        (out / "metrics.json").read_text())["scenes"][0]["scene"] == "first"

@@ -180,3 +180,39 @@ def test_capture_missing_view_named(tmp_path, lytro_dir):
 def test_cross_view_order():
     views = lightfield.cross_views()
     assert views[:9] == [(4, c) for c in range(9)] and views[9:] == [(r, 4) for r in range(9)]
+
+
+def test_a_capture_grid_is_read_around_its_own_centre(tmp_path):
+    """An 11x11 capture is read as its 9x9 centre (centre view 06_06), the
+    same views as that crop saved alone; 7x7 and even grids are refused."""
+    import imageio.v3 as iio
+
+    rng = np.random.default_rng(0)
+    big, crop = tmp_path / "big", tmp_path / "crop"
+    big.mkdir()
+    crop.mkdir()
+    for r in range(1, 12):
+        for c in range(1, 12):
+            view = rng.integers(0, 256, (12, 14, 3), dtype=np.uint8)
+            iio.imwrite(big / f"0001_{r:02d}_{c:02d}.png", view)
+            if 2 <= r <= 10 and 2 <= c <= 10:
+                iio.imwrite(crop / f"0001_{r - 1:02d}_{c - 1:02d}.png", view)
+    a, b = lightfield.read_light_field(big), lightfield.read_light_field(crop)
+    assert a.files[(4, 4)].name == "0001_06_06.png" and b.files[(4, 4)].name == "0001_05_05.png"
+    assert sorted(a.views) == sorted(b.views)
+    for key in a.views:
+        np.testing.assert_array_equal(a.views[key], b.views[key])
+    small = tmp_path / "small"
+    small.mkdir()
+    for r in range(1, 8):
+        for c in range(1, 8):
+            iio.imwrite(small / f"0001_{r:02d}_{c:02d}.png", np.zeros((4, 4, 3), np.uint8))
+    with pytest.raises(formats.LightFieldError, match=r"a 7x7 grid of views; the network reads "
+                                                      r"9 views per direction"):
+        lightfield.read_light_field(small)
+    for c in range(1, 12):
+        (big / f"0001_11_{c:02d}.png").unlink()
+    for r in range(1, 11):
+        (big / f"0001_{r:02d}_11.png").unlink()
+    with pytest.raises(formats.LightFieldError, match="a 10x10 grid of views has no centre view"):
+        lightfield.read_light_field(big)

@@ -206,6 +206,22 @@ def main(argv=None, scene_model=None) -> int:
                         backend_reason, scene_model)
     except OSError as exc:           # a refused --out, a full disk, a read-only --out
         return error_exit(formats.os_error_line(exc))
+    except KeyboardInterrupt:        # Ctrl-C: what finished is kept, an empty --out removed
+        scenes = _finished_scenes(out)
+        kept = f"scenes kept in {out}: {', '.join(scenes)}" if scenes else "no scene finished"
+        print(f"interrupted: {kept}", file=sys.stderr)
+        return 130
+
+
+def _finished_scenes(out) -> list:
+    """The scenes ``out/metrics.json`` holds (written after each scene)."""
+    import json
+
+    try:
+        return list(dict.fromkeys(r["scene"] for r in json.loads(
+            (Path(out) / "metrics.json").read_text())["scenes"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
 
 
 def _map_sources(args, generated, scene_paths) -> list:
@@ -254,7 +270,9 @@ def _run(args, paths, sources, generated, scene_paths, out, backend, backend_rea
     try:
         for lf in _light_fields(generated, scene_paths):
             copies = f" x {len(symmetries)} copies" if symmetries else ""
-            print(f"{lf.name}: {lf.shape[0]}x{lf.shape[1]}, {len(lf.views)} views, "
+            centre = lf.files.get((lf.grid // 2, lf.grid // 2))
+            centre = f" (centre {centre.name})" if centre is not None else ""
+            print(f"{lf.name}: {lf.shape[0]}x{lf.shape[1]}, {len(lf.views)} views{centre}, "
                   f"{lf.shape[0] * lf.shape[1]:,} pixels{copies}")
             _evaluate_scene(args, lf, entries, sources, results, out, symmetries, scene_model)
             # After every scene, so that an interrupted run keeps the scenes it finished.
