@@ -414,6 +414,9 @@ class EvaluateConfig:
         "help": "remove the files an earlier evaluation wrote in --out first (its marker "
                 "lists them; nothing else is ever removed); without it such an --out is "
                 "refused, so that a folder never mixes two runs"})
+    from_run: Path | None = dataclasses.field(default=None, metadata={
+        "help": "with --submission: zip the maps of this earlier evaluation folder "
+                "(disp_maps/, runtimes/) without predicting again", "type": Path})
     maps: tuple = dataclasses.field(default=(), metadata={
         "help": "other methods' published maps, scored beside the weights in the same table, "
                 "JSON and figures: a benchmark submission (folder or zip of "

@@ -71,6 +71,9 @@ def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size
     names = None if symmetries is None else [symmetry.symmetry_name(s) for s in symmetries]
     result = {"scene": lf.name, "runtime_s": runtime, "shape": list(disp.shape),
               "input_y_order": patch.input_y_order, "tta": names}
+    outside = outside_range(disp, lf)
+    if outside is not None:
+        result["outside_range"] = outside
     if lf.gt_disp is not None and min(disp.shape) <= 2 * hci.EVAL_BORDER:
         result["unscored"] = (f"{disp.shape[0]}x{disp.shape[1]} leaves no pixel inside the "
                               f"benchmark's {hci.EVAL_BORDER}-pixel border")
@@ -152,6 +155,23 @@ def display_range(lf: LightField, disp: np.ndarray) -> tuple[float, float]:
         return -1.0, 1.0
     lo, hi = np.percentile(finite, [1, 99])
     return float(lo), float(hi)
+
+
+RANGE_MARGIN = 0.5
+"""Pixels of a map more than this (px) outside its scene's disp_min..disp_max are counted."""
+
+
+def outside_range(disp: np.ndarray, lf: LightField) -> dict | None:
+    """``{"pixels", "share_pct", "disp_min", "disp_max", "margin"}``: the map's
+    values more than :data:`RANGE_MARGIN` outside the scene's parameters.cfg
+    range (a scene without one: None)."""
+    lo, hi = lf.params.disp_min, lf.params.disp_max
+    if lo is None or hi is None:
+        return None
+    with np.errstate(invalid="ignore"):
+        count = int(np.sum((disp < lo - RANGE_MARGIN) | (disp > hi + RANGE_MARGIN)))
+    return {"pixels": count, "share_pct": 100.0 * count / disp.size, "disp_min": lo,
+            "disp_max": hi, "margin": RANGE_MARGIN}
 
 
 def score_map(disp: np.ndarray, lf: LightField) -> dict:

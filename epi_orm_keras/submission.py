@@ -18,6 +18,25 @@ class SubmissionError(ValueError):
     """A submission that the benchmark would reject; the message names the file."""
 
 
+def check_scene_names(scenes) -> None:
+    """Refuse scenes the benchmark does not score (before any prediction).
+
+    Raises:
+        SubmissionError: no scene, or one outside :data:`hci.SUBMISSION_SCENES`.
+    """
+    if not scenes:
+        raise SubmissionError("no scene to submit")
+    for scene in scenes:
+        if scene not in SUBMISSION_SCENES:
+            raise SubmissionError(f"scene {scene!r} is not one the benchmark scores "
+                                  f"({', '.join(SUBMISSION_SCENES)})")
+
+
+def scenes_in(out_dir) -> list[str]:
+    """The scenes an evaluation folder holds maps of (``disp_maps/<scene>.pfm``)."""
+    return sorted(p.stem for p in (Path(out_dir) / "disp_maps").glob("*.pfm"))
+
+
 def check_files(out_dir, scenes) -> None:
     """Check the submission files of ``scenes`` under an evaluation folder.
 
@@ -27,12 +46,8 @@ def check_files(out_dir, scenes) -> None:
             a runtime that is not a positive number of seconds.
     """
     out_dir = Path(out_dir)
-    if not scenes:
-        raise SubmissionError("no scene to submit")
+    check_scene_names(scenes)
     for scene in scenes:
-        if scene not in SUBMISSION_SCENES:
-            raise SubmissionError(f"scene {scene!r} is not one the benchmark scores "
-                                  f"({', '.join(SUBMISSION_SCENES)})")
         pfm = out_dir / "disp_maps" / f"{scene}.pfm"
         txt = out_dir / "runtimes" / f"{scene}.txt"
         for path in (pfm, txt):

@@ -404,11 +404,28 @@ def test_cli_submission_checks_before_zipping(small_weights, data_dir, tmp_path,
     line, no zip; a .zip name is required at parse time."""
     scene = tmp_path / "cotton40"
     _cropped_copy(data_dir / "training" / "cotton", scene, 40)
-    code, _, err = _main(capsys, "--lf-dir", str(scene), "--weights", str(small_weights),
-                         "--out", str(tmp_path / "o"), "--no-progress", "--submission",
-                         str(tmp_path / "s.zip"))
+    code, out, err = _main(capsys, "--lf-dir", str(scene), "--weights", str(small_weights),
+                           "--out", str(tmp_path / "o"), "--no-progress", "--submission",
+                           str(tmp_path / "s.zip"))
     assert code == 2 and "'cotton40' is not one the benchmark scores" in err
+    assert "precision" not in out and not (tmp_path / "o").exists()     # before any model
     assert not (tmp_path / "s.zip").exists()
+    # an earlier run's maps zipped without predicting again
+    run = tmp_path / "earlier"
+    for folder, suffix, payload in (("disp_maps", ".pfm", None), ("runtimes", ".txt", b"2.5\n")):
+        (run / folder).mkdir(parents=True)
+        target = run / folder / f"cotton{suffix}"
+        if payload is None:
+            formats.write_pfm(target, np.zeros((512, 512), np.float32))
+        else:
+            target.write_bytes(payload)
+    code, out, err = _main(capsys, "--from-run", str(run), "--submission", str(tmp_path / "e.zip"))
+    assert code == 0, err
+    assert f"submission {tmp_path / 'e.zip'}: cotton from {run}, checked and zipped" in out
+    import zipfile
+
+    assert sorted(zipfile.ZipFile(tmp_path / "e.zip").namelist()) == ["disp_maps/cotton.pfm",
+                                                                      "runtimes/cotton.txt"]
     code, _, err = _main(capsys, "--submission", str(tmp_path / "s.tar"))
     assert code == 2 and "expected a .zip file name" in err
 
@@ -522,3 +539,18 @@ def test_ctrl_c_during_an_evaluation_is_one_line_and_keeps_finished_scenes(small
     assert "Traceback" not in err
     assert (out / "disp_maps" / "first.pfm").is_file() and json.loads(
         (out / "metrics.json").read_text())["scenes"][0]["scene"] == "first"
+
+
+def test_values_outside_the_scene_range_are_counted():
+    from epi_orm_keras import evaluation
+    from epi_orm_keras.formats import SceneParameters
+    from epi_orm_keras.lightfield import LightField
+
+    lf = LightField("x", {(4, 4): np.zeros((4, 5, 3), np.uint8)},
+                    params=SceneParameters(disp_min=-1.0, disp_max=2.0))
+    disp = np.zeros((4, 5), np.float32)
+    disp[0, :3] = [-1.6, 2.4, 2.6]          # below by 0.6, inside the margin, above by 0.6
+    disp[1, 0] = np.nan
+    assert evaluation.outside_range(disp, lf) == {"pixels": 2, "share_pct": 10.0, "disp_min": -1.0,
+                                                  "disp_max": 2.0, "margin": 0.5}
+    assert evaluation.outside_range(disp, LightField("y", lf.views)) is None

@@ -183,6 +183,8 @@ def main(argv=None, scene_model=None) -> int:
     runtime.plain_warnings()
     args = parse_args(argv)
     paths = list(args.weights) or [Path(BUNDLED_PRESET)]
+    if args.from_run is not None:
+        return _zip_earlier_run(args)
     try:
         generated, scene_paths = _scene_sources(args)     # names checked before Keras starts
         for path in paths:
@@ -193,6 +195,8 @@ def main(argv=None, scene_model=None) -> int:
             if found is None and not path.is_file():
                 raise formats.LightFieldError(f"--weights {path}: no such file or preset")
         sources = _map_sources(args, generated, scene_paths)     # refused before any model
+        if args.submission is not None:
+            _check_submission_names(args, generated, scene_paths)
         backend, backend_reason = runtime.select_inference_backend(args.backend)
         out = _output_folder(args)
         output_folder.check_out(out, _inputs(args, scene_paths, paths))
@@ -211,6 +215,43 @@ def main(argv=None, scene_model=None) -> int:
         kept = f"scenes kept in {out}: {', '.join(scenes)}" if scenes else "no scene finished"
         print(f"interrupted: {kept}", file=sys.stderr)
         return 130
+
+
+def _zip_earlier_run(args) -> int:
+    """``--from-run DIR --submission ZIP``: the benchmark's zip of an earlier run."""
+    from epi_orm_keras import formats, submission
+
+    if args.submission is None:
+        return error_exit("--from-run zips an earlier run's maps: it needs --submission ZIP")
+    folder = args.from_run
+    scenes = submission.scenes_in(folder)
+    if not scenes:
+        return error_exit(f"--from-run {folder}: no disp_maps/<scene>.pfm in it")
+    try:
+        lacking = submission.write_submission(folder, scenes, args.submission)
+    except submission.SubmissionError as exc:
+        return error_exit(f"--submission {args.submission}: {exc}")
+    except OSError as exc:
+        return error_exit(formats.os_error_line(exc))
+    print(f"submission {args.submission}: {', '.join(scenes)} from {folder}, checked and zipped"
+          + (f"; the benchmark also scores {', '.join(lacking)}" if lacking else ""))
+    return 0
+
+
+def _check_submission_names(args, generated, scene_paths) -> None:
+    """``--submission``'s scenes checked before any model loads.
+
+    Raises:
+        LightFieldError: a scene the benchmark does not score.
+    """
+    from epi_orm_keras import formats, submission
+
+    names = [p.name for p in scene_paths] + ([f"synthetic_{generated}"] if generated is not None
+                                            else [])
+    try:
+        submission.check_scene_names(names)
+    except submission.SubmissionError as exc:
+        raise formats.LightFieldError(f"--submission {args.submission}: {exc}") from None
 
 
 def _finished_scenes(out) -> list:
@@ -348,6 +389,7 @@ def _evaluate_scene(args, lf, entries, sources, results, out, symmetries, scene_
         if changed:
             result["study"] = changed
         results.append(result)
+        _say_outside(result)
         _export(args, lf, result["disparity"], entry["out"])
         compared.append((result["weights"], result.pop("disparity"), result))
         result.pop("confidence")
@@ -380,6 +422,15 @@ def _evaluate_scene(args, lf, entries, sources, results, out, symmetries, scene_
                                 out / "figures" / f"badpix_curve_{lf.name}.png")
     for _, _, r in compared:
         r.pop("toolkit_scores", None)            # full-size arrays: only the figures need them
+
+
+def _say_outside(result) -> None:
+    """One line when a map leaves its scene's disparity range (never silently)."""
+    outside = result.get("outside_range")
+    if outside and outside["pixels"]:
+        print(f"  {result['weights']}: {outside['pixels']:,} pixels ({outside['share_pct']:.2f} %)"
+              f" more than {outside['margin']:g} px outside the scene's range "
+              f"{outside['disp_min']:g}..{outside['disp_max']:g} (parameters.cfg)")
 
 
 def _export(args, lf, disparity, folder) -> None:
