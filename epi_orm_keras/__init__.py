@@ -26,6 +26,13 @@ _EXPORTS = {
     "LightField": ("lightfield", "LightField"),
     "read_light_field": ("lightfield", "read_light_field"),
     "preset_names": ("presets", "preset_names"),
+    "read_pfm": ("formats", "read_pfm"),
+    "write_pfm": ("formats", "write_pfm"),
+    "write_map": ("map_files", "write_map"),
+    "read_png16": ("map_files", "read_png16"),
+    "disparity_to_depth": ("geometry", "disparity_to_depth"),
+    "point_cloud": ("geometry", "point_cloud"),
+    "write_ply": ("geometry", "write_ply"),
 }
 __all__ = ["__version__", *_EXPORTS]
 

@@ -422,6 +422,10 @@ class EvaluateConfig:
                 "JSON and figures: a benchmark submission (folder or zip of "
                 "disp_maps/<scene>.pfm) or a folder of <scene>.pfm (a smaller map is centred)",
         "type": Path})
+    formats: tuple = dataclasses.field(default=("png",), metadata={
+        "help": "map files besides disp_maps/<scene>.pfm (and confidence/ under --tta): png "
+                "(full-size colour over the scene's range), png16 (uint16, its mapping in a "
+                ".json beside it), npy", "choices": ("pfm", "png", "png16", "npy")})
     export: tuple = dataclasses.field(default=(), metadata={
         "help": "also write each predicted map as depth/<scene>.pfm (metres, from "
                 "parameters.cfg) and/or pointclouds/<scene>.ply (coloured by the centre view)",

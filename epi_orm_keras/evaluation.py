@@ -15,8 +15,8 @@ from pathlib import Path
 import keras
 import numpy as np
 
-from . import epi, hci, metrics, symmetry, toolkit
-from .formats import write_atomic, write_pfm
+from . import epi, hci, map_files, metrics, symmetry, toolkit
+from .formats import write_atomic
 from .lightfield import LightField
 from .inference import DEFAULT_BATCH, predict_maps
 from .model import config_from_model
@@ -36,7 +36,7 @@ def badpix_map(disp: np.ndarray, gt: np.ndarray, centre: np.ndarray,
 
 def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size: int = DEFAULT_BATCH,
                          progress: bool = True, symmetries=None, extra_runtime_s: float = 0.0,
-                         title: str = "") -> dict:
+                         title: str = "", formats=()) -> dict:
     """Predict one light field and write ``disp_maps/<scene>.pfm``,
     ``runtimes/<scene>.txt``, ``figures/<scene>.png`` and, with symmetries,
     ``confidence/<scene>.pfm`` under ``out_dir``.
@@ -51,6 +51,7 @@ def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size
         extra_runtime_s: seconds spent on the scene before (test-time
             adaptation), counted in its runtime as the benchmark requires.
         title: the figure's title.
+        formats: map files besides the PFM (:data:`map_files.MAP_FORMATS`).
 
     Returns:
         ``{"scene", "runtime_s", "shape", "input_y_order", "tta" (the symmetries'
@@ -64,10 +65,13 @@ def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size
     disp, confidence = predict_maps(model, stacks, batch_size=batch_size, progress=progress,
                                     symmetries=symmetries)
     runtime = time.perf_counter() - start + extra_runtime_s
-    write_pfm(out_dir / "disp_maps" / f"{lf.name}.pfm", disp)
+    kinds = ("pfm", *(f for f in formats if f != "pfm"))
+    lo, hi = scene_range(lf, disp)
+    map_files.write_map(out_dir, lf.name, disp, lo, hi, kinds)
     write_atomic(out_dir / "runtimes" / f"{lf.name}.txt", f"{runtime:.6f}\n".encode())
     if confidence is not None:
-        write_pfm(out_dir / "confidence" / f"{lf.name}.pfm", confidence)
+        map_files.write_map(out_dir, lf.name, confidence, 0.0, 1.0, kinds,
+                            what="confidence in (0, 1]", base="confidence")
     names = None if symmetries is None else [symmetry.symmetry_name(s) for s in symmetries]
     result = {"scene": lf.name, "runtime_s": runtime, "shape": list(disp.shape),
               "input_y_order": patch.input_y_order, "tta": names}
@@ -144,6 +148,14 @@ def figure_png(fig) -> bytes:
     buffer = stdio.BytesIO()
     fig.savefig(buffer, format="png")
     return buffer.getvalue()
+
+
+def scene_range(lf: LightField, disp: np.ndarray) -> tuple[float, float]:
+    """The range a map's files are coloured over: the scene's parameters.cfg
+    disp_min..disp_max, else :func:`display_range`."""
+    if lf.params.disp_min is not None and lf.params.disp_max is not None:
+        return float(lf.params.disp_min), float(lf.params.disp_max)
+    return display_range(lf, disp)
 
 
 def display_range(lf: LightField, disp: np.ndarray) -> tuple[float, float]:

@@ -9,7 +9,7 @@ from pathlib import Path
 import keras
 import numpy as np
 
-from . import epi, runtime, symmetry
+from . import epi, map_files, runtime, symmetry
 from .inference import DEFAULT_BATCH, inference_model, predict_maps
 from .config import MAX_BATCH
 from .lightfield import LightField, check_views, read_light_field
@@ -27,6 +27,29 @@ class Prediction:
     seconds: float
     precision: str
     precision_reason: str
+    disparity_range: tuple | None = None
+    """The scene's parameters.cfg (disp_min, disp_max), when it has one."""
+    name: str = "disparity"
+    """The light field's name: the saved files' stem."""
+
+    def save(self, folder, formats=("pfm", "png", "npy")) -> list[Path]:
+        """Write the disparity (and the confidence) in each of ``formats``
+        (:data:`map_files.MAP_FORMATS`) under ``folder``; returns the files.
+
+        Raises:
+            ValueError: an unknown format.
+            OSError: a file cannot be written (nothing half-written is left).
+        """
+        finite = self.disparity[np.isfinite(self.disparity)]
+        lo, hi = self.disparity_range or ((float(np.percentile(finite, 1)),
+                                          float(np.percentile(finite, 99)))
+                                         if finite.size else (-1.0, 1.0))
+        written = map_files.write_map(folder, self.name, self.disparity, lo, hi, formats)
+        if self.confidence is not None:
+            written += map_files.write_map(folder, self.name, self.confidence, 0.0, 1.0,
+                                           formats, what="confidence in (0, 1]",
+                                           base="confidence")
+        return written
 
 
 def predict(model: keras.Model, light_field, tta: bool = False, precision: str = "auto",
@@ -66,4 +89,7 @@ def predict(model: keras.Model, light_field, tta: bool = False, precision: str =
     stacks = epi.stacks_from_light_field(lf, model.model_config.patch)
     disparity, confidence = predict_maps(fast, stacks, batch_size=batch_size, progress=progress,
                                          symmetries=symmetry.SYMMETRIES if tta else None)
-    return Prediction(disparity, confidence, time.perf_counter() - start, chosen, reason)
+    span = ((lf.params.disp_min, lf.params.disp_max)
+            if None not in (lf.params.disp_min, lf.params.disp_max) else None)
+    return Prediction(disparity, confidence, time.perf_counter() - start, chosen, reason,
+                      span, lf.name)

@@ -306,3 +306,36 @@ def test_predict_checks_its_views_and_batch_as_the_cli_does(small_weights):
                                      precision="fp32")
     as_uint8 = epi_orm_keras.predict(model, lf, precision="fp32")
     np.testing.assert_array_equal(as_float.disparity, as_uint8.disparity)
+
+
+def test_prediction_saves_every_format_and_they_read_back(small_weights, tmp_path):
+    import imageio.v3 as iio
+
+    import epi_orm_keras
+    from epi_orm_keras import synthetic
+
+    model = epi_orm_keras.load(small_weights)
+    lf = synthetic.generate_light_field(5, synthetic.SyntheticConfig(height=32, width=40,
+                                                                     min_size=8, max_size=16))
+    result = epi_orm_keras.predict(model, lf, tta=True, precision="fp32")
+    files = result.save(tmp_path, formats=("pfm", "png", "png16", "npy"))
+    names = sorted(str(p.relative_to(tmp_path)) for p in files)
+    assert names == sorted(f"{folder}/{lf.name}{suffix}"
+                           for base in ("disp_maps", "confidence")
+                           for folder, suffix in ((base, ".pfm"), (f"{base}_png", ".png"),
+                                                  (f"{base}_png16", ".png"),
+                                                  (f"{base}_npy", ".npy")))
+    np.testing.assert_array_equal(epi_orm_keras.read_pfm(tmp_path / "disp_maps" / f"{lf.name}.pfm"),
+                                  result.disparity)
+    np.testing.assert_array_equal(np.load(tmp_path / "disp_maps_npy" / f"{lf.name}.npy"),
+                                  result.disparity)
+    mapping = json.loads((tmp_path / "disp_maps_png16" / f"{lf.name}.json").read_text())
+    lo, hi = mapping["lo"], mapping["hi"]
+    assert (lo, hi) == result.disparity_range          # the scene's range
+    inside = (result.disparity >= lo) & (result.disparity <= hi)
+    back = epi_orm_keras.read_png16(tmp_path / "disp_maps_png16" / f"{lf.name}.png")
+    assert np.abs(back - result.disparity)[inside].max() <= (hi - lo) / 65535 / 2 + 1e-6
+    colour = iio.imread(tmp_path / "disp_maps_png" / f"{lf.name}.png")
+    assert colour.shape == (32, 40, 3) and colour.dtype == np.uint8
+    with pytest.raises(ValueError, match="unknown map format"):
+        result.save(tmp_path, formats=("exr",))

@@ -383,7 +383,7 @@ def _evaluate_scene(args, lf, entries, sources, results, out, symmetries, scene_
         result = evaluation.evaluate_light_field(
             model, lf, entry["out"], args.batch_size, progress=not args.no_progress,
             symmetries=symmetries, extra_runtime_s=changed["seconds"] if changed else 0.0,
-            title=entry["label"])
+            title=entry["label"], formats=args.formats)
         # A study's figures are rows of their own, never the paper comparison.
         result["weights"] = entry["label"] + (changed["label"] if changed else "")
         if changed:
