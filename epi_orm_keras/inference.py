@@ -16,6 +16,7 @@ import numpy as np
 
 from . import epi, symmetry
 from .config import TRAINING_ORDER, EvaluateConfig
+from .progress import duration
 from .model import EPIORM, batch_norm_layers, config_from_model, has_batch_norm
 
 OUTPUT_BN_NAMES = ("S3_BN_last_3", "S_3_BN_last", "S_3_BN_last_")
@@ -46,6 +47,10 @@ def predict_disparity(model: keras.Model, stacks: epi.EPIStacks, batch_size: int
                       region=None, symmetries=None) -> np.ndarray:
     """:func:`predict_maps`' disparity alone (same arguments)."""
     return predict_maps(model, stacks, batch_size, chunk_size, progress, region, symmetries)[0]
+
+
+PROGRESS_EVERY_S = 60.0
+"""Redirected output gets a progress line at least this often (s)."""
 
 
 def predict_maps(model: keras.Model, stacks: epi.EPIStacks, batch_size: int = DEFAULT_BATCH,
@@ -82,7 +87,8 @@ def predict_maps(model: keras.Model, stacks: epi.EPIStacks, batch_size: int = DE
     chunks = list(epi.iter_pixel_chunks((height, width), chunk_size, region))
     total = sum(len(c[0]) for c in chunks)
     bar = keras.utils.Progbar(total) if progress and sys.stdout.isatty() else None
-    start = time.perf_counter()
+    start = last = time.perf_counter()
+    done = 0
     with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
         pending = pool.submit(epi.cut_patch_pairs, stacks, *chunks[0]) if chunks else None
         for i, (ys, xs) in enumerate(chunks):
@@ -95,12 +101,16 @@ def predict_maps(model: keras.Model, stacks: epi.EPIStacks, batch_size: int = DE
                 preds = symmetric_predictions(model, px, py, batch_size, symmetries)
                 out[ys, xs] = np.median(preds, axis=0)
                 confidence[ys, xs] = tta_confidence(preds)
+            done += len(ys)
+            now = time.perf_counter()
             if bar is not None:
                 bar.add(len(ys))
-            elif progress and i == 0 and len(chunks) > 1:   # redirected: one estimate
-                rate = len(ys) / (time.perf_counter() - start)
-                print(f"  {rate:,.0f} pixels/s on the first {len(ys):,}: about "
-                      f"{(total - len(ys)) / rate:,.0f} s left for this map", flush=True)
+            elif progress and (i == 0 or now - last >= PROGRESS_EVERY_S) and done < total:
+                rate = done / (now - start)          # redirected: a line at least every minute
+                print(f"  {done:,}/{total:,} pixels  {rate:,.0f}/s  elapsed "
+                      f"{duration(now - start)}  left ~{duration((total - done) / rate)}",
+                      flush=True)
+                last = now
     return out, confidence
 
 

@@ -309,6 +309,20 @@ def _capture_shift(path: Path, capture: dict) -> int:
     return size // 2 - GRID // 2
 
 
+def source_files(path) -> list[Path]:
+    """The files a scene's training data are read from: its 17 cross views,
+    whatever their naming (HCI or capture), and its GT and parameters.cfg
+    where present (what a cache's fingerprint hashes).
+
+    Raises:
+        LightFieldError: views missing (named).
+    """
+    path = Path(path)
+    names = sorted(os.listdir(path))
+    files = list(_locate_views(path, names, list(dict.fromkeys(cross_views()))).values())
+    return files + [path / n for n in (GT_FILE, CFG_FILE) if n in names]
+
+
 def _locate_views(path: Path, names: list[str], wanted) -> dict:
     """Map each wanted (row, col) to its file in an HCI or capture folder."""
     hci = {int(m.group(1)): name for name in names if (m := _HCI_VIEW.match(name))}

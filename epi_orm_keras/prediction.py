@@ -53,7 +53,7 @@ class Prediction:
 
 
 def predict(model: keras.Model, light_field, tta: bool = False, precision: str = "auto",
-            batch_size: int = DEFAULT_BATCH, progress: bool = False) -> Prediction:
+            batch_size: int = DEFAULT_BATCH, progress: bool = True) -> Prediction:
     """Predict the disparity map of one light field.
 
     Args:
@@ -63,7 +63,8 @@ def predict(model: keras.Model, light_field, tta: bool = False, precision: str =
         tta: the median of the 8 symmetric copies (8x the time) and a confidence.
         precision: "auto" (:func:`runtime.resolve_precision`), "fp32" or "bf16".
         batch_size: model batch.
-        progress: a progress bar.
+        progress: say the pixels first, then a bar on a terminal or a line at
+            least every minute when redirected.
 
     Raises:
         LightFieldError: the folder is missing or malformed; views that are
@@ -84,6 +85,11 @@ def predict(model: keras.Model, light_field, tta: bool = False, precision: str =
     lf = light_field if isinstance(light_field, LightField) else read_light_field(
         Path(light_field), load_gt=False)
     check_views(lf)
+    if progress:
+        height, width = lf.shape
+        copies = f" x {len(symmetry.SYMMETRIES)} symmetric copies (8x the time)" if tta else ""
+        print(f"predict {lf.name}: {height}x{width} = {height * width:,} pixels{copies}, "
+              f"{chosen}", flush=True)
     fast = inference_model(model, dtype=runtime.dtype_policy_name(chosen))
     start = time.perf_counter()
     stacks = epi.stacks_from_light_field(lf, model.model_config.patch)

@@ -204,11 +204,12 @@ def fingerprint(settings: CacheSettings, scenes: dict | None = None) -> str:
             sources.append(lightfield.find_scene(name, settings.data_dir))
         except (formats.LightFieldError, TypeError):
             pass
-    # A build reads the 17 cross views, the GT and the cfg, not all 81 views.
-    read = {lightfield.view_file_name(r, c) for r, c in lightfield.cross_views()}
-    read |= {GT_FILE, CFG_FILE}
-    for scene in sources:
-        digest.update(_file_digest([p for p in Path(scene).iterdir() if p.name in read]).encode())
+    for scene in sources:                 # the 17 cross views, the GT and the cfg, any naming
+        try:
+            files = lightfield.source_files(scene)
+        except formats.LightFieldError as exc:
+            raise CacheError(str(exc)) from None
+        digest.update(_file_digest(files).encode())
     for labels in teacher.teacher_maps(settings).values():
         digest.update(labels.sha256.encode())
         if labels.mask is not None:

@@ -269,6 +269,8 @@ def test_readme_python_example_runs_as_written(data_dir, tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     shape, conf_shape, *_ = proc.stdout.strip().splitlines()[-1].split(") ")
     assert shape == "(40, 40" and conf_shape == "(40, 40"
+    assert proc.stdout.startswith("predict cotton40: 40x40 = 1,600 pixels x 8 symmetric copies")
+    assert (tmp_path / "outputs" / "cotton" / "disp_maps_png" / "cotton40.png").is_file()
 
 
 def test_predict_checks_its_views_and_batch_as_the_cli_does(small_weights):

@@ -146,3 +146,25 @@ def test_held_out_rule_sees_every_spelling(data_dir, tmp_path):
     with pytest.raises(sources.CacheError, match="cannot be a validation scene"):
         sources.validation_scenes(CacheSettings(data_dir=str(data_dir),
                                                 val_scenes=("stratified/../training/dino",)))
+
+
+def test_fingerprint_follows_a_capture_layout_scenes_centre_view(tmp_path):
+    """An --extra-scenes folder of <id>_RR_CC.png views: changing its centre
+    view changes the fingerprint (so the cache is rebuilt)."""
+    import imageio.v3 as iio
+
+    from epi_orm_keras import formats, lightfield
+    from epi_orm_keras.config import CacheSettings
+
+    scene = tmp_path / "capture"
+    scene.mkdir()
+    rng = np.random.default_rng(0)
+    for r, c in dict.fromkeys(lightfield.cross_views()):
+        iio.imwrite(scene / f"0007_{r + 1:02d}_{c + 1:02d}.png",
+                    rng.integers(0, 256, (40, 40, 3), dtype=np.uint8))
+    formats.write_pfm(scene / "gt_disp_lowres.pfm", np.zeros((40, 40), np.float32))
+    settings = CacheSettings(extra_scenes=(str(scene),), synthetic=0, val_scenes=(),
+                             texture_scenes=())
+    before = sources.fingerprint(settings)
+    iio.imwrite(scene / "0007_05_05.png", rng.integers(0, 256, (40, 40, 3), dtype=np.uint8))
+    assert sources.fingerprint(settings) != before
