@@ -20,6 +20,7 @@ the table has a row per weights file beside the paper's row.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 
@@ -205,7 +206,8 @@ def main(argv=None, scene_model=None) -> int:
     except OSError as exc:
         return error_exit(formats.os_error_line(exc))
     try:
-        with output_folder.claim(out, args.overwrite, _inputs(args, scene_paths, paths)) as out:
+        with _sigterm_as_interrupt(), output_folder.claim(out, args.overwrite,
+                                                          _inputs(args, scene_paths, paths)) as out:
             return _run(args, paths, sources, generated, scene_paths, out, backend,
                         backend_reason, scene_model)
     except OSError as exc:           # a refused --out, a full disk, a read-only --out
@@ -252,6 +254,27 @@ def _check_submission_names(args, generated, scene_paths) -> None:
         submission.check_scene_names(names)
     except submission.SubmissionError as exc:
         raise formats.LightFieldError(f"--submission {args.submission}: {exc}") from None
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """Meanwhile SIGTERM ends an evaluation as Ctrl-C does (finished scenes
+    kept, one line); the previous handler comes back after."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _finished_scenes(out) -> list:
