@@ -197,7 +197,7 @@ def _check_request(cfg: TrainConfig, resume: bool, overwrite: bool,
     if unlabelled and hooks.input_loss is None:
         raise TrainConfigError(f"training scenes {unlabelled} have no GT, and the MAE needs "
                                "labels: give them a GT, or train them through a study with an "
-                               "input loss (experiments/photometric)")
+                               "input loss (TrainingHooks.input_loss)")
     if cfg.monitor not in monitor_choices(val_names):
         raise TrainConfigError(f"TrainConfig.monitor {cfg.monitor!r} is not a validation score of "
                                f"this run; choose from {monitor_choices(val_names)}")

@@ -554,3 +554,25 @@ def test_values_outside_the_scene_range_are_counted():
     assert evaluation.outside_range(disp, lf) == {"pixels": 2, "share_pct": 10.0, "disp_min": -1.0,
                                                   "disp_max": 2.0, "margin": 0.5}
     assert evaluation.outside_range(disp, LightField("y", lf.views)) is None
+
+
+def test_scene_model_seam_labels_its_rows(small_weights, tmp_path, capsys):
+    """evaluate.main(scene_model=...): the model it returns predicts the scene,
+    its row is labelled apart and its seconds count in the runtime."""
+    calls = []
+
+    def scene_model(trained, lf, batch_size, policy):
+        calls.append((lf.name, policy))
+        return trained, {"label": " (adapted)", "seconds": 100.0, "steps": 0}
+
+    from epi_orm_keras.commands import evaluate as evaluate_cli
+
+    scene = tmp_path / "s"
+    _scored_scene(scene, size=40)
+    code = evaluate_cli.main(["--lf-dir", str(scene), "--weights", str(small_weights),
+                              "--precision", "fp32", "--no-progress", "--out",
+                              str(tmp_path / "o")], scene_model=scene_model)
+    assert code == 0, capsys.readouterr().err
+    row = json.loads((tmp_path / "o" / "metrics.json").read_text())["scenes"][0]
+    assert calls == [("s", "float32")] and row["weights"] == f"{small_weights.stem} (adapted)"
+    assert row["runtime_s"] >= 100.0 and row["study"]["steps"] == 0

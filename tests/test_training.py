@@ -551,3 +551,45 @@ def test_a_run_resumes_on_another_backend(tmp_path):
     assert "the run was trained on tensorflow; it continues on torch" in done.stdout
     assert json.loads((run / "config.json").read_text())["backend"] == "torch"
     assert [int(float(row["step"])) for row in read_log(run / "log.csv")] == [2, 4, 6]
+
+
+def test_a_source_without_labels_trains_only_through_the_input_loss_seam(tmp_path, tiny_data):
+    """An --extra-scenes folder without a GT (kind "none") beside a synthetic
+    scene: refused by the paper's recipe, trained with TrainingHooks.input_loss,
+    which sees every batch's inputs and predictions (the seam a study uses)."""
+    import keras
+
+    from epi_orm_keras import lightfield, synthetic
+    from epi_orm_keras.run_folder import read_log
+    from epi_orm_keras.training import TrainConfig, TrainConfigError, TrainingHooks, train
+
+    import imageio.v3 as iio
+
+    scene = tmp_path / "unlabelled"
+    scene.mkdir()
+    lf = synthetic.generate_light_field(7, synthetic.SyntheticConfig(height=48, width=48,
+                                                                     min_size=8, max_size=20))
+    for (row, col), view in lf.views.items():
+        iio.imwrite(scene / lightfield.view_file_name(row, col), view)
+    (scene / "parameters.cfg").write_text("[meta]\ndisp_min = -1.5\ndisp_max = 1.5\n")
+    data = tiny_data(extra_scenes=(str(scene),))
+    cfg = TrainConfig(run_dir=str(tmp_path / "run"), total_steps=3, steps_per_epoch=3,
+                      batch_size=8, val_pixels=30, bn_batches=1, model=ModelConfig(filters=4),
+                      data=data)
+    with pytest.raises(TrainConfigError, match=r"\['unlabelled'\] have no GT"):
+        train(cfg, log=lambda *a: None, verbose=0)
+    seen = []
+
+    def mae_where_labelled(x, y, y_pred):
+        seen.append(tuple(y_pred.shape))
+        labelled = keras.ops.logical_not(keras.ops.isnan(y))
+        error = keras.ops.where(labelled, keras.ops.abs(y_pred - keras.ops.nan_to_num(y)), 0.0)
+        return keras.ops.mean(keras.ops.reshape(error, (keras.ops.shape(error)[0], -1)), axis=1)
+
+    result = train(TrainConfig(**{**cfg.__dict__, "run_dir": str(tmp_path / "run2")}),
+                   log=lambda *a: None, verbose=0,
+                   hooks=TrainingHooks(name="seam", input_loss=mae_where_labelled))
+    assert result["step"] == 3 and seen and seen[0][0] == 8
+    assert np.isfinite(float(read_log(tmp_path / "run2" / "log.csv")[0]["loss"]))
+    assert cache.load_cache(tmp_path / "run2" / "cache.h5", "top-first").kinds()[
+        "unlabelled"] == "none"

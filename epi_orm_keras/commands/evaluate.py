@@ -169,7 +169,7 @@ def main(argv=None, scene_model=None) -> int:
     Args:
         argv: the flags (None: ``sys.argv``).
         scene_model: the seam through which a study changes the network per
-            scene from above (``experiments/self_training/adapt.py``):
+            scene from above (test-time adaptation, a frozen study: EXPERIMENTS.md):
             ``scene_model(trained, lf, batch_size, policy) -> (model, record)``
             returns the model to predict ``lf`` with (BN not folded) and a
             record (``"label"`` appended to the row's name, ``"seconds"``

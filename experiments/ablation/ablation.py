@@ -9,7 +9,7 @@ antinous` in every variant) and on cotton (reported).
         --render-dir renders --steps 1500 --out runs/ablation18
 
 The rendered variants take the scene folders of ``--render-dir`` (written by
-``experiments/rendered_scenes/render``) as ``--extra-scenes``: ``rendered-8``
+the frozen rendered-scenes study, EXPERIMENTS.md) as ``--extra-scenes``: ``rendered-8``
 the first 8 (as many as the synthetic planes), ``rendered`` all of them, both
 in place of the planes; ``rendered+synthetic`` all of them beside the 8
 planes. (The photometric, augmentation and scene-share variants of the

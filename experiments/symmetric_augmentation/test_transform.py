@@ -42,7 +42,7 @@ def test_the_study_cli_hands_train_its_hooks(tmp_path, monkeypatch):
     """NOTES.md's command: the study's train.py is train.py's flags with the
     study's hooks (its name, for config.json, and the transform); the run
     itself is the core's, tested there, and a resume under another name is
-    refused (experiments/photometric/test_train.py)."""
+    refused (tests/test_training.py, the input-loss seam)."""
     from epi_orm_keras import training
     from experiments.symmetric_augmentation import train as study
 

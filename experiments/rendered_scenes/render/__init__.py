@@ -1,1 +1,0 @@
-"""The renderer of the rendered-scenes study (its own environment: render.sh)."""
