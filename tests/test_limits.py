@@ -73,8 +73,8 @@ def test_cache_build_refuses_before_writing_when_the_disk_is_too_small(tiny_data
     usage = shutil.disk_usage(tmp_path)
     monkeypatch.setattr(cache.shutil, "disk_usage",
                         lambda path: usage._replace(free=1000))
-    with pytest.raises(cache.CacheError, match=re.escape(f"{out}: cannot write the cache") +
-                       ".*No space left for the cache: it needs about .* MiB and .* has 0.0 MiB "
+    with pytest.raises(cache.CacheError, match=re.escape(f"{out}: ") +
+                       "No space left for the cache: it needs about .* MiB and .* has 0.0 MiB "
                        "free"):
         cache.build_cache(out, tiny_data(), log=lambda *a: None)
     assert out.read_bytes() == b"earlier" and formats.temp_files(out) == []
