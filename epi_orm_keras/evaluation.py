@@ -95,8 +95,9 @@ def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size
 
 def scene_figure(lf: LightField, disp: np.ndarray, scores: dict | None = None,
                  confidence: np.ndarray | None = None, title: str = "", scored: bool = True):
-    """A scene's figure: the centre view, the disparity (colour bar in px), with
-    GT the BadPix 0.07 error map (legend; BadPix and MSE in its title), and
+    """A scene's figure, each panel at about the map's own size: the centre
+    view, the disparity (colour bar in px), with GT the GT and the BadPix 0.07
+    error map (legend; BadPix in % and MSE in its title), and
     the confidence map (colour bar) when there is one.
 
     Returns:
@@ -108,8 +109,10 @@ def scene_figure(lf: LightField, disp: np.ndarray, scores: dict | None = None,
     from matplotlib.patches import Patch
 
     with_gt = lf.gt_disp is not None and scored
-    panels = 2 + with_gt + (confidence is not None)
-    fig = Figure(figsize=(4.2 * panels, 4.4), dpi=100)
+    panels = 2 + 2 * with_gt + (confidence is not None)
+    height, width = disp.shape
+    inches = max(width, height) / 100.0          # a map's pixels at about their own size
+    fig = Figure(figsize=((inches + 1.2) * panels, inches + 0.9), dpi=100)
     FigureCanvasAgg(fig)
     axes = list(fig.subplots(1, panels, squeeze=True))
     fig.suptitle(f"{lf.name}" + (f" ({title})" if title else ""))
@@ -121,8 +124,12 @@ def scene_figure(lf: LightField, disp: np.ndarray, scores: dict | None = None,
     axes[1].set_title("disparity" + (" (range of the GT)" if lf.gt_disp is not None else ""))
     panel = 2
     if with_gt:
+        image = axes[panel].imshow(lf.gt_disp, cmap="viridis", vmin=lo, vmax=hi)
+        fig.colorbar(image, ax=axes[panel], fraction=0.046, pad=0.04).set_label("disparity (px)")
+        axes[panel].set_title("ground truth")
+        panel += 1
         axes[panel].imshow(badpix_map(disp, lf.gt_disp, lf.centre))
-        text = (f"BadPix 0.07 {scores['badpix_0.07']:.2f}, MSE*100 {scores['mse_x100']:.3f}"
+        text = (f"BadPix 0.07 {scores['badpix_0.07']:.2f} %, MSE*100 {scores['mse_x100']:.3f}"
                 if scores else "error")
         axes[panel].set_title(text)
         axes[panel].legend(handles=[Patch(color=(0.9, 0.12, 0.12), label="|error| > 0.07 px"),

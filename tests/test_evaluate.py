@@ -371,8 +371,8 @@ def test_missing_data_folder_names_the_flag_the_variable_and_where_it_looked(mon
 
 
 def test_scene_figure_has_every_panel_and_colour_bar(synthetic_small):
-    """With GT and a confidence map: centre view, disparity, error map (legend,
-    scores in its title), confidence; each map's colour bar labelled."""
+    """With GT and a confidence map: centre view, disparity, GT, error map
+    (legend, scores in its title), confidence; each map's colour bar labelled."""
     from epi_orm_keras import evaluation
 
     disp = synthetic_small.gt_disp + 0.1
@@ -382,12 +382,14 @@ def test_scene_figure_has_every_panel_and_colour_bar(synthetic_small):
     axes = fig.axes
     panels = [ax for ax in axes if ax.get_title()]
     assert [ax.get_title() for ax in panels] == [
-        "centre view", "disparity (range of the GT)", "BadPix 0.07 12.34, MSE*100 1.500",
-        "confidence (--tta)"]
+        "centre view", "disparity (range of the GT)", "ground truth",
+        "BadPix 0.07 12.34 %, MSE*100 1.500", "confidence (--tta)"]
     bars = [ax for ax in axes if not ax.get_title()]
-    assert [ax.get_ylabel() for ax in bars] == ["disparity (px)",
+    assert [ax.get_ylabel() for ax in bars] == ["disparity (px)", "disparity (px)",
                                                 "confidence (1: the 8 copies agree)"]
-    legend = panels[2].get_legend()
+    width_px = fig.get_size_inches()[0] * fig.dpi / 5     # a panel about the map's width
+    assert width_px >= synthetic_small.shape[1]
+    legend = panels[3].get_legend()
     assert [t.get_text() for t in legend.get_texts()] == ["|error| > 0.07 px",
                                                           "not scored (border)"]
     assert fig._suptitle.get_text() == f"{synthetic_small.name} (tiny)"

@@ -1,13 +1,14 @@
 """Train EPI-ORM with the paper's recipe (RMSprop 1e-4, MAE, batch 128,
 5,000 steps per epoch, EPIR x8) from the offline patch cache.
 
-Examples:
-    python train.py                                   # paper defaults, additional/ scenes
-    python train.py --synthetic 16 --precision bf16 --run-dir runs/hci
-    python train.py --run-dir runs/hci --resume       # continue an interrupted run
-    python train.py --run-dir runs/hci --resume --lr 1e-5   # continue at a lower rate
-    python train.py --run-dir runs/hci --overwrite    # delete the run there, start again
-    python train.py --filters 16 --steps 300 --steps-per-epoch 100 --synthetic 2
+Examples (``python train.py`` in a clone is the same program):
+    epi-orm-train                                     # paper defaults, additional/ scenes
+    epi-orm-train --synthetic 16 --precision bf16 --run-dir runs/hci
+    epi-orm-train --run-dir runs/hci --resume         # continue an interrupted run
+    epi-orm-train --run-dir runs/hci --resume --lr 1e-5   # continue at a lower rate
+    epi-orm-train --run-dir runs/hci --overwrite      # delete the run there, start again
+    epi-orm-train --label-maps method_maps/epinet --holdout-scenes antinous greek
+    epi-orm-train --filters 16 --steps 300 --steps-per-epoch 100 --synthetic 2
 
 The flags are the fields of TrainConfig, CacheSettings and ModelConfig
 (all in epi_orm_keras.config, which imports no Keras), whose defaults they show. With
