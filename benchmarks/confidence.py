@@ -62,8 +62,7 @@ def main(argv=None) -> int:
     start = time.perf_counter()
     px, py = epi.cut_patch_pairs(epi.stacks_from_light_field(lf, trained.model_config.patch),
                                  ys, xs)
-    copies = inference.symmetric_predictions(model, px, py, 512, symmetry.SYMMETRIES,
-                                             trained.model_config.input_y_order)
+    copies = inference.symmetric_predictions(model, px, py, 512, symmetry.SYMMETRIES)
     seconds = time.perf_counter() - start
     gt = lf.gt_disp[ys, xs][None]
     confidence = inference.tta_confidence(copies)[None]
@@ -71,7 +70,7 @@ def main(argv=None) -> int:
               "stride": args.stride, "precision": precision, "precision_reason": reason,
               "seconds": round(seconds, 1), "machine": platform.processor() or platform.machine(),
               "date": time.strftime("%Y-%m-%d"), "fractions": list(FRACTIONS),
-              "confidence": "spread / (spread + 0.07) of the 8 symmetric copies"}
+              "confidence": "0.07 / (0.07 + spread) of the 8 symmetric copies"}
     for name, disp in (("median_of_8", np.median(copies, axis=0)), ("single", copies[0])):
         curve = metrics.sparsification(disp[None], gt, confidence, border=0)
         order = np.argsort(-confidence.ravel(), kind="stable")

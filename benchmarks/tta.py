@@ -8,9 +8,9 @@ and, reported only, on cotton's every-5th pixel sample of the suite (9,409
 pixels). For every weights file: each symmetry alone, the mean and the median
 of all 8, and the mean of the 4 without the transpose.
 
-    python -m benchmarks.tta --weights weights/epi_orm_hci.keras runs/long17/last.keras \
+    python -m benchmarks.tta --weights epi_orm_hci runs/long17/last.keras \
         --out runs/tta
-    python -m benchmarks.tta --weights weights/epi_orm_hci.keras --pixels 0 \
+    python -m benchmarks.tta --weights epi_orm_hci --pixels 0 \
         --only antinous_holdout --out runs/tta_holdout_all     # every held-out pixel
 
 Results: ``<out>/tta.json`` (written after every weights file) and a Markdown
@@ -32,6 +32,7 @@ COMBINATIONS = ("identity", "mean of 8", "median of 8", "mean of 4 (no transpose
 
 
 from epi_orm_keras.config import VAL_BATCH  # noqa: E402
+from experiments import checks  # noqa: E402
 from experiments.pixel_sets import PIXEL_SETS, in_model_order, pixel_sets  # noqa: E402
 
 
@@ -93,9 +94,10 @@ def main(argv=None) -> int:
     if args.only and set(args.only) - set(PIXEL_SETS):
         parser.error(f"--only {sorted(set(args.only) - set(PIXEL_SETS))}: not among the pixel "
                      f"sets {list(PIXEL_SETS)}")
-    missing = [str(p) for p in args.weights if not p.is_file()]
-    if missing:
-        parser.error(f"--weights: no such file: {', '.join(missing)}")
+    try:
+        checks.model_files(args.weights)
+    except checks.ScriptError as exc:
+        parser.error(str(exc))
     from epi_orm_keras import formats, lightfield, runtime, weights
 
     try:

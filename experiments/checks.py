@@ -45,11 +45,19 @@ def data_folder(given):
 
 
 def model_files(paths, flag: str = "--weights") -> None:
-    """Every file exists and is a .keras file or a Keras-2 HDF5 file (the
+    """Every weights argument resolves as ``epi_orm_keras.load`` resolves it:
+    a bundled preset's name, a preset folder, a .keras or Keras-2 file (the
     content is loaded and checked by :func:`loaded_models`)."""
-    for path in map(Path, paths):
-        if not path.is_file():
-            raise ScriptError(f"{flag} {path}: file not found")
+    from epi_orm_keras.presets import PresetError, preset_folder
+
+    for path in paths:
+        try:
+            if preset_folder(path) is not None:
+                continue
+        except PresetError as exc:
+            raise ScriptError(f"{flag} {exc}") from None
+        if not Path(path).is_file():
+            raise ScriptError(f"{flag} {path}: no such file or preset")
 
 
 def loaded_models(paths, flag: str = "--weights") -> list:

@@ -116,7 +116,7 @@ def test_cli_synthetic_flag_and_fallback(tmp_path, monkeypatch):
 def test_weights_labels():
     from epi_orm_keras.commands import evaluate as evaluate_cli
 
-    paths = [Path("weights/epi_orm_hci.keras"), Path("EPI_test/model.hdf5"),
+    paths = [Path("epi_orm_hci"), Path("EPI_test/model.hdf5"),
              Path("runs/a/best.keras"), Path("runs/b/best.keras"), Path("x/m.keras"),
              Path("y/m.keras"), Path("y/m.keras")]
     assert evaluate_cli.weights_labels(paths) == ["epi_orm_hci", "model", "a_best", "b_best",

@@ -15,7 +15,7 @@ in place of the planes; ``rendered+synthetic`` all of them beside the 8
 planes. (The photometric, augmentation and scene-share variants of the
 recorded tables ran at commit ``259cb70``.)
 
-``--init-weights weights/epi_orm_hci.keras --lr 1e-5`` fine-tunes trained
+``--init-weights epi_orm_hci --lr 1e-5`` fine-tunes trained
 weights instead of training from scratch; the table then starts with a row
 for those weights themselves, scored on the same pixels.
 
@@ -151,7 +151,7 @@ def main(argv=None) -> int:
     keras.mixed_precision.set_dtype_policy(runtime.dtype_policy_name(args.precision))
     data_dir = args.data_dir or lightfield.default_data_dir()
     cotton = lightfield.load_scene("cotton", data_dir)
-    stacks = epi.stacks_from_light_field(cotton)
+    stacks = epi.stacks_from_light_field(cotton, ModelConfig().patch)
     rng = np.random.default_rng(2020)
     border = hci.EVAL_BORDER
     ys = rng.integers(border, 512 - border, args.pixels)
