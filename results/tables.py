@@ -12,7 +12,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 
-WEIGHTS_LABELS = {"epi_orm_hci": "bundled"}
+WEIGHTS_LABELS = {"weights/epi_orm_hci.keras": "bundled", "epi_orm_hci": "bundled"}
 """Row labels of the weights the records name that the repository holds (the
 bundled preset, under the path the records were written with); rows of other
 weights are left out."""
