@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import datetime
 import hashlib
-import io
 import json
 import os
 import shutil
@@ -166,10 +165,12 @@ def save_preset(model, folder, metadata: dict | None = None) -> Path:
         # Keras' .keras writer keeps HDF5 in memory (a save_weights onto a full
         # disk crashes in HDF5); its weights file is a .weights.h5 as save_weights writes.
         from .formats import write_atomic
-        from .run_folder import model_bytes
 
-        with zipfile.ZipFile(io.BytesIO(model_bytes(model, tmp))) as archive:
-            write_atomic(tmp / WEIGHTS_FILE, archive.read(WEIGHTS_FILE))
+        with tempfile.TemporaryDirectory(dir=tmp, prefix=".model-") as work:
+            model.save(Path(work) / "model.keras")
+            with zipfile.ZipFile(Path(work) / "model.keras") as archive:
+                weights = archive.read(WEIGHTS_FILE)
+        write_atomic(tmp / WEIGHTS_FILE, weights)
         facts = {"keras_version": keras.__version__, "epi_orm_keras_version": __version__,
                  "date_saved": datetime.date.today().isoformat(), **(metadata or {}),
                  "weights_sha256": hashlib.sha256((tmp / WEIGHTS_FILE).read_bytes()).hexdigest()}

@@ -93,10 +93,9 @@ def test_a_full_disk_leaves_no_temp_file_and_the_old_cache(tmp_path, monkeypatch
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(cache, "_write_cache", full)
-    with pytest.raises(cache.CacheError, match=r"c.h5: cannot write the cache \(.*c.h5: cannot "
-                                               r"write \(No space left on device\); an earlier "
-                                               r"file of that name is unchanged\); nothing was "
-                                               r"replaced"):
+    with pytest.raises(cache.CacheError, match=r"c.h5: cannot write \(No space left on "
+                                               r"device\); an earlier file of that name is "
+                                               r"unchanged$"):
         cache.build_cache(path, settings, log=lambda *a: None)
     assert path.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == [".c.h5.lock", "c.h5"]

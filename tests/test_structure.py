@@ -8,9 +8,12 @@ PACKAGE = Path(__file__).resolve().parents[1] / "epi_orm_keras"
 LAYERS = (
     ("hci", "runtime", "fields", "layers", "locks", "progress"),  # facts, set-up, field rules
     ("config", "cli"),                                # every setting and default; the flags
-    ("formats", "presets"),                           # PFM, parameters.cfg, atomic writes; presets
-    ("lightfield", "metrics", "submission"),          # files, scores, the benchmark's zip
-    ("epi", "refocus", "symmetry"),                   # patches, EPIR, the 8 symmetries
+    ("formats",),                                     # PFM, parameters.cfg, atomic writes
+    ("lightfield", "metrics", "submission", "presets",  # files, scores, the zip, presets,
+     "published", "geometry", "map_files",            # others' maps, depth, map files,
+     "output_folder"),                                # what evaluate may write
+    ("epi", "refocus", "symmetry", "teacher",         # patches, EPIR, the 8 symmetries,
+     "toolkit"),                                      # teacher labels, the toolkit's metrics
     ("synthetic",),
     ("sources",),
     ("cache",),
