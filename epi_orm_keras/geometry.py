@@ -42,11 +42,13 @@ def disparity_to_depth(disparity: np.ndarray, params: SceneParameters) -> np.nda
         return 1.0 / ((1000.0 * sensor) * disparity / q + 1.0 / focus)
 
 
-def _convolve_wrap(image: np.ndarray, kernel: np.ndarray) -> np.ndarray:
-    """``scipy.signal.convolve2d(image, kernel, mode="same", boundary="wrap")``
-    for a 3x3 kernel."""
+def convolve3x3(image: np.ndarray, kernel: np.ndarray, pad: str) -> np.ndarray:
+    """A true convolution of ``image`` with a 3x3 ``kernel``, same size, its
+    border from ``np.pad`` mode ``pad``: ``"wrap"`` is
+    ``scipy.signal.convolve2d(..., boundary="wrap")``, ``"symmetric"`` is
+    ``scipy.ndimage.convolve``'s default ``reflect``."""
     flipped = kernel[::-1, ::-1]
-    padded = np.pad(image, 1, mode="wrap")
+    padded = np.pad(image, 1, mode=pad)
     height, width = image.shape
     out = np.zeros((height, width), np.float64)
     for dy in range(3):
@@ -67,8 +69,8 @@ def depth_normals(depth: np.ndarray, params: SceneParameters) -> np.ndarray:
     xx = (xx / (h - 1.0) * 0.5) * sensor * zz / focal
     yy = (yy / (w - 1.0) * 0.5) * sensor * zz / focal
     kernel = np.asarray([[3., 10., 3.], [0., 0., 0.], [-3., -10., -3.]]) / 64.0
-    dxdx, dydx, dzdx = (_convolve_wrap(a, kernel) for a in (xx, yy, zz))
-    dxdy, dydy, dzdy = (_convolve_wrap(a, kernel.T) for a in (xx, yy, zz))
+    dxdx, dydx, dzdx = (convolve3x3(a, kernel, "wrap") for a in (xx, yy, zz))
+    dxdy, dydy, dzdy = (convolve3x3(a, kernel.T, "wrap") for a in (xx, yy, zz))
     normals = np.stack([dzdx * dxdy - dxdx * dzdy,
                         -(dydx * dzdy - dzdx * dydy),
                         -(dxdx * dydy - dydx * dxdy)], axis=2)

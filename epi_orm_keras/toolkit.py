@@ -59,22 +59,9 @@ def _percentage(total, part) -> float:
     return float("nan") if total == 0 else 100.0 * part / float(total)
 
 
-def _convolve_reflect(image: np.ndarray, kernel: np.ndarray) -> np.ndarray:
-    """``scipy.ndimage.convolve(image, kernel)`` (mode reflect) for a 3x3 kernel."""
-    flipped = kernel[::-1, ::-1]
-    padded = np.pad(image, 1, mode="symmetric")            # scipy's 'reflect'
-    height, width = image.shape
-    out = np.zeros((height, width), np.float64)
-    for dy in range(3):
-        for dx in range(3):
-            if flipped[dy, dx]:
-                out += flipped[dy, dx] * padded[dy:dy + height, dx:dx + width]
-    return out
-
-
 def scharr_h(image: np.ndarray) -> np.ndarray:
     """scikit-image 0.11's ``filters.scharr_h`` (module docstring)."""
-    out = _convolve_reflect(np.asarray(image, np.float64), _SCHARR_H)
+    out = geometry.convolve3x3(np.asarray(image, np.float64), _SCHARR_H, "symmetric")
     out[0, :] = out[-1, :] = 0
     out[:, 0] = out[:, -1] = 0
     return out
@@ -82,7 +69,7 @@ def scharr_h(image: np.ndarray) -> np.ndarray:
 
 def scharr_v(image: np.ndarray) -> np.ndarray:
     """scikit-image 0.11's ``filters.scharr_v``."""
-    out = _convolve_reflect(np.asarray(image, np.float64), _SCHARR_H.T)
+    out = geometry.convolve3x3(np.asarray(image, np.float64), _SCHARR_H.T, "symmetric")
     out[0, :] = out[-1, :] = 0
     out[:, 0] = out[:, -1] = 0
     return out
