@@ -125,7 +125,7 @@ class PatchDataset(keras.utils.PyDataset):
         return px, py, labels
 
     def __getitem__(self, index: int):
-        if not 0 <= index < self.steps:
-            raise IndexError(f"PatchDataset index {index} outside [0, {self.steps})")
+        if index < 0:                # past ``steps`` the stream goes on: Keras reads one ahead
+            raise IndexError(f"PatchDataset index {index} is negative")
         px, py, labels = self.batch_at(self.first_step + index)
         return {"input_x": px, "input_y": py}, labels

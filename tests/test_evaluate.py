@@ -291,7 +291,8 @@ def test_cli_keras2_file_uses_the_test_script_layout(data_dir, tmp_path, capsys)
                                   str(reference / "original_define_epi_3out.hdf5"), "--out",
                                   str(out), "--no-progress", *flags)
         assert code == 0, err[-3000:]
-        assert f"original_define_epi_3out: input_y view order {order}" in stdout
+        keras2 = (reference / "original_define_epi_3out.hdf5").resolve()
+        assert f"original_define_epi_3out: {keras2}; input_y view order {order}" in stdout
         assert "not used: S3_c_1_last" in stdout
         disp = formats.read_pfm(out / "disp_maps" / "cotton_crop.pfm")
         got = disp[pixels[inside, 0] - best[0], pixels[inside, 1] - best[1]]
@@ -324,7 +325,7 @@ def test_cli_never_mixes_two_runs_in_one_folder(small_weights, tmp_path, capsys)
     assert code == 2 and f"--out {out}: holds an earlier evaluation" in err and "--overwrite" in err
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
     code, stdout, _ = _main(capsys, *args, "--out", str(out), "--overwrite")
-    assert code == 0 and "--overwrite: removing the 5 files an earlier evaluation wrote" in stdout
+    assert code == 0 and "--overwrite: removing the 6 files an earlier evaluation wrote" in stdout
     assert (out / "disp_maps" / "s.pfm").is_file()
     (out / "notes.txt").write_text("the user's")
     code, _, err = _main(capsys, *args, "--out", str(out), "--overwrite")
