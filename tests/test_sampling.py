@@ -47,5 +47,7 @@ def test_patch_dataset_is_a_function_of_seed_and_step(small_cache):
     assert not np.array_equal(other_seed[5][1], whole[5][1])
     assert not np.array_equal(other_stream[5][1], whole[5][1])
     assert len(whole) == 6
-    with pytest.raises(IndexError, match="index 6 outside"):
-        whole[6]
+    # past its length the stream goes on (Keras reads one batch ahead): batch 6 is step 6's
+    np.testing.assert_array_equal(whole[6][1], sampling.PatchDataset(train, 8, 7, seed=3)[6][1])
+    with pytest.raises(IndexError, match="index -1 is negative"):
+        whole[-1]
