@@ -198,16 +198,16 @@ def main(argv=None, scene_model=None) -> int:
         sources = _map_sources(args, generated, scene_paths)     # refused before any model
         if args.submission is not None:
             _check_submission_names(args, generated, scene_paths)
-        backend, backend_reason = runtime.select_inference_backend(args.backend)
         out = _output_folder(args)
-        output_folder.check_out(out, _inputs(args, scene_paths, paths))
+        inputs = _inputs(args, scene_paths, paths)
+        output_folder.check_out(out, inputs)           # refused before Keras starts
+        backend, backend_reason = runtime.select_inference_backend(args.backend)
     except (formats.LightFieldError, PresetError, runtime.RuntimeSettingError) as exc:
         return error_exit(exc)
     except OSError as exc:
         return error_exit(formats.os_error_line(exc))
     try:
-        with _sigterm_as_interrupt(), output_folder.claim(out, args.overwrite,
-                                                          _inputs(args, scene_paths, paths)) as out:
+        with _sigterm_as_interrupt(), output_folder.claim(out, args.overwrite, inputs) as out:
             return _run(args, paths, sources, generated, scene_paths, out, backend,
                         backend_reason, scene_model)
     except OSError as exc:           # a refused --out, a full disk, a read-only --out
