@@ -20,20 +20,53 @@ table on stdout.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
-import os
 import time
 from pathlib import Path
 
-os.environ.setdefault("KERAS_BACKEND", "tensorflow")
-os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+from epi_orm_keras.config import VAL_BATCH
 
 COMBINATIONS = ("identity", "mean of 8", "median of 8", "mean of 4 (no transpose)")
 
+PIXEL_SETS = ("antinous_holdout", "synthetic_val", "cotton (every 5th pixel; reported only)")
+"""The pixel sets of :func:`pixel_sets`, in its order."""
 
-from epi_orm_keras.config import VAL_BATCH  # noqa: E402
-from experiments import checks  # noqa: E402
-from experiments.pixel_sets import PIXEL_SETS, in_model_order, pixel_sets  # noqa: E402
+
+def pixel_sets(data_dir: Path, out: Path, n_pixels: int, seed: int) -> dict:
+    """``{name: (stacks, labels (N,), ys (N,), xs (N,))}``: the validation
+    pixels of ``synthetic_val`` and ``antinous_holdout`` (as training draws
+    them with ``--seed``) and cotton's every-5th pixel sample."""
+    import numpy as np
+
+    from epi_orm_keras import cache, epi, hci, lightfield, sources
+    from epi_orm_keras.config import PatchConfig
+    from epi_orm_keras.validation import validation_pixels
+
+    settings = cache.CacheSettings(data_dir=str(data_dir), refocus=0, synthetic=0,
+                                   holdout_scenes=("antinous",))
+    path = cache.ensure_cache(out / f"cache_{sources.fingerprint(settings)[:12]}.h5", settings)
+    loaded = cache.load_cache(path, PatchConfig().input_y_order)
+    sets = {}
+    for scene, ys, xs in validation_pixels(loaded.val, n_pixels, hci.EVAL_BORDER, seed):
+        (level,) = scene.levels
+        sets[scene.name] = (level.stacks, level.label[ys, xs], ys, xs)
+    lf = lightfield.load_scene("cotton", data_dir)
+    border = hci.EVAL_BORDER
+    grid = np.arange(border, lf.shape[0] - border, 5)
+    ys, xs = (a.ravel() for a in np.meshgrid(grid, grid, indexing="ij"))
+    stacks = epi.stacks_from_light_field(lf, PatchConfig())
+    sets["cotton (every 5th pixel; reported only)"] = (stacks, lf.gt_disp[ys, xs], ys, xs)
+    return sets
+
+
+def in_model_order(model, stacks):
+    """``stacks`` viewed in ``model``'s ``input_y`` order (the sets are cut for any model)."""
+    from epi_orm_keras.model import config_from_model
+
+    return dataclasses.replace(stacks, input_y_order=config_from_model(model).input_y_order)
+
+
 
 
 def score(model, sets: dict, batch_size: int) -> dict:
@@ -94,10 +127,6 @@ def main(argv=None) -> int:
     if args.only and set(args.only) - set(PIXEL_SETS):
         parser.error(f"--only {sorted(set(args.only) - set(PIXEL_SETS))}: not among the pixel "
                      f"sets {list(PIXEL_SETS)}")
-    try:
-        checks.model_files(args.weights)
-    except checks.ScriptError as exc:
-        parser.error(str(exc))
     from epi_orm_keras import formats, lightfield, runtime, weights
 
     try:

@@ -28,6 +28,7 @@ import numpy as np
 from . import epi, formats, lightfield, locks, refocus, runtime, synthetic, teacher
 from .hci import GT_FILE
 from .config import CacheSettings
+from .errors import one_line
 from .hci import TRAINING_SCENES
 from .progress import Progress
 from .sources import (FORMAT_VERSION, CacheError, SourceKind, expected_bytes, fingerprint,
@@ -115,7 +116,7 @@ def build_cache(path, settings: CacheSettings, log=print, expected: str | None =
         except locks.LockError:
             raise
         except OSError as exc:
-            raise CacheError(f"{path}: cannot write there ({formats.os_error_line(exc)})") from None
+            raise CacheError(f"{path}: cannot write there ({one_line(exc)})") from None
         _write_locked(path, settings, real, log, expected or fingerprint(settings, real))
     return path
 
@@ -155,7 +156,7 @@ def _write_locked(path: Path, settings: CacheSettings, real: dict, log, digest: 
             _write_cache(tmp, settings, real, log, digest)
             _check_written(tmp)
     except OSError as exc:
-        line = formats.os_error_line(exc)
+        line = one_line(exc)
         raise CacheError(line if line.startswith(f"{path}: ") else
                          f"{path}: cannot write the cache ({line}); nothing was replaced") from None
 

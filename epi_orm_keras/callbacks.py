@@ -18,7 +18,7 @@ import keras
 from .formats import atomic_path, write_atomic
 from .config import MONITOR
 from .metrics import finite
-from .progress import duration
+from .progress import PROGRESS_EVERY_S, duration
 from .run_folder import (TrainingInterrupted, learning_rate, model_bytes, read_log,
                          save_checkpoint, save_model_atomic)
 
@@ -231,43 +231,74 @@ class ProgressPlot(keras.callbacks.Callback):
 
 
 class EpochLine(keras.callbacks.Callback):
-    """``epoch k/N  step s/S  loss L  <monitor> M  elapsed E  left T`` per
-    epoch and, once after the first steps, the measured rate and time left;
-    reads ``state["step"]`` after :class:`RunCheckpoint` counts it."""
+    """The run's one progress report, counted in the run's epochs (``model.fit``
+    runs silent): on a terminal (``bar``) a Keras progress bar per epoch,
+    redirected a line at least every :data:`PROGRESS_EVERY_S`; once after the
+    first :attr:`RATE_AFTER` steps of this process its measured rate and the
+    time left; a line per epoch. Time left is this process's step rate plus,
+    per epoch left, the last epoch end's validation time. Reads
+    ``state["step"]`` after :class:`RunCheckpoint` counts it."""
 
     RATE_AFTER = 20
     """Steps after which the rate is measured (the first ones include tracing)."""
 
-    def __init__(self, epochs: int, steps: int, monitor: str, state: dict, log=print):
+    def __init__(self, epochs: int, steps: int, steps_per_epoch: int, monitor: str, state: dict,
+                 log=print, bar: bool = False):
         super().__init__()
-        self.epochs, self.steps, self.monitor, self.log = epochs, steps, monitor, log
-        self.state, self.start_step = state, state["step"]
-        self._begin = self._timed = None
+        self.epochs, self.steps, self.steps_per_epoch = epochs, steps, steps_per_epoch
+        self.monitor, self.state, self.log, self.bar = monitor, state, log, bar
+        self._progbar = self._last_end = self._last_line = None
+        self._timed_s, self._timed_steps, self._epoch_end_s = 0.0, 0, 0.0
+        self._rate_said = False
 
-    def on_train_begin(self, logs=None):
-        self._begin = time.perf_counter()
+    def _left(self, step: int) -> float | None:
+        """Seconds left: the steps at this process's rate plus the epoch ends."""
+        if not self._timed_steps:
+            return None
+        epochs_left = -(-(self.steps - step) // self.steps_per_epoch)
+        rate = self._timed_steps / max(self._timed_s, 1e-9)
+        return (self.steps - step) / rate + epochs_left * self._epoch_end_s
+
+    def on_epoch_begin(self, epoch, logs=None):
+        if self._last_end is not None:       # validation, precise BN and the checkpoint
+            self._epoch_end_s = time.perf_counter() - self._last_end
+        self._last_end = None
+        self._epoch_first = self.state["step"]
+        if self.bar:
+            self.log(f"epoch {epoch + 1}/{self.epochs}")
+            size = min(self.steps_per_epoch, self.steps - self._epoch_first)
+            self._progbar = keras.utils.Progbar(size, stateful_metrics=["loss"])
 
     def on_train_batch_end(self, batch, logs=None):
-        step = self.state["step"]
-        done = step - self.start_step
-        if done == 1:
-            self._timed = (time.perf_counter(), step)
-        elif self._timed and done == self.RATE_AFTER:
-            since, first = self._timed
-            rate = (step - first) / max(time.perf_counter() - since, 1e-9)
-            self.log(f"training: {rate:.2f} steps/s measured over steps {first + 1}-{step}; "
-                     f"{self.steps - step:,} steps left: about "
-                     f"{duration((self.steps - step) / rate)} (plus validation at each "
+        now, step = time.perf_counter(), self.state["step"]
+        if self._last_end is not None:       # the first step of each fit traces
+            self._timed_s += now - self._last_end
+            self._timed_steps += 1
+        self._last_end = now
+        if self._progbar is not None:
+            loss = (logs or {}).get("loss")
+            self._progbar.update(step - self._epoch_first,
+                                 [("loss", float(loss))] if finite(loss) else None)
+        if not self._rate_said and self._timed_steps >= self.RATE_AFTER:
+            self._rate_said = True
+            self.log(("\n" if self.bar else "")
+                     + f"training: {self._timed_steps / self._timed_s:.2f} steps/s measured "
+                     f"over {self._timed_steps} steps of this process; {self.steps - step:,} "
+                     f"steps left: about {duration(self._left(step))} (plus validation at each "
                      "epoch end)")
-            self._timed = None
+            self._last_line = now
+        elif not self.bar and self._rate_said and now - self._last_line >= PROGRESS_EVERY_S:
+            self.log(f"step {step}/{self.steps}  left ~{duration(self._left(step))}")
+            self._last_line = now
 
     def on_epoch_end(self, epoch, logs=None):
         logs = logs or {}
         if not finite(logs.get("loss")) or self.monitor not in logs:
             return
         step = self.state["step"]
-        elapsed = time.perf_counter() - self._begin
-        left = elapsed / max(step - self.start_step, 1) * (self.steps - step)
+        left = self._left(step)
         self.log(f"epoch {epoch + 1}/{self.epochs}  step {step}/{self.steps}  "
-                 f"loss {logs['loss']:.4f}  {self.monitor} {logs[self.monitor]:.2f}  "
-                 f"elapsed {duration(logs.get('seconds', elapsed))}  left ~{duration(left)}")
+                 f"loss {logs['loss']:.4f}  {self.monitor} {logs[self.monitor]:.2f}"
+                 + (f"  elapsed {duration(logs['seconds'])}" if "seconds" in logs else "")
+                 + (f"  left ~{duration(left)}" if left is not None and step < self.steps
+                    else ""))

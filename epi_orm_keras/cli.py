@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from .errors import one_line
 from .fields import default_of, flag_fields, range_rules
 
 
@@ -79,6 +80,8 @@ def given_values(args: argparse.Namespace, cls) -> dict:
 
 
 def error_exit(problem) -> int:
-    """Print ``problem`` as a CLI's one-line error on stderr; returns the exit code 2."""
-    print(f"error: {problem}", file=sys.stderr)
+    """Print ``problem`` (a message or an exception) as a CLI's one-line error
+    on stderr; returns the exit code 2."""
+    text = one_line(problem) if isinstance(problem, BaseException) else problem
+    print(f"error: {text}", file=sys.stderr)
     return 2

@@ -13,6 +13,7 @@ from pathlib import Path
 from . import runtime
 from .fields import config_problems
 from .hci import EVAL_BORDER, NO_GT_SCENES
+from .errors import EpiOrmError
 
 INPUT_Y_ORDERS = {
     "top-first": "the authors' training layout (load_LF.py): input_y[i] from view row i",
@@ -246,7 +247,7 @@ class CacheSettings:
         return cls(**values)
 
 
-class TrainConfigError(ValueError):
+class TrainConfigError(EpiOrmError, ValueError):
     """A :class:`TrainConfig` that cannot run here (backend, monitor); names the field."""
 
 

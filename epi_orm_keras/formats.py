@@ -14,9 +14,10 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+from .errors import EpiOrmError
 
 
-class LightFieldError(ValueError):
+class LightFieldError(EpiOrmError, ValueError):
     """Bad input: a missing or malformed file, named in the message."""
 
 
@@ -218,14 +219,6 @@ def guarded_h5(path, **options):
     finally:
         guard.close()
     guard.raise_error()
-
-
-def os_error_line(exc: OSError) -> str:
-    """One line for an OSError that names its file when it has one."""
-    text = exc.strerror or str(exc)
-    if exc.filename and str(exc.filename) not in text:
-        text = f"{exc.filename}: {text}"
-    return text
 
 
 @contextlib.contextmanager

@@ -6,6 +6,7 @@ evaluation border and published numbers. Not settings.
 from __future__ import annotations
 
 from pathlib import Path
+from .errors import EpiOrmError
 
 GRID = 9
 """Angular resolution: 9x9 views per scene."""
@@ -73,7 +74,7 @@ category folder; a copy of such a scene under another name in another folder
 is not recognised (there is no content check)."""
 
 
-class HeldOutSceneError(ValueError):
+class HeldOutSceneError(EpiOrmError, ValueError):
     """A benchmark test or reported scene offered as a training-side source."""
 
 

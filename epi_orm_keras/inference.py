@@ -16,7 +16,7 @@ import numpy as np
 
 from . import epi, symmetry
 from .config import TRAINING_ORDER, EvaluateConfig
-from .progress import duration
+from .progress import PROGRESS_EVERY_S, duration
 from .model import EPIORM, batch_norm_layers, config_from_model, has_batch_norm
 
 OUTPUT_BN_NAMES = ("S3_BN_last_3", "S_3_BN_last", "S_3_BN_last_")
@@ -47,10 +47,6 @@ def predict_disparity(model: keras.Model, stacks: epi.EPIStacks, batch_size: int
                       region=None, symmetries=None) -> np.ndarray:
     """:func:`predict_maps`' disparity alone (same arguments)."""
     return predict_maps(model, stacks, batch_size, chunk_size, progress, region, symmetries)[0]
-
-
-PROGRESS_EVERY_S = 60.0
-"""Redirected output gets a progress line at least this often (s)."""
 
 
 def predict_maps(model: keras.Model, stacks: epi.EPIStacks, batch_size: int = DEFAULT_BATCH,

@@ -14,9 +14,10 @@ import errno
 import fcntl
 import os
 from pathlib import Path
+from .errors import EpiOrmError
 
 
-class LockError(OSError):
+class LockError(EpiOrmError, OSError):
     """Another process holds the lock; the message names the path and its pid."""
 
 

@@ -19,6 +19,7 @@ from pathlib import Path
 
 from . import locks
 from .formats import check_output_dir, write_atomic
+from .errors import EpiOrmError
 
 MARKER = ".epi-orm-evaluation.json"
 """The marker of a folder evaluate wrote, listing its files."""
@@ -29,7 +30,7 @@ LOCK_FILE = ".lock"
 _OWN = {MARKER, LOCK_FILE}
 
 
-class OutputFolderError(OSError):
+class OutputFolderError(EpiOrmError, OSError):
     """An ``--out`` that evaluate must not write or empty; names the folder and why."""
 
 

@@ -15,6 +15,7 @@ import shutil
 import tempfile
 import zipfile
 from pathlib import Path
+from .errors import EpiOrmError
 
 PRESET_DIR = Path(__file__).resolve().parent / "presets"
 BUNDLED_PRESET = "epi_orm_hci"
@@ -23,7 +24,7 @@ WEIGHTS_FILE = "model.weights.h5"
 METADATA_FILE = "metadata.json"
 
 
-class PresetError(ValueError):
+class PresetError(EpiOrmError, ValueError):
     """A preset name that does not exist, or a folder that is not a preset."""
 
 

@@ -6,6 +6,9 @@ from __future__ import annotations
 import sys
 import time
 
+PROGRESS_EVERY_S = 60.0
+"""Redirected output: long work prints a line at least this often."""
+
 
 def duration(seconds: float) -> str:
     """``3m05s``, ``1h02m``, ``2d03h``: two units at most."""

@@ -21,6 +21,7 @@ from pathlib import Path
 
 from .config import TrainConfig, TrainConfigError
 from .formats import write_atomic
+from .errors import EpiOrmError
 
 RUN_FILES = ("config.json", "log.csv", "progress.png", "best.keras", "last.keras")
 """The files of a run folder besides its checkpoints (the cache is not part of a run)."""
@@ -35,7 +36,7 @@ KEEP_CHECKPOINTS = 2
 _CKPT = re.compile(r"^ckpt-(\d+)$")
 
 
-class RunFolderError(ValueError):
+class RunFolderError(EpiOrmError, ValueError):
     """A run folder that cannot be started or resumed as asked; names the folder."""
 
 

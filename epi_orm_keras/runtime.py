@@ -15,6 +15,7 @@ import re
 import sys
 import tempfile
 from pathlib import Path
+from .errors import EpiOrmError
 
 NOISE = re.compile(
     r"WARNING: All log messages before absl::InitializeLog\(\) is called"
@@ -31,7 +32,7 @@ NOISE = re.compile(
 """Start-up lines TensorFlow's C++ runtime prints on every CPU-only start
 (the CUDA probe, the oneDNN notice): not errors, and they bury real ones."""
 
-class RuntimeSettingError(ValueError):
+class RuntimeSettingError(EpiOrmError, ValueError):
     """A backend or precision that cannot be used in this process; the CLIs print it."""
 
 

@@ -14,6 +14,7 @@ import numpy as np
 from . import formats, hci, lightfield, teacher
 from .config import CacheSettings
 from .hci import CFG_FILE, GT_FILE
+from .errors import EpiOrmError
 
 class SourceKind(enum.StrEnum):
     """What a training source's labels are, stored with each cached scene."""
@@ -23,7 +24,7 @@ class SourceKind(enum.StrEnum):
     NONE = "none"             # no GT file: trained on only through an input loss
 
 
-class CacheError(ValueError):
+class CacheError(EpiOrmError, ValueError):
     """A missing, stale, truncated or corrupt cache, or a source that cannot be
     used; the message names the file."""
 

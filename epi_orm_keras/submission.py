@@ -12,9 +12,10 @@ import numpy as np
 
 from .formats import read_pfm, write_atomic
 from .hci import SUBMISSION_SCENES, SUBMISSION_SHAPE
+from .errors import EpiOrmError
 
 
-class SubmissionError(ValueError):
+class SubmissionError(EpiOrmError, ValueError):
     """A submission that the benchmark would reject; the message names the file."""
 
 

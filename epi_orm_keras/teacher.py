@@ -22,6 +22,7 @@ import numpy as np
 from . import formats, hci, lightfield, published
 from .config import CacheSettings
 from .hci import CFG_FILE, GT_FILE
+from .errors import EpiOrmError
 
 INVALID_AREA_DIR = "additional_invalid_area"
 """Folder of the data root holding ``<scene>/``:data:`INVALID_AREA_FILE`."""
@@ -35,7 +36,7 @@ EDGE_JUMP = 0.1
 between 4-neighbours. Slanted surfaces here change by under 0.05 px per pixel."""
 
 
-class TeacherLabelError(ValueError):
+class TeacherLabelError(EpiOrmError, ValueError):
     """A teacher map that cannot label a scene; the message names the file."""
 
 

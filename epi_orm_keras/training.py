@@ -10,6 +10,7 @@ import contextlib
 import dataclasses
 import json
 import math
+import sys
 import uuid
 import warnings
 from collections.abc import Callable
@@ -131,7 +132,8 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
         overwrite: delete the run in ``cfg.run_dir`` (not its cache) first.
         callbacks: more ``keras.callbacks.Callback`` s, run after ours (they
             see ``val_*``, ``step``, ``seconds``, ``lr``).
-        verbose: ``model.fit``'s progress bar setting.
+        verbose: 0: lines only (a line a minute, one per epoch); 1: a progress
+            bar per epoch; "auto": the bar on a terminal.
         hooks: a study's :class:`TrainingHooks`.
 
     Returns:
@@ -173,8 +175,9 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
                   **cfg.to_dict()}
         write_atomic(run_dir / "config.json", json.dumps(config, indent=2).encode())
         truncate_log(run_dir / "log.csv", state["epochs_done"])
-        checkpoint, ours = _callbacks(cfg, state, data, log)
-        return _fit(cfg, model, state, data, checkpoint, ours + list(callbacks), verbose, hooks)
+        bar = verbose == 1 or (verbose == "auto" and sys.stdout.isatty())
+        checkpoint, ours = _callbacks(cfg, state, data, log, bar)
+        return _fit(cfg, model, state, data, checkpoint, ours + list(callbacks), hooks)
 
 
 def _check_request(cfg: TrainConfig, resume: bool, overwrite: bool,
@@ -360,7 +363,7 @@ def _resumed_model(cfg: TrainConfig, point, hooks: TrainingHooks, log):
     return model, state
 
 
-def _callbacks(cfg: TrainConfig, state: dict, data, log):
+def _callbacks(cfg: TrainConfig, state: dict, data, log, bar: bool):
     """This module's callbacks, in the order they must run: the EMA swap
     first (so that BN statistics, validation and the saved files see the
     average), precise BN, validation, the checkpoint, the logs."""
@@ -372,14 +375,15 @@ def _callbacks(cfg: TrainConfig, state: dict, data, log):
     if cfg.bn_batches and not cfg.freeze_bn:
         ours.append(PreciseBatchNorm(cache.train, cfg.bn_batches, cfg.batch_size, cfg.seed))
     ours += [HCIValidation(picks, log), checkpoint,
-             EpochLine(-(-cfg.steps // cfg.steps_per_epoch), cfg.steps, cfg.monitor, state, log),
+             EpochLine(-(-cfg.steps // cfg.steps_per_epoch), cfg.steps, cfg.steps_per_epoch,
+                       cfg.monitor, state, log, bar=bar),
              keras.callbacks.CSVLogger(str(run_dir / "log.csv"), append=True),
              ProgressPlot(run_dir / "log.csv", run_dir / "progress.png", cfg.monitor),
              keras.callbacks.TerminateOnNaN(), StopOnSignal(checkpoint, log)]
     return checkpoint, ours
 
 
-def _fit(cfg: TrainConfig, model, state: dict, data, checkpoint, callbacks, verbose,
+def _fit(cfg: TrainConfig, model, state: dict, data, checkpoint, callbacks,
          hooks: TrainingHooks) -> dict:
     """``model.fit`` over the run's remaining steps (:func:`epoch_segments`)."""
     cache, _ = data
@@ -390,7 +394,7 @@ def _fit(cfg: TrainConfig, model, state: dict, data, checkpoint, callbacks, verb
             batches = PatchDataset(cache.train, cfg.batch_size, epochs * steps, cfg.seed,
                                    state["step"], TRAIN_STREAM, transform=hooks.transform)
             fitted = model.fit(batches, epochs=first_epoch + epochs, initial_epoch=first_epoch,
-                               steps_per_epoch=steps, shuffle=False, verbose=verbose,
+                               steps_per_epoch=steps, shuffle=False, verbose=0,
                                callbacks=callbacks)
             history += [{k: v[i] for k, v in fitted.history.items()}
                         for i in range(len(fitted.epoch))]

@@ -31,6 +31,7 @@ import keras
 import numpy as np
 
 from .config import KERAS2_DEFAULT_ORDER, ModelConfig, check_input_y_order
+from .errors import EpiOrmError
 
 _AUTO_BN = re.compile(r"^batch_normalization(?:_(\d+))?$")
 
@@ -55,7 +56,7 @@ def residual_bn_inputs(cfg: ModelConfig = ModelConfig()) -> dict[str, str]:
             for name in legacy_bn_order(cfg)}
 
 
-class WeightsError(ValueError):
+class WeightsError(EpiOrmError, ValueError):
     """A weights file that does not fit the model; the message names the file."""
 
 

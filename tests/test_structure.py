@@ -6,6 +6,7 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "epi_orm_keras"
 
 LAYERS = (
+    ("errors",),                                      # the base of every project error, one line of it
     ("hci", "runtime", "fields", "layers", "locks", "progress"),  # facts, set-up, field rules
     ("config", "cli"),                                # every setting and default; the flags
     ("formats",),                                     # PFM, parameters.cfg, atomic writes

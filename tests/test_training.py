@@ -593,3 +593,42 @@ def test_a_source_without_labels_trains_only_through_the_input_loss_seam(tmp_pat
     assert np.isfinite(float(read_log(tmp_path / "run2" / "log.csv")[0]["loss"]))
     assert cache.load_cache(tmp_path / "run2" / "cache.h5", "top-first").kinds()[
         "unlabelled"] == "none"
+
+
+def test_progress_counts_this_process_and_the_epoch_ends(monkeypatch):
+    """After a resume the time left is this process's step rate (2 steps/s
+    here) plus the last epoch end's time per epoch left; redirected, a line
+    a minute; on a terminal the rate line starts a line of its own."""
+    from epi_orm_keras import callbacks
+
+    clock = [0.0]
+    monkeypatch.setattr(callbacks.time, "perf_counter", lambda: clock[0])
+    for bar in (False, True):
+        lines, state = [], {"step": 1000}
+        line = callbacks.EpochLine(10, 2000, 200, "val_badpix_0.07", state, lines.append, bar=bar)
+        line.on_epoch_begin(5)
+        for _ in range(60):                   # 60 steps at 0.5 s each
+            state["step"] += 1
+            clock[0] += 0.5
+            line.on_train_batch_end(0, {"loss": 0.5})
+        rate = [t for t in lines if "steps/s" in t]
+        assert len(rate) == 1 and "2.00 steps/s measured over 20 steps of this process" in rate[0]
+        assert rate[0].startswith("\n") == bar
+        # 979 steps at 2/s: 8m10s (no epoch end measured yet)
+        assert "979 steps left: about 8m10s" in rate[0]
+        assert (lines[0] == "epoch 6/10") == bar
+        for _ in range(140):
+            state["step"] += 1
+            clock[0] += 0.5
+            line.on_train_batch_end(0, {"loss": 0.5})
+        minute = [t for t in lines if t.startswith("step ")]   # 60 s after the rate line
+        assert minute == ([] if bar else ["step 1141/2000  left ~7m10s"])
+        clock[0] += 30.0                      # validation and the checkpoint
+        line.on_epoch_end(5, {"loss": 0.4, "val_badpix_0.07": 12.5})
+        line.on_epoch_begin(6)
+        # 800 steps at 2/s plus 4 epoch ends of 30 s
+        assert lines[-1 - bar].endswith("left ~6m40s") and "epoch 6/10  step 1200/2000" in lines[-1 - bar]
+        state["step"] += 1
+        clock[0] += 0.5
+        line.on_train_batch_end(0, {"loss": 0.5})
+        assert line._left(1201) == pytest.approx(799 / 2 + 4 * 30)

@@ -6,10 +6,11 @@ import argparse
 import sys
 from pathlib import Path
 
-from .. import cli, formats, lightfield, locks, runtime
-from ..cache import CacheError, build_cache
+from .. import cli, lightfield, runtime
+from ..cache import build_cache
 from ..cli import error_exit
 from ..config import CacheSettings
+from ..errors import EpiOrmError
 
 
 def main(argv=None) -> int:
@@ -29,7 +30,7 @@ def main(argv=None) -> int:
         data_dir = lightfield.resolve_data_dir(given.pop("data_dir", None))
         settings = CacheSettings(data_dir=str(data_dir) if data_dir else None, **given)
         build_cache(args.out, settings)
-    except (CacheError, formats.LightFieldError, locks.LockError) as exc:
+    except (EpiOrmError, OSError) as exc:
         return error_exit(exc)
     print(f"wrote {args.out}")
     return 0

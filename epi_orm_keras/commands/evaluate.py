@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from epi_orm_keras.cli import error_exit
+from epi_orm_keras.errors import EpiOrmError
 from epi_orm_keras.config import DEFAULT_EVAL_OUT, EvaluateConfig
 from epi_orm_keras.presets import BUNDLED_PRESET, PresetError, preset_folder
 
@@ -179,7 +180,7 @@ def main(argv=None, scene_model=None) -> int:
     Returns:
         The exit code: 0, or 2 after a one-line error.
     """
-    from epi_orm_keras import formats, output_folder, runtime
+    from epi_orm_keras import output_folder, runtime
 
     runtime.plain_warnings()
     args = parse_args(argv)
@@ -192,9 +193,9 @@ def main(argv=None, scene_model=None) -> int:
             try:
                 found = preset_folder(path)
             except PresetError as exc:
-                raise formats.LightFieldError(f"--weights {exc}") from None
+                raise PresetError(f"--weights {exc}") from None
             if found is None and not path.is_file():
-                raise formats.LightFieldError(f"--weights {path}: no such file or preset")
+                raise PresetError(f"--weights {path}: no such file or preset")
         sources = _map_sources(args, generated, scene_paths)     # refused before any model
         if args.submission is not None:
             _check_submission_names(args, generated, scene_paths)
@@ -202,16 +203,14 @@ def main(argv=None, scene_model=None) -> int:
         inputs = _inputs(args, scene_paths, paths)
         output_folder.check_out(out, inputs)           # refused before Keras starts
         backend, backend_reason = runtime.select_inference_backend(args.backend)
-    except (formats.LightFieldError, PresetError, runtime.RuntimeSettingError) as exc:
+    except (EpiOrmError, OSError) as exc:
         return error_exit(exc)
-    except OSError as exc:
-        return error_exit(formats.os_error_line(exc))
     try:
         with _sigterm_as_interrupt(), output_folder.claim(out, args.overwrite, inputs) as out:
             return _run(args, paths, sources, generated, scene_paths, out, backend,
                         backend_reason, scene_model)
-    except OSError as exc:           # a refused --out, a full disk, a read-only --out
-        return error_exit(formats.os_error_line(exc))
+    except (EpiOrmError, OSError) as exc:   # OSError: a refused --out, a full disk
+        return error_exit(exc)
     except KeyboardInterrupt:        # Ctrl-C: what finished is kept, an empty --out removed
         scenes = _finished_scenes(out)
         kept = f"scenes kept in {out}: {', '.join(scenes)}" if scenes else "no scene finished"
@@ -221,7 +220,7 @@ def main(argv=None, scene_model=None) -> int:
 
 def _zip_earlier_run(args) -> int:
     """``--from-run DIR --submission ZIP``: the benchmark's zip of an earlier run."""
-    from epi_orm_keras import formats, submission
+    from epi_orm_keras import submission
 
     if args.submission is None:
         return error_exit("--from-run zips an earlier run's maps: it needs --submission ZIP")
@@ -234,7 +233,7 @@ def _zip_earlier_run(args) -> int:
     except submission.SubmissionError as exc:
         return error_exit(f"--submission {args.submission}: {exc}")
     except OSError as exc:
-        return error_exit(formats.os_error_line(exc))
+        return error_exit(exc)
     print(f"submission {args.submission}: {', '.join(scenes)} from {folder}, checked and zipped"
           + (f"; the benchmark also scores {', '.join(lacking)}" if lacking else ""))
     return 0
@@ -244,16 +243,16 @@ def _check_submission_names(args, generated, scene_paths) -> None:
     """``--submission``'s scenes checked before any model loads.
 
     Raises:
-        LightFieldError: a scene the benchmark does not score.
+        SubmissionError: a scene the benchmark does not score.
     """
-    from epi_orm_keras import formats, submission
+    from epi_orm_keras import submission
 
     names = [p.name for p in scene_paths] + ([f"synthetic_{generated}"] if generated is not None
                                             else [])
     try:
         submission.check_scene_names(names)
     except submission.SubmissionError as exc:
-        raise formats.LightFieldError(f"--submission {args.submission}: {exc}") from None
+        raise submission.SubmissionError(f"--submission {args.submission}: {exc}") from None
 
 
 @contextlib.contextmanager
@@ -314,14 +313,11 @@ def _map_sources(args, generated, scene_paths) -> list:
 def _run(args, paths, sources, generated, scene_paths, out, backend, backend_reason,
          scene_model) -> int:
     """:func:`main` once ``out`` is held."""
-    from epi_orm_keras import evaluation, formats, runtime, symmetry, weights
+    from epi_orm_keras import evaluation, formats, runtime, symmetry
 
     precision, reason = runtime.resolve_precision(args.precision)
     print(f"precision {precision} ({reason}); backend {backend} ({backend_reason})")
-    try:
-        entries = _load_entries(args, paths, out, precision, reason)
-    except (weights.WeightsError, runtime.RuntimeSettingError) as exc:
-        return error_exit(exc)
+    entries = _load_entries(args, paths, out, precision, reason)
     symmetries = symmetry.SYMMETRIES if args.tta else None
     if symmetries:
         print(f"--tta: each pixel the median over {len(symmetries)} symmetric copies of its "
@@ -331,24 +327,21 @@ def _run(args, paths, sources, generated, scene_paths, out, backend, backend_rea
          "format": "submission" if source.submission else "maps"} for source in sources]
     results = []
     table = evaluation.format_table(results)
-    try:
-        for lf in _light_fields(generated, scene_paths):
-            copies = f" x {len(symmetries)} copies" if symmetries else ""
-            centre = lf.files.get((lf.grid // 2, lf.grid // 2))
-            centre = f" (centre {centre.name})" if centre is not None else ""
-            print(f"{lf.name}: {lf.shape[0]}x{lf.shape[1]}, {len(lf.views)} views{centre}, "
-                  f"{lf.shape[0] * lf.shape[1]:,} pixels{copies}")
-            _evaluate_scene(args, lf, entries, sources, results, out, symmetries, scene_model)
-            # After every scene, so that an interrupted run keeps the scenes it finished.
-            evaluation.write_metrics(results, out / "metrics.json", weights=described)
-            table = evaluation.format_table(results)
-            regions = evaluation.toolkit_table(results)
-            table += f"\n\n{regions}" if regions else ""
-            formats.write_atomic(out / "table.txt", (table + "\n").encode())
-        if args.submission is not None:
-            _write_submission(args, entries[0]["out"], results)
-    except formats.LightFieldError as exc:
-        return error_exit(exc)
+    for lf in _light_fields(generated, scene_paths):
+        copies = f" x {len(symmetries)} copies" if symmetries else ""
+        centre = lf.files.get((lf.grid // 2, lf.grid // 2))
+        centre = f" (centre {centre.name})" if centre is not None else ""
+        print(f"{lf.name}: {lf.shape[0]}x{lf.shape[1]}, {len(lf.views)} views{centre}, "
+              f"{lf.shape[0] * lf.shape[1]:,} pixels{copies}")
+        _evaluate_scene(args, lf, entries, sources, results, out, symmetries, scene_model)
+        # After every scene, so that an interrupted run keeps the scenes it finished.
+        evaluation.write_metrics(results, out / "metrics.json", weights=described)
+        table = evaluation.format_table(results)
+        regions = evaluation.toolkit_table(results)
+        table += f"\n\n{regions}" if regions else ""
+        formats.write_atomic(out / "table.txt", (table + "\n").encode())
+    if args.submission is not None:
+        _write_submission(args, entries[0]["out"], results)
     print(table)
     print(f"outputs in {out}")
     return 0
@@ -472,15 +465,15 @@ def _write_submission(args, folder, results) -> None:
     """Write and report ``--submission`` from the maps in ``folder``.
 
     Raises:
-        LightFieldError: the maps do not form a valid submission.
+        SubmissionError: the maps do not form a valid submission.
     """
-    from epi_orm_keras import formats, submission
+    from epi_orm_keras import submission
 
     scenes = [r["scene"] for r in results]
     try:
         lacking = submission.write_submission(folder, scenes, args.submission)
     except submission.SubmissionError as exc:
-        raise formats.LightFieldError(f"--submission {args.submission}: {exc}") from None
+        raise submission.SubmissionError(f"--submission {args.submission}: {exc}") from None
     print(f"submission {args.submission}: {', '.join(sorted(set(scenes)))} checked and zipped"
           + (f"; the benchmark also scores {', '.join(lacking)}" if lacking else ""))
 

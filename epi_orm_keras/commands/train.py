@@ -24,6 +24,7 @@ import sys
 from pathlib import Path
 
 from epi_orm_keras.cli import error_exit
+from epi_orm_keras.errors import EpiOrmError, one_line
 
 def build_parser(prog: str | None = None, description: str | None = None
                  ) -> argparse.ArgumentParser:
@@ -110,12 +111,12 @@ def _check_paths(args) -> str | None:
         try:
             formats.check_output_dir(Path(cache).parent, f"--cache {cache}: its folder")
         except OSError as exc:
-            return formats.os_error_line(exc)
+            return one_line(exc)
     try:
         lightfield.given_data_dir(getattr(args, "data_dir", None))
         formats.check_output_dir(getattr(args, "run_dir", TrainConfig.run_dir), "--run-dir")
-    except (formats.LightFieldError, OSError) as exc:
-        return str(exc)
+    except (EpiOrmError, OSError) as exc:
+        return one_line(exc)
     from epi_orm_keras.presets import weights_file
 
     init = getattr(args, "init_weights", None)
@@ -137,9 +138,7 @@ def main(argv=None, hooks=None, parser=None) -> int:
     Returns:
         The exit code: 0, 2 after a one-line error, 130 when interrupted.
     """
-    from epi_orm_keras import formats, runtime
-    from epi_orm_keras.config import TrainConfigError
-    from epi_orm_keras.run_folder import RunFolderError
+    from epi_orm_keras import runtime
 
     runtime.plain_warnings()
     args = parse_args(argv, parser)           # nothing up to select_backend imports Keras
@@ -149,28 +148,17 @@ def main(argv=None, hooks=None, parser=None) -> int:
     try:
         cfg = choose_backend(resolve_config(args), args.resume)
         runtime.select_backend(cfg.backend)
-    except (formats.LightFieldError, RunFolderError, TrainConfigError,
-            runtime.RuntimeSettingError) as exc:
+    except (EpiOrmError, OSError) as exc:
         return error_exit(exc)
-    from epi_orm_keras import cache
-    from epi_orm_keras.locks import LockError
     from epi_orm_keras.training import TrainingHooks, train
-    from epi_orm_keras.weights import WeightsError
 
     try:
         runtime.check_batch_memory(cfg.batch_size, cfg.model.filters, True, "--batch-size")
         cfg = runtime.with_training_precision(cfg)
-        # Keras' progress bar redraws a line per step: fine on a terminal,
-        # megabytes in a log file, where the validation's line is the only
-        # one per epoch.
         result = train(cfg, resume=args.resume, overwrite=args.overwrite,
-                       verbose="auto" if sys.stdout.isatty() else 0,
                        hooks=hooks(args) if hooks else TrainingHooks())
-    except (cache.CacheError, formats.LightFieldError, LockError, RunFolderError,
-            TrainConfigError, WeightsError, runtime.RuntimeSettingError) as exc:
+    except (EpiOrmError, OSError) as exc:    # OSError: a full disk, a read-only run folder
         return error_exit(exc)
-    except OSError as exc:           # a full disk, a read-only run folder: one line
-        return error_exit(formats.os_error_line(exc))
     best = result["best_badpix"]
     best = "none yet (no epoch finished)" if best is None else f"{best:.2f} (best.keras)"
     print(f"step {result['step']}/{cfg.steps}; best {cfg.monitor} {best}; run in {cfg.run_dir}"

@@ -1,0 +1,175 @@
+"""Every script outside the package runs: each benchmark, study and results
+script called through its ``main`` on the tiny fixtures, its output checked
+against what it was given. (speed, equal_learning, gpu_train, the symmetric
+augmentation study and results/tables have tests of their own.)"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from epi_orm_keras import hci
+
+
+@pytest.fixture
+def policy():
+    """Scripts that set Keras' global dtype policy leave it as they found it."""
+    import keras
+
+    before = keras.config.dtype_policy().name
+    yield
+    keras.config.set_dtype_policy(before)
+
+
+@pytest.fixture(scope="module")
+def band_cache(tmp_path_factory, data_dir):
+    """A cache of antinous alone, its bottom 128 rows held out (refocus 0)."""
+    from epi_orm_keras import cache
+    from epi_orm_keras.config import CacheSettings
+
+    path = tmp_path_factory.mktemp("bands") / "bands.h5"
+    settings = CacheSettings(data_dir=str(data_dir), refocus=0, synthetic=0, texture_scenes=(),
+                             holdout_scenes=("antinous",), val_scenes=())
+    cache.build_cache(path, settings, log=lambda *a: None)
+    return path
+
+
+@pytest.mark.slow
+def test_confidence_ranks_the_pixels_of_its_grid(data_dir, small_weights, tmp_path, capsys):
+    from benchmarks import confidence
+
+    out = tmp_path / "c.json"
+    assert confidence.main(["--scene", "cotton", "--data-dir", str(data_dir), "--weights",
+                            str(small_weights), "--stride", "60", "--out", str(out)]) == 0
+    record = json.loads(out.read_text())
+    side = len(range(hci.EVAL_BORDER, 512 - hci.EVAL_BORDER, 60))
+    assert record["pixels"] == side * side
+    for name in ("median_of_8", "single"):
+        curve = record[name]["badpix_0.07"]
+        assert len(curve) == len(confidence.FRACTIONS) and all(0 <= v <= 100 for v in curve)
+    assert "AUSE" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_prediction_path_times_both_precisions(data_dir, small_weights, capsys):
+    from benchmarks import prediction_path
+
+    assert prediction_path.main(["--scene", "cotton", "--data-dir", str(data_dir), "--weights",
+                                 str(small_weights), "--rows", "100", "101"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("(512 pixels of cotton)") == 2 and "bf16 / fp32" in out
+
+
+def test_prediction_path_refuses_rows_outside_the_scene(data_dir, small_weights, capsys):
+    from benchmarks import prediction_path
+
+    assert prediction_path.main(["--scene", "cotton", "--data-dir", str(data_dir), "--weights",
+                                 str(small_weights), "--rows", "500", "600"]) == 2
+    assert "outside the scene's 0..512" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_patches_cuts_what_the_original_loop_cuts(data_dir, capsys):
+    from benchmarks import patches
+
+    patches.main(["--scene", "cotton", "--data-dir", str(data_dir), "--loop-rows", "1"])
+    out = capsys.readouterr().out
+    assert "232324 interior patch pairs (482x482)" in out and "patches identical: True" in out
+
+
+def test_evaluate_rss_reports_the_evaluation(data_dir, small_weights, tmp_path, capsys):
+    from test_evaluate import _cropped_copy
+
+    from benchmarks import evaluate_rss
+
+    _cropped_copy(data_dir / "training" / "cotton", tmp_path / "cotton40", 40)
+    code = evaluate_rss.main(["--lf-dir", str(tmp_path / "cotton40"), "--weights",
+                              str(small_weights), "--out", str(tmp_path / "e")])
+    assert code == 0
+    assert "exit 0" in capsys.readouterr().out
+    assert json.loads((tmp_path / "e" / "metrics.json").read_text())["scenes"][0]["scene"] == \
+        "cotton40"
+
+
+def test_precise_bn_scores_each_batch_count(small_weights, small_cache, policy, capsys):
+    from benchmarks import precise_bn
+
+    assert precise_bn.main(["--weights", str(small_weights), "--cache", str(small_cache),
+                            "--batches", "1", "2", "--batch-size", "8", "--val-pixels", "40",
+                            "--mixed-precision", "fp32"]) == 0
+    out = capsys.readouterr().out
+    assert "moving averages (as saved)" in out
+    assert "recomputed, 1 batches" in out and "recomputed, 2 batches" in out
+
+
+@pytest.mark.slow
+def test_score_bands_scores_the_truth_band(band_cache, small_weights, tmp_path):
+    from benchmarks.five_scenes import score_bands
+
+    out = tmp_path / "bands.json"
+    assert score_bands.main(["--cache", str(band_cache), "--weights", str(small_weights),
+                             "--pixels", "64", "--out", str(out)]) == 0
+    (row,) = json.loads(out.read_text())["scores"].values()
+    assert row[score_bands.TRUTH]["pixels"] == 64 and row["teacher_mean_badpix_0.07"] is None
+    assert 0 <= row[score_bands.TRUTH]["badpix_0.07"] <= 100
+
+
+@pytest.mark.slow
+def test_tta_scores_every_combination(data_dir, small_weights, tmp_path, capsys):
+    from benchmarks import tta
+
+    out = tmp_path / "tta"
+    assert tta.main(["--weights", str(small_weights), "--data-dir", str(data_dir), "--out",
+                     str(out), "--pixels", "32", "--only", "antinous_holdout"]) == 0
+    (scores,) = json.loads((out / "tta.json").read_text()).values()
+    assert set(tta.COMBINATIONS) <= set(scores["antinous_holdout"])
+    assert "median of 8" in capsys.readouterr().out
+
+
+def test_tta_refuses_a_missing_weights_file(data_dir, tmp_path, capsys):
+    from benchmarks import tta
+
+    with pytest.raises(SystemExit):
+        tta.main(["--weights", str(tmp_path / "none.keras"), "--data-dir", str(data_dir),
+                  "--out", str(tmp_path / "o")])
+    assert "none.keras" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_ablation_trains_and_scores_a_variant(data_dir, tmp_path, monkeypatch, policy, capsys):
+    import dataclasses
+
+    from epi_orm_keras import cache, training
+    from experiments.ablation import ablation
+
+    @dataclasses.dataclass(frozen=True)
+    class Settings(cache.CacheSettings):      # no texture centres
+        texture_scenes: tuple = ()
+
+    @dataclasses.dataclass
+    class Config(training.TrainConfig):      # small batches
+        batch_size: int = 8
+        bn_batches: int = 2
+
+    monkeypatch.setattr(cache, "CacheSettings", Settings)
+    monkeypatch.setattr(training, "TrainConfig", Config)
+    monkeypatch.setitem(ablation.VARIANTS, "tiny", ("tiny (no EPIR, no synthetic)",
+                                                    dict(use_orm=True, refocus=0, synthetic=0)))
+    out = tmp_path / "ablation"
+    assert ablation.main(["--steps", "2", "--filters", "4", "--pixels", "50", "--variants",
+                          "tiny", "--out", str(out), "--data-dir", str(data_dir),
+                          "--precision", "fp32"]) == 0
+    row = json.loads((out / "ablation.json").read_text())["results"]["tiny (no EPIR, no synthetic)"]
+    assert row["steps"] == 2 and 0 <= row["holdout"]["badpix_0.07"] <= 100
+    assert np.isfinite(row["mse_x100"])
+    assert "| tiny (no EPIR, no synthetic) |" in capsys.readouterr().out
+
+
+def test_ablation_refuses_a_flag_out_of_range(capsys):
+    from experiments.ablation import ablation
+
+    with pytest.raises(SystemExit):
+        ablation.main(["--steps", "0"])
+    assert "--steps must be in 1.." in capsys.readouterr().err
