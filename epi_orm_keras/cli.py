@@ -27,6 +27,38 @@ from .errors import one_line
 from .fields import default_of, flag_fields, range_rules
 
 
+class _Help(argparse.Action):
+    """``-h``: the help with only the ``essentials`` flags; ``--help-all``
+    (``essentials`` None): with every flag."""
+
+    def __init__(self, option_strings, dest, essentials=None, help=None):
+        super().__init__(option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                         nargs=0, help=help)
+        self.essentials = essentials
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        if self.essentials is not None:
+            for action in parser._actions:
+                if action.option_strings and action.dest not in self.essentials \
+                        and not isinstance(action, _Help):
+                    action.help = argparse.SUPPRESS
+        parser.print_help()
+        parser.exit()
+
+
+def parser_with_help(essentials, **kwargs) -> argparse.ArgumentParser:
+    """An ArgumentParser whose ``--help`` fits a terminal: the ``essentials``
+    (field or dest names) only, ``--help-all`` for every flag."""
+    parser = argparse.ArgumentParser(add_help=False, usage="%(prog)s [flags]",
+                                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     **kwargs)
+    group = parser.add_argument_group("help")
+    group.add_argument("-h", "--help", action=_Help, essentials=set(essentials),
+                       help="the essential flags (this list)")
+    group.add_argument("--help-all", action=_Help, help="every flag, grouped")
+    return parser
+
+
 def add_config_arguments(parser: argparse.ArgumentParser, cls, title: str | None = None) -> None:
     """Add a flag for every flag field of dataclass ``cls`` (see the module docstring)."""
     group = parser.add_argument_group(title or cls.__name__)

@@ -30,9 +30,14 @@ def test_cli_flags_are_the_config_fields_with_their_defaults(capsys):
     assert evaluate_cli.parse_args(["--scene", "dino", "--tta"]) == EvaluateConfig(
         scene=("dino",), tta=True)
     with pytest.raises(SystemExit):
-        evaluate_cli.parse_args(["--help"])
+        evaluate_cli.parse_args(["--help-all"])
     text = " ".join(capsys.readouterr().out.split())
     assert "(default: 512)" in text and "(default: outputs/eval, or outputs/eval_N" in text
+    with pytest.raises(SystemExit):                 # --help: the essentials, a screen
+        evaluate_cli.parse_args(["--help"])
+    short = capsys.readouterr().out
+    assert len(short.splitlines()) <= 60 and "--batch-size" not in short
+    assert all(f"--{name.replace('_', '-')}" in short for name in evaluate_cli.ESSENTIALS)
 
 
 def _main(capsys, *args):

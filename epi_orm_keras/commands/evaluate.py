@@ -34,13 +34,17 @@ from epi_orm_keras.presets import BUNDLED_PRESET, PresetError, preset_folder
 _WEIGHT_SUFFIXES = (".keras", ".hdf5", ".h5")
 
 
+ESSENTIALS = ("scene", "lf_dir", "weights", "out", "tta", "formats", "overwrite")
+"""The flags ``--help`` shows (``--help-all``: every one)."""
+
+
 def parse_args(argv=None):
     """The :class:`~epi_orm_keras.config.EvaluateConfig` of the command line
     (its flags are the dataclass's fields; the module imports no Keras)."""
     from epi_orm_keras import cli
 
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = cli.parser_with_help(ESSENTIALS, description=__doc__,
+                                  epilog="--help-all lists every flag.")
     cli.add_config_arguments(parser, EvaluateConfig, "evaluation")
     args = parser.parse_args(argv)
     cli.check_config_arguments(parser, args, EvaluateConfig)

@@ -2,18 +2,14 @@
 5,000 steps per epoch, EPIR x8) from the offline patch cache.
 
 Examples (``python train.py`` in a clone is the same program):
-    epi-orm-train                                     # paper defaults, additional/ scenes
-    epi-orm-train --synthetic 16 --precision bf16 --run-dir runs/hci
+    epi-orm-train --run-dir runs/hci                  # the paper's recipe
     epi-orm-train --run-dir runs/hci --resume         # continue an interrupted run
-    epi-orm-train --run-dir runs/hci --resume --lr 1e-5   # continue at a lower rate
-    epi-orm-train --run-dir runs/hci --overwrite      # delete the run there, start again
+    epi-orm-train --run-dir runs/ft --init-weights epi_orm_hci --lr 1e-5 --steps 5000
     epi-orm-train --label-maps method_maps/epinet --holdout-scenes antinous greek
-    epi-orm-train --filters 16 --steps 300 --steps-per-epoch 100 --synthetic 2
 
 The flags are the fields of TrainConfig, CacheSettings and ModelConfig
-(all in epi_orm_keras.config, which imports no Keras), whose defaults they show. With
---resume the run's saved config.json is the starting point and only the flags
-given here change it.
+(epi_orm_keras.config). With --resume the run's config.json is the starting
+point and only the flags given change it.
 """
 
 from __future__ import annotations
@@ -26,13 +22,18 @@ from pathlib import Path
 from epi_orm_keras.cli import error_exit
 from epi_orm_keras.errors import EpiOrmError, one_line
 
+ESSENTIALS = ("run_dir", "total_steps", "init_weights", "data_dir", "label_maps", "backend",
+              "resume", "overwrite")
+"""The flags ``--help`` shows (``--help-all``: every one)."""
+
+
 def build_parser(prog: str | None = None, description: str | None = None
                  ) -> argparse.ArgumentParser:
     from epi_orm_keras import cli
     from epi_orm_keras.config import CacheSettings, ModelConfig, TrainConfig
 
-    parser = argparse.ArgumentParser(prog=prog, description=description or __doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = cli.parser_with_help(ESSENTIALS, prog=prog, description=description or __doc__,
+                                  epilog="--help-all lists every flag.")
     cli.add_config_arguments(parser, TrainConfig, "training")
     cli.add_config_arguments(parser, CacheSettings, "training data (the patch cache)")
     cli.add_config_arguments(parser, ModelConfig, "model (the other fields are the paper's network)")
