@@ -69,17 +69,27 @@ class _RegisterOnKerasImport(importlib.abc.MetaPathFinder):
 
             with _filtered_stderr():        # TensorFlow's start-up lines, as the CLIs do
                 execute(module)
-                if module.backend.backend() == "tensorflow":
-                    import tensorflow as tf
-
-                    tf.config.list_physical_devices()      # the CUDA probe's lines
-            _register_classes()
+            _after_keras(module)
 
         spec.loader.exec_module = exec_module
         return spec
 
 
-if "keras" in sys.modules:
+def _after_keras(keras) -> None:
+    """Probe TensorFlow's devices with their lines filtered (the CUDA probe
+    prints at the first device use, whichever was imported first), then
+    register the model classes."""
+    from .runtime import _filtered_stderr
+
+    if keras.backend.backend() == "tensorflow":
+        with _filtered_stderr():
+            import tensorflow as tf
+
+            tf.config.list_physical_devices()
     _register_classes()
+
+
+if "keras" in sys.modules:
+    _after_keras(sys.modules["keras"])
 elif not any(isinstance(f, _RegisterOnKerasImport) for f in sys.meta_path):
     sys.meta_path.insert(0, _RegisterOnKerasImport())

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import weakref
+import zlib
 from pathlib import Path
 
 import keras
@@ -52,6 +54,22 @@ class Prediction:
         return written
 
 
+_FOLDED = weakref.WeakKeyDictionary()
+"""Per model: ``{dtype policy: (weights checksum, folded model)}``."""
+
+
+def _folded(model: EPIORM, dtype: str) -> keras.Model:
+    """``inference_model(model, dtype=dtype)``, folded once per model and dtype
+    and folded again only when the model's weights have changed since."""
+    checksum = 0
+    for array in model.get_weights():
+        checksum = zlib.crc32(np.ascontiguousarray(array).view(np.uint8), checksum)
+    kept = _FOLDED.setdefault(model, {})
+    if dtype not in kept or kept[dtype][0] != checksum:
+        kept[dtype] = (checksum, inference_model(model, dtype=dtype))
+    return kept[dtype][1]
+
+
 def predict(model: keras.Model, light_field, tta: bool = False, precision: str = "auto",
             batch_size: int = DEFAULT_BATCH, progress: bool = True) -> Prediction:
     """Predict the disparity map of one light field.
@@ -90,7 +108,7 @@ def predict(model: keras.Model, light_field, tta: bool = False, precision: str =
         copies = f" x {len(symmetry.SYMMETRIES)} symmetric copies (8x the time)" if tta else ""
         print(f"predict {lf.name}: {height}x{width} = {height * width:,} pixels{copies}, "
               f"{chosen}", flush=True)
-    fast = inference_model(model, dtype=runtime.dtype_policy_name(chosen))
+    fast = _folded(model, runtime.dtype_policy_name(chosen))
     start = time.perf_counter()
     stacks = epi.stacks_from_light_field(lf, model.model_config.patch)
     disparity, confidence = predict_maps(fast, stacks, batch_size=batch_size, progress=progress,

@@ -341,3 +341,43 @@ def test_prediction_saves_every_format_and_they_read_back(small_weights, tmp_pat
     assert colour.shape == (32, 40, 3) and colour.dtype == np.uint8
     with pytest.raises(ValueError, match="unknown map format"):
         result.save(tmp_path, formats=("exr",))
+
+
+def test_predict_folds_a_model_once_and_again_after_its_weights_change(small_weights,
+                                                                        synthetic_small,
+                                                                        monkeypatch):
+    import epi_orm_keras
+    from epi_orm_keras import prediction
+
+    model = epi_orm_keras.load(small_weights)
+    calls = []
+    fold = prediction.inference_model
+    monkeypatch.setattr(prediction, "inference_model",
+                        lambda m, **kw: calls.append(kw) or fold(m, **kw))
+    crop = synthetic_small
+    first = epi_orm_keras.predict(model, crop, precision="fp32", progress=False)
+    again = epi_orm_keras.predict(model, crop, precision="fp32", progress=False)
+    assert len(calls) == 1 and np.array_equal(first.disparity, again.disparity, equal_nan=True)
+    head = model.get_layer("loss_output")
+    head.set_weights([head.get_weights()[0] * 2, head.get_weights()[1]])
+    changed = epi_orm_keras.predict(model, crop, precision="fp32", progress=False)
+    assert len(calls) == 2
+    assert not np.allclose(changed.disparity, first.disparity, equal_nan=True)
+
+
+@pytest.mark.slow
+def test_import_order_does_not_change_what_the_package_prints(small_weights, tmp_path):
+    """Keras first: after the lines Keras' own import prints, loading and
+    predicting print nothing, as they print nothing with the package first."""
+    use = ("import sys\nsys.stderr.write('MARK\\n')\nimport epi_orm_keras\n"
+           "from epi_orm_keras import synthetic\n"
+           f"model = epi_orm_keras.load({str(small_weights)!r})\n"
+           "scene = synthetic.generate_light_field(1, synthetic.SyntheticConfig(height=40, width=40))\n"
+           "epi_orm_keras.predict(model, scene, progress=False)\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("TF_CPP_MIN_LOG_LEVEL",)}
+    env["KERAS_BACKEND"] = "tensorflow"
+    for first in ("import keras\n", "import epi_orm_keras, keras\n"):
+        done = subprocess.run([sys.executable, "-c", first + use], capture_output=True,
+                              text=True, cwd=tmp_path, env=env, timeout=300)
+        assert done.returncode == 0, done.stderr[-2000:]
+        assert done.stderr.split("MARK\n", 1)[1] == "", (first, done.stderr)
