@@ -232,7 +232,7 @@ def comparison_figure(lf: LightField, entries: list, path) -> None:
         axes[row, 0].set_title(label)
         if lf.gt_disp is not None:
             axes[row, 1].imshow(badpix_map(disp, lf.gt_disp, lf.centre))
-            text = f"BadPix 0.07 {scores['badpix_0.07']:.2f}" if scores else "BadPix 0.07"
+            text = f"BadPix 0.07 {scores['badpix_0.07']:.2f} %" if scores else "BadPix 0.07"
             axes[row, 1].set_title(f"{label}: {text}")
     for ax in axes.ravel():
         ax.set_axis_off()
