@@ -43,17 +43,17 @@ def main(argv=None) -> int:
         return error_exit(exc)
     import numpy as np
 
-    from epi_orm_keras import runtime
+    from epi_orm_keras import backends, plan
 
-    runtime.select_backend(None)
+    backends.select_backend(None)
     from epi_orm_keras import epi, formats, hci, inference, metrics, symmetry, weights
 
     lf = lightfield.read_light_field(scene)
     if lf.gt_disp is None:
         return error_exit(f"{scene}: no GT to rank against")
-    precision, reason = runtime.resolve_precision(args.precision)
+    precision, reason = plan.resolve_precision(args.precision)
     trained = weights.load_model_file(args.weights)
-    model = inference.inference_model(trained, dtype=runtime.dtype_policy_name(precision))
+    model = inference.inference_model(trained, dtype=plan.dtype_policy_name(precision))
     height, width = lf.shape
     grid_y = np.arange(hci.EVAL_BORDER, height - hci.EVAL_BORDER, args.stride)
     grid_x = np.arange(hci.EVAL_BORDER, width - hci.EVAL_BORDER, args.stride)

@@ -174,7 +174,7 @@ def _run(args) -> int:
     import numpy as np
 
     from epi_orm_keras import cache as cache_lib
-    from epi_orm_keras import runtime
+    from epi_orm_keras import plan
     from epi_orm_keras.model import build_model
     from epi_orm_keras.sampling import TRAIN_STREAM, PatchDataset
     from epi_orm_keras.run_folder import read_log
@@ -209,7 +209,7 @@ def _run(args) -> int:
     # Size the run: time training steps of the same network on real batches.
     loaded = cache_lib.load_cache(cache_path, model_cfg.input_y_order, cache_lib.fingerprint(data))
     train_sources = loaded.train
-    probe = build_model(model_cfg, dtype=runtime.dtype_policy_name(cfg.precision))
+    probe = build_model(model_cfg, dtype=plan.dtype_policy_name(cfg.precision))
     compile_model(probe, cfg.lr)
     batches = PatchDataset(train_sources, cfg.batch_size, args.probe_steps + 3, cfg.seed + 1, 0,
                            TRAIN_STREAM)

@@ -36,12 +36,12 @@ def main(argv=None) -> int:
     os.environ.setdefault("KERAS_BACKEND", "tensorflow")
     import numpy as np
 
-    from epi_orm_keras import cache, hci, metrics, runtime
+    from epi_orm_keras import cache, hci, metrics, plan
 
     import keras
 
     # A script's own setting: the models it builds and loads compute in this precision.
-    keras.config.set_dtype_policy(runtime.dtype_policy_name(args.mixed_precision))
+    keras.config.set_dtype_policy(plan.dtype_policy_name(args.mixed_precision))
     from epi_orm_keras.validation import precise_batch_norm, validation_errors, validation_pixels
     from epi_orm_keras.weights import load_model_file
 

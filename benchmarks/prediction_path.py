@@ -38,9 +38,9 @@ def main(argv=None) -> int:
         return error_exit(f"--rows {first} {end}: outside the scene's 0..{lf.shape[0]}")
     import numpy as np
 
-    from epi_orm_keras import runtime
+    from epi_orm_keras import backends, plan
 
-    runtime.select_backend(None)
+    backends.select_backend(None)
     from epi_orm_keras import epi, inference, weights
 
     model = weights.load_model_file(args.weights)
@@ -49,7 +49,7 @@ def main(argv=None) -> int:
     n = ys.size
     rates = {}
     for precision in ("fp32", "bf16"):
-        fast = inference.inference_model(model, dtype=runtime.dtype_policy_name(precision))
+        fast = inference.inference_model(model, dtype=plan.dtype_policy_name(precision))
         inference.predict_maps(fast, stacks, progress=False, region=(0, 2, 0, lf.shape[1]))
         t0 = time.perf_counter()
         inference.predict_maps(fast, stacks, progress=False, region=(first, end, 0, lf.shape[1]))

@@ -81,11 +81,11 @@ def matmul_ceilings(dtype: str, sizes=CEILING_SIZES, repeats: int = 5, warmup: i
 def inference_models(trained, fold: bool) -> dict:
     """``{precision: the network evaluate.py predicts with}`` for fp32 and bf16:
     each built in its own dtype policy, as evaluate.py builds it."""
-    from epi_orm_keras import runtime
+    from epi_orm_keras import plan
     from epi_orm_keras.inference import inference_model
 
     return {precision: inference_model(trained, fold=fold,
-                                       dtype=runtime.dtype_policy_name(precision))
+                                       dtype=plan.dtype_policy_name(precision))
             for precision in ("fp32", "bf16")}
 
 
@@ -221,9 +221,9 @@ def against_naive(line: str, naive_rates: dict) -> str:
 def _train_child(args) -> int:
     """``--train-child``: time training in this process's backend, each
     precision and mode, and print one line each."""
-    from epi_orm_keras import runtime
+    from epi_orm_keras import backends, plan
 
-    runtime.select_backend(args.train_child)
+    backends.select_backend(args.train_child)
     import keras
 
     from epi_orm_keras import cache, epi, sampling, synthetic
@@ -239,7 +239,7 @@ def _train_child(args) -> int:
         for mode in args.modes:
             keras.utils.set_random_seed(0)
             model = build_model(ModelConfig(filters=args.filters),
-                                dtype=runtime.dtype_policy_name(precision))
+                                dtype=plan.dtype_policy_name(precision))
             compile_model(model, 1e-4, jit_compile=TRAIN_MODES[mode])
             px, py, y = sampling.sample_batch([scene], rng, args.train_batch)
             t0 = time.perf_counter()
@@ -272,9 +272,9 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.train_child:
         return _train_child(args)
-    from epi_orm_keras import runtime
+    from epi_orm_keras import backends, plan
 
-    runtime.select_backend(None)
+    backends.select_backend(None)
     import keras
 
     from epi_orm_keras import cache, epi, sampling, synthetic
@@ -330,7 +330,7 @@ def main(argv=None):
     train_rates = {}
     for precision in ("fp32", "bf16"):
         keras.utils.set_random_seed(0)
-        model = build_model(cfg, dtype=runtime.dtype_policy_name(precision))
+        model = build_model(cfg, dtype=plan.dtype_policy_name(precision))
         compile_model(model, 1e-4)
         rate = time_training(model, lambda b: sampling.sample_batch([source], rng, b),
                              args.train_steps, args.train_batch, args.repeats)
@@ -344,7 +344,7 @@ def main(argv=None):
     naive_rates = {}
     for precision in ("fp32", "bf16"):
         keras.utils.set_random_seed(0)
-        model = naive_port(cfg, dtype=runtime.dtype_policy_name(precision))
+        model = naive_port(cfg, dtype=plan.dtype_policy_name(precision))
         compile_model(model, 1e-4)
         naive_rates[precision] = time_training(
             model, lambda b: sampling.sample_batch([source], rng, b), args.train_steps,

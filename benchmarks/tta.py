@@ -127,7 +127,7 @@ def main(argv=None) -> int:
     if args.only and set(args.only) - set(PIXEL_SETS):
         parser.error(f"--only {sorted(set(args.only) - set(PIXEL_SETS))}: not among the pixel "
                      f"sets {list(PIXEL_SETS)}")
-    from epi_orm_keras import formats, lightfield, runtime, weights
+    from epi_orm_keras import backends, formats, lightfield, weights
 
     try:
         data_dir = lightfield.resolve_data_dir(args.data_dir)
@@ -136,7 +136,7 @@ def main(argv=None) -> int:
         parser.error(str(exc))
     if data_dir is None:
         parser.error("no dataset: pass --data-dir or set $EPI_ORM_DATA")
-    runtime.select_backend(None)
+    backends.select_backend(None)
     from epi_orm_keras.inference import inference_model
 
     try:

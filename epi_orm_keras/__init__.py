@@ -65,7 +65,7 @@ class _RegisterOnKerasImport(importlib.abc.MetaPathFinder):
         execute = spec.loader.exec_module
 
         def exec_module(module):
-            from .runtime import _filtered_stderr
+            from .backends import _filtered_stderr
 
             with _filtered_stderr():        # TensorFlow's start-up lines, as the CLIs do
                 execute(module)
@@ -79,7 +79,7 @@ def _after_keras(keras) -> None:
     """Probe TensorFlow's devices with their lines filtered (the CUDA probe
     prints at the first device use, whichever was imported first), then
     register the model classes."""
-    from .runtime import _filtered_stderr
+    from .backends import _filtered_stderr
 
     if keras.backend.backend() == "tensorflow":
         with _filtered_stderr():

@@ -25,7 +25,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from . import epi, formats, lightfield, locks, refocus, runtime, synthetic, teacher
+from . import epi, errors, formats, lightfield, locks, memory, refocus, synthetic, teacher
 from .hci import GT_FILE
 from .config import CacheSettings
 from .errors import one_line
@@ -144,10 +144,10 @@ def _write_locked(path: Path, settings: CacheSettings, real: dict, log, digest: 
                               f"{free / 2**20:,.1f} MiB free (fewer --synthetic, --refocus or "
                               "a smaller --synthetic-size)", str(path))
         try:
-            runtime.check_memory(need, f"the cache {path} (loaded whole for training)",
+            memory.check_memory(need, f"the cache {path} (loaded whole for training)",
                                  "fewer --synthetic or --refocus levels, or a smaller "
                                  "--synthetic-size")
-        except runtime.RuntimeSettingError as exc:
+        except errors.RuntimeSettingError as exc:
             raise CacheError(str(exc)) from None
         count = len(real) + settings.synthetic + len(settings.val_scenes)
         log(f"cache: building {path}: {count} scenes x up to {max(settings.refocus, 1)} "

@@ -117,3 +117,11 @@ def error_exit(problem) -> int:
     text = one_line(problem) if isinstance(problem, BaseException) else problem
     print(f"error: {text}", file=sys.stderr)
     return 2
+
+
+def plain_warnings() -> None:
+    """Show Python warnings as one ``warning: ...`` line (the CLIs' form),
+    without the source line Python prints by default."""
+    import warnings
+
+    warnings.formatwarning = lambda message, *args, **kwargs: f"warning: {message}\n"

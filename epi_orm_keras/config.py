@@ -10,7 +10,7 @@ import dataclasses
 import json
 from pathlib import Path
 
-from . import runtime
+from . import plan
 from .fields import config_problems
 from .hci import EVAL_BORDER, NO_GT_SCENES
 from .errors import EpiOrmError
@@ -247,6 +247,11 @@ class CacheSettings:
         return cls(**values)
 
 
+LEGACY_KEYS = ("precision_reason", "backend_reason")
+"""config.json keys of runs started before the execution plan: read, not kept
+(a run's plan is decided again whenever it resumes)."""
+
+
 class TrainConfigError(EpiOrmError, ValueError):
     """A :class:`TrainConfig` that cannot run here (backend, monitor); names the field."""
 
@@ -282,24 +287,20 @@ class TrainConfig:
     seed: int = _flag(0, "seed of the weights and of the batch stream", min=0, max=MAX_SEED)
     precision: str = _flag("auto", "compute precision: fp32 (the original's), bf16, or auto "
                                    "(bf16 where the CPU or GPU has bf16 matrix units and "
-                                   "bf16 training on the backend learns as fp32 does, "
-                                   "runtime.BF16_TRAINING_EXACT; else fp32)",
-                           choices=runtime.PRECISIONS,
+                                   "bf16 training on the backend learns as fp32 does; else "
+                                   "fp32: plan.training_plan)",
+                           choices=plan.PRECISIONS,
                            flags=("--precision", "--mixed-precision"))
-    precision_reason: str = ""
-    """Why ``precision`` is what it is, when ``auto`` chose it (config.json)."""
-    backend: str | None = _flag(runtime.AUTO, "Keras backend, or auto: KERAS_BACKEND if set, "
+    backend: str | None = _flag(plan.AUTO, "Keras backend, or auto: KERAS_BACKEND if set, "
                                               "else torch with torch.compile where that trains "
                                               "fastest and learns the same, else tensorflow",
-                                choices=(*runtime.BACKENDS, runtime.AUTO), type=str)
-    backend_reason: str = ""
-    """Why ``backend`` is what it is, when ``auto`` chose it (config.json)."""
+                                choices=(*plan.BACKENDS, plan.AUTO), type=str)
     distribute: bool = _flag(False, "all local devices: MirroredStrategy (TF) / DataParallel (JAX)")
     jit_compile: str = _flag("auto", "compile the training step: auto (torch.compile under "
-                                     f"torch when at least {runtime.AUTO_COMPILE_STEPS:,} "
-                                     "steps are left, else Keras' choice: a TensorFlow graph, "
-                                     "PyTorch eager, jax.jit), on (XLA, torch.compile, "
-                                     "jax.jit) or off", choices=runtime.JIT_COMPILE_CHOICES)
+                                     f"torch when at least {plan.AUTO_COMPILE_STEPS:,} "
+                                     "steps are left, XLA under TensorFlow on a GPU, jax.jit; "
+                                     "plan.training_plan), on or off",
+                             choices=plan.JIT_COMPILE_CHOICES)
     checkpoint_every: int = _flag(500, "steps between checkpoints", min=1, max=MAX_STEPS)
     init_weights: str | None = _flag(None, "start from the weights of this preset (epi_orm_hci), "
                                            "preset folder, .keras or Keras-2 .hdf5 file",
@@ -319,6 +320,10 @@ class TrainConfig:
                                    "file's (--bn-batches is then not used)")
     data: CacheSettings = dataclasses.field(default_factory=CacheSettings)
     model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
+    plan: dict | None = None
+    """The :class:`plan.ExecutionPlan` the process runs, as config.json records
+    it (backend, precision, compile and their reasons); None until decided.
+    The fields above hold the choices (``auto``), this what they became."""
 
     def __post_init__(self):
         if isinstance(self.data, dict):
@@ -340,6 +345,17 @@ class TrainConfig:
             raise TrainConfigError("; ".join(problems))
 
     @property
+    def execution(self) -> "plan.ExecutionPlan":
+        """:attr:`plan` as an :class:`plan.ExecutionPlan`.
+
+        Raises:
+            TrainConfigError: no plan decided yet.
+        """
+        if self.plan is None:
+            raise TrainConfigError("TrainConfig.plan is not decided yet (plan.training_plan)")
+        return plan.ExecutionPlan.from_dict(self.plan)
+
+    @property
     def steps(self) -> int:
         return self.total_steps if self.total_steps is not None else self.epochs * self.steps_per_epoch
 
@@ -354,7 +370,8 @@ class TrainConfig:
             ValueError: unknown or invalid fields.
         """
         return cls(**_known_fields(cls, {k: v for k, v in values.items()
-                                            if k not in ("run_id", "study", "study_settings")}))
+                                            if k not in ("run_id", "study", "study_settings")
+                                            and k not in LEGACY_KEYS}))
 
 
 DEFAULT_EVAL_OUT = Path("outputs/eval")
@@ -394,10 +411,10 @@ class EvaluateConfig:
     precision: str = dataclasses.field(default="auto", metadata={
         "help": "compute precision: auto (bf16 where the CPU or GPU computes bf16 natively, "
                 "else fp32; said at start), fp32 (the original's) or bf16",
-        "choices": runtime.PRECISIONS, "flags": ("--precision", "--mixed-precision")})
+        "choices": plan.PRECISIONS, "flags": ("--precision", "--mixed-precision")})
     backend: str | None = dataclasses.field(default=None, metadata={
         "help": "Keras backend (default: KERAS_BACKEND, else tensorflow)",
-        "choices": runtime.BACKENDS, "type": str})
+        "choices": plan.BACKENDS, "type": str})
     tta: bool = dataclasses.field(default=False, metadata={
         "help": "test-time augmentation: the median of the predictions for the 8 "
                 "disparity-preserving symmetries of the light field (mirror, flip, transpose "

@@ -19,3 +19,7 @@ def one_line(exc: BaseException) -> str:
             text = f"{exc.filename}: {text}"
         return text
     return str(exc)
+
+
+class RuntimeSettingError(EpiOrmError, ValueError):
+    """A backend, precision or batch that cannot run in this process or machine."""

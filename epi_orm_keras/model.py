@@ -42,7 +42,7 @@ import keras
 
 from .config import ModelConfig
 from .layers import OrientedRelation
-from .runtime import dtype_policy_scope
+from .plan import dtype_policy_scope
 
 ORM_INIT_STDDEV = 0.05
 """TruncatedNormal stddev of the ORM's (and auxiliary heads') 1x1 convolutions."""

@@ -11,7 +11,7 @@ from pathlib import Path
 import keras
 import numpy as np
 
-from . import epi, map_files, runtime, symmetry
+from . import epi, map_files, memory, plan, symmetry
 from .inference import DEFAULT_BATCH, inference_model, predict_maps
 from .config import MAX_BATCH
 from .lightfield import LightField, check_views, read_light_field
@@ -79,7 +79,7 @@ def predict(model: keras.Model, light_field, tta: bool = False, precision: str =
         light_field: a :class:`~epi_orm_keras.lightfield.LightField`, or an
             HCI scene or capture folder.
         tta: the median of the 8 symmetric copies (8x the time) and a confidence.
-        precision: "auto" (:func:`runtime.resolve_precision`), "fp32" or "bf16".
+        precision: "auto" (:func:`plan.resolve_precision`), "fp32" or "bf16".
         batch_size: model batch.
         progress: say the pixels first, then a bar on a terminal or a line at
             least every minute when redirected.
@@ -98,8 +98,8 @@ def predict(model: keras.Model, light_field, tta: bool = False, precision: str =
             or not 1 <= batch_size <= MAX_BATCH):
         raise ValueError(f"batch_size must be an integer from 1 to {MAX_BATCH:,}, got "
                          f"{batch_size!r}")
-    runtime.check_batch_memory(batch_size, model.model_config.filters, False, "batch_size")
-    chosen, reason = runtime.resolve_precision(precision)
+    memory.check_batch_memory(batch_size, model.model_config.filters, False, "batch_size")
+    chosen, reason = plan.resolve_precision(precision)
     lf = light_field if isinstance(light_field, LightField) else read_light_field(
         Path(light_field), load_gt=False)
     check_views(lf)
@@ -108,7 +108,7 @@ def predict(model: keras.Model, light_field, tta: bool = False, precision: str =
         copies = f" x {len(symmetry.SYMMETRIES)} symmetric copies (8x the time)" if tta else ""
         print(f"predict {lf.name}: {height}x{width} = {height * width:,} pixels{copies}, "
               f"{chosen}", flush=True)
-    fast = _folded(model, runtime.dtype_policy_name(chosen))
+    fast = _folded(model, plan.dtype_policy_name(chosen))
     start = time.perf_counter()
     stacks = epi.stacks_from_light_field(lf, model.model_config.patch)
     disparity, confidence = predict_maps(fast, stacks, batch_size=batch_size, progress=progress,

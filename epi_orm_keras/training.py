@@ -20,15 +20,16 @@ import keras
 import numpy as np
 
 from . import cache as cache_lib
-from . import hci, locks, runtime, teacher
+from . import hci, locks, plan, teacher
 from .config import CacheSettings, ModelConfig, TrainConfig, TrainConfigError
+from .errors import RuntimeSettingError
 from .formats import write_atomic
 from .locks import LockError
 from .model import build_model
 from .optimizer import compile_model, learning_rate_of
 from .callbacks import EpochLine, ProgressPlot, RunCheckpoint, StopOnSignal
 from .run_folder import (LOCK_FILE, RunFolderError, TrainingInterrupted, checkpoints_by_step,
-                         clear_run, learning_rate,
+                         clear_run, learning_rate, newest_step,
                          read_run_config, remove_stale_temps, resume_point, run_contents,
                          run_study, run_study_settings, swap_ema_weights,
                          truncate_log)
@@ -186,7 +187,7 @@ def _check_request(cfg: TrainConfig, resume: bool, overwrite: bool,
     :func:`sources.training_scenes`), once every check that needs no model and
     no cache has passed."""
     running = keras.backend.backend()
-    if cfg.backend not in (None, runtime.AUTO, running):
+    if cfg.backend not in (None, plan.AUTO, running):
         raise TrainConfigError(f"TrainConfig.backend is {cfg.backend!r} but Keras runs on "
                                f"{running!r}; the backend is chosen before Keras is imported "
                                "(KERAS_BACKEND, or train.py --backend)")
@@ -204,8 +205,14 @@ def _check_request(cfg: TrainConfig, resume: bool, overwrite: bool,
     if cfg.monitor not in monitor_choices(val_names):
         raise TrainConfigError(f"TrainConfig.monitor {cfg.monitor!r} is not a validation score of "
                                f"this run; choose from {monitor_choices(val_names)}")
-    cfg = dataclasses.replace(cfg, backend=running)
-    return runtime.with_training_precision(cfg, log), scenes
+    if cfg.plan is None or cfg.execution.backend != running:
+        steps_left = cfg.steps - (newest_step(cfg.run_dir) if resume else 0)
+        chosen = plan.training_plan(cfg.precision, cfg.backend or plan.AUTO, cfg.jit_compile,
+                                    steps_left, cfg.distribute)
+        for line in chosen.lines():
+            log(line)
+        cfg = dataclasses.replace(cfg, plan=chosen.to_dict())
+    return cfg, scenes
 
 
 def _prepare_folder(cfg: TrainConfig, resume: bool, overwrite: bool, hooks: TrainingHooks,
@@ -263,8 +270,8 @@ def _resume_point(cfg: TrainConfig, log):
     """The newest complete checkpoint ``(path, state, model)``, checked
     against ``cfg``, or None when the folder holds no run."""
     run_dir = Path(cfg.run_dir)
-    policy = runtime.dtype_policy_name(cfg.precision)
-    with runtime.distribution_scope(cfg.distribute):
+    policy = plan.dtype_policy_name(cfg.execution.precision)
+    with distribution_scope(cfg.distribute):
         point = resume_point(run_dir, log)
     if point is None:
         return None
@@ -272,7 +279,7 @@ def _resume_point(cfg: TrainConfig, log):
     if model.policy != policy:
         raise TrainConfigError(f"{run_dir}: the run's checkpoints compute in {model.policy}; "
                                f"resume it with the precision it was trained in, not "
-                               f"{cfg.precision}")
+                               f"{cfg.execution.precision}")
     if cfg.steps < state["step"]:
         raise TrainConfigError(f"{run_dir}: the run's checkpoint is at step {state['step']}; "
                                f"--steps {cfg.steps} would train nothing (give more steps)")
@@ -293,12 +300,11 @@ def _load_data(cfg: TrainConfig, scenes: dict, log):
     return data, picks
 
 
-def _jit_compile(cfg: TrainConfig, steps_left: int, log):
-    """:func:`runtime.jit_compile_setting` of ``cfg``, said when it compiles under torch."""
-    setting = runtime.jit_compile_setting(cfg.jit_compile, cfg.backend, steps_left)
-    if setting is True and cfg.backend == "torch":
-        log(f"--jit-compile {cfg.jit_compile}: torch.compile (its first step compiles for "
-            "several minutes)")
+def _jit_compile(cfg: TrainConfig, log) -> bool:
+    """The plan's ``jit_compile``, said when it compiles under torch."""
+    setting = cfg.execution.jit_compile
+    if setting and cfg.execution.backend == "torch":
+        log("torch.compile: its first step compiles for several minutes")
         # Keras' dtype lattice is a pure lru_cache'd function: Dynamo's notice
         # about tracing through it is noise, once per call site.
         warnings.filterwarnings("ignore", message=r"Dynamo detected a call to a "
@@ -306,16 +312,45 @@ def _jit_compile(cfg: TrainConfig, steps_left: int, log):
     return setting
 
 
+def distribution_scope(distribute: bool):
+    """With ``distribute``, MirroredStrategy (TensorFlow) or DataParallel
+    (JAX) over all local devices; else nothing.
+
+    Raises:
+        RuntimeSettingError: ``distribute`` under another backend.
+    """
+    import keras
+
+    if not distribute:
+        return contextlib.nullcontext()
+    backend = keras.backend.backend()
+    if backend == "tensorflow":
+        import tensorflow as tf
+
+        gpus = tf.config.list_logical_devices("GPU")
+        devices = [d.name for d in (gpus or tf.config.list_logical_devices("CPU"))]
+        print(f"distribute: MirroredStrategy over {len(devices)} devices")
+        return tf.distribute.MirroredStrategy(devices=devices).scope()
+    if backend == "jax":
+        distribution = keras.distribution.DataParallel()
+        keras.distribution.set_distribution(distribution)
+        print(f"distribute: DataParallel over {len(distribution.device_mesh.devices.reshape(-1))} "
+              "devices")
+        return contextlib.nullcontext()
+    raise RuntimeSettingError(f"TrainConfig.distribute supports the tensorflow and jax backends, "
+                           f"not {backend}")
+
+
 def _new_model(cfg: TrainConfig, source, hooks: TrainingHooks, log=print):
     """A compiled model (the file's weights when ``source``) and a fresh run state."""
     keras.utils.set_random_seed(cfg.seed)
-    with runtime.distribution_scope(cfg.distribute):
+    with distribution_scope(cfg.distribute):
         model = build_model(cfg.model, batch_norm="frozen" if cfg.freeze_bn else "layer",
-                            dtype=runtime.dtype_policy_name(cfg.precision))
+                            dtype=plan.dtype_policy_name(cfg.execution.precision))
         if source is not None:
             _copy_weights(model, source, cfg.init_weights, log)
         compile_model(model, learning_rate_of(cfg), cfg.ema_momentum, hooks.input_loss,
-                      _jit_compile(cfg, cfg.steps, log))
+                      _jit_compile(cfg, log))
     state = {"step": 0, "epochs_done": 0, "epoch_loss_sum": 0.0, "epoch_loss_count": 0,
              "best": None, "elapsed": 0.0, "run_id": uuid.uuid4().hex[:12]}
     return model, state
@@ -328,14 +363,13 @@ def _resumed_model(cfg: TrainConfig, point, hooks: TrainingHooks, log):
     ckpt, state, model = point
     log(f"resuming from {ckpt.name} (step {state['step']})")
     saved = read_run_config(cfg.run_dir)
-    if saved is not None and saved.backend not in (None, cfg.backend):
+    before = saved and (saved.execution.backend if saved.plan else saved.backend)
+    if before not in (None, plan.AUTO, cfg.execution.backend):
         # A .keras checkpoint (weights and optimizer state) is backend-neutral.
-        log(f"--resume: the run was trained on {saved.backend}; it continues on {cfg.backend}")
+        log(f"--resume: the run was trained on {before}; it continues on "
+            f"{cfg.execution.backend}")
     model.input_loss = hooks.input_loss
-    setting = _jit_compile(cfg, cfg.steps - state["step"], log)
-    # The checkpoint holds the compile of its own process; Keras' "auto" rule
-    # has no public entry point once a model is compiled.
-    model.jit_compile = model._resolve_auto_jit_compile() if setting == "auto" else setting
+    model.jit_compile = _jit_compile(cfg, log)   # the checkpoint holds its own process's
     trained_ema = model.optimizer.ema_momentum if model.optimizer.use_ema else 0.0
     if not math.isclose(trained_ema, cfg.ema_momentum):
         raise TrainConfigError(f"{cfg.run_dir}: the run was made with ema_momentum "

@@ -279,7 +279,7 @@ def test_predict_checks_its_views_and_batch_as_the_cli_does(small_weights):
     import dataclasses
 
     import epi_orm_keras
-    from epi_orm_keras import formats, runtime, synthetic
+    from epi_orm_keras import errors, formats, memory, synthetic
     from epi_orm_keras.config import MAX_BATCH
 
     model = epi_orm_keras.load(small_weights)
@@ -300,9 +300,9 @@ def test_predict_checks_its_views_and_batch_as_the_cli_does(small_weights):
             epi_orm_keras.predict(model, with_views(change), precision="fp32")
     with pytest.raises(ValueError, match=f"from 1 to {MAX_BATCH:,}"):
         epi_orm_keras.predict(model, lf, batch_size=10**9, precision="fp32")
-    per_pixel = runtime.INFERENCE_BYTES_PER_PIXEL * model.model_config.filters / 128
-    if MAX_BATCH * per_pixel > (runtime.available_memory() or 0):
-        with pytest.raises(runtime.RuntimeSettingError, match="batch_size"):
+    per_pixel = memory.INFERENCE_BYTES_PER_PIXEL * model.model_config.filters / 128
+    if MAX_BATCH * per_pixel > (memory.available_memory() or 0):
+        with pytest.raises(errors.RuntimeSettingError, match="batch_size"):
             epi_orm_keras.predict(model, lf, batch_size=MAX_BATCH, precision="fp32")
     as_float = epi_orm_keras.predict(model, with_views(lambda v: v.astype(np.float32)),
                                      precision="fp32")

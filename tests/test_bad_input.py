@@ -121,9 +121,9 @@ def test_decoding_errors_name_the_file(tmp_path):
 # ----------------------------------------------------------------- noise
 
 def test_start_up_noise_is_filtered_and_the_rest_kept(capfd):
-    from epi_orm_keras import runtime
+    from epi_orm_keras import backends
 
-    with runtime._filtered_stderr():
+    with backends._filtered_stderr():
         os.write(2, b"WARNING: All log messages before absl::InitializeLog() is called are "
                     b"written to STDERR\n")
         os.write(2, b"E0000 00:00:1.0 1 cuda_platform.cc:57] failed call to cuInit: INTERNAL\n"
@@ -166,7 +166,7 @@ def test_a_torch_run_saving_a_model_is_quiet(tmp_path):
         pytest.skip("torch is not installed")
     env = {k: v for k, v in os.environ.items() if k not in ("TF_CPP_MIN_LOG_LEVEL",
                                                             "KERAS_BACKEND")}
-    code = ("import sys; from epi_orm_keras import runtime; runtime.select_backend('torch'); "
+    code = ("import sys; from epi_orm_keras import backends; backends.select_backend('torch'); "
             "from epi_orm_keras.config import ModelConfig; "
             "from epi_orm_keras.model import build_model; "
             "build_model(ModelConfig(filters=2)).save(sys.argv[1]); print('saved')")
@@ -218,28 +218,28 @@ def test_evaluate_refuses_a_capture_named_like_the_synthetic_scene(tmp_path, dat
 # ----------------------------------------------------------------- precision
 
 def test_precision_auto_follows_the_matrix_units(monkeypatch):
-    from epi_orm_keras import runtime
+    from epi_orm_keras import backends, errors, plan
 
-    runtime.select_backend(None)
-    monkeypatch.setattr(runtime, "_gpu_bf16", lambda: None)
-    monkeypatch.setattr(runtime, "_cpu_flags", lambda: {"avx2", "amx_bf16", "amx_tile"})
-    assert runtime.resolve_precision("auto") == (
+    backends.select_backend(None)
+    monkeypatch.setattr(plan, "_gpu_bf16", lambda: None)
+    monkeypatch.setattr(plan, "_cpu_flags", lambda: {"avx2", "amx_bf16", "amx_tile"})
+    assert plan.resolve_precision("auto") == (
         "bf16", "auto: the CPU has bf16 matrix units (amx_bf16)")
-    monkeypatch.setattr(runtime, "_cpu_flags", lambda: {"avx2", "avx512f"})
-    precision, reason = runtime.resolve_precision("auto")
+    monkeypatch.setattr(plan, "_cpu_flags", lambda: {"avx2", "avx512f"})
+    precision, reason = plan.resolve_precision("auto")
     assert precision == "fp32" and "no bf16 matrix units" in reason
-    monkeypatch.setattr(runtime, "_gpu_bf16", lambda: "NVIDIA H100")
-    assert runtime.resolve_precision("auto")[0] == "bf16"
-    assert runtime.resolve_precision("fp32") == ("fp32", "as asked")
-    with pytest.raises(runtime.RuntimeSettingError, match="auto is resolved first"):
-        runtime.dtype_policy_name("auto")
+    monkeypatch.setattr(plan, "_gpu_bf16", lambda: "NVIDIA H100")
+    assert plan.resolve_precision("auto")[0] == "bf16"
+    assert plan.resolve_precision("fp32") == ("fp32", "as asked")
+    with pytest.raises(errors.RuntimeSettingError, match="auto is resolved first"):
+        plan.dtype_policy_name("auto")
 
 
 def test_train_py_precision_auto_is_printed_and_recorded(tmp_path, capsys, monkeypatch):
-    """--precision auto: train.py prints the choice and its reason and hands
-    train() a config holding both (config.json is that config)."""
+    """train.py prints the plan, each choice with its reason, and hands train()
+    a config holding it as one record (config.json is that config)."""
+    from epi_orm_keras import plan, training
     from epi_orm_keras.commands import train
-    from epi_orm_keras import runtime, training
 
     seen = {}
 
@@ -247,27 +247,29 @@ def test_train_py_precision_auto_is_printed_and_recorded(tmp_path, capsys, monke
         seen["cfg"] = cfg
         return {"step": 0, "best_badpix": None, "interrupted": False}
 
-    monkeypatch.setattr(runtime, "_gpu_bf16", lambda: None)
-    monkeypatch.setattr(runtime, "_cpu_flags", lambda: set())
+    monkeypatch.setattr(plan, "_gpu_bf16", lambda: None)
+    monkeypatch.setattr(plan, "_cpu_flags", lambda: set())
     monkeypatch.setattr(training, "train", fake_train)
     assert train.main(["--run-dir", str(tmp_path / "run"), "--data-dir", str(tmp_path),
                        "--precision", "auto"]) == 0
     out = capsys.readouterr().out
-    assert "--precision auto: fp32 (auto: no bf16 matrix units" in out
+    assert "--precision: fp32 (auto: no bf16 matrix units" in out
+    assert "--backend: tensorflow (Keras is already imported with it)" in out
+    assert "--jit-compile: off (a TensorFlow graph without XLA on a CPU" in out \
+        or plan._cuda_visible()
     cfg = seen["cfg"]
-    assert cfg.precision == "fp32" and cfg.precision_reason.startswith("auto: no bf16")
-    assert cfg.to_dict()["precision_reason"] == cfg.precision_reason
-    assert "--backend auto: tensorflow (Keras is already imported with it)" in out
-    assert cfg.to_dict()["backend_reason"] == "Keras is already imported with it"
+    assert cfg.precision == "auto" and cfg.execution.precision == "fp32"
+    assert cfg.to_dict()["plan"] == cfg.execution.to_dict()
+    assert cfg.to_dict()["plan"]["reasons"]["backend"] == "Keras is already imported with it"
 
 
 # ----------------------------------------------------------------- one-line refusals
 
 def test_a_backend_that_is_not_installed_is_refused_in_one_line(monkeypatch, capsys, tmp_path):
-    from epi_orm_keras import runtime
+    from epi_orm_keras import backends
     from epi_orm_keras.commands import evaluate, train
 
-    monkeypatch.setitem(runtime.BACKEND_MODULES, "jax", "no_such_module_for_the_test")
+    monkeypatch.setitem(backends.BACKEND_MODULES, "jax", "no_such_module_for_the_test")
     monkeypatch.delenv("KERAS_BACKEND", raising=False)
     assert evaluate.main(["--backend", "jax", "--synthetic", "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err

@@ -7,7 +7,7 @@ import shutil
 import numpy as np
 import pytest
 
-from epi_orm_keras import cache, formats, lightfield, runtime, sources
+from epi_orm_keras import cache, errors, formats, lightfield, memory, sources
 
 
 def _exit_message(capsys, parse, argv):
@@ -44,14 +44,14 @@ def test_evaluate_flags_are_bounded_at_parse_time(capsys, argv, message):
 
 
 def test_memory_estimates_refuse_what_does_not_fit(monkeypatch):
-    monkeypatch.setattr(runtime, "available_memory", lambda: 2 * 2**30)
-    runtime.check_batch_memory(512, 128, False, "--batch-size")          # 1.2 GiB: fits
-    with pytest.raises(runtime.RuntimeSettingError,
+    monkeypatch.setattr(memory, "available_memory", lambda: 2 * 2**30)
+    memory.check_batch_memory(512, 128, False, "--batch-size")          # 1.2 GiB: fits
+    with pytest.raises(errors.RuntimeSettingError,
                        match=r"--batch-size 65536 with 128 filters needs about 152\.6 GiB of "
                              r"memory and 2\.0 GiB is available: lower --batch-size"):
-        runtime.check_batch_memory(65536, 128, False, "--batch-size")
-    with pytest.raises(runtime.RuntimeSettingError, match="--batch-size 512 with 128 filters"):
-        runtime.check_batch_memory(512, 128, True, "--batch-size")
+        memory.check_batch_memory(65536, 128, False, "--batch-size")
+    with pytest.raises(errors.RuntimeSettingError, match="--batch-size 512 with 128 filters"):
+        memory.check_batch_memory(512, 128, True, "--batch-size")
 
 
 def test_cache_size_estimate_matches_the_layout(tiny_data):

@@ -332,7 +332,7 @@ def test_dtype_policy_is_the_models_and_travels_in_its_config():
     """EPIORM(dtype=...) builds every layer in that policy (the output layer
     float32) without touching the global one; get_config carries it; a config
     written before it did (no "dtype") builds in the policy of its scope."""
-    from epi_orm_keras.runtime import dtype_policy_scope
+    from epi_orm_keras.plan import dtype_policy_scope
 
     model = build_model(ModelConfig(filters=4), dtype="mixed_bfloat16")
     assert keras.config.dtype_policy().name == "float32"

@@ -7,8 +7,9 @@ PACKAGE = Path(__file__).resolve().parents[1] / "epi_orm_keras"
 
 LAYERS = (
     ("errors",),                                      # the base of every project error, one line of it
-    ("hci", "runtime", "fields", "layers", "locks", "progress"),  # facts, set-up, field rules
-    ("config", "cli"),                                # every setting and default; the flags
+    ("hci", "plan", "fields", "layers", "locks", "progress",   # facts, the execution plan,
+     "memory"),                                       # field rules, memory checks
+    ("config", "cli", "backends"),                    # settings and defaults; flags; Keras' start
     ("formats",),                                     # PFM, parameters.cfg, atomic writes
     ("lightfield", "metrics", "submission", "presets",  # files, scores, the zip, presets,
      "published", "geometry", "map_files",            # others' maps, depth, map files,

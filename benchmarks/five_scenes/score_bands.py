@@ -25,7 +25,7 @@ TRUTH = "antinous_holdout"
 def score(weights: list, cache_path, pixels: int, seed: int, batch_size: int = 512) -> dict:
     """``{weights: {band: {"badpix_0.07", "mse_x100", "pixels"}, "teacher_mean_badpix_0.07"}}``."""
     import epi_orm_keras
-    from epi_orm_keras import cache, hci, inference, metrics, runtime
+    from epi_orm_keras import cache, hci, inference, metrics, plan
     from epi_orm_keras.validation import source_errors, validation_pixels
 
     results = {}
@@ -34,7 +34,7 @@ def score(weights: list, cache_path, pixels: int, seed: int, batch_size: int = 5
         data = cache.load_cache(cache_path, model.model_config.input_y_order)
         bands = [s for s in data.val if s.name.endswith("_holdout")]
         picks = validation_pixels(bands, pixels, hci.EVAL_BORDER, seed)
-        fast = inference.inference_model(model, dtype=runtime.dtype_policy_name("fp32"))
+        fast = inference.inference_model(model, dtype=plan.dtype_policy_name("fp32"))
         errors = source_errors(fast, picks, batch_size)
         row = {band: {k: v for k, v in metrics.summarise_errors(e).items()
                       if k in ("badpix_0.07", "mse_x100", "pixels")}

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .. import cli, lightfield, runtime
+from .. import cli, lightfield
 from ..cache import build_cache
 from ..cli import error_exit
 from ..config import CacheSettings
@@ -15,7 +15,7 @@ from ..errors import EpiOrmError
 
 def main(argv=None) -> int:
     """``epi-orm-cache build``: flags from :class:`CacheSettings`."""
-    runtime.plain_warnings()
+    cli.plain_warnings()
     parser = argparse.ArgumentParser(prog="epi-orm-cache",
                                      description="Build the offline patch cache.")
     sub = parser.add_subparsers(dest="command", required=True)

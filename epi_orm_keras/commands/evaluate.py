@@ -184,9 +184,9 @@ def main(argv=None, scene_model=None) -> int:
     Returns:
         The exit code: 0, or 2 after a one-line error.
     """
-    from epi_orm_keras import output_folder, runtime
+    from epi_orm_keras import backends, cli, output_folder
 
-    runtime.plain_warnings()
+    cli.plain_warnings()
     args = parse_args(argv)
     paths = list(args.weights) or [Path(BUNDLED_PRESET)]
     if args.from_run is not None:
@@ -206,7 +206,7 @@ def main(argv=None, scene_model=None) -> int:
         out = _output_folder(args)
         inputs = _inputs(args, scene_paths, paths)
         output_folder.check_out(out, inputs)           # refused before Keras starts
-        backend, backend_reason = runtime.select_inference_backend(args.backend)
+        backend, backend_reason = backends.select_inference_backend(args.backend)
     except (EpiOrmError, OSError) as exc:
         return error_exit(exc)
     try:
@@ -317,9 +317,9 @@ def _map_sources(args, generated, scene_paths) -> list:
 def _run(args, paths, sources, generated, scene_paths, out, backend, backend_reason,
          scene_model) -> int:
     """:func:`main` once ``out`` is held."""
-    from epi_orm_keras import evaluation, formats, runtime, symmetry
+    from epi_orm_keras import evaluation, formats, plan, symmetry
 
-    precision, reason = runtime.resolve_precision(args.precision)
+    precision, reason = plan.resolve_precision(args.precision)
     print(f"precision {precision} ({reason}); backend {backend} ({backend_reason})")
     entries = _load_entries(args, paths, out, precision, reason)
     symmetries = symmetry.SYMMETRIES if args.tta else None
@@ -358,17 +358,17 @@ def _load_entries(args, paths, out, precision, reason) -> list:
     Raises:
         WeightsError: a file that cannot be loaded.
     """
-    from epi_orm_keras import inference, presets, runtime, weights
+    from epi_orm_keras import inference, memory, plan, presets, weights
 
     entries = []
     for label, path in zip(weights_labels(paths), paths):
         reports = []
         trained = weights.load_model_file(path, input_y_order=args.input_y_order,
                                           report=reports.append)
-        runtime.check_batch_memory(args.batch_size, trained.model_config.filters, False,
+        memory.check_batch_memory(args.batch_size, trained.model_config.filters, False,
                                    "--batch-size")
         model = inference.inference_model(trained, fold=not args.keep_batch_norm,
-                                          dtype=runtime.dtype_policy_name(precision))
+                                          dtype=plan.dtype_policy_name(precision))
         report = reports[0] if reports else None
         cfg = trained.model_config
         if report is not None:
@@ -390,9 +390,9 @@ def _load_entries(args, paths, out, precision, reason) -> list:
 def _evaluate_scene(args, lf, entries, sources, results, out, symmetries, scene_model) -> None:
     """Predict and score ``lf`` with every entry and score each published
     map of it, appending to ``results``; the figures comparing them."""
-    from epi_orm_keras import evaluation, inference, runtime
+    from epi_orm_keras import evaluation, inference, plan
 
-    policy = runtime.dtype_policy_name(entries[0]["description"]["precision"])
+    policy = plan.dtype_policy_name(entries[0]["description"]["precision"])
     compared = []
     for entry in entries:
         model, changed = entry["model"], None

@@ -66,7 +66,7 @@ def resolve_config(args):
     Raises:
         RunFolderError: the run folder's config.json cannot be read.
     """
-    from epi_orm_keras import cli, lightfield, runtime
+    from epi_orm_keras import cli, lightfield, plan
     from epi_orm_keras.config import CacheSettings, ModelConfig, TrainConfig
     from epi_orm_keras.run_folder import read_run_config
 
@@ -80,24 +80,26 @@ def resolve_config(args):
         base = TrainConfig(data=CacheSettings(data_dir=str(data_dir) if data_dir else None))
     elif "data_dir" in data:
         data["data_dir"] = str(lightfield.given_data_dir(data["data_dir"]))
-    given.setdefault("backend", runtime.AUTO)   # decided again, whatever the run used before
+    given.setdefault("backend", plan.AUTO)   # decided again, whatever the run used before
+    if base.plan is not None and "precision" not in given:
+        given["precision"] = base.execution.precision    # the checkpoints' precision
     return dataclasses.replace(base, **given,
                                data=dataclasses.replace(base.data, **data),
                                model=dataclasses.replace(base.model, **model))
 
 
-def choose_backend(cfg, resume: bool):
-    """``cfg`` with ``--backend auto`` decided (:func:`runtime.auto_training_backend`
-    on the steps this run has left) and said, before Keras is imported."""
-    from epi_orm_keras import runtime
+def choose_plan(cfg, resume: bool):
+    """``cfg`` with its :class:`plan.ExecutionPlan` decided on the steps this
+    run has left (:func:`plan.training_plan`) and said, before Keras is imported."""
+    from epi_orm_keras import plan
     from epi_orm_keras.run_folder import newest_step
 
-    if cfg.backend != runtime.AUTO:
-        return dataclasses.replace(cfg, backend_reason="as asked")
     done = newest_step(cfg.run_dir) if resume else 0
-    backend, reason = runtime.auto_training_backend(cfg.precision, cfg.steps - done)
-    print(f"--backend auto: {backend} ({reason})")
-    return dataclasses.replace(cfg, backend=backend, backend_reason=reason)
+    chosen = plan.training_plan(cfg.precision, cfg.backend, cfg.jit_compile, cfg.steps - done,
+                                cfg.distribute)
+    for line in chosen.lines():
+        print(line)
+    return dataclasses.replace(cfg, plan=chosen.to_dict())
 
 
 def _check_paths(args) -> str | None:
@@ -139,23 +141,22 @@ def main(argv=None, hooks=None, parser=None) -> int:
     Returns:
         The exit code: 0, 2 after a one-line error, 130 when interrupted.
     """
-    from epi_orm_keras import runtime
+    from epi_orm_keras import backends, cli, memory
 
-    runtime.plain_warnings()
+    cli.plain_warnings()
     args = parse_args(argv, parser)           # nothing up to select_backend imports Keras
     problem = _check_paths(args)
     if problem:
         return error_exit(problem)
     try:
-        cfg = choose_backend(resolve_config(args), args.resume)
-        runtime.select_backend(cfg.backend)
+        cfg = choose_plan(resolve_config(args), args.resume)
+        backends.select_backend(cfg.execution.backend)
     except (EpiOrmError, OSError) as exc:
         return error_exit(exc)
     from epi_orm_keras.training import TrainingHooks, train
 
     try:
-        runtime.check_batch_memory(cfg.batch_size, cfg.model.filters, True, "--batch-size")
-        cfg = runtime.with_training_precision(cfg)
+        memory.check_batch_memory(cfg.batch_size, cfg.model.filters, True, "--batch-size")
         result = train(cfg, resume=args.resume, overwrite=args.overwrite,
                        hooks=hooks(args) if hooks else TrainingHooks())
     except (EpiOrmError, OSError) as exc:    # OSError: a full disk, a read-only run folder

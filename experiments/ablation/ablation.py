@@ -68,7 +68,7 @@ LIMITS = {"steps": (1, MAX_STEPS), "filters": (1, 1024), "pixels": (1, 10_000_00
 
 
 def main(argv=None) -> int:
-    from epi_orm_keras import runtime
+    from epi_orm_keras import plan
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=1500)
@@ -76,7 +76,7 @@ def main(argv=None) -> int:
                         help="128 is the paper's network; 16 filters learned too little in 2,000 steps "
                              "to tell the variants apart")
     parser.add_argument("--pixels", type=int, default=8192)
-    parser.add_argument("--precision", choices=runtime.PRECISIONS, default="auto")
+    parser.add_argument("--precision", choices=plan.PRECISIONS, default="auto")
     parser.add_argument("--out", type=Path, default=Path("runs/ablation"))
     parser.add_argument("--data-dir", default=None)
     parser.add_argument("--variants", nargs="+", choices=sorted(VARIANTS), default=list(VARIANTS))
@@ -100,9 +100,9 @@ def main(argv=None) -> int:
     from epi_orm_keras.training import TrainConfig, train
     from epi_orm_keras.weights import load_model_file
 
-    args.precision, reason = runtime.resolve_precision(args.precision)
+    args.precision, reason = plan.resolve_precision(args.precision)
     print(f"precision {args.precision} ({reason})")
-    keras.mixed_precision.set_dtype_policy(runtime.dtype_policy_name(args.precision))
+    keras.mixed_precision.set_dtype_policy(plan.dtype_policy_name(args.precision))
     data_dir = args.data_dir or lightfield.default_data_dir()
     cotton = lightfield.load_scene("cotton", data_dir)
     stacks = epi.stacks_from_light_field(cotton, ModelConfig().patch)
