@@ -167,3 +167,30 @@ def test_a_resume_compiles_as_its_own_plan_says(tmp_path):
     cfg = dataclasses.replace(cfg, plan=on.to_dict())
     model, _ = training._resumed_model(cfg, point, training.TrainingHooks(), print)
     assert model.jit_compile is True
+
+
+@pytest.mark.slow
+def test_a_run_written_before_the_plan_resumes(tiny_run, tmp_path):
+    """config.json of the earlier layout (the resolved precision and backend,
+    each with a reason field) resumes; the new config.json holds the plan."""
+    import json
+    import shutil
+
+    from epi_orm_keras.run_folder import read_run_config
+    from epi_orm_keras.training import train
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run[0], run)
+    saved = json.loads((run / "config.json").read_text())
+    del saved["plan"]
+    saved.update(precision="fp32", precision_reason="auto: no bf16 matrix units",
+                 backend="tensorflow", backend_reason="fp32, where TensorFlow's step is the "
+                 "fastest measured")
+    saved["run_dir"] = str(run)
+    (run / "config.json").write_text(json.dumps(saved))
+    cfg = read_run_config(run)
+    cfg.total_steps = 15
+    result = train(cfg, resume=True, log=lambda *a: None, verbose=0)
+    assert result["step"] == 15
+    again = json.loads((run / "config.json").read_text())
+    assert again["plan"]["precision"] == "fp32" and "precision_reason" not in again
