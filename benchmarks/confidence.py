@@ -62,10 +62,10 @@ def main(argv=None) -> int:
     start = time.perf_counter()
     px, py = epi.cut_patch_pairs(epi.stacks_from_light_field(lf, trained.model_config.patch),
                                  ys, xs)
-    copies = inference.symmetric_predictions(model, px, py, 512, symmetry.SYMMETRIES)
+    copies = inference.predict_patches(model, px, py, 512, symmetry.SYMMETRIES)
     seconds = time.perf_counter() - start
     gt = lf.gt_disp[ys, xs][None]
-    confidence = inference.tta_confidence(copies)[None]
+    confidence = inference.confidence(copies.max(axis=0) - copies.min(axis=0))[None]
     record = {"scene": lf.name, "weights": args.weights, "pixels": int(len(ys)),
               "stride": args.stride, "precision": precision, "precision_reason": reason,
               "seconds": round(seconds, 1), "machine": platform.processor() or platform.machine(),

@@ -5,7 +5,7 @@ on a band of rows of a real scene:
 
 Prints, per precision, the pixels/s of ``inference.predict_maps`` (patches
 cut in a worker thread while the network runs, as evaluate.py predicts) and
-of ``inference.predict_batches`` on patches cut beforehand (what
+of ``inference.predict_patches`` on patches cut beforehand (what
 benchmarks/speed.py times), and the bf16/fp32 ratio of each.
 """
 
@@ -56,7 +56,7 @@ def main(argv=None) -> int:
         path = n / (time.perf_counter() - t0)
         px, py = epi.cut_patch_pairs(stacks, ys.ravel(), xs.ravel())
         t0 = time.perf_counter()
-        inference.predict_batches(fast, px, py, inference.DEFAULT_BATCH)
+        inference.predict_patches(fast, px, py, inference.DEFAULT_BATCH)
         alone = n / (time.perf_counter() - t0)
         rates[precision] = (path, alone)
         print(f"{precision}: evaluate's path {path:,.0f} px/s; network on cut patches "

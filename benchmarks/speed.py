@@ -110,14 +110,14 @@ def model_flops(model) -> float:
 
 
 def time_inference(model, px, py, batch: int, repeats: int) -> float:
-    """Median pixels/s of :func:`inference.predict_batches` over ``repeats`` runs."""
-    from epi_orm_keras.inference import predict_batches
+    """Median pixels/s of :func:`inference.predict_patches` over ``repeats`` runs."""
+    from epi_orm_keras.inference import predict_patches
 
-    predict_batches(model, px[:batch], py[:batch], batch)
+    predict_patches(model, px[:batch], py[:batch], batch)
     rates = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        predict_batches(model, px, py, batch)
+        predict_patches(model, px, py, batch)
         rates.append(px.shape[0] / (time.perf_counter() - t0))
     return float(np.median(rates))
 

@@ -74,12 +74,12 @@ def score(model, sets: dict, batch_size: int) -> dict:
     import numpy as np
 
     from epi_orm_keras import epi, metrics, symmetry
-    from epi_orm_keras.inference import predict_batches
+    from epi_orm_keras.inference import predict_patches
 
     result = {}
     for name, (stacks, labels, ys, xs) in sets.items():
         px, py = epi.cut_patch_pairs(in_model_order(model, stacks), ys, xs)
-        preds = {symmetry.symmetry_name(s): predict_batches(model, px, py, batch_size, (s,))
+        preds = {symmetry.symmetry_name(s): predict_patches(model, px, py, batch_size, (s,))[0]
                  for s in symmetry.SYMMETRIES}
         stack = np.stack(list(preds.values()))
         no_transpose = np.stack([preds[symmetry.symmetry_name(s)] for s in symmetry.SYMMETRIES

@@ -18,7 +18,7 @@ import numpy as np
 from . import epi, hci, map_files, metrics, symmetry, toolkit
 from .formats import write_atomic
 from .lightfield import LightField
-from .inference import DEFAULT_BATCH, predict_maps
+from .inference import DEFAULT_BATCH, confidence as confidence_of, predict_maps
 from .model import config_from_model
 
 def badpix_map(disp: np.ndarray, gt: np.ndarray, centre: np.ndarray,
@@ -62,8 +62,9 @@ def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size
     patch = config_from_model(model).patch
     start = time.perf_counter()
     stacks = epi.stacks_from_light_field(lf, patch)
-    disp, confidence = predict_maps(model, stacks, batch_size=batch_size, progress=progress,
-                                    symmetries=symmetries)
+    disp, spread = predict_maps(model, stacks, batch_size=batch_size, progress=progress,
+                                symmetries=symmetries)
+    confidence = None if spread is None else confidence_of(spread)
     runtime = time.perf_counter() - start + extra_runtime_s
     kinds = ("pfm", *(f for f in formats if f != "pfm"))
     lo, hi = scene_range(lf, disp)

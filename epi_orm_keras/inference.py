@@ -1,7 +1,8 @@
 """Inference: the network to predict with (:func:`inference_model`, BN folded)
-and the one prediction path, of patch pairs (:func:`predict_batches`) or of a
-whole map (:func:`predict_maps`), optionally with test-time symmetries.
-Patches are cut in the model's own view order (``ModelConfig.input_y_order``).
+and the two prediction functions, of patch pairs (:func:`predict_patches`) and
+of a map or a region of one (:func:`predict_maps`), each with or without the
+test-time symmetries. Patches are cut in the model's own view order
+(``ModelConfig.input_y_order``).
 """
 
 from __future__ import annotations
@@ -27,26 +28,18 @@ DEFAULT_BATCH = EvaluateConfig.batch_size
 
 
 CONFIDENCE_SCALE = 0.07
-"""The spread (px) at which :func:`tta_confidence` is 0.5: BadPix's threshold."""
+"""The spread (px) at which :func:`confidence` is 0.5: BadPix's threshold."""
 
 
-def tta_confidence(predictions: np.ndarray) -> np.ndarray:
-    """Per-pixel confidence ``s / (s + max - min)`` of (K, ...) symmetric
-    predictions, ``s`` = :data:`CONFIDENCE_SCALE`: 1 where the copies agree,
-    where their median is accurate (RESULTS.md, "Confidence").
+def confidence(spread: np.ndarray) -> np.ndarray:
+    """Per-pixel confidence ``s / (s + spread)`` of the symmetric copies'
+    spread (max - min), ``s`` = :data:`CONFIDENCE_SCALE`: 1 where the copies
+    agree, where their median is accurate (RESULTS.md, "Confidence").
 
     Returns:
-        float32 of ``predictions.shape[1:]``, in (0, 1].
+        float32 of ``spread.shape``, in (0, 1]; NaN where ``spread`` is.
     """
-    spread = predictions.max(axis=0) - predictions.min(axis=0)
     return (CONFIDENCE_SCALE / (CONFIDENCE_SCALE + spread)).astype(np.float32)
-
-
-def predict_disparity(model: keras.Model, stacks: epi.EPIStacks, batch_size: int = DEFAULT_BATCH,
-                      chunk_size: int | None = None, progress: bool = True,
-                      region=None, symmetries=None) -> np.ndarray:
-    """:func:`predict_maps`' disparity alone (same arguments)."""
-    return predict_maps(model, stacks, batch_size, chunk_size, progress, region, symmetries)[0]
 
 
 def predict_maps(model: keras.Model, stacks: epi.EPIStacks, batch_size: int = DEFAULT_BATCH,
@@ -64,11 +57,12 @@ def predict_maps(model: keras.Model, stacks: epi.EPIStacks, batch_size: int = DE
         chunk_size: pixels per chunk (default ``8 * batch_size``).
         progress: a progress bar on a terminal, an estimate otherwise.
         region: optional (y0, y1, x0, x1); pixels outside stay NaN.
-        symmetries: None, or test-time symmetries (:func:`predict_batches`).
+        symmetries: None, or test-time symmetries (:func:`predict_patches`):
+            each pixel the median of its copies.
 
     Returns:
-        (disparity, confidence): float32 (H, W); confidence
-        (:func:`tta_confidence`) None without symmetries.
+        (disparity, spread): float32 (H, W); spread, the max - min of each
+        pixel's copies (:func:`confidence` of it), None without symmetries.
 
     Raises:
         ValueError: the stacks' view order is not the model's.
@@ -79,7 +73,7 @@ def predict_maps(model: keras.Model, stacks: epi.EPIStacks, batch_size: int = DE
     chunk_size = chunk_size or 8 * batch_size
     height, width = stacks.shape
     out = np.full((height, width), np.nan, dtype=np.float32)
-    confidence = None if symmetries is None else np.full_like(out, np.nan)
+    spread = None if symmetries is None else np.full_like(out, np.nan)
     chunks = list(epi.iter_pixel_chunks((height, width), chunk_size, region))
     total = sum(len(c[0]) for c in chunks)
     bar = keras.utils.Progbar(total) if progress and sys.stdout.isatty() else None
@@ -91,12 +85,12 @@ def predict_maps(model: keras.Model, stacks: epi.EPIStacks, batch_size: int = DE
             px, py = pending.result()
             if i + 1 < len(chunks):
                 pending = pool.submit(epi.cut_patch_pairs, stacks, *chunks[i + 1])
+            preds = predict_patches(model, px, py, batch_size, symmetries)
             if symmetries is None:
-                out[ys, xs] = _predict_padded(model, px, py, batch_size)
+                out[ys, xs] = preds
             else:
-                preds = symmetric_predictions(model, px, py, batch_size, symmetries)
                 out[ys, xs] = np.median(preds, axis=0)
-                confidence[ys, xs] = tta_confidence(preds)
+                spread[ys, xs] = preds.max(axis=0) - preds.min(axis=0)
             done += len(ys)
             now = time.perf_counter()
             if bar is not None:
@@ -107,10 +101,10 @@ def predict_maps(model: keras.Model, stacks: epi.EPIStacks, batch_size: int = DE
                       f"{duration(now - start)}  left ~{duration((total - done) / rate)}",
                       flush=True)
                 last = now
-    return out, confidence
+    return out, spread
 
 
-def predict_batches(model: keras.Model, px: np.ndarray, py: np.ndarray, batch_size: int,
+def predict_patches(model: keras.Model, px: np.ndarray, py: np.ndarray, batch_size: int,
                     symmetries=None) -> np.ndarray:
     """Disparities of patch pairs, ``batch_size`` at a time.
 
@@ -120,26 +114,17 @@ def predict_batches(model: keras.Model, px: np.ndarray, py: np.ndarray, batch_si
         batch_size: model batch; a short last batch is edge-padded to it, so
             that the model is traced once.
         symmetries: None (the original's test), or :data:`symmetry.SYMMETRIES`
-            entries: the median of the copies' predictions (``--tta``; the
-            median, not the mean: RESULTS.md).
+            entries (``--tta``): a prediction per symmetric copy.
 
     Returns:
-        float32 (N,).
+        float32 (N,) without symmetries; (len(symmetries), N) with them, a row
+        per copy (``--tta`` takes their median, not their mean: RESULTS.md).
+
+    Raises:
+        ValueError: an empty symmetry list, or one that is not a SYMMETRIES entry.
     """
     if symmetries is None:
         return _predict_padded(model, px, py, batch_size)
-    preds = symmetric_predictions(model, px, py, batch_size, symmetries)
-    return np.median(preds, axis=0).astype(np.float32)
-
-
-def symmetric_predictions(model: keras.Model, px: np.ndarray, py: np.ndarray, batch_size: int,
-                          symmetries) -> np.ndarray:
-    """float32 (len(symmetries), N): the model's disparity for each symmetric
-    copy (:data:`symmetry.SYMMETRIES` entries) of each pair (:func:`predict_batches`).
-
-    Raises:
-        ValueError: no symmetry, or one that is not a SYMMETRIES entry.
-    """
     symmetries = [tuple(bool(flag) for flag in s) for s in symmetries]
     unknown = [s for s in symmetries if s not in symmetry.SYMMETRIES]
     if not symmetries or unknown:
@@ -160,7 +145,7 @@ def symmetric_predictions(model: keras.Model, px: np.ndarray, py: np.ndarray, ba
 
 def _predict_padded(model: keras.Model, px: np.ndarray, py: np.ndarray,
                     batch_size: int) -> np.ndarray:
-    """:func:`predict_batches` of the pairs as given (``predict_on_batch``:
+    """:func:`predict_patches` of the pairs as given (``predict_on_batch``:
     ``predict`` builds a dataset per call, slower)."""
     out = np.empty(len(px), dtype=np.float32)
     for start in range(0, len(px), batch_size):

@@ -12,7 +12,7 @@ import keras
 import numpy as np
 
 from . import epi, map_files, memory, plan, symmetry
-from .inference import DEFAULT_BATCH, inference_model, predict_maps
+from .inference import DEFAULT_BATCH, confidence, inference_model, predict_maps
 from .config import MAX_BATCH
 from .lightfield import LightField, check_views, read_light_field
 from .model import EPIORM
@@ -111,9 +111,9 @@ def predict(model: keras.Model, light_field, tta: bool = False, precision: str =
     fast = _folded(model, plan.dtype_policy_name(chosen))
     start = time.perf_counter()
     stacks = epi.stacks_from_light_field(lf, model.model_config.patch)
-    disparity, confidence = predict_maps(fast, stacks, batch_size=batch_size, progress=progress,
-                                         symmetries=symmetry.SYMMETRIES if tta else None)
+    disparity, spread = predict_maps(fast, stacks, batch_size=batch_size, progress=progress,
+                                     symmetries=symmetry.SYMMETRIES if tta else None)
     span = ((lf.params.disp_min, lf.params.disp_max)
             if None not in (lf.params.disp_min, lf.params.disp_max) else None)
-    return Prediction(disparity, confidence, time.perf_counter() - start, chosen, reason,
-                      span, lf.name)
+    return Prediction(disparity, None if spread is None else confidence(spread),
+                      time.perf_counter() - start, chosen, reason, span, lf.name)

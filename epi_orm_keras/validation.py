@@ -11,7 +11,7 @@ import numpy as np
 from . import metrics
 from .config import MONITOR, MONITOR_METRIC, VAL_BATCH, val_key
 from .metrics import finite
-from .inference import predict_batches
+from .inference import predict_patches
 from .model import batch_norm_layers
 from .sampling import BN_STREAM, PatchDataset
 
@@ -54,7 +54,7 @@ def source_errors(model: keras.Model, picks, batch_size: int = VAL_BATCH) -> dic
         for start in range(0, ys.size, 8 * batch_size):
             y, x = ys[start:start + 8 * batch_size], xs[start:start + 8 * batch_size]
             px, py = cut_patch_pairs(level.stacks, y, x)
-            parts.append(predict_batches(model, px, py, batch_size) - level.label[y, x])
+            parts.append(predict_patches(model, px, py, batch_size) - level.label[y, x])
         errors[scene.name] = np.concatenate(parts) if parts else np.zeros(0, np.float32)
     return errors
 

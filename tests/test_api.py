@@ -53,10 +53,10 @@ def test_sparsification_refuses_mismatched_or_empty_maps():
 
 
 def test_confidence_is_one_where_copies_agree_and_half_at_the_threshold():
-    from epi_orm_keras.inference import CONFIDENCE_SCALE, tta_confidence
+    from epi_orm_keras.inference import CONFIDENCE_SCALE, confidence
 
     preds = np.array([[0.2, 1.0, -0.5], [0.2, 1.07, 0.5], [0.2, 1.03, 0.0]], np.float32)
-    np.testing.assert_allclose(tta_confidence(preds),
+    np.testing.assert_allclose(confidence(preds.max(axis=0) - preds.min(axis=0)),
                                [1.0, 0.5, CONFIDENCE_SCALE / (CONFIDENCE_SCALE + 1.0)],
                                rtol=1e-5)
 

@@ -45,7 +45,7 @@ def test_bundled_weights_reproduce_cotton(data_dir):
     ys, xs = (a.ravel() for a in np.meshgrid(grid, grid, indexing="ij"))
     px, py = epi.cut_patch_pairs(stacks, ys, xs)
     disp = np.full(lf.shape, np.nan, dtype=np.float32)
-    disp[ys, xs] = inference.predict_batches(model, px, py, batch_size=1024)
+    disp[ys, xs] = inference.predict_patches(model, px, py, batch_size=1024)
     got = metrics.compute_metrics(disp, lf.gt_disp)
     assert got["pixels"] == 97 * 97
     for key in KEYS:
@@ -58,8 +58,8 @@ def test_bundled_weights_reproduce_cotton(data_dir):
     sub = ((ys - hci.EVAL_BORDER) % 20 == 0) & ((xs - hci.EVAL_BORDER) % 20 == 0)
     tta = np.full(lf.shape, np.nan, dtype=np.float32)
     # One batch of all 625 per copy (padding to 1024 would predict 1.6x as many).
-    tta[ys[sub], xs[sub]] = inference.predict_batches(model, px[sub], py[sub], int(sub.sum()),
-                                                       symmetry.SYMMETRIES)
+    tta[ys[sub], xs[sub]] = np.median(inference.predict_patches(
+        model, px[sub], py[sub], int(sub.sum()), symmetry.SYMMETRIES), axis=0)
     got_tta = metrics.compute_metrics(tta, lf.gt_disp)
     single = np.where(np.isfinite(tta), disp, np.nan)
     got_single = metrics.compute_metrics(single, lf.gt_disp)

@@ -192,7 +192,7 @@ def test_cli_boxes_stand_in_compares_two_weights(small_weights, make_tiny_weight
 
 @pytest.mark.slow
 def test_cli_tta_writes_the_symmetry_median(spread_weights, data_dir, tmp_path, capsys):
-    """--tta: the map is predict_disparity over the 8 symmetries (each pixel the
+    """--tta: the map is predict_maps over the 8 symmetries (each pixel the
     median of its 8 symmetric copies' predictions); metrics.json names them."""
     from epi_orm_keras import inference, symmetry
     from epi_orm_keras.weights import load_model_file
@@ -209,10 +209,11 @@ def test_cli_tta_writes_the_symmetry_median(spread_weights, data_dir, tmp_path, 
     got = formats.read_pfm(out / "disp_maps" / "cotton40.pfm")
     model = load_model_file(spread_weights)
     stacks = epi.stacks_from_light_field(lightfield.read_light_field(scene), PatchConfig())
-    want = inference.predict_disparity(model, stacks, progress=False,
-                                        symmetries=symmetry.SYMMETRIES)
+    want, _ = inference.predict_maps(model, stacks, progress=False,
+                                     symmetries=symmetry.SYMMETRIES)
     np.testing.assert_allclose(got, want, atol=1e-5)
-    plain = inference.predict_disparity(model, stacks, progress=False)
+    plain, spread = inference.predict_maps(model, stacks, progress=False)
+    assert spread is None
     assert np.abs(got - plain).mean() > 1e-3                 # 100x the tolerance
     summary = json.loads((out / "metrics.json").read_text())
     assert summary["scenes"][0]["tta"] == [symmetry.symmetry_name(s) for s in symmetry.SYMMETRIES]
@@ -220,8 +221,9 @@ def test_cli_tta_writes_the_symmetry_median(spread_weights, data_dir, tmp_path, 
     confidence = formats.read_pfm(out / "confidence" / "cotton40.pfm")
     ys, xs = np.array([0, 17, 39]), np.array([0, 22, 39])
     px, py = epi.cut_patch_pairs(stacks, ys, xs)
-    copies = inference.symmetric_predictions(model, px, py, 512, symmetry.SYMMETRIES)
-    np.testing.assert_allclose(confidence[ys, xs], inference.tta_confidence(copies), atol=2e-4)
+    copies = inference.predict_patches(model, px, py, 512, symmetry.SYMMETRIES)
+    np.testing.assert_allclose(confidence[ys, xs], inference.confidence(
+        copies.max(axis=0) - copies.min(axis=0)), atol=2e-4)
     curve = summary["scenes"][0]["sparsification"]
     gt = formats.read_pfm(scene / "gt_disp_lowres.pfm")
     want = metrics.sparsification(got, gt, confidence)

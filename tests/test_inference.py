@@ -68,7 +68,7 @@ def test_bf16_inference_model_keeps_weights(small_weights, synthetic_small, fold
     np.testing.assert_allclose(a, b, atol=0.05 * np.abs(a).max() + 1e-3)
 
 
-def test_predict_batches_pads_the_last_batch(small_weights, synthetic_small):
+def test_predict_patches_pads_the_last_batch(small_weights, synthetic_small):
     from epi_orm_keras import inference
     from epi_orm_keras.weights import load_model_file
 
@@ -76,7 +76,7 @@ def test_predict_batches_pads_the_last_batch(small_weights, synthetic_small):
     stacks = epi.stacks_from_light_field(synthetic_small, PatchConfig())
     ys, xs = np.arange(7, 30), np.arange(11, 34)          # 23 pixels: batches 8, 8, 7
     px, py = epi.cut_patch_pairs(stacks, ys, xs)
-    got = inference.predict_batches(model, px, py, batch_size=8)
+    got = inference.predict_patches(model, px, py, batch_size=8)
     want = model.predict([px, py], verbose=0).reshape(-1)
     assert got.shape == (23,) and got.dtype == np.float32
     np.testing.assert_allclose(got, want, atol=1e-5)
@@ -85,8 +85,8 @@ def test_predict_batches_pads_the_last_batch(small_weights, synthetic_small):
 @pytest.mark.slow
 def test_tta_is_the_median_over_the_symmetries_in_either_view_order(spread_weights,
                                                                      synthetic_small):
-    """predict_batches(symmetries=...) against a numpy median of the model's
-    predictions on each symmetric pair; a bottom-first input_y is turned to
+    """predict_patches(symmetries=...): a row per symmetric copy, against the
+    model's predictions on each symmetric pair (their median is --tta's); a bottom-first input_y is turned to
     the training order for the symmetries and back for the model."""
     from epi_orm_keras import inference, symmetry
     from epi_orm_keras.weights import load_model_file
@@ -100,12 +100,13 @@ def test_tta_is_the_median_over_the_symmetries_in_either_view_order(spread_weigh
         return model.predict([x, y], verbose=0).reshape(-1).astype(np.float64)
 
     singles = [plain(*symmetry.apply_symmetry(px, py, s)) for s in symmetry.SYMMETRIES]
-    got = inference.predict_batches(model, px, py, 16, symmetry.SYMMETRIES)
-    np.testing.assert_allclose(got, np.median(singles, axis=0), atol=1e-5)
+    copies = inference.predict_patches(model, px, py, 16, symmetry.SYMMETRIES)
+    np.testing.assert_allclose(copies, singles, atol=1e-5)
+    got = np.median(copies, axis=0)
     assert np.abs(got - np.mean(singles, axis=0)).max() > 1e-4         # not the mean
     assert np.abs(np.subtract(singles[1:], singles[0])).mean() > 1e-3  # 100x the tolerance
-    only = inference.predict_batches(model, px, py, 16, symmetry.SYMMETRIES[:1])
-    np.testing.assert_allclose(only, inference.predict_batches(model, px, py, 16), atol=1e-6)
+    only = inference.predict_patches(model, px, py, 16, symmetry.SYMMETRIES[:1])
+    np.testing.assert_allclose(only[0], inference.predict_patches(model, px, py, 16), atol=1e-6)
 
     bottom = dataclasses.replace(stacks, input_y_order="bottom-first")
     bx, by = epi.cut_patch_pairs(bottom, ys, xs)
@@ -114,12 +115,12 @@ def test_tta_is_the_median_over_the_symmetries_in_either_view_order(spread_weigh
                     (symmetry.apply_symmetry(px, py, s) for s in symmetry.SYMMETRIES)], axis=0)
     bottom_model = type(model).from_config({**model.get_config(), "input_y_order": "bottom-first"})
     bottom_model.set_weights(model.get_weights())
-    got = inference.predict_batches(bottom_model, bx, by, 16, symmetry.SYMMETRIES)
+    got = np.median(inference.predict_patches(bottom_model, bx, by, 16, symmetry.SYMMETRIES), 0)
     np.testing.assert_allclose(got, want, atol=1e-5)
     with pytest.raises(ValueError, match=r"got \[\(True, True\)\]"):
-        inference.predict_batches(model, px, py, 16, [(True, True)])
+        inference.predict_patches(model, px, py, 16, [(True, True)])
     with pytest.raises(ValueError, match="got \\[\\]"):
-        inference.predict_batches(model, px, py, 16, [])
+        inference.predict_patches(model, px, py, 16, [])
 
 
 @pytest.mark.parametrize("aux", [False, True])

@@ -48,7 +48,7 @@ def score_weights(weights: Path, cfg, px, py, gt) -> dict:
     antinous (the pixels every run of ``cfg``'s cache validates on), with their
     BN statistics as saved."""
     from epi_orm_keras import cache, hci, metrics
-    from epi_orm_keras.inference import predict_batches
+    from epi_orm_keras.inference import predict_patches
     from epi_orm_keras.validation import validation_logs, validation_pixels
     from epi_orm_keras.weights import load_model_file
 
@@ -58,7 +58,7 @@ def score_weights(weights: Path, cfg, px, py, gt) -> dict:
     logs = validation_logs(model, validation_pixels(val_sources, cfg.val_pixels, hci.EVAL_BORDER,
                                                     cfg.seed))
     holdout = {k: logs[f"val_antinous_holdout_{k}"] for k in HOLDOUT_KEYS}
-    pred = predict_batches(model, px, py, batch_size=VAL_BATCH)
+    pred = predict_patches(model, px, py, batch_size=VAL_BATCH)
     return {**metrics.summarise_errors(pred - gt), "holdout": holdout, "steps": 0}
 
 
@@ -95,7 +95,7 @@ def main(argv=None) -> int:
     from epi_orm_keras import epi, hci, lightfield, metrics
     from epi_orm_keras.cache import CacheSettings
     from epi_orm_keras.config import ModelConfig
-    from epi_orm_keras.inference import predict_batches
+    from epi_orm_keras.inference import predict_patches
     from epi_orm_keras.run_folder import read_log
     from epi_orm_keras.training import TrainConfig, train
     from epi_orm_keras.weights import load_model_file
@@ -135,7 +135,7 @@ def main(argv=None) -> int:
         train(cfg, resume=True, log=lambda *a: None)
         minutes = (time.perf_counter() - start) / 60
         model = load_model_file(run_dir / "last.keras")
-        pred = predict_batches(model, px, py, batch_size=VAL_BATCH)
+        pred = predict_patches(model, px, py, batch_size=VAL_BATCH)
         last = read_log(run_dir / "log.csv")[-1]
         holdout = {k: float(last[f"val_antinous_holdout_{k}"]) for k in HOLDOUT_KEYS}
         if args.seed:
