@@ -8,6 +8,7 @@ validation and precise BN are :mod:`epi_orm_keras.validation`'s.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import signal
 import time
@@ -19,7 +20,7 @@ from .formats import atomic_path, write_atomic
 from .config import MONITOR
 from .metrics import finite
 from .progress import PROGRESS_EVERY_S, duration
-from .run_folder import (TrainingInterrupted, learning_rate, model_bytes, read_log,
+from .run_folder import (RunState, TrainingInterrupted, learning_rate, model_bytes, read_log,
                          save_checkpoint, save_model_atomic)
 
 DIVERGENCE_FACTOR = 10.0
@@ -64,12 +65,11 @@ class RunCheckpoint(keras.callbacks.Callback):
 
     Args:
         run_dir: the run folder.
-        state: the run state (``step``, ``epochs_done``, ``best``, ``elapsed``,
-            ``run_id``, ``epoch_loss_sum``, ``epoch_loss_count``), updated in place.
+        state: the run's :class:`run_folder.RunState`, updated in place.
         checkpoint_every: steps between mid-epoch checkpoints.
     """
 
-    def __init__(self, run_dir: Path, state: dict, checkpoint_every: int, log=print,
+    def __init__(self, run_dir: Path, state: RunState, checkpoint_every: int, log=print,
                  monitor: str = MONITOR, ema: bool = False):
         super().__init__()
         self.run_dir, self.state, self.every, self.log = Path(run_dir), state, checkpoint_every, log
@@ -79,35 +79,35 @@ class RunCheckpoint(keras.callbacks.Callback):
         self.diverged = False
 
     def on_train_begin(self, logs=None):
-        self._started = time.perf_counter() - self.state["elapsed"]
+        self._started = time.perf_counter() - self.state.elapsed
 
     def on_epoch_begin(self, epoch, logs=None):
-        self._segment_start = self.state["step"]
+        self._segment_start = self.state.step
         self._epoch = epoch
 
     def _running_loss(self, logs) -> tuple[float, int]:
         """(sum, count) of the batch losses of the current epoch so far."""
-        seen = self.state["step"] - self._segment_start
+        seen = self.state.step - self._segment_start
         mean = float(logs.get("loss", 0.0)) if logs else 0.0
-        return (self.state["epoch_loss_sum"] + mean * seen,
-                self.state["epoch_loss_count"] + seen)
+        return (self.state.epoch_loss_sum + mean * seen,
+                self.state.epoch_loss_count + seen)
 
     def _diverged(self, loss) -> bool:
         """Stop the run (no save) when ``loss`` is far above the run's lowest epoch loss."""
-        lowest = self.state.get("lowest_loss")
+        lowest = self.state.lowest_loss
         if self.diverged:
             return True
         if lowest is None or loss <= DIVERGENCE_FACTOR * lowest:
             return False
         self.diverged = True
-        self.log(f"step {self.state['step']}: loss {loss:.4g} is over {DIVERGENCE_FACTOR:g}x the "
+        self.log(f"step {self.state.step}: loss {loss:.4g} is over {DIVERGENCE_FACTOR:g}x the "
                  f"run's lowest epoch loss ({lowest:.4g}): diverged; stopping without saving "
                  "(lower --lr and --resume from the last checkpoint)")
         self.model.stop_training = True
         return True
 
     def on_train_batch_end(self, batch, logs=None):
-        self.state["step"] += 1
+        self.state.step += 1
         if not finite((logs or {}).get("loss")):
             return
         last_of_epoch = batch + 1 == self.params.get("steps")
@@ -115,7 +115,7 @@ class RunCheckpoint(keras.callbacks.Callback):
             total, count = self._running_loss(logs)
             if not self._diverged(total / max(count, 1)):
                 self.save_boundary(logs)
-        elif self.state["step"] % self.every == 0:
+        elif self.state.step % self.every == 0:
             if not self._diverged(float(logs["loss"])):
                 self.save(logs)
 
@@ -123,21 +123,22 @@ class RunCheckpoint(keras.callbacks.Callback):
         """Checkpoint the epoch's last step as a finished epoch before its
         validation (minutes on the full network), so that a stop during that
         work resumes at the next epoch (:class:`StopOnSignal`)."""
-        state = dict(self.state, epochs_done=self._epoch + 1, epoch_loss_sum=0.0,
-                     epoch_loss_count=0, elapsed=time.perf_counter() - self._started,
-                     ema_in_model=False)
+        state = dataclasses.replace(self.state, epochs_done=self._epoch + 1, epoch_loss_sum=0.0,
+                                    epoch_loss_count=0, ema_in_model=False,
+                                    elapsed=time.perf_counter() - self._started)
         save_checkpoint(self.run_dir, self.model, state)
-        self.saved_step = self.state["step"]
+        self.saved_step = self.state.step
 
     def save(self, logs=None) -> None:
         """Checkpoint now (mid-epoch: with the epoch's running loss)."""
-        if self.saved_step == self.state["step"]:
+        if self.saved_step == self.state.step:
             return
         total, count = self._running_loss(logs)
-        state = dict(self.state, epoch_loss_sum=total, epoch_loss_count=count,
-                     elapsed=time.perf_counter() - self._started, ema_in_model=False)
+        state = dataclasses.replace(self.state, epoch_loss_sum=total, epoch_loss_count=count,
+                                    elapsed=time.perf_counter() - self._started,
+                                    ema_in_model=False)
         save_checkpoint(self.run_dir, self.model, state)
-        self.saved_step = self.state["step"]
+        self.saved_step = self.state.step
 
     def on_epoch_end(self, epoch, logs=None):
         logs = logs if logs is not None else {}
@@ -147,24 +148,26 @@ class RunCheckpoint(keras.callbacks.Callback):
         total, count = self._running_loss(logs)
         if self._diverged(total / max(count, 1)):
             return
-        lowest = min(total / max(count, 1), self.state.get("lowest_loss") or math.inf)
-        self.state.update(epochs_done=epoch + 1, epoch_loss_sum=0.0, epoch_loss_count=0,
-                          elapsed=time.perf_counter() - self._started, lowest_loss=lowest)
-        logs.update(loss=total / max(count, 1), step=self.state["step"],
-                    seconds=round(self.state["elapsed"], 1), lr=learning_rate(self.model))
+        lowest = min(total / max(count, 1), self.state.lowest_loss or math.inf)
+        self.state.epochs_done, self.state.epoch_loss_sum, self.state.epoch_loss_count = \
+            epoch + 1, 0.0, 0
+        self.state.elapsed = time.perf_counter() - self._started
+        self.state.lowest_loss = lowest
+        logs.update(loss=total / max(count, 1), step=self.state.step,
+                    seconds=round(self.state.elapsed, 1), lr=learning_rate(self.model))
         score = logs.get(self.monitor)
         # One serialisation serves best.keras, last.keras and the checkpoint (each
         # save walks every layer: most of an epoch end's time on small models).
         # best.keras is written before the checkpoint that records its score.
         payload = model_bytes(self.model, self.run_dir)
-        if score is not None and (self.state["best"] is None or score < self.state["best"]):
-            self.state["best"] = float(score)
+        if score is not None and (self.state.best is None or score < self.state.best):
+            self.state.best = float(score)
             write_atomic(self.run_dir / "best.keras", payload)
         write_atomic(self.run_dir / "last.keras", payload)
         # SwapEMAWeights runs first: at an epoch end the model holds the average.
-        save_checkpoint(self.run_dir, self.model, dict(self.state, ema_in_model=self.ema),
-                        payload)
-        self.saved_step = self.state["step"]
+        save_checkpoint(self.run_dir, self.model,
+                        dataclasses.replace(self.state, ema_in_model=self.ema), payload)
+        self.saved_step = self.state.step
 
 
 class StopOnSignal(keras.callbacks.Callback):
@@ -185,7 +188,7 @@ class StopOnSignal(keras.callbacks.Callback):
             raise KeyboardInterrupt
         self.received = signum
         if self._epoch_end:
-            step = self.checkpoint.state["step"]
+            step = self.checkpoint.state.step
             self.log(f"\n{signal.Signals(signum).name} during the epoch-end validation: "
                      f"stopping; the checkpoint of step {step} resumes at the next epoch")
             self.on_train_end()
@@ -207,11 +210,11 @@ class StopOnSignal(keras.callbacks.Callback):
     def on_train_batch_end(self, batch, logs=None):
         if self.received is not None:
             self.log(f"\n{signal.Signals(self.received).name} at step "
-                     f"{self.checkpoint.state['step']}: saving a checkpoint")
+                     f"{self.checkpoint.state.step}: saving a checkpoint")
             self.checkpoint.save(logs)
             save_model_atomic(self.model, self.checkpoint.run_dir / "last.keras")
             self.on_train_end()
-            raise TrainingInterrupted(self.checkpoint.state["step"])
+            raise TrainingInterrupted(self.checkpoint.state.step)
         self._epoch_end = batch + 1 == self.params.get("steps")
 
 
@@ -237,13 +240,13 @@ class EpochLine(keras.callbacks.Callback):
     first :attr:`RATE_AFTER` steps of this process its measured rate and the
     time left; a line per epoch. Time left is this process's step rate plus,
     per epoch left, the last epoch end's validation time. Reads
-    ``state["step"]`` after :class:`RunCheckpoint` counts it."""
+    ``state.step`` after :class:`RunCheckpoint` counts it."""
 
     RATE_AFTER = 20
     """Steps after which the rate is measured (the first ones include tracing)."""
 
-    def __init__(self, epochs: int, steps: int, steps_per_epoch: int, monitor: str, state: dict,
-                 log=print, bar: bool = False):
+    def __init__(self, epochs: int, steps: int, steps_per_epoch: int, monitor: str,
+                 state: RunState, log=print, bar: bool = False):
         super().__init__()
         self.epochs, self.steps, self.steps_per_epoch = epochs, steps, steps_per_epoch
         self.monitor, self.state, self.log, self.bar = monitor, state, log, bar
@@ -263,14 +266,14 @@ class EpochLine(keras.callbacks.Callback):
         if self._last_end is not None:       # validation, precise BN and the checkpoint
             self._epoch_end_s = time.perf_counter() - self._last_end
         self._last_end = None
-        self._epoch_first = self.state["step"]
+        self._epoch_first = self.state.step
         if self.bar:
             self.log(f"epoch {epoch + 1}/{self.epochs}")
             size = min(self.steps_per_epoch, self.steps - self._epoch_first)
             self._progbar = keras.utils.Progbar(size, stateful_metrics=["loss"])
 
     def on_train_batch_end(self, batch, logs=None):
-        now, step = time.perf_counter(), self.state["step"]
+        now, step = time.perf_counter(), self.state.step
         if self._last_end is not None:       # the first step of each fit traces
             self._timed_s += now - self._last_end
             self._timed_steps += 1
@@ -295,7 +298,7 @@ class EpochLine(keras.callbacks.Callback):
         logs = logs or {}
         if not finite(logs.get("loss")) or self.monitor not in logs:
             return
-        step = self.state["step"]
+        step = self.state.step
         left = self._left(step)
         self.log(f"epoch {epoch + 1}/{self.epochs}  step {step}/{self.steps}  "
                  f"loss {logs['loss']:.4f}  {self.monitor} {logs[self.monitor]:.2f}"

@@ -13,6 +13,7 @@ read a run folder before they choose the backend.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import re
@@ -64,7 +65,39 @@ def newest_step(run_dir: Path) -> int:
     return int(_CKPT.match(found[-1].name).group(1)) if found else 0
 
 
-def read_checkpoint_state(ckpt: Path) -> dict:
+@dataclasses.dataclass
+class RunState:
+    """A run's progress, saved as every checkpoint's ``state.json``: the steps
+    and epochs done, the current epoch's running loss, the best monitored
+    score, the training seconds, the run's id, its lowest epoch loss, and
+    whether the model holds the EMA average (an epoch-end checkpoint)."""
+
+    step: int = 0
+    epochs_done: int = 0
+    epoch_loss_sum: float = 0.0
+    epoch_loss_count: int = 0
+    best: float | None = None
+    elapsed: float = 0.0
+    run_id: str | None = None
+    lowest_loss: float | None = None
+    ema_in_model: bool = False
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "RunState":
+        """Inverse of :meth:`to_dict`; a key it lacks takes its default.
+
+        Raises:
+            TypeError: an unknown key.
+        """
+        state = cls(**values)
+        state.step = int(state.step)
+        return state
+
+
+def read_checkpoint_state(ckpt: Path) -> RunState:
     """The run state of a checkpoint folder.
 
     Raises:
@@ -76,8 +109,7 @@ def read_checkpoint_state(ckpt: Path) -> dict:
     if not model_file.is_file():
         raise RunFolderError(f"{ckpt.name}: no model.keras")
     try:
-        state = json.loads(state_file.read_text())
-        int(state["step"])
+        state = RunState.from_dict(json.loads(state_file.read_text()))
     except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
         raise RunFolderError(f"{ckpt.name}: unreadable state.json ({exc})") from None
     return state
@@ -140,7 +172,7 @@ def model_bytes(model: keras.Model, folder: Path) -> bytes:
                                  f"({exc.strerror or exc})") from None
 
 
-def save_checkpoint(run_dir: Path, model: keras.Model, state: dict,
+def save_checkpoint(run_dir: Path, model: keras.Model, state: RunState,
                     payload: bytes | None = None, keep: int = KEEP_CHECKPOINTS) -> Path:
     """Write the model (optimizer included) and run state as one checkpoint
     folder, atomically, then prune this run's checkpoints to the newest
@@ -149,8 +181,8 @@ def save_checkpoint(run_dir: Path, model: keras.Model, state: dict,
     Raises:
         OSError: a write failed (naming the checkpoint folder).
     """
-    final = run_dir / f"ckpt-{state['step']:09d}"
-    tmp = run_dir / f".ckpt-{state['step']:09d}.tmp"
+    final = run_dir / f"ckpt-{state.step:09d}"
+    tmp = run_dir / f".ckpt-{state.step:09d}.tmp"
     try:
         if tmp.exists():
             shutil.rmtree(tmp)
@@ -158,7 +190,7 @@ def save_checkpoint(run_dir: Path, model: keras.Model, state: dict,
         with open(tmp / "model.keras", "wb") as handle:
             handle.write(model_bytes(model, run_dir) if payload is None else payload)
             os.fsync(handle.fileno())
-        (tmp / "state.json").write_text(json.dumps(state, indent=2))
+        (tmp / "state.json").write_text(json.dumps(state.to_dict(), indent=2))
         if final.exists():
             shutil.rmtree(final)
         os.replace(tmp, final)
@@ -172,7 +204,7 @@ def save_checkpoint(run_dir: Path, model: keras.Model, state: dict,
             other = read_checkpoint_state(ckpt)
         except RunFolderError:
             continue                     # damaged: kept for the user to inspect
-        if other.get("run_id") == state.get("run_id") and other["step"] <= state["step"]:
+        if other.run_id == state.run_id and other.step <= state.step:
             own.append(ckpt)
     for old in own[:-keep]:
         shutil.rmtree(old, ignore_errors=True)
@@ -193,8 +225,8 @@ def resume_point(run_dir: Path, log):
     for ckpt in reversed(checkpoints_by_step(run_dir)):
         try:
             state = read_checkpoint_state(ckpt)
-            if run_id is not None and state.get("run_id", run_id) != run_id:
-                raise RunFolderError(f"{ckpt.name}: belongs to run {state.get('run_id')}, "
+            if run_id is not None and state.run_id not in (None, run_id):
+                raise RunFolderError(f"{ckpt.name}: belongs to run {state.run_id}, "
                                      f"not this folder's run {run_id}")
             model = keras.saving.load_model(ckpt / "model.keras", safe_mode=True)
         except Exception as exc:  # a damaged .keras raises zipfile, JSON or Keras errors alike
@@ -203,7 +235,7 @@ def resume_point(run_dir: Path, log):
             log(f"--resume: skipping {problems[-1]}")
             continue
         if problems:
-            log(f"--resume: falling back to {ckpt.name} (step {state['step']})")
+            log(f"--resume: falling back to {ckpt.name} (step {state.step})")
         return ckpt, state, model
     if run_contents(run_dir):
         listed = "; ".join(problems) or "no checkpoint"

@@ -28,11 +28,10 @@ from .locks import LockError
 from .model import build_model
 from .optimizer import compile_model, learning_rate_of
 from .callbacks import EpochLine, ProgressPlot, RunCheckpoint, StopOnSignal
-from .run_folder import (LOCK_FILE, RunFolderError, TrainingInterrupted, checkpoints_by_step,
-                         clear_run, learning_rate, newest_step,
+from .run_folder import (LOCK_FILE, RunFolderError, RunState, TrainingInterrupted,
+                         checkpoints_by_step, clear_run, learning_rate, newest_step,
                          read_run_config, remove_stale_temps, resume_point, run_contents,
-                         run_study, run_study_settings, swap_ema_weights,
-                         truncate_log)
+                         run_study, run_study_settings, swap_ema_weights, truncate_log)
 from .sampling import TRAIN_STREAM, PatchDataset
 from .sources import SourceKind, source_names, training_scenes
 from .validation import HCIValidation, PreciseBatchNorm, monitor_choices, validation_pixels
@@ -171,11 +170,11 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
             if resume:
                 log(f"--resume: {run_dir} holds no run yet, starting fresh")
             model, state = _new_model(cfg, source, hooks, log)
-        config = {"run_id": state["run_id"], **({"study": hooks.name} if hooks.name else {}),
+        config = {"run_id": state.run_id, **({"study": hooks.name} if hooks.name else {}),
                   **({"study_settings": hooks.settings} if hooks.settings else {}),
                   **cfg.to_dict()}
         write_atomic(run_dir / "config.json", json.dumps(config, indent=2).encode())
-        truncate_log(run_dir / "log.csv", state["epochs_done"])
+        truncate_log(run_dir / "log.csv", state.epochs_done)
         bar = verbose == 1 or (verbose == "auto" and sys.stdout.isatty())
         checkpoint, ours = _callbacks(cfg, state, data, log, bar)
         return _fit(cfg, model, state, data, checkpoint, ours + list(callbacks), hooks)
@@ -280,8 +279,8 @@ def _resume_point(cfg: TrainConfig, log):
         raise TrainConfigError(f"{run_dir}: the run's checkpoints compute in {model.policy}; "
                                f"resume it with the precision it was trained in, not "
                                f"{cfg.execution.precision}")
-    if cfg.steps < state["step"]:
-        raise TrainConfigError(f"{run_dir}: the run's checkpoint is at step {state['step']}; "
+    if cfg.steps < state.step:
+        raise TrainConfigError(f"{run_dir}: the run's checkpoint is at step {state.step}; "
                                f"--steps {cfg.steps} would train nothing (give more steps)")
     if model.model_config != cfg.model:
         raise TrainConfigError(f"{run_dir}: the checkpoint's model ({model.model_config}) "
@@ -351,8 +350,7 @@ def _new_model(cfg: TrainConfig, source, hooks: TrainingHooks, log=print):
             _copy_weights(model, source, cfg.init_weights, log)
         compile_model(model, learning_rate_of(cfg), cfg.ema_momentum, hooks.input_loss,
                       _jit_compile(cfg, log))
-    state = {"step": 0, "epochs_done": 0, "epoch_loss_sum": 0.0, "epoch_loss_count": 0,
-             "best": None, "elapsed": 0.0, "run_id": uuid.uuid4().hex[:12]}
+    state = RunState(run_id=uuid.uuid4().hex[:12])
     return model, state
 
 
@@ -361,7 +359,7 @@ def _resumed_model(cfg: TrainConfig, point, hooks: TrainingHooks, log):
     the input loss attached again, the EMA average swapped out, and the
     learning rate of ``cfg`` from the resumed step on."""
     ckpt, state, model = point
-    log(f"resuming from {ckpt.name} (step {state['step']})")
+    log(f"resuming from {ckpt.name} (step {state.step})")
     saved = read_run_config(cfg.run_dir)
     before = saved and (saved.execution.backend if saved.plan else saved.backend)
     if before not in (None, plan.AUTO, cfg.execution.backend):
@@ -375,7 +373,7 @@ def _resumed_model(cfg: TrainConfig, point, hooks: TrainingHooks, log):
         raise TrainConfigError(f"{cfg.run_dir}: the run was made with ema_momentum "
                                f"{trained_ema:g}; it resumes with the same --ema-momentum, "
                                f"not {cfg.ema_momentum:g}")
-    if state.get("ema_in_model"):
+    if state.ema_in_model:
         swap_ema_weights(model)   # an epoch-end checkpoint holds the average in the model
     trained_lr = learning_rate(model)
     # A schedule serialises as a dict in the optimizer's config, a constant as a float.
@@ -386,18 +384,18 @@ def _resumed_model(cfg: TrainConfig, point, hooks: TrainingHooks, log):
         model.optimizer.learning_rate = learning_rate_of(cfg)
         if not math.isclose(trained_lr, learning_rate(model), rel_tol=1e-6):
             log(f"learning rate {trained_lr:g} -> {learning_rate(model):g} (cosine schedule) "
-                f"from step {state['step']}")
+                f"from step {state.step}")
     elif scheduled:
         raise TrainConfigError(f"{cfg.run_dir}: the run was made with a learning-rate schedule; "
                                "it resumes with --lr-schedule cosine")
     elif not math.isclose(trained_lr, cfg.lr, rel_tol=1e-6):
         # A step decay by hand: the optimizer's accumulators are kept.
         model.optimizer.learning_rate = cfg.lr
-        log(f"learning rate {trained_lr:g} -> {cfg.lr:g} from step {state['step']}")
+        log(f"learning rate {trained_lr:g} -> {cfg.lr:g} from step {state.step}")
     return model, state
 
 
-def _callbacks(cfg: TrainConfig, state: dict, data, log, bar: bool):
+def _callbacks(cfg: TrainConfig, state: RunState, data, log, bar: bool):
     """This module's callbacks, in the order they must run: the EMA swap
     first (so that BN statistics, validation and the saved files see the
     average), precise BN, validation, the checkpoint, the logs."""
@@ -417,16 +415,16 @@ def _callbacks(cfg: TrainConfig, state: dict, data, log, bar: bool):
     return checkpoint, ours
 
 
-def _fit(cfg: TrainConfig, model, state: dict, data, checkpoint, callbacks,
+def _fit(cfg: TrainConfig, model, state: RunState, data, checkpoint, callbacks,
          hooks: TrainingHooks) -> dict:
     """``model.fit`` over the run's remaining steps (:func:`epoch_segments`)."""
     cache, _ = data
     history, interrupted = [], False
     try:
-        for first_epoch, epochs, steps in epoch_segments(state["step"], cfg.steps,
+        for first_epoch, epochs, steps in epoch_segments(state.step, cfg.steps,
                                                          cfg.steps_per_epoch):
             batches = PatchDataset(cache.train, cfg.batch_size, epochs * steps, cfg.seed,
-                                   state["step"], TRAIN_STREAM, transform=hooks.transform)
+                                   state.step, TRAIN_STREAM, transform=hooks.transform)
             fitted = model.fit(batches, epochs=first_epoch + epochs, initial_epoch=first_epoch,
                                steps_per_epoch=steps, shuffle=False, verbose=0,
                                callbacks=callbacks)
@@ -436,5 +434,5 @@ def _fit(cfg: TrainConfig, model, state: dict, data, checkpoint, callbacks,
                 break
     except TrainingInterrupted:
         interrupted = True
-    return {"step": state["step"], "best_badpix": state["best"], "interrupted": interrupted,
-            "run_id": state["run_id"], "history": history}
+    return {"step": state.step, "best_badpix": state.best, "interrupted": interrupted,
+            "run_id": state.run_id, "history": history}

@@ -150,12 +150,12 @@ def test_a_resume_compiles_as_its_own_plan_says(tmp_path):
     from epi_orm_keras.config import ModelConfig, TrainConfig
     from epi_orm_keras.model import build_model
     from epi_orm_keras.optimizer import compile_model
-    from epi_orm_keras.run_folder import resume_point, save_checkpoint
+    from epi_orm_keras.run_folder import RunState, resume_point, save_checkpoint
 
     small = ModelConfig(filters=2)
     model = build_model(small)
     compile_model(model, 1e-4, jit_compile=True)
-    save_checkpoint(tmp_path, model, {"step": 10, "run_id": "r"})
+    save_checkpoint(tmp_path, model, RunState(step=10, run_id="r"))
     off = plan.training_plan("fp32", "tensorflow", "off", 10)
     cfg = TrainConfig(run_dir=str(tmp_path), total_steps=20, backend="tensorflow",
                       model=small, plan=off.to_dict())

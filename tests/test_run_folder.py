@@ -58,7 +58,7 @@ def test_missing_state_file_is_skipped(finished_run):
     (run / "ckpt-000000010" / "state.json").unlink()
     lines = []
     ckpt, state, _ = resume_point(run, lines.append)
-    assert ckpt.name == "ckpt-000000005" and state["step"] == 5
+    assert ckpt.name == "ckpt-000000005" and state.step == 5
     assert lines == ["--resume: skipping ckpt-000000010: no state.json",
                      "--resume: falling back to ckpt-000000005 (step 5)"]
 

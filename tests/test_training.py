@@ -15,6 +15,7 @@ import pytest
 
 from epi_orm_keras import cache
 from epi_orm_keras.config import ModelConfig
+from epi_orm_keras.run_folder import read_checkpoint_state
 
 ROOT = Path(__file__).resolve().parents[1]
 HERE = Path(__file__).resolve().parent
@@ -91,7 +92,8 @@ def test_small_model_learns_and_user_callbacks_see_validation(tmp_path, tiny_dat
     assert float(rows[-1]["val_mae"]) == pytest.approx(after)
     saved = json.loads((run / "config.json").read_text())
     assert saved["lr"] == 1e-3 and saved["model"]["filters"] == 16
-    assert saved["backend"] == keras.backend.backend()
+    assert saved["plan"]["backend"] == keras.backend.backend()     # the choice was auto
+    assert saved["plan"]["reasons"]["backend"] == "Keras is already imported with it"
     best = keras.saving.load_model(run / "best.keras")
     assert type(best).__name__ == "EPIORM" and best.model_config == model_cfg
     assert validation_logs(best, picks)["val_badpix_0.07"] == pytest.approx(result["best_badpix"])
@@ -176,8 +178,8 @@ def test_sigkill_mid_epoch_and_resume_equals_an_uninterrupted_run(tmp_path):
     rows = read_log(run / "log.csv")
     assert [int(r["epoch"]) for r in rows] == [0, 1, 2]
     assert [int(r["step"]) for r in rows] == [20, 40, 60]
-    state = json.loads((max(run.glob("ckpt-*")) / "state.json").read_text())
-    assert state["step"] == 60 and state["epochs_done"] == 3
+    state = read_checkpoint_state(max(run.glob("ckpt-*")))
+    assert state.step == 60 and state.epochs_done == 3
 
     _, err = reference.communicate(timeout=300)
     assert reference.returncode == 0, err[-2000:]
@@ -218,9 +220,9 @@ def test_sigint_stops_with_a_checkpoint_at_that_step(tmp_path, capsys):
     assert "SIGINT at step" in capsys.readouterr().out
     steps = sorted(int(p.name.split("-")[1]) for p in run.glob("ckpt-*"))
     assert steps and 20 < steps[-1] < 60
-    state = json.loads((run / f"ckpt-{steps[-1]:09d}" / "state.json").read_text())
-    assert state["step"] == steps[-1] and state["epochs_done"] == 1
-    assert 0 < state["epoch_loss_count"] == steps[-1] - 20
+    state = read_checkpoint_state(run / f"ckpt-{steps[-1]:09d}")
+    assert state.step == steps[-1] and state.epochs_done == 1
+    assert 0 < state.epoch_loss_count == steps[-1] - 20
     assert (run / "last.keras").is_file()
 
 
@@ -281,8 +283,8 @@ def test_freeze_bn_keeps_the_file_statistics_and_resumes(tiny_run, tmp_path, tin
           resume=True, log=lambda *a: None, verbose=0)
     for name in ("ckpt-000000005", "ckpt-000000010"):
         model = keras.saving.load_model(run / name / "model.keras")
-        state = json.loads((run / name / "state.json").read_text())
-        assert state["step"] == int(name[-2:])
+        state = read_checkpoint_state(run / name)
+        assert state.step == int(name[-2:])
         for layer in batch_norm_layers(model):
             assert not layer.trainable
             for got, want in zip(layer.weights, bn_before[layer.name]):
@@ -290,7 +292,7 @@ def test_freeze_bn_keeps_the_file_statistics_and_resumes(tiny_run, tmp_path, tin
         moved = np.abs(np.asarray(model.get_layer("S3_c21").kernel)
                        - np.asarray(source.get_layer("S3_c21").kernel)).max()
         assert moved > 1e-5, name
-        assert model.optimizer.iterations.numpy() == state["step"]
+        assert model.optimizer.iterations.numpy() == state.step
     # RMSprop holds one accumulator per trainable variable: none for BN's scale and offset.
     assert len(source.optimizer.variables) - len(model.optimizer.variables) == 2 * len(bn_before)
     assert json.loads((run / "config.json").read_text())["freeze_bn"] is True
@@ -436,8 +438,8 @@ def test_weight_averaging_saves_the_average_and_resumes_exactly(tmp_path, tiny_c
         np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-6)
     # The average is not the raw weights (RMSprop at 1e-3 moves each by ~3e-3 a step).
     assert max(float(np.abs(a - w).max()) for a, w in zip(average, Raw.steps[4])) > 1e-3
-    state = json.loads((run / "ckpt-000000005" / "state.json").read_text())
-    assert state["ema_in_model"] is True
+    state = read_checkpoint_state(run / "ckpt-000000005")
+    assert state.ema_in_model is True
 
     resumed = tmp_path / "resumed"
     shutil.copytree(run, resumed)
@@ -514,8 +516,8 @@ def test_sigint_during_the_epoch_end_work_stops_at_once_and_resumes(tmp_path):
     assert proc.returncode == 130, proc.stderr.read()[-2000:]
     assert "at" in answered and answered["at"] - sent < 10, "not answered within 10 s"
     assert "interrupted: --resume continues it" in stdout
-    state = json.loads(boundary.read_text())
-    assert state["step"] == 20 and state["epochs_done"] == 1 and state["epoch_loss_count"] == 0
+    state = read_checkpoint_state(boundary.parent)
+    assert state.step == 20 and state.epochs_done == 1 and state.epoch_loss_count == 0
     cmd = _train_cmd(run, "--resume", "--bn-batches", "2")
     cmd[cmd.index("--steps") + 1] = "40"
     done = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=300)
@@ -600,15 +602,16 @@ def test_progress_counts_this_process_and_the_epoch_ends(monkeypatch):
     here) plus the last epoch end's time per epoch left; redirected, a line
     a minute; on a terminal the rate line starts a line of its own."""
     from epi_orm_keras import callbacks
+    from epi_orm_keras.run_folder import RunState
 
     clock = [0.0]
     monkeypatch.setattr(callbacks.time, "perf_counter", lambda: clock[0])
     for bar in (False, True):
-        lines, state = [], {"step": 1000}
+        lines, state = [], RunState(step=1000)
         line = callbacks.EpochLine(10, 2000, 200, "val_badpix_0.07", state, lines.append, bar=bar)
         line.on_epoch_begin(5)
         for _ in range(60):                   # 60 steps at 0.5 s each
-            state["step"] += 1
+            state.step += 1
             clock[0] += 0.5
             line.on_train_batch_end(0, {"loss": 0.5})
         rate = [t for t in lines if "steps/s" in t]
@@ -618,7 +621,7 @@ def test_progress_counts_this_process_and_the_epoch_ends(monkeypatch):
         assert "979 steps left: about 8m10s" in rate[0]
         assert (lines[0] == "epoch 6/10") == bar
         for _ in range(140):
-            state["step"] += 1
+            state.step += 1
             clock[0] += 0.5
             line.on_train_batch_end(0, {"loss": 0.5})
         minute = [t for t in lines if t.startswith("step ")]   # 60 s after the rate line
@@ -628,7 +631,7 @@ def test_progress_counts_this_process_and_the_epoch_ends(monkeypatch):
         line.on_epoch_begin(6)
         # 800 steps at 2/s plus 4 epoch ends of 30 s
         assert lines[-1 - bar].endswith("left ~6m40s") and "epoch 6/10  step 1200/2000" in lines[-1 - bar]
-        state["step"] += 1
+        state.step += 1
         clock[0] += 0.5
         line.on_train_batch_end(0, {"loss": 0.5})
         assert line._left(1201) == pytest.approx(799 / 2 + 4 * 30)

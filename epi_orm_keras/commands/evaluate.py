@@ -19,7 +19,6 @@ the table has a row per weights file beside the paper's row.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import sys
 from pathlib import Path
