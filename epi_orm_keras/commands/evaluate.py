@@ -20,6 +20,7 @@ the table has a row per weights file beside the paper's row.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -325,7 +326,7 @@ def _run(args, paths, sources, generated, scene_paths, out, backend, backend_rea
     if symmetries:
         print(f"--tta: each pixel the median over {len(symmetries)} symmetric copies of its "
               "patches; their spread gives confidence/<scene>.pfm")
-    described = [e["description"] for e in entries] + [
+    described = [e.description for e in entries] + [
         {"label": source.label, "path": str(source.path), "source": "published maps",
          "format": "submission" if source.submission else "maps"} for source in sources]
     results = []
@@ -344,15 +345,27 @@ def _run(args, paths, sources, generated, scene_paths, out, backend, backend_rea
         table += f"\n\n{regions}" if regions else ""
         formats.write_atomic(out / "table.txt", (table + "\n").encode())
     if args.submission is not None:
-        _write_submission(args, entries[0]["out"], results)
+        _write_submission(args, entries[0].out, results)
     print(table)
     print(f"outputs in {out}")
     return 0
 
 
+@dataclasses.dataclass(frozen=True)
+class WeightsEntry:
+    """One ``--weights`` file of an evaluation: its label, the model to
+    predict with (folded), the trained model, its output folder and its
+    description (metrics.json's ``weights`` record)."""
+
+    label: str
+    model: object
+    trained: object
+    out: Path
+    description: dict
+
+
 def _load_entries(args, paths, out, precision, reason) -> list:
-    """One entry per weights file: its label, model to predict with, trained
-    model, output folder and description.
+    """A :class:`WeightsEntry` per weights file.
 
     Raises:
         WeightsError: a file that cannot be loaded.
@@ -376,13 +389,11 @@ def _load_entries(args, paths, out, precision, reason) -> list:
         print(f"{label}: {presets.describe(path)}; input_y view order {cfg.input_y_order} "
               f"({source})")
         target = out / label if len(paths) > 1 else out
-        entries.append({"label": label, "model": model, "trained": trained, "out": target,
-                        "description": {
-                            "label": label, "path": str(path), "source": presets.describe(path),
-                            "out": str(target),
-                            "input_y_order": cfg.input_y_order, "input_y_order_source": source,
-                            "format": "keras2" if report is not None else "keras3",
-                            "precision": precision, "precision_reason": reason}})
+        entries.append(WeightsEntry(label, model, trained, target, {
+            "label": label, "path": str(path), "source": presets.describe(path),
+            "out": str(target), "input_y_order": cfg.input_y_order,
+            "input_y_order_source": source, "format": "keras2" if report is not None else "keras3",
+            "precision": precision, "precision_reason": reason}))
     return entries
 
 
@@ -391,31 +402,31 @@ def _evaluate_scene(args, lf, entries, sources, results, out, symmetries, scene_
     map of it, appending to ``results``; the figures comparing them."""
     from epi_orm_keras import evaluation, inference, plan
 
-    policy = plan.dtype_policy_name(entries[0]["description"]["precision"])
+    policy = plan.dtype_policy_name(entries[0].description["precision"])
     compared = []
     for entry in entries:
-        model, changed = entry["model"], None
+        model, changed = entry.model, None
         if scene_model is not None:
-            student, changed = scene_model(entry["trained"], lf, args.batch_size, policy)
+            student, changed = scene_model(entry.trained, lf, args.batch_size, policy)
             if student is not None:
                 model = inference.inference_model(student, fold=not args.keep_batch_norm)
         result = evaluation.evaluate_light_field(
-            model, lf, entry["out"], args.batch_size, progress=not args.no_progress,
+            model, lf, entry.out, args.batch_size, progress=not args.no_progress,
             symmetries=symmetries, extra_runtime_s=changed["seconds"] if changed else 0.0,
-            title=entry["label"], formats=args.formats)
+            title=entry.label, formats=args.formats)
         # A study's figures are rows of their own, never the paper comparison.
-        result["weights"] = entry["label"] + (changed["label"] if changed else "")
+        result["weights"] = entry.label + (changed["label"] if changed else "")
         if changed:
             result["study"] = changed
         results.append(result)
         _say_outside(result)
-        _export(args, lf, result["disparity"], entry["out"])
+        _export(args, lf, result["disparity"], entry.out)
         compared.append((result["weights"], result.pop("disparity"), result))
         result.pop("confidence")
         if len(entries) > 1:
             own = [r for r in results if r["weights"] == result["weights"]]
-            evaluation.write_metrics(own, entry["out"] / "metrics.json",
-                                     weights=[entry["description"]])
+            evaluation.write_metrics(own, entry.out / "metrics.json",
+                                     weights=[entry.description])
     for source in sources:
         disp = source.read(lf.name, lf.shape)
         result = {"scene": lf.name, "weights": source.label, "published": str(source.path),
