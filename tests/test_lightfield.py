@@ -182,10 +182,13 @@ def test_cross_view_order():
     assert views[:9] == [(4, c) for c in range(9)] and views[9:] == [(r, 4) for r in range(9)]
 
 
-def test_a_capture_grid_is_read_around_its_own_centre(tmp_path):
+def test_a_capture_grid_is_read_around_its_own_centre(tmp_path, small_weights):
     """An 11x11 capture is read as its 9x9 centre (centre view 06_06), the
-    same views as that crop saved alone; 7x7 and even grids are refused."""
+    same views as that crop saved alone, and predicts the same map; 7x7 and
+    even grids are refused."""
     import imageio.v3 as iio
+
+    import epi_orm_keras
 
     rng = np.random.default_rng(0)
     big, crop = tmp_path / "big", tmp_path / "crop"
@@ -202,6 +205,10 @@ def test_a_capture_grid_is_read_around_its_own_centre(tmp_path):
     assert sorted(a.views) == sorted(b.views)
     for key in a.views:
         np.testing.assert_array_equal(a.views[key], b.views[key])
+    model = epi_orm_keras.load(small_weights)
+    maps = [epi_orm_keras.predict(model, folder, precision="fp32", progress=False).disparity
+            for folder in (big, crop)]
+    np.testing.assert_array_equal(*maps)
     small = tmp_path / "small"
     small.mkdir()
     for r in range(1, 8):
