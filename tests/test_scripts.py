@@ -173,3 +173,22 @@ def test_ablation_refuses_a_flag_out_of_range(capsys):
     with pytest.raises(SystemExit):
         ablation.main(["--steps", "0"])
     assert "--steps must be in 1.." in capsys.readouterr().err
+
+
+def test_keep_checkpoint_keeps_the_newest_weights_and_replaces_the_last(tiny_run, tmp_path,
+                                                                         capsys):
+    import epi_orm_keras
+    from benchmarks.five_scenes import keep_checkpoint
+    from epi_orm_keras.run_folder import resume_point
+
+    out = tmp_path / "kept" / "checkpoint"
+    for _ in range(2):                       # the second call replaces the first folder
+        assert keep_checkpoint.main(["--run-dir", str(tiny_run[0]), "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.parent.iterdir()) == ["checkpoint"]
+    meta = json.loads((out / "metadata.json").read_text())
+    assert meta["steps_done"] == 10 and meta["keeps"].endswith("at step 10")
+    _, _, trained = resume_point(tiny_run[0], print)
+    kept = epi_orm_keras.load(out)
+    for a, b in zip(kept.get_weights(), trained.get_weights()):
+        np.testing.assert_array_equal(a, b)
+    assert "kept step 10" in capsys.readouterr().out
