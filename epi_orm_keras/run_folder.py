@@ -148,17 +148,6 @@ def remove_stale_temps(run_dir: Path) -> None:
             tmp.unlink(missing_ok=True)
 
 
-def run_id_of_folder(run_dir: Path) -> str | None:
-    saved = run_dir / "config.json"
-    if not saved.is_file():
-        return None
-    try:
-        return json.loads(saved.read_text()).get("run_id")
-    except (ValueError, AttributeError, UnicodeDecodeError) as exc:
-        raise RunFolderError(f"{saved}: unreadable run config ({exc}); pass --overwrite to "
-                             "start a new run in this folder") from None
-
-
 def model_bytes(model: keras.Model, folder: Path) -> bytes:
     """``model`` as ``.keras`` bytes (with the optimizer state), saved through ``folder``."""
     import tempfile
@@ -220,7 +209,8 @@ def resume_point(run_dir: Path, log):
     """
     import keras
 
-    run_id = run_id_of_folder(run_dir)
+    record = read_run_record(run_dir)
+    run_id = record.run_id if record else None
     problems = []
     for ckpt in reversed(checkpoints_by_step(run_dir)):
         try:
@@ -283,38 +273,48 @@ def truncate_log(path: Path, epochs_done: int) -> None:
     write_atomic(path, ("\n".join(lines) + "\n").encode())
 
 
-def run_study(run_dir) -> str:
-    """The ``study`` a run folder's config.json names ("" for the paper's recipe)."""
-    saved = Path(run_dir) / "config.json"
-    try:
-        return str(json.loads(saved.read_text()).get("study", "")) if saved.is_file() else ""
-    except (ValueError, AttributeError, UnicodeDecodeError):
-        return ""
+@dataclasses.dataclass(frozen=True)
+class RunRecord:
+    """A run folder's ``config.json``: the :class:`TrainConfig` it was last
+    started with, the run's id, and the study that made it ("" and {} for
+    the paper's recipe)."""
+
+    config: TrainConfig
+    run_id: str | None = None
+    study: str = ""
+    study_settings: dict = dataclasses.field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {"run_id": self.run_id, **({"study": self.study} if self.study else {}),
+                **({"study_settings": self.study_settings} if self.study_settings else {}),
+                **self.config.to_dict()}
 
 
-def run_study_settings(run_dir) -> dict:
-    """The ``study_settings`` a run folder's config.json holds ({} for none)."""
-    saved = Path(run_dir) / "config.json"
-    try:
-        found = json.loads(saved.read_text()).get("study_settings", {}) if saved.is_file() else {}
-    except (ValueError, AttributeError, UnicodeDecodeError):
-        return {}
-    return found if isinstance(found, dict) else {}
-
-
-def read_run_config(run_dir) -> TrainConfig | None:
-    """The :class:`TrainConfig` a run folder was last started with (None: no config.json).
+def read_run_record(run_dir) -> RunRecord | None:
+    """The :class:`RunRecord` of a run folder (None: no config.json).
 
     Raises:
+        TrainConfigError: a setting of config.json is invalid (named).
         RunFolderError: config.json unreadable or from an incompatible version.
     """
     saved = Path(run_dir) / "config.json"
     if not saved.is_file():
         return None
     try:
-        return TrainConfig.from_dict(json.loads(saved.read_text()))
+        values = json.loads(saved.read_text())
+        settings = values.get("study_settings") or {}
+        if not isinstance(settings, dict):
+            raise TypeError(f"study_settings is a {type(settings).__name__}, not a mapping")
+        return RunRecord(TrainConfig.from_dict(values), values.get("run_id"),
+                         str(values.get("study") or ""), settings)
     except TrainConfigError as exc:
         raise TrainConfigError(f"{saved}: {exc}") from None
     except (ValueError, TypeError, AttributeError, UnicodeDecodeError) as exc:
         raise RunFolderError(f"{saved}: not a run config of this version ({exc}); pass "
                              "--overwrite to start a new run in this folder") from None
+
+
+def read_run_config(run_dir) -> TrainConfig | None:
+    """:func:`read_run_record`'s config (None: no config.json); same Raises."""
+    record = read_run_record(run_dir)
+    return None if record is None else record.config

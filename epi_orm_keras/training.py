@@ -30,8 +30,8 @@ from .optimizer import compile_model, learning_rate_of
 from .callbacks import EpochLine, ProgressPlot, RunCheckpoint, StopOnSignal
 from .run_folder import (LOCK_FILE, RunFolderError, RunState, TrainingInterrupted,
                          checkpoints_by_step, clear_run, learning_rate, newest_step,
-                         read_run_config, remove_stale_temps, resume_point, run_contents,
-                         run_study, run_study_settings, swap_ema_weights, truncate_log)
+                         RunRecord, read_run_config, read_run_record, remove_stale_temps,
+                         resume_point, run_contents, swap_ema_weights, truncate_log)
 from .sampling import TRAIN_STREAM, PatchDataset
 from .sources import SourceKind, source_names, training_scenes
 from .validation import HCIValidation, PreciseBatchNorm, monitor_choices, validation_pixels
@@ -170,10 +170,8 @@ def train(cfg: TrainConfig, resume: bool = False, log=print, overwrite: bool = F
             if resume:
                 log(f"--resume: {run_dir} holds no run yet, starting fresh")
             model, state = _new_model(cfg, source, hooks, log)
-        config = {"run_id": state.run_id, **({"study": hooks.name} if hooks.name else {}),
-                  **({"study_settings": hooks.settings} if hooks.settings else {}),
-                  **cfg.to_dict()}
-        write_atomic(run_dir / "config.json", json.dumps(config, indent=2).encode())
+        record = RunRecord(cfg, state.run_id, hooks.name or "", hooks.settings or {})
+        write_atomic(run_dir / "config.json", json.dumps(record.to_dict(), indent=2).encode())
         truncate_log(run_dir / "log.csv", state.epochs_done)
         bar = verbose == 1 or (verbose == "auto" and sys.stdout.isatty())
         checkpoint, ours = _callbacks(cfg, state, data, log, bar)
@@ -237,13 +235,14 @@ def _prepare_folder(cfg: TrainConfig, resume: bool, overwrite: bool, hooks: Trai
 def _check_resume(run_dir: Path, cfg: TrainConfig, hooks: TrainingHooks) -> None:
     """Refuse a resume without config.json, or one that changes the model,
     the data or the study (:func:`train`'s Raises)."""
-    saved = read_run_config(run_dir)
-    if saved is None:
+    record = read_run_record(run_dir)
+    if record is None:
         if checkpoints_by_step(run_dir):
             raise RunFolderError(f"{run_dir}: holds checkpoints but no config.json, so the run's "
                                  "settings are unknown; restore config.json, or pass --overwrite "
                                  "to delete the run and start again")
         return
+    saved = record.config
     changed = [f"model.{f.name}" for f in dataclasses.fields(ModelConfig)
                if getattr(saved.model, f.name) != getattr(cfg.model, f.name)]
     changed += [f"data.{f.name}" for f in dataclasses.fields(CacheSettings)
@@ -252,14 +251,14 @@ def _check_resume(run_dir: Path, cfg: TrainConfig, hooks: TrainingHooks) -> None
         raise TrainConfigError(f"{run_dir}: a resumed run keeps its architecture and training "
                                f"data; these differ from its config.json: {', '.join(changed)} "
                                "(start a new run with --run-dir, or --overwrite)")
-    study = run_study(run_dir)
+    study = record.study
     if study != hooks.name:
         made = f"the study {study!r}" if study else "the paper's recipe (train.py)"
         asked = f"the study {hooks.name!r}" if hooks.name else "train.py"
         raise TrainConfigError(f"{run_dir}: the run was made with {made}; resume it with the "
                                f"same command, not {asked}")
-    settings = run_study_settings(run_dir)
-    if settings != hooks.settings:
+    settings = record.study_settings
+    if settings != (hooks.settings or {}):
         raise TrainConfigError(f"{run_dir}: the run was made with the study settings "
                                f"{json.dumps(settings, sort_keys=True)}; it resumes with the "
                                f"same, not {json.dumps(hooks.settings, sort_keys=True)}")
