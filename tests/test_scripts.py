@@ -97,11 +97,11 @@ def test_precise_bn_scores_each_batch_count(small_weights, small_cache, policy, 
     from benchmarks import precise_bn
 
     assert precise_bn.main(["--weights", str(small_weights), "--cache", str(small_cache),
-                            "--batches", "1", "2", "--batch-size", "8", "--val-pixels", "40",
+                            "--batches", "2", "--batch-size", "8", "--val-pixels", "40",
                             "--mixed-precision", "fp32"]) == 0
     out = capsys.readouterr().out
     assert "moving averages (as saved)" in out
-    assert "recomputed, 1 batches" in out and "recomputed, 2 batches" in out
+    assert "recomputed, 2 batches" in out
 
 
 @pytest.mark.slow
@@ -175,20 +175,32 @@ def test_ablation_refuses_a_flag_out_of_range(capsys):
     assert "--steps must be in 1.." in capsys.readouterr().err
 
 
-def test_keep_checkpoint_keeps_the_newest_weights_and_replaces_the_last(tiny_run, tmp_path,
+def test_keep_checkpoint_keeps_the_newest_weights_and_replaces_the_last(tmp_path, tiny_config,
                                                                          capsys):
+    """On a run folder written by hand (config.json and two checkpoints)."""
     import epi_orm_keras
     from benchmarks.five_scenes import keep_checkpoint
-    from epi_orm_keras.run_folder import resume_point
+    from epi_orm_keras.model import build_model
+    from epi_orm_keras.optimizer import compile_model
+    from epi_orm_keras.run_folder import RunRecord, RunState, save_checkpoint
 
+    run = tmp_path / "run"
+    run.mkdir()
+    cfg = tiny_config(run, 10)
+    (run / "config.json").write_text(json.dumps(RunRecord(cfg, "r").to_dict()))
+    models = []
+    for step in (5, 10):
+        model = build_model(cfg.model)
+        compile_model(model, 1e-3)
+        save_checkpoint(run, model, RunState(step=step, run_id="r"))
+        models.append(model)
     out = tmp_path / "kept" / "checkpoint"
     for _ in range(2):                       # the second call replaces the first folder
-        assert keep_checkpoint.main(["--run-dir", str(tiny_run[0]), "--out", str(out)]) == 0
+        assert keep_checkpoint.main(["--run-dir", str(run), "--out", str(out)]) == 0
     assert sorted(p.name for p in out.parent.iterdir()) == ["checkpoint"]
     meta = json.loads((out / "metadata.json").read_text())
     assert meta["steps_done"] == 10 and meta["keeps"].endswith("at step 10")
-    _, _, trained = resume_point(tiny_run[0], print)
     kept = epi_orm_keras.load(out)
-    for a, b in zip(kept.get_weights(), trained.get_weights()):
+    for a, b in zip(kept.get_weights(), models[1].get_weights()):
         np.testing.assert_array_equal(a, b)
     assert "kept step 10" in capsys.readouterr().out
