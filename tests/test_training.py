@@ -1,6 +1,7 @@
 """Training through model.fit: learning, callbacks, checkpoints, resume, signals."""
 
 import contextlib
+import io
 import json
 import os
 import shutil
@@ -44,6 +45,12 @@ def test_train_config_round_trip_and_flags(tiny_data):
                           ("--batch-size", "128"), ("--bn-batches", "100"),
                           ("--synthetic-size", "512 512"), ("--checkpoint-every", "500")):
         assert flag in help_text and f"(default: {default})" in help_text, flag
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), pytest.raises(SystemExit):   # --help: a screen
+        train_cli.build_parser().parse_args(["--help"])
+    short = out.getvalue()
+    assert len(short.splitlines()) <= 60 and "--checkpoint-every" not in short
+    assert "--steps " in short and "--help-all" in short and "epi-orm-train --run-dir" in short
     args = train_cli.parse_args(["--lr", "2e-4", "--synthetic", "3", "--no-orm", "--filters", "8"])
     resolved = train_cli.resolve_config(args)
     assert resolved.lr == 2e-4 and resolved.data.synthetic == 3 and resolved.epochs == 150
