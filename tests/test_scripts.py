@@ -145,8 +145,9 @@ def test_ablation_trains_and_scores_a_variant(data_dir, tmp_path, monkeypatch, p
     from experiments.ablation import ablation
 
     @dataclasses.dataclass(frozen=True)
-    class Settings(cache.CacheSettings):      # no texture centres
+    class Settings(cache.CacheSettings):      # no texture centres, a small validation scene
         texture_scenes: tuple = ()
+        synthetic_size: tuple = (64, 64)
 
     @dataclasses.dataclass
     class Config(training.TrainConfig):      # small batches
