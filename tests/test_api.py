@@ -343,6 +343,7 @@ def test_prediction_saves_every_format_and_they_read_back(small_weights, tmp_pat
         result.save(tmp_path, formats=("exr",))
 
 
+@pytest.mark.slow
 def test_predict_folds_a_model_once_and_again_after_its_weights_change(small_weights,
                                                                         synthetic_small,
                                                                         monkeypatch):

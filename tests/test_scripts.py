@@ -79,6 +79,7 @@ def test_patches_cuts_what_the_original_loop_cuts(data_dir, capsys):
     assert "232324 interior patch pairs (482x482)" in out and "patches identical: True" in out
 
 
+@pytest.mark.slow
 def test_evaluate_rss_reports_the_evaluation(data_dir, small_weights, tmp_path, capsys):
     from test_evaluate import _cropped_copy
 
@@ -93,6 +94,7 @@ def test_evaluate_rss_reports_the_evaluation(data_dir, small_weights, tmp_path, 
         "cotton40"
 
 
+@pytest.mark.slow
 def test_precise_bn_scores_each_batch_count(small_weights, small_cache, policy, capsys):
     from benchmarks import precise_bn
 
@@ -176,6 +178,7 @@ def test_ablation_refuses_a_flag_out_of_range(capsys):
     assert "--steps must be in 1.." in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_keep_checkpoint_keeps_the_newest_weights_and_replaces_the_last(tmp_path, tiny_config,
                                                                          capsys):
     """On a run folder written by hand (config.json and two checkpoints)."""
