@@ -188,8 +188,7 @@ def _write_cache(target, settings: CacheSettings, real: dict, log, digest: str) 
             lf = lightfield.read_light_field(scene)
             labels = teachers.get(Path(scene))
             if labels is not None:
-                lf = dataclasses.replace(lf, gt_disp=teacher.teacher_label(labels,
-                                                                           settings.label_edge_px))
+                lf = dataclasses.replace(lf, gt_disp=teacher.teacher_label(labels))
             alphas = refocus.refocus_schedule(*lf.disparity_range(), settings.refocus)
             what = labels.provenance if labels is not None else "GT"
             labelled = (f", {what} on {100 * np.isfinite(lf.gt_disp).mean():.1f}% of the pixels"

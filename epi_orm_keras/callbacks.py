@@ -70,10 +70,10 @@ class RunCheckpoint(keras.callbacks.Callback):
     """
 
     def __init__(self, run_dir: Path, state: RunState, checkpoint_every: int, log=print,
-                 monitor: str = MONITOR, ema: bool = False):
+                 monitor: str = MONITOR):
         super().__init__()
         self.run_dir, self.state, self.every, self.log = Path(run_dir), state, checkpoint_every, log
-        self.monitor, self.ema = monitor, ema
+        self.monitor = monitor
         self._segment_start = self._started = None
         self.saved_step = None
         self.diverged = False
@@ -124,7 +124,7 @@ class RunCheckpoint(keras.callbacks.Callback):
         validation (minutes on the full network), so that a stop during that
         work resumes at the next epoch (:class:`StopOnSignal`)."""
         state = dataclasses.replace(self.state, epochs_done=self._epoch + 1, epoch_loss_sum=0.0,
-                                    epoch_loss_count=0, ema_in_model=False,
+                                    epoch_loss_count=0,
                                     elapsed=time.perf_counter() - self._started)
         save_checkpoint(self.run_dir, self.model, state)
         self.saved_step = self.state.step
@@ -135,8 +135,7 @@ class RunCheckpoint(keras.callbacks.Callback):
             return
         total, count = self._running_loss(logs)
         state = dataclasses.replace(self.state, epoch_loss_sum=total, epoch_loss_count=count,
-                                    elapsed=time.perf_counter() - self._started,
-                                    ema_in_model=False)
+                                    elapsed=time.perf_counter() - self._started)
         save_checkpoint(self.run_dir, self.model, state)
         self.saved_step = self.state.step
 
@@ -164,9 +163,7 @@ class RunCheckpoint(keras.callbacks.Callback):
             self.state.best = float(score)
             write_atomic(self.run_dir / "best.keras", payload)
         write_atomic(self.run_dir / "last.keras", payload)
-        # SwapEMAWeights runs first: at an epoch end the model holds the average.
-        save_checkpoint(self.run_dir, self.model,
-                        dataclasses.replace(self.state, ema_in_model=self.ema), payload)
+        save_checkpoint(self.run_dir, self.model, self.state, payload)
         self.saved_step = self.state.step
 
 

@@ -175,7 +175,7 @@ class ModelConfig:
 EXPORTS = ("depth", "pointcloud")
 """What ``evaluate.py --export`` writes beside each disparity map."""
 
-_FINGERPRINT_NEUTRAL_DEFAULTS = ("label_maps", "label_edge_px")
+_FINGERPRINT_NEUTRAL_DEFAULTS = ("label_maps",)
 """Fields left out of :meth:`CacheSettings.to_json` at their defaults."""
 
 
@@ -219,9 +219,6 @@ class CacheSettings:
         "help": "teacher labels: another method's published disparity maps <scene>.pfm (files or "
                 "folders of them) labelling training scenes without GT under --data-dir; a map "
                 "smaller than the views is centred (teacher.py)", "nargs": "*"})
-    label_edge_px: int = dataclasses.field(default=0, metadata={
-        "help": "teacher labels: pixels within this many px of a depth edge of the teacher's "
-                "own map are unlabelled (0 = every pixel it gives)", "min": 0, "max": 32})
     patch_width: int = ModelConfig.patch_width
 
     @property
@@ -239,7 +236,7 @@ class CacheSettings:
     @classmethod
     def from_dict(cls, values: dict) -> "CacheSettings":
         """Inverse of ``dataclasses.asdict`` (JSON lists back to tuples)."""
-        values = _known_fields(cls, values)
+        values = _known_fields(cls, _without_removed(values, cls.__name__))
         for name in ("synthetic_size", "val_scenes", "texture_scenes", "holdout_scenes",
                      "extra_scenes", "label_maps"):
             if name in values:
@@ -250,6 +247,26 @@ class CacheSettings:
 LEGACY_KEYS = ("precision_reason", "backend_reason")
 """config.json keys of runs started before the execution plan: read, not kept
 (a run's plan is decided again whenever it resumes)."""
+
+REMOVED_OPTIONS = {
+    "ema_momentum": "the weight average of --ema-momentum, an option removed after it "
+                    "measured no gain (its code: commit 7c0b4b0)",
+    "label_edge_px": "--label-edge-px, an option removed after it measured no gain (its "
+                     "code: commit 7c0b4b0)",
+}
+"""Fields of earlier versions' config.json that are no longer options: a run
+that left them at 0 (off) reads as if they never were; any other value is
+refused with this reason."""
+
+
+def _without_removed(values: dict, owner: str) -> dict:
+    """``values`` less the :data:`REMOVED_OPTIONS` left off; TrainConfigError
+    naming the option when one was on."""
+    values = dict(values)
+    for name, reason in REMOVED_OPTIONS.items():
+        if values.pop(name, 0):
+            raise TrainConfigError(f"{owner}.{name} is {reason}")
+    return values
 
 
 class TrainConfigError(EpiOrmError, ValueError):
@@ -311,10 +328,6 @@ class TrainConfig:
     monitor: str = _flag(MONITOR, "the validation score that picks best.keras: "
                                             "val_badpix_0.07 (all validation scenes pooled) "
                                             "or val_<scene>_badpix_0.07")
-    ema_momentum: float = _flag(0.0, "weight averaging: the optimizer's exponential moving "
-                                     "average of the weights with this momentum (e.g. 0.999), "
-                                     "validated and saved in place of the raw weights (0 = "
-                                     "off, the original)", min=0.0, max=0.999999)
     freeze_bn: bool = _flag(False, "fine-tuning from --init-weights with every BN layer in "
                                    "inference mode: its statistics, scale and offset stay the "
                                    "file's (--bn-batches is then not used)")
@@ -369,9 +382,9 @@ class TrainConfig:
         Raises:
             ValueError: unknown or invalid fields.
         """
-        return cls(**_known_fields(cls, {k: v for k, v in values.items()
-                                            if k not in ("run_id", "study", "study_settings")
-                                            and k not in LEGACY_KEYS}))
+        values = {k: v for k, v in values.items()
+                  if k not in ("run_id", "study", "study_settings", *LEGACY_KEYS)}
+        return cls(**_known_fields(cls, _without_removed(values, cls.__name__)))
 
 
 DEFAULT_EVAL_OUT = Path("outputs/eval")

@@ -1,5 +1,5 @@
-"""The paper's optimizer (Sec. 4.1: RMSprop, lr 1e-4, MAE) and the options
-beside it: a warm-up and cosine schedule, an EMA of the weights.
+"""The paper's optimizer (Sec. 4.1: RMSprop, lr 1e-4, MAE) and the option
+beside it: a warm-up and cosine schedule.
 """
 
 from __future__ import annotations
@@ -30,15 +30,12 @@ def learning_rate_of(cfg: "TrainConfig"):
     return keras.optimizers.schedules.CosineDecay(cfg.lr, **decay)
 
 
-def compile_model(model: keras.Model, lr, ema_momentum: float = 0.0,
-                  input_loss=None, jit_compile="auto") -> None:
+def compile_model(model: keras.Model, lr, input_loss=None, jit_compile="auto") -> None:
     """RMSprop(``lr``, a float or a schedule) with the MAE, as the original;
-    ``ema_momentum`` > 0 keeps Keras' EMA of the weights; ``input_loss``
-    replaces the MAE (:attr:`model.EPIORM.input_loss`); ``jit_compile`` is
+    ``input_loss`` replaces the MAE (:attr:`model.EPIORM.input_loss`); ``jit_compile`` is
     ``model.compile``'s (True: XLA, ``torch.compile`` or ``jax.jit``)."""
     model.input_loss = input_loss
-    ema = {"use_ema": True, "ema_momentum": ema_momentum} if ema_momentum else {}
-    model.compile(optimizer=keras.optimizers.RMSprop(learning_rate=lr, **ema),
+    model.compile(optimizer=keras.optimizers.RMSprop(learning_rate=lr),
                   loss=None if input_loss is not None else "mae", jit_compile=jit_compile)
     # Create RMSprop's accumulators now: created inside the first traced step,
     # they make TensorFlow trace the training step a second time (seconds per run).

@@ -20,7 +20,7 @@ import re
 import shutil
 from pathlib import Path
 
-from .config import TrainConfig, TrainConfigError
+from .config import REMOVED_OPTIONS, TrainConfig, TrainConfigError
 from .formats import write_atomic
 from .errors import EpiOrmError
 
@@ -69,8 +69,7 @@ def newest_step(run_dir: Path) -> int:
 class RunState:
     """A run's progress, saved as every checkpoint's ``state.json``: the steps
     and epochs done, the current epoch's running loss, the best monitored
-    score, the training seconds, the run's id, its lowest epoch loss, and
-    whether the model holds the EMA average (an epoch-end checkpoint)."""
+    score, the training seconds, the run's id and its lowest epoch loss."""
 
     step: int = 0
     epochs_done: int = 0
@@ -80,7 +79,6 @@ class RunState:
     elapsed: float = 0.0
     run_id: str | None = None
     lowest_loss: float | None = None
-    ema_in_model: bool = False
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -91,7 +89,12 @@ class RunState:
 
         Raises:
             TypeError: an unknown key.
+            RunFolderError: the checkpoint holds an average of the weights
+                (the removed ``--ema-momentum``).
         """
+        values = dict(values)
+        if values.pop("ema_in_model", False):
+            raise RunFolderError(f"this checkpoint holds {REMOVED_OPTIONS['ema_momentum']}")
         state = cls(**values)
         state.step = int(state.step)
         return state
@@ -232,16 +235,6 @@ def resume_point(run_dir: Path, log):
         raise RunFolderError(f"{run_dir}: --resume found no complete checkpoint ({listed}); "
                              "pass --overwrite to delete this run and start again")
     return None
-
-def swap_ema_weights(model: keras.Model) -> None:
-    """Exchange the model's weights with its optimizer's moving average
-    (through ``keras.callbacks.SwapEMAWeights``, which does it at test begin)."""
-    import keras
-
-    swap = keras.callbacks.SwapEMAWeights()
-    swap.set_model(model)
-    swap.on_test_begin()
-
 
 def save_model_atomic(model: keras.Model, path: Path) -> None:
     """``model`` as a ``.keras`` file at ``path``, written atomically."""

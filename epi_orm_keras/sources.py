@@ -81,7 +81,7 @@ def training_scenes(settings: CacheSettings) -> dict:
     scenes = {scene: source_kind(scene) for scene in _additional_scenes(settings)}
     try:
         for scene, labels in teacher.teacher_maps(settings).items():
-            teacher.teacher_label(labels, settings.label_edge_px)    # refused now, not mid-build
+            teacher.teacher_label(labels)    # refused now, not mid-build
             scenes[scene] = SourceKind.PARTIAL
     except teacher.TeacherLabelError as exc:
         raise CacheError(str(exc)) from None

@@ -5,10 +5,9 @@ A teacher map is not ground truth and is named as what it is wherever the
 scene's labels are described (the cache, the training log, a preset's
 metadata). Its pixel (y, x) is the scene's (y + oy, x + ox) with the offset
 centring it (EPINET's 490x490 maps of 512x512 scenes sit at 11 px); scene
-pixels outside it, inside the scene's reflective-area mask
-(:data:`INVALID_AREA_DIR`, the masks EPINET's own training excluded), or
-within ``label_edge_px`` of a jump in the teacher's own map are unlabelled
-(NaN: no patch is centred there).
+pixels outside it or inside the scene's reflective-area mask
+(:data:`INVALID_AREA_DIR`, the masks EPINET's own training excluded) are
+unlabelled (NaN: no patch is centred there).
 """
 
 from __future__ import annotations
@@ -30,11 +29,6 @@ INVALID_AREA_DIR = "additional_invalid_area"
 INVALID_AREA_FILE = "input_Cam040_invalid_ver2.png"
 """An RGBA mask of the centre view; alpha > 0 marks a reflective or
 transparent region whose disparity a teacher cannot know."""
-
-EDGE_JUMP = 0.1
-"""A teacher map's depth edge: a step of more than this (px of disparity)
-between 4-neighbours. Slanted surfaces here change by under 0.05 px per pixel."""
-
 
 class TeacherLabelError(EpiOrmError, ValueError):
     """A teacher map that cannot label a scene; the message names the file."""
@@ -132,32 +126,9 @@ def teacher_maps(settings: CacheSettings) -> dict[Path, TeacherMap]:
     return maps
 
 
-def edge_band(disparity: np.ndarray, radius: int, jump: float = EDGE_JUMP) -> np.ndarray:
-    """bool (H, W): pixels within ``radius`` (Chebyshev) of a step of more than
-    ``jump`` between 4-neighbours of ``disparity``; both sides of a step are edge."""
-    edge = np.zeros(disparity.shape, bool)
-    if radius <= 0:
-        return edge
-    with np.errstate(invalid="ignore"):
-        dy = np.abs(np.diff(disparity, axis=0)) > jump
-        dx = np.abs(np.diff(disparity, axis=1)) > jump
-    edge[1:] |= dy
-    edge[:-1] |= dy
-    edge[:, 1:] |= dx
-    edge[:, :-1] |= dx
-    band = np.zeros_like(edge)
-    height, width = edge.shape
-    padded = np.pad(edge, radius)
-    for oy in range(2 * radius + 1):
-        for ox in range(2 * radius + 1):
-            band |= padded[oy:oy + height, ox:ox + width]
-    return band
-
-
-def teacher_label(teacher: TeacherMap, edge_px: int = 0) -> np.ndarray:
+def teacher_label(teacher: TeacherMap) -> np.ndarray:
     """The scene's float32 (H, W) labels from ``teacher``: the map placed
-    centred, NaN outside it, in the reflective-area mask and within
-    ``edge_px`` of the map's own depth edges.
+    centred, NaN outside it and in the reflective-area mask.
 
     Raises:
         TeacherLabelError: an unreadable map, one larger than the views or not
@@ -178,7 +149,6 @@ def teacher_label(teacher: TeacherMap, edge_px: int = 0) -> np.ndarray:
         raise TeacherLabelError(str(exc)) from None
     if not np.isfinite(values).any():
         raise TeacherLabelError(f"{teacher.path}: no finite disparity")
-    label[edge_band(label, edge_px)] = np.nan
     if teacher.mask is not None:
         try:
             mask = lightfield.read_image(teacher.mask, "invalid-area mask")

@@ -31,7 +31,7 @@ from .callbacks import EpochLine, ProgressPlot, RunCheckpoint, StopOnSignal
 from .run_folder import (LOCK_FILE, RunFolderError, RunState, TrainingInterrupted,
                          checkpoints_by_step, clear_run, learning_rate, newest_step,
                          RunRecord, read_run_config, read_run_record, remove_stale_temps,
-                         resume_point, run_contents, swap_ema_weights, truncate_log)
+                         resume_point, run_contents, truncate_log)
 from .sampling import TRAIN_STREAM, PatchDataset
 from .sources import SourceKind, source_names, training_scenes
 from .validation import HCIValidation, PreciseBatchNorm, monitor_choices, validation_pixels
@@ -347,16 +347,15 @@ def _new_model(cfg: TrainConfig, source, hooks: TrainingHooks, log=print):
                             dtype=plan.dtype_policy_name(cfg.execution.precision))
         if source is not None:
             _copy_weights(model, source, cfg.init_weights, log)
-        compile_model(model, learning_rate_of(cfg), cfg.ema_momentum, hooks.input_loss,
-                      _jit_compile(cfg, log))
+        compile_model(model, learning_rate_of(cfg), hooks.input_loss, _jit_compile(cfg, log))
     state = RunState(run_id=uuid.uuid4().hex[:12])
     return model, state
 
 
 def _resumed_model(cfg: TrainConfig, point, hooks: TrainingHooks, log):
     """The checkpoint's model and state, set up to continue under ``cfg``:
-    the input loss attached again, the EMA average swapped out, and the
-    learning rate of ``cfg`` from the resumed step on."""
+    the input loss attached again and the learning rate of ``cfg`` from the
+    resumed step on."""
     ckpt, state, model = point
     log(f"resuming from {ckpt.name} (step {state.step})")
     saved = read_run_config(cfg.run_dir)
@@ -367,13 +366,6 @@ def _resumed_model(cfg: TrainConfig, point, hooks: TrainingHooks, log):
             f"{cfg.execution.backend}")
     model.input_loss = hooks.input_loss
     model.jit_compile = _jit_compile(cfg, log)   # the checkpoint holds its own process's
-    trained_ema = model.optimizer.ema_momentum if model.optimizer.use_ema else 0.0
-    if not math.isclose(trained_ema, cfg.ema_momentum):
-        raise TrainConfigError(f"{cfg.run_dir}: the run was made with ema_momentum "
-                               f"{trained_ema:g}; it resumes with the same --ema-momentum, "
-                               f"not {cfg.ema_momentum:g}")
-    if state.ema_in_model:
-        swap_ema_weights(model)   # an epoch-end checkpoint holds the average in the model
     trained_lr = learning_rate(model)
     # A schedule serialises as a dict in the optimizer's config, a constant as a float.
     scheduled = isinstance(model.optimizer.get_config()["learning_rate"], dict)
@@ -395,14 +387,12 @@ def _resumed_model(cfg: TrainConfig, point, hooks: TrainingHooks, log):
 
 
 def _callbacks(cfg: TrainConfig, state: RunState, data, log, bar: bool):
-    """This module's callbacks, in the order they must run: the EMA swap
-    first (so that BN statistics, validation and the saved files see the
-    average), precise BN, validation, the checkpoint, the logs."""
+    """This module's callbacks, in the order they must run: precise BN,
+    validation, the checkpoint, the logs."""
     cache, picks = data
     run_dir = Path(cfg.run_dir)
-    checkpoint = RunCheckpoint(run_dir, state, cfg.checkpoint_every, log, cfg.monitor,
-                               ema=bool(cfg.ema_momentum))
-    ours = [keras.callbacks.SwapEMAWeights(swap_on_epoch=True)] if cfg.ema_momentum else []
+    checkpoint = RunCheckpoint(run_dir, state, cfg.checkpoint_every, log, cfg.monitor)
+    ours = []
     if cfg.bn_batches and not cfg.freeze_bn:
         ours.append(PreciseBatchNorm(cache.train, cfg.bn_batches, cfg.batch_size, cfg.seed))
     ours += [HCIValidation(picks, log), checkpoint,

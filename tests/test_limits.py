@@ -24,7 +24,6 @@ def _exit_message(capsys, parse, argv):
     (["--filters", "100000"], "--filters must be <= 1024"),
     (["--synthetic-size", "100000", "100000"], "--synthetic-size must be <= 4096"),
     (["--steps", str(10**20)], "--steps must be <= 1000000000"),
-    (["--ema-momentum", "1"], "--ema-momentum must be <= 0.999999"),
     (["--lr", "500"], "--lr must be <= 100.0"),
 ])
 def test_train_flags_are_bounded_at_parse_time(capsys, argv, message):

@@ -1,7 +1,6 @@
 """Teacher labels (teacher.py): a published map placed, masked and refused as
 the contract says, its provenance in the cache and the fingerprint."""
 
-import dataclasses
 
 import h5py
 import imageio.v3 as iio
@@ -66,18 +65,7 @@ def test_map_is_centred_and_unlabelled_outside(tmp_path):
     assert np.isnan(label[outside]).all()
 
 
-def test_edge_band_by_hand():
-    values = np.zeros((6, 7), np.float32)
-    values[:, 4:] = 1.0                     # a step between columns 3 and 4
-    np.testing.assert_array_equal(teacher.edge_band(values, 0), np.zeros((6, 7), bool))
-    expected = np.zeros((6, 7), bool)
-    expected[:, 2:6] = True                 # columns 3, 4 and one more each side
-    np.testing.assert_array_equal(teacher.edge_band(values, 1), expected)
-    values[:, 4:] = teacher.EDGE_JUMP / 2   # a step below the threshold is no edge
-    assert not teacher.edge_band(values, 3).any()
-
-
-def test_edges_and_reflective_mask_are_unlabelled(tmp_path):
+def test_reflective_mask_is_unlabelled(tmp_path):
     root = _root(tmp_path)
     mask = np.zeros((SIZE, SIZE, 4), np.uint8)
     mask[..., 0] = 255                      # the colour channels mean nothing: alpha marks
@@ -87,13 +75,12 @@ def test_edges_and_reflective_mask_are_unlabelled(tmp_path):
     settings = CacheSettings(data_dir=str(root),
                              label_maps=(str(_map(tmp_path / "m", "foo", _step_map())),))
     (labels,) = teacher.teacher_maps(settings).values()
-    label = teacher.teacher_label(labels, edge_px=2)
+    label = teacher.teacher_label(labels)
     offset = (SIZE - MAP) // 2
-    edge_cols = offset + MAP // 2 + np.arange(-3, 3)          # columns 17..22
     assert np.isnan(label[:8]).all()                           # the mask's rows
-    assert np.isnan(label[8:offset + MAP][:, edge_cols]).all()
-    assert label[20, edge_cols[0] - 1] == 0.5 and label[20, edge_cols[-1] + 1] == -0.5
-    assert np.isfinite(label).sum() == (offset + MAP - 8) * (MAP - 6)
+    np.testing.assert_array_equal(label[8:offset + MAP, offset:offset + MAP],
+                                  _step_map()[8 - offset:])
+    assert np.isfinite(label).sum() == (offset + MAP - 8) * MAP
 
 
 def test_bad_maps_are_refused_naming_the_file(tmp_path):
@@ -139,7 +126,6 @@ def test_fingerprint_follows_the_map_and_the_cache_names_its_labels(tmp_path):
                              synthetic=0, val_scenes=(), texture_scenes=(),
                              holdout_scenes=("foo",), holdout_rows=SIZE // 2, patch_width=9)
     before = sources.fingerprint(settings)
-    assert sources.fingerprint(dataclasses.replace(settings, label_edge_px=1)) != before
     _map(tmp_path / "m", "foo", -_step_map())
     assert sources.fingerprint(settings) != before
     with pytest.warns(UserWarning, match=r"labelled: foo \(teacher labels\)"):

@@ -4,7 +4,6 @@ import contextlib
 import io
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -416,52 +415,23 @@ def test_init_weights_bf16_and_a_nan_loss_stop(tmp_path, tiny_data):
         train(TrainConfig(run_dir=str(tmp_path / "r2"), backend=other))
 
 
-@pytest.mark.slow
-def test_weight_averaging_saves_the_average_and_resumes_exactly(tmp_path, tiny_config):
-    """--ema-momentum: best.keras/last.keras and the validation see the
-    exponential moving average of the raw weights (numpy reference over the
-    weights after every step), and a run resumed from an epoch-end checkpoint
-    (the average in the model) ends with the same weights as the run itself."""
-    import keras
+def test_removed_options_read_off_and_refused_on():
+    """config.json and state.json of a version with the removed options: off
+    they read as if they never were; on they are refused naming the option."""
+    from epi_orm_keras.config import REMOVED_OPTIONS, TrainConfig, TrainConfigError
+    from epi_orm_keras.run_folder import RunFolderError, RunState
 
-    from epi_orm_keras.training import TrainConfigError, train
-
-    momentum = 0.8
-
-    class Raw(keras.callbacks.Callback):
-        steps = []
-
-        def on_train_batch_end(self, batch, logs=None):
-            Raw.steps.append([np.array(v) for v in self.model.trainable_weights])
-
-    run = tmp_path / "run"
-    cfg = tiny_config(run, 10, ema_momentum=momentum, bn_batches=0)
-    train(cfg, log=lambda *a: None, verbose=0, callbacks=[Raw()])
-    average = [w.copy() for w in Raw.steps[0]]
-    for step in Raw.steps[1:5]:
-        average = [momentum * a + (1 - momentum) * w for a, w in zip(average, step)]
-    epoch1 = keras.saving.load_model(run / "ckpt-000000005" / "model.keras")
-    for got, want in zip(epoch1.trainable_weights, average):
-        np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-6)
-    # The average is not the raw weights (RMSprop at 1e-3 moves each by ~3e-3 a step).
-    assert max(float(np.abs(a - w).max()) for a, w in zip(average, Raw.steps[4])) > 1e-3
-    state = read_checkpoint_state(run / "ckpt-000000005")
-    assert state.ema_in_model is True
-
-    resumed = tmp_path / "resumed"
-    shutil.copytree(run, resumed)
-    shutil.rmtree(resumed / "ckpt-000000010")
-    cfg2 = tiny_config(resumed, 10, ema_momentum=momentum, bn_batches=0)
-    train(cfg2, resume=True, log=lambda *a: None, verbose=0)
-    for a, b in zip(keras.saving.load_model(run / "last.keras").weights,
-                    keras.saving.load_model(resumed / "last.keras").weights):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
-    with pytest.raises(TrainConfigError, match="made with ema_momentum 0.8; it resumes with the "
-                                               "same --ema-momentum, not 0"):
-        train(tiny_config(resumed, 15, bn_batches=0), resume=True, log=lambda *a: None,
-              verbose=0)
-    with pytest.raises(TrainConfigError, match=r"ema_momentum must be <= 0.999999, got 1.0"):
-        tiny_config(run, 10, ema_momentum=1.0)
+    values = TrainConfig().to_dict()
+    values["ema_momentum"], values["data"]["label_edge_px"] = 0.0, 0
+    assert TrainConfig.from_dict(values) == TrainConfig()
+    for key, where in (("ema_momentum", values), ("label_edge_px", values["data"])):
+        where[key] = 2
+        with pytest.raises(TrainConfigError, match=f"{key} is " + REMOVED_OPTIONS[key][:20]):
+            TrainConfig.from_dict(values)
+        where[key] = 0
+    assert RunState.from_dict({"step": 3, "ema_in_model": False}) == RunState(step=3)
+    with pytest.raises(RunFolderError, match="the weight average of --ema-momentum"):
+        RunState.from_dict({"step": 3, "ema_in_model": True})
 
 
 @pytest.mark.slow
