@@ -527,9 +527,9 @@ def test_ctrl_c_during_an_evaluation_is_one_line_and_keeps_finished_scenes(small
     import time
 
     scenes = []
-    for name in ("first", "second"):
+    for name, size in (("first", 96), ("second", 384)):     # the second: seconds to predict
         scenes.append(tmp_path / name)
-        _scored_scene(tmp_path / name, size=160, seed=len(scenes))
+        _scored_scene(tmp_path / name, size=size, seed=len(scenes))
     env = dict(os.environ, KERAS_BACKEND="tensorflow", TF_CPP_MIN_LOG_LEVEL="2")
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "epi_orm_keras.commands.evaluate",
@@ -540,7 +540,7 @@ def test_ctrl_c_during_an_evaluation_is_one_line_and_keeps_finished_scenes(small
     deadline = time.time() + 240
     while time.time() < deadline and not (out / "metrics.json").exists():
         time.sleep(0.2)
-    time.sleep(1.0)
+    time.sleep(0.5)
     sent = time.time()
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
