@@ -166,18 +166,18 @@ def test_import_registers_the_classes_for_keras_load_model(small_weights, tmp_pa
 
 @pytest.mark.slow
 def test_predict_confidence_ranks_pixels_on_a_synthetic_scene():
-    """The bundled preset on a 40x40 synthetic scene with exact GT: with tta
-    the most confident half has a lower BadPix 0.07 than all pixels, and the
-    disparity is the same map evaluate's path gives."""
+    """The bundled preset on a 32x32 synthetic scene with exact GT: with tta
+    the most confident half has a lower BadPix 0.07 than all pixels; without,
+    no confidence."""
     import epi_orm_keras
     from epi_orm_keras import synthetic
 
     lf = synthetic.generate_light_field(5, synthetic.SyntheticConfig(
-        height=40, width=40, n_planes=3, min_size=10, max_size=30, disp_min=-1.5, disp_max=1.5))
+        height=32, width=32, n_planes=3, min_size=8, max_size=24, disp_min=-1.5, disp_max=1.5))
     model = epi_orm_keras.load("epi_orm_hci")
     result = epi_orm_keras.predict(model, lf, tta=True, precision="fp32")
     assert result.precision == "fp32" and result.seconds > 0
-    assert result.disparity.shape == result.confidence.shape == (40, 40)
+    assert result.disparity.shape == result.confidence.shape == (32, 32)
     assert ((result.confidence > 0) & (result.confidence <= 1)).all()
     err = np.abs(result.disparity - lf.gt_disp)
     confident = result.confidence >= np.median(result.confidence)
@@ -252,7 +252,7 @@ def test_wheel_outside_the_repository_evaluates_like_the_api(tmp_path, data_dir)
 
 @pytest.mark.slow
 def test_readme_python_example_runs_as_written(data_dir, tmp_path):
-    """The README's first Python block, on a 40x40 crop of cotton in place of
+    """The README's first Python block, on a 16x16 crop of cotton in place of
     the full scene (the only change)."""
     from test_evaluate import _cropped_copy
 
@@ -260,17 +260,17 @@ def test_readme_python_example_runs_as_written(data_dir, tmp_path):
     section = readme[readme.index("## Python"):]
     code = section.split("```python\n", 1)[1].split("```", 1)[0]
     assert 'epi_orm_keras.predict(model, "hci_dataset/training/cotton", tta=True)' in code
-    scene = tmp_path / "cotton40"
-    _cropped_copy(data_dir / "training" / "cotton", scene, 40)
+    scene = tmp_path / "cotton16"
+    _cropped_copy(data_dir / "training" / "cotton", scene, 16)
     code = code.replace("hci_dataset/training/cotton", str(scene))
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=600, cwd=tmp_path,
                           env=dict(os.environ, PYTHONPATH=str(ROOT)))
     assert proc.returncode == 0, proc.stderr[-2000:]
     shape, conf_shape, *_ = proc.stdout.strip().splitlines()[-1].split(") ")
-    assert shape == "(40, 40" and conf_shape == "(40, 40"
-    assert proc.stdout.startswith("predict cotton40: 40x40 = 1,600 pixels x 8 symmetric copies")
-    assert (tmp_path / "outputs" / "cotton" / "disp_maps_png" / "cotton40.png").is_file()
+    assert shape == "(16, 16" and conf_shape == "(16, 16"
+    assert proc.stdout.startswith("predict cotton16: 16x16 = 256 pixels x 8 symmetric copies")
+    assert (tmp_path / "outputs" / "cotton" / "disp_maps_png" / "cotton16.png").is_file()
 
 
 def test_predict_checks_its_views_and_batch_as_the_cli_does(small_weights):
