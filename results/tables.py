@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import sys
 from pathlib import Path
@@ -19,6 +20,18 @@ weights are left out."""
 
 PRESET = HERE.parent / "epi_orm_keras" / "presets" / "epi_orm_hci" / "metadata.json"
 
+PILOTS = HERE.parent / "benchmarks" / "five_scenes" / "records"
+PILOT_ARMS = {
+    "A: antinous + synthetic, no teacher scenes": "pilot_A_log.csv",
+    "B: + the four teacher scenes (every teacher pixel)": "long_run_log.csv",
+    "C: + the teacher scenes less 2 px around their edges": "pilot_C_log.csv",
+    "D: B from scratch (lr 1e-4)": "pilot_D_log.csv",
+}
+"""The five-scene pilot's arms and their training logs (B's is the long
+run's, whose first 1,000 steps are the pilot)."""
+
+TEACHER_SCENES = ("greek", "kitchen", "rosemary", "vinyl")
+
 TTA_COLUMNS = ("identity", "mean of 8", "median of 8", "mean of 4 (no transpose)")
 COTTON = "cotton (every 5th pixel; reported only)"
 
@@ -30,6 +43,23 @@ def ablation_table(record: dict) -> str:
     for name, r in record["results"].items():
         lines.append(f"| {name} | {r['badpix_0.07']:.2f} | {r['badpix_0.03']:.2f} | "
                      f"{r['badpix_0.01']:.2f} | {r['mse_x100']:.2f} | {r['mae']:.3f} |")
+    return "\n".join(lines)
+
+
+def teacher_table(logs: dict) -> str:
+    """The teacher labels' effect: the five-scene pilot's arms at 500 and 1,000
+    steps on antinous' held-out band (truth) and the teacher bands at 1,000.
+    ``logs``: ``{arm: log.csv rows}``."""
+    lines = ["| arm | antinous band at 500 / 1,000 steps | mean (spread) | "
+             "greek / kitchen / rosemary / vinyl bands at 1,000 |",
+             "| --- | --- | --- | --- |"]
+    for arm, rows in logs.items():
+        at = {int(r["step"]): r for r in rows}
+        truth = [float(at[step]["val_antinous_holdout_badpix_0.07"]) for step in (500, 1000)]
+        bands = [at[1000].get(f"val_{scene}_holdout_badpix_0.07") for scene in TEACHER_SCENES]
+        taught = " / ".join(f"{float(b):.2f}" for b in bands) if all(bands) else "not scored"
+        lines.append(f"| {arm} | {truth[0]:.2f} / {truth[1]:.2f} | {sum(truth) / 2:.2f} "
+                     f"({abs(truth[0] - truth[1]):.2f}) | {taught} |")
     return "\n".join(lines)
 
 
@@ -100,6 +130,8 @@ def tables() -> dict:
     return {"headline": headline_table(json.loads(PRESET.read_text()), paper),
             "confidence": confidence_table(read("confidence_cotton.json")),
             "ablation": ablation_table(read("ablation.json")),
+            "teacher": teacher_table({arm: list(csv.DictReader((PILOTS / name).open()))
+                                      for arm, name in PILOT_ARMS.items()}),
             "tta": tta_table(read("tta_validation.json"), read("tta_holdout_all.json"))}
 
 

@@ -12,7 +12,7 @@ def test_results_page_holds_the_generated_tables():
     spec.loader.exec_module(tables)
     page = (ROOT / "RESULTS.md").read_text()
     generated = tables.tables()
-    assert set(generated) == {"headline", "confidence", "ablation", "tta"}
+    assert set(generated) == {"headline", "confidence", "ablation", "teacher", "tta"}
     for title, table in generated.items():
         assert table in page, title
     # The numbers come from the records: the bundled weights' median of 8 on
@@ -23,4 +23,7 @@ def test_results_page_holds_the_generated_tables():
     assert "| bundled `epi_orm_hci` (35,000 steps) | single (the paper's), fp32 | 12.96 | 42.65 " \
         in generated["headline"]
     assert "| median of 8 (`--tta`) | 0.64 | 1.17 | 2.14 | 2.36 |" in generated["confidence"]
-    assert "long17" not in generated["tta"]                 # weights the repository lacks
+    assert "long17" not in generated["tta"]
+    # The teacher scenes' pilot from its logs: B's antinous band at 500 / 1,000 steps.
+    assert "| B: + the four teacher scenes (every teacher pixel) | 34.53 / 32.40 | 33.47 (2.14) |" \
+        in generated["teacher"]                 # weights the repository lacks
