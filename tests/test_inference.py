@@ -16,6 +16,7 @@ from epi_orm_keras.config import ModelConfig
 from epi_orm_keras.model import build_model, weighted_layer_names
 
 
+@pytest.mark.slow
 def test_prediction_equals_direct_patches(small_weights, synthetic_small, tmp_path):
     from epi_orm_keras import evaluation
     from epi_orm_keras.weights import load_model_file
@@ -123,6 +124,7 @@ def test_tta_is_the_median_over_the_symmetries_in_either_view_order(spread_weigh
         inference.predict_patches(model, px, py, 16, [])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("aux", [False, True])
 def test_fold_batch_norm_same_predictions(aux):
     from epi_orm_keras.inference import fold_batch_norm
@@ -167,6 +169,7 @@ def test_fold_batch_norm_hand_computed():
     np.testing.assert_allclose(folded[1], bias - 0.5 + beta, rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_fold_batch_norm_bf16_keeps_the_output_bn():
     from epi_orm_keras.inference import OUTPUT_BN_NAMES, fold_batch_norm
     from epi_orm_keras.model import has_batch_norm

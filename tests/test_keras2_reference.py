@@ -245,6 +245,7 @@ def test_empty_and_non_hdf5_files(tmp_path):
         load_model_file(renamed)
 
 
+@pytest.mark.slow
 def test_override_order_and_saved_order(reference, tmp_path, small_keras_model):
     loaded = load_model_file(reference / FILE, input_y_order="top-first")
     cfg = loaded.model_config

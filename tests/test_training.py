@@ -532,6 +532,7 @@ def test_a_run_resumes_on_another_backend(tmp_path):
     assert [int(float(row["step"])) for row in read_log(run / "log.csv")] == [2, 4, 6]
 
 
+@pytest.mark.slow
 def test_a_source_without_labels_trains_only_through_the_input_loss_seam(tmp_path, tiny_data):
     """An --extra-scenes folder without a GT (kind "none") beside a synthetic
     scene: refused by the paper's recipe, trained with TrainingHooks.input_loss,
