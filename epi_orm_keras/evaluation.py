@@ -8,6 +8,7 @@ border out).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -20,6 +21,59 @@ from .formats import write_atomic
 from .lightfield import LightField
 from .inference import DEFAULT_BATCH, confidence as confidence_of, predict_maps
 from .model import config_from_model
+
+ARRAY_FIELDS = ("disparity", "confidence", "toolkit_scores")
+""":class:`SceneResult` fields that stay in memory (figures), never in metrics.json."""
+
+
+@dataclasses.dataclass
+class SceneResult:
+    """One scene's map from one weights file or published source, as
+    metrics.json records it (:meth:`to_json`) and the tables read it.
+
+    Attributes:
+        scene: the scene's name.
+        weights: the row's label (weights file or published source).
+        runtime_s: seconds to predict (the benchmark's runtime), NaN if unknown.
+        shape: the map's [H, W]; input_y_order: the patches' view order;
+            tta: the symmetries' names (None: one prediction) - predicted maps.
+        metrics: the paper's figures (:func:`metrics.compute_metrics`);
+            masks: the same per region mask; toolkit: ``{id: value}`` and
+            toolkit_names: ``{id: name}`` (:mod:`toolkit`); sparsification:
+            the confidence curve (with tta) - scenes with GT.
+        outside_range: values far outside the scene's range (:func:`outside_range`).
+        unscored: why a scene with GT has no figures.
+        published: the published source's path; study: a study's record.
+        disparity, confidence, toolkit_scores: (H, W) arrays and
+            [toolkit.Score] for the figures (:data:`ARRAY_FIELDS`).
+    """
+
+    scene: str
+    weights: str | None = None
+    runtime_s: float = float("nan")
+    shape: list | None = None
+    input_y_order: str | None = None
+    tta: list | None = None
+    metrics: dict | None = None
+    masks: dict | None = None
+    toolkit: dict | None = None
+    toolkit_names: dict | None = None
+    sparsification: dict | None = None
+    outside_range: dict | None = None
+    unscored: str | None = None
+    published: str | None = None
+    study: dict | None = None
+    disparity: np.ndarray | None = dataclasses.field(default=None, repr=False)
+    confidence: np.ndarray | None = dataclasses.field(default=None, repr=False)
+    toolkit_scores: list | None = dataclasses.field(default=None, repr=False)
+
+    def to_json(self) -> dict:
+        """metrics.json's record: every field that is set, less the arrays
+        (``tta`` always on a predicted map: null means one prediction)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                if f.name not in ARRAY_FIELDS and (getattr(self, f.name) is not None
+                                                   or (f.name == "tta" and self.shape))}
+
 
 def badpix_map(disp: np.ndarray, gt: np.ndarray, centre: np.ndarray,
                threshold: float = 0.07, border: int = hci.EVAL_BORDER) -> np.ndarray:
@@ -36,7 +90,7 @@ def badpix_map(disp: np.ndarray, gt: np.ndarray, centre: np.ndarray,
 
 def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size: int = DEFAULT_BATCH,
                          progress: bool = True, symmetries=None, extra_runtime_s: float = 0.0,
-                         title: str = "", formats=()) -> dict:
+                         title: str = "", formats=()) -> SceneResult:
     """Predict one light field and write ``disp_maps/<scene>.pfm``,
     ``runtimes/<scene>.txt``, ``figures/<scene>.png`` and, with symmetries,
     ``confidence/<scene>.pfm`` under ``out_dir``.
@@ -54,9 +108,7 @@ def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size
         formats: map files besides the PFM (:data:`map_files.MAP_FORMATS`).
 
     Returns:
-        ``{"scene", "runtime_s", "shape", "input_y_order", "tta" (the symmetries'
-        names or None), "disparity", "confidence" (None without symmetries),
-        and with GT "metrics", "masks" and with symmetries "sparsification"}``.
+        The :class:`SceneResult`, its arrays set (confidence with symmetries).
     """
     out_dir = Path(out_dir)
     patch = config_from_model(model).patch
@@ -74,23 +126,20 @@ def evaluate_light_field(model: keras.Model, lf: LightField, out_dir, batch_size
         map_files.write_map(out_dir, lf.name, confidence, 0.0, 1.0, kinds,
                             what="confidence in (0, 1]", base="confidence")
     names = None if symmetries is None else [symmetry.symmetry_name(s) for s in symmetries]
-    result = {"scene": lf.name, "runtime_s": runtime, "shape": list(disp.shape),
-              "input_y_order": patch.input_y_order, "tta": names}
-    outside = outside_range(disp, lf)
-    if outside is not None:
-        result["outside_range"] = outside
+    result = SceneResult(lf.name, runtime_s=runtime, shape=list(disp.shape),
+                         input_y_order=patch.input_y_order, tta=names,
+                         outside_range=outside_range(disp, lf), disparity=disp,
+                         confidence=confidence)
     if lf.gt_disp is not None and min(disp.shape) <= 2 * hci.EVAL_BORDER:
-        result["unscored"] = (f"{disp.shape[0]}x{disp.shape[1]} leaves no pixel inside the "
-                              f"benchmark's {hci.EVAL_BORDER}-pixel border")
+        result.unscored = (f"{disp.shape[0]}x{disp.shape[1]} leaves no pixel inside the "
+                           f"benchmark's {hci.EVAL_BORDER}-pixel border")
     elif lf.gt_disp is not None:
-        result.update(score_map(disp, lf))
+        result = dataclasses.replace(result, **score_map(disp, lf))
         if confidence is not None:
-            result["sparsification"] = metrics.sparsification(disp, lf.gt_disp, confidence)
-    figure = scene_figure(lf, disp, result.get("metrics"), confidence, title,
-                          scored="metrics" in result)
+            result.sparsification = metrics.sparsification(disp, lf.gt_disp, confidence)
+    figure = scene_figure(lf, disp, result.metrics, confidence, title,
+                          scored=result.metrics is not None)
     write_atomic(out_dir / "figures" / f"{lf.name}.png", figure_png(figure))
-    result["disparity"] = disp
-    result["confidence"] = confidence
     return result
 
 
@@ -195,10 +244,8 @@ def outside_range(disp: np.ndarray, lf: LightField) -> dict | None:
 
 
 def score_map(disp: np.ndarray, lf: LightField) -> dict:
-    """A map's figures against ``lf``'s GT: ``{"metrics"`` (the paper's),
-    ``"masks"`` (the paper's inside each mask), ``"toolkit"`` ({id: value},
-    :mod:`toolkit`), ``"toolkit_scores"`` ([toolkit.Score], for figures;
-    not written to JSON)}``."""
+    """A map's figures against ``lf``'s GT: the :class:`SceneResult` fields
+    ``metrics``, ``masks``, ``toolkit``, ``toolkit_names`` and ``toolkit_scores``."""
     scores = toolkit.scene_scores(disp, lf.gt_disp, lf.name, lf.params,
                                   toolkit.read_masks(lf.path) if lf.path else {})
     return {"metrics": metrics.compute_metrics(disp, lf.gt_disp),
@@ -311,10 +358,10 @@ def badpix_curve(lf: LightField, entries: list, path) -> None:
 
 def _means_by_weights(results: list) -> dict:
     """``{weights label (None if unlabelled): (scored scenes, {key: mean})}`` over
-    the results that have metrics, labels in order of appearance."""
+    the :class:`SceneResult` s that have metrics, labels in order of appearance."""
     means = {}
-    for label in dict.fromkeys(r.get("weights") for r in results):
-        scored = [r["metrics"] for r in results if "metrics" in r and r.get("weights") == label]
+    for label in dict.fromkeys(r.weights for r in results):
+        scored = [r.metrics for r in results if r.metrics and r.weights == label]
         if scored:
             means[label] = (len(scored), {key: float(np.mean([m[key] for m in scored]))
                                           for key in metrics.HCI_KEYS})
@@ -322,17 +369,15 @@ def _means_by_weights(results: list) -> dict:
 
 
 def write_metrics(results: list, path, weights: list | None = None) -> None:
-    """Write strict JSON (NaN as null) of :func:`evaluate_light_field` results
-    (``scenes``), their ``mean`` over scored scenes per weights label, and
-    the ``weights`` descriptions, atomically."""
-    clean = [{k: v for k, v in r.items() if k not in ("disparity", "toolkit_scores")}
-             for r in results]
+    """Write strict JSON (NaN as null) of :class:`SceneResult` s (``scenes``),
+    their ``mean`` over scored scenes per weights label, and the ``weights``
+    descriptions, atomically."""
     summary = {}
     if weights is not None:
         summary["weights"] = weights
-    summary["scenes"] = clean
-    labels = list(dict.fromkeys(r.get("weights") for r in clean))
-    means = {label: values for label, (_, values) in _means_by_weights(clean).items()}
+    summary["scenes"] = [r.to_json() for r in results]
+    labels = list(dict.fromkeys(r.weights for r in results))
+    means = {label: values for label, (_, values) in _means_by_weights(results).items()}
     if means:
         summary["mean"] = means[labels[0]] if len(labels) == 1 else means
     write_atomic(Path(path), json.dumps(_strict(summary), indent=2, allow_nan=False).encode())
@@ -353,23 +398,22 @@ def format_table(results: list) -> str:
     """Per-scene BadPix 0.07/0.03/0.01 and MSE*100, one row per scene and
     weights file (``"weights"`` label), the paper's row after each scene, and
     the mean per weights file over scored scenes."""
-    labels = list(dict.fromkeys(r.get("weights") or "-" for r in results))
+    labels = list(dict.fromkeys(r.weights or "-" for r in results))
     wide = max([len("weights")] + [len(label) for label in labels])
     header = (f"{'scene':<14}{'weights':<{wide + 2}}{'input_y':<14}{'BP0.07':>9}{'BP0.03':>9}"
               f"{'BP0.01':>9}{'MSE*100':>9}{'time s':>9}")
     lines = [header, "-" * len(header)]
-    scenes = list(dict.fromkeys(r["scene"] for r in results))
+    scenes = list(dict.fromkeys(r.scene for r in results))
     for scene in scenes:
-        for r in (r for r in results if r["scene"] == scene):
-            if "metrics" in r:
-                m = r["metrics"]
-                figures = "".join(f"{m[k]:>9.3f}" for k in metrics.HCI_KEYS)
+        for r in (r for r in results if r.scene == scene):
+            if r.metrics:
+                figures = "".join(f"{r.metrics[k]:>9.3f}" for k in metrics.HCI_KEYS)
             else:
-                figures = f"{'too small' if 'unscored' in r else 'no GT':>9}{'':>27}"
-            lines.append(f"{scene:<14}{r.get('weights') or '-':<{wide + 2}}"
-                         f"{r.get('input_y_order', '-'):<14}{figures}{r['runtime_s']:>9.1f}")
-            if "sparsification" in r:
-                lines.extend(_sparsification_lines(r["sparsification"]))
+                figures = f"{'too small' if r.unscored else 'no GT':>9}{'':>27}"
+            lines.append(f"{scene:<14}{r.weights or '-':<{wide + 2}}"
+                         f"{r.input_y_order or '-':<14}{figures}{r.runtime_s:>9.1f}")
+            if r.sparsification:
+                lines.extend(_sparsification_lines(r.sparsification))
         paper = hci.PAPER_RESULTS.get(scene, {}).get("EPI-ORM")
         if paper:
             lines.append(f"{scene:<14}{'paper EPI-ORM':<{wide + 2}}{'':<14}{paper[0]:>9.3f}"
@@ -385,20 +429,20 @@ def toolkit_table(results: list) -> str:
     """Per scene with GT, every toolkit metric (a row each, under its
     toolkit name and id) for every method (a column each); "" when none."""
     blocks = []
-    for scene in dict.fromkeys(r["scene"] for r in results):
-        rows = [r for r in results if r["scene"] == scene and r.get("toolkit")]
+    for scene in dict.fromkeys(r.scene for r in results):
+        rows = [r for r in results if r.scene == scene and r.toolkit]
         if not rows:
             continue
         names = {}
         for r in rows:
-            names.update(r["toolkit_names"])
-        labels = [r.get("weights") or "-" for r in rows]
+            names.update(r.toolkit_names)
+        labels = [r.weights or "-" for r in rows]
         wide = max(len(n) + len(i) + 3 for i, n in names.items())
         col = max(12, *(len(label) + 2 for label in labels))
         lines = [f"{scene}: the evaluation toolkit's metrics",
                  f"{'metric (id)':<{wide}}" + "".join(f"{label:>{col}}" for label in labels)]
         for key, name in names.items():
-            cells = "".join(f"{r['toolkit'].get(key, float('nan')):>{col}.3f}" for r in rows)
+            cells = "".join(f"{r.toolkit.get(key, float('nan')):>{col}.3f}" for r in rows)
             lines.append(f"{f'{name} ({key})':<{wide}}{cells}")
         blocks.append("\n".join(lines))
     return "\n\n".join(blocks)

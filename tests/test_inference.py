@@ -29,7 +29,7 @@ def test_prediction_equals_direct_patches(small_weights, synthetic_small, tmp_pa
     result = evaluation.evaluate_light_field(model, synthetic_small, tmp_path, batch_size=256,
                                              progress=False)
     elapsed = time.perf_counter() - start
-    disp = result["disparity"]
+    disp = result.disparity
     assert disp.shape == (96, 128) and np.isfinite(disp).all()
     stacks = epi.stacks_from_light_field(synthetic_small, PatchConfig())
     ys = np.array([0, 0, 95, 50, 13, 95])
@@ -42,7 +42,9 @@ def test_prediction_equals_direct_patches(small_weights, synthetic_small, tmp_pa
     np.testing.assert_array_equal(back, disp)
     # The runtime file is the prediction's time: within the call's, as a float with 6 decimals.
     text = (tmp_path / "runtimes" / f"{synthetic_small.name}.txt").read_text()
-    assert text == f"{result['runtime_s']:.6f}\n" and 0 < result["runtime_s"] <= elapsed
+    assert text == f"{result.runtime_s:.6f}\n" and 0 < result.runtime_s <= elapsed
+    record = result.to_json()
+    assert record["tta"] is None and record["shape"] == [96, 128] and "disparity" not in record
 
 
 @pytest.mark.slow

@@ -181,11 +181,11 @@ def test_evaluate_refuses_two_scenes_of_one_name_before_predicting(tmp_path, dat
 
 
 def test_metrics_json_is_strict_json(tmp_path):
-    from epi_orm_keras.evaluation import write_metrics
+    from epi_orm_keras.evaluation import SceneResult, write_metrics
 
     figures = {"badpix_0.07": 1.5, "badpix_0.03": 2.0, "badpix_0.01": 3.0, "mse_x100": 0.5}
-    write_metrics([{"scene": "s", "metrics": figures,
-                    "masks": {"empty": {"badpix_0.07": float("nan")}}}], tmp_path / "m.json")
+    write_metrics([SceneResult("s", metrics=figures,
+                               masks={"empty": {"badpix_0.07": float("nan")}})], tmp_path / "m.json")
     text = (tmp_path / "m.json").read_text()
     assert json.loads(text, parse_constant=lambda c: pytest.fail(c))["scenes"][0]["masks"] == \
         {"empty": {"badpix_0.07": None}}

@@ -415,50 +415,49 @@ def _evaluate_scene(args, lf, entries, sources, results, out, symmetries, scene_
             symmetries=symmetries, extra_runtime_s=changed["seconds"] if changed else 0.0,
             title=entry.label, formats=args.formats)
         # A study's figures are rows of their own, never the paper comparison.
-        result["weights"] = entry.label + (changed["label"] if changed else "")
-        if changed:
-            result["study"] = changed
+        result.weights = entry.label + (changed["label"] if changed else "")
+        result.study = changed
         results.append(result)
         _say_outside(result)
-        _export(args, lf, result["disparity"], entry.out)
-        compared.append((result["weights"], result.pop("disparity"), result))
-        result.pop("confidence")
+        _export(args, lf, result.disparity, entry.out)
+        compared.append(result)
         if len(entries) > 1:
-            own = [r for r in results if r["weights"] == result["weights"]]
+            own = [r for r in results if r.weights == result.weights]
             evaluation.write_metrics(own, entry.out / "metrics.json",
                                      weights=[entry.description])
     for source in sources:
         disp = source.read(lf.name, lf.shape)
-        result = {"scene": lf.name, "weights": source.label, "published": str(source.path),
-                  "runtime_s": source.runtime(lf.name) or float("nan")}
+        result = evaluation.SceneResult(lf.name, source.label, published=str(source.path),
+                                        runtime_s=source.runtime(lf.name) or float("nan"),
+                                        disparity=disp)
         if disp is None:
-            result["unscored"] = f"{source.label} has no map of {lf.name}"
+            result.unscored = f"{source.label} has no map of {lf.name}"
             print(f"  {source.label}: no map of {lf.name}")
-        elif lf.gt_disp is not None:
-            result.update(evaluation.score_map(disp, lf))
-            compared.append((source.label, disp, result))
         else:
-            compared.append((source.label, disp, result))
+            if lf.gt_disp is not None:
+                result = dataclasses.replace(result, **evaluation.score_map(disp, lf))
+            compared.append(result)
         results.append(result)
     if len(compared) > 1:
-        evaluation.comparison_figure(lf, [(label, disp, r.get("metrics"))
-                                          for label, disp, r in compared],
+        evaluation.comparison_figure(lf, [(r.weights, r.disparity, r.metrics) for r in compared],
                                      out / "figures" / f"compare_{lf.name}.png")
-    scored = [(label, disp, r["toolkit_scores"]) for label, disp, r in compared
-              if r.get("toolkit_scores")]
+    scored = [r for r in compared if r.toolkit_scores]
     if scored:
-        evaluation.toolkit_overview(lf, scored, out / "figures" / f"overview_{lf.name}.png")
-        evaluation.badpix_curve(lf, [(label, disp) for label, disp, _ in scored],
+        evaluation.toolkit_overview(lf, [(r.weights, r.disparity, r.toolkit_scores)
+                                         for r in scored],
+                                    out / "figures" / f"overview_{lf.name}.png")
+        evaluation.badpix_curve(lf, [(r.weights, r.disparity) for r in scored],
                                 out / "figures" / f"badpix_curve_{lf.name}.png")
-    for _, _, r in compared:
-        r.pop("toolkit_scores", None)            # full-size arrays: only the figures need them
+    for r in results[-len(entries) - len(sources):]:
+        # Full-size arrays: only this scene's figures need them.
+        r.disparity = r.confidence = r.toolkit_scores = None
 
 
 def _say_outside(result) -> None:
     """One line when a map leaves its scene's disparity range (never silently)."""
-    outside = result.get("outside_range")
+    outside = result.outside_range
     if outside and outside["pixels"]:
-        print(f"  {result['weights']}: {outside['pixels']:,} pixels ({outside['share_pct']:.2f} %)"
+        print(f"  {result.weights}: {outside['pixels']:,} pixels ({outside['share_pct']:.2f} %)"
               f" more than {outside['margin']:g} px outside the scene's range "
               f"{outside['disp_min']:g}..{outside['disp_max']:g} (parameters.cfg)")
 
@@ -483,7 +482,7 @@ def _write_submission(args, folder, results) -> None:
     """
     from epi_orm_keras import submission
 
-    scenes = [r["scene"] for r in results]
+    scenes = [r.scene for r in results]
     try:
         lacking = submission.write_submission(folder, scenes, args.submission)
     except submission.SubmissionError as exc:
