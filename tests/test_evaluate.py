@@ -381,12 +381,12 @@ def test_missing_data_folder_names_the_flag_the_variable_and_where_it_looked(mon
 def test_scene_figure_has_every_panel_and_colour_bar(synthetic_small):
     """With GT and a confidence map: centre view, disparity, GT, error map
     (legend, scores in its title), confidence; each map's colour bar labelled."""
-    from epi_orm_keras import evaluation
+    from epi_orm_keras import figures
 
     disp = synthetic_small.gt_disp + 0.1
     confidence = np.full(disp.shape, 0.5, np.float32)
     scores = {"badpix_0.07": 12.34, "mse_x100": 1.5}
-    fig = evaluation.scene_figure(synthetic_small, disp, scores, confidence, "tiny")
+    fig = figures.scene_figure(synthetic_small, disp, scores, confidence, "tiny")
     axes = fig.axes
     panels = [ax for ax in axes if ax.get_title()]
     assert [ax.get_title() for ax in panels] == [
@@ -404,7 +404,7 @@ def test_scene_figure_has_every_panel_and_colour_bar(synthetic_small):
     lo, hi = panels[1].images[0].get_clim()
     assert (lo, hi) == (float(np.nanmin(synthetic_small.gt_disp)),
                         float(np.nanmax(synthetic_small.gt_disp)))
-    plain = evaluation.scene_figure(dataclasses.replace(synthetic_small, gt_disp=None), disp)
+    plain = figures.scene_figure(dataclasses.replace(synthetic_small, gt_disp=None), disp)
     assert [ax.get_title() for ax in plain.axes if ax.get_title()] == ["centre view", "disparity"]
 
 

@@ -181,7 +181,8 @@ def test_evaluate_refuses_two_scenes_of_one_name_before_predicting(tmp_path, dat
 
 
 def test_metrics_json_is_strict_json(tmp_path):
-    from epi_orm_keras.evaluation import SceneResult, write_metrics
+    from epi_orm_keras.evaluation import SceneResult
+    from epi_orm_keras.reports import write_metrics
 
     figures = {"badpix_0.07": 1.5, "badpix_0.03": 2.0, "badpix_0.01": 3.0, "mse_x100": 0.5}
     write_metrics([SceneResult("s", metrics=figures,

@@ -16,7 +16,7 @@ LAYERS = (
      "output_folder"),                                # what evaluate may write
     ("epi", "refocus", "symmetry", "teacher",         # patches, EPIR, the 8 symmetries,
      "toolkit"),                                      # teacher labels, the toolkit's metrics
-    ("synthetic",),
+    ("synthetic", "figures", "reports"),               # scenes made; evaluation figures, tables
     ("sources",),
     ("cache",),
     ("sampling", "model", "optimizer"),

@@ -317,7 +317,7 @@ def _map_sources(args, generated, scene_paths) -> list:
 def _run(args, paths, sources, generated, scene_paths, out, backend, backend_reason,
          scene_model) -> int:
     """:func:`main` once ``out`` is held."""
-    from epi_orm_keras import evaluation, formats, plan, symmetry
+    from epi_orm_keras import formats, plan, reports, symmetry
 
     precision, reason = plan.resolve_precision(args.precision)
     print(f"precision {precision} ({reason}); backend {backend} ({backend_reason})")
@@ -330,7 +330,7 @@ def _run(args, paths, sources, generated, scene_paths, out, backend, backend_rea
         {"label": source.label, "path": str(source.path), "source": "published maps",
          "format": "submission" if source.submission else "maps"} for source in sources]
     results = []
-    table = evaluation.format_table(results)
+    table = reports.format_table(results)
     for lf in _light_fields(generated, scene_paths):
         copies = f" x {len(symmetries)} copies" if symmetries else ""
         centre = lf.files.get((lf.grid // 2, lf.grid // 2))
@@ -339,9 +339,9 @@ def _run(args, paths, sources, generated, scene_paths, out, backend, backend_rea
               f"{lf.shape[0] * lf.shape[1]:,} pixels{copies}")
         _evaluate_scene(args, lf, entries, sources, results, out, symmetries, scene_model)
         # After every scene, so that an interrupted run keeps the scenes it finished.
-        evaluation.write_metrics(results, out / "metrics.json", weights=described)
-        table = evaluation.format_table(results)
-        regions = evaluation.toolkit_table(results)
+        reports.write_metrics(results, out / "metrics.json", weights=described)
+        table = reports.format_table(results)
+        regions = reports.toolkit_table(results)
         table += f"\n\n{regions}" if regions else ""
         formats.write_atomic(out / "table.txt", (table + "\n").encode())
     if args.submission is not None:
@@ -400,7 +400,7 @@ def _load_entries(args, paths, out, precision, reason) -> list:
 def _evaluate_scene(args, lf, entries, sources, results, out, symmetries, scene_model) -> None:
     """Predict and score ``lf`` with every entry and score each published
     map of it, appending to ``results``; the figures comparing them."""
-    from epi_orm_keras import evaluation, inference, plan
+    from epi_orm_keras import evaluation, figures, inference, plan, reports
 
     policy = plan.dtype_policy_name(entries[0].description["precision"])
     compared = []
@@ -423,7 +423,7 @@ def _evaluate_scene(args, lf, entries, sources, results, out, symmetries, scene_
         compared.append(result)
         if len(entries) > 1:
             own = [r for r in results if r.weights == result.weights]
-            evaluation.write_metrics(own, entry.out / "metrics.json",
+            reports.write_metrics(own, entry.out / "metrics.json",
                                      weights=[entry.description])
     for source in sources:
         disp = source.read(lf.name, lf.shape)
@@ -439,14 +439,14 @@ def _evaluate_scene(args, lf, entries, sources, results, out, symmetries, scene_
             compared.append(result)
         results.append(result)
     if len(compared) > 1:
-        evaluation.comparison_figure(lf, [(r.weights, r.disparity, r.metrics) for r in compared],
+        figures.comparison_figure(lf, [(r.weights, r.disparity, r.metrics) for r in compared],
                                      out / "figures" / f"compare_{lf.name}.png")
     scored = [r for r in compared if r.toolkit_scores]
     if scored:
-        evaluation.toolkit_overview(lf, [(r.weights, r.disparity, r.toolkit_scores)
+        figures.toolkit_overview(lf, [(r.weights, r.disparity, r.toolkit_scores)
                                          for r in scored],
                                     out / "figures" / f"overview_{lf.name}.png")
-        evaluation.badpix_curve(lf, [(r.weights, r.disparity) for r in scored],
+        figures.badpix_curve(lf, [(r.weights, r.disparity) for r in scored],
                                 out / "figures" / f"badpix_curve_{lf.name}.png")
     for r in results[-len(entries) - len(sources):]:
         # Full-size arrays: only this scene's figures need them.
