@@ -22,7 +22,7 @@ LAYERS = (
     ("sampling", "model", "optimizer"),
     ("weights", "inference"),
     ("evaluation", "run_folder", "prediction"),
-    ("validation", "callbacks"),
+    ("validation", "callbacks", "comparison"),
     ("training",),
 )
 """Modules from the bottom up; a module may import those of lower layers only."""

@@ -20,11 +20,9 @@ the table has a row per weights file beside the paper's row.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import sys
 from pathlib import Path
 
-import numpy as np
 
 from epi_orm_keras.cli import error_exit
 from epi_orm_keras.errors import EpiOrmError
@@ -32,6 +30,27 @@ from epi_orm_keras.config import DEFAULT_EVAL_OUT, EvaluateConfig
 from epi_orm_keras.presets import BUNDLED_PRESET, PresetError, preset_folder
 
 _WEIGHT_SUFFIXES = (".keras", ".hdf5", ".h5")
+
+
+def weights_labels(paths) -> list[str]:
+    """Short distinct labels for weights files: the name without its weights
+    suffix, prefixed by the parent folder's name where names collide."""
+    def stem(path):
+        name = path.name
+        for suffix in _WEIGHT_SUFFIXES:
+            if name.endswith(suffix):
+                return name[: -len(suffix)] or name
+        return name
+
+    labels = [stem(p) for p in paths]
+    labels = [f"{p.parent.name}_{label}" if labels.count(label) > 1 and p.parent.name else label
+              for p, label in zip(paths, labels)]
+    seen = {}
+    unique = []
+    for label in labels:
+        seen[label] = seen.get(label, 0) + 1
+        unique.append(label if seen[label] == 1 else f"{label}_{seen[label]}")
+    return unique
 
 
 ESSENTIALS = ("scene", "lf_dir", "weights", "out", "tta", "formats", "overwrite")
@@ -55,27 +74,6 @@ def parse_args(argv=None):
     if cfg.submission is not None and cfg.submission.suffix != ".zip":
         parser.error(f"--submission {cfg.submission}: expected a .zip file name")
     return cfg
-
-
-def weights_labels(paths) -> list[str]:
-    """Short distinct labels for weights files: the name without its weights
-    suffix, prefixed by the parent folder's name where names collide."""
-    def stem(path):
-        name = path.name
-        for suffix in _WEIGHT_SUFFIXES:
-            if name.endswith(suffix):
-                return name[: -len(suffix)] or name
-        return name
-
-    labels = [stem(p) for p in paths]
-    labels = [f"{p.parent.name}_{label}" if labels.count(label) > 1 and p.parent.name else label
-              for p, label in zip(paths, labels)]
-    seen = {}
-    unique = []
-    for label in labels:
-        seen[label] = seen.get(label, 0) + 1
-        unique.append(label if seen[label] == 1 else f"{label}_{seen[label]}")
-    return unique
 
 
 def _scene_sources(args):
@@ -158,14 +156,6 @@ def _inputs(args, scene_paths, paths) -> list:
     inputs = list(scene_paths) + [p for p in paths if p.exists()]
     data_dir = lightfield.resolve_data_dir(args.data_dir)
     return inputs + ([data_dir] if data_dir is not None else [])
-
-
-def _order_source(args, report) -> str:
-    if args.input_y_order:
-        return "set by --input-y-order"
-    if report is not None:
-        return "default for an original Keras-2 file: the authors' test-script layout"
-    return "recorded with the weights: the layout they were trained on"
 
 
 def main(argv=None, scene_model=None) -> int:
@@ -317,11 +307,11 @@ def _map_sources(args, generated, scene_paths) -> list:
 def _run(args, paths, sources, generated, scene_paths, out, backend, backend_reason,
          scene_model) -> int:
     """:func:`main` once ``out`` is held."""
-    from epi_orm_keras import formats, plan, reports, symmetry
+    from epi_orm_keras import comparison, formats, plan, reports, symmetry
 
     precision, reason = plan.resolve_precision(args.precision)
     print(f"precision {precision} ({reason}); backend {backend} ({backend_reason})")
-    entries = _load_entries(args, paths, out, precision, reason)
+    entries = comparison.load_entries(args, weights_labels(paths), paths, out, precision, reason)
     symmetries = symmetry.SYMMETRIES if args.tta else None
     if symmetries:
         print(f"--tta: each pixel the median over {len(symmetries)} symmetric copies of its "
@@ -337,7 +327,7 @@ def _run(args, paths, sources, generated, scene_paths, out, backend, backend_rea
         centre = f" (centre {centre.name})" if centre is not None else ""
         print(f"{lf.name}: {lf.shape[0]}x{lf.shape[1]}, {len(lf.views)} views{centre}, "
               f"{lf.shape[0] * lf.shape[1]:,} pixels{copies}")
-        _evaluate_scene(args, lf, entries, sources, results, out, symmetries, scene_model)
+        comparison.evaluate_scene(args, lf, entries, sources, results, out, symmetries, scene_model)
         # After every scene, so that an interrupted run keeps the scenes it finished.
         reports.write_metrics(results, out / "metrics.json", weights=described)
         table = reports.format_table(results)
@@ -349,129 +339,6 @@ def _run(args, paths, sources, generated, scene_paths, out, backend, backend_rea
     print(table)
     print(f"outputs in {out}")
     return 0
-
-
-@dataclasses.dataclass(frozen=True)
-class WeightsEntry:
-    """One ``--weights`` file of an evaluation: its label, the model to
-    predict with (folded), the trained model, its output folder and its
-    description (metrics.json's ``weights`` record)."""
-
-    label: str
-    model: object
-    trained: object
-    out: Path
-    description: dict
-
-
-def _load_entries(args, paths, out, precision, reason) -> list:
-    """A :class:`WeightsEntry` per weights file.
-
-    Raises:
-        WeightsError: a file that cannot be loaded.
-    """
-    from epi_orm_keras import inference, memory, plan, presets, weights
-
-    entries = []
-    for label, path in zip(weights_labels(paths), paths):
-        reports = []
-        trained = weights.load_model_file(path, input_y_order=args.input_y_order,
-                                          report=reports.append)
-        memory.check_batch_memory(args.batch_size, trained.model_config.filters, False,
-                                   "--batch-size")
-        model = inference.inference_model(trained, fold=not args.keep_batch_norm,
-                                          dtype=plan.dtype_policy_name(precision))
-        report = reports[0] if reports else None
-        cfg = trained.model_config
-        if report is not None:
-            print(report.summary())
-        source = _order_source(args, report)
-        print(f"{label}: {presets.describe(path)}; input_y view order {cfg.input_y_order} "
-              f"({source})")
-        target = out / label if len(paths) > 1 else out
-        entries.append(WeightsEntry(label, model, trained, target, {
-            "label": label, "path": str(path), "source": presets.describe(path),
-            "out": str(target), "input_y_order": cfg.input_y_order,
-            "input_y_order_source": source, "format": "keras2" if report is not None else "keras3",
-            "precision": precision, "precision_reason": reason}))
-    return entries
-
-
-def _evaluate_scene(args, lf, entries, sources, results, out, symmetries, scene_model) -> None:
-    """Predict and score ``lf`` with every entry and score each published
-    map of it, appending to ``results``; the figures comparing them."""
-    from epi_orm_keras import evaluation, figures, inference, plan, reports
-
-    policy = plan.dtype_policy_name(entries[0].description["precision"])
-    compared = []
-    for entry in entries:
-        model, changed = entry.model, None
-        if scene_model is not None:
-            student, changed = scene_model(entry.trained, lf, args.batch_size, policy)
-            if student is not None:
-                model = inference.inference_model(student, fold=not args.keep_batch_norm)
-        result = evaluation.evaluate_light_field(
-            model, lf, entry.out, args.batch_size, progress=not args.no_progress,
-            symmetries=symmetries, extra_runtime_s=changed["seconds"] if changed else 0.0,
-            title=entry.label, formats=args.formats)
-        # A study's figures are rows of their own, never the paper comparison.
-        result.weights = entry.label + (changed["label"] if changed else "")
-        result.study = changed
-        results.append(result)
-        _say_outside(result)
-        _export(args, lf, result.disparity, entry.out)
-        compared.append(result)
-        if len(entries) > 1:
-            own = [r for r in results if r.weights == result.weights]
-            reports.write_metrics(own, entry.out / "metrics.json",
-                                     weights=[entry.description])
-    for source in sources:
-        disp = source.read(lf.name, lf.shape)
-        result = evaluation.SceneResult(lf.name, source.label, published=str(source.path),
-                                        runtime_s=source.runtime(lf.name) or float("nan"),
-                                        disparity=disp)
-        if disp is None:
-            result.unscored = f"{source.label} has no map of {lf.name}"
-            print(f"  {source.label}: no map of {lf.name}")
-        else:
-            if lf.gt_disp is not None:
-                result = dataclasses.replace(result, **evaluation.score_map(disp, lf))
-            compared.append(result)
-        results.append(result)
-    if len(compared) > 1:
-        figures.comparison_figure(lf, [(r.weights, r.disparity, r.metrics) for r in compared],
-                                     out / "figures" / f"compare_{lf.name}.png")
-    scored = [r for r in compared if r.toolkit_scores]
-    if scored:
-        figures.toolkit_overview(lf, [(r.weights, r.disparity, r.toolkit_scores)
-                                         for r in scored],
-                                    out / "figures" / f"overview_{lf.name}.png")
-        figures.badpix_curve(lf, [(r.weights, r.disparity) for r in scored],
-                                out / "figures" / f"badpix_curve_{lf.name}.png")
-    for r in results[-len(entries) - len(sources):]:
-        # Full-size arrays: only this scene's figures need them.
-        r.disparity = r.confidence = r.toolkit_scores = None
-
-
-def _say_outside(result) -> None:
-    """One line when a map leaves its scene's disparity range (never silently)."""
-    outside = result.outside_range
-    if outside and outside["pixels"]:
-        print(f"  {result.weights}: {outside['pixels']:,} pixels ({outside['share_pct']:.2f} %)"
-              f" more than {outside['margin']:g} px outside the scene's range "
-              f"{outside['disp_min']:g}..{outside['disp_max']:g} (parameters.cfg)")
-
-
-def _export(args, lf, disparity, folder) -> None:
-    """``--export``: the map as depth (metres) and as a coloured point cloud."""
-    from epi_orm_keras import formats, geometry
-
-    if "depth" in args.export:
-        formats.write_pfm(folder / "depth" / f"{lf.name}.pfm",
-                          geometry.disparity_to_depth(disparity, lf.params).astype(np.float32))
-    if "pointcloud" in args.export:
-        geometry.write_ply(folder / "pointclouds" / f"{lf.name}.ply",
-                           geometry.point_cloud(disparity, lf.params, lf.centre))
 
 
 def _write_submission(args, folder, results) -> None:
