@@ -13,16 +13,16 @@ import pytest
 os.environ.setdefault("KERAS_BACKEND", "tensorflow")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
-from epi_orm_keras import lightfield  # noqa: E402
+from epi_orm_keras import data_folder  # noqa: E402
 
 # A relative data path is resolved once, from where pytest was started: tests
 # that change the working directory or start subprocesses elsewhere see the same folder.
-if os.environ.get(lightfield.DATA_ENV):
-    os.environ[lightfield.DATA_ENV] = os.path.abspath(os.environ[lightfield.DATA_ENV])
+if os.environ.get(data_folder.DATA_ENV):
+    os.environ[data_folder.DATA_ENV] = os.path.abspath(os.environ[data_folder.DATA_ENV])
 
 
 def _data_root() -> Path | None:
-    env = os.environ.get(lightfield.DATA_ENV)
+    env = os.environ.get(data_folder.DATA_ENV)
     if env:
         return Path(env) if Path(env).is_dir() else None
     candidate = Path(__file__).resolve().parents[1] / "shared" / "hci_dataset"
@@ -40,7 +40,7 @@ def pytest_collection_modifyitems(config, items):
 def data_dir() -> Path:
     root = _data_root()
     if root is None:
-        pytest.skip(f"needs the HCI dataset: set {lightfield.DATA_ENV} to the hci_dataset folder "
+        pytest.skip(f"needs the HCI dataset: set {data_folder.DATA_ENV} to the hci_dataset folder "
                     "(../shared/hci_dataset)")
     return root
 
@@ -55,7 +55,7 @@ def lytro_dir(data_dir) -> Path:
 
 @pytest.fixture(scope="session")
 def cotton(data_dir):
-    return lightfield.load_scene("cotton", data_dir)
+    return data_folder.load_scene("cotton", data_dir)
 
 
 @pytest.fixture(scope="session")

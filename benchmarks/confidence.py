@@ -34,11 +34,11 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.stride < 1:
         parser.error(f"--stride must be >= 1, got {args.stride}")
-    from epi_orm_keras import lightfield
+    from epi_orm_keras import data_folder, lightfield
 
     try:
-        data_dir = lightfield.require_data_dir(args.data_dir)
-        scene = lightfield.find_scene(args.scene, data_dir)
+        data_dir = data_folder.require_data_dir(args.data_dir)
+        scene = data_folder.find_scene(args.scene, data_dir)
     except lightfield.LightFieldError as exc:
         return error_exit(exc)
     import numpy as np

@@ -110,10 +110,10 @@ def copy_scenes(data_dir: Path, bundle: Path) -> list:
 
 
 def _pack(args) -> int:
-    from epi_orm_keras import lightfield
+    from epi_orm_keras import data_folder
 
     bundle = args.bundle
-    copied = copy_scenes(Path(lightfield.resolve_data_dir(args.data_dir)), bundle)
+    copied = copy_scenes(Path(data_folder.resolve_data_dir(args.data_dir)), bundle)
     scenes_out = bundle / "hci" / "additional"
     wheels = bundle / "wheels"
     if wheels.exists():

@@ -21,7 +21,7 @@ import tracemalloc
 import numpy as np
 import psutil
 
-from epi_orm_keras import epi, formats, hci, lightfield
+from epi_orm_keras import data_folder, epi, formats, hci
 from epi_orm_keras.cli import error_exit
 from epi_orm_keras.config import PatchConfig
 
@@ -47,7 +47,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
     patch = PatchConfig()
     try:
-        lf = lightfield.load_scene(args.scene, lightfield.require_data_dir(args.data_dir))
+        lf = data_folder.load_scene(args.scene, data_folder.require_data_dir(args.data_dir))
     except formats.LightFieldError as exc:
         return error_exit(exc)
     rows, cols = lf.row_stack(), lf.col_stack()

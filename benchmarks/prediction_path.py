@@ -26,11 +26,11 @@ def main(argv=None) -> int:
     parser.add_argument("--weights", default="epi_orm_hci")
     parser.add_argument("--rows", type=int, nargs=2, default=(100, 196), metavar=("FIRST", "END"))
     args = parser.parse_args(argv)
-    from epi_orm_keras import lightfield
+    from epi_orm_keras import data_folder, lightfield
 
     try:
-        data_dir = lightfield.require_data_dir(args.data_dir)
-        lf = lightfield.load_scene(args.scene, data_dir)
+        data_dir = data_folder.require_data_dir(args.data_dir)
+        lf = data_folder.load_scene(args.scene, data_dir)
     except lightfield.LightFieldError as exc:
         return error_exit(exc)
     first, end = args.rows

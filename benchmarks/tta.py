@@ -39,7 +39,7 @@ def pixel_sets(data_dir: Path, out: Path, n_pixels: int, seed: int) -> dict:
     them with ``--seed``) and cotton's every-5th pixel sample."""
     import numpy as np
 
-    from epi_orm_keras import cache, epi, hci, lightfield, sources
+    from epi_orm_keras import cache, data_folder, epi, hci, sources
     from epi_orm_keras.config import PatchConfig
     from epi_orm_keras.validation import validation_pixels
 
@@ -51,7 +51,7 @@ def pixel_sets(data_dir: Path, out: Path, n_pixels: int, seed: int) -> dict:
     for scene, ys, xs in validation_pixels(loaded.val, n_pixels, hci.EVAL_BORDER, seed):
         (level,) = scene.levels
         sets[scene.name] = (level.stacks, level.label[ys, xs], ys, xs)
-    lf = lightfield.load_scene("cotton", data_dir)
+    lf = data_folder.load_scene("cotton", data_dir)
     border = hci.EVAL_BORDER
     grid = np.arange(border, lf.shape[0] - border, 5)
     ys, xs = (a.ravel() for a in np.meshgrid(grid, grid, indexing="ij"))
@@ -127,10 +127,10 @@ def main(argv=None) -> int:
     if args.only and set(args.only) - set(PIXEL_SETS):
         parser.error(f"--only {sorted(set(args.only) - set(PIXEL_SETS))}: not among the pixel "
                      f"sets {list(PIXEL_SETS)}")
-    from epi_orm_keras import backends, formats, lightfield, weights
+    from epi_orm_keras import backends, data_folder, formats, weights
 
     try:
-        data_dir = lightfield.resolve_data_dir(args.data_dir)
+        data_dir = data_folder.resolve_data_dir(args.data_dir)
         formats.check_output_dir(args.out, "--out")
     except (formats.LightFieldError, OSError) as exc:
         parser.error(str(exc))

@@ -25,7 +25,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from . import epi, errors, formats, lightfield, locks, memory, refocus, synthetic, teacher
+from . import (data_folder, epi, errors, formats, lightfield, locks, memory, refocus, synthetic,
+               teacher)
 from .hci import GT_FILE
 from .config import CacheSettings
 from .errors import one_line
@@ -220,7 +221,7 @@ def _write_cache(target, settings: CacheSettings, real: dict, log, digest: str) 
                 lf = synthetic.generate_light_field(VAL_SYNTHETIC_SEED, _synthetic_config(settings),
                                                     textures or None, name="synthetic_val")
             else:
-                lf = lightfield.load_scene(name, settings.data_dir)
+                lf = data_folder.load_scene(name, settings.data_dir)
             _write_levels(val.create_group(lf.name), lf, [0.0], margin)
             done += 1
             bar.update(done, f"{lf.name} (validation)")

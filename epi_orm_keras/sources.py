@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import formats, hci, lightfield, teacher
+from . import data_folder, formats, hci, lightfield, teacher
 from .config import CacheSettings
 from .hci import CFG_FILE, GT_FILE
 from .errors import EpiOrmError
@@ -120,7 +120,7 @@ def texture_images(settings: CacheSettings) -> list:
         if settings.data_dir is None:
             continue
         try:
-            found = lightfield.find_scene(name, settings.data_dir)
+            found = data_folder.find_scene(name, settings.data_dir)
         except formats.LightFieldError:
             continue
         check_source(name, "texture scene", found)        # a spelling that reaches a held-out scene
@@ -158,7 +158,7 @@ def validation_scenes(settings: CacheSettings) -> list:
         if settings.data_dir is None:
             raise CacheError(f"validation scene {name!r} needs a dataset folder (data_dir)")
         try:
-            scene = lightfield.find_scene(name, settings.data_dir)
+            scene = data_folder.find_scene(name, settings.data_dir)
         except formats.LightFieldError as exc:
             raise CacheError(f"validation scene: {exc}") from None
         check_source(name, "validation scene", scene)
@@ -202,7 +202,7 @@ def fingerprint(settings: CacheSettings, scenes: dict | None = None) -> str:
     sources += validation_scenes(settings)
     for name in settings.texture_scenes:
         try:
-            sources.append(lightfield.find_scene(name, settings.data_dir))
+            sources.append(data_folder.find_scene(name, settings.data_dir))
         except (formats.LightFieldError, TypeError):
             pass
     for scene in sources:                 # the 17 cross views, the GT and the cfg, any naming

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import formats, hci, lightfield, published
+from . import data_folder, formats, hci, lightfield, published
 from .config import CacheSettings
 from .hci import CFG_FILE, GT_FILE
 from .errors import EpiOrmError
@@ -104,7 +104,7 @@ def teacher_maps(settings: CacheSettings) -> dict[Path, TeacherMap]:
         name = path.stem
         try:
             hci.check_source_scene(name, "teacher-label source")
-            scene = lightfield.find_scene(name, settings.data_dir).resolve()
+            scene = data_folder.find_scene(name, settings.data_dir).resolve()
             hci.check_source_scene(scene.name, "teacher-label source", scene)
         except (hci.HeldOutSceneError, formats.LightFieldError) as exc:
             if path not in asked:

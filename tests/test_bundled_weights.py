@@ -27,7 +27,7 @@ RECORD = PRESET_DIR / BUNDLED_PRESET / METADATA_FILE
 
 @pytest.mark.slow
 def test_bundled_weights_reproduce_cotton(data_dir):
-    from epi_orm_keras import epi, hci, inference, lightfield, metrics, symmetry
+    from epi_orm_keras import data_folder, epi, hci, inference, metrics, symmetry
     from epi_orm_keras.weights import load_model_file
 
     record = json.loads(RECORD.read_text())
@@ -39,7 +39,7 @@ def test_bundled_weights_reproduce_cotton(data_dir):
     cfg = model.model_config
     assert cfg.input_y_order == "top-first"              # trained on the training layout
     model = inference.inference_model(model)             # as evaluate.py predicts
-    lf = lightfield.load_scene("cotton", data_dir)
+    lf = data_folder.load_scene("cotton", data_dir)
     stacks = epi.stacks_from_light_field(lf, cfg.patch)
     grid = np.arange(hci.EVAL_BORDER, 512 - hci.EVAL_BORDER, 5)
     ys, xs = (a.ravel() for a in np.meshgrid(grid, grid, indexing="ij"))

@@ -13,7 +13,7 @@ import oracles
 import pytest
 
 from epi_orm_keras.config import PatchConfig
-from epi_orm_keras import epi, formats, hci, lightfield
+from epi_orm_keras import data_folder, epi, formats, hci, lightfield
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -112,8 +112,8 @@ def test_cli_synthetic_flag_and_fallback(tmp_path, monkeypatch):
     lf = next(lfs)
     assert lf.name == "synthetic_4" and lf.gt_disp.shape == (512, 512)
     assert next(lfs, None) is None
-    monkeypatch.delenv(lightfield.DATA_ENV, raising=False)
-    monkeypatch.setattr(lightfield, "default_data_dir", lambda: None)
+    monkeypatch.delenv(data_folder.DATA_ENV, raising=False)
+    monkeypatch.setattr(data_folder, "default_data_dir", lambda: None)
     generated, paths = evaluate_cli._scene_sources(evaluate_cli.parse_args([]))
     assert next(evaluate_cli._light_fields(generated, paths)).name == "synthetic_0"
 
@@ -370,10 +370,10 @@ def test_bad_names_are_refused_before_keras_starts(tmp_path):
 
 
 def test_missing_data_folder_names_the_flag_the_variable_and_where_it_looked(monkeypatch):
-    from epi_orm_keras import lightfield
+    from epi_orm_keras import data_folder
 
     monkeypatch.delenv("EPI_ORM_DATA", raising=False)
-    hint = lightfield.data_dir_hint()
+    hint = data_folder.data_dir_hint()
     assert "--data-dir" in hint and "export EPI_ORM_DATA=" in hint
     assert "hci_dataset" in hint and "none of" in hint
 

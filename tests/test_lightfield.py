@@ -4,7 +4,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from epi_orm_keras import formats, hci, lightfield
+from epi_orm_keras import data_folder, formats, hci, lightfield
 
 
 # ------------------------------------------------------------------------ PFM
@@ -100,21 +100,21 @@ def test_bad_cfg_value(tmp_path):
 # ------------------------------------------------------------------- scenes
 
 def test_find_scene_across_categories(data_dir):
-    assert lightfield.find_scene("cotton", data_dir) == data_dir / "training" / "cotton"
-    assert lightfield.find_scene("backgammon", data_dir) == data_dir / "stratified" / "backgammon"
-    assert lightfield.find_scene("training/dino", data_dir) == data_dir / "training" / "dino"
-    scenes = lightfield.list_scenes(data_dir)
+    assert data_folder.find_scene("cotton", data_dir) == data_dir / "training" / "cotton"
+    assert data_folder.find_scene("backgammon", data_dir) == data_dir / "stratified" / "backgammon"
+    assert data_folder.find_scene("training/dino", data_dir) == data_dir / "training" / "dino"
+    scenes = data_folder.list_scenes(data_dir)
     assert {"antinous", "cotton", "dino", "backgammon", "kitchen"} <= set(scenes)
 
 
 def test_unknown_scene_lists_scenes(data_dir):
     with pytest.raises(formats.LightFieldError, match=r"unknown scene 'boxs'.*antinous.*cotton"):
-        lightfield.find_scene("boxs", data_dir)
+        data_folder.find_scene("boxs", data_dir)
 
 
 def test_missing_benchmark_scene_says_where_and_how(data_dir, tmp_path):
     with pytest.raises(formats.LightFieldError) as info:
-        lightfield.find_scene("boxes", data_dir)
+        data_folder.find_scene("boxes", data_dir)
     message = str(info.value)
     assert message.startswith(f"scene 'boxes' is an HCI benchmark training scene that this data "
                               f"folder lacks: expected at {data_dir / 'training' / 'boxes'} "
@@ -123,12 +123,12 @@ def test_missing_benchmark_scene_says_where_and_how(data_dir, tmp_path):
     # A folder in the right place but without views says so.
     (tmp_path / "stratified" / "dots").mkdir(parents=True)
     with pytest.raises(formats.LightFieldError, match=r"stratified/dots \(has no input_CamNNN\.png"):
-        lightfield.find_scene("dots", tmp_path)
+        data_folder.find_scene("dots", tmp_path)
     # Once laid out like the benchmark, the same name resolves.
     standin = tmp_path / "training" / "boxes"
     standin.mkdir(parents=True)
     (standin / "input_Cam040.png").write_bytes(b"")
-    assert lightfield.find_scene("boxes", tmp_path) == standin
+    assert data_folder.find_scene("boxes", tmp_path) == standin
     assert sum(len(v) for v in hci.BENCHMARK_SCENES.values()) == 28
 
 
@@ -138,7 +138,7 @@ def test_cross_views_loaded(cotton):
     np.testing.assert_array_equal(cotton.row_stack()[4], cotton.col_stack()[4])
     np.testing.assert_array_equal(
         cotton.views[(4, 0)],
-        iio.imread(lightfield.find_scene("cotton", cotton.path.parents[1]) / "input_Cam036.png")[..., :3])
+        iio.imread(data_folder.find_scene("cotton", cotton.path.parents[1]) / "input_Cam036.png")[..., :3])
     assert set(cotton.masks) == {"discontinuities", "planes", "smooth_surfaces"}
 
 

@@ -14,6 +14,7 @@ LAYERS = (
     ("lightfield", "metrics", "submission", "presets",  # files, scores, the zip, presets,
      "published", "geometry", "map_files",            # others' maps, depth, map files,
      "output_folder"),                                # what evaluate may write
+    ("data_folder",),                                 # the dataset folder, scenes by name
     ("epi", "refocus", "symmetry", "teacher",         # patches, EPIR, the 8 symmetries,
      "toolkit"),                                      # teacher labels, the toolkit's metrics
     ("synthetic", "figures", "reports"),               # scenes made; evaluation figures, tables

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .. import cli, lightfield
+from .. import cli, data_folder
 from ..cache import build_cache
 from ..cli import error_exit
 from ..config import CacheSettings
@@ -27,7 +27,7 @@ def main(argv=None) -> int:
     cli.check_config_arguments(build, args, CacheSettings)
     given = cli.given_values(args, CacheSettings)
     try:
-        data_dir = lightfield.resolve_data_dir(given.pop("data_dir", None))
+        data_dir = data_folder.resolve_data_dir(given.pop("data_dir", None))
         settings = CacheSettings(data_dir=str(data_dir) if data_dir else None, **given)
         build_cache(args.out, settings)
     except (EpiOrmError, OSError) as exc:

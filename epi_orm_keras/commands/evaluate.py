@@ -84,17 +84,17 @@ def _scene_sources(args):
     Raises:
         LightFieldError: a missing folder, an unknown scene, two scenes of one name.
     """
-    from epi_orm_keras import formats, lightfield
+    from epi_orm_keras import data_folder, formats
 
     for folder in args.lf_dir:
         if not folder.is_dir():
             raise formats.LightFieldError(f"--lf-dir {folder}: light-field folder not found")
-    data_dir = lightfield.resolve_data_dir(args.data_dir)
+    data_dir = data_folder.resolve_data_dir(args.data_dir)
     scenes = args.scene
     generated = None
     if args.synthetic or (not scenes and not args.lf_dir and data_dir is None):
         if not args.synthetic:
-            print(f"no dataset found ({lightfield.data_dir_hint()}): evaluating a generated "
+            print(f"no dataset found ({data_folder.data_dir_hint()}): evaluating a generated "
                   f"synthetic scene (seed {args.synthetic_seed}) with exact GT")
         generated = args.synthetic_seed
     elif not scenes and not args.lf_dir:
@@ -105,9 +105,9 @@ def _scene_sources(args):
     if scenes:
         if data_dir is None:
             raise formats.LightFieldError(f"no dataset folder for --scene "
-                                          f"{' '.join(scenes)}: {lightfield.data_dir_hint()}")
-        names = sorted(lightfield.list_scenes(data_dir)) if tuple(scenes) == ("all",) else scenes
-        paths = [lightfield.find_scene(name, data_dir) for name in names]
+                                          f"{' '.join(scenes)}: {data_folder.data_dir_hint()}")
+        names = sorted(data_folder.list_scenes(data_dir)) if tuple(scenes) == ("all",) else scenes
+        paths = [data_folder.find_scene(name, data_dir) for name in names]
     # "." and ".." name no scene: outputs are named by the folder's real name.
     paths += [p.resolve() if p.name in ("", ".", "..") else p for p in args.lf_dir]
     # Outputs are named by the folder's name: two folders of one name would overwrite each other.
@@ -151,10 +151,10 @@ def _output_folder(args) -> Path:
 
 def _inputs(args, scene_paths, paths) -> list:
     """Every path this run reads, which ``--out`` must neither be nor hold."""
-    from epi_orm_keras import lightfield
+    from epi_orm_keras import data_folder
 
     inputs = list(scene_paths) + [p for p in paths if p.exists()]
-    data_dir = lightfield.resolve_data_dir(args.data_dir)
+    data_dir = data_folder.resolve_data_dir(args.data_dir)
     return inputs + ([data_dir] if data_dir is not None else [])
 
 

@@ -66,7 +66,7 @@ def resolve_config(args):
     Raises:
         RunFolderError: the run folder's config.json cannot be read.
     """
-    from epi_orm_keras import cli, lightfield, plan
+    from epi_orm_keras import cli, data_folder, plan
     from epi_orm_keras.config import CacheSettings, ModelConfig, TrainConfig
     from epi_orm_keras.run_folder import read_run_config
 
@@ -76,10 +76,10 @@ def resolve_config(args):
     run_dir = given.get("run_dir", TrainConfig.run_dir)
     base = read_run_config(run_dir) if args.resume else None
     if base is None:
-        data_dir = lightfield.resolve_data_dir(data.pop("data_dir", None))
+        data_dir = data_folder.resolve_data_dir(data.pop("data_dir", None))
         base = TrainConfig(data=CacheSettings(data_dir=str(data_dir) if data_dir else None))
     elif "data_dir" in data:
-        data["data_dir"] = str(lightfield.given_data_dir(data["data_dir"]))
+        data["data_dir"] = str(data_folder.given_data_dir(data["data_dir"]))
     given.setdefault("backend", plan.AUTO)   # decided again, whatever the run used before
     if base.plan is not None and "precision" not in given:
         given["precision"] = base.execution.precision    # the checkpoints' precision
@@ -104,7 +104,7 @@ def choose_plan(cfg, resume: bool):
 
 def _check_paths(args) -> str | None:
     """An error message for a path that cannot work, before any heavy work."""
-    from epi_orm_keras import formats, lightfield
+    from epi_orm_keras import data_folder, formats
     from epi_orm_keras.config import TrainConfig
 
     cache = getattr(args, "cache", None)
@@ -116,7 +116,7 @@ def _check_paths(args) -> str | None:
         except OSError as exc:
             return one_line(exc)
     try:
-        lightfield.given_data_dir(getattr(args, "data_dir", None))
+        data_folder.given_data_dir(getattr(args, "data_dir", None))
         formats.check_output_dir(getattr(args, "run_dir", TrainConfig.run_dir), "--run-dir")
     except (EpiOrmError, OSError) as exc:
         return one_line(exc)

@@ -92,7 +92,7 @@ def main(argv=None) -> int:
     import keras
     import numpy as np
 
-    from epi_orm_keras import epi, hci, lightfield, metrics
+    from epi_orm_keras import data_folder, epi, hci, metrics
     from epi_orm_keras.cache import CacheSettings
     from epi_orm_keras.config import ModelConfig
     from epi_orm_keras.inference import predict_patches
@@ -103,8 +103,8 @@ def main(argv=None) -> int:
     args.precision, reason = plan.resolve_precision(args.precision)
     print(f"precision {args.precision} ({reason})")
     keras.mixed_precision.set_dtype_policy(plan.dtype_policy_name(args.precision))
-    data_dir = args.data_dir or lightfield.default_data_dir()
-    cotton = lightfield.load_scene("cotton", data_dir)
+    data_dir = args.data_dir or data_folder.default_data_dir()
+    cotton = data_folder.load_scene("cotton", data_dir)
     stacks = epi.stacks_from_light_field(cotton, ModelConfig().patch)
     rng = np.random.default_rng(2020)
     border = hci.EVAL_BORDER
