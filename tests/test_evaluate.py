@@ -527,14 +527,14 @@ def test_ctrl_c_during_an_evaluation_is_one_line_and_keeps_finished_scenes(small
     import time
 
     scenes = []
-    for name, size in (("first", 96), ("second", 384)):     # the second: seconds to predict
+    for name, size in (("first", 48), ("second", 256)):     # the second: ~16k batches of 4
         scenes.append(tmp_path / name)
         _scored_scene(tmp_path / name, size=size, seed=len(scenes))
     env = dict(os.environ, KERAS_BACKEND="tensorflow", TF_CPP_MIN_LOG_LEVEL="2")
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "epi_orm_keras.commands.evaluate",
                              "--lf-dir", *map(str, scenes), "--weights", str(small_weights),
-                             "--precision", "fp32", "--batch-size", "64", "--out", str(out)],
+                             "--precision", "fp32", "--batch-size", "4", "--out", str(out)],
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     deadline = time.time() + 240
