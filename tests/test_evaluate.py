@@ -536,7 +536,10 @@ def test_ctrl_c_during_an_evaluation_is_one_line_and_keeps_finished_scenes(small
                              "--lf-dir", *map(str, scenes), "--weights", str(small_weights),
                              "--precision", "fp32", "--batch-size", "4", "--out", str(out)],
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True,
+                            # As from a terminal: a test worker may ignore SIGINT, and a child
+                            # that inherits that ignores it too (Python's rule for SIGINT).
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 240
     while time.time() < deadline and not (out / "metrics.json").exists():
         time.sleep(0.2)
