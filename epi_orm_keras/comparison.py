@@ -54,12 +54,11 @@ def load_entries(args, labels, paths, out, precision, reason) -> list:
         cfg = trained.model_config
         if report is not None:
             print(report.summary())
-        source = _order_source(args, report)
-        print(f"{label}: {presets.describe(path)}; input_y view order {cfg.input_y_order} "
-              f"({source})")
+        source, where = _order_source(args, report), presets.describe(path)
+        print(f"{label}: {where}; input_y view order {cfg.input_y_order} ({source})")
         target = out / label if len(paths) > 1 else out
         entries.append(WeightsEntry(label, model, trained, target, {
-            "label": label, "path": str(path), "source": presets.describe(path),
+            "label": label, "path": str(path), "source": where,
             "out": str(target), "input_y_order": cfg.input_y_order,
             "input_y_order_source": source, "format": "keras2" if report is not None else "keras3",
             "precision": precision, "precision_reason": reason}))
@@ -90,8 +89,7 @@ def evaluate_scene(args, lf, entries, sources, results, out, symmetries, scene_m
         compared.append(result)
         if len(entries) > 1:
             own = [r for r in results if r.weights == result.weights]
-            reports.write_metrics(own, entry.out / "metrics.json",
-                                     weights=[entry.description])
+            reports.write_metrics(own, entry.out / "metrics.json", weights=[entry.description])
     for source in sources:
         disp = source.read(lf.name, lf.shape)
         result = evaluation.SceneResult(lf.name, source.label, published=str(source.path),
@@ -107,14 +105,13 @@ def evaluate_scene(args, lf, entries, sources, results, out, symmetries, scene_m
         results.append(result)
     if len(compared) > 1:
         figures.comparison_figure(lf, [(r.weights, r.disparity, r.metrics) for r in compared],
-                                     out / "figures" / f"compare_{lf.name}.png")
+                                  out / "figures" / f"compare_{lf.name}.png")
     scored = [r for r in compared if r.toolkit_scores]
     if scored:
-        figures.toolkit_overview(lf, [(r.weights, r.disparity, r.toolkit_scores)
-                                         for r in scored],
-                                    out / "figures" / f"overview_{lf.name}.png")
+        figures.toolkit_overview(lf, [(r.weights, r.disparity, r.toolkit_scores) for r in scored],
+                                 out / "figures" / f"overview_{lf.name}.png")
         figures.badpix_curve(lf, [(r.weights, r.disparity) for r in scored],
-                                out / "figures" / f"badpix_curve_{lf.name}.png")
+                             out / "figures" / f"badpix_curve_{lf.name}.png")
     for r in results[-len(entries) - len(sources):]:
         # Full-size arrays: only this scene's figures need them.
         r.disparity = r.confidence = r.toolkit_scores = None
