@@ -77,9 +77,10 @@ class _RegisterOnKerasImport(importlib.abc.MetaPathFinder):
 
 def _after_keras(keras) -> None:
     """Probe TensorFlow's devices with their lines filtered (the CUDA probe
-    prints at the first device use, whichever was imported first), then
-    register the model classes."""
+    prints at the first device use, whichever was imported first), register
+    the model classes and apply :mod:`keras_fixes`."""
     from .backends import _filtered_stderr
+    from .keras_fixes import cache_saving_skipsets
 
     if keras.backend.backend() == "tensorflow":
         with _filtered_stderr():
@@ -87,6 +88,7 @@ def _after_keras(keras) -> None:
 
             tf.config.list_physical_devices()
     _register_classes()
+    cache_saving_skipsets()
 
 
 if "keras" in sys.modules:

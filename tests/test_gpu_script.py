@@ -1,11 +1,9 @@
-"""benchmarks/gpu_train.py: what its bundle holds, and the package on a machine
-without TensorFlow (the GPU machine it is written for has JAX only)."""
+"""benchmarks/gpu_train.py: what its bundle holds and the flags it takes (the
+package under JAX without TensorFlow, as on the GPU machine it is written
+for: tests/test_model.py::test_backends_agree)."""
 
 import importlib.util
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -67,39 +65,3 @@ def test_run_flags_are_train_configs_with_the_gpu_defaults(tmp_path):
     assert script.run_config(seen["args"], tmp_path).init_weights is None
     with pytest.raises(SystemExit):
         script.main(["run", "--out", str(tmp_path / "o"), "--lr", "-1"])
-
-
-@pytest.mark.slow
-def test_training_runs_under_jax_without_tensorflow(tmp_path):
-    """Two training steps and a prediction under the JAX backend with
-    TensorFlow made unimportable, as on the GPU machine."""
-    block = tmp_path / "site" / "sitecustomize.py"
-    block.parent.mkdir()
-    block.write_text(
-        "import importlib.abc, sys\n"
-        "class Block(importlib.abc.MetaPathFinder):\n"
-        "    def find_spec(self, name, path=None, target=None):\n"
-        "        if name.split('.')[0] == 'tensorflow':\n"
-        "            raise ImportError('tensorflow blocked')\n"
-        "sys.meta_path.insert(0, Block())\n")
-    code = (
-        "import numpy as np, keras\n"
-        "from epi_orm_keras.config import ModelConfig\n"
-        "from epi_orm_keras.model import build_model\n"
-        "from epi_orm_keras.config import TrainConfig\n"
-        "from epi_orm_keras.optimizer import compile_model, learning_rate_of\n"
-        "m = build_model(ModelConfig(filters=4))\n"
-        "compile_model(m, learning_rate_of(TrainConfig(lr_schedule='cosine', lr_warmup=1, "
-        "total_steps=10)))\n"
-        "x = np.random.default_rng(0).random((2, 9, 29, 3), np.float32)\n"
-        "y = np.zeros((2, 1, 1, 1), np.float32)\n"
-        "for _ in range(2): m.train_on_batch([x, x], y)\n"
-        "p = m.predict_on_batch([x, x])\n"
-        "import sys; assert 'tensorflow' not in sys.modules\n"
-        "print('ok', keras.backend.backend(), p.shape, int(m.optimizer.iterations))\n")
-    env = dict(os.environ, KERAS_BACKEND="jax", JAX_PLATFORMS="cpu",
-               PYTHONPATH=os.pathsep.join([str(block.parent), str(ROOT)]))
-    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                          timeout=300)
-    assert done.returncode == 0, done.stderr[-3000:]
-    assert "ok jax (2, 1, 1, 1) 2" in done.stdout

@@ -287,9 +287,22 @@ INSTALL_HINT = {"jax": "pip install -r requirements-dev.txt",
 @pytest.mark.parametrize("backend", ["jax", "torch"])
 def test_backends_agree(tmp_path, backend):
     """Inference, one training step (BN in training mode) and inference after
-    it agree between TensorFlow (this process) and JAX / PyTorch (a subprocess)."""
+    it agree between TensorFlow (this process) and JAX / PyTorch (a subprocess);
+    JAX's runs with TensorFlow unimportable, as on a JAX-only GPU machine."""
     if not _backend_available(backend):
         pytest.skip(f"{backend} is not installed ({INSTALL_HINT[backend]})")
+    path = [str(HERE.parent)]
+    if backend == "jax":
+        block = tmp_path / "site" / "sitecustomize.py"
+        block.parent.mkdir()
+        block.write_text(
+            "import importlib.abc, sys\n"
+            "class Block(importlib.abc.MetaPathFinder):\n"
+            "    def find_spec(self, name, path=None, target=None):\n"
+            "        if name.split('.')[0] == 'tensorflow':\n"
+            "            raise ImportError('tensorflow blocked')\n"
+            "sys.meta_path.insert(0, Block())\n")
+        path.insert(0, str(block.parent))
     model = build_model(ModelConfig(filters=32))
     _randomise_bn(model, seed=5)
     # Widen the output spread so that atol 1e-4 compares input-dependent values.
@@ -301,7 +314,7 @@ def test_backends_agree(tmp_path, backend):
     np.savez(tmp_path / "in.npz", x=x, y=y, labels=labels)
     args = [str(tmp_path / "w.weights.h5"), str(tmp_path / "in.npz")]
     env = dict(os.environ, KERAS_BACKEND=backend, JAX_PLATFORMS="cpu",
-               PYTHONPATH=str(HERE.parent) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+               PYTHONPATH=os.pathsep.join(path + [os.environ.get("PYTHONPATH", "")]))
     # The other backend starts first so that it runs beside this one.
     proc = subprocess.Popen([sys.executable, str(HERE / "backend_predict.py"), *args,
                              str(tmp_path / f"{backend}.npz"), "32"], env=env,
@@ -315,7 +328,7 @@ def test_backends_agree(tmp_path, backend):
     reference = dict(np.load(tmp_path / "tensorflow.npz"))
     stdout, stderr = proc.communicate(timeout=300)
     assert proc.returncode == 0, stderr[-3000:]
-    assert stdout.strip().splitlines()[-1] == backend
+    assert stdout.strip().splitlines()[-2:] == ["steps 2", backend]
     got = dict(np.load(tmp_path / f"{backend}.npz"))
     np.testing.assert_allclose(got["pred"], reference["pred"], atol=1e-4)
     assert got["loss"] == pytest.approx(float(reference["loss"]), rel=1e-4)

@@ -208,3 +208,16 @@ def test_keep_checkpoint_keeps_the_newest_weights_and_replaces_the_last(tmp_path
     for a, b in zip(kept.get_weights(), models[1].get_weights()):
         np.testing.assert_array_equal(a, b)
     assert "kept step 10" in capsys.readouterr().out
+
+
+def test_saving_times_both_paths_and_leaves_the_cache_filled(capsys):
+    from keras.src.backend.common import global_state
+
+    from benchmarks import saving
+
+    assert saving.main(["--filters", "2", "--repeats", "1"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split(":")[0] for line in lines] == ["keras' own path", "skip sets cached"]
+    assert all("filters 2, median of 1" in line for line in lines)
+    assert global_state.get_global_attribute("saving_attr_skiplist_Layer") is not None
+

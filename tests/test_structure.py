@@ -6,7 +6,7 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "epi_orm_keras"
 
 LAYERS = (
-    ("errors",),                                      # the base of every project error, one line of it
+    ("errors", "keras_fixes"),                        # the base of every project error; Keras' defects
     ("hci", "plan", "fields", "layers", "locks", "progress",   # facts, the execution plan,
      "memory"),                                       # field rules, memory checks
     ("config", "cli", "backends"),                    # settings and defaults; flags; Keras' start

@@ -109,7 +109,7 @@ def _train_cmd(run_dir, *extra):
     return [sys.executable, str(ROOT / "train.py"), "--run-dir", str(run_dir), "--filters", "4",
             "--synthetic", "1", "--synthetic-size", "64", "64", "--refocus", "2",
             "--data-dir", str(_empty_data_dir(run_dir)),
-            "--steps", "60", "--steps-per-epoch", "20", "--checkpoint-every", "5",
+            "--steps", "60", "--steps-per-epoch", "20", "--checkpoint-every", "10",
             "--val-pixels", "200", "--batch-size", "16", "--bn-batches", "2", *extra]
 
 
@@ -170,7 +170,7 @@ def test_sigkill_mid_epoch_and_resume_equals_an_uninterrupted_run(tmp_path):
     finally:
         proc.wait()
     killed_at = max(int(p.name.split("-")[1]) for p in run.glob("ckpt-*"))
-    assert 25 < killed_at < 40 and killed_at % 5 == 0
+    assert killed_at == 30                    # in epoch 2, its one mid-epoch checkpoint
     done = subprocess.run(_train_cmd(run, "--resume"), env=_env(), capture_output=True, text=True,
                           timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
