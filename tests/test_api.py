@@ -146,22 +146,6 @@ def test_load_opens_each_kind_of_file(small_weights, tmp_path, data_dir):
     assert keras.backend.backend() == "tensorflow"
 
 
-@pytest.mark.slow
-def test_import_registers_the_classes_for_keras_load_model(small_weights, tmp_path):
-    """In a fresh interpreter: importing the package starts no Keras, and
-    keras.saving.load_model opens a .keras file of this project afterwards."""
-    script = ("import sys, epi_orm_keras\n"
-              "assert 'keras' not in sys.modules\n"
-              "import keras\n"
-              f"m = keras.saving.load_model({str(small_weights)!r})\n"
-              "print(type(m).__name__, m.model_config.filters)\n")
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                          env=env, cwd=tmp_path, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert proc.stdout.split()[-2:] == ["EPIORM", "4"]
-
-
 # ------------------------------------------------------------- predict
 
 @pytest.mark.slow
@@ -369,16 +353,22 @@ def test_predict_folds_a_model_once_and_again_after_its_weights_change(small_wei
 @pytest.mark.slow
 def test_import_order_does_not_change_what_the_package_prints(small_weights, tmp_path):
     """Keras first: after the lines Keras' own import prints, loading and
-    predicting print nothing, as they print nothing with the package first."""
+    predicting print nothing, as they print nothing with the package first.
+    Importing the package starts no Keras, and keras.saving.load_model opens
+    this project's .keras files either way."""
     use = ("import sys\nsys.stderr.write('MARK\\n')\nimport epi_orm_keras\n"
            "from epi_orm_keras import synthetic\n"
            f"model = epi_orm_keras.load({str(small_weights)!r})\n"
            "scene = synthetic.generate_light_field(1, synthetic.SyntheticConfig(height=40, width=40))\n"
-           "epi_orm_keras.predict(model, scene, progress=False)\n")
+           "epi_orm_keras.predict(model, scene, progress=False)\n"
+           f"m = keras.saving.load_model({str(small_weights)!r})\n"
+           "print(type(m).__name__, m.model_config.filters)\n")
     env = {k: v for k, v in os.environ.items() if k not in ("TF_CPP_MIN_LOG_LEVEL",)}
-    env["KERAS_BACKEND"] = "tensorflow"
-    for first in ("import keras\n", "import epi_orm_keras, keras\n"):
+    env.update(KERAS_BACKEND="tensorflow", PYTHONPATH=str(ROOT))
+    for first in ("import keras\n",
+                  "import sys, epi_orm_keras\nassert 'keras' not in sys.modules\nimport keras\n"):
         done = subprocess.run([sys.executable, "-c", first + use], capture_output=True,
                               text=True, cwd=tmp_path, env=env, timeout=300)
         assert done.returncode == 0, done.stderr[-2000:]
         assert done.stderr.split("MARK\n", 1)[1] == "", (first, done.stderr)
+        assert done.stdout.split()[-2:] == ["EPIORM", "4"], done.stdout
