@@ -271,8 +271,9 @@ def _crop_scene(src, dst, y0, x0, size):
 
 @pytest.mark.slow
 def test_cli_keras2_file_uses_the_test_script_layout(data_dir, tmp_path, capsys):
-    """evaluate.py with the Keras-2 reference file on a 64x64 crop of cotton: by default
-    the map equals the original network's outputs on the test-script patches
+    """evaluate.py with the Keras-2 reference file on a 48x48 crop of cotton
+    (the smallest that holds 5 reference pixels): by default the map equals
+    the original network's outputs on the test-script patches
     (input_y bottom first), with --input-y-order top-first those on the
     training-layout patches."""
     reference = data_dir.parent / "keras2_reference"
@@ -282,7 +283,7 @@ def test_cli_keras2_file_uses_the_test_script_layout(data_dir, tmp_path, capsys)
         pixels = stored["pixels"]
         want = {order: stored[f"pred_{layout}_layout_2"].reshape(-1)
                 for order, layout in (("bottom-first", "test"), ("top-first", "train"))}
-    size, margin = 64, 14
+    size, margin = 48, 14
     best = max(((y0, x0) for y0 in range(0, 512 - size + 1, 8)
                 for x0 in range(0, 512 - size + 1, 8)),
                key=lambda o: np.sum((pixels[:, 0] >= o[0] + margin) & (pixels[:, 0] < o[0] + size - margin)
