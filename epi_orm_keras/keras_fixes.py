@@ -12,15 +12,15 @@ def cache_saving_skipsets() -> list[str]:
     """Fill in the cache that ``keras.src.saving.saving_lib.get_attr_skipset``
     reads but never writes.
 
-    Keras 3 (3.16 here) stores each type's set of attributes to skip under
+    Keras 3.16 stores each type's set of attributes to skip under
     ``saving_attr_skipset_<type>`` and looks it up under
     ``saving_attr_skiplist_<type>``, so every layer saved or loaded builds a
     throw-away reference ``Layer()`` to recompute the same set (for this
     180-layer model, a large share of a ``.keras`` save: benchmarks/RESULTS.md,
     "Saving a .keras file"). Storing the set under the key it reads gives the
-    same files (tests/test_keras_fixes.py). Keras' global
-    state is per thread and ``keras.backend.clear_session()`` empties it: there
-    the sets are recomputed as before.
+    same files (tests/test_keras_fixes.py). Keras' global state is per thread
+    and ``keras.backend.clear_session()`` empties it: there the sets are
+    recomputed as before.
 
     Returns:
         The types filled in: none where Keras has no such function, or on a
@@ -37,6 +37,10 @@ def cache_saving_skipsets() -> list[str]:
     for obj_type in SKIPSET_TYPES:
         key = f"saving_attr_skiplist_{obj_type}"
         if global_state.get_global_attribute(key) is None:
-            global_state.set_global_attribute(key, saving_lib.get_attr_skipset(obj_type))
+            try:
+                skipset = saving_lib.get_attr_skipset(obj_type)
+            except Exception:           # a Keras that changed the function: its own path
+                continue
+            global_state.set_global_attribute(key, skipset)
             filled.append(obj_type)
     return filled
