@@ -4,6 +4,7 @@ import zipfile
 
 import h5py
 import numpy as np
+import pytest
 
 
 def _contents(path):
@@ -17,6 +18,7 @@ def _contents(path):
     return config, arrays
 
 
+@pytest.mark.slow
 def test_cached_skip_sets_are_keras_own_and_save_the_same_file(tmp_path, monkeypatch):
     import keras
     from keras.src.backend.common import global_state

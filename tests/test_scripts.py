@@ -210,6 +210,7 @@ def test_keep_checkpoint_keeps_the_newest_weights_and_replaces_the_last(tmp_path
     assert "kept step 10" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_saving_times_both_paths_and_leaves_the_cache_filled(capsys):
     from keras.src.backend.common import global_state
 
