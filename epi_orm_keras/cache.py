@@ -279,10 +279,6 @@ class Cache:
     val: list
     attrs: dict
 
-    @property
-    def train_names(self) -> list:
-        return [scene.name for scene in self.train]
-
     def kinds(self) -> dict:
         """``{training scene name: kind}``."""
         return {scene.name: scene.kind for scene in self.train}
