@@ -33,7 +33,11 @@ def test_cached_skip_sets_are_keras_own_and_save_the_same_file(tmp_path, monkeyp
     # Importing Keras through the package filled the cache, with Keras' own sets.
     keys = {t: f"saving_attr_skiplist_{t}" for t in keras_fixes.SKIPSET_TYPES}
     cached = global_state.get_global_attribute(keys["Layer"])
-    assert cached == {"_self_unconditional_dependency_names", *dir(Layer())}
+    # Dunder names are skipped before the set is read (and a class may gain
+    # ``__annotations__`` once something asks for them): compare the rest.
+    named = {"_self_unconditional_dependency_names", *dir(Layer())}
+    assert {n for n in cached if not n.startswith("__")} == \
+        {n for n in named if not n.startswith("__")}
     assert keras_fixes.cache_saving_skipsets() == []            # once only
 
     model = build_model(ModelConfig(filters=2))
