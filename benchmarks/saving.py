@@ -43,19 +43,16 @@ def main(argv=None) -> int:
     model = build_model(ModelConfig(filters=args.filters))
     compile_model(model, 1e-4)
     model.optimizer.build(model.trainable_variables)
-    keys = [f"saving_attr_skiplist_{t}" for t in keras_fixes.SKIPSET_TYPES]
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "model.keras"
+        for obj_type in keras_fixes.SKIPSET_TYPES:          # Keras' own path first
+            global_state.set_global_attribute(keras_fixes.SKIPSET_KEY.format(obj_type), None)
         for label in ("keras' own path", "skip sets cached"):
-            if label == "keras' own path":
-                for key in keys:
-                    global_state.set_global_attribute(key, None)
-            else:
-                keras_fixes.cache_saving_skipsets()
             save = _median_seconds(lambda: model.save(path), args.repeats)
             load = _median_seconds(lambda: keras.saving.load_model(path), args.repeats)
             print(f"{label}: save {save:.3f} s, load {load:.3f} s "
                   f"(filters {args.filters}, median of {args.repeats})")
+            keras_fixes.cache_saving_skipsets()
     return 0
 
 

@@ -7,6 +7,9 @@ from __future__ import annotations
 SKIPSET_TYPES = ("Layer", "Functional", "Sequential", "Operation", "Optimizer", "Metric", "Loss")
 """The object types whose saving skip sets :func:`cache_saving_skipsets` fills in."""
 
+SKIPSET_KEY = "saving_attr_skiplist_{}"
+"""The Keras global-state key that ``get_attr_skipset`` reads, by object type."""
+
 
 def cache_saving_skipsets() -> list[str]:
     """Fill in the cache that ``keras.src.saving.saving_lib.get_attr_skipset``
@@ -35,7 +38,7 @@ def cache_saving_skipsets() -> list[str]:
         return []
     filled = []
     for obj_type in SKIPSET_TYPES:
-        key = f"saving_attr_skiplist_{obj_type}"
+        key = SKIPSET_KEY.format(obj_type)
         if global_state.get_global_attribute(key) is None:
             try:
                 skipset = saving_lib.get_attr_skipset(obj_type)

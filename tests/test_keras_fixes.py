@@ -31,7 +31,7 @@ def test_cached_skip_sets_are_keras_own_and_save_the_same_file(tmp_path, monkeyp
     from epi_orm_keras.optimizer import compile_model
 
     # Importing Keras through the package filled the cache, with Keras' own sets.
-    keys = {t: f"saving_attr_skiplist_{t}" for t in keras_fixes.SKIPSET_TYPES}
+    keys = {t: keras_fixes.SKIPSET_KEY.format(t) for t in keras_fixes.SKIPSET_TYPES}
     cached = global_state.get_global_attribute(keys["Layer"])
     # Dunder names are skipped before the set is read (and a class may gain
     # ``__annotations__`` once something asks for them): compare the rest.

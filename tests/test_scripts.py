@@ -215,10 +215,11 @@ def test_saving_times_both_paths_and_leaves_the_cache_filled(capsys):
     from keras.src.backend.common import global_state
 
     from benchmarks import saving
+    from epi_orm_keras.keras_fixes import SKIPSET_KEY
 
     assert saving.main(["--filters", "2", "--repeats", "1"]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert [line.split(":")[0] for line in lines] == ["keras' own path", "skip sets cached"]
     assert all("filters 2, median of 1" in line for line in lines)
-    assert global_state.get_global_attribute("saving_attr_skiplist_Layer") is not None
+    assert global_state.get_global_attribute(SKIPSET_KEY.format("Layer")) is not None
 
