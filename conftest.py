@@ -72,7 +72,12 @@ def rng():
     return np.random.default_rng(1234)
 
 
-TINY_DATA = dict(data_dir=None, refocus=0, synthetic=1, synthetic_size=(64, 64), texture_scenes=())
+TINY_MODEL = dict(filters=4, patch_width=15, mid_blocks=1, res_blocks=1)
+"""A network that builds and traces in half the paper's time: 4 filters, each
+kind of block once past the four 2x2 blocks the 9 views need, 15-pixel patches."""
+
+TINY_DATA = dict(data_dir=None, refocus=0, synthetic=1, synthetic_size=(64, 64), texture_scenes=(),
+                 patch_width=TINY_MODEL["patch_width"])
 """Training data that builds a cache in seconds: one 64x64 synthetic light field."""
 
 
@@ -86,7 +91,7 @@ def _tiny_train_config(run_dir, steps, **overrides):
     from epi_orm_keras.config import ModelConfig, TrainConfig
 
     base = dict(run_dir=str(run_dir), total_steps=steps, steps_per_epoch=5, batch_size=8, lr=1e-3,
-                val_pixels=50, checkpoint_every=5, bn_batches=2, model=ModelConfig(filters=4),
+                val_pixels=50, checkpoint_every=5, bn_batches=2, model=ModelConfig(**TINY_MODEL),
                 data=_tiny_data())
     base.update(overrides)
     return TrainConfig(**base)
@@ -99,9 +104,17 @@ def tiny_data():
 
 
 @pytest.fixture(scope="session")
+def tiny_model():
+    """``tiny_model(**overrides)``: :data:`TINY_MODEL` as a ModelConfig, with overrides."""
+    from epi_orm_keras.config import ModelConfig
+
+    return lambda **overrides: ModelConfig(**{**TINY_MODEL, **overrides})
+
+
+@pytest.fixture(scope="session")
 def tiny_config():
     """``tiny_config(run_dir, steps, **overrides)``: a TrainConfig that trains in
-    seconds (4 filters, one 64x64 synthetic light field, epochs of 5 steps, a
+    seconds (:data:`TINY_MODEL`, one 64x64 synthetic light field, epochs of 5 steps, a
     checkpoint every 5 steps); the one home of the tests' tiny settings."""
     return _tiny_train_config
 
@@ -134,7 +147,7 @@ def small_cache(tmp_path_factory, settings):
 
 
 def _tiny_weights(folder, seed, name="tiny", gain=20):
-    """A tiny EPI-ORM (4 filters) with random weights, saved as a .keras file;
+    """A tiny EPI-ORM (4 filters, the paper's depth) with random weights, saved as a .keras file;
     ``gain`` scales the output layer's kernel (the spread of its outputs)."""
     import keras
 
@@ -142,8 +155,7 @@ def _tiny_weights(folder, seed, name="tiny", gain=20):
     from epi_orm_keras.model import build_model
 
     keras.utils.set_random_seed(seed)
-    cfg = ModelConfig(filters=4)
-    model = build_model(cfg)
+    model = build_model(ModelConfig(filters=4))
     head = model.get_layer("loss_output")
     head.set_weights([head.get_weights()[0] * gain, head.get_weights()[1]])
     path = folder / f"{name}.keras"

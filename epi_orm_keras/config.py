@@ -117,7 +117,8 @@ class ModelConfig:
         use_orm: False is the paper's Baseline.
         aux_heads: the released three-output model's two auxiliary heads.
         layer2_blocks, mid_blocks, res_blocks: blocks of ``layer2_*`` (4),
-            ``layer_mid`` (3) and the residual module (6).
+            ``layer_mid`` (3) and the residual module (6); the patch width
+            follows them (:meth:`patch_width_for`).
         input_y_order: the view order the weights expect; not in the graph,
             saved with the weights so inference cuts patches as training did.
     """
@@ -131,8 +132,12 @@ class ModelConfig:
         "help": "the paper's Baseline (no Oriented Relation Module)", "flags": ("--no-orm",)})
     aux_heads: bool = False
     layer2_blocks: int = 4
-    mid_blocks: int = 3
-    res_blocks: int = 6
+    mid_blocks: int = dataclasses.field(default=3, metadata={
+        "help": "blocks of layer_mid; fewer make a shallower, faster network reading narrower "
+                "patches (the patch width follows)", "min": 0, "max": 64})
+    res_blocks: int = dataclasses.field(default=6, metadata={
+        "help": "residual blocks of the residual module (the patch width follows)", "min": 0,
+        "max": 64})
     input_y_order: str = dataclasses.field(default=TRAINING_ORDER, metadata={
         "help": "view order of the vertical EPI patch input_y; with --init-weights "
                 "the default yields to the file's own order", "choices": tuple(INPUT_Y_ORDERS)})
@@ -143,11 +148,9 @@ class ModelConfig:
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"ModelConfig.{field} must be a positive integer, got {value!r}")
         check_input_y_order(self.input_y_order, "ModelConfig.input_y_order")
-        # Each 2x2 block removes 2 rows and 2 columns, each 1x2 block 2 columns,
-        # the merge block 1 column: the network must end on exactly 1x1.
         height = self.n_views - 2 * self.layer2_blocks
-        width = (self.patch_width - 2 * self.layer2_blocks - 2 * self.mid_blocks
-                 - 2 * self.res_blocks - 2)
+        width = self.patch_width - self.patch_width_for(self.layer2_blocks, self.mid_blocks,
+                                                        self.res_blocks) + 1
         if height != 1 or width != 1:
             raise ValueError(
                 "ModelConfig does not reduce the patch to 1x1: n_views="
@@ -157,6 +160,13 @@ class ModelConfig:
                 "2*layer2_blocks+1 and patch_width = 2*(layer2_blocks+mid_blocks+"
                 "res_blocks)+3)"
             )
+
+    @staticmethod
+    def patch_width_for(layer2_blocks: int, mid_blocks: int, res_blocks: int) -> int:
+        """The patch width the network reduces to exactly one pixel: each 2x2
+        block removes 2 columns, each 1x2 block 2, the merge block 1 (29 for
+        the paper's 4, 3 and 6)."""
+        return 2 * (layer2_blocks + mid_blocks + res_blocks) + 3
 
     @property
     def patch(self) -> PatchConfig:

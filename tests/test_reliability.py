@@ -104,11 +104,10 @@ def test_a_full_disk_leaves_no_temp_file_and_the_old_cache(tmp_path, monkeypatch
 
 
 @pytest.mark.slow
-def test_resume_checks(tiny_run, tmp_path, tiny_config):
+def test_resume_checks(tiny_run, tmp_path, tiny_config, tiny_model):
     """config.json is held to the flags' rules; a folder with checkpoints but
     no config.json, a changed architecture or data, and --steps below the
     checkpoint are refused before anything is written."""
-    from epi_orm_keras.config import ModelConfig
     from epi_orm_keras.run_folder import RunFolderError, read_run_config
     from epi_orm_keras.training import TrainConfigError, train
 
@@ -130,7 +129,7 @@ def test_resume_checks(tiny_run, tmp_path, tiny_config):
     (run / "config.json").write_text(json.dumps(saved))
     with pytest.raises(TrainConfigError, match=r"keeps its architecture and training data; these "
                                                r"differ from its config.json: model.filters"):
-        train(tiny_config(run, 20, model=ModelConfig(filters=16)), resume=True, **quiet)
+        train(tiny_config(run, 20, model=tiny_model(filters=16)), resume=True, **quiet)
     with pytest.raises(TrainConfigError, match=r"checkpoint is at step 10; --steps 5 would train"):
         train(tiny_config(run, 5), resume=True, **quiet)
     snapshot["config.json"] = (run / "config.json").stat().st_mtime_ns

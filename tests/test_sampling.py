@@ -14,7 +14,8 @@ def test_sampled_patches_equal_refocused_slices(small_cache):
     alphas = [level.alpha for level in train[0].levels]
     px, py, labels = sampling.sample_batch(train, np.random.default_rng(5), 32)
     _, level_ids, ys, xs = sampling.draw_indices(train, np.random.default_rng(5), 32)
-    assert ys.min() >= 14 and ys.max() < 50 and xs.min() >= 14 and xs.max() < 50
+    m = train[0].levels[0].stacks.margin             # the patch's half width
+    assert ys.min() >= m and ys.max() < 64 - m and xs.min() >= m and xs.max() < 64 - m
     assert set(level_ids.tolist()) == {0, 1}
     for i in range(32):
         shifted = refocus.refocus_light_field(lf, alphas[level_ids[i]])
@@ -22,8 +23,8 @@ def test_sampled_patches_equal_refocused_slices(small_cache):
         cols = np.clip(np.rint(shifted.col_stack()), 0, 255).astype(np.uint8)
         y, x = ys[i], xs[i]
         scale = np.float32(1 / 255)      # the original's np.float32((1/255) * patch)
-        np.testing.assert_array_equal(px[i], rows[:, y, x - 14:x + 15].astype(np.float32) * scale)
-        np.testing.assert_array_equal(py[i], cols[:, y - 14:y + 15, x].astype(np.float32) * scale)
+        np.testing.assert_array_equal(px[i], rows[:, y, x - m:x + m + 1].astype(np.float32) * scale)
+        np.testing.assert_array_equal(py[i], cols[:, y - m:y + m + 1, x].astype(np.float32) * scale)
         assert labels[i, 0, 0, 0] == pytest.approx(lf.gt_disp[y, x] - alphas[level_ids[i]], abs=1e-6)
 
 

@@ -95,10 +95,12 @@ def test_evaluate_rss_reports_the_evaluation(data_dir, small_weights, tmp_path, 
 
 
 @pytest.mark.slow
-def test_precise_bn_scores_each_batch_count(small_weights, small_cache, policy, capsys):
+def test_precise_bn_scores_each_batch_count(small_cache, tiny_model, policy, capsys, tmp_path):
     from benchmarks import precise_bn
+    from epi_orm_keras.model import build_model
 
-    assert precise_bn.main(["--weights", str(small_weights), "--cache", str(small_cache),
+    build_model(tiny_model()).save(tmp_path / "shallow.keras")     # the cache's patch width
+    assert precise_bn.main(["--weights", str(tmp_path / "shallow.keras"), "--cache", str(small_cache),
                             "--batches", "2", "--batch-size", "8", "--val-pixels", "40",
                             "--mixed-precision", "fp32"]) == 0
     out = capsys.readouterr().out

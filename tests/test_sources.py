@@ -58,7 +58,7 @@ def test_holdout_region_never_shares_a_pixel_with_training(data_dir, tmp_path, s
     from epi_orm_keras.validation import monitor_choices, validation_logs, validation_pixels
 
     held = settings(data_dir=str(data_dir), synthetic=0, val_scenes=("synthetic",),
-                    holdout_scenes=("antinous",), holdout_rows=128)
+                    holdout_scenes=("antinous",), holdout_rows=128, patch_width=29)
     path = tmp_path / "h.h5"
     with pytest.warns(UserWarning, match="training scenes without GT or not found"):
         cache.build_cache(path, held, log=lambda *a: None)

@@ -29,14 +29,14 @@ def test_epoch_segments():
     assert epoch_segments(60, 60, 20) == []
 
 
-def test_train_config_round_trip_and_flags(tiny_data):
+def test_train_config_round_trip_and_flags(tiny_data, tiny_model):
     """config.json -> TrainConfig -> config.json; train.py's flags and their
     defaults come from the dataclass fields."""
     from epi_orm_keras.commands import train as train_cli
     from epi_orm_keras.training import TrainConfig
 
     cfg = TrainConfig(lr=3e-4, data=tiny_data(val_scenes=("synthetic", "antinous")),
-                      model=ModelConfig(filters=8, use_orm=False))
+                      model=tiny_model(filters=8, use_orm=False))
     again = TrainConfig.from_dict(json.loads(json.dumps({"run_id": "x", **cfg.to_dict()})))
     assert again == cfg
     help_text = train_cli.build_parser().format_help()
@@ -54,10 +54,13 @@ def test_train_config_round_trip_and_flags(tiny_data):
     resolved = train_cli.resolve_config(args)
     assert resolved.lr == 2e-4 and resolved.data.synthetic == 3 and resolved.epochs == 150
     assert resolved.model == ModelConfig(filters=8, use_orm=False)
+    shallow = train_cli.resolve_config(train_cli.parse_args(["--mid-blocks", "1",
+                                                             "--res-blocks", "0"]))
+    assert shallow.model.patch_width == shallow.data.patch_width == 2 * (4 + 1 + 0) + 3
 
 
 @pytest.mark.slow
-def test_small_model_learns_and_user_callbacks_see_validation(tmp_path, tiny_data):
+def test_small_model_learns_and_user_callbacks_see_validation(tmp_path, tiny_data, tiny_model):
     import keras
 
     from epi_orm_keras.model import build_model
@@ -73,7 +76,7 @@ def test_small_model_learns_and_user_callbacks_see_validation(tmp_path, tiny_dat
         def on_epoch_end(self, epoch, logs=None):
             self.epochs.append((epoch, dict(logs)))
 
-    model_cfg = ModelConfig(filters=16)
+    model_cfg = tiny_model(filters=16)
     cfg = TrainConfig(run_dir=str(tmp_path / "run"), epochs=2, steps_per_epoch=50,
                       batch_size=64, lr=1e-3, val_pixels=1024, checkpoint_every=1000, bn_batches=3,
                       model=model_cfg, data=tiny_data(synthetic=3, synthetic_size=(96, 96)))
@@ -105,8 +108,12 @@ def test_small_model_learns_and_user_callbacks_see_validation(tmp_path, tiny_dat
     assert validation_logs(best, picks)["val_badpix_0.07"] == pytest.approx(result["best_badpix"])
 
 
+SHALLOW = ("--filters", "4", "--mid-blocks", "1", "--res-blocks", "1")
+"""The tests' network on the command line (conftest.TINY_MODEL): traced in half the time."""
+
+
 def _train_cmd(run_dir, *extra):
-    return [sys.executable, str(ROOT / "train.py"), "--run-dir", str(run_dir), "--filters", "4",
+    return [sys.executable, str(ROOT / "train.py"), "--run-dir", str(run_dir), *SHALLOW,
             "--synthetic", "1", "--synthetic-size", "64", "64", "--refocus", "2",
             "--data-dir", str(_empty_data_dir(run_dir)),
             "--steps", "60", "--steps-per-epoch", "20", "--checkpoint-every", "10",
@@ -307,7 +314,7 @@ def test_freeze_bn_keeps_the_file_statistics_and_resumes(tiny_run, tmp_path, tin
 
 
 @pytest.mark.slow
-def test_warmup_cosine_schedule_values_and_resume(tmp_path, tiny_data):
+def test_warmup_cosine_schedule_values_and_resume(tmp_path, tiny_data, tiny_model):
     """The warm-up + cosine schedule (Keras' CosineDecay) against hand-computed
     rates; a cosine run's log.csv holds
     the scheduled rate at each epoch end, a resume continues the schedule from
@@ -338,7 +345,7 @@ def test_warmup_cosine_schedule_values_and_resume(tmp_path, tiny_data):
     run = tmp_path / "run"
     cfg = TrainConfig(run_dir=str(run), total_steps=10, steps_per_epoch=5, batch_size=8,
                       lr=1e-3, lr_schedule="cosine", lr_warmup=2, lr_final=1e-5, val_pixels=50,
-                      checkpoint_every=5, bn_batches=0, model=ModelConfig(filters=4),
+                      checkpoint_every=5, bn_batches=0, model=tiny_model(),
                       data=tiny_data())
     train(cfg, log=lambda *x: None, verbose=0)
 
@@ -364,7 +371,7 @@ def test_warmup_cosine_schedule_values_and_resume(tmp_path, tiny_data):
 
 
 @pytest.mark.slow
-def test_init_weights_bf16_and_a_nan_loss_stop(tmp_path, tiny_data):
+def test_init_weights_bf16_and_a_nan_loss_stop(tmp_path, tiny_data, tiny_model):
     """--init-weights copies a .keras model's weights in before the first step;
     a library caller asking for bf16 trains in bf16 (the model's dtype policy,
     saved with it; the global policy is left as it is);
@@ -377,7 +384,7 @@ def test_init_weights_bf16_and_a_nan_loss_stop(tmp_path, tiny_data):
     from epi_orm_keras.training import TrainConfig, TrainConfigError, train
 
     keras.utils.set_random_seed(5)
-    start = build_model(ModelConfig(filters=4))
+    start = build_model(tiny_model())
     start.save(tmp_path / "start.keras")
 
     class Probe(keras.callbacks.Callback):
@@ -392,7 +399,7 @@ def test_init_weights_bf16_and_a_nan_loss_stop(tmp_path, tiny_data):
     probe = Probe()
     cfg = TrainConfig(run_dir=str(tmp_path / "run"), total_steps=10, steps_per_epoch=10,
                       batch_size=8, val_pixels=20, bn_batches=1, checkpoint_every=2,
-                      init_weights=str(tmp_path / "start.keras"), model=ModelConfig(filters=4),
+                      init_weights=str(tmp_path / "start.keras"), model=tiny_model(),
                       precision="bf16", data=tiny_data())
     lines = []
     result = train(cfg, log=lines.append, callbacks=[probe], verbose=0)
@@ -435,7 +442,7 @@ def test_removed_options_read_off_and_refused_on():
 
 
 @pytest.mark.slow
-def test_readme_python_example_runs_shrunk(tmp_path, tiny_data):
+def test_readme_python_example_runs_shrunk(tmp_path, tiny_data, tiny_model):
     """README's Python example as written (EarlyStopping on val_badpix_0.07
     with mode="min"), on the tiny data: it trains to the end and the
     callback saw the validation score."""
@@ -449,9 +456,9 @@ def test_readme_python_example_runs_shrunk(tmp_path, tiny_data):
                         'steps_per_epoch=2, batch_size=8, val_pixels=50, bn_batches=1,')
     code = code.replace('data=CacheSettings(data_dir=os.environ["EPI_ORM_DATA"], synthetic=8),',
                         'data=TINY,')
-    code = code.replace("model=ModelConfig())", "model=ModelConfig(filters=4))")
-    assert "TINY" in code and "total_steps=4" in code, code
-    scope = {"TINY": tiny_data()}
+    code = code.replace("model=ModelConfig())", "model=TINY_MODEL)")
+    assert "TINY_MODEL" in code and "total_steps=4" in code, code
+    scope = {"TINY": tiny_data(), "TINY_MODEL": tiny_model()}
     exec(compile(code, "README.md", "exec"), scope)
     assert scope["result"]["step"] == 4
     assert all("val_badpix_0.07" in logs for logs in scope["result"]["history"])
@@ -517,7 +524,7 @@ def test_a_run_resumes_on_another_backend(tmp_path):
     run = tmp_path / "run"
     command = [sys.executable, "-c", "from epi_orm_keras.commands.train import main; "
                "raise SystemExit(main())", "--run-dir", str(run)]
-    first = ["--backend", "tensorflow", "--filters", "4", "--steps", "4", "--steps-per-epoch",
+    first = ["--backend", "tensorflow", *SHALLOW, "--steps", "4", "--steps-per-epoch",
              "2", "--synthetic", "1", "--synthetic-size", "64", "64", "--refocus", "2",
              "--texture-scenes", "--data-dir", str(tmp_path), "--val-pixels", "200",
              "--bn-batches", "2", "--batch-size", "16"]
@@ -533,7 +540,8 @@ def test_a_run_resumes_on_another_backend(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_source_without_labels_trains_only_through_the_input_loss_seam(tmp_path, tiny_data):
+def test_a_source_without_labels_trains_only_through_the_input_loss_seam(tmp_path, tiny_data,
+                                                                           tiny_model):
     """An --extra-scenes folder without a GT (kind "none") beside a synthetic
     scene: refused by the paper's recipe, trained with TrainingHooks.input_loss,
     which sees every batch's inputs and predictions (the seam a study uses)."""
@@ -554,7 +562,7 @@ def test_a_source_without_labels_trains_only_through_the_input_loss_seam(tmp_pat
     (scene / "parameters.cfg").write_text("[meta]\ndisp_min = -1.5\ndisp_max = 1.5\n")
     data = tiny_data(extra_scenes=(str(scene),))
     cfg = TrainConfig(run_dir=str(tmp_path / "run"), total_steps=3, steps_per_epoch=3,
-                      batch_size=8, val_pixels=30, bn_batches=1, model=ModelConfig(filters=4),
+                      batch_size=8, val_pixels=30, bn_batches=1, model=tiny_model(),
                       data=data)
     with pytest.raises(TrainConfigError, match=r"\['unlabelled'\] have no GT"):
         train(cfg, log=lambda *a: None, verbose=0)

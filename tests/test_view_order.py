@@ -109,7 +109,8 @@ def test_a_conflicting_order_with_init_weights_is_refused(tmp_path):
 
 @pytest.mark.slow
 def test_a_bottom_first_model_trains_and_validates_on_bottom_first_patches(tmp_path,
-                                                                           monkeypatch):
+                                                                           monkeypatch,
+                                                                           tiny_model):
     """From scratch with a bottom-first ModelConfig: every batch's input_y is
     the top-first cut reversed along the views, and the validation figures of
     the log are those of the saved model predicting bottom-first patches."""
@@ -122,9 +123,10 @@ def test_a_bottom_first_model_trains_and_validates_on_bottom_first_patches(tmp_p
 
     cfg = TrainConfig(run_dir=str(tmp_path / "run"), total_steps=3, steps_per_epoch=3,
                       batch_size=8, lr=1e-3, val_pixels=40, bn_batches=0,
-                      model=ModelConfig(filters=4, input_y_order="bottom-first"),
+                      model=tiny_model(input_y_order="bottom-first"),
                       data=CacheSettings(data_dir=None, refocus=2, synthetic=1,
-                                         synthetic_size=(64, 64), texture_scenes=()))
+                                         synthetic_size=(64, 64), texture_scenes=(),
+                                         patch_width=tiny_model().patch_width))
     _Recorder.install(monkeypatch)
     train(cfg, log=lambda *a: None, verbose=0)
     loaded = cache.load_cache(tmp_path / "run" / "cache.h5", "bottom-first")

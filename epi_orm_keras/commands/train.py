@@ -83,6 +83,9 @@ def resolve_config(args):
     given.setdefault("backend", plan.AUTO)   # decided again, whatever the run used before
     if base.plan is not None and "precision" not in given:
         given["precision"] = base.execution.precision    # the checkpoints' precision
+    depth = {k: model.get(k, getattr(base.model, k))
+             for k in ("layer2_blocks", "mid_blocks", "res_blocks")}
+    model["patch_width"] = data["patch_width"] = ModelConfig.patch_width_for(**depth)
     return dataclasses.replace(base, **given,
                                data=dataclasses.replace(base.data, **data),
                                model=dataclasses.replace(base.model, **model))
