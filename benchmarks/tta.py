@@ -4,7 +4,7 @@ each predicted and the predictions combined per pixel.
 
 Scored on the validation pixels the training runs use (seed 0: 8,192 of
 ``synthetic_val`` and 8,192 of ``antinous_holdout``, antinous' bottom 128 rows)
-and, reported only, on cotton's every-5th pixel sample of the suite (9,409
+and, reported only, on cotton's every-5th pixel sample (9,409
 pixels). For every weights file: each symmetry alone, the mean and the median
 of all 8, and the mean of the 4 without the transpose.
 

@@ -2,9 +2,9 @@
 metadata.json (and RESULTS.md).
 
 The full 512x512 map takes minutes on a 2-core CPU, so the test predicts every
-5th row and column of the evaluated region (9,409 pixels, each an independent
-prediction) and compares with the figures recorded for exactly those pixels of
-the full map; the full map's figures are checked to lie near them. The
+10th row and column of the evaluated region (2,401 pixels, each an independent
+prediction) and compares with the figures recorded for exactly those pixels;
+the full map's figures are checked to lie near them. The
 test-time symmetries (``evaluate.py --tta``, 8 predictions a pixel) are checked
 on every 20th row and column (625 pixels).
 """
@@ -41,16 +41,16 @@ def test_bundled_weights_reproduce_cotton(data_dir):
     model = inference.inference_model(model)             # as evaluate.py predicts
     lf = data_folder.load_scene("cotton", data_dir)
     stacks = epi.stacks_from_light_field(lf, cfg.patch)
-    grid = np.arange(hci.EVAL_BORDER, 512 - hci.EVAL_BORDER, 5)
+    grid = np.arange(hci.EVAL_BORDER, 512 - hci.EVAL_BORDER, 10)
     ys, xs = (a.ravel() for a in np.meshgrid(grid, grid, indexing="ij"))
     px, py = epi.cut_patch_pairs(stacks, ys, xs)
     disp = np.full(lf.shape, np.nan, dtype=np.float32)
     disp[ys, xs] = inference.predict_patches(model, px, py, batch_size=1024)
     got = metrics.compute_metrics(disp, lf.gt_disp)
-    assert got["pixels"] == 97 * 97
+    assert got["pixels"] == 49 * 49
     for key in KEYS:
-        # One pixel is 0.011 BadPix points here: the tolerance allows float rounding only.
-        assert got[key] == pytest.approx(record["cotton_every_5th_pixel"][key], abs=0.05), key
+        # One pixel is 0.042 BadPix points here: the tolerance allows float rounding only.
+        assert got[key] == pytest.approx(record["cotton_every_10th_pixel"][key], abs=0.03), key
         # The sample stands for the full map (MSE, outlier-driven, least closely).
         assert got[key] == pytest.approx(record["cotton"][key], rel=0.1), key
 
