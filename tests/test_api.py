@@ -150,18 +150,18 @@ def test_load_opens_each_kind_of_file(small_weights, tmp_path, data_dir):
 
 @pytest.mark.slow
 def test_predict_confidence_ranks_pixels_on_a_synthetic_scene():
-    """The bundled preset on a 32x32 synthetic scene with exact GT: with tta
+    """The bundled preset on a 24x24 synthetic scene with exact GT: with tta
     the most confident half has a lower BadPix 0.07 than all pixels; without,
     no confidence."""
     import epi_orm_keras
     from epi_orm_keras import synthetic
 
     lf = synthetic.generate_light_field(5, synthetic.SyntheticConfig(
-        height=32, width=32, n_planes=3, min_size=8, max_size=24, disp_min=-1.5, disp_max=1.5))
+        height=24, width=24, n_planes=3, min_size=8, max_size=18, disp_min=-1.5, disp_max=1.5))
     model = epi_orm_keras.load("epi_orm_hci")
     result = epi_orm_keras.predict(model, lf, tta=True, precision="fp32")
     assert result.precision == "fp32" and result.seconds > 0
-    assert result.disparity.shape == result.confidence.shape == (32, 32)
+    assert result.disparity.shape == result.confidence.shape == (24, 24)
     assert ((result.confidence > 0) & (result.confidence <= 1)).all()
     err = np.abs(result.disparity - lf.gt_disp)
     confident = result.confidence >= np.median(result.confidence)
