@@ -83,13 +83,21 @@ def initial_weights(cfg: TrainConfig, log=print):
     yields to the file's.
 
     Raises:
-        TrainConfigError: a non-default order that differs from the file's.
+        TrainConfigError: another architecture than the file's (before the
+            cache is built), or a non-default order that differs from the file's.
         WeightsError: the file cannot be loaded.
     """
     from .config import TRAINING_ORDER
     from .weights import load_model_file
 
     source = load_model_file(cfg.init_weights)
+    differ = [f"{f.name} {getattr(source.model_config, f.name)} (the run: "
+              f"{getattr(cfg.model, f.name)})" for f in dataclasses.fields(ModelConfig)
+              if f.name not in ("input_y_order", "aux_heads")     # aux heads are not copied
+              and getattr(source.model_config, f.name) != getattr(cfg.model, f.name)]
+    if differ:
+        raise TrainConfigError(f"--init-weights {cfg.init_weights} is another network: "
+                               f"{', '.join(differ)}; train with the file's architecture")
     order = source.model_config.input_y_order
     if cfg.model.input_y_order != order:
         if cfg.model.input_y_order != TRAINING_ORDER:

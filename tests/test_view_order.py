@@ -1,6 +1,7 @@
 """The input_y view order carried from the model's config through the cache,
 the sampler, training and the saved files (config.INPUT_Y_ORDERS)."""
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -105,6 +106,14 @@ def test_a_conflicting_order_with_init_weights_is_refused(tmp_path):
                                                r"run asks for bottom-first"):
         train(cfg, log=lambda *a: None)
     assert not (tmp_path / "run" / "config.json").exists()
+    shallow = dataclasses.replace(cfg, model=ModelConfig(filters=8, patch_width=19, res_blocks=1),
+                                  data=dataclasses.replace(cfg.data, patch_width=19))
+    with pytest.raises(TrainConfigError, match=r"top.keras is another network: patch_width 29 "
+                                               r"\(the run: 19\), filters 4 \(the run: 8\), "
+                                               r"res_blocks 6 \(the run: 1\); train with the "
+                                               r"file's architecture"):
+        train(shallow, log=lambda *a: None)
+    assert not (tmp_path / "run" / "cache.h5").exists()          # refused before the cache
 
 
 @pytest.mark.slow
