@@ -14,6 +14,7 @@ os.environ.setdefault("KERAS_BACKEND", "tensorflow")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 from epi_orm_keras import data_folder  # noqa: E402
+from epi_orm_keras.config import ModelConfig  # noqa: E402
 
 # A relative data path is resolved once, from where pytest was started: tests
 # that change the working directory or start subprocesses elsewhere see the same folder.
@@ -72,7 +73,8 @@ def rng():
     return np.random.default_rng(1234)
 
 
-TINY_MODEL = dict(filters=4, patch_width=15, mid_blocks=1, res_blocks=1)
+TINY_MODEL = dict(filters=4, mid_blocks=1, res_blocks=1,
+                  patch_width=ModelConfig.patch_width_for(4, 1, 1))
 """A network that builds and traces in half the paper's time: 4 filters, each
 kind of block once past the four 2x2 blocks the 9 views need, 15-pixel patches."""
 
@@ -88,7 +90,7 @@ def _tiny_data(**overrides):
 
 
 def _tiny_train_config(run_dir, steps, **overrides):
-    from epi_orm_keras.config import ModelConfig, TrainConfig
+    from epi_orm_keras.config import TrainConfig
 
     base = dict(run_dir=str(run_dir), total_steps=steps, steps_per_epoch=5, batch_size=8, lr=1e-3,
                 val_pixels=50, checkpoint_every=5, bn_batches=2, model=ModelConfig(**TINY_MODEL),
@@ -106,8 +108,6 @@ def tiny_data():
 @pytest.fixture(scope="session")
 def tiny_model():
     """``tiny_model(**overrides)``: :data:`TINY_MODEL` as a ModelConfig, with overrides."""
-    from epi_orm_keras.config import ModelConfig
-
     return lambda **overrides: ModelConfig(**{**TINY_MODEL, **overrides})
 
 
@@ -151,7 +151,6 @@ def _tiny_weights(folder, seed, name="tiny", gain=20):
     ``gain`` scales the output layer's kernel (the spread of its outputs)."""
     import keras
 
-    from epi_orm_keras.config import ModelConfig
     from epi_orm_keras.model import build_model
 
     keras.utils.set_random_seed(seed)

@@ -149,16 +149,15 @@ class ModelConfig:
                 raise ValueError(f"ModelConfig.{field} must be a positive integer, got {value!r}")
         check_input_y_order(self.input_y_order, "ModelConfig.input_y_order")
         height = self.n_views - 2 * self.layer2_blocks
-        width = self.patch_width - self.patch_width_for(self.layer2_blocks, self.mid_blocks,
-                                                        self.res_blocks) + 1
-        if height != 1 or width != 1:
+        fits = self.patch_width_for(self.layer2_blocks, self.mid_blocks, self.res_blocks)
+        if height != 1 or self.patch_width != fits:
             raise ValueError(
                 "ModelConfig does not reduce the patch to 1x1: n_views="
                 f"{self.n_views}, patch_width={self.patch_width}, layer2_blocks="
                 f"{self.layer2_blocks}, mid_blocks={self.mid_blocks}, res_blocks="
-                f"{self.res_blocks} end at {height}x{width} (need n_views = "
-                "2*layer2_blocks+1 and patch_width = 2*(layer2_blocks+mid_blocks+"
-                "res_blocks)+3)"
+                f"{self.res_blocks} end at {height}x{self.patch_width - fits + 1} (need "
+                f"n_views = 2*layer2_blocks+1 = {2 * self.layer2_blocks + 1} and patch_width "
+                f"= {fits})"
             )
 
     @staticmethod
