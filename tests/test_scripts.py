@@ -112,12 +112,51 @@ def test_precise_bn_scores_each_batch_count(small_cache, tiny_model, policy, cap
 def test_score_bands_scores_the_truth_band(band_cache, small_weights, tmp_path):
     from benchmarks.five_scenes import score_bands
 
-    out = tmp_path / "bands.json"
-    assert score_bands.main(["--cache", str(band_cache), "--weights", str(small_weights),
-                             "--pixels", "64", "--out", str(out)]) == 0
-    (row,) = json.loads(out.read_text())["scores"].values()
+    out, log = tmp_path / "bands.json", tmp_path / "log.csv"
+    log.write_text(f"step,{score_bands.MONITOR}\n500,34.5\n1000,32.0\n1500,33.0\n")
+    assert score_bands.main(["--cache", str(band_cache), "--weights", "epi_orm_hci",
+                             str(small_weights), "--pixels", "64", "--out", str(out),
+                             "--log", str(log)]) == 0
+    record = json.loads(out.read_text())
+    preset, row = record["scores"]["epi_orm_hci"], record["scores"][str(small_weights)]
     assert row[score_bands.TRUTH]["pixels"] == 64 and row["teacher_mean_badpix_0.07"] is None
     assert 0 <= row[score_bands.TRUTH]["badpix_0.07"] <= 100
+    ruled = record["verdicts"][str(small_weights)]
+    gain = preset[score_bands.TRUTH]["badpix_0.07"] - row[score_bands.TRUTH]["badpix_0.07"]
+    assert ruled["gain"] == pytest.approx(gain) and ruled["spread"] == pytest.approx(2.5)
+    assert ruled["replaces"] == (gain > 2.5)
+
+
+def _band_row(truth, teacher_mean):
+    from benchmarks.five_scenes import score_bands
+
+    return {score_bands.TRUTH: {"badpix_0.07": truth}, "teacher_mean_badpix_0.07": teacher_mean}
+
+
+def test_replacement_rule_weighs_the_gain_against_the_last_three_validations():
+    from benchmarks.five_scenes import score_bands
+
+    log = [{score_bands.MONITOR: v} for v in ("40.0", "", "30.5", "29.0", "31.5")]
+    assert score_bands.rule_spread(log) == pytest.approx(2.5)    # 31.5 - 29.0, the last three
+    preset = _band_row(28.78, 35.92)
+    won = score_bands.verdict(preset, _band_row(26.0, 35.0), 2.5)
+    assert won["gain"] == pytest.approx(2.78) and won["replaces"]
+    assert won["teacher_mean_change"] == pytest.approx(-0.92)
+    assert not score_bands.verdict(preset, _band_row(26.5, 35.0), 2.5)["replaces"]   # 2.28 <= 2.5
+    assert not score_bands.verdict(preset, _band_row(20.0, 36.0), 2.5)["replaces"]   # teachers worse
+    assert score_bands.verdict(_band_row(28.78, None), _band_row(20.0, None), 2.5)["replaces"]
+    with pytest.raises(ValueError, match="three validations .* has 2"):
+        score_bands.rule_spread(log[:3])
+
+
+def test_score_bands_refuses_a_short_log_before_scoring(tmp_path, capsys):
+    from benchmarks.five_scenes import score_bands
+
+    log = tmp_path / "log.csv"
+    log.write_text(f"step,{score_bands.MONITOR}\n500,34.5\n")
+    assert score_bands.main(["--cache", str(tmp_path / "absent.h5"), "--weights", "epi_orm_hci",
+                             "--log", str(log)]) == 2
+    assert f"--log {log}: the rule needs three validations" in capsys.readouterr().err
 
 
 @pytest.mark.slow

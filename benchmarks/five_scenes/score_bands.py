@@ -7,19 +7,27 @@ README.md beside this file): BadPix 0.07 and MSE*100 per band, antinous'
 
 ``--pixels 8192 --seed 0`` scores the pixels training's validation draws;
 ``--pixels 0`` every pixel of every band (the replacement rule).
+``--log runs/five/log.csv`` applies the replacement rule (:func:`verdict`) to
+every weights file after the first, the first being the bundled preset.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import platform
 import sys
 import time
 from pathlib import Path
 
+from epi_orm_keras.config import MONITOR_METRIC, val_key
+
 TRUTH = "antinous_holdout"
 """The band with real GT; every other ``*_holdout`` band is a teacher's."""
+
+MONITOR = val_key(MONITOR_METRIC, TRUTH)
+"""The long run's monitored score, the log.csv column of the rule's spread."""
 
 
 def score(weights: list, cache_path, pixels: int, seed: int, batch_size: int = 512) -> dict:
@@ -45,6 +53,41 @@ def score(weights: list, cache_path, pixels: int, seed: int, batch_size: int = 5
     return results
 
 
+def rule_spread(log_rows: list) -> float:
+    """The spread (max - min) of the run's last three validations of :data:`MONITOR`.
+
+    Args:
+        log_rows: the run's log.csv as dicts, oldest first.
+
+    Raises:
+        ValueError: the log has fewer than three validations of :data:`MONITOR`.
+    """
+    last = [float(row[MONITOR]) for row in log_rows if row.get(MONITOR) not in (None, "")][-3:]
+    if len(last) < 3:
+        raise ValueError(f"the rule needs three validations of {MONITOR}; the log has {len(last)}")
+    return max(last) - min(last)
+
+
+def verdict(incumbent: dict, challenger: dict, spread: float) -> dict:
+    """The replacement rule (README.md beside this file): ``challenger`` replaces
+    ``incumbent`` when its truth-band BadPix 0.07 is lower by more than
+    ``spread`` (:func:`rule_spread`) and its mean teacher-band BadPix 0.07 is
+    not higher.
+
+    Args:
+        incumbent, challenger: rows of :func:`score` (the same bands and pixels).
+
+    Returns:
+        ``{"gain", "spread", "teacher_mean_change", "replaces"}``; gain is the
+        incumbent's truth BadPix less the challenger's.
+    """
+    gain = incumbent[TRUTH]["badpix_0.07"] - challenger[TRUTH]["badpix_0.07"]
+    before, after = (row["teacher_mean_badpix_0.07"] for row in (incumbent, challenger))
+    change = None if before is None or after is None else after - before
+    return {"gain": gain, "spread": spread, "teacher_mean_change": change,
+            "replaces": gain > spread and (change is None or change <= 0)}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -53,19 +96,36 @@ def main(argv=None) -> int:
     parser.add_argument("--pixels", type=int, default=0, help="per band (0: all)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path)
+    parser.add_argument("--log", type=Path,
+                        help="the run's log.csv: apply the replacement rule to the weights "
+                             "after the first")
     args = parser.parse_args(argv)
     from epi_orm_keras import cache, formats, weights
     from epi_orm_keras.cli import error_exit
 
+    spread = None
+    if args.log:                             # checked before the scoring's minutes
+        try:
+            with args.log.open(newline="") as f:
+                spread = rule_spread(list(csv.DictReader(f)))
+        except OSError as exc:
+            return error_exit(f"--log {args.log}: {exc.strerror or exc}")
+        except ValueError as exc:
+            return error_exit(f"--log {args.log}: {exc}")
     start = time.perf_counter()
     try:
         results = score(args.weights, args.cache, args.pixels, args.seed)
+        rows = list(results.values())
+        verdicts = {name: verdict(rows[0], row, spread)
+                    for name, row in list(results.items())[1:]} if spread is not None else None
     except (cache.CacheError, weights.WeightsError, formats.LightFieldError) as exc:
         return error_exit(exc)
     record = {"machine": platform.processor() or platform.machine(),
               "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
               "cache": str(args.cache), "pixels_per_band": args.pixels or "all",
               "seconds": round(time.perf_counter() - start, 1), "scores": results}
+    if verdicts is not None:
+        record["verdicts"] = verdicts
     text = json.dumps(record, indent=2)
     if args.out:
         formats.write_atomic(args.out, text.encode())
