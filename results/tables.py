@@ -30,7 +30,15 @@ PILOT_ARMS = {
 """The five-scene pilot's arms and their training logs (B's is the long
 run's, whose first 1,000 steps are the pilot)."""
 
+LONG_RUN_LOG = PILOT_ARMS["B: + the four teacher scenes (every teacher pixel)"]
+
+PAGES = {"long run": HERE.parent / "benchmarks" / "five_scenes" / "README.md"}
+"""The page of each table that is not in the model card (RESULTS.md)."""
+
 TEACHER_SCENES = ("greek", "kitchen", "rosemary", "vinyl")
+
+LONG_RUN_SOURCES = ("antinous", *TEACHER_SCENES, "synthetic_val")
+"""The long run's validation columns, truth first (log.csv's ``val_<source>..._badpix_0.07``)."""
 
 TTA_COLUMNS = ("identity", "mean of 8", "median of 8", "mean of 4 (no transpose)")
 COTTON = "cotton (every 5th pixel; reported only)"
@@ -60,6 +68,24 @@ def teacher_table(logs: dict) -> str:
         taught = " / ".join(f"{float(b):.2f}" for b in bands) if all(bands) else "not scored"
         lines.append(f"| {arm} | {truth[0]:.2f} / {truth[1]:.2f} | {sum(truth) / 2:.2f} "
                      f"({abs(truth[0] - truth[1]):.2f}) | {taught} |")
+    return "\n".join(lines)
+
+
+def long_run_table(rows: list) -> str:
+    """The five-scene long run's validations (its log.csv rows, steps counted
+    from the run's start): BadPix 0.07 of each band by step, the best truth
+    band in bold."""
+    key = lambda source: (f"val_{source}_badpix_0.07" if source == "synthetic_val"  # noqa: E731
+                          else f"val_{source}_holdout_badpix_0.07")
+    rows = [r for r in rows if r.get(key("antinous"))]
+    best = min(rows, key=lambda r: float(r[key("antinous")]))
+    names = ["antinous (truth)", *LONG_RUN_SOURCES[1:]]
+    lines = ["| step | " + " | ".join(names) + " |", "| --- |" + " --- |" * len(names)]
+    for r in rows:
+        cells = [f"{float(r[key(source)]):.2f}" for source in LONG_RUN_SOURCES]
+        if r is best:
+            cells[0] = f"**{cells[0]}**"
+        lines.append(f"| {int(r['step']):,} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -132,7 +158,8 @@ def tables() -> dict:
             "ablation": ablation_table(read("ablation.json")),
             "teacher": teacher_table({arm: list(csv.DictReader((PILOTS / name).open()))
                                       for arm, name in PILOT_ARMS.items()}),
-            "tta": tta_table(read("tta_validation.json"), read("tta_holdout_all.json"))}
+            "tta": tta_table(read("tta_validation.json"), read("tta_holdout_all.json")),
+            "long run": long_run_table(list(csv.DictReader((PILOTS / LONG_RUN_LOG).open())))}
 
 
 def main(argv=None) -> int:

@@ -10,11 +10,10 @@ def test_results_page_holds_the_generated_tables():
     spec = importlib.util.spec_from_file_location("tables", ROOT / "results" / "tables.py")
     tables = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tables)
-    page = (ROOT / "RESULTS.md").read_text()
     generated = tables.tables()
-    assert set(generated) == {"headline", "confidence", "ablation", "teacher", "tta"}
+    assert set(generated) == {"headline", "confidence", "ablation", "teacher", "tta", "long run"}
     for title, table in generated.items():
-        assert table in page, title
+        assert table in tables.PAGES.get(title, ROOT / "RESULTS.md").read_text(), title
     # The numbers come from the records: the bundled weights' median of 8 on
     # antinous' 8,192 held-out pixels.
     assert "| bundled | antinous_holdout, 8,192 px | 28.78 / 1.798 | 24.00 / 1.415 | 23.68 / 1.399" \
@@ -27,3 +26,6 @@ def test_results_page_holds_the_generated_tables():
     # The teacher scenes' pilot from its logs: B's antinous band at 500 / 1,000 steps.
     assert "| B: + the four teacher scenes (every teacher pixel) | 34.53 / 32.40 | 33.47 (2.14) |" \
         in generated["teacher"]                 # weights the repository lacks
+    # The long run's table from its log: its first validation; one best truth band in bold.
+    assert "| 500 | 34.53 | 52.76 | 11.61 | 55.24 | 10.88 | 34.68 |" in generated["long run"]
+    assert generated["long run"].count("**") == 2
