@@ -116,10 +116,11 @@ def test_score_bands_scores_the_truth_band(band_cache, small_weights, tmp_path):
     log.write_text(f"step,{score_bands.MONITOR}\n500,34.5\n1000,32.0\n1500,33.0\n")
     assert score_bands.main(["--cache", str(band_cache), "--weights", "epi_orm_hci",
                              str(small_weights), "--pixels", "64", "--out", str(out),
-                             "--log", str(log)]) == 0
+                             "--log", str(log), "--training-rows"]) == 0
     record = json.loads(out.read_text())
     preset, row = record["scores"]["epi_orm_hci"], record["scores"][str(small_weights)]
     assert row[score_bands.TRUTH]["pixels"] == 64 and row["teacher_mean_badpix_0.07"] is None
+    assert preset[score_bands.TRAINING_ROWS]["pixels"] == 64         # not counted as a teacher
     assert 0 <= row[score_bands.TRUTH]["badpix_0.07"] <= 100
     ruled = record["verdicts"][str(small_weights)]
     gain = preset[score_bands.TRUTH]["badpix_0.07"] - row[score_bands.TRUTH]["badpix_0.07"]
@@ -138,15 +139,39 @@ def test_replacement_rule_weighs_the_gain_against_the_last_three_validations():
 
     log = [{score_bands.MONITOR: v} for v in ("40.0", "", "30.5", "29.0", "31.5")]
     assert score_bands.rule_spread(log) == pytest.approx(2.5)    # 31.5 - 29.0, the last three
-    preset = _band_row(28.78, 35.92)
+    preset = _band_row(28.78, 35.84)
     won = score_bands.verdict(preset, _band_row(26.0, 35.0), 2.5)
     assert won["gain"] == pytest.approx(2.78) and won["replaces"]
-    assert won["teacher_mean_change"] == pytest.approx(-0.92)
+    assert won["teacher_mean_change"] == pytest.approx(-0.84)
     assert not score_bands.verdict(preset, _band_row(26.5, 35.0), 2.5)["replaces"]   # 2.28 <= 2.5
     assert not score_bands.verdict(preset, _band_row(20.0, 36.0), 2.5)["replaces"]   # teachers worse
     assert score_bands.verdict(_band_row(28.78, None), _band_row(20.0, None), 2.5)["replaces"]
     with pytest.raises(ValueError, match="three validations .* has 2"):
         score_bands.rule_spread(log[:3])
+
+
+def test_band_picks_are_the_pixels_training_validates_on():
+    from benchmarks.five_scenes import score_bands
+    from epi_orm_keras import epi, hci
+    from epi_orm_keras.cache import CachedScene
+    from epi_orm_keras.validation import validation_pixels
+
+    side = 2 * hci.EVAL_BORDER + 12
+    views = np.zeros((9, side, side, 3), np.float32)
+    stacks = epi.make_stacks(views, views, 1, "top-first")
+    scene = lambda name: CachedScene.from_stacks(name, stacks, np.zeros((side, side), np.float32))  # noqa: E731
+    val = [scene("antinous_holdout"), scene("synthetic_val"), scene("vinyl_holdout")]
+    rows = scene(score_bands.TRAINING_ROWS)
+    picks = score_bands.band_picks(val, 20, 0, [rows])
+    training = validation_pixels(val, 20, hci.EVAL_BORDER, 0)     # what training validates on
+    assert [p[0].name for p in picks] == ["antinous_holdout", "vinyl_holdout",
+                                         score_bands.TRAINING_ROWS]
+    for got, want in zip(picks[:2], (training[0], training[2])):
+        np.testing.assert_array_equal(got[1], want[1])
+        np.testing.assert_array_equal(got[2], want[2])
+    # Drawing the bands alone would give vinyl other pixels (the draw is sequential).
+    alone = validation_pixels([val[0], val[2]], 20, hci.EVAL_BORDER, 0)
+    assert not np.array_equal(alone[1][1] * side + alone[1][2], picks[1][1] * side + picks[1][2])
 
 
 def test_score_bands_refuses_a_short_log_before_scoring(tmp_path, capsys):

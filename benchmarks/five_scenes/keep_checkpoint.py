@@ -24,7 +24,7 @@ from pathlib import Path
 WHAT = "the five-scene run's latest weights (not a bundled preset), to continue from"
 
 
-def _cpu() -> str:
+def cpu_description() -> str:
     """``N-core <model name>`` of this machine."""
     name = platform.processor() or platform.machine()
     try:
@@ -53,7 +53,7 @@ def metadata(cfg, state, earlier: dict | None) -> dict:
                          "precision": plan["precision"], "backend": plan["backend"],
                          "bn_batches": cfg.bn_batches, "monitor": cfg.monitor,
                          "steps_per_epoch": cfg.steps_per_epoch},
-            "data": dataclasses.asdict(cfg.data), "hardware": _cpu(), "best": state.best,
+            "data": dataclasses.asdict(cfg.data), "hardware": cpu_description(), "best": state.best,
             "keeps": f"the weights and BN statistics at step {done:,}",
             "loses": "RMSprop's accumulators (rho 0.9: about ten steps of memory) and the batch "
                      "stream's position (a continuation draws with another --seed)"}

@@ -16,38 +16,68 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import platform
 import sys
 import time
 from pathlib import Path
 
 from epi_orm_keras.config import MONITOR_METRIC, val_key
 
-TRUTH = "antinous_holdout"
+TRUTH_SCENE = "antinous"
+"""The one training scene with real GT."""
+
+TRUTH = f"{TRUTH_SCENE}_holdout"
 """The band with real GT; every other ``*_holdout`` band is a teacher's."""
 
 MONITOR = val_key(MONITOR_METRIC, TRUTH)
 """The long run's monitored score, the log.csv column of the rule's spread."""
 
 
-def score(weights: list, cache_path, pixels: int, seed: int, batch_size: int = 512) -> dict:
-    """``{weights: {band: {"badpix_0.07", "mse_x100", "pixels"}, "teacher_mean_badpix_0.07"}}``."""
+TRAINING_ROWS = f"{TRUTH_SCENE}_training_rows"
+"""The truth scene's rows above its band, as training sees them (refocused)."""
+
+
+def band_picks(val_sources: list, pixels: int, seed: int, extra: list = ()) -> list:
+    """The held-out bands' pixels as training's validation draws them (every
+    source of ``val_sources`` drawn in order, those not a band then dropped),
+    and ``extra`` sources drawn after them; :func:`validation_pixels`' entries."""
+    from epi_orm_keras import hci
+    from epi_orm_keras.validation import validation_pixels
+
+    picks = validation_pixels([*val_sources, *extra], pixels, hci.EVAL_BORDER, seed)
+    kept = {id(source) for source in extra}
+    return [pick for pick in picks if pick[0].name.endswith("_holdout") or id(pick[0]) in kept]
+
+
+def score(weights: list, cache_path, pixels: int, seed: int, batch_size: int = 512,
+          training_rows: bool = False) -> dict:
+    """``{weights: {band: {"badpix_0.07", "mse_x100", "pixels"}, "teacher_mean_badpix_0.07"}}``.
+
+    ``training_rows`` adds :data:`TRAINING_ROWS`, the truth scene's training
+    rows at its refocus level nearest 0 px: a band worse than the rows the
+    weights trained on is the fit not carrying over within the scene."""
+    import dataclasses
+
     import epi_orm_keras
-    from epi_orm_keras import cache, hci, inference, metrics, plan
-    from epi_orm_keras.validation import source_errors, validation_pixels
+    from epi_orm_keras import cache, inference, metrics, plan
+    from epi_orm_keras.validation import source_errors
 
     results = {}
     for name in weights:
         model = epi_orm_keras.load(name)
         data = cache.load_cache(cache_path, model.model_config.input_y_order)
-        bands = [s for s in data.val if s.name.endswith("_holdout")]
-        picks = validation_pixels(bands, pixels, hci.EVAL_BORDER, seed)
+        extra = []
+        if training_rows:
+            (scene,) = [s for s in data.train if s.name == TRUTH_SCENE]
+            level = min(scene.levels, key=lambda lv: abs(lv.alpha))
+            extra.append(dataclasses.replace(scene, name=TRAINING_ROWS, levels=[level]))
+        picks = band_picks(data.val, pixels, seed, extra)
         fast = inference.inference_model(model, dtype=plan.dtype_policy_name("fp32"))
         errors = source_errors(fast, picks, batch_size)
         row = {band: {k: v for k, v in metrics.summarise_errors(e).items()
                       if k in ("badpix_0.07", "mse_x100", "pixels")}
                for band, e in errors.items()}
-        teachers = [v["badpix_0.07"] for band, v in row.items() if band != TRUTH]
+        teachers = [v["badpix_0.07"] for band, v in row.items()
+                    if band not in (TRUTH, TRAINING_ROWS)]
         row["teacher_mean_badpix_0.07"] = sum(teachers) / len(teachers) if teachers else None
         results[str(name)] = row
     return results
@@ -96,11 +126,15 @@ def main(argv=None) -> int:
     parser.add_argument("--pixels", type=int, default=0, help="per band (0: all)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path)
+    parser.add_argument("--training-rows", action="store_true",
+                        help=f"also score {TRAINING_ROWS} (the rows the truth band is held "
+                             "out of)")
     parser.add_argument("--log", type=Path,
                         help="the run's log.csv: apply the replacement rule to the weights "
                              "after the first")
     args = parser.parse_args(argv)
     from epi_orm_keras import cache, formats, weights
+    from benchmarks.five_scenes.keep_checkpoint import cpu_description
     from epi_orm_keras.cli import error_exit
 
     spread = None
@@ -114,13 +148,14 @@ def main(argv=None) -> int:
             return error_exit(f"--log {args.log}: {exc}")
     start = time.perf_counter()
     try:
-        results = score(args.weights, args.cache, args.pixels, args.seed)
+        results = score(args.weights, args.cache, args.pixels, args.seed,
+                        training_rows=args.training_rows)
         rows = list(results.values())
         verdicts = {name: verdict(rows[0], row, spread)
                     for name, row in list(results.items())[1:]} if spread is not None else None
     except (cache.CacheError, weights.WeightsError, formats.LightFieldError) as exc:
         return error_exit(exc)
-    record = {"machine": platform.processor() or platform.machine(),
+    record = {"machine": cpu_description(),
               "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
               "cache": str(args.cache), "pixels_per_band": args.pixels or "all",
               "seconds": round(time.perf_counter() - start, 1), "scores": results}
