@@ -31,7 +31,6 @@ TRUTH = f"{TRUTH_SCENE}_holdout"
 MONITOR = val_key(MONITOR_METRIC, TRUTH)
 """The long run's monitored score, the log.csv column of the rule's spread."""
 
-
 TRAINING_ROWS = f"{TRUTH_SCENE}_training_rows"
 """The truth scene's rows above its band, as training sees them (refocused)."""
 
@@ -133,8 +132,8 @@ def main(argv=None) -> int:
                         help="the run's log.csv: apply the replacement rule to the weights "
                              "after the first")
     args = parser.parse_args(argv)
-    from epi_orm_keras import cache, formats, weights
     from benchmarks.five_scenes.keep_checkpoint import cpu_description
+    from epi_orm_keras import cache, formats, weights
     from epi_orm_keras.cli import error_exit
 
     spread = None
