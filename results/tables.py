@@ -30,15 +30,17 @@ PILOT_ARMS = {
 """The five-scene pilot's arms and their training logs (B's is the long
 run's, whose first 1,000 steps are the pilot)."""
 
-LONG_RUN_LOG = PILOT_ARMS["B: + the four teacher scenes (every teacher pixel)"]
+LONG_RUN_ARM = "B: + the four teacher scenes (every teacher pixel)"
+"""The arm the long run continues (its log is the long run's)."""
 
 PAGES = {"long run": HERE.parent / "benchmarks" / "five_scenes" / "README.md"}
 """The page of each table that is not in the model card (RESULTS.md)."""
 
 TEACHER_SCENES = ("greek", "kitchen", "rosemary", "vinyl")
 
-LONG_RUN_SOURCES = ("antinous", *TEACHER_SCENES, "synthetic_val")
-"""The long run's validation columns, truth first (log.csv's ``val_<source>..._badpix_0.07``)."""
+LONG_RUN_SOURCES = ("antinous_holdout", *(f"{scene}_holdout" for scene in TEACHER_SCENES),
+                    "synthetic_val")
+"""The long run's validation sources, truth first, as its log.csv names them."""
 
 TTA_COLUMNS = ("identity", "mean of 8", "median of 8", "mean of 4 (no transpose)")
 COTTON = "cotton (every 5th pixel; reported only)"
@@ -75,14 +77,15 @@ def long_run_table(rows: list) -> str:
     """The five-scene long run's validations (its log.csv rows, steps counted
     from the run's start): BadPix 0.07 of each band by step, the best truth
     band in bold."""
-    key = lambda source: (f"val_{source}_badpix_0.07" if source == "synthetic_val"  # noqa: E731
-                          else f"val_{source}_holdout_badpix_0.07")
-    rows = [r for r in rows if r.get(key("antinous"))]
-    best = min(rows, key=lambda r: float(r[key("antinous")]))
-    names = ["antinous (truth)", *LONG_RUN_SOURCES[1:]]
+    from epi_orm_keras.config import MONITOR_METRIC, val_key
+
+    keys = [val_key(MONITOR_METRIC, source) for source in LONG_RUN_SOURCES]
+    rows = [r for r in rows if r.get(keys[0])]
+    best = min(rows, key=lambda r: float(r[keys[0]]))
+    names = ["antinous (truth)", *TEACHER_SCENES, "synthetic_val"]
     lines = ["| step | " + " | ".join(names) + " |", "| --- |" + " --- |" * len(names)]
     for r in rows:
-        cells = [f"{float(r[key(source)]):.2f}" for source in LONG_RUN_SOURCES]
+        cells = [f"{float(r[key]):.2f}" for key in keys]
         if r is best:
             cells[0] = f"**{cells[0]}**"
         lines.append(f"| {int(r['step']):,} | " + " | ".join(cells) + " |")
@@ -153,13 +156,13 @@ def tables() -> dict:
 
     paper = {name: PAPER_RESULTS["cotton"][name] for name in ("EPI-ORM", "EPINET")
              if name in PAPER_RESULTS["cotton"]}
+    logs = {arm: list(csv.DictReader((PILOTS / name).open())) for arm, name in PILOT_ARMS.items()}
     return {"headline": headline_table(json.loads(PRESET.read_text()), paper),
             "confidence": confidence_table(read("confidence_cotton.json")),
             "ablation": ablation_table(read("ablation.json")),
-            "teacher": teacher_table({arm: list(csv.DictReader((PILOTS / name).open()))
-                                      for arm, name in PILOT_ARMS.items()}),
+            "teacher": teacher_table(logs),
             "tta": tta_table(read("tta_validation.json"), read("tta_holdout_all.json")),
-            "long run": long_run_table(list(csv.DictReader((PILOTS / LONG_RUN_LOG).open())))}
+            "long run": long_run_table(logs[LONG_RUN_ARM])}
 
 
 def main(argv=None) -> int:
