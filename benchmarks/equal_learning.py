@@ -37,11 +37,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+from epi_orm_keras.config import MONITOR_METRIC, val_key
 from epi_orm_keras.run_folder import checkpoints_by_step
+from epi_orm_keras.sources import holdout_name
 
 ROOT = Path(__file__).resolve().parents[1]
 REFERENCE = "tensorflow:fp32"
-HELD_OUT = "val_antinous_holdout_badpix_0.07"
+HELD_OUT = val_key(MONITOR_METRIC, holdout_name("antinous"))
 INIT_SEED = 20261219
 INIT_DIGEST = "0848e762554aeb1edb0c548e7ed7c226e64a79ced339cf530e794a3499c2c43a"
 """SHA-256 of the initial weights' bytes (TensorFlow 2.22, Keras 3.16, seed :data:`INIT_SEED`)."""

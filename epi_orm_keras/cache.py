@@ -32,7 +32,7 @@ from .config import CacheSettings
 from .errors import one_line
 from .hci import TRAINING_SCENES
 from .progress import Progress
-from .sources import (FORMAT_VERSION, CacheError, SourceKind, expected_bytes, fingerprint,
+from .sources import (FORMAT_VERSION, CacheError, SourceKind, expected_bytes, fingerprint, holdout_name,
                       holdout_split, texture_images, training_scenes, validation_scenes)
 
 VAL_SYNTHETIC_SEED = 999_999
@@ -199,7 +199,7 @@ def _write_cache(target, settings: CacheSettings, real: dict, log, digest: str) 
             provenance = labels.provenance if labels is not None else f"ground truth ({GT_FILE})"
             if scene.name in settings.holdout_scenes:
                 rows, held = holdout_split(lf.shape[0], settings.holdout_rows, margin, scene)
-                group = val.create_group(f"{scene.name}_holdout")
+                group = val.create_group(holdout_name(scene.name))
                 _write_levels(group, lf, [0.0], margin, held, kind)
                 group.attrs["labels"] = provenance
             group = train.create_group(scene.name)

@@ -166,6 +166,15 @@ def validation_scenes(settings: CacheSettings) -> list:
     return found
 
 
+HOLDOUT_SUFFIX = "_holdout"
+"""Ends the validation source of a scene's held-out band (:func:`holdout_name`)."""
+
+
+def holdout_name(scene: str) -> str:
+    """The validation source that holds ``scene``'s held-out bottom rows."""
+    return f"{scene}{HOLDOUT_SUFFIX}"
+
+
 def source_names(settings: CacheSettings, scenes: dict | None = None) -> tuple[list, list]:
     """(training names, validation names), sorted as a cache of ``settings``
     stores them, without building it; ``scenes``: :func:`training_scenes`.
@@ -175,7 +184,7 @@ def source_names(settings: CacheSettings, scenes: dict | None = None) -> tuple[l
     """
     train = [p.name for p in (training_scenes(settings) if scenes is None else scenes)]
     train += [f"synthetic_{settings.synthetic_seed + i}" for i in range(settings.synthetic)]
-    val = [f"{name}_holdout" for name in settings.holdout_scenes]
+    val = [holdout_name(name) for name in settings.holdout_scenes]
     val += ["synthetic_val" for name in settings.val_scenes if name == "synthetic"]
     val += [p.name for p in validation_scenes(settings)]
     return sorted(train), sorted(val)

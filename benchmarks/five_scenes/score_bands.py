@@ -21,12 +21,13 @@ import time
 from pathlib import Path
 
 from epi_orm_keras.config import MONITOR_METRIC, val_key
+from epi_orm_keras.sources import HOLDOUT_SUFFIX, holdout_name
 
 TRUTH_SCENE = "antinous"
 """The one training scene with real GT."""
 
-TRUTH = f"{TRUTH_SCENE}_holdout"
-"""The band with real GT; every other ``*_holdout`` band is a teacher's."""
+TRUTH = holdout_name(TRUTH_SCENE)
+"""The band with real GT; every other held-out band is a teacher's."""
 
 MONITOR = val_key(MONITOR_METRIC, TRUTH)
 """The long run's monitored score, the log.csv column of the rule's spread."""
@@ -44,7 +45,7 @@ def band_picks(val_sources: list, pixels: int, seed: int, extra: list = ()) -> l
 
     picks = validation_pixels([*val_sources, *extra], pixels, hci.EVAL_BORDER, seed)
     kept = {id(source) for source in extra}
-    return [pick for pick in picks if pick[0].name.endswith("_holdout") or id(pick[0]) in kept]
+    return [pick for pick in picks if pick[0].name.endswith(HOLDOUT_SUFFIX) or id(pick[0]) in kept]
 
 
 def score(weights: list, cache_path, pixels: int, seed: int, batch_size: int = 512,

@@ -26,7 +26,8 @@ import os
 import time
 from pathlib import Path
 
-from epi_orm_keras.config import MAX_SEED, MAX_STEPS, VAL_BATCH
+from epi_orm_keras.config import MAX_SEED, MAX_STEPS, VAL_BATCH, val_key
+from epi_orm_keras.sources import holdout_name
 
 os.environ.setdefault("KERAS_BACKEND", "tensorflow")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
@@ -57,7 +58,7 @@ def score_weights(weights: Path, cfg, px, py, gt) -> dict:
     val_sources = loaded.val
     logs = validation_logs(model, validation_pixels(val_sources, cfg.val_pixels, hci.EVAL_BORDER,
                                                     cfg.seed))
-    holdout = {k: logs[f"val_antinous_holdout_{k}"] for k in HOLDOUT_KEYS}
+    holdout = {k: logs[val_key(k, holdout_name("antinous"))] for k in HOLDOUT_KEYS}
     pred = predict_patches(model, px, py, batch_size=VAL_BATCH)
     return {**metrics.summarise_errors(pred - gt), "holdout": holdout, "steps": 0}
 
@@ -137,7 +138,7 @@ def main(argv=None) -> int:
         model = load_model_file(run_dir / "last.keras")
         pred = predict_patches(model, px, py, batch_size=VAL_BATCH)
         last = read_log(run_dir / "log.csv")[-1]
-        holdout = {k: float(last[f"val_antinous_holdout_{k}"]) for k in HOLDOUT_KEYS}
+        holdout = {k: float(last[val_key(k, holdout_name("antinous"))]) for k in HOLDOUT_KEYS}
         if args.seed:
             name = f"{name}, seed {args.seed}"
         if args.init_weights:
