@@ -29,27 +29,29 @@ divergence: the run stops without saving, so the last good checkpoints stay."""
 
 def plot_progress(rows: list, path: Path, monitor: str = MONITOR) -> None:
     """PNG of training loss and the monitored validation score (the one that
-    picks ``best.keras``) per epoch (rows of log.csv)."""
+    picks ``best.keras``) by training step (rows of log.csv; by epoch where
+    a row has no step)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    epochs = [int(r["epoch"]) + 1 for r in rows]
+    by_step = all(r.get("step") not in (None, "", "NA") for r in rows)
+    xs = [int(r["step"]) if by_step else int(r["epoch"]) + 1 for r in rows]
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(9, 3.5))
-    ax1.plot(epochs, [float(r["loss"]) for r in rows], "o-", label="train MAE")
-    ax1.plot(epochs, [float(r["val_mae"]) for r in rows], "s-", label="val MAE")
-    ax1.set_xlabel("epoch")
+    ax1.plot(xs, [float(r["loss"]) for r in rows], "o-", label="train MAE")
+    ax1.plot(xs, [float(r["val_mae"]) for r in rows], "s-", label="val MAE")
     ax1.set_ylabel("MAE (px)")
     ax1.legend()
     scores = [float(r[monitor]) for r in rows]
-    ax2.plot(epochs, scores, "o-", color="C3")
+    ax2.plot(xs, scores, "o-", color="C3")
     best = scores.index(min(scores))
-    ax2.plot([epochs[best]], [scores[best]], "*", color="k", markersize=12, label="best.keras")
+    ax2.plot([xs[best]], [scores[best]], "*", color="k", markersize=12, label="best.keras")
     ax2.legend()
-    ax2.set_xlabel("epoch")
-    ax2.set_ylabel(f"{monitor} (%)")
-    ax2.set_title(f"{monitor}: picks best.keras")
+    ax2.set_ylabel("%")
+    ax2.set_title(monitor, fontsize="medium")
+    for ax in (ax1, ax2):
+        ax.set_xlabel("step" if by_step else "epoch")
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=90)
