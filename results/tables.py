@@ -41,6 +41,15 @@ TEACHER_SCENES = ("greek", "kitchen", "rosemary", "vinyl")
 LONG_RUN_SCENES = ("antinous", *TEACHER_SCENES)
 """The long run's held-out bands, truth first (``synthetic_val`` follows them)."""
 
+
+def band_key(scene: str) -> str:
+    """log.csv's BadPix 0.07 column of ``scene``'s held-out band."""
+    from epi_orm_keras.config import MONITOR_METRIC, val_key
+    from epi_orm_keras.sources import holdout_name
+
+    return val_key(MONITOR_METRIC, holdout_name(scene))
+
+
 TTA_COLUMNS = ("identity", "mean of 8", "median of 8", "mean of 4 (no transpose)")
 COTTON = "cotton (every 5th pixel; reported only)"
 
@@ -59,19 +68,13 @@ def teacher_table(logs: dict) -> str:
     """The teacher labels' effect: the five-scene pilot's arms at 500 and 1,000
     steps on antinous' held-out band (truth) and the teacher bands at 1,000.
     ``logs``: ``{arm: log.csv rows}``."""
-    from epi_orm_keras.config import MONITOR_METRIC, val_key
-    from epi_orm_keras.sources import holdout_name
-
-    def band(scene):
-        return val_key(MONITOR_METRIC, holdout_name(scene))
-
     lines = ["| arm | antinous band at 500 / 1,000 steps | mean (spread) | "
              "greek / kitchen / rosemary / vinyl bands at 1,000 |",
              "| --- | --- | --- | --- |"]
     for arm, rows in logs.items():
         at = {int(r["step"]): r for r in rows}
-        truth = [float(at[step][band("antinous")]) for step in (500, 1000)]
-        bands = [at[1000].get(band(scene)) for scene in TEACHER_SCENES]
+        truth = [float(at[step][band_key("antinous")]) for step in (500, 1000)]
+        bands = [at[1000].get(band_key(scene)) for scene in TEACHER_SCENES]
         taught = " / ".join(f"{float(b):.2f}" for b in bands) if all(bands) else "not scored"
         lines.append(f"| {arm} | {truth[0]:.2f} / {truth[1]:.2f} | {sum(truth) / 2:.2f} "
                      f"({abs(truth[0] - truth[1]):.2f}) | {taught} |")
@@ -83,10 +86,8 @@ def long_run_table(rows: list) -> str:
     from the run's start): BadPix 0.07 of each band by step, the best truth
     band in bold."""
     from epi_orm_keras.config import MONITOR_METRIC, val_key
-    from epi_orm_keras.sources import holdout_name
 
-    sources = [*map(holdout_name, LONG_RUN_SCENES), "synthetic_val"]
-    keys = [val_key(MONITOR_METRIC, source) for source in sources]
+    keys = [*map(band_key, LONG_RUN_SCENES), val_key(MONITOR_METRIC, "synthetic_val")]
     rows = [r for r in rows if r.get(keys[0])]
     best = min(rows, key=lambda r: float(r[keys[0]]))
     names = ["antinous (truth)", *TEACHER_SCENES, "synthetic_val"]

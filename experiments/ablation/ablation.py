@@ -35,6 +35,9 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 HOLDOUT_KEYS = ("badpix_0.07", "mse_x100")
 """The held-out antinous scores of the table."""
 
+HOLDOUT = holdout_name("antinous")
+"""The validation source of those scores."""
+
 VARIANTS = {
     "full": ("full (ORM, EPIR x8, synthetic)", dict(use_orm=True, refocus=8, synthetic=8)),
     "no-orm": ("no ORM (Baseline module)", dict(use_orm=False, refocus=8, synthetic=8)),
@@ -58,7 +61,7 @@ def score_weights(weights: Path, cfg, px, py, gt) -> dict:
     val_sources = loaded.val
     logs = validation_logs(model, validation_pixels(val_sources, cfg.val_pixels, hci.EVAL_BORDER,
                                                     cfg.seed))
-    holdout = {k: logs[val_key(k, holdout_name("antinous"))] for k in HOLDOUT_KEYS}
+    holdout = {k: logs[val_key(k, HOLDOUT)] for k in HOLDOUT_KEYS}
     pred = predict_patches(model, px, py, batch_size=VAL_BATCH)
     return {**metrics.summarise_errors(pred - gt), "holdout": holdout, "steps": 0}
 
@@ -138,7 +141,7 @@ def main(argv=None) -> int:
         model = load_model_file(run_dir / "last.keras")
         pred = predict_patches(model, px, py, batch_size=VAL_BATCH)
         last = read_log(run_dir / "log.csv")[-1]
-        holdout = {k: float(last[val_key(k, holdout_name("antinous"))]) for k in HOLDOUT_KEYS}
+        holdout = {k: float(last[val_key(k, HOLDOUT)]) for k in HOLDOUT_KEYS}
         if args.seed:
             name = f"{name}, seed {args.seed}"
         if args.init_weights:
